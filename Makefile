@@ -1,0 +1,17 @@
+# nr_reloc: `make test` and `make demo` bootstrap everything they need on first use.
+.PHONY: setup test test-fast demo bench clean
+
+setup:
+	@scripts/bootstrap.sh
+
+test: setup
+	@scripts/env.sh python -m pytest -q -ra test
+
+demo: setup
+	@scripts/env.sh nr-reloc demo
+
+bench: setup
+	@for b in bench/bench_*.py; do echo "== $$b"; scripts/env.sh python $$b || exit 1; done
+
+clean:
+	rm -rf build install log build.log

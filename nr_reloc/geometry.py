@@ -1,0 +1,127 @@
+"""Rigid transforms, rotations and pose errors.
+
+Poses are 4x4 float64 homogeneous matrices named ``T_target_source``: ``T_world_cam`` maps
+camera-frame points to the world (map) frame. Quaternions are (w, x, y, z) unless a name says
+otherwise (ROS messages use x, y, z, w).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply a (4, 4) transform to (..., 3) points; returns the same shape and dtype as ``points``."""
+    pts = np.asarray(points)
+    out = pts @ T[:3, :3].T.astype(pts.dtype, copy=False) + T[:3, 3].astype(pts.dtype, copy=False)
+    return out
+
+
+def invert(T: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid (4, 4) transform."""
+    R = T[:3, :3]
+    t = T[:3, 3]
+    out = np.eye(4)
+    out[:3, :3] = R.T
+    out[:3, 3] = -R.T @ t
+    return out
+
+
+def rigidity_error(T: np.ndarray) -> str | None:
+    """Why ``T`` is not a rigid 4x4 transform, or None if it is (tolerance 1e-3)."""
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4):
+        return f"expected a 4x4 matrix, got shape {T.shape}"
+    if not np.all(np.isfinite(T)):
+        return "matrix holds non-finite values"
+    if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-6):
+        return f"last row is {T[3].tolist()}, expected [0, 0, 0, 1]"
+    R = T[:3, :3]
+    if not np.allclose(R.T @ R, np.eye(3), atol=1e-3):
+        return "rotation block is not orthonormal"
+    if np.linalg.det(R) < 0:
+        return "rotation block is a reflection (det < 0)"
+    return None
+
+
+def project_to_so3(R: np.ndarray) -> np.ndarray:
+    """Nearest rotation matrix to a (3, 3) matrix (SVD)."""
+    U, _, Vt = np.linalg.svd(R)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ D @ Vt
+
+
+def quat_wxyz_to_matrix(q: np.ndarray) -> np.ndarray:
+    """Unit quaternion (w, x, y, z) to (3, 3) rotation matrix."""
+    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def matrix_to_quat_wxyz(R: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation matrix to unit quaternion (w, x, y, z) with w >= 0."""
+    R = np.asarray(R, dtype=np.float64)
+    tr = np.trace(R)
+    if tr > 0:
+        s = np.sqrt(tr + 1.0) * 2
+        q = np.array([0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s])
+    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
+        s = np.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2]) * 2
+        q = np.array([(R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s])
+    elif R[1, 1] > R[2, 2]:
+        s = np.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2]) * 2
+        q = np.array([(R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s])
+    else:
+        s = np.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1]) * 2
+        q = np.array([(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s])
+    q /= np.linalg.norm(q)
+    return q if q[0] >= 0 else -q
+
+
+def pose_from_quat_trans(q_wxyz: np.ndarray, t: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = quat_wxyz_to_matrix(q_wxyz)
+    T[:3, 3] = t
+    return T
+
+
+def translation_error_m(T_est: np.ndarray, T_gt: np.ndarray) -> float:
+    """Distance between the camera centres of two camera-to-world poses, metres."""
+    return float(np.linalg.norm(T_est[:3, 3] - T_gt[:3, 3]))
+
+
+def rotation_error_deg(T_est: np.ndarray, T_gt: np.ndarray) -> float:
+    """RIO-10 rotation error 2 acos |q1 . q2| in degrees."""
+    q1 = matrix_to_quat_wxyz(T_est[:3, :3])
+    q2 = matrix_to_quat_wxyz(T_gt[:3, :3])
+    d = min(1.0, abs(float(np.dot(q1, q2))))
+    return float(np.degrees(2.0 * np.arccos(d)))
+
+
+def se3_exp(xi: np.ndarray) -> np.ndarray:
+    """Exponential map of a twist (6,) = (tx, ty, tz, rx, ry, rz) to a (4, 4) transform.
+
+    The rotation part is the axis-angle vector; translation is applied directly (left-multiplied
+    increment convention: T_new = se3_exp(xi) @ T).
+    """
+    xi = np.asarray(xi, dtype=np.float64)
+    T = np.eye(4)
+    T[:3, :3] = so3_exp(xi[3:])
+    T[:3, 3] = xi[:3]
+    return T
+
+
+def so3_exp(w: np.ndarray) -> np.ndarray:
+    """Rodrigues: axis-angle vector (3,) to (3, 3) rotation."""
+    w = np.asarray(w, dtype=np.float64)
+    th = np.linalg.norm(w)
+    if th < 1e-12:
+        return np.eye(3)
+    k = w / th
+    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(th) * Kx + (1 - np.cos(th)) * Kx @ Kx

@@ -1,0 +1,48 @@
+"""What a relocalization attempt returns (library, node and CLI share this type)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+def _empty_points() -> np.ndarray:
+    return np.zeros((0, 3), np.float32)
+
+
+def _empty_colors() -> np.ndarray:
+    return np.zeros((0, 3), np.uint8)
+
+
+@dataclass
+class RelocalizationResult:
+    """Outcome of relocalizing one frame.
+
+    Attributes:
+        success: True only when the pose passed the acceptance checks.
+        reason: human-readable explanation ("ok" on success, the failure cause otherwise).
+        T_world_cam: (4, 4) float64 camera-to-world pose, metres; None when no pose was found.
+            On failure it may still hold the best rejected candidate for diagnostics.
+        covariance: (6, 6) float64 pose covariance in ROS order (x, y, z, roll, pitch, yaw),
+            metres and radians, expressed in the world frame.
+        inlier_points_cam / outlier_points_cam: (N, 3) float32 camera-frame points of query pixels
+            kept / rejected by routing and pose verification; colours (N, 3) uint8 RGB beside them.
+        n_inliers, n_outliers: counts of the above; inlier_ratio = n_inliers / (n_inliers + n_outliers).
+        fitness: fraction of the frame's valid points within the refinement's inlier distance of the map.
+        timings_ms: per-stage wall time, keys ``routing``, ``ransac``, ``refine``, ``total``.
+    """
+
+    success: bool
+    reason: str
+    T_world_cam: np.ndarray | None = None
+    covariance: np.ndarray = field(default_factory=lambda: np.eye(6) * 1e3)
+    inlier_points_cam: np.ndarray = field(default_factory=_empty_points)
+    inlier_colors: np.ndarray = field(default_factory=_empty_colors)
+    outlier_points_cam: np.ndarray = field(default_factory=_empty_points)
+    outlier_colors: np.ndarray = field(default_factory=_empty_colors)
+    n_inliers: int = 0
+    n_outliers: int = 0
+    inlier_ratio: float = 0.0
+    fitness: float = 0.0
+    timings_ms: dict[str, float] = field(default_factory=dict)

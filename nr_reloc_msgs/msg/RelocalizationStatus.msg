@@ -1,0 +1,27 @@
+# State of the nr_reloc relocalization node, published on ~/status.
+uint8 IDLE=0
+uint8 RELOCALIZING=1
+uint8 LOCALIZED=2
+uint8 FAILED=3
+
+std_msgs/Header header
+uint8 state
+# Reason for the current state (e.g. the last failure cause).
+string message
+# Last accepted pose (map frame); valid when has_pose is true.
+bool has_pose
+geometry_msgs/PoseWithCovarianceStamped last_pose
+uint32 inlier_count
+uint32 outlier_count
+# Fraction of the frame's valid points that agree with the map after refinement, 0..1.
+float32 fitness
+# Image stamp to result, milliseconds, of the last processed frame.
+float32 latency_ms
+# Frames received, processed, dropped (stale or skipped) and rejected (bad input) since start.
+uint64 frames_received
+uint64 frames_processed
+uint64 frames_dropped
+uint64 frames_rejected
+# Rejected frames by reason, parallel arrays.
+string[] reject_reasons
+uint64[] reject_counts
