@@ -23,7 +23,8 @@ req_hash="$(sha256sum requirements.txt | cut -c1-16)"
 if [ ! -x .venv/bin/python ] || [ "$(cat .venv/.requirements-hash 2>/dev/null)" != "$req_hash" ]; then
   echo "[bootstrap] creating .venv with pinned requirements (first run takes a few minutes)"
   [ -x .venv/bin/python ] || "$PY" -m venv .venv
-  .venv/bin/pip install -q --disable-pip-version-check -r requirements.txt
+  .venv/bin/pip install -q --disable-pip-version-check -r requirements.txt > .venv/pip-install.log 2>&1 \
+    || { tail -40 .venv/pip-install.log >&2; echo "[bootstrap] pip install failed (full log: .venv/pip-install.log)" >&2; exit 1; }
   echo "$req_hash" > .venv/.requirements-hash
 fi
 
