@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Set up everything nr_reloc needs, skipping what is already done:
 #   1. the system library open3d needs (libusb-1.0), via apt-get when run as root;
-#   2. .venv with the pinned requirements (re-installed only when requirements.txt changes);
+#   2. .venv with the pinned requirements (re-installed only when requirements*.txt change);
 #   3. colcon build of nr_reloc_msgs and nr_reloc into build/ and install/ (re-run only when
 #      package sources changed).
 set -euo pipefail
@@ -19,11 +19,11 @@ if ! ldconfig -p 2>/dev/null | grep -q "libusb-1.0.so.0"; then
   fi
 fi
 
-req_hash="$(sha256sum requirements.txt | cut -c1-16)"
+req_hash="$(cat requirements.txt requirements-ros.txt | sha256sum | cut -c1-16)"
 if [ ! -x .venv/bin/python ] || [ "$(cat .venv/.requirements-hash 2>/dev/null)" != "$req_hash" ]; then
   echo "[bootstrap] creating .venv with pinned requirements (first run takes a few minutes)"
   [ -x .venv/bin/python ] || "$PY" -m venv .venv
-  .venv/bin/pip install -q --disable-pip-version-check -r requirements.txt > .venv/pip-install.log 2>&1 \
+  .venv/bin/pip install -q --disable-pip-version-check -r requirements.txt -r requirements-ros.txt > .venv/pip-install.log 2>&1 \
     || { tail -40 .venv/pip-install.log >&2; echo "[bootstrap] pip install failed (full log: .venv/pip-install.log)" >&2; exit 1; }
   echo "$req_hash" > .venv/.requirements-hash
 fi
