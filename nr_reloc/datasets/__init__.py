@@ -1,5 +1,102 @@
-"""Dataset loaders. Every loader yields :class:`Frame` lazily."""
+"""Dataset loaders. Every loader yields :class:`Frame` lazily.
+
+Use :func:`open_sequence` to open any supported layout by path:
+
+- 7-Scenes sequence directory (``frame-XXXXXX.{color.jpg,depth.png,pose.txt}``):
+  :class:`~nr_reloc.datasets.seven_scenes.SevenScenesSequence`
+- RIO-10 sequence directory ``<root>/seqNN/seqNN_MM``: :class:`~nr_reloc.datasets.rio10.Rio10Sequence`
+- TUM RGB-D directory (``rgb.txt``, ``depth.txt``): :class:`~nr_reloc.datasets.tum.TumSequence`
+- rosbag2 directory converted by ``nr-reloc convert`` (``metadata.yaml``):
+  :class:`~nr_reloc.bags.reader.BagSequence`
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+from typing import Sequence
 
 from nr_reloc.datasets.frame import DatasetError, Frame, FrameSequence, SubSequence
 
-__all__ = ["DatasetError", "Frame", "FrameSequence", "SubSequence"]
+__all__ = ["DatasetError", "Frame", "FrameSequence", "SubSequence", "detect_layout", "open_sequence", "parse_sliced_path"]
+
+_SLICE_RE = re.compile(r"^(?P<path>.*?):(?P<start>-?\d*)(?::(?P<stop>-?\d*))?(?::(?P<step>-?\d*))?$")
+
+
+def parse_sliced_path(spec: str | os.PathLike) -> tuple[Path, slice | None]:
+    """Split ``"path[:start[:stop[:step]]]"`` into the path and a slice (None without a suffix).
+
+    A path that exists as written is never split, so directory names containing ``:`` still work.
+    """
+    s = os.fspath(spec)
+    if Path(s).exists():
+        return Path(s), None
+    m = _SLICE_RE.match(s)
+    if not m or not m.group("path"):
+        return Path(s), None
+
+    def num(x: str | None) -> int | None:
+        return int(x) if x not in (None, "") else None
+
+    return Path(m.group("path")), slice(num(m.group("start")), num(m.group("stop")), num(m.group("step")))
+
+
+def detect_layout(path: str | os.PathLike) -> str:
+    """``"7scenes"``, ``"rio10"``, ``"tum"`` or ``"bag"`` for a sequence directory; DatasetError otherwise."""
+    p = Path(path)
+    if not p.exists():
+        raise DatasetError(f"{p} does not exist")
+    if not p.is_dir():
+        raise DatasetError(f"{p} is not a directory: expected a 7-Scenes, RIO-10 or TUM sequence directory or a rosbag2 bag directory")
+    if (p / "metadata.yaml").is_file():
+        return "bag"
+    if (p / "rgb.txt").is_file() and (p / "depth.txt").is_file():
+        return "tum"
+    has_frames = any(p.glob("frame-*.color.*"))
+    from nr_reloc.datasets.rio10 import SEQUENCE_RE
+
+    if has_frames and SEQUENCE_RE.match(p.name):
+        return "rio10"
+    if has_frames:
+        return "7scenes"
+    if any(p.glob("*.mcap")):
+        raise DatasetError(f"{p} holds .mcap files but no metadata.yaml: not a complete rosbag2 bag directory")
+    raise DatasetError(
+        f"cannot tell the dataset layout of {p}: expected frame-XXXXXX.color.jpg files (7-Scenes, or RIO-10 "
+        f"in a seqNN_MM directory), rgb.txt + depth.txt (TUM RGB-D) or metadata.yaml (rosbag2)"
+    )
+
+
+def open_sequence(path: str | os.PathLike, indices: Sequence[int] | None = None, **kw) -> FrameSequence:
+    """Open a sequence directory of any supported layout.
+
+    Args:
+        path: the directory, optionally with a Python-style slice suffix ``"dir:start:stop:step"``
+            (e.g. ``"seq:0:600"`` for the first 600 frames, ``"seq::10"`` for every 10th).
+        indices: explicit positions to keep (applied after the slice).
+        **kw: passed to the loader (e.g. ``intrinsics=`` or ``max_dt=`` for TUM, ``depth="rendered"``
+            for RIO-10).
+    """
+    p, sl = parse_sliced_path(path)
+    layout = detect_layout(p)
+    if layout == "7scenes":
+        from nr_reloc.datasets.seven_scenes import SevenScenesSequence as cls
+    elif layout == "rio10":
+        from nr_reloc.datasets.rio10 import Rio10Sequence as cls
+    elif layout == "tum":
+        from nr_reloc.datasets.tum import TumSequence as cls
+    else:
+        from nr_reloc.bags.reader import BagSequence as cls
+    if sl is None and indices is None:
+        return cls(p, **kw)
+    full = cls(p, **kw)
+    picked = list(range(len(full)))
+    if sl is not None:
+        picked = picked[sl]
+    if indices is not None:
+        picked = [picked[int(i)] for i in indices]
+    if hasattr(full, "_select"):
+        full._select(picked)
+        return full
+    return SubSequence(full, picked, name=f"{full.name}[{len(picked)}]")

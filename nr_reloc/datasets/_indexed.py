@@ -1,0 +1,53 @@
+"""Common machinery of the file-based loaders: a list of per-frame file records, read on access."""
+
+from __future__ import annotations
+
+from typing import Any, Iterator, Sequence
+
+from nr_reloc.datasets.frame import Frame
+
+
+class IndexedFileSequence:
+    """A lazy FrameSequence over per-frame records (paths and metadata only, no pixels).
+
+    Subclasses fill ``self._records`` with one small object per frame and implement
+    ``_load(record) -> Frame``; files are read only in ``__getitem__``, so iterating a long sequence
+    keeps one frame alive at a time.
+    """
+
+    name: str
+    _records: list[Any]
+
+    def _select(self, indices: Sequence[int] | None) -> None:
+        if indices is None:
+            return
+        n = len(self._records)
+        picked = []
+        for i in indices:
+            i = int(i)
+            if not -n <= i < n:
+                raise IndexError(f"frame index {i} out of range for {self.name} ({n} frames)")
+            picked.append(self._records[i])
+        self._records = picked
+
+    def __len__(self) -> int:
+        return len(self._records)
+
+    def __getitem__(self, index: int) -> Frame:
+        if isinstance(index, slice):
+            raise TypeError("slice a sequence with open_sequence('path:start:stop:step') or indices=...")
+        n = len(self._records)
+        i = int(index)
+        if not -n <= i < n:
+            raise IndexError(f"frame index {index} out of range for {self.name} ({n} frames)")
+        return self._load(self._records[i])
+
+    def __iter__(self) -> Iterator[Frame]:
+        for i in range(len(self)):
+            yield self[i]
+
+    def _load(self, record: Any) -> Frame:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.name!r}, {len(self)} frames)"
