@@ -1,0 +1,469 @@
+"""Run a relocalizer over a frame sequence and report it the way RIO-10 does.
+
+:func:`evaluate` accepts any object with ``relocalize(frame) -> RelocalizationResult`` (the
+neural-routing :class:`~nr_reloc.pipeline.Relocalizer`, the FPFH baseline, ...) and writes, when
+given an output directory:
+
+- ``frames.csv``: one row per frame: id, ground truth present, success, reason, errors, DCRE,
+  per-stage timings (ms);
+- ``summary.json``: the RIO-10 summary (:mod:`nr_reloc.metrics`) plus median per-stage timings;
+- ``submission.txt``: RIO-10 submission lines ``<frame_id> qw qx qy qz tx ty tz`` (camera-to-world)
+  for every frame with an accepted pose, ground truth or not; failed frames are left out, which
+  the benchmark counts as N/A;
+- ``trajectory.png`` (top view of ground truth vs predicted camera centres) and
+  ``error_curves.png`` (cumulative translation / rotation / DCRE error curves);
+- ``summary.md``: the summary as a Markdown table.
+
+A frame counts as predicted only if the result says ``success``; the pose of a rejected candidate
+is kept in the CSV (``candidate_*`` columns) for diagnosis but never scored.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Mapping, Protocol
+
+import numpy as np
+
+from nr_reloc.datasets.frame import Frame, FrameSequence
+from nr_reloc.geometry import matrix_to_quat_wxyz, rigidity_error, rotation_error_deg, translation_error_m
+from nr_reloc.metrics import (
+    DCRE_THRESHOLDS, OUTLIER_THRESHOLD, POSE_THRESHOLD_DEG, POSE_THRESHOLD_M, FrameErrors, MetricsSummary,
+    RenderDepth, frame_errors, summarize_errors,
+)
+from nr_reloc.result import RelocalizationResult
+
+log = logging.getLogger(__name__)
+
+#: stage keys reported first, in this order (others follow alphabetically)
+STAGE_ORDER = ("routing", "ransac", "features", "registration", "refine", "total")
+
+
+class SupportsRelocalize(Protocol):
+    def relocalize(self, frame: Frame) -> RelocalizationResult: ...
+
+
+@dataclass
+class FrameRecord:
+    """What happened on one frame.
+
+    Attributes:
+        frame_id: the frame's id (the submission line's first field).
+        success: the relocalizer accepted a pose (only those are scored and submitted).
+        reason: the relocalizer's explanation.
+        T_world_cam: (4, 4) accepted pose, or None.
+        T_candidate: (4, 4) pose of a rejected candidate (diagnostics only), or None.
+        T_gt: (4, 4) ground truth, or None when the frame has none.
+        errors: RIO-10 errors of the accepted pose (None when the frame has no ground truth).
+        candidate_translation_m / candidate_rotation_deg: errors of a rejected candidate (NaN if none).
+        timings_ms: per-stage times from the result, plus ``wall`` measured around ``relocalize``;
+            ``total`` falls back to ``wall`` when the result gives none.
+    """
+
+    frame_id: str
+    success: bool
+    reason: str
+    T_world_cam: np.ndarray | None
+    T_candidate: np.ndarray | None
+    T_gt: np.ndarray | None
+    errors: FrameErrors | None
+    candidate_translation_m: float = float("nan")
+    candidate_rotation_deg: float = float("nan")
+    n_inliers: int = 0
+    fitness: float = 0.0
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class EvaluationReport:
+    """Result of :func:`evaluate`.
+
+    Attributes:
+        method: name of the evaluated method.
+        sequence: name of the frame sequence.
+        records: one :class:`FrameRecord` per frame, in sequence order.
+        metrics: RIO-10 summary over the frames with ground truth (None if there is none).
+        median_ms: median per-stage time over all frames, milliseconds.
+        dcre_depth: where the DCRE depth came from: ``"rendered"``, ``"sensor"`` or ``"none"``.
+        files: written output files by kind (``csv``, ``summary``, ``submission``, ``trajectory_plot``,
+            ``error_plot``, ``markdown``); empty when no ``out_dir`` was given.
+    """
+
+    method: str
+    sequence: str
+    records: list[FrameRecord]
+    metrics: MetricsSummary | None
+    median_ms: dict[str, float]
+    dcre_depth: str
+    files: dict[str, Path] = field(default_factory=dict)
+
+    def summary_dict(self) -> dict[str, Any]:
+        """The JSON summary: metric keys at top level (``pose_5cm5deg``, ``dcre_005``, ``dcre_015``,
+        ``outlier_05``, ``na``, ``score``, medians), ``median_ms`` per stage, counts and thresholds."""
+        out: dict[str, Any] = {
+            "method": self.method,
+            "sequence": self.sequence,
+            "n_frames": len(self.records),
+            "n_with_ground_truth": sum(r.T_gt is not None for r in self.records),
+            "n_success": sum(r.success for r in self.records),
+        }
+        m = self.metrics.to_dict() if self.metrics is not None else {}
+        for k in (
+            "pose_5cm5deg", "dcre_005", "dcre_015", "outlier_05", "na", "score",
+            "median_translation_m", "median_rotation_deg", "median_dcre",
+        ):
+            out[k] = m.get(k)
+        out["median_ms"] = dict(self.median_ms)
+        out["dcre_depth"] = self.dcre_depth
+        out["thresholds"] = {
+            "pose_m": POSE_THRESHOLD_M, "pose_deg": POSE_THRESHOLD_DEG,
+            "dcre": list(DCRE_THRESHOLDS), "outlier": OUTLIER_THRESHOLD,
+        }
+        return out
+
+    def submission_lines(self) -> list[str]:
+        """RIO-10 submission lines for every accepted pose (see :func:`submission_line`)."""
+        return [submission_line(r.frame_id, r.T_world_cam) for r in self.records if r.success]
+
+
+def submission_line(frame_id: str, T_world_cam: np.ndarray) -> str:
+    """``"<frame_id> qw qx qy qz tx ty tz"`` of a camera-to-world pose (RIO-10 submission format).
+
+    ``frame_id`` is written as is (RIO-10 ids look like ``seq01_03/frame-000042``); the quaternion
+    has qw >= 0.
+    """
+    T = np.asarray(T_world_cam, dtype=np.float64)
+    q = matrix_to_quat_wxyz(T[:3, :3])
+    t = T[:3, 3]
+    return f"{frame_id} " + " ".join(f"{x:.9g}" for x in (*q, *t))
+
+
+def _stage_keys(keys: Iterable[str]) -> list[str]:
+    keys = set(keys)
+    return [k for k in STAGE_ORDER if k in keys] + sorted(keys - set(STAGE_ORDER))
+
+
+def _median_timings(records: list[FrameRecord]) -> dict[str, float]:
+    keys = _stage_keys(k for r in records for k in r.timings_ms)
+    out = {}
+    for k in keys:
+        vals = [r.timings_ms[k] for r in records if k in r.timings_ms and math.isfinite(r.timings_ms[k])]
+        if vals:
+            out[k] = float(np.median(vals))
+    return out
+
+
+def evaluate(
+    relocalizer: SupportsRelocalize,
+    frames: FrameSequence,
+    render_depth: RenderDepth | None = None,
+    out_dir: str | os.PathLike | None = None,
+    progress: bool = True,
+    *,
+    sensor_depth_fallback: bool = False,
+    method: str | None = None,
+) -> EvaluationReport:
+    """Relocalize every frame of ``frames`` and score the results.
+
+    Args:
+        relocalizer: any object with ``relocalize(frame) -> RelocalizationResult``.
+        frames: the query sequence; frames with ``T_world_cam`` None get submission lines but no errors.
+        render_depth: ``render_depth(T_world_cam, intrinsics) -> (H, W) float32 metres`` of the scene
+            model (e.g. ``SceneModel.render_depth``); the DCRE depth is rendered at the ground-truth pose.
+        out_dir: where to write the CSV, JSON, submission file, plots and Markdown (created); None
+            writes nothing.
+        progress: show a tqdm progress bar (only on a terminal).
+        sensor_depth_fallback: without ``render_depth``, compute DCRE from the frame's sensor depth
+            instead (recorded as ``dcre_depth: "sensor"``). Without either, DCRE figures are None.
+        method: name recorded in the summary (default: the relocalizer's class name).
+    """
+    from tqdm import tqdm
+
+    if render_depth is not None:
+        dcre_depth = "rendered"
+    elif sensor_depth_fallback:
+        dcre_depth = "sensor"
+    else:
+        dcre_depth = "none"
+        log.warning("no render_depth given: DCRE, Outlier(0.5) and Score are not computed")
+    name = method or type(relocalizer).__name__
+    seq_name = getattr(frames, "name", type(frames).__name__)
+    records: list[FrameRecord] = []
+    bar = tqdm(
+        total=len(frames), desc=f"eval {name}", unit="frame",
+        disable=not (progress and sys.stderr.isatty()),
+    )
+    for i in range(len(frames)):
+        frame = frames[i]
+        t0 = time.perf_counter()
+        result = relocalizer.relocalize(frame)
+        wall_ms = (time.perf_counter() - t0) * 1e3
+        records.append(_record(frame, result, wall_ms, render_depth, sensor_depth_fallback))
+        bar.update(1)
+        ok = sum(r.success for r in records)
+        bar.set_postfix(success=f"{ok}/{len(records)}")
+    bar.close()
+
+    scored = [r.errors for r in records if r.errors is not None]
+    metrics = summarize_errors(scored) if scored else None
+    report = EvaluationReport(
+        method=name, sequence=seq_name, records=records, metrics=metrics,
+        median_ms=_median_timings(records), dcre_depth=dcre_depth,
+    )
+    if out_dir is not None:
+        write_report(report, out_dir)
+    return report
+
+
+def _record(
+    frame: Frame,
+    result: RelocalizationResult,
+    wall_ms: float,
+    render_depth: RenderDepth | None,
+    sensor_depth_fallback: bool,
+) -> FrameRecord:
+    T = None if result.T_world_cam is None else np.asarray(result.T_world_cam, dtype=np.float64)
+    success, reason = bool(result.success), str(result.reason)
+    if success and (T is None or rigidity_error(T) is not None):
+        why = "no pose" if T is None else rigidity_error(T)
+        success, reason = False, f"success reported with an invalid pose ({why})"
+        log.warning("%s: %s", frame.frame_id, reason)
+    T_acc = T if success else None
+    T_cand = None if success else (T if T is not None and rigidity_error(T) is None else None)
+    T_gt = None if frame.T_world_cam is None else np.asarray(frame.T_world_cam, dtype=np.float64)
+    timings = {k: float(v) for k, v in (result.timings_ms or {}).items()}
+    timings["wall"] = wall_ms
+    timings.setdefault("total", wall_ms)
+    rec = FrameRecord(
+        frame_id=frame.frame_id, success=success, reason=reason, T_world_cam=T_acc, T_candidate=T_cand,
+        T_gt=T_gt, errors=None, n_inliers=int(result.n_inliers), fitness=float(result.fitness),
+        timings_ms=timings,
+    )
+    if T_gt is not None:
+        rec.errors = frame_errors(
+            T_acc, T_gt, frame.intrinsics, render_depth=render_depth,
+            sensor_depth=frame.depth if sensor_depth_fallback else None,
+        )
+        if T_cand is not None:
+            rec.candidate_translation_m = translation_error_m(T_cand, T_gt)
+            rec.candidate_rotation_deg = rotation_error_deg(T_cand, T_gt)
+    return rec
+
+
+# ----------------------------------------------------------------------------------------- output
+
+
+def _fmt(x: float | None) -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return ""
+    return f"{x:.6g}"
+
+
+def write_csv(report: EvaluationReport, path: str | os.PathLike) -> Path:
+    """Per-frame CSV; empty cells where a value does not exist (no ground truth, no prediction)."""
+    path = Path(path)
+    stages = _stage_keys(k for r in report.records for k in r.timings_ms)
+    header = [
+        "frame_id", "has_ground_truth", "success", "reason", "translation_m", "rotation_deg", "dcre",
+        "candidate_translation_m", "candidate_rotation_deg", "n_inliers", "fitness",
+        "qw", "qx", "qy", "qz", "tx", "ty", "tz",
+    ] + [f"ms_{k}" for k in stages]
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(header)
+        for r in report.records:
+            e = r.errors
+            pose = [""] * 7
+            if r.T_world_cam is not None:
+                pose = [_fmt(v) for v in (*matrix_to_quat_wxyz(r.T_world_cam[:3, :3]), *r.T_world_cam[:3, 3])]
+            w.writerow(
+                [
+                    r.frame_id, int(r.T_gt is not None), int(r.success), r.reason,
+                    _fmt(e.translation_m if e else None), _fmt(e.rotation_deg if e else None),
+                    _fmt(e.dcre if e else None),
+                    _fmt(r.candidate_translation_m), _fmt(r.candidate_rotation_deg), r.n_inliers, _fmt(r.fitness),
+                    *pose,
+                ]
+                + [_fmt(r.timings_ms.get(k)) for k in stages]
+            )
+    return path
+
+
+def write_submission(report: EvaluationReport, path: str | os.PathLike) -> Path:
+    path = Path(path)
+    lines = report.submission_lines()
+    path.write_text("".join(line + "\n" for line in lines))
+    return path
+
+
+def _up_axis(Ts: list[np.ndarray]) -> np.ndarray:
+    # Hand-held and robot cameras are mostly upright: the mean of the cameras' "up" (-y of the
+    # optical frame) is a good world up without assuming the dataset's axis convention.
+    up = -np.mean([T[:3, 1] for T in Ts], axis=0)
+    n = np.linalg.norm(up)
+    return up / n if n > 1e-6 else np.array([0.0, 0.0, 1.0])
+
+
+def _plane_basis(up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    ref = np.eye(3)[int(np.argmin(np.abs(up)))]
+    e1 = ref - up * (ref @ up)
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(up, e1)
+
+
+def plot_trajectory(report: EvaluationReport, path: str | os.PathLike) -> Path:
+    """Top view (projected along the estimated world up) of ground-truth and predicted camera centres.
+
+    Accepted predictions are dots coloured green (within 5 cm / 5 deg) or red, each joined to its
+    ground-truth centre by a thin line.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    gt = [r.T_gt for r in report.records if r.T_gt is not None]
+    pred = [r for r in report.records if r.T_world_cam is not None]
+    poses = gt or [r.T_world_cam for r in pred]
+    fig, ax = plt.subplots(figsize=(6.4, 5.6), dpi=100)
+    if poses:
+        e1, e2 = _plane_basis(_up_axis(poses))
+        P = np.array([[e1, e2]])[0]  # (2, 3)
+        if gt:
+            c = np.array([T[:3, 3] for T in gt]) @ P.T
+            ax.plot(c[:, 0], c[:, 1], "-", color="0.4", lw=1.2, label="ground truth")
+            ax.plot(c[:, 0], c[:, 1], ".", color="0.4", ms=3)
+        good_label = bad_label = nogt_label = True
+        for r in pred:
+            p = r.T_world_cam[:3, 3] @ P.T
+            ok = r.errors is not None and r.errors.translation_m < POSE_THRESHOLD_M and r.errors.rotation_deg < POSE_THRESHOLD_DEG
+            if r.T_gt is not None:
+                g = r.T_gt[:3, 3] @ P.T
+                ax.plot([g[0], p[0]], [g[1], p[1]], "-", color="tab:green" if ok else "tab:red", lw=0.6, alpha=0.7)
+            if r.errors is None:
+                color, label = "tab:blue", ("predicted (no ground truth)" if nogt_label else None)
+                nogt_label = False
+            elif ok:
+                color, label = "tab:green", ("predicted (5 cm, 5 deg)" if good_label else None)
+                good_label = False
+            else:
+                color, label = "tab:red", ("predicted (worse)" if bad_label else None)
+                bad_label = False
+            ax.plot(p[0], p[1], "o", color=color, ms=4, label=label)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("m")
+    ax.set_ylabel("m")
+    n_ok = sum(r.success for r in report.records)
+    ax.set_title(f"{report.method} on {report.sequence}: {n_ok}/{len(report.records)} frames localized")
+    ax.grid(True, alpha=0.3)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, format="png")
+    plt.close(fig)
+    return path
+
+
+def plot_error_curves(report: EvaluationReport, path: str | os.PathLike) -> Path:
+    """Cumulative curves: fraction of all frames with ground truth whose error is <= x, for translation
+    (cm), rotation (deg) and DCRE. Missing predictions never count, so curves end below 1 when some
+    frames failed. Dashed lines mark the RIO-10 thresholds."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    errs = [r.errors for r in report.records if r.errors is not None]
+    n = len(errs)
+    specs = [
+        ("translation error (cm)", [e.translation_m * 100 for e in errs], 50.0, [POSE_THRESHOLD_M * 100]),
+        ("rotation error (deg)", [e.rotation_deg for e in errs], 30.0, [POSE_THRESHOLD_DEG]),
+        ("DCRE", [e.dcre for e in errs], 1.0, [*DCRE_THRESHOLDS, OUTLIER_THRESHOLD]),
+    ]
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6), dpi=100)
+    for ax, (label, vals, xmax, marks) in zip(axes, specs):
+        v = np.sort(np.array([x for x in vals if x is not None and math.isfinite(x)], dtype=np.float64))
+        if n and len(v):
+            x = np.concatenate([[0.0], v, [max(xmax, v[-1])]])
+            y = np.concatenate([[0.0], np.arange(1, len(v) + 1) / n, [len(v) / n]])
+            ax.step(x, y, where="post", color="tab:blue")
+        for m in marks:
+            ax.axvline(m, color="0.5", ls="--", lw=0.8)
+        ax.set_xlim(0, xmax)
+        ax.set_ylim(0, 1.02)
+        ax.set_xlabel(label)
+        ax.set_ylabel("fraction of frames")
+        ax.grid(True, alpha=0.3)
+    fig.suptitle(f"{report.method} on {report.sequence} ({n} frames with ground truth)")
+    fig.tight_layout()
+    fig.savefig(path, format="png")
+    plt.close(fig)
+    return path
+
+
+_TABLE_COLUMNS = (
+    ("Pose(5cm,5deg)", "pose_5cm5deg", "{:.3f}"),
+    ("DCRE(0.05)", "dcre_005", "{:.3f}"),
+    ("DCRE(0.15)", "dcre_015", "{:.3f}"),
+    ("Outlier(0.5)", "outlier_05", "{:.3f}"),
+    ("N/A", "na", "{:.3f}"),
+    ("Score", "score", "{:.3f}"),
+    ("median t (cm)", "median_translation_m", "{:.1f}"),
+    ("median r (deg)", "median_rotation_deg", "{:.2f}"),
+)
+
+
+def summary_markdown(summaries: Mapping[str, Mapping[str, Any]] | EvaluationReport) -> str:
+    """Markdown table, one row per method, of RIO-10 summaries (``EvaluationReport.summary_dict()``
+    dicts keyed by a row name, or one report). Adds the median total time per frame when present."""
+    if isinstance(summaries, EvaluationReport):
+        summaries = {summaries.method: summaries.summary_dict()}
+    head = ["method", "frames"] + [c[0] for c in _TABLE_COLUMNS] + ["median ms/frame"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, s in summaries.items():
+        cells = [str(name), str(s.get("n_with_ground_truth", s.get("n_frames", "")))]
+        for _, key, fmt in _TABLE_COLUMNS:
+            v = s.get(key)
+            if v is None:
+                cells.append("n/a")
+            else:
+                cells.append(fmt.format(v * 100 if key == "median_translation_m" else v))
+        total = (s.get("median_ms") or {}).get("total")
+        cells.append("n/a" if total is None else f"{total:.0f}")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def print_summary(report: EvaluationReport | Mapping[str, Mapping[str, Any]], file=None) -> None:
+    """Print :func:`summary_markdown` (to stdout by default)."""
+    print(summary_markdown(report), end="", file=file or sys.stdout)
+
+
+def write_report(report: EvaluationReport, out_dir: str | os.PathLike) -> dict[str, Path]:
+    """Write every output of the report into ``out_dir`` (created) and record the paths in ``report.files``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    files = {
+        "csv": write_csv(report, out / "frames.csv"),
+        "submission": write_submission(report, out / "submission.txt"),
+        "trajectory_plot": plot_trajectory(report, out / "trajectory.png"),
+        "error_plot": plot_error_curves(report, out / "error_curves.png"),
+    }
+    summary = out / "summary.json"
+    summary.write_text(json.dumps(report.summary_dict(), indent=2) + "\n")
+    files["summary"] = summary
+    md = out / "summary.md"
+    md.write_text(summary_markdown(report))
+    files["markdown"] = md
+    report.files = files
+    return files
