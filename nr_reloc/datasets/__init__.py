@@ -73,7 +73,7 @@ def open_sequence(path: str | os.PathLike, indices: Sequence[int] | None = None,
 
     Args:
         path: the directory, optionally with a Python-style slice suffix ``"dir:start:stop:step"``
-            (e.g. ``"seq:0:600"`` for the first 600 frames, ``"seq::10"`` for every 10th).
+            (e.g. ``"seq:0:600"`` for the first 600 frames, ``"seq:::10"`` for every 10th).
         indices: explicit positions to keep (applied after the slice).
         **kw: passed to the loader (e.g. ``intrinsics=`` or ``max_dt=`` for TUM, ``depth="rendered"``
             for RIO-10).
