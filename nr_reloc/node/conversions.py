@@ -1,0 +1,405 @@
+"""Conversions between ROS messages and nr_reloc's numpy types (no cv_bridge).
+
+Images: ``sensor_msgs/Image`` <-> numpy for the colour encodings rgb8, bgr8, rgba8, bgra8, mono8
+(always returned as (H, W, 3) uint8 RGB) and the depth encodings 16UC1 (millimetres, 0 =
+invalid) and 32FC1 (metres; NaN / Inf / <= 0 = invalid as in REP 118), always returned as
+(H, W) float32 metres with 0 = invalid. Row padding (``step`` > width * bytes per pixel) and
+``is_bigendian`` are honoured.
+
+Everything a sensor stream can get wrong raises :class:`FrameRejected`, whose ``reason`` is one
+of the stable identifiers in :data:`REJECT_REASONS` (the node counts rejections per reason).
+
+Poses: 4x4 camera-to-world matrices (float64, metres) <-> ``geometry_msgs`` poses; ROS
+quaternions are (x, y, z, w). Covariances are 6x6 in ROS order (x, y, z, roll, pitch, yaw),
+stored row-major in the message's 36 floats.
+
+Point clouds: camera-frame points (N, 3) float32 + colours (N, 3) uint8 RGB <->
+``sensor_msgs/PointCloud2`` with float32 fields x, y, z and the usual packed ``rgb`` float32
+(bytes 0x00RRGGBB of a little-endian uint32 reinterpreted as float32), 16 bytes per point.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from builtin_interfaces.msg import Time
+from geometry_msgs.msg import Pose, PoseWithCovarianceStamped
+from sensor_msgs.msg import CameraInfo, Image, PointCloud2, PointField
+from std_msgs.msg import Header
+
+from nr_reloc.camera import Intrinsics
+from nr_reloc.datasets.frame import Frame
+from nr_reloc.errors import NrRelocError
+from nr_reloc.geometry import matrix_to_quat_wxyz, quat_wxyz_to_matrix, rigidity_error
+from nr_reloc.result import RelocalizationResult
+
+UNSUPPORTED_ENCODING = "unsupported_encoding"
+SIZE_MISMATCH = "size_mismatch"
+MISSING_CAMERA_INFO = "missing_camera_info"
+BAD_CAMERA_INFO = "bad_camera_info"
+DEPTH_NAN = "depth_nan"
+DEPTH_ALL_INVALID = "depth_all_invalid"
+
+REJECT_REASONS = (UNSUPPORTED_ENCODING, SIZE_MISMATCH, MISSING_CAMERA_INFO, BAD_CAMERA_INFO, DEPTH_NAN, DEPTH_ALL_INVALID)
+"""Every reason a frame can be rejected for, in the order the status message lists them."""
+
+COLOR_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8", "mono8")
+DEPTH_ENCODINGS = ("16UC1", "32FC1")
+
+# encoding -> (channels, little-endian dtype of one channel)
+_LAYOUT = {
+    "rgb8": (3, np.dtype("u1")),
+    "bgr8": (3, np.dtype("u1")),
+    "rgba8": (4, np.dtype("u1")),
+    "bgra8": (4, np.dtype("u1")),
+    "mono8": (1, np.dtype("u1")),
+    "16UC1": (1, np.dtype("<u2")),
+    "32FC1": (1, np.dtype("<f4")),
+}
+# Channel order that turns each colour encoding into RGB.
+_TO_RGB = {"rgb8": [0, 1, 2], "bgr8": [2, 1, 0], "rgba8": [0, 1, 2], "bgra8": [2, 1, 0], "mono8": [0, 0, 0]}
+
+
+class FrameRejected(NrRelocError, ValueError):
+    """A sensor frame that cannot be relocalized.
+
+    Attributes:
+        reason: one of :data:`REJECT_REASONS` (stable, for counters).
+        detail: human-readable explanation naming the offending value.
+    """
+
+    def __init__(self, reason: str, detail: str):
+        self.reason = reason
+        self.detail = detail
+        super().__init__(f"{reason}: {detail}")
+
+
+# ---------------------------------------------------------------------------------------------
+# stamps
+
+def stamp_to_seconds(stamp: Time) -> float:
+    return float(stamp.sec) + float(stamp.nanosec) * 1e-9
+
+
+def seconds_to_stamp(t: float) -> Time:
+    ns = int(round(float(t) * 1e9))
+    return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+
+
+# ---------------------------------------------------------------------------------------------
+# images
+
+def image_to_array(msg: Image) -> np.ndarray:
+    """Decode an Image of a supported encoding without changing its values.
+
+    Returns:
+        (H, W, C) uint8 for colour encodings (C = 3, 4 or 1 for mono8), (H, W) uint16 for
+        16UC1, (H, W) float32 for 32FC1; native byte order, C-contiguous, a copy of the data.
+    Raises:
+        FrameRejected: unsupported encoding, or a size / step / buffer length that does not fit.
+    """
+    enc = msg.encoding
+    if enc not in _LAYOUT:
+        raise FrameRejected(UNSUPPORTED_ENCODING, f"image encoding {enc!r} is not one of {', '.join(_LAYOUT)}")
+    channels, dtype = _LAYOUT[enc]
+    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    row_bytes = w * channels * dtype.itemsize
+    if h <= 0 or w <= 0:
+        raise FrameRejected(SIZE_MISMATCH, f"{enc} image has size {w}x{h}")
+    if step < row_bytes:
+        raise FrameRejected(SIZE_MISMATCH, f"{enc} image of width {w} needs step >= {row_bytes}, got {step}")
+    buf = np.frombuffer(msg.data, dtype=np.uint8)
+    if buf.size != step * h:
+        raise FrameRejected(SIZE_MISMATCH, f"{enc} image {w}x{h} with step {step} needs {step * h} bytes, got {buf.size}")
+    rows = buf.reshape(h, step)[:, :row_bytes]
+    if dtype.itemsize > 1:
+        dtype = dtype.newbyteorder(">" if msg.is_bigendian else "<")
+    arr = np.ascontiguousarray(rows).view(dtype).reshape(h, w, channels)
+    arr = arr.astype(arr.dtype.newbyteorder("="), copy=False) if dtype.itemsize > 1 else arr
+    if channels == 1 and enc in DEPTH_ENCODINGS:
+        arr = arr[:, :, 0]
+    return np.ascontiguousarray(arr)
+
+
+def color_from_image(msg: Image) -> np.ndarray:
+    """(H, W, 3) uint8 RGB from an rgb8 / bgr8 / rgba8 / bgra8 / mono8 Image (alpha dropped)."""
+    if msg.encoding not in COLOR_ENCODINGS:
+        raise FrameRejected(UNSUPPORTED_ENCODING, f"colour encoding {msg.encoding!r} is not one of {', '.join(COLOR_ENCODINGS)}")
+    arr = image_to_array(msg)
+    return np.ascontiguousarray(arr[:, :, _TO_RGB[msg.encoding]])
+
+
+def depth_from_image(msg: Image, min_valid_fraction: float = 0.0) -> np.ndarray:
+    """(H, W) float32 metres, 0 = invalid, from a 16UC1 (mm) or 32FC1 (m) Image.
+
+    Args:
+        min_valid_fraction: reject the frame when fewer than this fraction of its pixels hold a
+            valid depth (finite and > 0); 0 only rejects a frame with no valid pixel at all.
+    Raises:
+        FrameRejected: ``unsupported_encoding``, ``size_mismatch``, ``depth_nan`` (a 32FC1 image
+            without a single finite value) or ``depth_all_invalid`` (too few valid pixels).
+    """
+    if msg.encoding not in DEPTH_ENCODINGS:
+        raise FrameRejected(UNSUPPORTED_ENCODING, f"depth encoding {msg.encoding!r} is not one of {', '.join(DEPTH_ENCODINGS)}")
+    raw = image_to_array(msg)
+    if msg.encoding == "16UC1":
+        depth = raw.astype(np.float32) * np.float32(0.001)
+    else:
+        finite = np.isfinite(raw)
+        if not finite.any():
+            raise FrameRejected(DEPTH_NAN, f"32FC1 depth {raw.shape[1]}x{raw.shape[0]} holds no finite value (all NaN/Inf)")
+        depth = np.where(finite & (raw > 0), raw, np.float32(0)).astype(np.float32, copy=False)
+    n_valid = int(np.count_nonzero(depth > 0))
+    if n_valid == 0 or n_valid < min_valid_fraction * depth.size:
+        raise FrameRejected(
+            DEPTH_ALL_INVALID,
+            f"depth has {n_valid} valid pixels of {depth.size} ({100.0 * n_valid / depth.size:.2f}%, "
+            f"minimum {100.0 * min_valid_fraction:.2f}%)",
+        )
+    return depth
+
+
+def array_to_image(
+    arr: np.ndarray,
+    encoding: str,
+    stamp: Time | None = None,
+    frame_id: str = "",
+    row_padding: int = 0,
+    bigendian: bool = False,
+) -> Image:
+    """Encode raw values as an Image (the inverse of :func:`image_to_array`).
+
+    Args:
+        arr: (H, W) or (H, W, C) values already in the encoding's channel order and unit.
+        row_padding: extra bytes at the end of every row (step = row bytes + padding).
+        bigendian: store multi-byte values big-endian and set ``is_bigendian``.
+    """
+    if encoding not in _LAYOUT:
+        raise ValueError(f"cannot encode {encoding!r}; supported: {', '.join(_LAYOUT)}")
+    channels, dtype = _LAYOUT[encoding]
+    a = np.asarray(arr)
+    if a.ndim == 2:
+        a = a[:, :, None]
+    if a.ndim != 3 or a.shape[2] != channels:
+        raise ValueError(f"{encoding} needs (H, W, {channels}) values, got shape {np.asarray(arr).shape}")
+    h, w = a.shape[:2]
+    a = a.astype(dtype.newbyteorder(">" if bigendian and dtype.itemsize > 1 else "<"), copy=False)
+    rows = np.ascontiguousarray(a).view(np.uint8).reshape(h, w * channels * dtype.itemsize)
+    if row_padding:
+        rows = np.concatenate([rows, np.zeros((h, int(row_padding)), np.uint8)], axis=1)
+    msg = Image()
+    msg.header = Header(stamp=stamp if stamp is not None else Time(), frame_id=frame_id)
+    msg.height, msg.width = h, w
+    msg.encoding = encoding
+    msg.is_bigendian = bool(bigendian)
+    msg.step = rows.shape[1]
+    msg.data = rows.tobytes()
+    return msg
+
+
+def color_to_image(rgb: np.ndarray, encoding: str = "rgb8", **kw) -> Image:
+    """Image from (H, W, 3) uint8 RGB in any colour encoding (mono8 = rounded mean; alpha 255)."""
+    rgb = np.asarray(rgb, dtype=np.uint8)
+    if encoding == "mono8":
+        vals = np.round(rgb.astype(np.float32).mean(axis=2)).astype(np.uint8)
+    else:
+        vals = rgb[:, :, [2, 1, 0]] if encoding.startswith("bgr") else rgb
+        if encoding.endswith("a8"):
+            vals = np.concatenate([vals, np.full(rgb.shape[:2] + (1,), 255, np.uint8)], axis=2)
+    return array_to_image(vals, encoding, **kw)
+
+
+def depth_to_image(depth_m: np.ndarray, encoding: str = "16UC1", **kw) -> Image:
+    """Image from (H, W) metres with 0 = invalid: 16UC1 rounds to mm (clipped to 65535),
+    32FC1 writes invalid pixels as NaN (REP 118)."""
+    d = np.asarray(depth_m, dtype=np.float32)
+    if encoding == "16UC1":
+        vals = np.clip(np.round(np.nan_to_num(d, nan=0.0, posinf=0.0) * 1000.0), 0, 65535).astype(np.uint16)
+    elif encoding == "32FC1":
+        vals = np.where(d > 0, d, np.float32(np.nan)).astype(np.float32)
+    else:
+        raise ValueError(f"depth encoding must be 16UC1 or 32FC1, got {encoding!r}")
+    return array_to_image(vals, encoding, **kw)
+
+
+# ---------------------------------------------------------------------------------------------
+# camera info and frames
+
+def intrinsics_from_camera_info(msg: CameraInfo | None) -> Intrinsics:
+    """Pinhole intrinsics from ``CameraInfo.k`` (fx = k[0], fy = k[4], cx = k[2], cy = k[5]).
+
+    The images are expected rectified and depth registered to colour; distortion is ignored.
+    Raises:
+        FrameRejected: ``missing_camera_info`` for None, ``bad_camera_info`` for a zero /
+            non-finite focal length or a zero image size.
+    """
+    if msg is None:
+        raise FrameRejected(MISSING_CAMERA_INFO, "no sensor_msgs/CameraInfo received yet")
+    k = np.asarray(msg.k, dtype=np.float64)
+    fx, fy, cx, cy = k[0], k[4], k[2], k[5]
+    if not (np.isfinite([fx, fy, cx, cy]).all() and fx > 0 and fy > 0):
+        raise FrameRejected(BAD_CAMERA_INFO, f"camera_info K has fx={fx}, fy={fy}, cx={cx}, cy={cy}; focal lengths must be finite and > 0")
+    if msg.width <= 0 or msg.height <= 0:
+        raise FrameRejected(BAD_CAMERA_INFO, f"camera_info image size is {msg.width}x{msg.height}")
+    return Intrinsics(float(fx), float(fy), float(cx), float(cy), int(msg.width), int(msg.height))
+
+
+def camera_info_from_intrinsics(intr: Intrinsics, stamp: Time | None = None, frame_id: str = "") -> CameraInfo:
+    msg = CameraInfo()
+    msg.header = Header(stamp=stamp if stamp is not None else Time(), frame_id=frame_id)
+    msg.width, msg.height = int(intr.width), int(intr.height)
+    msg.distortion_model = "plumb_bob"
+    msg.d = [0.0] * 5
+    msg.k = [intr.fx, 0.0, intr.cx, 0.0, intr.fy, intr.cy, 0.0, 0.0, 1.0]
+    msg.r = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+    msg.p = [intr.fx, 0.0, intr.cx, 0.0, 0.0, intr.fy, intr.cy, 0.0, 0.0, 0.0, 1.0, 0.0]
+    return msg
+
+
+def frame_from_messages(
+    color: Image, depth: Image, info: CameraInfo | None, min_valid_depth_fraction: float = 0.0
+) -> Frame:
+    """One nr_reloc Frame (no ground truth) from synchronized colour, depth and camera_info.
+
+    ``frame_id`` is ``"<header.frame_id>@<sec>.<nanosec>"`` of the colour image and ``timestamp``
+    its stamp in seconds. Raises :class:`FrameRejected` for anything that does not fit.
+    """
+    intr = intrinsics_from_camera_info(info)
+    rgb = color_from_image(color)
+    d = depth_from_image(depth, min_valid_depth_fraction)
+    if rgb.shape[:2] != d.shape:
+        raise FrameRejected(SIZE_MISMATCH, f"colour is {rgb.shape[1]}x{rgb.shape[0]} but depth is {d.shape[1]}x{d.shape[0]} (depth must be registered to colour)")
+    if (intr.height, intr.width) != d.shape:
+        raise FrameRejected(SIZE_MISMATCH, f"camera_info says {intr.width}x{intr.height} but the images are {d.shape[1]}x{d.shape[0]}")
+    st = color.header.stamp
+    return Frame(
+        color=rgb,
+        depth=d,
+        intrinsics=intr,
+        T_world_cam=None,
+        frame_id=f"{color.header.frame_id}@{st.sec}.{st.nanosec:09d}",
+        timestamp=stamp_to_seconds(st),
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# poses
+
+def matrix_to_pose(T: np.ndarray) -> Pose:
+    """geometry_msgs/Pose of a rigid (4, 4) transform (e.g. T_world_cam)."""
+    T = np.asarray(T, dtype=np.float64)
+    why = rigidity_error(T)
+    if why is not None:
+        raise ValueError(f"pose is not a rigid transform: {why}")
+    q = matrix_to_quat_wxyz(T[:3, :3])
+    p = Pose()
+    p.position.x, p.position.y, p.position.z = (float(v) for v in T[:3, 3])
+    p.orientation.w, p.orientation.x, p.orientation.y, p.orientation.z = (float(v) for v in q)
+    return p
+
+
+def pose_to_matrix(pose: Pose) -> np.ndarray:
+    """(4, 4) float64 transform of a geometry_msgs/Pose (quaternion normalised)."""
+    o, t = pose.orientation, pose.position
+    q = np.array([o.w, o.x, o.y, o.z], dtype=np.float64)
+    n = np.linalg.norm(q)
+    if not np.isfinite(n) or n < 1e-9:
+        raise ValueError(f"pose orientation ({o.x}, {o.y}, {o.z}, {o.w}) is not a valid quaternion")
+    T = np.eye(4)
+    T[:3, :3] = quat_wxyz_to_matrix(q / n)
+    T[:3, 3] = [t.x, t.y, t.z]
+    return T
+
+
+def pose_with_covariance(T: np.ndarray, covariance: np.ndarray, stamp: Time, frame_id: str) -> PoseWithCovarianceStamped:
+    """PoseWithCovarianceStamped of T with a (6, 6) ROS-order covariance stored row-major."""
+    cov = np.asarray(covariance, dtype=np.float64)
+    if cov.shape != (6, 6) or not np.isfinite(cov).all():
+        raise ValueError(f"covariance must be a finite 6x6 matrix, got shape {cov.shape}")
+    msg = PoseWithCovarianceStamped()
+    msg.header = Header(stamp=stamp, frame_id=frame_id)
+    msg.pose.pose = matrix_to_pose(T)
+    msg.pose.covariance = cov.reshape(36).tolist()
+    return msg
+
+
+def result_to_pose_msg(result: RelocalizationResult, stamp: Time, frame_id: str) -> PoseWithCovarianceStamped:
+    """The result's T_world_cam and covariance as a message in ``frame_id`` (the map frame)."""
+    if result.T_world_cam is None:
+        raise ValueError(f"relocalization result has no pose ({result.reason})")
+    return pose_with_covariance(result.T_world_cam, result.covariance, stamp, frame_id)
+
+
+def pose_msg_to_matrix_and_covariance(msg: PoseWithCovarianceStamped) -> tuple[np.ndarray, np.ndarray]:
+    """(T (4, 4), covariance (6, 6)) of a PoseWithCovarianceStamped."""
+    return pose_to_matrix(msg.pose.pose), np.asarray(msg.pose.covariance, dtype=np.float64).reshape(6, 6)
+
+
+# ---------------------------------------------------------------------------------------------
+# point clouds
+
+_CLOUD_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("rgb", "<u4")])
+_FIELD_DTYPES = {
+    PointField.INT8: "i1", PointField.UINT8: "u1", PointField.INT16: "i2", PointField.UINT16: "u2",
+    PointField.INT32: "i4", PointField.UINT32: "u4", PointField.FLOAT32: "f4", PointField.FLOAT64: "f8",
+}
+
+
+def points_to_cloud(points: np.ndarray, colors: np.ndarray, stamp: Time, frame_id: str) -> PointCloud2:
+    """PointCloud2 (height 1) of (N, 3) points (float32, metres) and (N, 3) uint8 RGB colours."""
+    pts = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+    col = np.asarray(colors, dtype=np.uint8).reshape(-1, 3)
+    if len(pts) != len(col):
+        raise ValueError(f"{len(pts)} points but {len(col)} colours")
+    rec = np.empty(len(pts), _CLOUD_DTYPE)
+    rec["x"], rec["y"], rec["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
+    c = col.astype(np.uint32)
+    rec["rgb"] = (c[:, 0] << 16) | (c[:, 1] << 8) | c[:, 2]
+    msg = PointCloud2()
+    msg.header = Header(stamp=stamp, frame_id=frame_id)
+    msg.height, msg.width = 1, len(pts)
+    msg.fields = [
+        PointField(name="x", offset=0, datatype=PointField.FLOAT32, count=1),
+        PointField(name="y", offset=4, datatype=PointField.FLOAT32, count=1),
+        PointField(name="z", offset=8, datatype=PointField.FLOAT32, count=1),
+        # rgb is declared FLOAT32 by convention (PCL / RViz); its bits are the packed uint32.
+        PointField(name="rgb", offset=12, datatype=PointField.FLOAT32, count=1),
+    ]
+    msg.is_bigendian = False
+    msg.point_step = _CLOUD_DTYPE.itemsize
+    msg.row_step = msg.point_step * len(pts)
+    msg.is_dense = bool(np.isfinite(pts).all())
+    msg.data = rec.tobytes()
+    return msg
+
+
+def cloud_to_points(msg: PointCloud2) -> tuple[np.ndarray, np.ndarray]:
+    """(points (N, 3) float32, colours (N, 3) uint8 RGB) of a PointCloud2 with x, y, z and rgb
+    (FLOAT32 or UINT32 packed) fields at any offsets; missing rgb gives zeros."""
+    by_name = {f.name: f for f in msg.fields}
+    for name in ("x", "y", "z"):
+        if name not in by_name:
+            raise ValueError(f"point cloud has no '{name}' field (fields: {list(by_name)})")
+    order = ">" if msg.is_bigendian else "<"
+    names, formats, offsets = [], [], []
+    for name in ("x", "y", "z", "rgb"):
+        f = by_name.get(name)
+        if f is None:
+            continue
+        fmt = "u4" if name == "rgb" else _FIELD_DTYPES[f.datatype]
+        names.append(name)
+        formats.append(order + fmt)
+        offsets.append(f.offset)
+    dt = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": msg.point_step})
+    n = msg.width * msg.height
+    raw = np.frombuffer(msg.data, dtype=np.uint8)
+    if msg.row_step * msg.height != raw.size or msg.point_step * msg.width > msg.row_step:
+        raise ValueError(f"point cloud buffer of {raw.size} bytes does not fit {msg.width}x{msg.height} points of {msg.point_step} bytes")
+    rows = raw.reshape(msg.height, msg.row_step)[:, : msg.point_step * msg.width]
+    rec = np.ascontiguousarray(rows).reshape(-1).view(dt)[:n]
+    pts = np.stack([rec["x"], rec["y"], rec["z"]], axis=1).astype(np.float32)
+    if "rgb" in names:
+        rgb = rec["rgb"].astype(np.uint32)
+        col = np.stack([(rgb >> 16) & 255, (rgb >> 8) & 255, rgb & 255], axis=1).astype(np.uint8)
+    else:
+        col = np.zeros((n, 3), np.uint8)
+    return pts, col
