@@ -1,0 +1,237 @@
+"""Convert RGB-D sequences (RIO-10, 7-Scenes, TUM RGB-D) into rosbag2 MCAP bags.
+
+The bag is a directory with ``metadata.yaml`` and one ``.mcap`` file (rosbag2 format version 9,
+the layout ``ros2 bag play`` reads), written with rosbags and the ROS 2 Jazzy typestore. Topics,
+frame ids and encodings are listed in :mod:`nr_reloc.bags.topics`: colour ``rgb8`` on
+``/camera/color/image_raw``, depth ``16UC1`` millimetres on ``/camera/depth/image_raw``,
+``CameraInfo`` on ``/camera/color/camera_info`` (all in ``camera_color_optical_frame``) and the
+ground-truth camera-to-world pose as ``PoseStamped`` in ``map`` on ``/ground_truth/pose``, only for
+frames whose pose is valid (RIO-10 INF poses and test sequences get none).
+
+Stamps: TUM RGB-D keeps its recorded colour timestamps. RIO-10 and 7-Scenes have none, so the
+converter synthesizes them: frame ``i`` of the converted sequence is stamped
+``STAMP_BASE_S + i / rate`` seconds (``rate`` 30 Hz by default, ``STAMP_BASE_S`` = 1e9 so that
+stamps are non-zero). Each message's log time equals its header stamp.
+
+Depth is stored as rounded millimetres: lossless for 7-Scenes and RIO-10 (millimetre PNGs), 0.2 mm
+quantisation lost for TUM (5000 units per metre).
+
+A conversion writes to a hidden temporary directory beside the output and renames it at the end,
+so an interrupted or failed run never leaves a bag that looks complete; an existing output is
+refused unless ``overwrite=True``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from nr_reloc.bags.topics import (
+    CAMERA_FRAME, CAMERA_INFO_TYPE, CUSTOM_PREFIX, IMAGE_TYPE, MAP_FRAME, POSE_TYPE, BagError, BagLayout,
+)
+from nr_reloc.camera import Intrinsics
+from nr_reloc.datasets.frame import Frame, FrameSequence
+from nr_reloc.datasets.imageio import metres_to_depth_raw
+from nr_reloc.geometry import matrix_to_quat_wxyz
+
+STAMP_BASE_S = 1_000_000_000
+DEFAULT_RATE_HZ = 30.0
+# rosbag2's encoding of "no deadline / lifespan / lease" (RMW_DURATION_INFINITE).
+_INFINITE = (9223372036, 854775807)
+
+
+def typestore():
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+def recorded_qos():
+    """QoS recorded for every topic: reliable, volatile, keep-last 10 (what a camera driver offers)."""
+    from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+
+    inf = QosTime(*_INFINITE)
+    return Qos(QosHistory.KEEP_LAST, 10, QosReliability.RELIABLE, QosDurability.VOLATILE, inf, inf, QosLiveliness.AUTOMATIC, inf, False)
+
+
+@dataclass
+class ConvertStats:
+    """What a conversion wrote."""
+
+    path: Path
+    frames: int
+    poses: int
+    seconds: float
+    bytes: int
+
+
+class _Messages:
+    """Builds and serializes the bag's messages with the rosbags typestore (no rclpy needed)."""
+
+    def __init__(self, ts):
+        self.ts = ts
+        t = ts.types
+        self.Time, self.Header = t["builtin_interfaces/msg/Time"], t["std_msgs/msg/Header"]
+        self.Image, self.CameraInfo = t[IMAGE_TYPE], t[CAMERA_INFO_TYPE]
+        self.Roi = t["sensor_msgs/msg/RegionOfInterest"]
+        self.PoseStamped, self.Pose = t[POSE_TYPE], t["geometry_msgs/msg/Pose"]
+        self.Point, self.Quaternion = t["geometry_msgs/msg/Point"], t["geometry_msgs/msg/Quaternion"]
+
+    def header(self, stamp_ns: int, frame_id: str):
+        return self.Header(stamp=self.Time(sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000), frame_id=frame_id)
+
+    def color(self, rgb: np.ndarray, stamp_ns: int) -> memoryview:
+        h, w, _ = rgb.shape
+        msg = self.Image(self.header(stamp_ns, CAMERA_FRAME), h, w, "rgb8", 0, w * 3, np.ascontiguousarray(rgb).reshape(-1))
+        return self.ts.serialize_cdr(msg, IMAGE_TYPE)
+
+    def depth(self, depth_m: np.ndarray, stamp_ns: int) -> memoryview:
+        mm = metres_to_depth_raw(depth_m, 1000.0).astype("<u2")
+        h, w = mm.shape
+        msg = self.Image(self.header(stamp_ns, CAMERA_FRAME), h, w, "16UC1", 0, w * 2, mm.view(np.uint8).reshape(-1))
+        return self.ts.serialize_cdr(msg, IMAGE_TYPE)
+
+    def camera_info(self, k: Intrinsics, stamp_ns: int) -> memoryview:
+        msg = self.CameraInfo(
+            header=self.header(stamp_ns, CAMERA_FRAME),
+            height=k.height,
+            width=k.width,
+            distortion_model="plumb_bob",
+            d=np.zeros(5),
+            k=np.array([k.fx, 0.0, k.cx, 0.0, k.fy, k.cy, 0.0, 0.0, 1.0]),
+            r=np.eye(3).reshape(-1),
+            p=np.array([k.fx, 0.0, k.cx, 0.0, 0.0, k.fy, k.cy, 0.0, 0.0, 0.0, 1.0, 0.0]),
+            binning_x=0,
+            binning_y=0,
+            roi=self.Roi(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False),
+        )
+        return self.ts.serialize_cdr(msg, CAMERA_INFO_TYPE)
+
+    def pose(self, T: np.ndarray, stamp_ns: int) -> memoryview:
+        q = matrix_to_quat_wxyz(T[:3, :3])
+        t = T[:3, 3]
+        msg = self.PoseStamped(
+            self.header(stamp_ns, MAP_FRAME),
+            self.Pose(self.Point(x=float(t[0]), y=float(t[1]), z=float(t[2])), self.Quaternion(x=float(q[1]), y=float(q[2]), z=float(q[3]), w=float(q[0]))),
+        )
+        return self.ts.serialize_cdr(msg, POSE_TYPE)
+
+
+def _prepare_output(out: Path, overwrite: bool) -> None:
+    if out.exists() or out.is_symlink():
+        if not overwrite:
+            raise BagError(f"output {out} exists already; pass --overwrite (overwrite=True) to replace it")
+        if not out.is_dir() or not ((out / "metadata.yaml").exists() or not any(out.iterdir())):
+            raise BagError(f"refusing to overwrite {out}: it is not a bag directory (no metadata.yaml)")
+    if not out.parent.is_dir():
+        raise BagError(f"output directory {out.parent} does not exist")
+
+
+def write_bag(
+    frames: FrameSequence,
+    out: str | os.PathLike,
+    *,
+    rate: float | None = DEFAULT_RATE_HZ,
+    overwrite: bool = False,
+    layout: BagLayout = BagLayout(),
+    source: dict | None = None,
+    progress: bool = True,
+) -> ConvertStats:
+    """Write ``frames`` to the rosbag2 MCAP directory ``out``.
+
+    Args:
+        frames: any FrameSequence (colour, depth, intrinsics, optional ground truth).
+        rate: stamps frame i at ``STAMP_BASE_S + i / rate``; None keeps ``Frame.timestamp`` (real
+            timestamps, e.g. TUM RGB-D).
+        overwrite: replace an existing bag at ``out``.
+        layout: topic names.
+        source: extra facts recorded in metadata.yaml custom_data (``nr_reloc.source``, JSON).
+    Returns:
+        ConvertStats of the finished bag.
+    Raises:
+        BagError: the output exists (without ``overwrite``) or cannot be written;
+        DatasetError: a source frame is unreadable (the partial output is removed).
+    """
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    out = Path(out)
+    _prepare_output(out, overwrite)
+    if rate is not None and not rate > 0:
+        raise BagError(f"rate must be positive, got {rate}")
+    n = len(frames)
+    if n == 0:
+        raise BagError(f"{getattr(frames, 'name', 'sequence')} holds no frames: nothing to convert")
+    t0 = time.perf_counter()
+    tmp_root = out.parent / f".{out.name}.partial-{os.getpid()}"
+    shutil.rmtree(tmp_root, ignore_errors=True)
+    tmp_root.mkdir()
+    try:
+        ts = typestore()
+        msgs = _Messages(ts)
+        qos = [recorded_qos()]
+        n_poses = 0
+        frame_ids = []
+        writer = Writer(tmp_root / out.name, version=9, storage_plugin=StoragePlugin.MCAP)
+        with writer:
+            conn = {
+                "color": writer.add_connection(layout.color, IMAGE_TYPE, typestore=ts, offered_qos_profiles=qos),
+                "depth": writer.add_connection(layout.depth, IMAGE_TYPE, typestore=ts, offered_qos_profiles=qos),
+                "info": writer.add_connection(layout.camera_info, CAMERA_INFO_TYPE, typestore=ts, offered_qos_profiles=qos),
+                "pose": writer.add_connection(layout.pose, POSE_TYPE, typestore=ts, offered_qos_profiles=qos),
+            }
+            last_ns = -1
+            for i in tqdm(range(n), total=n, desc=f"convert {out.name}", unit="frame", disable=None if progress else True):
+                f: Frame = frames[i]
+                stamp_ns = int(round((STAMP_BASE_S + i / rate) * 1e9)) if rate is not None else int(round(f.timestamp * 1e9))
+                if stamp_ns <= last_ns:
+                    raise BagError(f"frame {f.frame_id} has timestamp {f.timestamp} not after the previous frame's")
+                last_ns = stamp_ns
+                writer.write(conn["color"], stamp_ns, msgs.color(f.color, stamp_ns))
+                writer.write(conn["depth"], stamp_ns, msgs.depth(f.depth, stamp_ns))
+                writer.write(conn["info"], stamp_ns, msgs.camera_info(f.intrinsics, stamp_ns))
+                if f.T_world_cam is not None:
+                    writer.write(conn["pose"], stamp_ns, msgs.pose(f.T_world_cam, stamp_ns))
+                    n_poses += 1
+                frame_ids.append(f.frame_id)
+            writer.set_custom_data(CUSTOM_PREFIX + "frame_ids", json.dumps(frame_ids))
+            writer.set_custom_data(CUSTOM_PREFIX + "rate_hz", "recorded" if rate is None else repr(float(rate)))
+            writer.set_custom_data(CUSTOM_PREFIX + "source", json.dumps(source or {"name": getattr(frames, "name", "")}))
+        if out.exists():
+            shutil.rmtree(out)
+        os.rename(tmp_root / out.name, out)
+    finally:
+        shutil.rmtree(tmp_root, ignore_errors=True)
+    size = sum(p.stat().st_size for p in out.iterdir() if p.is_file())
+    return ConvertStats(out, n, n_poses, time.perf_counter() - t0, size)
+
+
+def convert_rio10(root, sequence: str, out, *, rate: float = DEFAULT_RATE_HZ, depth: str = "sensor", indices=None, **kw) -> ConvertStats:
+    """RIO-10 ``<root>/seqNN/seqNN_MM`` -> bag (stamps synthesized at ``rate``)."""
+    from nr_reloc.datasets.rio10 import Rio10Dataset
+
+    seq = Rio10Dataset(root).sequence(sequence, indices=indices, depth=depth)
+    src = {"layout": "rio10", "root": str(Path(root).resolve()), "sequence": sequence, "depth": depth}
+    return write_bag(seq, out, rate=rate, source=src, **kw)
+
+
+def convert_7scenes(root, out, *, rate: float = DEFAULT_RATE_HZ, indices=None, **kw) -> ConvertStats:
+    """7-Scenes sequence directory -> bag (stamps synthesized at ``rate``)."""
+    from nr_reloc.datasets.seven_scenes import SevenScenesSequence
+
+    seq = SevenScenesSequence(root, indices=indices)
+    return write_bag(seq, out, rate=rate, source={"layout": "7scenes", "root": str(Path(root).resolve())}, **kw)
+
+
+def convert_tum(root, out, *, intrinsics=None, max_dt: float = 0.02, rate: float | None = None, indices=None, **kw) -> ConvertStats:
+    """TUM RGB-D directory -> bag (recorded timestamps unless ``rate`` is given)."""
+    from nr_reloc.datasets.tum import TumSequence
+
+    seq = TumSequence(root, intrinsics=intrinsics, max_dt=max_dt, indices=indices)
+    return write_bag(seq, out, rate=rate, source={"layout": "tum", "root": str(Path(root).resolve())}, **kw)
