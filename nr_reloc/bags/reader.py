@@ -1,0 +1,250 @@
+"""Read a rosbag2 MCAP bag of RGB-D topics back as a lazy FrameSequence.
+
+:class:`BagSequence` pairs every colour image with the depth image of the nearest header stamp
+(within ``max_dt``), the nearest camera_info and, where one lies within ``max_dt``, the
+ground-truth pose; topic names default to those nr_reloc writes (:mod:`nr_reloc.bags.topics`).
+Opening the bag scans it once for stamps and reads the small camera_info and pose messages;
+images are read and decoded only in ``__getitem__``.
+
+Errors (all :class:`~nr_reloc.bags.topics.BagError`, a DatasetError) name the bag and the problem:
+not a bag directory, unreadable / truncated / corrupt storage, missing topics or topics of the
+wrong type, unsupported encodings, colour/depth size mismatch.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from nr_reloc.bags.topics import CAMERA_INFO_TYPE, CUSTOM_PREFIX, IMAGE_TYPE, POSE_TYPE, BagError, BagLayout
+from nr_reloc.camera import Intrinsics
+from nr_reloc.datasets._indexed import IndexedFileSequence
+from nr_reloc.datasets.frame import Frame
+from nr_reloc.datasets.tum import associate
+from nr_reloc.geometry import pose_from_quat_trans, rigidity_error
+
+
+def header_stamp_ns(raw: bytes | memoryview) -> int:
+    """Header stamp (ns) of a CDR-serialized message whose first field is ``std_msgs/Header``."""
+    if len(raw) < 12:
+        raise ValueError("message shorter than a CDR header")
+    endian = "<" if raw[1] in (1, 3) else ">"
+    sec, nsec = struct.unpack_from(endian + "iI", raw, 4)
+    return sec * 1_000_000_000 + nsec
+
+
+def bag_custom_data(bag_dir: Path) -> dict[str, str]:
+    """The ``custom_data`` map of a bag's metadata.yaml ({} when absent)."""
+    try:
+        meta = yaml.safe_load((bag_dir / "metadata.yaml").read_text())
+        return dict(meta["rosbag2_bagfile_information"].get("custom_data") or {})
+    except (OSError, yaml.YAMLError, KeyError, TypeError, AttributeError, ValueError) as e:
+        raise BagError(f"{bag_dir / 'metadata.yaml'} is not valid rosbag2 metadata: {e}") from None
+
+
+@dataclass(frozen=True)
+class _Record:
+    color_t: int  # log times (ns), to find the messages again
+    depth_t: int
+    stamp_ns: int
+    intrinsics_index: int
+    pose: np.ndarray | None
+    frame_id: str
+
+
+class BagSequence(IndexedFileSequence):
+    """A converted (or any compatible) rosbag2 MCAP bag as a lazy FrameSequence.
+
+    Args:
+        bag_dir: the bag directory (holding metadata.yaml).
+        layout: topic names of colour, depth, camera_info and ground truth.
+        max_dt: pairing tolerance between header stamps, seconds.
+        indices: positions (in colour stamp order) to keep.
+    Frames: colour (H, W, 3) uint8 RGB; depth (H, W) float32 metres (16UC1 mm / 1000, or 32FC1),
+    0 = invalid; intrinsics from camera_info K; ``T_world_cam`` from the pose topic or None;
+    ``frame_id`` from the converter's recorded ids (else ``"frame-XXXXXX"`` by position);
+    ``timestamp`` the colour header stamp in seconds.
+    """
+
+    def __init__(self, bag_dir: str | os.PathLike, layout: BagLayout = BagLayout(), max_dt: float = 0.02, indices=None):
+        from rosbags.typesys import Stores, get_typestore
+
+        self.root = Path(bag_dir)
+        self.name = self.root.name
+        self.layout = layout
+        if not self.root.is_dir():
+            raise BagError(f"bag {self.root} is not a directory (a rosbag2 bag is a directory with metadata.yaml)")
+        if not (self.root / "metadata.yaml").is_file():
+            raise BagError(f"{self.root} is not a rosbag2 bag directory: metadata.yaml is missing")
+        custom = bag_custom_data(self.root)
+        self.ts = get_typestore(Stores.ROS2_JAZZY)
+        with self._open() as reader:
+            by_topic = {c.topic: c for c in reader.connections}
+            want = {layout.color: IMAGE_TYPE, layout.depth: IMAGE_TYPE, layout.camera_info: CAMERA_INFO_TYPE}
+            missing = [t for t in want if t not in by_topic]
+            if missing:
+                have = ", ".join(f"{c.topic} ({c.msgtype})" for c in reader.connections) or "none"
+                raise BagError(f"bag {self.root} lacks the topic(s) {', '.join(missing)}; it holds: {have}")
+            for topic, typ in [*want.items(), (layout.pose, POSE_TYPE)]:
+                if topic in by_topic and by_topic[topic].msgtype != typ:
+                    raise BagError(f"bag {self.root}: topic {topic} has type {by_topic[topic].msgtype}, expected {typ}")
+            self._conns = {k: by_topic.get(t) for k, t in (("color", layout.color), ("depth", layout.depth))}
+            wanted = [c for c in (by_topic[layout.color], by_topic[layout.depth], by_topic[layout.camera_info], by_topic.get(layout.pose)) if c]
+            stamps: dict[str, list[tuple[int, int]]] = {"color": [], "depth": []}
+            infos: list[tuple[int, Intrinsics]] = []
+            poses: list[tuple[int, np.ndarray]] = []
+            for conn, log_t, raw in self._guard(lambda: reader.messages(connections=wanted)):
+                if conn.topic == layout.color:
+                    stamps["color"].append((header_stamp_ns(raw), log_t))
+                elif conn.topic == layout.depth:
+                    stamps["depth"].append((header_stamp_ns(raw), log_t))
+                elif conn.topic == layout.camera_info:
+                    msg = self._deserialize(raw, CAMERA_INFO_TYPE)
+                    infos.append((header_stamp_ns(raw), self._intrinsics(msg)))
+                else:
+                    msg = self._deserialize(raw, POSE_TYPE)
+                    poses.append((header_stamp_ns(raw), self._pose(msg)))
+        if not stamps["color"]:
+            raise BagError(f"bag {self.root} holds no messages on {layout.color}")
+        if not infos:
+            raise BagError(f"bag {self.root} holds no messages on {layout.camera_info}")
+        self._intrinsics_list = [k for _, k in infos]
+
+        color = np.array(sorted(stamps["color"]), dtype=np.int64).reshape(-1, 2)
+        depth = np.array(sorted(stamps["depth"]), dtype=np.int64).reshape(-1, 2)
+        tol = float(max_dt)
+        c_s = color[:, 0] * 1e-9
+        d_idx = associate(c_s, depth[:, 0] * 1e-9, tol, unique=True)
+        info_t = np.array([t for t, _ in infos], dtype=np.float64) * 1e-9
+        i_idx = associate(c_s, info_t, np.inf, unique=False)
+        pose_t = np.array([t for t, _ in poses], dtype=np.float64) * 1e-9
+        p_idx = associate(c_s, pose_t, tol, unique=False)
+        ids = json.loads(custom.get(CUSTOM_PREFIX + "frame_ids", "[]"))
+        if len(ids) != len(color):
+            ids = [f"frame-{i:06d}" for i in range(len(color))]
+        self._records = [
+            _Record(
+                int(color[i, 1]),
+                int(depth[d_idx[i], 1]),
+                int(color[i, 0]),
+                int(i_idx[i]),
+                poses[p_idx[i]][1] if p_idx[i] >= 0 else None,
+                ids[i],
+            )
+            for i in range(len(color))
+            if d_idx[i] >= 0
+        ]
+        if not self._records:
+            raise BagError(f"bag {self.root}: no colour image on {layout.color} has a depth image on {layout.depth} within {tol} s")
+        self.source = json.loads(custom.get(CUSTOM_PREFIX + "source", "{}"))
+        self._select(indices)
+
+    # -- helpers -------------------------------------------------------------------------------
+
+    def _open(self):
+        from rosbags.rosbag2 import Reader
+
+        try:
+            reader = Reader(self.root)
+            reader.open()
+        except Exception as e:  # rosbags raises several types for damaged storage; report them as one
+            raise BagError(f"bag {self.root} cannot be opened (truncated or corrupt?): {e}") from None
+        return _Closing(reader)
+
+    def _guard(self, make_iter):
+        try:
+            yield from make_iter()
+        except BagError:
+            raise
+        except Exception as e:
+            raise BagError(f"bag {self.root} is truncated or corrupt: reading its messages failed: {e}") from None
+
+    def _deserialize(self, raw, typ: str):
+        try:
+            return self.ts.deserialize_cdr(raw, typ)
+        except Exception as e:
+            raise BagError(f"bag {self.root}: a {typ} message does not deserialize (corrupt?): {e}") from None
+
+    def _intrinsics(self, msg) -> Intrinsics:
+        k = np.asarray(msg.k, dtype=np.float64)
+        try:
+            return Intrinsics(float(k[0]), float(k[4]), float(k[2]), float(k[5]), int(msg.width), int(msg.height))
+        except ValueError as e:
+            raise BagError(f"bag {self.root}: camera_info on {self.layout.camera_info} is invalid: {e}") from None
+
+    def _pose(self, msg) -> np.ndarray:
+        p, q = msg.pose.position, msg.pose.orientation
+        n = float(np.linalg.norm([q.w, q.x, q.y, q.z]))
+        if not (np.isfinite(n) and abs(n - 1.0) < 1e-3):
+            raise BagError(f"bag {self.root}: a pose on {self.layout.pose} has quaternion norm {n:.6f}, expected 1")
+        T = pose_from_quat_trans(np.array([q.w, q.x, q.y, q.z]), np.array([p.x, p.y, p.z]))
+        why = rigidity_error(T)
+        if why:
+            raise BagError(f"bag {self.root}: a pose on {self.layout.pose} is not rigid: {why}")
+        return T
+
+    def _decode_color(self, msg) -> np.ndarray:
+        from nr_reloc.node.conversions import FrameRejected, color_from_image
+
+        try:
+            return color_from_image(msg)
+        except FrameRejected as e:
+            raise BagError(f"bag {self.root}: colour image on {self.layout.color}: {e.detail}") from None
+
+    def _decode_depth(self, msg) -> np.ndarray:
+        from nr_reloc.node.conversions import FrameRejected, image_to_array
+
+        if msg.encoding not in ("16UC1", "32FC1"):
+            raise BagError(f"bag {self.root}: depth on {self.layout.depth} has encoding {msg.encoding!r}, expected 16UC1 (mm) or 32FC1 (m)")
+        try:
+            raw = image_to_array(msg)
+        except FrameRejected as e:
+            raise BagError(f"bag {self.root}: depth image on {self.layout.depth}: {e.detail}") from None
+        if msg.encoding == "16UC1":
+            # Same arithmetic as the file loaders (uint16 mm / 1000 in float32): values round-trip exactly.
+            return raw.astype(np.float32) / np.float32(1000.0)
+        return np.where(np.isfinite(raw) & (raw > 0), raw, np.float32(0)).astype(np.float32)
+
+    def _load(self, r: _Record) -> Frame:
+        lo, hi = min(r.color_t, r.depth_t), max(r.color_t, r.depth_t) + 1
+        color_msg = depth_msg = None
+        with self._open() as reader:
+            conns = [self._conns["color"], self._conns["depth"]]
+            for conn, log_t, raw in self._guard(lambda: reader.messages(connections=conns, start=lo, stop=hi)):
+                is_color = conn.topic == self.layout.color
+                if log_t != (r.color_t if is_color else r.depth_t) or len(raw) < 12:
+                    continue
+                if is_color and color_msg is None and header_stamp_ns(raw) == r.stamp_ns:
+                    color_msg = self._deserialize(raw, IMAGE_TYPE)
+                elif not is_color and depth_msg is None:
+                    depth_msg = self._deserialize(raw, IMAGE_TYPE)
+        if color_msg is None or depth_msg is None:
+            raise BagError(f"bag {self.root}: the images of {r.frame_id} could not be read back (truncated or corrupt?)")
+        color = self._decode_color(color_msg)
+        depth = self._decode_depth(depth_msg)
+        if color.shape[:2] != depth.shape:
+            raise BagError(
+                f"bag {self.root}: colour of {r.frame_id} is {color.shape[1]}x{color.shape[0]} but depth is "
+                f"{depth.shape[1]}x{depth.shape[0]}: they must be the same size"
+            )
+        k = self._intrinsics_list[r.intrinsics_index]
+        if (k.width, k.height) != (color.shape[1], color.shape[0]):
+            raise BagError(f"bag {self.root}: camera_info says {k.width}x{k.height} but {r.frame_id} is {color.shape[1]}x{color.shape[0]}")
+        return Frame(color, depth, k, None if r.pose is None else r.pose.copy(), r.frame_id, r.stamp_ns / 1e9)
+
+
+class _Closing:
+    def __init__(self, reader):
+        self.reader = reader
+
+    def __enter__(self):
+        return self.reader
+
+    def __exit__(self, *exc):
+        self.reader.close()
