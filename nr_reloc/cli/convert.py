@@ -1,0 +1,86 @@
+"""``nr-reloc convert {rio10,7scenes,tum} ...``: dataset sequence -> rosbag2 MCAP bag directory."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def _add_common(p: argparse.ArgumentParser, default_rate: str) -> None:
+    p.add_argument("--overwrite", action="store_true", help="replace an existing bag at OUT")
+    p.add_argument("--frames", metavar="START:STOP[:STEP]", help="convert only this slice of the sequence (Python slice syntax)")
+    p.add_argument("--rate", type=float, default=None, help=f"stamp frames at this rate in Hz ({default_rate})")
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "convert",
+        help="convert a RIO-10, 7-Scenes or TUM RGB-D sequence into a rosbag2 MCAP bag",
+        description=(
+            "Write a rosbag2 MCAP bag (directory with metadata.yaml, playable with `ros2 bag play` or "
+            "`nr-reloc replay`): /camera/color/image_raw (rgb8), /camera/depth/image_raw (16UC1 mm), "
+            "/camera/color/camera_info, and /ground_truth/pose (PoseStamped in 'map') for frames with a valid pose."
+        ),
+    )
+    sub = parser.add_subparsers(dest="layout", metavar="LAYOUT", required=True)
+    p = sub.add_parser("rio10", help="RIO-10: <root> <seqNN_MM> <out>")
+    p.add_argument("root", help="RIO-10 root (holding intrinsics.txt, metadata.json, seqNN/)")
+    p.add_argument("sequence", help="sequence name, e.g. seq01_02")
+    p.add_argument("out", help="output bag directory")
+    p.add_argument("--depth", choices=("sensor", "rendered"), default="sensor", help="which depth images to store (default sensor)")
+    _add_common(p, "default 30; RIO-10 has no timestamps")
+    p = sub.add_parser("7scenes", help="7-Scenes sequence directory: <seq_dir> <out>")
+    p.add_argument("root", help="sequence directory with frame-XXXXXX.{color.jpg,depth.png,pose.txt}")
+    p.add_argument("out", help="output bag directory")
+    _add_common(p, "default 30; 7-Scenes has no timestamps")
+    p = sub.add_parser("tum", help="TUM RGB-D sequence directory: <dir> <out>")
+    p.add_argument("root", help="directory with rgb.txt, depth.txt, groundtruth.txt")
+    p.add_argument("out", help="output bag directory")
+    p.add_argument("--intrinsics", nargs=4, type=float, metavar=("FX", "FY", "CX", "CY"), help="default 525 525 319.5 239.5")
+    p.add_argument("--max-dt", type=float, default=0.02, help="rgb/depth/ground-truth association tolerance in s (default 0.02)")
+    _add_common(p, "default: keep the recorded timestamps")
+    parser.set_defaults(func=run)
+
+
+def _indices(spec: str | None, n: int):
+    if not spec:
+        return None
+    from nr_reloc.errors import NrRelocError
+
+    try:
+        parts = [int(x) if x else None for x in spec.split(":")]
+        if not 1 <= len(parts) <= 3:
+            raise ValueError
+    except ValueError:
+        raise NrRelocError(f"--frames must look like START:STOP[:STEP], got {spec!r}") from None
+    return list(range(n))[slice(*parts)] if len(parts) > 1 else [parts[0]]
+
+
+def run(args) -> int:
+    from nr_reloc.bags import convert as conv
+    from nr_reloc.datasets.rio10 import Rio10Dataset
+    from nr_reloc.datasets.seven_scenes import SevenScenesSequence
+    from nr_reloc.datasets.tum import TumSequence
+
+    if args.layout == "rio10":
+        seq = Rio10Dataset(args.root).sequence(args.sequence, depth=args.depth)
+        seq._select(_indices(args.frames, len(seq)))
+        rate = args.rate or conv.DEFAULT_RATE_HZ
+        source = {"layout": "rio10", "root": args.root, "sequence": args.sequence, "depth": args.depth}
+    elif args.layout == "7scenes":
+        seq = SevenScenesSequence(args.root)
+        seq._select(_indices(args.frames, len(seq)))
+        rate = args.rate or conv.DEFAULT_RATE_HZ
+        source = {"layout": "7scenes", "root": args.root}
+    else:
+        seq = TumSequence(args.root, intrinsics=args.intrinsics, max_dt=args.max_dt)
+        seq._select(_indices(args.frames, len(seq)))
+        rate = args.rate
+        source = {"layout": "tum", "root": args.root}
+    if args.frames:
+        source["frames"] = args.frames
+    stats = conv.write_bag(seq, args.out, rate=rate, overwrite=args.overwrite, source=source)
+    print(
+        f"wrote {stats.path}: {stats.frames} frames ({stats.poses} with ground truth), "
+        f"{stats.bytes / 1e6:.1f} MB in {stats.seconds:.1f} s"
+    )
+    return 0
