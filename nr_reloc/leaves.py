@@ -1,0 +1,359 @@
+"""Leaf modes: the world-space distribution of the scene points that fall into each tree leaf.
+
+Every leaf of the space partition tree holds the world points of the mapping frames that the
+tree routes to it. Mean shift (Gaussian kernel, bandwidth 0.05 m by default) finds the modes of
+that point set; each mode becomes one 3-D Gaussian (mean, full covariance, weight = fraction of
+the leaf's points it explains). At query time a routed pixel is paired with the modes of its
+top-k leaves to form the correspondences of the pose solver (nr_reloc.ransac).
+
+Storage is CSR: the modes of leaf ``l`` are rows ``leaf_offsets[l]:leaf_offsets[l + 1]`` of
+``means`` / ``covariances`` / ``weights``, sorted by weight (largest first). Leaves with at least
+``max_modes`` modes spread over too many places to help and are flagged ``uninformative``.
+Map section ``"leaves"``: ``<map_dir>/leaves/leaf_modes.npz``.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from nr_reloc.configtools import config_from_dict, config_to_dict
+from nr_reloc.mapdir import MapDirectory, MapError
+
+SECTION = "leaves"
+FILE_NAME = "leaf_modes.npz"
+
+
+@dataclass
+class LeafModesConfig:
+    """Mean shift and Gaussian fitting per leaf, and how the modes are used at query time.
+
+    Fitting (``nr-reloc map``):
+        bandwidth: mean shift Gaussian kernel standard deviation, metres (the paper: 0.05).
+        max_points_per_leaf: a leaf's points are randomly subsampled to at most this many before
+            the Gaussians are fitted (the authors' code: 50,000).
+        max_kernel_points: points used for the kernel density in the mean shift iterations
+            (a random subset of the leaf's points); bounds the cost per leaf.
+        max_seeds: mean shift starting points per leaf (a random subset of the kernel points).
+        max_iterations: mean shift iterations at most.
+        convergence_tol: a seed has converged when it moves less than this fraction of the
+            bandwidth in one iteration.
+        min_points: leaves with fewer points get no modes (the authors' code: 10).
+        min_mode_points: a mode must explain at least this many of the leaf's points.
+        assign_radius: points farther than this many bandwidths from every mode belong to none.
+        max_modes: leaves with at least this many modes are flagged uninformative (paper: 20).
+        covariance_regularization: added to the covariance diagonal, m^2 (keeps thin modes, e.g.
+            on a wall, invertible and tolerant to depth noise).
+        seed: subsampling seed.
+    Query time (nr_reloc.pipeline):
+        modes_per_leaf: at most this many modes (largest weight first) of each routed leaf become
+            correspondence candidates.
+        skip_uninformative: drop leaves flagged uninformative from the candidates.
+    """
+
+    bandwidth: float = 0.05
+    max_points_per_leaf: int = 50000
+    max_kernel_points: int = 1000
+    max_seeds: int = 128
+    max_iterations: int = 100
+    convergence_tol: float = 1e-2
+    min_points: int = 10
+    min_mode_points: int = 3
+    assign_radius: float = 3.0
+    max_modes: int = 20
+    covariance_regularization: float = 1e-4
+    seed: int = 0
+    modes_per_leaf: int = 10
+    skip_uninformative: bool = True
+
+    def __post_init__(self) -> None:
+        if not self.bandwidth > 0:
+            raise ValueError(f"bandwidth must be positive, got {self.bandwidth}")
+        for name in ("max_points_per_leaf", "max_kernel_points", "max_seeds", "max_iterations", "max_modes", "modes_per_leaf"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any] | None) -> "LeafModesConfig":
+        return config_from_dict(cls, data, "leaves")
+
+
+@dataclass
+class ModeCandidates:
+    """Correspondence candidates of Q query points: up to K modes each (valid ones first).
+
+    Attributes:
+        means: (Q, K, 3) float32 world positions, metres.
+        covariances: (Q, K, 3, 3) float32, m^2.
+        weights: (Q, K) float32, leaf probability times mode weight (0 where invalid).
+        valid: (Q, K) bool.
+        mode_index: (Q, K) int64 row into LeafModes.means, -1 where invalid.
+    """
+
+    means: np.ndarray
+    covariances: np.ndarray
+    weights: np.ndarray
+    valid: np.ndarray
+    mode_index: np.ndarray
+
+    @property
+    def has_any(self) -> np.ndarray:
+        """(Q,) bool: the query has at least one candidate mode."""
+        return self.valid.any(axis=1)
+
+    def subset(self, mask: np.ndarray) -> "ModeCandidates":
+        return ModeCandidates(self.means[mask], self.covariances[mask], self.weights[mask], self.valid[mask], self.mode_index[mask])
+
+
+def _mean_shift(points: np.ndarray, seeds: np.ndarray, cfg: LeafModesConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Gaussian-kernel mean shift of ``seeds`` (S,3) over ``points`` (N,3), all seeds at once.
+
+    Returns the converged seeds (S,3) and their kernel density (S,) (unnormalised).
+    """
+    h2 = 2.0 * cfg.bandwidth**2
+    p_sq = np.einsum("ij,ij->i", points, points)
+    x = seeds.copy()
+    tol = cfg.convergence_tol * cfg.bandwidth
+    density = np.ones(len(x), np.float32)
+    for _ in range(cfg.max_iterations):
+        # Squared distances by the matmul expansion: one BLAS call instead of an (S,N,3) array.
+        d2 = np.einsum("ij,ij->i", x, x)[:, None] + p_sq[None, :] - 2.0 * (x @ points.T)
+        w = np.exp(-np.maximum(d2, 0.0) / h2)
+        density = w.sum(axis=1)
+        x_new = (w @ points) / np.maximum(density, 1e-12)[:, None]
+        shift = np.max(np.abs(x_new - x))
+        x = x_new
+        if shift < tol:
+            break
+    return x, density
+
+
+def _modes_of_leaf(points: np.ndarray, cfg: LeafModesConfig, rng: np.random.Generator):
+    """Modes of one leaf's points (N,3) float32 -> (means (M,3), covs (M,3,3), weights (M,), support (M,))."""
+    n = len(points)
+    if n > cfg.max_points_per_leaf:
+        points = points[rng.choice(n, cfg.max_points_per_leaf, replace=False)]
+        n = len(points)
+    kernel = points if n <= cfg.max_kernel_points else points[rng.choice(n, cfg.max_kernel_points, replace=False)]
+    seeds = kernel if len(kernel) <= cfg.max_seeds else kernel[rng.choice(len(kernel), cfg.max_seeds, replace=False)]
+    conv, density = _mean_shift(kernel, seeds, cfg)
+
+    # Seeds that converged within half a bandwidth of each other found the same mode
+    # (connected components of that proximity graph); the densest seed of a group is its mode.
+    d2 = np.sum((conv[:, None, :] - conv[None, :, :]) ** 2, axis=-1)
+    i, j = np.nonzero(d2 < (0.5 * cfg.bandwidth) ** 2)
+    s = len(conv)
+    _, label = connected_components(coo_matrix((np.ones(len(i)), (i, j)), shape=(s, s)), directed=False)
+    order = np.lexsort((-density, label))
+    first = np.ones(s, bool)
+    first[1:] = label[order][1:] != label[order][:-1]
+    centres = conv[order[first]]
+
+    # Every leaf point joins its nearest mode if close enough; each mode's Gaussian is then fitted
+    # to its members (the kernel subset only locates modes, the statistics use all points).
+    dist2 = np.sum((points[:, None, :] - centres[None, :, :]) ** 2, axis=-1)
+    nearest = np.argmin(dist2, axis=1)
+    member = dist2[np.arange(n), nearest] <= (cfg.assign_radius * cfg.bandwidth) ** 2
+    m = len(centres)
+    support = np.bincount(nearest[member], minlength=m)
+    keep = support >= max(cfg.min_mode_points, 1)
+    if not np.any(keep):
+        z = np.zeros((0, 3), np.float32)
+        return z, np.zeros((0, 3, 3), np.float32), np.zeros(0, np.float32), np.zeros(0, np.int64)
+    a = np.zeros((n, m), np.float64)
+    a[np.arange(n)[member], nearest[member]] = 1.0
+    a = a[:, keep]
+    support = support[keep]
+    p64 = points.astype(np.float64)
+    means = (a.T @ p64) / support[:, None]
+    diff = p64[:, None, :] - means[None, :, :]
+    covs = np.einsum("nm,nmi,nmj->mij", a, diff, diff) / support[:, None, None]
+    covs += np.eye(3) * cfg.covariance_regularization
+    weights = support / float(n)
+    order = np.argsort(-support, kind="stable")
+    return (means[order].astype(np.float32), covs[order].astype(np.float32), weights[order].astype(np.float32), support[order].astype(np.int64))
+
+
+class LeafModes:
+    """Gaussian modes of every leaf, CSR-stored.
+
+    Attributes:
+        leaf_offsets: (L+1,) int64; modes of leaf ``l`` are rows ``leaf_offsets[l]:leaf_offsets[l+1]``.
+        means: (M,3) float32 world positions, metres.
+        covariances: (M,3,3) float32, m^2.
+        weights: (M,) float32, fraction of the leaf's (subsampled) points the mode explains.
+        support: (M,) int64 number of points behind each mode.
+        leaf_point_counts: (L,) int64 number of points the leaf received.
+        uninformative: (L,) bool, leaf has >= ``config.max_modes`` modes.
+        config: the LeafModesConfig used for fitting (and its query-time options).
+    """
+
+    def __init__(self, leaf_offsets, means, covariances, weights, support, leaf_point_counts, uninformative, config: LeafModesConfig):
+        self.leaf_offsets = np.asarray(leaf_offsets, np.int64)
+        self.means = np.asarray(means, np.float32).reshape(-1, 3)
+        self.covariances = np.asarray(covariances, np.float32).reshape(-1, 3, 3)
+        self.weights = np.asarray(weights, np.float32)
+        self.support = np.asarray(support, np.int64)
+        self.leaf_point_counts = np.asarray(leaf_point_counts, np.int64)
+        self.uninformative = np.asarray(uninformative, bool)
+        self.config = config
+        n_leaves = len(self.leaf_offsets) - 1
+        if not (len(self.means) == len(self.covariances) == len(self.weights) == self.leaf_offsets[-1]):
+            raise ValueError("leaf mode arrays disagree in length")
+        if len(self.uninformative) != n_leaves or len(self.leaf_point_counts) != n_leaves:
+            raise ValueError("per-leaf arrays disagree with leaf_offsets")
+
+    @property
+    def n_leaves(self) -> int:
+        return len(self.leaf_offsets) - 1
+
+    @property
+    def n_modes(self) -> int:
+        return len(self.means)
+
+    @property
+    def modes_per_leaf_count(self) -> np.ndarray:
+        """(L,) int64 number of modes of each leaf."""
+        return np.diff(self.leaf_offsets)
+
+    @classmethod
+    def fit(cls, points_world: np.ndarray, leaf_ids: np.ndarray, config: LeafModesConfig | None = None, n_leaves: int | None = None, progress: bool | None = None) -> "LeafModes":
+        """Fit the modes of every leaf.
+
+        Args:
+            points_world: (P,3) world points, metres (the mapping frames' back-projected pixels).
+            leaf_ids: (P,) int leaf index of each point; negative = routed nowhere (ignored).
+            config: fitting options.
+            n_leaves: number of leaves (default max(leaf_ids)+1); leaf ids must be < n_leaves.
+            progress: show a tqdm bar (default: when stderr is a terminal).
+        """
+        cfg = config or LeafModesConfig()
+        pts = np.asarray(points_world, np.float32).reshape(-1, 3)
+        ids = np.asarray(leaf_ids).astype(np.int64).reshape(-1)
+        if len(pts) != len(ids):
+            raise ValueError(f"points_world has {len(pts)} rows but leaf_ids has {len(ids)}")
+        ok = (ids >= 0) & np.all(np.isfinite(pts), axis=1)
+        pts, ids = pts[ok], ids[ok]
+        if n_leaves is None:
+            n_leaves = int(ids.max()) + 1 if len(ids) else 0
+        if len(ids) and ids.max() >= n_leaves:
+            raise ValueError(f"leaf id {int(ids.max())} >= n_leaves {n_leaves}")
+        order = np.argsort(ids, kind="stable")
+        pts, ids = pts[order], ids[order]
+        counts = np.bincount(ids, minlength=n_leaves).astype(np.int64)
+        starts = np.concatenate([[0], np.cumsum(counts)])
+        rng = np.random.default_rng(cfg.seed)
+
+        per_leaf: list[tuple] = []
+        leaves = np.nonzero(counts >= cfg.min_points)[0]
+        from tqdm import tqdm
+
+        show = sys.stderr.isatty() if progress is None else progress
+        n_modes = np.zeros(n_leaves, np.int64)
+        for leaf in tqdm(leaves, desc="leaf modes", unit="leaf", disable=not show):
+            out = _modes_of_leaf(pts[starts[leaf] : starts[leaf + 1]], cfg, rng)
+            per_leaf.append(out)
+            n_modes[leaf] = len(out[0])
+        offsets = np.concatenate([[0], np.cumsum(n_modes)]).astype(np.int64)
+        if per_leaf:
+            means = np.concatenate([o[0] for o in per_leaf])
+            covs = np.concatenate([o[1] for o in per_leaf])
+            weights = np.concatenate([o[2] for o in per_leaf])
+            support = np.concatenate([o[3] for o in per_leaf])
+        else:
+            means, covs, weights, support = np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros(0), np.zeros(0, np.int64)
+        return cls(offsets, means, covs, weights, support, counts, n_modes >= cfg.max_modes, cfg)
+
+    def modes_of(self, leaf_ids: np.ndarray, leaf_probs: np.ndarray | None = None, modes_per_leaf: int | None = None, skip_uninformative: bool | None = None) -> ModeCandidates:
+        """Correspondence candidates for routed queries.
+
+        Args:
+            leaf_ids: (Q,k) int leaf ids of each query's top-k routes, -1 = none.
+            leaf_probs: (Q,k) route probabilities (default 1).
+            modes_per_leaf: modes taken per leaf (default ``config.modes_per_leaf``).
+            skip_uninformative: default ``config.skip_uninformative``.
+        Returns:
+            ModeCandidates with K = the largest number of candidates any query has (>= 1).
+        """
+        ids = np.asarray(leaf_ids, np.int64)
+        if ids.ndim == 1:
+            ids = ids[:, None]
+        q, k = ids.shape
+        probs = np.ones((q, k), np.float32) if leaf_probs is None else np.asarray(leaf_probs, np.float32).reshape(q, k)
+        m = int(self.config.modes_per_leaf if modes_per_leaf is None else modes_per_leaf)
+        skip = self.config.skip_uninformative if skip_uninformative is None else skip_uninformative
+
+        in_range = (ids >= 0) & (ids < self.n_leaves)
+        safe = np.where(in_range, ids, 0)
+        count = np.where(in_range, self.modes_per_leaf_count[safe], 0)
+        if skip:
+            count = np.where(self.uninformative[safe], 0, count)
+        count = np.minimum(count, m)
+        r = np.arange(m)
+        slot_valid = r[None, None, :] < count[:, :, None]  # (Q,k,m)
+        idx = np.where(slot_valid, self.leaf_offsets[safe][:, :, None] + r[None, None, :], -1)
+        idx = idx.reshape(q, k * m)
+        valid = slot_valid.reshape(q, k * m)
+        # Valid candidates to the front, then cut to the widest query.
+        order = np.argsort(~valid, axis=1, kind="stable")
+        idx = np.take_along_axis(idx, order, axis=1)
+        valid = np.take_along_axis(valid, order, axis=1)
+        width = max(int(valid.sum(axis=1).max()) if q else 0, 1)
+        idx, valid = idx[:, :width], valid[:, :width]
+        leaf_p = np.repeat(probs[:, :, None], m, axis=2).reshape(q, k * m)
+        leaf_p = np.take_along_axis(leaf_p, order, axis=1)[:, :width]
+        safe_idx = np.where(valid, idx, 0)
+        if self.n_modes == 0:
+            means = np.zeros((q, width, 3), np.float32)
+            covs = np.broadcast_to(np.eye(3, dtype=np.float32), (q, width, 3, 3)).copy()
+            weights = np.zeros((q, width), np.float32)
+            valid = np.zeros((q, width), bool)
+        else:
+            means = self.means[safe_idx]
+            covs = self.covariances[safe_idx]
+            weights = np.where(valid, leaf_p * self.weights[safe_idx], 0.0).astype(np.float32)
+        return ModeCandidates(means, covs, weights, valid, np.where(valid, idx, -1))
+
+    # ----------------------------------------------------------------- persistence
+    def save(self, map_dir: MapDirectory) -> None:
+        d = map_dir.section_dir(SECTION, create=True)
+        np.savez_compressed(
+            d / FILE_NAME,
+            leaf_offsets=self.leaf_offsets,
+            means=self.means,
+            covariances=self.covariances,
+            weights=self.weights,
+            support=self.support,
+            leaf_point_counts=self.leaf_point_counts,
+            uninformative=self.uninformative,
+        )
+        map_dir.set_section(
+            SECTION,
+            {
+                "file": FILE_NAME,
+                "n_leaves": self.n_leaves,
+                "n_leaves_with_modes": int(np.count_nonzero(self.modes_per_leaf_count)),
+                "n_modes": self.n_modes,
+                "n_uninformative": int(self.uninformative.sum()),
+                "config": config_to_dict(self.config),
+            },
+        )
+
+    @classmethod
+    def load(cls, map_dir: MapDirectory) -> "LeafModes":
+        summary = map_dir.section(SECTION)
+        f = map_dir.section_dir(SECTION) / summary.get("file", FILE_NAME)
+        if not f.exists():
+            raise MapError(f"{f} is missing (the map's leaves section is incomplete; rebuild the leaf modes)")
+        try:
+            with np.load(f) as z:
+                arrays = {k: z[k] for k in ("leaf_offsets", "means", "covariances", "weights", "support", "leaf_point_counts", "uninformative")}
+            cfg = LeafModesConfig.from_dict(summary.get("config"))
+            return cls(config=cfg, **arrays)
+        except (KeyError, ValueError, OSError) as e:
+            raise MapError(f"{f} is not a valid leaf modes file: {e}") from None

@@ -1,0 +1,443 @@
+"""Pose from routed correspondences: batched Kabsch and preemptive RANSAC (as in Grove v2).
+
+Each query point (camera frame) comes with several candidate world positions: the Gaussian
+modes of the leaves the router sent it to. A hypothesis is the rigid transform (Kabsch) of three
+queries onto one mode each, accepted only if the triangle is large and rigid (pairwise camera
+and world distances agree). The best ``n_keep`` hypotheses by Mahalanobis energy on a sample of
+queries then go through rounds of: draw fresh samples, refine every survivor by Levenberg-Marquardt
+on the Mahalanobis distance of its inliers to their modes, re-score on all samples so far, keep the
+better half; until one is left. Everything is vectorized over hypotheses (numpy, float64).
+
+Poses are ``T_world_cam`` (camera-to-world, metres). Pose increments are left-multiplied twists
+``xi = (tx, ty, tz, rx, ry, rz)`` in the world frame, as nr_reloc.geometry.se3_exp.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from nr_reloc.configtools import config_from_dict
+
+_PAIRS = np.array([[0, 1], [0, 2], [1, 2]])
+
+
+def kabsch(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """Least-squares rigid transforms mapping ``src`` onto ``dst``, batched.
+
+    Args:
+        src: (B,n,3) or (n,3) points (e.g. camera frame), n >= 3 non-collinear.
+        dst: same shape, corresponding points (e.g. world frame).
+        weights: (B,n) or (n,) non-negative weights, default all 1.
+    Returns:
+        (B,4,4) float64 transforms T with ``dst ~ T[:3,:3] @ src + T[:3,3]`` ((4,4) for unbatched input).
+    """
+    s = np.asarray(src, np.float64)
+    d = np.asarray(dst, np.float64)
+    single = s.ndim == 2
+    if single:
+        s, d = s[None], d[None]
+    if s.shape != d.shape or s.shape[-1] != 3:
+        raise ValueError(f"src {s.shape} and dst {d.shape} must both be (B,n,3)")
+    w = np.ones(s.shape[:2]) if weights is None else np.asarray(weights, np.float64).reshape(s.shape[:2])
+    wsum = np.maximum(w.sum(axis=1, keepdims=True), 1e-12)
+    cs = np.einsum("bn,bni->bi", w, s) / wsum
+    cd = np.einsum("bn,bni->bi", w, d) / wsum
+    h = np.einsum("bn,bni,bnj->bij", w, s - cs[:, None], d - cd[:, None])
+    u, _, vt = np.linalg.svd(h)
+    # Reflection guard: flip the last singular direction where det(V U^T) < 0.
+    sign = np.sign(np.linalg.det(np.einsum("bji,bkj->bik", vt, u)))
+    sign[sign == 0] = 1.0
+    dmat = np.zeros((len(s), 3, 3))
+    dmat[:, 0, 0] = 1.0
+    dmat[:, 1, 1] = 1.0
+    dmat[:, 2, 2] = sign
+    r = np.einsum("bji,bjk,blk->bil", vt, dmat, u)
+    out = np.tile(np.eye(4), (len(s), 1, 1))
+    out[:, :3, :3] = r
+    out[:, :3, 3] = cd - np.einsum("bij,bj->bi", r, cs)
+    return out[0] if single else out
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    """(...,3) vectors -> (...,3,3) cross-product matrices."""
+    z = np.zeros(v.shape[:-1])
+    return np.stack(
+        [
+            np.stack([z, -v[..., 2], v[..., 1]], -1),
+            np.stack([v[..., 2], z, -v[..., 0]], -1),
+            np.stack([-v[..., 1], v[..., 0], z], -1),
+        ],
+        -2,
+    )
+
+
+def _se3_exp_batch(xi: np.ndarray) -> np.ndarray:
+    """(B,6) twists (t, axis-angle) -> (B,4,4), the batched form of nr_reloc.geometry.se3_exp."""
+    w = xi[:, 3:]
+    th = np.linalg.norm(w, axis=1)
+    k = w / np.maximum(th, 1e-12)[:, None]
+    kx = _skew(k)
+    s = np.sin(th)[:, None, None]
+    c = (1.0 - np.cos(th))[:, None, None]
+    out = np.tile(np.eye(4), (len(xi), 1, 1))
+    out[:, :3, :3] = np.eye(3) + s * kx + c * (kx @ kx)
+    out[:, :3, 3] = xi[:, :3]
+    return out
+
+
+def twist_covariance_to_ros(cov_xi: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
+    """Covariance of a left world-frame twist -> ROS (x, y, z, roll, pitch, yaw) pose covariance.
+
+    With ``T' = exp(xi) T`` the camera position moves by ``t_xi + w x p`` (p = camera centre) and
+    the orientation by the small fixed-axis rotation ``w``: a linear map of xi.
+    """
+    a = np.eye(6)
+    a[:3, 3:] = -_skew(np.asarray(T_world_cam, np.float64)[:3, 3])
+    cov = a @ cov_xi @ a.T
+    return 0.5 * (cov + cov.T)
+
+
+@dataclass
+class PreemptiveRansacConfig:
+    """Preemptive RANSAC settings (defaults from Grove v2 / the paper's authors' code).
+
+    Attributes:
+        n_hypotheses: hypotheses generated (paper: 1024).
+        oversampling: candidate triples drawn per generation batch, times n_hypotheses.
+        max_generation_batches: generation batches tried before giving up on filling n_hypotheses.
+        min_world_distance: the three modes must be pairwise at least this far apart, metres.
+        min_camera_distance: the three camera points likewise, metres.
+        rigidity_tolerance: pairwise camera and world distances must agree within this, metres.
+        select_mode_by_weight: pick a query's mode with probability proportional to its weight
+            (leaf probability x mode weight); uniform over the query's modes otherwise.
+        n_keep: hypotheses kept after the first scoring (paper: 64).
+        samples_per_round: queries drawn per round for scoring and refinement (paper: 500).
+        inlier_threshold: a query is an inlier of a pose when its transformed point lies within
+            this distance of one of its modes, metres (Grove v2: 0.2).
+        energy_cap: per-sample energy is the squared Mahalanobis distance to the nearest mode,
+            truncated here (an outlier costs the same however far off it is).
+        lm_iterations: Levenberg-Marquardt iterations per refinement.
+        lm_lambda: initial LM damping (relative to the Hessian diagonal).
+        min_refine_inliers: a hypothesis with fewer inliers is not refined in that round.
+        final_refinement: refine the winner once more on every query (its Hessian gives the
+            covariance).
+        n_candidates: best poses returned (the winner first) for refinement downstream.
+        seed: default seed when solve() is given no rng.
+    """
+
+    n_hypotheses: int = 1024
+    oversampling: int = 4
+    max_generation_batches: int = 16
+    min_world_distance: float = 0.3
+    min_camera_distance: float = 0.3
+    rigidity_tolerance: float = 0.025
+    select_mode_by_weight: bool = True
+    n_keep: int = 64
+    samples_per_round: int = 500
+    inlier_threshold: float = 0.2
+    energy_cap: float = 16.0
+    lm_iterations: int = 6
+    lm_lambda: float = 1e-3
+    min_refine_inliers: int = 6
+    final_refinement: bool = True
+    n_candidates: int = 16
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("n_hypotheses", "oversampling", "max_generation_batches", "n_keep", "samples_per_round", "n_candidates"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not self.inlier_threshold > 0:
+            raise ValueError(f"inlier_threshold must be positive, got {self.inlier_threshold}")
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any] | None) -> "PreemptiveRansacConfig":
+        return config_from_dict(cls, data, "ransac")
+
+
+@dataclass
+class RansacResult:
+    """Outcome of PreemptiveRansac.solve.
+
+    Attributes:
+        success: a pose was found (False: too few queries or no rigid hypothesis; see reason).
+        reason: "ok" or why it failed.
+        T_world_cam: (4,4) float64 camera-to-world pose of the winner, None on failure.
+        inlier_mask: (Q,) bool, query within ``inlier_threshold`` of one of its modes under the pose.
+        score: mean truncated Mahalanobis energy of the winner over the sampled queries (lower is better).
+        covariance: (6,6) float64 in ROS order (x, y, z, roll, pitch, yaw), world frame, metres and
+            radians, from the final LM Hessian scaled by the residual variance.
+        candidates: (C,4,4) float64 best poses, winner first, then by how late they were dropped.
+        candidate_scores: (C,) their last energies.
+        n_hypotheses: rigid hypotheses generated.
+    """
+
+    success: bool
+    reason: str
+    T_world_cam: np.ndarray | None = None
+    inlier_mask: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    score: float = float("inf")
+    covariance: np.ndarray = field(default_factory=lambda: np.eye(6) * 1e3)
+    candidates: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))
+    candidate_scores: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    n_hypotheses: int = 0
+
+
+class _Modes:
+    """Per-query mode arrays prepared once per solve (float64)."""
+
+    def __init__(self, means: np.ndarray, covs: np.ndarray, valid: np.ndarray):
+        self.mu = np.asarray(means, np.float64)
+        cov = np.asarray(covs, np.float64)
+        self.valid = np.asarray(valid, bool)
+        # Invalid slots get identity covariance so the inverse exists; they are masked anyway.
+        cov = np.where(self.valid[..., None, None], cov, np.eye(3))
+        self.info = np.linalg.inv(cov)  # (Q,K,3,3)
+        self.info = 0.5 * (self.info + np.swapaxes(self.info, -1, -2))
+        # Whitening W with W^T W = info (LM residuals W (q - mu)).
+        self.white = np.swapaxes(np.linalg.cholesky(self.info), -1, -2)
+        self.info_mu = np.einsum("qkij,qkj->qki", self.info, self.mu)
+        self.mu_info_mu = np.einsum("qki,qki->qk", self.mu, self.info_mu)
+        self.mu_sq = np.einsum("qki,qki->qk", self.mu, self.mu)
+        iu = np.triu_indices(3)
+        # Quadratic form q^T A q = sum over the 6 unique products with doubled off-diagonals.
+        self.info_upper = (self.info * (2.0 - np.eye(3)))[..., iu[0], iu[1]]  # (Q,K,6)
+        self._iu = iu
+
+    def mahalanobis2(self, q: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """q (H,S,3) world points of sampled queries ``idx`` (S,) -> (H,S,K) squared Mahalanobis."""
+        qq = (q[..., self._iu[0]] * q[..., self._iu[1]]).transpose(1, 0, 2)  # (S,H,6)
+        quad = qq @ np.swapaxes(self.info_upper[idx], 1, 2)  # (S,H,K)
+        lin = q.transpose(1, 0, 2) @ np.swapaxes(self.info_mu[idx], 1, 2)  # (S,H,K)
+        d2 = quad - 2.0 * lin + self.mu_info_mu[idx][:, None, :]
+        return np.maximum(d2, 0.0).transpose(1, 0, 2)
+
+    def euclidean2(self, q: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """q (H,S,3) -> (H,S,K) squared distances to the modes (invalid slots = inf)."""
+        qs = q.transpose(1, 0, 2)
+        d2 = np.einsum("shi,shi->sh", qs, qs)[:, :, None] - 2.0 * (qs @ np.swapaxes(self.mu[idx], 1, 2)) + self.mu_sq[idx][:, None, :]
+        d2 = np.maximum(d2, 0.0).transpose(1, 0, 2)
+        return np.where(self.valid[idx][None], d2, np.inf)
+
+
+def _transform(T: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """(H,4,4) poses, (S,3) points -> (H,S,3)."""
+    return np.einsum("hij,sj->hsi", T[:, :3, :3], p) + T[:, None, :3, 3]
+
+
+class PreemptiveRansac:
+    """Preemptive RANSAC over query-to-mode correspondences (see the module docstring)."""
+
+    def __init__(self, config: PreemptiveRansacConfig | None = None):
+        self.config = config or PreemptiveRansacConfig()
+
+    # ------------------------------------------------------------------ pieces
+    def _energies(self, T: np.ndarray, p: np.ndarray, modes: _Modes, idx: np.ndarray) -> np.ndarray:
+        """(H,) mean truncated Mahalanobis energy of poses T on sampled queries idx."""
+        cap = self.config.energy_cap
+        out = np.zeros(len(T))
+        # Chunks over hypotheses bound the (H,S,K) temporaries to a few tens of MB.
+        k = modes.mu.shape[1]
+        chunk = max(1, int(4e6 // max(1, len(idx) * k)))
+        for a in range(0, len(T), chunk):
+            q = _transform(T[a : a + chunk], p[idx])
+            d2 = np.where(modes.valid[idx][None], modes.mahalanobis2(q, idx), np.inf)
+            out[a : a + chunk] = np.minimum(d2.min(axis=2), cap).mean(axis=1)
+        return out
+
+    def _refine(self, T: np.ndarray, p: np.ndarray, modes: _Modes, idx: np.ndarray):
+        """LM on the Mahalanobis distance of each pose's inliers among queries idx.
+
+        Returns refined poses (H,4,4), Hessians (H,6,6), final costs (H,), inlier counts (H,).
+        """
+        cfg = self.config
+        ps = p[idx]
+        q = _transform(T, ps)
+        d2 = modes.euclidean2(q, idx)
+        best = np.argmin(d2, axis=2)  # (H,S)
+        w = (np.take_along_axis(d2, best[..., None], axis=2)[..., 0] <= cfg.inlier_threshold**2).astype(np.float64)
+        n_inl = w.sum(axis=1)
+        s_idx = np.broadcast_to(idx[None, :], best.shape)
+        mu = modes.mu[s_idx, best]  # (H,S,3)
+        white = modes.white[s_idx, best]  # (H,S,3,3)
+        active = n_inl >= max(cfg.min_refine_inliers, 3)
+
+        def cost_and_terms(Tc: np.ndarray, sel: np.ndarray, need_terms: bool):
+            qc = _transform(Tc, ps)
+            wh, ws = white[sel], w[sel]
+            r = np.einsum("hsij,hsj->hsi", wh, qc - mu[sel])
+            cost = 0.5 * np.einsum("hs,hsi,hsi->h", ws, r, r)
+            if not need_terms:
+                return cost, None, None
+            jw = np.concatenate([wh, -wh @ _skew(qc)], axis=-1)  # (H,S,3,6)
+            jww = jw * ws[..., None, None]
+            hess = np.einsum("hsij,hsik->hjk", jww, jw)
+            grad = np.einsum("hsij,hsi->hj", jww, r)
+            return cost, hess, grad
+
+        lam = np.full(len(T), cfg.lm_lambda)
+        T = T.copy()
+        every = np.ones(len(T), bool)
+        cost, hess, grad = cost_and_terms(T, every, True)
+        for _ in range(cfg.lm_iterations):
+            damp = hess + lam[:, None, None] * (np.eye(6) * np.diagonal(hess, axis1=1, axis2=2)[:, None, :]) + np.eye(6) * 1e-9
+            delta = -np.linalg.solve(damp, grad[..., None])[..., 0]
+            delta[~active] = 0.0
+            T_try = _se3_exp_batch(delta) @ T
+            cost_try, _, _ = cost_and_terms(T_try, every, False)
+            better = (cost_try < cost) & active
+            T[better] = T_try[better]
+            lam = np.where(better, lam * 0.1, lam * 10.0)
+            if not np.any(better):
+                break
+            c_new, h_new, g_new = cost_and_terms(T[better], better, True)
+            cost[better], hess[better], grad[better] = c_new, h_new, g_new
+        return T, hess, cost, n_inl
+
+    def _generate(self, p: np.ndarray, modes: _Modes, weights: np.ndarray, eligible: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Rigid 3-point hypotheses: (H,4,4), H <= n_hypotheses."""
+        cfg = self.config
+        count = modes.valid.sum(axis=1)
+        w = np.where(modes.valid, np.maximum(weights, 0.0), 0.0)
+        if not cfg.select_mode_by_weight:
+            w = modes.valid.astype(np.float64)
+        tot = w.sum(axis=1, keepdims=True)
+        # Queries whose weights are all zero fall back to uniform over their modes.
+        w = np.where(tot > 0, w, modes.valid.astype(np.float64))
+        cdf = np.cumsum(w, axis=1) / np.maximum(w.sum(axis=1, keepdims=True), 1e-300)
+        found_src, found_dst = [], []
+        n_found = 0
+        n_batch = cfg.oversampling * cfg.n_hypotheses
+        for _ in range(cfg.max_generation_batches):
+            qi = eligible[rng.integers(0, len(eligible), (n_batch, 3))]
+            u = rng.random((n_batch, 3))
+            ki = np.minimum((cdf[qi] < u[..., None]).sum(axis=-1), count[qi] - 1)
+            src = p[qi]  # (N,3,3)
+            dst = modes.mu[qi, ki]
+            dc = np.linalg.norm(src[:, _PAIRS[:, 0]] - src[:, _PAIRS[:, 1]], axis=-1)
+            dw = np.linalg.norm(dst[:, _PAIRS[:, 0]] - dst[:, _PAIRS[:, 1]], axis=-1)
+            ok = (
+                (qi[:, 0] != qi[:, 1]) & (qi[:, 0] != qi[:, 2]) & (qi[:, 1] != qi[:, 2])
+                & np.all(dc >= cfg.min_camera_distance, axis=1)
+                & np.all(dw >= cfg.min_world_distance, axis=1)
+                & np.all(np.abs(dc - dw) <= cfg.rigidity_tolerance, axis=1)
+            )
+            found_src.append(src[ok])
+            found_dst.append(dst[ok])
+            n_found += int(ok.sum())
+            if n_found >= cfg.n_hypotheses:
+                break
+        src = np.concatenate(found_src)[: cfg.n_hypotheses]
+        dst = np.concatenate(found_dst)[: cfg.n_hypotheses]
+        if len(src) == 0:
+            return np.zeros((0, 4, 4))
+        return kabsch(src, dst)
+
+    # ------------------------------------------------------------------ solve
+    def solve(
+        self,
+        points_cam: np.ndarray,
+        mode_means: np.ndarray,
+        mode_covs: np.ndarray,
+        mode_valid: np.ndarray,
+        rng: np.random.Generator | None = None,
+        mode_weights: np.ndarray | None = None,
+    ) -> RansacResult:
+        """Estimate T_world_cam from Q queries with up to K candidate modes each.
+
+        Args:
+            points_cam: (Q,3) camera-frame points, metres.
+            mode_means: (Q,K,3) world positions of each query's candidate modes.
+            mode_covs: (Q,K,3,3) their covariances, m^2 (positive definite where valid).
+            mode_valid: (Q,K) bool, which candidate slots exist.
+            rng: random generator (default: seeded with ``config.seed``); same rng state, same result.
+            mode_weights: (Q,K) sampling weights of the modes (default uniform).
+        Returns:
+            RansacResult (success False with a reason when no pose can be formed).
+        """
+        cfg = self.config
+        rng = np.random.default_rng(cfg.seed) if rng is None else rng
+        p = np.asarray(points_cam, np.float64).reshape(-1, 3)
+        nq = len(p)
+        valid = np.asarray(mode_valid, bool).reshape(nq, -1)
+        k = valid.shape[1]
+        means = np.asarray(mode_means, np.float64).reshape(nq, k, 3)
+        covs = np.asarray(mode_covs, np.float64).reshape(nq, k, 3, 3)
+        weights = np.ones((nq, k)) if mode_weights is None else np.asarray(mode_weights, np.float64).reshape(nq, k)
+        finite = np.all(np.isfinite(p), axis=1)
+        valid = valid & finite[:, None]
+        eligible = np.nonzero(valid.any(axis=1))[0]
+        empty_mask = np.zeros(nq, bool)
+        if len(eligible) < 3:
+            return RansacResult(False, f"too few queries with candidate modes ({len(eligible)} < 3)", inlier_mask=empty_mask)
+        modes = _Modes(means, covs, valid)
+
+        hyps = self._generate(p, modes, weights, eligible, rng)
+        n_hyp = len(hyps)
+        if n_hyp == 0:
+            return RansacResult(False, "no rigid 3-point hypothesis among the routed correspondences", inlier_mask=empty_mask)
+
+        # Samples drawn without replacement while the pool lasts (fresh queries each round).
+        pool = rng.permutation(eligible)
+        cursor = 0
+
+        def draw(n: int) -> np.ndarray:
+            nonlocal cursor
+            if cursor + n <= len(pool):
+                out = pool[cursor : cursor + n]
+                cursor += n
+                return out
+            return rng.choice(eligible, n, replace=True)
+
+        samples = draw(min(cfg.samples_per_round, len(eligible)))
+        energy = self._energies(hyps, p, modes, samples)
+        order = np.argsort(energy, kind="stable")[: cfg.n_keep]
+        T, energy = hyps[order], energy[order]
+        dropped_T: list[np.ndarray] = []
+        dropped_e: list[np.ndarray] = []
+        while len(T) > 1:
+            samples = np.concatenate([samples, draw(min(cfg.samples_per_round, len(eligible)))])
+            T, _, _, _ = self._refine(T, p, modes, samples)
+            energy = self._energies(T, p, modes, samples)
+            order = np.argsort(energy, kind="stable")
+            keep = (len(T) + 1) // 2
+            dropped_T.append(T[order[keep:]])
+            dropped_e.append(energy[order[keep:]])
+            T, energy = T[order[:keep]], energy[order[:keep]]
+
+        if cfg.final_refinement:
+            T, hess, cost, n_inl = self._refine(T, p, modes, eligible)
+        else:
+            _, hess, cost, n_inl = self._refine(T, p, modes, eligible)
+        T_best = T[0]
+        dof = max(3.0 * float(n_inl[0]) - 6.0, 1.0)
+        sigma2 = max(2.0 * float(cost[0]) / dof, 1e-12)
+        try:
+            cov_xi = np.linalg.inv(hess[0]) * sigma2
+            covariance = twist_covariance_to_ros(cov_xi, T_best) if np.all(np.isfinite(cov_xi)) else np.eye(6) * 1e3
+        except np.linalg.LinAlgError:
+            covariance = np.eye(6) * 1e3
+
+        q_all = _transform(T_best[None], p[eligible])
+        d2 = modes.euclidean2(q_all, eligible)[0].min(axis=1)
+        inlier_mask = np.zeros(nq, bool)
+        inlier_mask[eligible] = d2 <= cfg.inlier_threshold**2
+
+        cand = [T] + dropped_T[::-1]
+        cand_e = [energy] + dropped_e[::-1]
+        candidates = np.concatenate(cand)[: cfg.n_candidates]
+        candidate_scores = np.concatenate(cand_e)[: cfg.n_candidates]
+        return RansacResult(
+            True,
+            "ok",
+            T_world_cam=T_best,
+            inlier_mask=inlier_mask,
+            score=float(energy[0]),
+            covariance=covariance,
+            candidates=candidates,
+            candidate_scores=candidate_scores,
+            n_hypotheses=n_hyp,
+        )
