@@ -1,0 +1,69 @@
+# Parameters of the nr_reloc relocalization node.
+#   ros2 run nr_reloc reloc_node --ros-args --params-file config/reloc_node.yaml -p map_dir:=/path/to/map
+# Inputs (remap with -r): color/image, depth/image (registered to colour), color/camera_info.
+# Outputs: ~/pose, ~/inliers, ~/outliers, ~/status; services ~/relocalize, ~/trigger.
+# Every parameter is read once at start-up; an unknown name or a value out of range stops the
+# node with one error line and exit code 1.
+reloc_node:
+  ros__parameters:
+    # Map directory built by nr-reloc (sections scene, tree, routing, leaves). Required: the node
+    # exits at start-up with one error line when it is missing or of another format version.
+    map_dir: ""
+    # Torch device for the routing networks: cpu, cuda or cuda:N.
+    device: cpu
+    # Relocalizer settings file in the layout of config/relocalizer.yaml; "" = library defaults.
+    relocalizer_config: ""
+    # on_demand: idle until ~/relocalize or ~/trigger is called, then relocalize the next frames.
+    # continuous: relocalize the newest frame whenever the previous one is done (stale frames are
+    # dropped and counted, so latency stays bounded when frames arrive faster than they are solved).
+    mode: on_demand
+    # frame_id of the published poses and parent frame of the TF.
+    map_frame: map
+    # Camera (optical) frame of the point clouds and TF child; "" = the colour image's frame_id.
+    camera_frame: ""
+    # Input QoS: best_effort (the sensor-data profile; also receives from reliable publishers) or reliable.
+    qos: best_effort
+    # History depth of each input subscription (1-100).
+    input_queue_depth: 5
+    # Approximate-time pairing of colour and depth by header stamp (message_filters semantics):
+    # largest stamp spread of one frame in seconds (0-1; the comparison is strict, so 0 never pairs),
+    sync_slop_s: 0.02
+    # and messages kept per input while waiting for a partner (1-1000).
+    sync_queue_size: 10
+    # true: pair camera_info by stamp too (three-way); false: use the newest camera_info received.
+    sync_camera_info: false
+    # Frames with fewer valid depth pixels than this fraction are rejected (0-1).
+    min_valid_depth_fraction: 0.05
+    # Service defaults used when a request gives 0: timeout in seconds (0.01-3600) and frames tried (1-10000).
+    default_timeout_s: 5.0
+    default_attempts: 5
+    # Publish ~/inliers and ~/outliers (PointCloud2, camera frame, xyz + rgb) for every processed frame.
+    publish_clouds: true
+    # Also publish accepted poses on /initialpose (nav2 / AMCL). Note: it is the camera's pose.
+    publish_initialpose: false
+    # Broadcast map_frame -> camera TF for accepted poses. Needs tf2_ros (a full ROS install);
+    # where it is not importable the node logs one line and carries on without TF.
+    broadcast_tf: true
+    # Child frame of that TF; "" = the camera frame. Set another name (e.g. camera_reloc) when the
+    # camera already has a parent in the TF tree.
+    tf_child_frame: ""
+    # ~/status rate in Hz (0-100); status is also published after every processed frame; 0 = only then.
+    status_rate_hz: 2.0
+    # Shortest interval between two warnings for the same frame rejection reason, seconds.
+    warn_throttle_s: 5.0
+    # Single relocalizer settings (names = keys of config/relocalizer.yaml). Left out, they keep
+    # the value of relocalizer_config, or the library default. Uncomment to override.
+    # relocalizer:
+    #   routing:
+    #     n_queries: 1024          # query pixels sampled and routed per frame
+    #     top_k: 4                 # leaves kept per query (1 = single-leaf routing)
+    #   ransac:
+    #     n_hypotheses: 1024       # preemptive RANSAC hypotheses
+    #     n_keep: 64               # hypotheses kept after the first scoring round
+    #     inlier_threshold: 0.2    # RANSAC inlier distance, metres
+    #   use_refinement: true       # refine against the scene model (ICP + acceptance checks)
+    #   refine:
+    #     backend: open3d          # open3d (point-to-plane) or kiss (kiss-icp)
+    #     min_fitness: 0.5         # fraction of frame points the model must explain
+    #     fitness_distance: 0.05   # metres
+    #   seed: 0                    # query sampling and RANSAC seed

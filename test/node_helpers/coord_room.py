@@ -1,0 +1,132 @@
+"""A test-only scene and solver for exercising the ROS node before (and besides) a trained map.
+
+The scene is a box room whose every surface point is coloured by its own world coordinates
+(8 bits per axis over the room's extent). The test solver decodes each valid pixel's colour back
+to a world point, back-projects its depth to a camera point and solves the rigid transform with
+Kabsch: a real pose estimate from real correspondences, which lets the node tests compare poses
+with ground truth. It is a test double of nr_reloc.pipeline.Relocalizer and lives only in test/.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from nr_reloc.camera import Intrinsics, backproject
+from nr_reloc.datasets.frame import Frame
+from nr_reloc.result import RelocalizationResult
+
+ROOM_LO = np.array([-2.0, -1.5, -1.0])
+ROOM_HI = np.array([2.0, 1.5, 1.5])
+INTRINSICS = Intrinsics(130.0, 130.0, 79.5, 59.5, 160, 120)
+
+
+def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """T_world_cam of an optical camera (z forward, y down) at ``eye`` looking at ``target``, world z up."""
+    z = np.asarray(target, float) - np.asarray(eye, float)
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, y, z], axis=1)
+    T[:3, 3] = eye
+    return T
+
+
+def trajectory(n: int) -> np.ndarray:
+    """(n, 4, 4) poses on a small loop inside the room, each looking at a different wall corner."""
+    th = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    poses = []
+    for t in th:
+        eye = np.array([0.5 * np.cos(t), 0.4 * np.sin(t), 0.1 * np.sin(2 * t)])
+        target = eye + np.array([np.cos(t + 0.8), np.sin(t + 0.8), -0.2 + 0.1 * np.cos(t)])
+        poses.append(look_at(eye, target))
+    return np.stack(poses)
+
+
+def render(T_world_cam: np.ndarray, intr: Intrinsics = INTRINSICS) -> tuple[np.ndarray, np.ndarray]:
+    """Exact ray cast of the room: ((H, W, 3) uint8 RGB coordinate colours, (H, W) float32 depth m)."""
+    u, v = np.meshgrid(np.arange(intr.width), np.arange(intr.height))
+    d_cam = np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones_like(u, float)], axis=-1)
+    R, o = T_world_cam[:3, :3], T_world_cam[:3, 3]
+    d = d_cam @ R.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_hi = (ROOM_HI - o) / d
+        t_lo = (ROOM_LO - o) / d
+    t_axis = np.where(d > 0, t_hi, np.where(d < 0, t_lo, np.inf))
+    t = t_axis.min(axis=-1)  # z of d_cam is 1, so the ray parameter is the depth
+    p = o + d * t[..., None]
+    color = np.round((p - ROOM_LO) / (ROOM_HI - ROOM_LO) * 255).clip(0, 255).astype(np.uint8)
+    return color, t.astype(np.float32)
+
+
+def make_frame(T_world_cam: np.ndarray, frame_id: str = "coord_room", timestamp: float = 0.0) -> Frame:
+    color, depth = render(T_world_cam)
+    return Frame(color, depth, INTRINSICS, T_world_cam, frame_id, timestamp)
+
+
+def kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """(4, 4) rigid T minimising |T src - dst| for (N, 3) point pairs."""
+    cs, cd = src.mean(0), dst.mean(0)
+    U, _, Vt = np.linalg.svd((src - cs).T @ (dst - cd))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = cd - R @ cs
+    return T
+
+
+class CoordinateColourRelocalizer:
+    """Solves T_world_cam from the coordinate colours of :func:`render` (test double).
+
+    Args:
+        delay_s: extra time spent per frame (to make the solver slower than the input stream).
+        n_samples: pixels used per frame (fixed seed).
+        inlier_distance: residual below which a correspondence counts as an inlier, metres.
+    """
+
+    def __init__(self, delay_s: float = 0.0, n_samples: int = 1500, inlier_distance: float = 0.03):
+        self.delay_s = delay_s
+        self.n_samples = n_samples
+        self.inlier_distance = inlier_distance
+
+    def relocalize(self, frame: Frame, prior_T_world_cam: np.ndarray | None = None) -> RelocalizationResult:
+        t0 = time.perf_counter()
+        if self.delay_s:
+            time.sleep(self.delay_s)
+        pts_cam = backproject(frame.depth, frame.intrinsics)
+        valid = np.flatnonzero(frame.depth.reshape(-1) > 0)
+        rng = np.random.default_rng(0)
+        idx = rng.choice(valid, size=min(self.n_samples, valid.size), replace=False)
+        cam = pts_cam.reshape(-1, 3)[idx].astype(np.float64)
+        col = frame.color.reshape(-1, 3)[idx]
+        world = col.astype(np.float64) / 255.0 * (ROOM_HI - ROOM_LO) + ROOM_LO
+        T = kabsch(cam, world)
+        residual = np.linalg.norm(cam @ T[:3, :3].T + T[:3, 3] - world, axis=1)
+        inl = residual < self.inlier_distance
+        # One refit on the inliers keeps the estimate clean when part of the frame is garbage.
+        if inl.sum() >= 3:
+            T = kabsch(cam[inl], world[inl])
+            residual = np.linalg.norm(cam @ T[:3, :3].T + T[:3, 3] - world, axis=1)
+            inl = residual < self.inlier_distance
+        ratio = float(inl.mean()) if inl.size else 0.0
+        ok = ratio >= 0.6
+        total = (time.perf_counter() - t0) * 1e3
+        return RelocalizationResult(
+            success=ok,
+            reason="ok" if ok else f"only {100 * ratio:.0f}% of correspondences agree",
+            T_world_cam=T,
+            covariance=np.diag([1e-4, 1e-4, 1e-4, 1e-5, 1e-5, 1e-5]),
+            inlier_points_cam=cam[inl].astype(np.float32),
+            inlier_colors=col[inl],
+            outlier_points_cam=cam[~inl].astype(np.float32),
+            outlier_colors=col[~inl],
+            n_inliers=int(inl.sum()),
+            n_outliers=int((~inl).sum()),
+            inlier_ratio=ratio,
+            fitness=ratio,
+            timings_ms={"routing": 0.0, "ransac": total, "refine": 0.0, "total": total},
+        )

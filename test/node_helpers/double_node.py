@@ -1,0 +1,28 @@
+"""reloc_node with the coordinate-colour test solver instead of a trained map (tests only).
+
+Usage: double_node.py [--delay SECONDS] --ros-args ...  (same ROS parameters as reloc_node;
+map_dir must still name an existing map directory, its contents are not read).
+"""
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
+from coord_room import CoordinateColourRelocalizer  # noqa: E402
+
+from nr_reloc.node.reloc_node import run  # noqa: E402
+
+
+def main() -> int:
+    argv = sys.argv[1:]
+    delay = 0.0
+    if argv[:1] == ["--delay"]:
+        delay = float(argv[1])
+        argv = argv[2:]
+    return run([sys.argv[0]] + argv, relocalizer_factory=lambda settings: CoordinateColourRelocalizer(delay_s=delay))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
