@@ -1,0 +1,128 @@
+"""Shared pieces of ``nr-reloc eval`` and ``nr-reloc relocalize``: query frames, method construction."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+from nr_reloc.configtools import ConfigError
+from nr_reloc.errors import NrRelocError
+
+METHODS = ("nr", "baseline")
+
+
+def parse_frames(spec: str | None) -> list[int] | slice | None:
+    """``--frames``: ``"600:1000:10"`` (a slice of positions), ``"600,610,625"`` (a list) or ``"42"``."""
+    if spec is None or spec == "":
+        return None
+    s = spec.strip()
+    try:
+        if ":" in s:
+            parts = s.split(":")
+            if len(parts) > 3:
+                raise ValueError
+            nums = [int(p) if p.strip() else None for p in parts] + [None] * (3 - len(parts))
+            return slice(*nums)
+        return [int(x) for x in s.split(",") if x.strip()]
+    except ValueError:
+        raise NrRelocError(f"--frames {spec!r}: expected START:STOP[:STEP] or a comma-separated list of frame positions") from None
+
+
+def open_query(sequence: str | None, bag: str | None, frames: str | None):
+    """The query FrameSequence: a dataset directory (any layout ``open_sequence`` reads) or a bag
+    converted by ``nr-reloc convert``, restricted to the ``--frames`` positions."""
+    if (sequence is None) == (bag is None):
+        raise NrRelocError("give the query frames either as QUERY_SEQUENCE or with --bag BAG (exactly one)")
+    sel = parse_frames(frames)
+    if bag is not None:
+        from nr_reloc.bags.reader import BagSequence
+        from nr_reloc.datasets.frame import SubSequence
+
+        seq = BagSequence(bag)
+        if sel is None:
+            return seq
+        idx = list(range(len(seq)))[sel] if isinstance(sel, slice) else sel
+        _check_positions(idx, len(seq), bag)
+        return SubSequence(seq, idx, name=f"{seq.name}[{len(idx)}]")
+    from nr_reloc.datasets import open_sequence
+
+    full = open_sequence(sequence)
+    if sel is None:
+        return full
+    idx = list(range(len(full)))[sel] if isinstance(sel, slice) else sel
+    _check_positions(idx, len(full), sequence)
+    return open_sequence(sequence, indices=idx)
+
+
+def _check_positions(idx: list[int], n: int, where: str) -> None:
+    bad = [i for i in idx if not 0 <= i < n]
+    if bad:
+        raise NrRelocError(f"--frames: position(s) {bad[:5]} outside {where} ({n} frames)")
+    if not idx:
+        raise NrRelocError(f"--frames selects no frame of {where}")
+
+
+def load_config(path: str | os.PathLike | None) -> tuple[Any, dict | None]:
+    """(RelocalizerConfig, baseline section) from one YAML file.
+
+    The file holds the pipeline's keys (config/relocalizer.yaml) and optionally a ``baseline:``
+    section of :class:`~nr_reloc.baseline.BaselineConfig` keys, so one file configures both
+    methods and the baseline shares the pipeline's ``refine`` settings.
+    """
+    from nr_reloc.pipeline import RelocalizerConfig
+
+    if path is None:
+        return RelocalizerConfig(), None
+    import yaml
+
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"config file {p} does not exist")
+    try:
+        data = yaml.safe_load(p.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{p} is not valid YAML: {e}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{p}: expected a mapping of configuration keys at the top level")
+    baseline = data.pop("baseline", None)
+    return RelocalizerConfig.from_dict(data, str(p)), baseline
+
+
+def build_method(method: str, map_dir: str | os.PathLike, config_path: str | None, device: str = "cpu"):
+    """(relocalizer, scene model) for ``method`` ``"nr"`` (the neural-routing pipeline) or
+    ``"baseline"`` (FPFH + RANSAC, refined like the pipeline)."""
+    from nr_reloc.mapdir import MapDirectory
+
+    if method not in METHODS:
+        raise NrRelocError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
+    md = MapDirectory(map_dir)
+    cfg, baseline_cfg = load_config(config_path)
+    if method == "nr":
+        from nr_reloc.pipeline import Relocalizer
+
+        reloc = Relocalizer.from_map_dir(md, cfg, device=device)
+        scene = getattr(reloc, "scene", None)
+        if scene is None:
+            from nr_reloc.scene import SceneModel
+
+            scene = SceneModel.load(md)
+        return reloc, scene
+    from nr_reloc.baseline import BaselineConfig, GlobalRegistrationBaseline
+    from nr_reloc.scene import SceneModel
+
+    scene = SceneModel.load(md)
+    bcfg = BaselineConfig.from_dict(baseline_cfg, f"{config_path}: baseline")
+    reloc = GlobalRegistrationBaseline.from_scene(scene, bcfg, cfg.refine, use_refinement=cfg.use_refinement)
+    return reloc, scene
+
+
+def resolve_device(device: str) -> str:
+    if device != "auto":
+        return device
+    try:
+        import torch
+
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    except ImportError:
+        return "cpu"

@@ -1,0 +1,78 @@
+"""``nr-reloc relocalize <map_dir> <sequence> --frames ...``: relocalize one frame or a few and print the result."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "relocalize",
+        help="relocalize one or a few frames against a map and print pose and result",
+        description="Relocalize the selected frames and print, per frame: success and reason, the camera-to-world "
+        "pose (quaternion w x y z and translation, metres), inliers, fitness, per-stage timings and, where the frame "
+        "has ground truth, its translation / rotation error.",
+    )
+    p.add_argument("map_dir", help="map directory built by 'nr-reloc map'")
+    p.add_argument("sequence", nargs="?", help="sequence directory (7-Scenes, RIO-10, TUM)")
+    p.add_argument("--bag", help="read the frames from a bag converted by 'nr-reloc convert' instead")
+    p.add_argument("--frames", default="0", help="frame positions: one (default 0), a comma list or START:STOP[:STEP]")
+    p.add_argument("--method", choices=["nr", "baseline"], default="nr", help="nr (default) or baseline")
+    p.add_argument("--config", help="relocalizer YAML (config/relocalizer.yaml keys; an optional 'baseline:' section)")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="cpu", help="device of the routing networks (default cpu)")
+    p.add_argument("--json", action="store_true", help="print one JSON object per frame instead of text")
+    p.set_defaults(func=run)
+
+
+def result_dict(frame, result) -> dict:
+    """JSON-able summary of one result (pose as ``q_wxyz`` and ``t``, errors if the frame has ground truth)."""
+    from nr_reloc.geometry import matrix_to_quat_wxyz, rotation_error_deg, translation_error_m
+
+    d = {
+        "frame_id": frame.frame_id,
+        "success": bool(result.success),
+        "reason": result.reason,
+        "n_inliers": int(result.n_inliers),
+        "n_outliers": int(result.n_outliers),
+        "fitness": float(result.fitness),
+        "timings_ms": {k: round(float(v), 2) for k, v in result.timings_ms.items()},
+    }
+    T = result.T_world_cam
+    if T is not None:
+        d["q_wxyz"] = [float(x) for x in matrix_to_quat_wxyz(T[:3, :3])]
+        d["t"] = [float(x) for x in T[:3, 3]]
+        d["position_std_m"] = [float(x) for x in np.sqrt(np.clip(np.diag(result.covariance)[:3], 0, None))]
+        if frame.T_world_cam is not None:
+            d["translation_error_m"] = translation_error_m(T, frame.T_world_cam)
+            d["rotation_error_deg"] = rotation_error_deg(T, frame.T_world_cam)
+    return d
+
+
+def run(args) -> int:
+    from nr_reloc.cli._reloc_common import build_method, open_query, resolve_device
+
+    frames = open_query(args.sequence, args.bag, args.frames)
+    reloc, _ = build_method(args.method, args.map_dir, args.config, resolve_device(args.device))
+    n_ok = 0
+    for i in range(len(frames)):
+        frame = frames[i]
+        d = result_dict(frame, reloc.relocalize(frame))
+        n_ok += d["success"]
+        if args.json:
+            print(json.dumps(d))
+            continue
+        status = "OK" if d["success"] else "FAILED"
+        print(f"{d['frame_id']}: {status} ({d['reason']})")
+        if "t" in d:
+            label = "pose" if d["success"] else "rejected candidate"
+            q, t = d["q_wxyz"], d["t"]
+            print(f"  {label}: q_wxyz {q[0]:.5f} {q[1]:.5f} {q[2]:.5f} {q[3]:.5f}  t {t[0]:.4f} {t[1]:.4f} {t[2]:.4f} m")
+        if "translation_error_m" in d:
+            print(f"  error vs ground truth: {d['translation_error_m'] * 100:.1f} cm, {d['rotation_error_deg']:.2f} deg")
+        print(f"  inliers {d['n_inliers']}, outliers {d['n_outliers']}, fitness {d['fitness']:.2f}")
+        print("  ms: " + ", ".join(f"{k} {v:.0f}" for k, v in d["timings_ms"].items()))
+    if not args.json and len(frames) > 1:
+        print(f"{n_ok}/{len(frames)} frames relocalized")
+    return 0
