@@ -645,10 +645,13 @@ def paste_occluders(frame: Frame, rng: np.random.Generator | int, coverage: tupl
         s_max = min(_max_scale(o) for o in base)
         s_lo, s_hi = 0.0, s_max
 
+        last_full: list = []
+
         def frac(s: float, full: bool) -> float:
             objs = [_scaled_about_center(o, s) for o in base]
             if full:
-                vis, _, _ = covered(objs, rays, depth.reshape(-1))
+                vis, t, col = covered(objs, rays, depth.reshape(-1))
+                last_full[:] = [vis, t, col]
                 return float((vis & valid.reshape(-1)).sum()) / n_valid
             vis, _, _ = covered(objs, coarse, d_coarse)
             return float((vis & v_coarse).sum()) / max(int(v_coarse.sum()), 1)
@@ -673,11 +676,9 @@ def paste_occluders(frame: Frame, rng: np.random.Generator | int, coverage: tupl
             else:
                 f_hi = s
             s = 0.5 * (f_lo + f_hi)
-        objs = [_scaled_about_center(o, s) for o in base]
-        vis, t, col = covered(objs, rays, depth.reshape(-1))
-        f = float((vis & valid.reshape(-1)).sum()) / n_valid
-        if not lo <= f <= hi:
+        else:
             continue
+        vis, t, col = last_full
         vis = vis.reshape(depth.shape)
         new_depth = np.where(vis, t.reshape(depth.shape), depth).astype(np.float32)
         new_color = np.where(vis[..., None], col.reshape(depth.shape + (3,)), frame.color).astype(np.uint8)
