@@ -181,25 +181,36 @@ def _set_nested(d: dict, path: tuple[str, ...], value: Any) -> None:
     d[path[-1]] = value
 
 
-def load_relocalizer(map_dir: str, config_file: str, overrides: dict, device: str) -> FrameRelocalizer:
-    """The real solver: ``Relocalizer.from_map_dir`` with the configured settings."""
+def build_relocalizer_config(config_file: str, overrides: dict):
+    """RelocalizerConfig from a YAML file ("" = defaults) with nested ``overrides`` applied on top.
+
+    Raises:
+        ConfigError: unknown keys or invalid values (in the file or the overrides).
+    """
     from nr_reloc.configtools import config_from_dict, config_to_dict
-    from nr_reloc.pipeline import Relocalizer, RelocalizerConfig
+    from nr_reloc.pipeline import RelocalizerConfig
 
     config = RelocalizerConfig.from_yaml(config_file) if config_file else RelocalizerConfig()
-    if overrides:
-        merged = config_to_dict(config)
+    if not overrides:
+        return config
+    merged = config_to_dict(config)
 
-        def merge(dst: dict, src: dict) -> None:
-            for k, v in src.items():
-                if isinstance(v, dict) and isinstance(dst.get(k), dict):
-                    merge(dst[k], v)
-                else:
-                    dst[k] = v
+    def merge(dst: dict, src: dict) -> None:
+        for k, v in src.items():
+            if isinstance(v, dict) and isinstance(dst.get(k), dict):
+                merge(dst[k], v)
+            else:
+                dst[k] = v
 
-        merge(merged, overrides)
-        config = config_from_dict(RelocalizerConfig, merged, "reloc_node relocalizer.* parameters")
-    return Relocalizer.from_map_dir(map_dir, config=config, device=device)
+    merge(merged, overrides)
+    return config_from_dict(RelocalizerConfig, merged, "reloc_node relocalizer.* parameters")
+
+
+def load_relocalizer(map_dir: str, config_file: str, overrides: dict, device: str) -> FrameRelocalizer:
+    """The real solver: ``Relocalizer.from_map_dir`` with the configured settings."""
+    from nr_reloc.pipeline import Relocalizer
+
+    return Relocalizer.from_map_dir(map_dir, config=build_relocalizer_config(config_file, overrides), device=device)
 
 
 def default_factory(settings: NodeSettings) -> FrameRelocalizer:

@@ -1,0 +1,454 @@
+"""reloc_node as real processes talking DDS on localhost (own ROS_DOMAIN_ID per test, the
+shared-memory profile): start-up checks, on-demand and continuous operation, malformed input.
+
+Most behaviour tests run the node with a test-double solver (test/node_helpers/coord_room.py,
+a real Kabsch pose from coordinate-coloured frames), so the node logic is covered without a
+trained map; test_node_integration.py runs the installed executable on a real map.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rclpy", reason="ROS 2 Python packages are not importable")
+pytest.importorskip("nr_reloc_msgs.srv", reason="nr_reloc_msgs is not built (colcon build, then source install/setup.bash)")
+
+from node_helpers import coord_room  # noqa: E402
+from node_helpers.ros_procs import (  # noqa: E402
+    HELPERS, INSTALLED_NODE, ROOT, RosProbe, Spawned, new_domain_id, node_command, read_ground_truth, ros_env)
+
+from nr_reloc.geometry import rotation_error_deg, translation_error_m  # noqa: E402
+from nr_reloc.mapdir import MapDirectory  # noqa: E402
+from nr_reloc.node import conversions as conv  # noqa: E402
+from nr_reloc_msgs.msg import RelocalizationStatus  # noqa: E402
+
+PARAMS = ROOT / "config" / "reloc_node.yaml"  # the source-tree copy (share/ updates only on rebuild)
+NODE_START_S = 30.0
+
+
+def stamp_ns(stamp) -> int:
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
+@pytest.fixture
+def map_stub(tmp_path) -> Path:
+    """An empty but valid map directory (the double solver does not read it)."""
+    MapDirectory(tmp_path / "map", create=True)
+    return tmp_path / "map"
+
+
+class Running:
+    """A double-solver node + probe on a fresh domain; everything is stopped by pid at the end."""
+
+    def __init__(self, tmp_path: Path, map_dir: Path, params: list[str], delay_s: float = 0.0):
+        self.tmp = tmp_path
+        self.domain = new_domain_id()
+        self.env = ros_env(self.domain)
+        self.node = Spawned(node_command(PARAMS, ["-p", f"map_dir:={map_dir}"] + params, double=True, delay_s=delay_s),
+                            self.env, tmp_path / "node.log")
+        self.extra: list[Spawned] = []
+        self.probe = RosProbe(self.domain)
+        if not self.probe.wait_for_node(NODE_START_S):
+            self.close()
+            pytest.fail(f"node did not come up:\n{self.node.output()}")
+
+    def spawn(self, cmd: list[str], name: str) -> Spawned:
+        p = Spawned(cmd, self.env, self.tmp / f"{name}.log")
+        self.extra.append(p)
+        return p
+
+    def close(self) -> int:
+        for p in self.extra:
+            p.stop(timeout=5)
+        self.probe.close()
+        return self.node.stop(timeout=15)
+
+
+@pytest.fixture
+def running(tmp_path, map_stub):
+    started: list[Running] = []
+
+    def start(params: list[str] = (), delay_s: float = 0.0) -> Running:
+        r = Running(tmp_path, map_stub, list(params), delay_s)
+        started.append(r)
+        return r
+
+    yield start
+    for r in started:
+        if r.node.running():
+            r.close()
+
+
+def frame_messages(T: np.ndarray, stamp, color_encoding="bgr8", depth_encoding="16UC1", frame_id="cam_optical"):
+    f = coord_room.make_frame(T)
+    c = conv.color_to_image(f.color, color_encoding, stamp=stamp, frame_id=frame_id)
+    d = conv.depth_to_image(f.depth, depth_encoding, stamp=stamp, frame_id=frame_id)
+    info = conv.camera_info_from_intrinsics(f.intrinsics, stamp=stamp, frame_id=frame_id)
+    return c, d, info
+
+
+def call_while_publishing(probe: RosProbe, client, request, make_msgs, timeout: float, period: float = 0.1):
+    """Call a service and publish frames from ``make_msgs(k)`` until the answer comes."""
+    done = threading.Event()
+    future = client.call_async(request)
+    future.add_done_callback(lambda _f: done.set())
+    k = 0
+    end = time.monotonic() + timeout
+    while not done.is_set() and time.monotonic() < end:
+        msgs = make_msgs(k)
+        if msgs is not None:
+            c, d, info = msgs
+            if info is not None:
+                probe.info_pub.publish(info)
+            probe.color_pub.publish(c)
+            probe.depth_pub.publish(d)
+        k += 1
+        done.wait(period)
+    return future.result() if done.is_set() else None
+
+
+# ------------------------------------------------------------------------------------ start-up
+
+
+def _run_installed(args: list[str], tmp_path: Path, timeout: float = 30.0) -> tuple[int | None, str]:
+    if not INSTALLED_NODE.exists():
+        pytest.skip(f"installed executable {INSTALLED_NODE.relative_to(ROOT)} missing (colcon build first)")
+    p = Spawned([str(INSTALLED_NODE), "--ros-args"] + args, ros_env(new_domain_id()), tmp_path / "startup.log")
+    rc = p.wait(timeout)
+    if rc is None:
+        p.stop(timeout=5)
+    return rc, p.output()
+
+
+@pytest.mark.parametrize(
+    "case,args,expected",
+    [
+        ("no map_dir", [], "map_dir is not set"),
+        ("missing map", ["-p", "map_dir:={tmp}/nowhere"], "does not exist"),
+        ("incompatible map", ["-p", "map_dir:={tmp}/oldmap"], "format_version"),
+        ("not a map", ["-p", "map_dir:={tmp}"], "manifest.json is missing"),
+        ("unknown parameter", ["-p", "map_dir:={tmp}/oldmap", "-p", "n_querys:=5"], "unknown parameter(s) n_querys"),
+        ("bad mode", ["-p", "map_dir:={tmp}/oldmap", "-p", "mode:=sometimes"], "parameter mode is 'sometimes'"),
+        ("out of range", ["-p", "map_dir:={tmp}/oldmap", "-p", "sync_queue_size:=0"], "sync_queue_size out of range"),
+    ],
+)
+def test_startup_problems_exit_1_with_one_clear_line(tmp_path, case, args, expected):
+    old = tmp_path / "oldmap"
+    old.mkdir()
+    (old / "manifest.json").write_text('{"format_version": 99, "sections": {}}')
+    args = ["--params-file", str(PARAMS)] + [a.replace("{tmp}", str(tmp_path)) for a in args]
+    rc, out = _run_installed(args, tmp_path)
+    assert rc == 1, f"{case}: rc={rc}\n{out}"
+    lines = [ln for ln in out.splitlines() if ln.strip()]
+    assert len(lines) == 1, f"{case}: expected one line, got:\n{out}"
+    assert "[FATAL]" in lines[0] and expected in lines[0]
+    assert "Traceback" not in out
+
+
+def test_every_relocalizer_parameter_is_a_key_of_the_library_config():
+    pipeline = pytest.importorskip("nr_reloc.pipeline", reason="nr_reloc.pipeline not available yet")
+    import dataclasses
+    import typing
+
+    from rclpy.parameter import Parameter
+
+    from nr_reloc.node.reloc_node import RELOCALIZER_PARAMETERS
+
+    expected_type = {Parameter.Type.INTEGER: int, Parameter.Type.DOUBLE: float, Parameter.Type.BOOL: bool,
+                     Parameter.Type.STRING: str}
+    for path, (ptype, _, _) in RELOCALIZER_PARAMETERS.items():
+        cls = pipeline.RelocalizerConfig
+        keys = path.split(".")
+        for key in keys[:-1]:
+            cls = typing.get_type_hints(cls)[key]
+            assert dataclasses.is_dataclass(cls), path
+        hints = typing.get_type_hints(cls)
+        assert keys[-1] in hints, f"relocalizer.{path} is not a key of the relocalizer config"
+        assert hints[keys[-1]] is expected_type[ptype], f"relocalizer.{path}: {hints[keys[-1]]} vs {ptype}"
+
+
+def test_parameters_reach_the_relocalizer_config(tmp_path, map_stub):
+    pytest.importorskip("nr_reloc.pipeline", reason="nr_reloc.pipeline not available yet")
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    from nr_reloc.node.reloc_node import RelocNode, build_relocalizer_config
+
+    cfg_file = tmp_path / "reloc.yaml"
+    cfg_file.write_text("routing:\n  top_k: 2\n  n_queries: 111\nransac:\n  n_keep: 7\n")
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx, domain_id=new_domain_id())
+    captured = {}
+
+    class Dummy:
+        def relocalize(self, frame, prior_T_world_cam=None):
+            raise AssertionError("not called")
+
+    def factory(settings):
+        captured["settings"] = settings
+        return Dummy()
+
+    try:
+        node = RelocNode(factory, context=ctx, parameter_overrides=[
+            Parameter("map_dir", value=str(map_stub)),
+            Parameter("relocalizer_config", value=str(cfg_file)),
+            Parameter("relocalizer.routing.n_queries", value=256),
+            Parameter("relocalizer.use_refinement", value=False),
+        ])
+        node.shutdown()
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)
+    s = captured["settings"]
+    assert s.relocalizer_overrides == {"routing": {"n_queries": 256}, "use_refinement": False}
+    config = build_relocalizer_config(s.relocalizer_config, s.relocalizer_overrides)
+    assert config.routing.n_queries == 256  # parameter beats the file
+    assert config.routing.top_k == 2  # file value kept
+    assert config.ransac.n_keep == 7
+    assert config.use_refinement is False
+    with pytest.raises(Exception, match="n_querys"):
+        build_relocalizer_config("", {"routing": {"n_querys": 5}})
+
+
+# ------------------------------------------------------------------------------------ on demand
+
+
+def test_on_demand_service_relocalizes_streamed_frames(running, tmp_path):
+    r = running(["-p", "status_rate_hz:=5.0"])
+    gt_file = tmp_path / "gt.jsonl"
+    stream = r.spawn([sys.executable, str(HELPERS / "stream_frames.py"), "--scene", "coord_room", "--rate", "15",
+                      "--duration", "40", "--gt-out", str(gt_file)], "stream")
+    probe = r.probe
+    # Idle in on_demand mode: frames arrive but nothing is solved or published.
+    assert probe.wait_until(lambda: probe.statuses and probe.statuses[-1].frames_received >= 5, 20), r.node.output()
+    st = probe.latest_status()
+    assert st.state == RelocalizationStatus.IDLE and st.frames_processed == 0 and not probe.poses
+
+    req = probe.Relocalize.Request()
+    req.timeout_s = 10.0
+    resp = probe.call(probe.relocalize, req, 20)
+    assert resp is not None and resp.success, (resp, r.node.output())
+    assert resp.message == "ok" and resp.attempts == 1
+    assert resp.pose.header.frame_id == "map"
+    assert resp.inlier_count > 1000 and 0.6 <= resp.inlier_ratio <= 1.0
+    assert resp.total_ms > 0
+    gt = read_ground_truth(gt_file)
+    T, cov = conv.pose_msg_to_matrix_and_covariance(resp.pose)
+    T_gt = gt[stamp_ns(resp.pose.header.stamp)]  # the pose carries the image's stamp
+    assert translation_error_m(T, T_gt) < 0.01 and rotation_error_deg(T, T_gt) < 0.5
+    assert cov[0, 0] == pytest.approx(1e-4) and cov[3, 3] == pytest.approx(1e-5)
+
+    # The same result went out on the topics: pose, both clouds (camera frame), status.
+    assert probe.wait_until(lambda: probe.poses and probe.inliers and probe.outliers, 10)
+    with probe.lock:
+        pose_msg, inl, outl = probe.poses[-1], probe.inliers[-1], probe.outliers[-1]
+    assert stamp_ns(pose_msg.header.stamp) == stamp_ns(resp.pose.header.stamp)
+    assert inl.header.frame_id == "camera_color_optical_frame" and inl.width == resp.inlier_count
+    pts, cols = conv.cloud_to_points(inl)
+    world = pts.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+    decoded = cols / 255.0 * (coord_room.ROOM_HI - coord_room.ROOM_LO) + coord_room.ROOM_LO
+    assert np.abs(world - decoded).max() < 0.03  # inliers really are the agreeing points
+    assert probe.wait_until(lambda: probe.statuses[-1].state == RelocalizationStatus.LOCALIZED, 5)
+    st = probe.latest_status()
+    assert st.has_pose and st.frames_processed >= 1 and st.inlier_count == resp.inlier_count
+    assert list(st.reject_reasons) == list(conv.REJECT_REASONS)
+
+    # A prior is accepted; a prior in another frame is refused without solving.
+    req.use_prior = True
+    req.prior = resp.pose
+    assert probe.call(probe.relocalize, req, 20).success
+    req.prior.header.frame_id = "odom"
+    bad = probe.call(probe.relocalize, req, 20)
+    assert not bad.success and "expected the map frame" in bad.message
+
+    trig = probe.call(probe.trigger, probe.Trigger.Request(), 20)
+    assert trig.success and trig.message.startswith("ok: position")
+
+    assert r.node.running()
+    rc = r.close()
+    assert rc == 0, r.node.output()  # SIGINT is a clean exit
+    assert "Traceback" not in r.node.output()
+
+
+def test_failed_attempts_and_timeouts_are_reported(running):
+    r = running()
+    probe = r.probe
+    noise = np.random.default_rng(5)
+    T0 = coord_room.trajectory(4)[0]
+
+    def garbage(k):
+        # Valid messages, but colours that do not agree with the room: the solver fails.
+        stamp = conv.seconds_to_stamp(1000.0 + 0.1 * k)
+        c, d, info = frame_messages(T0, stamp)
+        c = conv.color_to_image(noise.integers(0, 256, (120, 160, 3), dtype=np.uint8), "rgb8", stamp=stamp)
+        return c, d, info
+
+    req = probe.Relocalize.Request()
+    req.timeout_s, req.max_attempts = 15.0, 2
+    resp = call_while_publishing(probe, probe.relocalize, req, garbage, 25)
+    assert resp is not None and not resp.success
+    assert resp.attempts == 2
+    assert resp.message.startswith("failed after 2 attempts") and "correspondences agree" in resp.message
+    assert probe.wait_until(lambda: probe.statuses[-1].state == RelocalizationStatus.FAILED, 5)
+    assert not probe.poses  # a failed frame publishes no pose
+
+    # No frames at all: the request times out with that reason.
+    req.timeout_s, req.max_attempts = 0.5, 3
+    t0 = time.monotonic()
+    resp = probe.call(probe.relocalize, req, 20)
+    assert resp is not None and not resp.success and resp.message.startswith("timed out after 0.50 s")
+    assert resp.attempts == 0
+    assert time.monotonic() - t0 < 10
+    assert r.close() == 0
+
+
+# ------------------------------------------------------------------------------------ continuous
+
+
+def test_continuous_mode_drops_stale_frames_and_keeps_latency_bounded(running, tmp_path):
+    delay = 0.3  # the double solver takes at least this long; frames come 6x faster
+    r = running(["-p", "mode:=continuous"], delay_s=delay)
+    gt_file = tmp_path / "gt.jsonl"
+    duration = 4.0
+    stream = r.spawn([sys.executable, str(HELPERS / "stream_frames.py"), "--scene", "coord_room", "--rate", "20",
+                      "--duration", str(duration), "--gt-out", str(gt_file)], "stream")
+    assert stream.wait(duration + 30) == 0, stream.output()
+    probe = r.probe
+    # Wait for the solver to finish what it holds.
+    time.sleep(2 * delay + 0.5)
+    st = probe.latest_status()
+    n_pub = sum(1 for _ in gt_file.read_text().splitlines())
+    assert st is not None and st.frames_received > 0.8 * n_pub
+    assert st.frames_rejected <= 1  # at most the first pair, before camera_info arrived
+    assert 3 <= st.frames_processed < st.frames_received / 3
+    assert st.frames_dropped > st.frames_processed
+    assert st.frames_processed + st.frames_dropped + st.frames_rejected == st.frames_received
+    gt = read_ground_truth(gt_file)
+    with probe.lock:
+        poses = list(probe.poses)
+    assert len(poses) == st.frames_processed
+    stamps = [stamp_ns(p.header.stamp) for p in poses]
+    assert stamps == sorted(stamps)
+    for p in poses:
+        T, _ = conv.pose_msg_to_matrix_and_covariance(p)
+        assert translation_error_m(T, gt[stamp_ns(p.header.stamp)]) < 0.01
+    # Bounded latency: the newest frame is solved next, so a result is at most about two solver
+    # periods old. A FIFO of every frame would, after the same solving time t, be working on the
+    # frame published at t / (delay * rate): t * (1 - 1 / (delay * rate)) late (seconds here).
+    busy_s = st.frames_processed * delay
+    backlog_latency_ms = busy_s * (1 - 1 / (delay * 20)) * 1000
+    assert st.latency_ms < 0.5 * backlog_latency_ms, (st.latency_ms, backlog_latency_ms)
+    assert r.close() == 0
+
+
+# ------------------------------------------------------------------------------------ malformed
+
+
+def test_malformed_frames_are_rejected_per_reason_and_the_node_recovers(running):
+    r = running(["-p", "qos:=reliable", "-p", "warn_throttle_s:=60.0"])
+    probe = r.probe
+    T = coord_room.trajectory(6)[2]
+    k = [0]
+
+    def stamp():
+        k[0] += 1
+        return conv.seconds_to_stamp(500.0 + 0.2 * k[0])
+
+    def send(c, d, info=None):
+        if info is not None:
+            probe.info_pub.publish(info)
+            time.sleep(0.5)  # camera_info is its own topic: let it land before the images
+        probe.color_pub.publish(c)
+        probe.depth_pub.publish(d)
+
+    expected = {reason: 0 for reason in conv.REJECT_REASONS}
+
+    # 1. No camera_info received yet.
+    c, d, _ = frame_messages(T, stamp())
+    send(c, d)
+    expected[conv.MISSING_CAMERA_INFO] += 1
+    # From now on a good camera_info is known.
+    _, _, good_info = frame_messages(T, stamp())
+    probe.info_pub.publish(good_info)
+    time.sleep(0.5)
+    # 2. Unsupported colour and depth encodings.
+    c, d, _ = frame_messages(T, stamp())
+    c.encoding = "yuv422"
+    send(c, d)
+    c, d, _ = frame_messages(T, stamp())
+    d.encoding = "16UC3"
+    send(c, d)
+    expected[conv.UNSUPPORTED_ENCODING] += 2
+    # 3. Size mismatches: depth smaller than colour, a truncated buffer, camera_info of another size.
+    st = stamp()
+    c, _, _ = frame_messages(T, st)
+    d = conv.depth_to_image(np.ones((60, 80), np.float32), "16UC1", stamp=st)
+    send(c, d)
+    c, d, _ = frame_messages(T, stamp())
+    c.data = bytes(c.data)[: len(c.data) // 2]
+    send(c, d)
+    st = stamp()
+    c, d, info = frame_messages(T, st)
+    info.width, info.height = 320, 240
+    send(c, d, info)
+    expected[conv.SIZE_MISMATCH] += 3
+    # 4. camera_info with a zero focal length.
+    st = stamp()
+    c, d, info = frame_messages(T, st)
+    k_bad = list(info.k)
+    k_bad[0] = 0.0
+    info.k = k_bad
+    send(c, d, info)
+    expected[conv.BAD_CAMERA_INFO] += 1
+    probe.info_pub.publish(good_info)
+    time.sleep(0.5)
+    # 5. All-NaN 32FC1 depth and all-zero 16UC1 depth.
+    st = stamp()
+    c, _, _ = frame_messages(T, st)
+    d = conv.array_to_image(np.full((120, 160), np.nan, np.float32), "32FC1", stamp=st)
+    send(c, d)
+    expected[conv.DEPTH_NAN] += 1
+    st = stamp()
+    c, _, _ = frame_messages(T, st)
+    d = conv.array_to_image(np.zeros((120, 160), np.uint16), "16UC1", stamp=st)
+    send(c, d)
+    expected[conv.DEPTH_ALL_INVALID] += 1
+
+    n_bad = sum(expected.values())
+    assert probe.wait_until(lambda: probe.statuses[-1].frames_rejected >= n_bad, 15), r.node.output()
+    time.sleep(0.5)
+    st = probe.latest_status()
+    assert dict(zip(st.reject_reasons, st.reject_counts)) == expected, r.node.output()
+    assert st.frames_rejected == n_bad and st.frames_processed == 0
+    assert r.node.running()
+
+    # A good frame afterwards (32FC1 depth, rgba8 colour this time) is relocalized.
+    good_T = coord_room.trajectory(6)[4]
+    sent: dict[int, np.ndarray] = {}
+
+    def good(i):
+        s = stamp()
+        sent[stamp_ns(s)] = good_T
+        c, d, _ = frame_messages(good_T, s, color_encoding="rgba8", depth_encoding="32FC1")
+        return c, d, None
+
+    req = probe.Relocalize.Request()
+    req.timeout_s = 10.0
+    resp = call_while_publishing(probe, probe.relocalize, req, good, 20, period=0.2)
+    assert resp is not None and resp.success, (resp, r.node.output())
+    T_est, _ = conv.pose_msg_to_matrix_and_covariance(resp.pose)
+    assert translation_error_m(T_est, sent[stamp_ns(resp.pose.header.stamp)]) < 0.01
+    assert dict(zip(probe.latest_status().reject_reasons, probe.latest_status().reject_counts)) == expected
+
+    assert r.close() == 0
+    log = r.node.output()
+    for reason, n in expected.items():
+        assert f"rejected frame ({reason}, 1 so far)" in log, reason
+    # Throttled: the second unsupported encoding and the later size mismatches were not logged.
+    assert "(unsupported_encoding, 2 so far)" not in log and "(size_mismatch, 2 so far)" not in log
