@@ -232,3 +232,105 @@ def test_convert_seven_scenes_and_tum_layouts(tmp_path):
         assert fb.has_pose == fs.has_pose
     meta = json.loads(json.dumps(bag.source))
     assert meta["layout"] == "tum"
+
+
+# ---------------------------------------------------------------- replay through DDS
+
+import subprocess
+import sys
+import time
+import zlib
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+CLI = "import sys; from nr_reloc.cli import main; sys.exit(main(sys.argv[1:]))"
+
+
+def _ros_env():
+    env = dict(os.environ)
+    # A domain of its own per test run (from the pid), DDS restricted to this host.
+    env["ROS_DOMAIN_ID"] = str(110 + os.getpid() % 100)
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env["PYTHONPATH"] = f"{ROOT}{os.pathsep}{env.get('PYTHONPATH', '')}"
+    return env
+
+
+def _bag_raw(bag, topic):
+    from rosbags.rosbag2 import Reader
+
+    with Reader(bag) as reader:
+        conns = [c for c in reader.connections if c.topic == topic]
+        return [(t, zlib.crc32(bytes(raw))) for _, t, raw in reader.messages(connections=conns)]
+
+
+def _replay_into_probe(tmp_path, probe_topics, replay_args, probe_args, timeout=60.0):
+    """Start a probe subscriber, then ``nr-reloc replay``; return the probe's JSON record."""
+    env = _ros_env()
+    ready = tmp_path / "probe.ready"
+    probe = subprocess.Popen(
+        [sys.executable, "-m", "nr_reloc.bags.probe", *probe_topics, "--ready-file", str(ready), "--timeout", str(timeout), *probe_args],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT,
+    )
+    replay = None
+    try:
+        deadline = time.monotonic() + 30
+        while not ready.exists():
+            assert probe.poll() is None, probe.communicate()[1]
+            assert time.monotonic() < deadline, "probe subscriber did not start"
+            time.sleep(0.05)
+        replay = subprocess.Popen(
+            [sys.executable, "-c", CLI, "replay", *replay_args, "--wait-for-subscribers", "20"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT,
+        )
+        out, err = probe.communicate(timeout=timeout + 10)
+        assert probe.returncode == 0, err
+        return json.loads(out), replay
+    finally:
+        for p in (probe, replay):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait(timeout=10)
+
+
+def test_replay_publishes_recorded_bytes_with_remap(rio10_bag, tmp_path):
+    topics = [
+        "/cam/rgb:sensor_msgs/msg/Image",
+        f"{COLOR_TOPIC}:sensor_msgs/msg/Image",
+        f"{DEPTH_TOPIC}:sensor_msgs/msg/Image",
+        f"{POSE_TOPIC}:geometry_msgs/msg/PoseStamped",
+    ]
+    rec, replay = _replay_into_probe(
+        tmp_path, topics, [str(rio10_bag), "--rate", "2", "--remap", f"{COLOR_TOPIC}:=/cam/rgb"], ["--idle", "2"]
+    )
+    out, err = replay.communicate(timeout=30)
+    assert replay.returncode == 0, err
+    assert f"published {3 * N_FRAMES + N_FRAMES - len(INF_FRAMES)} messages" in out
+    color = _bag_raw(rio10_bag, COLOR_TOPIC)
+    assert rec["/cam/rgb"]["stamps"] == [t for t, _ in color]  # header stamps = recorded log times, in order
+    assert rec["/cam/rgb"]["crc"] == [c for _, c in color]  # the serialized bytes as stored
+    assert rec[COLOR_TOPIC]["count"] == 0  # remapped away
+    assert rec[DEPTH_TOPIC]["crc"] == [c for _, c in _bag_raw(rio10_bag, DEPTH_TOPIC)]
+    poses = _bag_raw(rio10_bag, POSE_TOPIC)
+    assert rec[POSE_TOPIC]["stamps"] == [t for t, _ in poses] and len(poses) == N_FRAMES - len(INF_FRAMES)
+
+
+def test_replay_loop_start_and_topic_filter(rio10_bag, tmp_path):
+    color = _bag_raw(rio10_bag, COLOR_TOPIC)
+    rec, replay = _replay_into_probe(
+        tmp_path,
+        [f"{COLOR_TOPIC}:sensor_msgs/msg/Image", f"{DEPTH_TOPIC}:sensor_msgs/msg/Image"],
+        [str(rio10_bag), "--loop", "--start", "0.09", "--topics", COLOR_TOPIC, "--rate", "3"],
+        ["--count", "9", "--idle", "5"],
+    )
+    # --start 0.09 s skips frames 0-2 (stamped 0, 1/30, 2/30 s); three passes of frames 3-5 follow.
+    assert rec[COLOR_TOPIC]["stamps"][:9] == [t for t, _ in color[3:]] * 3
+    assert rec[DEPTH_TOPIC]["count"] == 0
+    assert replay.poll() is None or replay.returncode != 0  # looping until stopped
+
+
+def test_replay_errors(tmp_path):
+    env = _ros_env()
+    r = subprocess.run([sys.executable, "-c", CLI, "replay", str(tmp_path)], capture_output=True, text=True, env=env, timeout=60)
+    assert r.returncode == 1 and "metadata.yaml is missing" in r.stderr and "Traceback" not in r.stderr
+    r = subprocess.run([sys.executable, "-c", CLI, "replay", str(tmp_path), "--rate", "0"], capture_output=True, text=True, env=env, timeout=60)
+    assert r.returncode == 1 and "rate must be > 0" in r.stderr

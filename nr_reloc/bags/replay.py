@@ -1,0 +1,207 @@
+"""Replay a rosbag2 bag with rclpy, for machines without ``ros2 bag play``.
+
+Messages are published as the serialized CDR bytes stored in the bag (never decoded), in log-time
+order, paced by their recorded log times divided by ``rate``, with the QoS recorded in the bag's
+metadata (``offered_qos_profiles``; history, depth, reliability and durability). On a full ROS 2
+install ``ros2 bag play <bag>`` reads the same bags.
+
+Library use::
+
+    stats = BagPlayer(bag_dir, ReplayConfig(rate=1.0, loop=False)).play()
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from nr_reloc.bags.topics import BagError
+from nr_reloc.configtools import config_from_dict
+
+_INFINITE_SEC = 9223372036
+
+
+@dataclass
+class ReplayConfig:
+    """Options of :class:`BagPlayer`.
+
+    Attributes:
+        rate: playback speed factor (1 = recorded rate, 2 = twice as fast), as ``ros2 bag play --rate``.
+        loop: start over at the end, until interrupted (or ``max_loops`` passes).
+        max_loops: with ``loop``, stop after this many passes (0 = forever).
+        start_offset_s: skip the first seconds of the bag.
+        remap: topic remapping ``{"/recorded": "/published"}``.
+        topics: publish only these recorded topics (empty = all).
+        wait_for_subscribers_s: before publishing, wait up to this long until some topic has a
+            subscriber, then 0.5 s more so that the subscriber's other topics match too (0 = start at
+            once); without it, messages published before discovery completes are lost.
+        node_name: name of the replay node.
+    """
+
+    rate: float = 1.0
+    loop: bool = False
+    max_loops: int = 0
+    start_offset_s: float = 0.0
+    remap: dict[str, str] = field(default_factory=dict)
+    topics: tuple[str, ...] = ()
+    wait_for_subscribers_s: float = 0.0
+    node_name: str = "nr_reloc_replay"
+
+    def __post_init__(self) -> None:
+        if not self.rate > 0:
+            raise ValueError(f"rate must be > 0, got {self.rate}")
+        if self.start_offset_s < 0:
+            raise ValueError(f"start_offset_s must be >= 0, got {self.start_offset_s}")
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any] | None) -> "ReplayConfig":
+        return config_from_dict(cls, data, "replay")
+
+
+@dataclass
+class ReplayStats:
+    """What a replay published: message counts per (published) topic, wall time, worst lateness."""
+
+    published: dict[str, int]
+    seconds: float
+    max_late_s: float
+    loops: int
+
+
+def _message_class(msgtype: str):
+    pkg, kind, name = msgtype.split("/")
+    try:
+        return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
+    except (ImportError, AttributeError):
+        raise BagError(f"message type {msgtype} is not importable here (is its ROS package installed?)") from None
+
+
+def qos_from_bag(profiles):
+    """rclpy QoSProfile from rosbags' recorded Qos list (first profile), or a reliable keep-last 10 default."""
+    from rclpy.duration import Duration
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile, ReliabilityPolicy
+
+    if not profiles:
+        return QoSProfile(depth=10)
+    q = profiles[0]
+
+    def pick(enum, name, default):
+        return getattr(enum, name, default) if name not in ("SYSTEM_DEFAULT", "UNKNOWN", "BEST_AVAILABLE") else default
+
+    profile = QoSProfile(
+        history=pick(HistoryPolicy, q.history.name, HistoryPolicy.KEEP_LAST),
+        depth=max(1, int(q.depth)),
+        reliability=pick(ReliabilityPolicy, q.reliability.name, ReliabilityPolicy.RELIABLE),
+        durability=pick(DurabilityPolicy, q.durability.name, DurabilityPolicy.VOLATILE),
+        liveliness=pick(LivelinessPolicy, q.liveliness.name, LivelinessPolicy.AUTOMATIC),
+    )
+    for attr in ("deadline", "lifespan", "liveliness_lease_duration"):
+        t = getattr(q, attr)
+        if (t.sec, t.nsec) != (0, 0) and t.sec < _INFINITE_SEC:
+            setattr(profile, attr, Duration(seconds=t.sec, nanoseconds=t.nsec))
+    return profile
+
+
+class BagPlayer:
+    """Publishes a bag's serialized messages with rclpy at the recorded rate (scaled by ``rate``)."""
+
+    def __init__(self, bag_dir: str | os.PathLike, config: ReplayConfig | dict | None = None):
+        self.bag_dir = Path(bag_dir)
+        self.config = config if isinstance(config, ReplayConfig) else ReplayConfig.from_dict(config)
+        if not (self.bag_dir / "metadata.yaml").is_file():
+            raise BagError(f"{self.bag_dir} is not a rosbag2 bag directory: metadata.yaml is missing")
+
+    def _reader(self):
+        from rosbags.rosbag2 import Reader
+
+        try:
+            reader = Reader(self.bag_dir)
+            reader.open()
+        except Exception as e:
+            raise BagError(f"bag {self.bag_dir} cannot be opened (truncated or corrupt?): {e}") from None
+        return reader
+
+    def play(self, node=None) -> ReplayStats:
+        """Publish the bag; returns when done (or on Ctrl-C / ROS shutdown). Creates its own node unless given."""
+        import rclpy
+        from rclpy.executors import ExternalShutdownException
+
+        cfg = self.config
+        reader = self._reader()
+        own_context = False
+        self._stats = ReplayStats({}, 0.0, 0.0, 0)
+        try:
+            conns = [c for c in reader.connections if not cfg.topics or c.topic in cfg.topics]
+            unknown = sorted(set(cfg.topics) - {c.topic for c in reader.connections})
+            if unknown:
+                raise BagError(f"bag {self.bag_dir} has no topic(s) {', '.join(unknown)}")
+            if not conns:
+                raise BagError(f"bag {self.bag_dir} holds no topics to replay")
+            if node is None:
+                if not rclpy.ok():
+                    rclpy.init(args=[])
+                    own_context = True
+                node = rclpy.create_node(cfg.node_name)
+                own_node = True
+            else:
+                own_node = False
+            pubs = {}
+            for c in conns:
+                if c.topic in pubs:
+                    continue
+                pubs[c.topic] = node.create_publisher(_message_class(c.msgtype), cfg.remap.get(c.topic, c.topic), qos_from_bag(c.ext.offered_qos_profiles))
+            try:
+                return self._publish(reader, conns, pubs, node)
+            except (KeyboardInterrupt, ExternalShutdownException):
+                return self._stats
+            finally:
+                if own_node:
+                    node.destroy_node()
+        finally:
+            reader.close()
+            if own_context and rclpy.ok():
+                rclpy.shutdown()
+
+    def _guarded(self, stream):
+        # Only errors raised while reading the bag become BagError; publishing errors propagate.
+        try:
+            yield from stream
+        except Exception as e:
+            raise BagError(f"bag {self.bag_dir} is truncated or corrupt: reading its messages failed: {e}") from None
+
+    def _publish(self, reader, conns, pubs, node) -> ReplayStats:
+        cfg = self.config
+        published = {cfg.remap.get(t, t): 0 for t in pubs}
+        self._stats = ReplayStats(published, 0.0, 0.0, 0)
+        if cfg.wait_for_subscribers_s > 0:
+            deadline = time.monotonic() + cfg.wait_for_subscribers_s
+            while time.monotonic() < deadline and all(p.get_subscription_count() == 0 for p in pubs.values()):
+                time.sleep(0.02)
+            if any(p.get_subscription_count() for p in pubs.values()):
+                time.sleep(0.5)  # the subscriber's other subscriptions are discovered moments later
+        start_ns = reader.start_time + int(round(cfg.start_offset_s * 1e9))
+        wall0 = time.perf_counter()
+        loops = 0
+        while True:
+            loop_wall0 = time.perf_counter()
+            first = None
+            for conn, t, raw in self._guarded(reader.messages(connections=conns, start=start_ns)):
+                if first is None:
+                    first = t
+                target = loop_wall0 + (t - first) * 1e-9 / cfg.rate
+                now = time.perf_counter()
+                if target > now:
+                    time.sleep(target - now)
+                else:
+                    self._stats.max_late_s = max(self._stats.max_late_s, now - target)
+                pubs[conn.topic].publish(bytes(raw))
+                published[cfg.remap.get(conn.topic, conn.topic)] += 1
+            loops += 1
+            self._stats.loops = loops
+            self._stats.seconds = time.perf_counter() - wall0
+            if first is None or not cfg.loop or (cfg.max_loops and loops >= cfg.max_loops):
+                return self._stats
