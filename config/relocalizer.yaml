@@ -1,0 +1,74 @@
+# nr_reloc relocalizer settings (nr_reloc.pipeline.RelocalizerConfig); every value is the default.
+# Unknown keys are rejected. Lengths in metres, angles in radians unless a name says otherwise.
+
+routing:
+  n_queries: 1024          # query pixels sampled per frame (authors' code: 2048)
+  top_k: 4                 # leaves kept per query (multi-leaf routing; 1 disables it)
+  use_inlier_mask: true    # drop queries whose every route chose the outlier class
+  min_inliers: 20          # fewer usable routed queries fails the frame before RANSAC
+
+leaves:                    # nr_reloc.leaves.LeafModesConfig
+  # fitting (used when the map is built)
+  bandwidth: 0.05          # mean shift Gaussian kernel, m (paper: 0.05)
+  max_points_per_leaf: 50000
+  max_kernel_points: 1000  # points of the kernel density during mean shift
+  max_seeds: 128           # mean shift starting points per leaf
+  max_iterations: 100
+  convergence_tol: 0.01    # fraction of the bandwidth
+  min_points: 10           # smaller leaves get no modes
+  min_mode_points: 3
+  assign_radius: 3.0       # bandwidths; farther points belong to no mode
+  max_modes: 20            # leaves with at least this many modes are uninformative
+  covariance_regularization: 0.0001  # m^2 added to each covariance diagonal
+  seed: 0
+  # query time
+  modes_per_leaf: 10       # modes (largest weight first) of each routed leaf used as candidates
+  skip_uninformative: true
+
+ransac:                    # nr_reloc.ransac.PreemptiveRansacConfig (Grove v2 defaults)
+  n_hypotheses: 1024
+  oversampling: 4          # triples drawn per generation batch, x n_hypotheses
+  max_generation_batches: 16
+  min_world_distance: 0.3  # modes of a hypothesis pairwise at least this far apart
+  min_camera_distance: 0.3 # camera points likewise
+  rigidity_tolerance: 0.025  # camera vs world pairwise distances agree within this
+  select_mode_by_weight: true  # pick modes by leaf probability x mode weight
+  n_keep: 64               # hypotheses kept after the first scoring
+  samples_per_round: 500   # fresh queries per preemption round
+  inlier_threshold: 0.2    # query-to-mode distance of an inlier
+  energy_cap: 16.0         # truncation of the squared Mahalanobis energy
+  lm_iterations: 6         # Levenberg-Marquardt iterations per refinement
+  lm_lambda: 0.001
+  min_refine_inliers: 6
+  final_refinement: true   # refine the winner on all queries (gives the covariance)
+  n_candidates: 16         # best poses handed to refinement, winner first
+  seed: 0                  # only when solve() gets no rng (the pipeline passes its own)
+
+refine:                    # nr_reloc.refine.PoseRefinerConfig
+  backend: open3d          # open3d (point-to-plane) or kiss (kiss-icp); open3d measured faster and as accurate
+  n_candidates: 4          # RANSAC candidates refined
+  depth_stride: 4          # depth subsampling before back-projection
+  frame_voxel_size: 0.04   # frame cloud voxel downsampling
+  map_voxel_size: 0.015    # scene points used as ICP target / for fitness
+  max_depth: 8.0
+  min_frame_points: 100
+  o3d_max_distances: [0.15, 0.06, 0.025]  # coarse to fine correspondence distances
+  o3d_iterations: [15, 15, 20]
+  o3d_crop_margin: 0.3     # target cropped to the frame's box under the initial pose + margin
+  kiss_voxel_sizes: [0.3, 0.1, 0.04]
+  kiss_max_distances: [0.3, 0.1, 0.04]
+  kiss_kernels: [0.1, 0.03, 0.01]
+  kiss_iterations: 50
+  kiss_points_per_voxel: 20
+  render_scale: 0.25       # depth comparison resolution (fraction of the frame's)
+  min_overlap: 0.1         # rendered depth must cover this fraction of the observed pixels
+  depth_error_cap: 1.0     # per-pixel |depth difference| clipped here before averaging
+  see_through_margin: 0.1  # observed this far behind the model counts as seeing through it
+  max_see_through: 0.2     # reject poses with more see-through pixels than this fraction
+  fitness_distance: 0.05   # a frame point within this of the model is explained
+  min_fitness: 0.5         # fraction of explained frame points needed to accept
+  n_threads: 2
+
+use_refinement: true       # false: accept the RANSAC pose as is (ablation)
+min_ransac_inliers: 10     # routed queries a pose must explain (RANSAC and after refinement)
+seed: 0                    # query sampling and RANSAC seed: same frame, same result

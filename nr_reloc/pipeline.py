@@ -1,0 +1,221 @@
+"""The relocalizer: one RGB-D frame in, a camera pose with covariance and a verdict out.
+
+Stages (each timed): routing (the neural tree sends sampled query pixels to their top-k leaves),
+correspondence gathering (each query with the Gaussian modes of its leaves), preemptive RANSAC
+(nr_reloc.ransac), refinement of the best candidates against the scene model with the acceptance
+test (nr_reloc.refine). A frame that cannot be relocalized yields a failed
+RelocalizationResult with the reason; it never raises for bad luck or empty depth.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from nr_reloc.configtools import ConfigError, config_from_dict, config_to_dict
+from nr_reloc.datasets.frame import Frame
+from nr_reloc.leaves import LeafModes, LeafModesConfig
+from nr_reloc.ransac import PreemptiveRansac, PreemptiveRansacConfig
+from nr_reloc.refine import PoseRefiner, PoseRefinerConfig
+from nr_reloc.result import RelocalizationResult
+
+
+@dataclass
+class RoutingStageConfig:
+    """Query sampling and routing.
+
+    Attributes:
+        n_queries: query pixels sampled per frame (the authors' code: 2048 of a 4x-downsampled image).
+        top_k: leaves kept per query (multi-leaf routing; 1 disables it).
+        use_inlier_mask: drop queries whose every route chose the outlier class.
+        min_inliers: fewer usable routed queries than this fails the frame before RANSAC.
+    """
+
+    n_queries: int = 1024
+    top_k: int = 4
+    use_inlier_mask: bool = True
+    min_inliers: int = 20
+
+    def __post_init__(self) -> None:
+        if self.n_queries < 3 or self.top_k < 1:
+            raise ValueError(f"n_queries must be >= 3 and top_k >= 1, got {self.n_queries}, {self.top_k}")
+
+
+@dataclass
+class RelocalizerConfig:
+    """Every stage's settings; the YAML file config/relocalizer.yaml documents the defaults.
+
+    Attributes:
+        routing: RoutingStageConfig.
+        leaves: LeafModesConfig (its query-time keys: ``modes_per_leaf``, ``skip_uninformative``;
+            fitting keys are used when the map is built).
+        ransac: PreemptiveRansacConfig.
+        refine: PoseRefinerConfig.
+        use_refinement: refine against the scene model (False: accept the RANSAC pose as it is,
+            judged only by its inlier count; for ablations).
+        min_ransac_inliers: a pose (from RANSAC, and again after refinement) explaining fewer
+            routed queries than this is rejected.
+        seed: seeds query sampling and RANSAC; the same frame gives the same result.
+    """
+
+    routing: RoutingStageConfig = field(default_factory=RoutingStageConfig)
+    leaves: LeafModesConfig = field(default_factory=LeafModesConfig)
+    ransac: PreemptiveRansacConfig = field(default_factory=PreemptiveRansacConfig)
+    refine: PoseRefinerConfig = field(default_factory=PoseRefinerConfig)
+    use_refinement: bool = True
+    min_ransac_inliers: int = 10
+    seed: int = 0
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any] | None, where: str = "relocalizer config") -> "RelocalizerConfig":
+        """Build from a nested dict; unknown keys at any level raise ConfigError."""
+        return config_from_dict(cls, data, where)
+
+    @classmethod
+    def from_yaml(cls, path: str | os.PathLike) -> "RelocalizerConfig":
+        import yaml
+
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(f"relocalizer config {p} does not exist")
+        try:
+            data = yaml.safe_load(p.read_text())
+        except yaml.YAMLError as e:
+            raise ConfigError(f"{p} is not valid YAML: {e}") from None
+        return cls.from_dict(data or {}, str(p))
+
+    def to_dict(self) -> dict[str, Any]:
+        return config_to_dict(self)
+
+
+class RouterLike(Protocol):
+    def route(self, frame: Frame, n_queries: int = ..., top_k: int = ..., rng: np.random.Generator | None = ...) -> Any: ...
+
+
+def _stage_ms(t: float) -> float:
+    return (time.perf_counter() - t) * 1e3
+
+
+class Relocalizer:
+    """Frame -> RelocalizationResult, for one map (scene model + router + leaf modes)."""
+
+    def __init__(self, scene: Any, router: RouterLike, leaves: LeafModes, config: RelocalizerConfig | None = None):
+        """
+        Args:
+            scene: the scene model (``points``, ``normals``, ``render_depth``), e.g. SceneModel.
+            router: object with ``route(frame, n_queries, top_k, rng) -> RoutingOutput``
+                (nr_reloc.router.NeuralRouter).
+            leaves: the map's LeafModes.
+            config: settings (defaults if None).
+        """
+        self.config = config or RelocalizerConfig()
+        self.scene = scene
+        self.router = router
+        self.leaves = leaves
+        self.ransac = PreemptiveRansac(self.config.ransac)
+        self.refiner = PoseRefiner.from_scene(scene, self.config.refine) if self.config.use_refinement else None
+
+    @classmethod
+    def from_map_dir(cls, map_dir: str | os.PathLike, config: RelocalizerConfig | None = None, device: str = "cpu") -> "Relocalizer":
+        """Load the scene, tree + routing networks and leaf modes of a map directory.
+
+        Raises:
+            MapError: a section is missing or corrupt.
+        """
+        from nr_reloc.mapdir import MapDirectory
+        from nr_reloc.router import NeuralRouter
+        from nr_reloc.scene import SceneModel
+
+        md = map_dir if isinstance(map_dir, MapDirectory) else MapDirectory(map_dir)
+        return cls(SceneModel.load(md), NeuralRouter.load(md, device=device), LeafModes.load(md), config)
+
+    def relocalize(self, frame: Frame, prior_T_world_cam: np.ndarray | None = None) -> RelocalizationResult:
+        """Relocalize one frame.
+
+        Args:
+            frame: RGB-D frame (its T_world_cam, if any, is ignored).
+            prior_T_world_cam: optional (4,4) pose guess (e.g. the last good pose); refined as one
+                more candidate beside RANSAC's.
+        Returns:
+            RelocalizationResult; ``success`` only if the pose passed the acceptance test.
+        """
+        t_total = time.perf_counter()
+        cfg = self.config
+        timings: dict[str, float] = {"routing": 0.0, "ransac": 0.0, "refine": 0.0}
+
+        def fail(reason: str, **kw) -> RelocalizationResult:
+            timings["total"] = _stage_ms(t_total)
+            return RelocalizationResult(False, reason, timings_ms=dict(timings), **kw)
+
+        depth = np.asarray(frame.depth)
+        if depth.ndim != 2 or depth.shape != (frame.intrinsics.height, frame.intrinsics.width):
+            return fail(f"depth image shape {depth.shape} does not match the intrinsics {frame.intrinsics.width}x{frame.intrinsics.height}")
+        n_valid = int(np.count_nonzero(np.isfinite(depth) & (depth > 0)))
+        if n_valid < 3:
+            return fail("frame has no valid depth")
+
+        rng = np.random.default_rng(cfg.seed)
+        t = time.perf_counter()
+        routed = self.router.route(frame, n_queries=cfg.routing.n_queries, top_k=cfg.routing.top_k, rng=rng)
+        timings["routing"] = _stage_ms(t)
+        pts = np.asarray(routed.points_cam, np.float32).reshape(-1, 3)
+        cols = np.asarray(routed.colors, np.uint8).reshape(-1, 3)
+        cand = self.leaves.modes_of(routed.leaf_ids, routed.leaf_probs)
+        usable = cand.has_any & np.all(np.isfinite(pts), axis=1)
+        if cfg.routing.use_inlier_mask:
+            usable &= np.asarray(routed.inlier_mask, bool)
+        n_usable = int(usable.sum())
+
+        def split(mask: np.ndarray) -> dict[str, Any]:
+            return dict(
+                inlier_points_cam=pts[mask], inlier_colors=cols[mask], outlier_points_cam=pts[~mask], outlier_colors=cols[~mask],
+                n_inliers=int(mask.sum()), n_outliers=int((~mask).sum()), inlier_ratio=float(mask.mean()) if len(mask) else 0.0,
+            )
+
+        if n_usable < cfg.routing.min_inliers:
+            return fail(f"too few routed inlier queries ({n_usable} < {cfg.routing.min_inliers})", **split(np.zeros(len(pts), bool)))
+
+        t = time.perf_counter()
+        sub = cand.subset(usable)
+        rres = self.ransac.solve(pts[usable], sub.means, sub.covariances, sub.valid, rng=rng, mode_weights=sub.weights)
+        timings["ransac"] = _stage_ms(t)
+        if not rres.success:
+            return fail(f"RANSAC: {rres.reason}", **split(np.zeros(len(pts), bool)))
+        inliers = np.zeros(len(pts), bool)
+        inliers[np.nonzero(usable)[0]] = rres.inlier_mask
+        n_rin = int(inliers.sum())
+        if n_rin < cfg.min_ransac_inliers:
+            return fail(f"RANSAC pose explains only {n_rin} routed queries (< {cfg.min_ransac_inliers})", T_world_cam=rres.T_world_cam, covariance=rres.covariance, **split(inliers))
+
+        if self.refiner is None:
+            timings["total"] = _stage_ms(t_total)
+            return RelocalizationResult(True, "ok", T_world_cam=rres.T_world_cam, covariance=rres.covariance, timings_ms=dict(timings), **split(inliers))
+
+        t = time.perf_counter()
+        cands = rres.candidates[: cfg.refine.n_candidates]
+        if prior_T_world_cam is not None:
+            prior = np.asarray(prior_T_world_cam, np.float64).reshape(1, 4, 4)
+            cands = np.concatenate([cands, prior])
+        fres = self.refiner.refine(depth, frame.intrinsics, cands, n_candidates=len(cands))
+        timings["refine"] = _stage_ms(t)
+        if fres.T_world_cam is not None:
+            # Inliers / outliers of the point clouds follow the final pose.
+            inliers = np.zeros(len(pts), bool)
+            idx = np.nonzero(usable)[0]
+            q = pts[idx].astype(np.float64) @ fres.T_world_cam[:3, :3].T + fres.T_world_cam[:3, 3]
+            d2 = np.sum((sub.means.astype(np.float64) - q[:, None, :]) ** 2, axis=-1)
+            d2 = np.where(sub.valid, d2, np.inf)
+            inliers[idx] = d2.min(axis=1) <= cfg.ransac.inlier_threshold**2
+        extra = split(inliers)
+        if not fres.success:
+            return fail(f"refinement: {fres.reason}", T_world_cam=fres.T_world_cam, fitness=fres.fitness, **extra)
+        if extra["n_inliers"] < cfg.min_ransac_inliers:
+            # ICP slid into a pose the routed correspondences do not support (e.g. a symmetric room).
+            return fail(f"refined pose explains only {extra['n_inliers']} routed queries (< {cfg.min_ransac_inliers})", T_world_cam=fres.T_world_cam, fitness=fres.fitness, **extra)
+        timings["total"] = _stage_ms(t_total)
+        return RelocalizationResult(True, "ok", T_world_cam=fres.T_world_cam, covariance=fres.covariance, fitness=fres.fitness, timings_ms=dict(timings), **extra)

@@ -1,0 +1,409 @@
+"""Refinement of candidate poses against the stored scene model, and the acceptance test.
+
+The frame's depth becomes a (subsampled, voxel-downsampled) camera-frame point cloud. Each of the
+best few RANSAC candidates is refined by ICP against the scene model's points, with one of two
+backends:
+
+- ``"open3d"``: Open3D point-to-plane ICP (legacy ``registration_icp``), coarse to fine over
+  decreasing correspondence distances, against the scene points voxel-downsampled with normals.
+- ``"kiss"``: kiss-icp point-to-point ICP with a robust kernel (``VoxelHashMap`` +
+  ``Registration.align_points_to_map``), one voxel map per stage, coarse to fine with indoor
+  voxel sizes (kiss-icp's neighbour search covers the 27 voxels around a point, so the
+  correspondence distance of a stage is bounded by its voxel size).
+
+Of the refined candidates the one whose depth, rendered from the scene model, agrees best with
+the observed depth (mean absolute difference over pixels valid in both; a candidate overlapping
+fewer than ``min_overlap`` of the observed pixels is invalid) is kept. It is accepted only when
+at least ``min_fitness`` of the frame's points lie within ``fitness_distance`` of the model;
+otherwise the result is a failure with the reason, and the pose is kept only for diagnostics.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from nr_reloc.camera import Intrinsics, backproject_pixels
+from nr_reloc.configtools import config_from_dict
+from nr_reloc.geometry import transform_points
+from nr_reloc.ransac import twist_covariance_to_ros
+
+RenderDepthFn = Callable[[np.ndarray, Intrinsics], np.ndarray]
+BACKENDS = ("open3d", "kiss")
+
+
+@dataclass
+class PoseRefinerConfig:
+    """ICP refinement and acceptance settings (indoor RGB-D scale).
+
+    Attributes:
+        backend: ``"open3d"`` (point-to-plane, default: as accurate as kiss-icp from RANSAC
+            candidates and several times faster, see bench/bench_refine_backends.py) or ``"kiss"``.
+        n_candidates: RANSAC candidates refined (best first; Grove v2 refines 16).
+        depth_stride: the frame's depth image is subsampled by this step before back-projection.
+        frame_voxel_size: voxel size of the frame cloud's downsampling, metres (0 = none).
+        map_voxel_size: voxel size of the scene points used as the Open3D target and for the
+            fitness/covariance neighbour search, metres (0 = none).
+        max_depth: frame depths beyond this are ignored, metres.
+        min_frame_points: fewer valid frame points than this fails refinement.
+        o3d_max_distances: Open3D correspondence distances, coarse to fine, metres.
+        o3d_iterations: Open3D ICP iterations per stage (same length as o3d_max_distances).
+        o3d_crop_margin: the Open3D target is cropped to the frame's box under the initial pose
+            grown by this margin, metres (0 = whole map); must exceed the initial pose error.
+        kiss_voxel_sizes: kiss-icp voxel map sizes per stage, metres.
+        kiss_max_distances: kiss-icp correspondence distances per stage, metres.
+        kiss_kernels: kiss-icp robust kernel scales per stage, metres.
+        kiss_iterations: kiss-icp iterations per stage at most.
+        kiss_points_per_voxel: kiss-icp voxel map capacity.
+        render_scale: the depth comparison renders at this fraction of the frame's resolution.
+        min_overlap: a candidate's rendered depth must cover at least this fraction of the
+            observed valid pixels (the comparison is invalid otherwise).
+        depth_error_cap: absolute depth differences are clipped here before averaging, metres, so
+            a few moved objects do not outweigh the rest of the frame (0 = no clipping).
+        see_through_margin: an observed depth more than this behind the rendered one counts as
+            seeing through the model, metres.
+        max_see_through: a pose with a larger fraction of see-through pixels is rejected.
+        fitness_distance: a frame point is explained by the model if it lies this close, metres.
+        min_fitness: fraction of explained frame points a pose needs to be accepted.
+        n_threads: threads of the kiss-icp registration (Open3D uses its OpenMP default).
+    """
+
+    backend: str = "open3d"
+    n_candidates: int = 4
+    depth_stride: int = 4
+    frame_voxel_size: float = 0.04
+    map_voxel_size: float = 0.015
+    max_depth: float = 8.0
+    min_frame_points: int = 100
+    o3d_max_distances: tuple[float, ...] = (0.15, 0.06, 0.025)
+    o3d_iterations: tuple[int, ...] = (15, 15, 20)
+    o3d_crop_margin: float = 0.3
+    kiss_voxel_sizes: tuple[float, ...] = (0.3, 0.1, 0.04)
+    kiss_max_distances: tuple[float, ...] = (0.3, 0.1, 0.04)
+    kiss_kernels: tuple[float, ...] = (0.1, 0.03, 0.01)
+    kiss_iterations: int = 50
+    kiss_points_per_voxel: int = 20
+    render_scale: float = 0.25
+    min_overlap: float = 0.1
+    depth_error_cap: float = 1.0
+    see_through_margin: float = 0.1
+    max_see_through: float = 0.2
+    fitness_distance: float = 0.05
+    min_fitness: float = 0.5
+    n_threads: int = 2
+
+    def __post_init__(self) -> None:
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
+        if len(self.o3d_max_distances) != len(self.o3d_iterations):
+            raise ValueError("o3d_max_distances and o3d_iterations must have the same length")
+        if not (len(self.kiss_voxel_sizes) == len(self.kiss_max_distances) == len(self.kiss_kernels)):
+            raise ValueError("kiss_voxel_sizes, kiss_max_distances and kiss_kernels must have the same length")
+        if self.n_candidates < 1 or self.depth_stride < 1:
+            raise ValueError("n_candidates and depth_stride must be >= 1")
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any] | None) -> "PoseRefinerConfig":
+        return config_from_dict(cls, data, "refine")
+
+
+@dataclass
+class RefineResult:
+    """Outcome of PoseRefiner.refine.
+
+    Attributes:
+        success: the chosen pose passed the acceptance test.
+        reason: "ok" or why not.
+        T_world_cam: (4,4) chosen refined pose (also on failure, for diagnostics), None if none.
+        fitness: fraction of the frame's points within fitness_distance of the model at that pose.
+        depth_error: mean absolute rendered-vs-observed depth difference, metres (nan if not rendered).
+        overlap: fraction of observed valid pixels the rendered depth covers.
+        see_through: fraction of overlapping pixels observed behind the rendered model surface.
+        covariance: (6,6) ROS order (x y z roll pitch yaw), from the point-to-plane Hessian.
+        candidate_index: index of the chosen candidate among those refined (-1 if none).
+        refined: (C,4,4) every refined candidate; candidate_fitness / candidate_depth_error (C,).
+        timings_ms: ``icp``, ``render``, ``total``.
+    """
+
+    success: bool
+    reason: str
+    T_world_cam: np.ndarray | None = None
+    fitness: float = 0.0
+    depth_error: float = float("nan")
+    overlap: float = 0.0
+    see_through: float = 1.0
+    covariance: np.ndarray = field(default_factory=lambda: np.eye(6) * 1e3)
+    candidate_index: int = -1
+    refined: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))
+    candidate_fitness: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    candidate_depth_error: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+def voxel_downsample(points: np.ndarray, voxel: float, normals: np.ndarray | None = None):
+    """Mean of the points in each voxel of size ``voxel`` metres; (N,3) -> (M,3) (normals averaged too)."""
+    if voxel <= 0 or len(points) == 0:
+        return points, normals
+    keys = np.floor(points / voxel).astype(np.int64)
+    _, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.reshape(-1)
+    out = np.zeros((len(counts), 3))
+    np.add.at(out, inv, points)
+    out /= counts[:, None]
+    if normals is None:
+        return out.astype(points.dtype), None
+    nout = np.zeros((len(counts), 3))
+    np.add.at(nout, inv, normals)
+    nout /= np.maximum(np.linalg.norm(nout, axis=1, keepdims=True), 1e-12)
+    return out.astype(points.dtype), nout.astype(np.float32)
+
+
+def frame_points(depth: np.ndarray, intr: Intrinsics, stride: int, max_depth: float) -> np.ndarray:
+    """(N,3) float64 camera-frame points of every ``stride``-th valid pixel of a depth image."""
+    d = np.asarray(depth, np.float32)
+    sub = d[::stride, ::stride]
+    v, u = np.nonzero(np.isfinite(sub) & (sub > 0) & (sub < max_depth))
+    uv = np.stack([u * stride, v * stride], axis=1)
+    return backproject_pixels(uv, sub[v, u], intr)
+
+
+def sample_depth(depth: np.ndarray, intr_small: Intrinsics, scale: float) -> np.ndarray:
+    """Nearest-pixel resampling of a full-resolution depth image onto the grid of ``intr_small``."""
+    h, w = depth.shape
+    u = np.clip(np.round((np.arange(intr_small.width) + 0.5) / scale - 0.5).astype(int), 0, w - 1)
+    v = np.clip(np.round((np.arange(intr_small.height) + 0.5) / scale - 0.5).astype(int), 0, h - 1)
+    return np.asarray(depth, np.float32)[np.ix_(v, u)]
+
+
+class PoseRefiner:
+    """ICP of frames against one scene model (construct once per map, refine per frame)."""
+
+    def __init__(self, scene_points: np.ndarray, scene_normals: np.ndarray | None, render_depth_fn: RenderDepthFn | None, config: PoseRefinerConfig | None = None):
+        """
+        Args:
+            scene_points: (P,3) world points of the scene model, metres.
+            scene_normals: (P,3) unit normals beside them, or None (estimated for point-to-plane).
+            render_depth_fn: ``(T_world_cam, intrinsics) -> (H,W) float32 depth, 0 = no hit``,
+                e.g. SceneModel.render_depth; None selects candidates by fitness instead.
+            config: refinement settings.
+        """
+        self.config = config or PoseRefinerConfig()
+        pts = np.asarray(scene_points, np.float64).reshape(-1, 3)
+        if len(pts) == 0:
+            raise ValueError("the scene model has no points")
+        nrm = None if scene_normals is None else np.asarray(scene_normals, np.float64).reshape(-1, 3)
+        self.map_points, self.map_normals = voxel_downsample(pts, self.config.map_voxel_size, nrm)
+        self.render_depth_fn = render_depth_fn
+        self._tree = cKDTree(self.map_points)
+        self._o3d_target = None
+        self._kiss_maps = None
+
+    @classmethod
+    def from_scene(cls, scene: Any, config: PoseRefinerConfig | None = None) -> "PoseRefiner":
+        """From an object with ``points``, ``normals`` and ``render_depth`` (nr_reloc.scene.SceneModel)."""
+        return cls(scene.points, getattr(scene, "normals", None), getattr(scene, "render_depth", None), config)
+
+    # ------------------------------------------------------------------ backends
+    def _open3d_target(self):
+        if self._o3d_target is None:
+            import open3d as o3d
+
+            pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.map_points))
+            if self.map_normals is not None:
+                pc.normals = o3d.utility.Vector3dVector(self.map_normals.astype(np.float64))
+            else:
+                pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.05, max_nn=30))
+                self.map_normals = np.asarray(pc.normals).astype(np.float32)
+            self._o3d_target = pc
+        return self._o3d_target
+
+    def _align_open3d(self, pts_cam: np.ndarray, T0: np.ndarray) -> np.ndarray:
+        import open3d as o3d
+
+        reg = o3d.pipelines.registration
+        target = self._open3d_target()
+        source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts_cam))
+        T = np.asarray(T0, np.float64).copy()
+        if self.config.o3d_crop_margin > 0:
+            # Open3D rebuilds the target's KD-tree on every call: hand it only the part of the
+            # map near the frame (its box under the initial pose, plus a margin).
+            q = transform_points(T, pts_cam)
+            lo = q.min(axis=0) - self.config.o3d_crop_margin
+            hi = q.max(axis=0) + self.config.o3d_crop_margin
+            keep = np.all((self.map_points >= lo) & (self.map_points <= hi), axis=1)
+            if keep.sum() >= 3:
+                target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.map_points[keep]))
+                target.normals = o3d.utility.Vector3dVector(self.map_normals[keep].astype(np.float64))
+        for dist, iters in zip(self.config.o3d_max_distances, self.config.o3d_iterations):
+            res = reg.registration_icp(
+                source, target, float(dist), T, reg.TransformationEstimationPointToPlane(), reg.ICPConvergenceCriteria(max_iteration=int(iters))
+            )
+            T = np.asarray(res.transformation).copy()
+        return T
+
+    def _kiss(self):
+        if self._kiss_maps is None:
+            from kiss_icp.mapping import VoxelHashMap
+            from kiss_icp.registration import Registration
+
+            maps = []
+            for voxel in self.config.kiss_voxel_sizes:
+                # max_distance only matters for removing far points, which never happens here.
+                m = VoxelHashMap(voxel_size=float(voxel), max_distance=1e4, max_points_per_voxel=int(self.config.kiss_points_per_voxel))
+                m.add_points(self.map_points)
+                maps.append(m)
+            reg = Registration(max_num_iterations=int(self.config.kiss_iterations), convergence_criterion=1e-4, max_num_threads=int(self.config.n_threads))
+            self._kiss_maps = (maps, reg)
+        return self._kiss_maps
+
+    def _align_kiss(self, pts_cam: np.ndarray, T0: np.ndarray) -> np.ndarray:
+        maps, reg = self._kiss()
+        T = np.asarray(T0, np.float64).copy()
+        for m, dist, kernel in zip(maps, self.config.kiss_max_distances, self.config.kiss_kernels):
+            T = np.asarray(reg.align_points_to_map(pts_cam, m, T, float(dist), float(kernel)), np.float64)
+        return T
+
+    def align(self, pts_cam: np.ndarray, T0: np.ndarray, backend: str | None = None) -> np.ndarray:
+        """ICP of camera-frame points (N,3) from initial T_world_cam ``T0`` with the chosen backend."""
+        b = backend or self.config.backend
+        if b == "open3d":
+            return self._align_open3d(pts_cam, T0)
+        if b == "kiss":
+            return self._align_kiss(pts_cam, T0)
+        raise ValueError(f"unknown refinement backend {b!r}; expected one of {BACKENDS}")
+
+    # ------------------------------------------------------------------ checks
+    def fitness(self, pts_cam: np.ndarray, T_world_cam: np.ndarray) -> float:
+        """Fraction of camera points (N,3) within ``fitness_distance`` of the model under the pose."""
+        if len(pts_cam) == 0:
+            return 0.0
+        d, _ = self._tree.query(transform_points(T_world_cam, pts_cam), k=1, distance_upper_bound=self.config.fitness_distance, workers=self.config.n_threads)
+        return float(np.mean(np.isfinite(d)))
+
+    def depth_agreement(self, depth: np.ndarray, intr: Intrinsics, T_world_cam: np.ndarray) -> tuple[float, float, float]:
+        """Rendered vs observed depth at a pose.
+
+        Returns:
+            (mean abs depth difference m, overlap fraction, see-through fraction). The error is
+            nan where the overlap is below ``min_overlap``. See-through pixels are observed
+            farther than the rendered model surface by more than ``see_through_margin``: the
+            camera would be looking through a mapped surface. Objects added since mapping only
+            ever appear in front of the model, so many see-through pixels mean a wrong pose.
+        """
+        if self.render_depth_fn is None:
+            return float("nan"), 0.0, 0.0
+        s = self.config.render_scale
+        small = intr.scaled(s) if s != 1.0 else intr
+        obs = sample_depth(depth, small, s) if s != 1.0 else np.asarray(depth, np.float32)
+        ren = np.asarray(self.render_depth_fn(T_world_cam, small), np.float32)
+        obs_ok = np.isfinite(obs) & (obs > 0) & (obs < self.config.max_depth)
+        both = obs_ok & np.isfinite(ren) & (ren > 0)
+        n_obs = int(obs_ok.sum())
+        overlap = float(both.sum()) / n_obs if n_obs else 0.0
+        if overlap < self.config.min_overlap:
+            return float("nan"), overlap, 1.0
+        signed = obs[both] - ren[both]
+        see_through = float(np.mean(signed > self.config.see_through_margin)) if both.any() else 1.0
+        diff = np.abs(signed)
+        if self.config.depth_error_cap > 0:
+            diff = np.minimum(diff, self.config.depth_error_cap)
+        return float(diff.mean()), overlap, see_through
+
+    def covariance(self, pts_cam: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
+        """ROS-order (6,6) pose covariance from the point-to-plane Gauss-Newton Hessian at the pose."""
+        if self.map_normals is None:
+            self._open3d_target()
+        q = transform_points(T_world_cam, pts_cam)
+        d, idx = self._tree.query(q, k=1, distance_upper_bound=self.config.fitness_distance, workers=self.config.n_threads)
+        ok = np.isfinite(d)
+        if ok.sum() < 7:
+            return np.eye(6) * 1e3
+        q, s, n = q[ok], self.map_points[idx[ok]], self.map_normals[idx[ok]].astype(np.float64)
+        r = np.einsum("ij,ij->i", n, q - s)
+        # Left world twist: dr/dt = n, dr/dw = q x n.
+        jac = np.concatenate([n, np.cross(q, n)], axis=1)
+        hess = jac.T @ jac
+        sigma2 = max(float(r @ r) / max(len(r) - 6, 1), 1e-10)
+        try:
+            cov_xi = np.linalg.inv(hess) * sigma2
+        except np.linalg.LinAlgError:
+            return np.eye(6) * 1e3
+        if not np.all(np.isfinite(cov_xi)):
+            return np.eye(6) * 1e3
+        return twist_covariance_to_ros(cov_xi, T_world_cam)
+
+    # ------------------------------------------------------------------ main
+    def prepare_frame_points(self, depth: np.ndarray, intr: Intrinsics) -> np.ndarray:
+        """The frame cloud ICP uses: (N,3) float64 camera-frame points."""
+        pts = frame_points(depth, intr, self.config.depth_stride, self.config.max_depth)
+        pts, _ = voxel_downsample(pts, self.config.frame_voxel_size)
+        return pts
+
+    def refine(self, depth: np.ndarray, intr: Intrinsics, candidates: np.ndarray, backend: str | None = None, n_candidates: int | None = None) -> RefineResult:
+        """Refine candidate poses of one frame and accept or reject the best.
+
+        Args:
+            depth: (H,W) float32 observed depth, metres, 0 = invalid.
+            intr: its intrinsics.
+            candidates: (C,4,4) or (4,4) T_world_cam initial poses, best first; the first
+                ``n_candidates`` are refined.
+            backend: override of ``config.backend``.
+            n_candidates: override of ``config.n_candidates``.
+        """
+        t0 = time.perf_counter()
+        cfg = self.config
+        cands = np.asarray(candidates, np.float64).reshape(-1, 4, 4)
+        cands = cands[np.all(np.isfinite(cands), axis=(1, 2))][: n_candidates or cfg.n_candidates]
+        if len(cands) == 0:
+            return RefineResult(False, "no candidate pose to refine", timings_ms={"total": 0.0})
+        pts = self.prepare_frame_points(depth, intr)
+        if len(pts) < cfg.min_frame_points:
+            return RefineResult(False, f"too few valid depth points for refinement ({len(pts)} < {cfg.min_frame_points})", timings_ms={"total": (time.perf_counter() - t0) * 1e3})
+        t_icp = 0.0
+        t_render = 0.0
+        refined = np.zeros_like(cands)
+        fit = np.zeros(len(cands))
+        derr = np.full(len(cands), np.nan)
+        overlap = np.zeros(len(cands))
+        see = np.ones(len(cands))
+        for i, T0 in enumerate(cands):  # a handful of candidates; each ICP is internally vectorized
+            a = time.perf_counter()
+            refined[i] = self.align(pts, T0, backend)
+            fit[i] = self.fitness(pts, refined[i])
+            b = time.perf_counter()
+            derr[i], overlap[i], see[i] = self.depth_agreement(depth, intr, refined[i])
+            t_render += time.perf_counter() - b
+            t_icp += b - a
+        if self.render_depth_fn is not None and np.any(np.isfinite(derr)):
+            best = int(np.nanargmin(derr))
+        else:
+            best = int(np.argmax(fit))
+        T = refined[best]
+        timings = {"icp": t_icp * 1e3, "render": t_render * 1e3}
+        common = dict(
+            T_world_cam=T,
+            fitness=float(fit[best]),
+            depth_error=float(derr[best]),
+            overlap=float(overlap[best]),
+            see_through=float(see[best]),
+            candidate_index=best,
+            refined=refined,
+            candidate_fitness=fit,
+            candidate_depth_error=derr,
+        )
+        if self.render_depth_fn is not None and not np.isfinite(derr[best]):
+            timings["total"] = (time.perf_counter() - t0) * 1e3
+            return RefineResult(False, f"rendered model overlaps only {overlap[best]:.0%} of the observed depth (< {cfg.min_overlap:.0%}) for every candidate", timings_ms=timings, **common)
+        if self.render_depth_fn is not None and see[best] > cfg.max_see_through:
+            timings["total"] = (time.perf_counter() - t0) * 1e3
+            return RefineResult(False, f"{see[best]:.0%} of the observed depth lies behind the rendered scene model (> {cfg.max_see_through:.0%}): inconsistent pose", timings_ms=timings, **common)
+        if fit[best] < cfg.min_fitness:
+            timings["total"] = (time.perf_counter() - t0) * 1e3
+            return RefineResult(False, f"only {fit[best]:.0%} of the frame lies within {cfg.fitness_distance * 100:.0f} cm of the scene model (< {cfg.min_fitness:.0%})", timings_ms=timings, **common)
+        cov = self.covariance(pts, T)
+        timings["total"] = (time.perf_counter() - t0) * 1e3
+        return RefineResult(True, "ok", covariance=cov, timings_ms=timings, **common)

@@ -1,0 +1,147 @@
+"""The Relocalizer end to end, downstream of routing.
+
+The routing stage here is a ground-truth oracle (``GroundTruthOracleRouter``): it derives each query's
+leaf from the frame's true pose and a fixed grid partition, then misroutes a share of the queries
+on purpose. This tests leaf modes, RANSAC, refinement and the result assembly without a trained
+network; it says nothing about the routing networks' accuracy.
+"""
+
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from _analytic_room import AnalyticRoom, look_at, small_intrinsics
+from nr_reloc.camera import backproject_pixels
+from nr_reloc.configtools import ConfigError
+from nr_reloc.datasets.frame import Frame
+from nr_reloc.geometry import rotation_error_deg, transform_points, translation_error_m
+from nr_reloc.leaves import LeafModes
+from nr_reloc.mapdir import MapDirectory, MapError
+from nr_reloc.pipeline import Relocalizer, RelocalizerConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+CELL = 0.3
+
+
+def grid_leaf(points_world: np.ndarray) -> np.ndarray:
+    """Leaf id of world points: the index of their 0.3 m grid cell in the room."""
+    g = np.clip(np.floor(np.asarray(points_world) / CELL).astype(np.int64), 0, 15)
+    return (g[:, 0] * 16 + g[:, 1]) * 16 + g[:, 2]
+
+
+class GroundTruthOracleRouter:
+    """Router stand-in: true leaf from the ground-truth pose, with deliberate misrouting."""
+
+    def __init__(self, leaves: LeafModes, misroute_fraction: float = 0.3, outlier_class_fraction: float = 0.1):
+        self.nonempty = np.flatnonzero(leaves.modes_per_leaf_count > 0)
+        self.misroute_fraction = misroute_fraction
+        self.outlier_class_fraction = outlier_class_fraction
+
+    def route(self, frame, n_queries=1024, top_k=4, rng=None):
+        rng = rng or np.random.default_rng(0)
+        v, u = np.nonzero(frame.depth > 0)
+        pick = rng.choice(len(u), min(n_queries, len(u)), replace=False)
+        uv = np.stack([u[pick], v[pick]], 1)
+        pc = backproject_pixels(uv, frame.depth[v[pick], u[pick]], frame.intrinsics).astype(np.float32)
+        q = len(pc)
+        ids = self.nonempty[rng.integers(0, len(self.nonempty), (q, top_k))]
+        right = rng.random(q) >= self.misroute_fraction
+        ids[right, 0] = grid_leaf(transform_points(frame.T_world_cam, pc.astype(np.float64)))[right]
+        probs = np.tile(np.array([0.6, 0.2, 0.1, 0.1][:top_k], np.float32), (q, 1))
+        return SimpleNamespace(
+            pixels=uv, points_cam=pc, colors=frame.color[uv[:, 1], uv[:, 0]], leaf_ids=ids, leaf_probs=probs,
+            inlier_mask=rng.random(q) >= self.outlier_class_fraction, timings_ms={},
+        )
+
+
+class NothingRouter:
+    def route(self, frame, n_queries=1024, top_k=4, rng=None):
+        z = np.zeros((5, 3), np.float32)
+        return SimpleNamespace(pixels=np.zeros((5, 2), int), points_cam=z, colors=z.astype(np.uint8),
+                               leaf_ids=np.full((5, top_k), -1), leaf_probs=np.zeros((5, top_k), np.float32),
+                               inlier_mask=np.zeros(5, bool), timings_ms={})
+
+
+@pytest.fixture(scope="module")
+def room():
+    return AnalyticRoom()
+
+
+@pytest.fixture(scope="module")
+def leaves(room):
+    return LeafModes.fit(room.points, grid_leaf(room.points))
+
+
+VIEWS = [([3.0, 2.8, 1.5], [1.2, 0.8, 0.6]), ([0.6, 0.5, 1.6], [3.0, 2.5, 0.8])]
+
+
+@pytest.mark.parametrize("view", VIEWS)
+def test_oracle_routed_frames_are_relocalized(room, leaves, view):
+    T = look_at(*view)
+    frame = room.frame(T, small_intrinsics(), noise_std=0.003)
+    reloc = Relocalizer(room, GroundTruthOracleRouter(leaves), leaves, RelocalizerConfig.from_dict({"routing": {"n_queries": 512}}))
+    res = reloc.relocalize(frame)
+    assert res.success, res.reason
+    assert translation_error_m(res.T_world_cam, T) < 0.02
+    assert rotation_error_deg(res.T_world_cam, T) < 1.0
+    assert res.reason == "ok" and res.fitness > 0.9
+    assert res.n_inliers + res.n_outliers == 512
+    # About 70 % of queries were routed right; the inliers are those consistent with the pose.
+    assert 0.45 < res.inlier_ratio < 0.8
+    assert res.inlier_points_cam.shape == (res.n_inliers, 3) and res.inlier_colors.dtype == np.uint8
+    assert res.outlier_points_cam.shape == (res.n_outliers, 3)
+    assert set(res.timings_ms) == {"routing", "ransac", "refine", "total"}
+    assert res.covariance.shape == (6, 6) and np.all(np.linalg.eigvalsh(res.covariance) > 0)
+    # Same frame, same seed, same answer.
+    again = reloc.relocalize(frame)
+    np.testing.assert_allclose(again.T_world_cam, res.T_world_cam, atol=1e-9)  # ICP sums run multithreaded
+
+
+def test_without_refinement_the_ransac_pose_is_returned(room, leaves):
+    T = look_at(*VIEWS[0])
+    frame = room.frame(T, small_intrinsics())
+    cfg = RelocalizerConfig.from_dict({"use_refinement": False, "routing": {"n_queries": 512}})
+    res = Relocalizer(room, GroundTruthOracleRouter(leaves), leaves, cfg).relocalize(frame)
+    assert res.success and translation_error_m(res.T_world_cam, T) < 0.05 and res.timings_ms["refine"] == 0.0
+
+
+def test_frame_without_valid_depth_fails_with_a_reason(room, leaves):
+    T = look_at(*VIEWS[0])
+    frame = room.frame(T, small_intrinsics())
+    empty = Frame(frame.color, np.zeros_like(frame.depth), frame.intrinsics, None, "empty", 0.0)
+    res = Relocalizer(room, GroundTruthOracleRouter(leaves), leaves).relocalize(empty)
+    assert not res.success and res.reason == "frame has no valid depth"
+    assert res.T_world_cam is None and "total" in res.timings_ms
+    nan_depth = Frame(frame.color, np.full_like(frame.depth, np.nan), frame.intrinsics, None, "nan", 0.0)
+    assert not Relocalizer(room, GroundTruthOracleRouter(leaves), leaves).relocalize(nan_depth).success
+
+
+def test_too_few_routed_inliers_fails_with_a_reason(room, leaves):
+    frame = room.frame(look_at(*VIEWS[0]), small_intrinsics())
+    res = Relocalizer(room, NothingRouter(), leaves).relocalize(frame)
+    assert not res.success and "too few routed inlier queries" in res.reason
+    assert res.n_outliers == 5 and res.n_inliers == 0
+
+
+def test_config_yaml_holds_the_defaults_and_unknown_keys_are_rejected(tmp_path):
+    assert RelocalizerConfig.from_yaml(ROOT / "config" / "relocalizer.yaml") == RelocalizerConfig()
+    with pytest.raises(ConfigError, match="n_querys"):
+        RelocalizerConfig.from_dict({"routing": {"n_querys": 10}})
+    with pytest.raises(ConfigError, match="ransak"):
+        RelocalizerConfig.from_dict({"ransak": {}})
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("refine: [1, 2\n")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        RelocalizerConfig.from_yaml(bad)
+    with pytest.raises(ConfigError, match="does not exist"):
+        RelocalizerConfig.from_yaml(tmp_path / "missing.yaml")
+    cfg = RelocalizerConfig.from_dict({"routing": {"top_k": 1}, "refine": {"backend": "kiss"}, "seed": 3})
+    assert cfg.routing.top_k == 1 and cfg.refine.backend == "kiss" and cfg.seed == 3
+
+
+def test_from_map_dir_reports_missing_sections(tmp_path):
+    md = MapDirectory(tmp_path / "map", create=True)
+    with pytest.raises(MapError):
+        Relocalizer.from_map_dir(md.path)

@@ -1,0 +1,108 @@
+"""Pose refinement against a scene model: convergence, candidate choice, acceptance test."""
+
+import numpy as np
+import pytest
+
+from _analytic_room import AnalyticRoom, look_at, perturb, small_intrinsics
+from nr_reloc.configtools import ConfigError
+from nr_reloc.geometry import rotation_error_deg, translation_error_m
+from nr_reloc.refine import PoseRefiner, PoseRefinerConfig
+
+
+@pytest.fixture(scope="module")
+def room():
+    return AnalyticRoom()
+
+
+@pytest.fixture(scope="module")
+def view(room):
+    T = look_at([3.0, 2.8, 1.5], [1.2, 0.8, 0.6])
+    return T, room.frame(T, small_intrinsics(), noise_std=0.002)
+
+
+@pytest.mark.parametrize("backend", ["open3d", "kiss"])
+def test_refinement_converges_from_10cm_5deg(room, view, backend):
+    T, frame = view
+    refiner = PoseRefiner(room.points, room.normals, room.render_depth, PoseRefinerConfig(backend=backend, depth_stride=1))
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        T0 = perturb(T, 0.10, 5.0, rng)
+        res = refiner.refine(frame.depth, frame.intrinsics, T0[None])
+        assert res.success, res.reason
+        assert translation_error_m(res.T_world_cam, T) < 0.01
+        assert rotation_error_deg(res.T_world_cam, T) < 0.5
+        assert res.fitness > 0.95
+        assert res.depth_error < 0.05
+    cov = res.covariance
+    assert cov.shape == (6, 6) and np.allclose(cov, cov.T) and np.all(np.linalg.eigvalsh(cov) > 0)
+    assert np.all(np.sqrt(np.diag(cov)) < 0.01)
+
+
+def test_refinement_keeps_the_candidate_whose_depth_agrees(room, view):
+    T, frame = view
+    refiner = PoseRefiner(room.points, room.normals, room.render_depth, PoseRefinerConfig(n_candidates=3))
+    rng = np.random.default_rng(1)
+    wrong = perturb(T, 1.2, 40.0, rng)
+    cands = np.stack([wrong, perturb(T, 0.05, 3.0, rng), perturb(wrong, 0.1, 5.0, rng)])
+    res = refiner.refine(frame.depth, frame.intrinsics, cands)
+    assert res.success and res.candidate_index == 1
+    assert translation_error_m(res.T_world_cam, T) < 0.01
+    assert res.refined.shape == (3, 4, 4) and np.isfinite(res.candidate_depth_error).any()
+
+
+def test_a_pose_that_does_not_see_the_model_is_rejected_with_a_reason(room, view):
+    T, frame = view
+    refiner = PoseRefiner(room.points, room.normals, room.render_depth)
+    outside = look_at([6.0, 1.7, 1.3], [9.0, 1.7, 1.3])  # outside the room, looking away from it
+    res = refiner.refine(frame.depth, frame.intrinsics, outside[None])
+    assert not res.success and "overlaps" in res.reason
+    assert res.T_world_cam is not None  # kept for diagnostics
+
+
+def test_a_frame_the_model_does_not_explain_is_rejected_even_at_the_true_pose(room, view):
+    """70 % of the view replaced by a surface that is not in the map: fitness too low to accept."""
+    T, frame = view
+    depth = frame.depth.copy()
+    depth[:, : int(0.7 * depth.shape[1])] = 0.8
+    refiner = PoseRefiner(room.points, room.normals, room.render_depth)
+    res = refiner.refine(depth, frame.intrinsics, T[None])
+    assert not res.success
+    assert "of the frame lies within 5 cm of the scene model" in res.reason
+    assert res.fitness < 0.5
+
+
+def test_see_through_depth_is_rejected(room, view):
+    """Observed depth far behind the mapped surfaces (a removed wall?) fails the visibility check."""
+    T, frame = view
+    depth = frame.depth.copy()
+    depth[:, : depth.shape[1] // 2] += 0.5
+    refiner = PoseRefiner(room.points, room.normals, room.render_depth, PoseRefinerConfig(min_fitness=0.3))
+    res = refiner.refine(depth, frame.intrinsics, T[None])
+    assert not res.success and "behind the rendered scene model" in res.reason
+
+
+def test_refinement_without_renderer_selects_by_fitness(room, view):
+    T, frame = view
+    refiner = PoseRefiner(room.points, None, None)  # normals estimated, no depth rendering
+    rng = np.random.default_rng(2)
+    res = refiner.refine(frame.depth, frame.intrinsics, np.stack([perturb(T, 1.0, 30, rng), perturb(T, 0.05, 2, rng)]))
+    assert res.success and res.candidate_index == 1
+    assert translation_error_m(res.T_world_cam, T) < 0.01
+
+
+def test_empty_depth_and_no_candidates_fail_cleanly(room, view):
+    T, frame = view
+    refiner = PoseRefiner(room.points, room.normals, room.render_depth)
+    res = refiner.refine(np.zeros_like(frame.depth), frame.intrinsics, T[None])
+    assert not res.success and "too few valid depth points" in res.reason
+    res = refiner.refine(frame.depth, frame.intrinsics, np.zeros((0, 4, 4)))
+    assert not res.success and "no candidate" in res.reason
+
+
+def test_config_validation():
+    with pytest.raises(ConfigError, match="backend"):
+        PoseRefinerConfig.from_dict({"backend": "icp9000"})
+    with pytest.raises(ConfigError, match="unknown key"):
+        PoseRefinerConfig.from_dict({"fitnes_distance": 0.1})
+    cfg = PoseRefinerConfig.from_dict({"o3d_max_distances": [0.1, 0.05], "o3d_iterations": [10, 10]})
+    assert cfg.o3d_max_distances == (0.1, 0.05)
