@@ -1,0 +1,169 @@
+"""Baseline on 7-Scenes redkitchen: Open3D FPFH + RANSAC global registration + the pipeline's refinement.
+
+Map: TSDF scene model (nr_reloc.scene defaults) of frames 0-599; queries: every 10th frame of 600-999.
+Reports the RIO-10 metrics (DCRE from depth rendered from the scene model at the ground-truth pose)
+and the median per-stage time per frame (the median over the query frames, one run each).
+
+Writes bench/results/baseline_7scenes.json and .md; per-frame CSV, submission file and plots go to
+bench/work/baseline_7scenes_eval/. The scene model is cached in bench/work/map_7scenes (delete it
+to re-fuse), or pass --map-dir to use an existing map (e.g. one built by ``nr-reloc map``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+DEFAULT_DATA = ROOT.parent / "shared" / "data" / "7scenes_redkitchen_seq01"
+RESULTS = ROOT / "bench" / "results"
+WORK = ROOT / "bench" / "work"
+
+
+def load_or_fuse_scene(map_dir: Path, data: Path, n_map: int):
+    from nr_reloc.datasets import open_sequence
+    from nr_reloc.mapdir import MapDirectory
+    from nr_reloc.scene import SceneModel
+
+    if (map_dir / "manifest.json").exists() and MapDirectory(map_dir).has_section("scene"):
+        md = MapDirectory(map_dir)
+        sec = md.section("scene")
+        idx = sec.get("frame_indices") or []
+        if idx and (min(idx) < 0 or max(idx) >= n_map):
+            raise SystemExit(f"{map_dir}: its scene model fuses frames {min(idx)}-{max(idx)}, not the map split 0-{n_map - 1}")
+        t0 = time.perf_counter()
+        scene = SceneModel.load(md)
+        print(f"loaded scene model of {map_dir} ({len(scene.points)} points) in {time.perf_counter() - t0:.1f} s")
+        return scene, sec
+    frames = open_sequence(str(data), indices=range(n_map))
+    t0 = time.perf_counter()
+    scene = SceneModel.fuse(frames, source=str(data))
+    print(f"fused scene model of frames 0-{n_map - 1}: {len(scene.points)} points in {time.perf_counter() - t0:.1f} s")
+    md = MapDirectory(map_dir, create=True)
+    scene.save(md)
+    return scene, md.section("scene")
+
+
+def measure_baseline(scene, queries, config_path=None, out_dir=None, method="baseline (FPFH+RANSAC+refine)"):
+    """Run the baseline (refined like the pipeline, settings from ``config_path``) over ``queries``.
+
+    Returns (EvaluationReport, setup seconds, BaselineConfig, RelocalizerConfig). Importable so that
+    a combined benchmark can measure the baseline in the same run as the pipeline.
+    """
+    from nr_reloc.baseline import BaselineConfig, GlobalRegistrationBaseline
+    from nr_reloc.cli._reloc_common import load_config
+    from nr_reloc.evaluation import evaluate
+
+    cfg, baseline_section = load_config(config_path)
+    bcfg = BaselineConfig.from_dict(baseline_section)
+    t0 = time.perf_counter()
+    baseline = GlobalRegistrationBaseline.from_scene(scene, bcfg, cfg.refine, use_refinement=cfg.use_refinement)
+    setup_s = time.perf_counter() - t0
+    print(f"baseline set up in {setup_s:.1f} s ({len(baseline.scene_xyz)} scene voxels of {bcfg.voxel_size} m)")
+    report = evaluate(baseline, queries, render_depth=scene.render_depth, out_dir=out_dir, progress=True, method=method)
+    return report, setup_s, bcfg, cfg
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", type=Path, default=DEFAULT_DATA, help="7-Scenes sequence directory")
+    ap.add_argument("--map-dir", type=Path, default=WORK / "map_7scenes", help="map directory with (or to receive) the scene model")
+    ap.add_argument("--n-map", type=int, default=600, help="mapping frames 0..n-1 (default 600)")
+    ap.add_argument("--query-start", type=int, default=600)
+    ap.add_argument("--query-stop", type=int, default=1000)
+    ap.add_argument("--query-step", type=int, default=10)
+    ap.add_argument("--config", help="relocalizer YAML (refine settings; optional 'baseline:' section)")
+    ap.add_argument("--out", type=Path, default=RESULTS, help="results directory")
+    args = ap.parse_args()
+
+    if not (args.data / "camera-intrinsics.txt").exists():
+        print(f"7-Scenes data not found at {args.data}", file=sys.stderr)
+        return 1
+    import numpy as np
+    import open3d as o3d
+
+    from nr_reloc.configtools import config_to_dict
+    from nr_reloc.datasets import open_sequence
+    from nr_reloc.evaluation import summary_markdown
+
+    scene, scene_section = load_or_fuse_scene(args.map_dir, args.data, args.n_map)
+    query_idx = list(range(args.query_start, args.query_stop, args.query_step))
+    queries = open_sequence(str(args.data), indices=query_idx)
+    report, setup_s, bcfg, cfg = measure_baseline(scene, queries, args.config, out_dir=WORK / "baseline_7scenes_eval")
+    s = report.summary_dict()
+    cmd = "scripts/env.sh nice -n 10 python bench/bench_baseline.py" + (f" --config {args.config}" if args.config else "")
+    out = {
+        "method": "Open3D FPFH + RANSAC global registration, then the pipeline's PoseRefiner",
+        "dataset": "7-Scenes redkitchen seq-01",
+        "map_frames": [0, args.n_map - 1],
+        "query_frames": {"start": args.query_start, "stop": args.query_stop, "step": args.query_step, "n": len(query_idx)},
+        **{k: s[k] for k in (
+            "pose_5cm5deg", "dcre_005", "dcre_015", "outlier_05", "na", "score",
+            "median_translation_m", "median_rotation_deg", "median_dcre", "n_success",
+        )},
+        "n_frames": s["n_with_ground_truth"],
+        "n_pose_5cm5deg": int(round(s["pose_5cm5deg"] * s["n_with_ground_truth"])),
+        "median_ms": s["median_ms"],
+        "dcre_depth": s["dcre_depth"],
+        "baseline_setup_s": round(setup_s, 2),
+        "config": {"baseline": config_to_dict(bcfg), "refine": config_to_dict(cfg.refine), "use_refinement": cfg.use_refinement},
+        "scene_model": {k: scene_section.get(k) for k in ("n_points", "n_frames_fused", "fuse_seconds", "config")},
+        "failure_reasons": _reasons(report),
+        "accepted_outside_5cm5deg": [
+            {"frame_id": r.frame_id, "translation_m": round(r.errors.translation_m, 4), "rotation_deg": round(r.errors.rotation_deg, 3),
+             "dcre": round(r.errors.dcre, 4), "fitness": round(r.fitness, 3)}
+            for r in report.records
+            if r.success and r.errors is not None and not (r.errors.translation_m < 0.05 and r.errors.rotation_deg < 5)
+        ],
+        "machine": {
+            "platform": platform.platform(), "cpus": os.cpu_count(), "open3d": o3d.__version__,
+            "numpy": np.__version__,
+            "note": "2-core machine shared with other developers' jobs during the measurement (run under nice -n 10)",
+        },
+        "command": cmd,
+    }
+    args.out.mkdir(parents=True, exist_ok=True)
+    jpath = args.out / "baseline_7scenes.json"
+    jpath.write_text(json.dumps(out, indent=2) + "\n")
+    ms = s["median_ms"]
+    md = [
+        "# Baseline: FPFH + RANSAC global registration + refinement, 7-Scenes redkitchen",
+        "",
+        f"Map frames 0-{args.n_map - 1} (TSDF scene model), queries every {args.query_step}th frame of "
+        f"{args.query_start}-{args.query_stop - 1} ({len(query_idx)} frames). DCRE from depth rendered from the scene model "
+        "at the ground-truth pose. Times: median over the query frames on a 2-core machine shared with other jobs.",
+        "",
+        summary_markdown({"baseline": s}).rstrip(),
+        "",
+        "| stage | median ms |",
+        "|---|---|",
+        *[f"| {k} | {v:.0f} |" for k, v in ms.items() if k != "wall"],
+        "",
+        f"Reproduce: `{cmd}`",
+        "",
+    ]
+    (args.out / "baseline_7scenes.md").write_text("\n".join(md))
+    print(summary_markdown({"baseline": s}))
+    print("median ms:", {k: round(v) for k, v in ms.items()})
+    print(f"wrote {jpath} and {args.out / 'baseline_7scenes.md'}")
+    print(f"reproduce: {cmd}")
+    return 0
+
+
+def _reasons(report) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for r in report.records:
+        if not r.success:
+            key = r.reason.split("(")[0].strip()[:80]
+            out[key] = out.get(key, 0) + 1
+    return out
+
+
+if __name__ == "__main__":
+    sys.exit(main())
