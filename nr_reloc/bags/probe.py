@@ -3,8 +3,9 @@
 Run as ``python -m nr_reloc.bags.probe TOPIC:TYPE [TOPIC:TYPE ...] --count N --timeout S``; prints
 one JSON object: per topic the number of messages, their header stamps (ns), receive times
 (``time.monotonic`` s) and a CRC32 of each serialized message. Subscriptions are raw (serialized
-bytes, nothing decoded), reliable, keep-last ``--depth``. It exits when the first topic has received
-``--count`` messages (0 = no target), after ``--idle`` seconds without a message once something
+bytes, nothing decoded), reliable, keep-last ``--depth``. It exits ``--drain`` seconds after the first
+topic has received ``--count`` messages (0 = no target; the drain lets the other topics' last
+messages of the same frames arrive), after ``--idle`` seconds without a message once something
 arrived, or at ``--timeout``.
 """
 
@@ -23,6 +24,7 @@ def main(argv=None) -> int:
     ap.add_argument("--count", type=int, default=0, help="stop once the first topic has this many messages")
     ap.add_argument("--timeout", type=float, default=30.0, help="give up after this many seconds")
     ap.add_argument("--idle", type=float, default=3.0, help="stop after this long without messages, once some arrived")
+    ap.add_argument("--drain", type=float, default=0.5, help="keep receiving this long after --count is reached")
     ap.add_argument("--depth", type=int, default=10, help="subscription queue depth")
     ap.add_argument("--ready-file", help="touch this file once the subscriptions exist")
     args = ap.parse_args(argv)
@@ -64,6 +66,9 @@ def main(argv=None) -> int:
         while time.monotonic() - t0 < args.timeout:
             rclpy.spin_once(node, timeout_sec=0.05)
             if args.count and len(rec[first_topic]["stamps"]) >= args.count:
+                t_end = time.monotonic() + args.drain
+                while time.monotonic() < t_end:
+                    rclpy.spin_once(node, timeout_sec=0.05)
                 break
             if last[0] is not None and time.monotonic() - last[0] > args.idle:
                 break

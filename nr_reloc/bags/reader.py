@@ -147,6 +147,34 @@ class BagSequence(IndexedFileSequence):
 
     # -- helpers -------------------------------------------------------------------------------
 
+    def _shared_reader(self):
+        """The reader kept open for frame access (opening parses metadata.yaml: ~0.2 s per bag).
+
+        Re-opened in a forked child so processes never share a file position.
+        """
+        cached = getattr(self, "_reader_cache", None)
+        if cached is None or cached[0] != os.getpid():
+            self._reader_cache = (os.getpid(), self._open().reader)
+        return self._reader_cache[1]
+
+    def close(self) -> None:
+        """Close the bag file kept open for frame access (reopened on the next access)."""
+        cached = getattr(self, "_reader_cache", None)
+        self._reader_cache = None
+        if cached is not None and cached[0] == os.getpid():
+            cached[1].close()
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state["_reader_cache"] = None
+        return state
+
     def _open(self):
         from rosbags.rosbag2 import Reader
 
@@ -214,16 +242,16 @@ class BagSequence(IndexedFileSequence):
     def _load(self, r: _Record) -> Frame:
         lo, hi = min(r.color_t, r.depth_t), max(r.color_t, r.depth_t) + 1
         color_msg = depth_msg = None
-        with self._open() as reader:
-            conns = [self._conns["color"], self._conns["depth"]]
-            for conn, log_t, raw in self._guard(lambda: reader.messages(connections=conns, start=lo, stop=hi)):
-                is_color = conn.topic == self.layout.color
-                if log_t != (r.color_t if is_color else r.depth_t) or len(raw) < 12:
-                    continue
-                if is_color and color_msg is None and header_stamp_ns(raw) == r.stamp_ns:
-                    color_msg = self._deserialize(raw, IMAGE_TYPE)
-                elif not is_color and depth_msg is None:
-                    depth_msg = self._deserialize(raw, IMAGE_TYPE)
+        reader = self._shared_reader()
+        conns = [self._conns["color"], self._conns["depth"]]
+        for conn, log_t, raw in self._guard(lambda: reader.messages(connections=conns, start=lo, stop=hi)):
+            is_color = conn.topic == self.layout.color
+            if log_t != (r.color_t if is_color else r.depth_t) or len(raw) < 12:
+                continue
+            if is_color and color_msg is None and header_stamp_ns(raw) == r.stamp_ns:
+                color_msg = self._deserialize(raw, IMAGE_TYPE)
+            elif not is_color and depth_msg is None:
+                depth_msg = self._deserialize(raw, IMAGE_TYPE)
         if color_msg is None or depth_msg is None:
             raise BagError(f"bag {self.root}: the images of {r.frame_id} could not be read back (truncated or corrupt?)")
         color = self._decode_color(color_msg)
