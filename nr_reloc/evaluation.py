@@ -363,7 +363,7 @@ def plot_trajectory(report: EvaluationReport, path: str | os.PathLike) -> Path:
     ax.set_xlabel("m")
     ax.set_ylabel("m")
     n_ok = sum(r.success for r in report.records)
-    ax.set_title(f"{report.method} on {report.sequence}: {n_ok}/{len(report.records)} frames localized")
+    ax.set_title(f"{report.method} on {report.sequence}:\n{n_ok}/{len(report.records)} frames localized", fontsize=9)
     ax.grid(True, alpha=0.3)
     if ax.get_legend_handles_labels()[0]:
         ax.legend(loc="best", fontsize=8)

@@ -94,3 +94,18 @@ def test_eval_cli_user_errors_are_one_line(seq_and_map, tmp_path, capsys):
     bad.write_text("baseline:\n  voxel: 0.1\n")
     assert main(["eval", str(map_dir), str(seq), "--frames", "8", "--method", "baseline", "--config", str(bad)]) == 1
     assert "unknown key" in capsys.readouterr().err
+
+
+def test_eval_cli_reads_a_converted_bag(seq_and_map, tmp_path):
+    from nr_reloc.bags.convert import convert_7scenes
+
+    seq, map_dir = seq_and_map
+    bag = tmp_path / "query_bag"
+    convert_7scenes(seq, bag, indices=[8, 9])
+    out = tmp_path / "out"
+    rc = main(["eval", str(map_dir), "--bag", str(bag), "--frames", "1", "--method", "baseline", "--out", str(out), "--no-progress"])
+    assert rc == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["n_frames"] == 1 and s["n_with_ground_truth"] == 1  # ground truth read from the bag's pose topic
+    rows = list(csv.DictReader(open(out / "frames.csv")))
+    assert len(rows) == 1 and rows[0]["has_ground_truth"] == "1"
