@@ -184,16 +184,26 @@ class GlobalRegistrationBaseline:
             pcd.orient_normals_towards_camera_location(np.zeros(3))
         return pcd
 
-    def register(self, pcd) -> tuple[np.ndarray, float, int]:
-        """FPFH + RANSAC of a query cloud (camera frame) to the scene: (T_world_cam, fitness, n_inliers)."""
+    def describe(self, pcd) -> np.ndarray:
+        """(N, 33) float32 FPFH features of a query cloud from :meth:`query_cloud`."""
+        o3d = _o3d()
+        c = self.config
+        fpfh = o3d.pipelines.registration.compute_fpfh_feature(
+            pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=c.feature_radius * c.voxel_size, max_nn=c.feature_max_nn)
+        )
+        return np.asarray(fpfh.data).T.astype(np.float32)
+
+    def register(self, pcd, feats: np.ndarray | None = None) -> tuple[np.ndarray, float, int]:
+        """FPFH + RANSAC of a query cloud (camera frame) to the scene: (T_world_cam (4, 4), fitness, n_inliers).
+
+        ``feats``: the cloud's features from :meth:`describe` (computed when None).
+        """
         o3d = _o3d()
         reg = o3d.pipelines.registration
         c = self.config
         v = c.voxel_size
-        fpfh = reg.compute_fpfh_feature(
-            pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=c.feature_radius * v, max_nn=c.feature_max_nn)
-        )
-        feats = np.asarray(fpfh.data).T.astype(np.float32)
+        if feats is None:
+            feats = self.describe(pcd)
         # Nearest scene feature for every query point: the correspondences Open3D's feature
         # matching would find, but against a KD-tree built once instead of on every call.
         _, nn = self._feature_tree.query(feats, k=1, workers=c.threads)
@@ -224,9 +234,10 @@ class GlobalRegistrationBaseline:
                 False, f"too little valid depth: {n} points at {self.config.voxel_size} m voxels "
                 f"(need {self.config.min_points})", timings_ms=timings,
             )
+        feats = self.describe(pcd)
         t1 = time.perf_counter()
         timings["features"] = (t1 - t0) * 1e3
-        T, ransac_fitness, _ = self.register(pcd)
+        T, ransac_fitness, _ = self.register(pcd, feats)
         t2 = time.perf_counter()
         timings["registration"] = (t2 - t1) * 1e3
         covariance = None
