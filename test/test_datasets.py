@@ -318,3 +318,21 @@ def test_rio10_real_metadata(rio10_meta_dir):
         ds.split_of("seq99_01")
     with pytest.raises(DatasetError, match="does not exist"):
         ds.sequence("seq01_01")
+
+
+def test_rio10_fixture_with_synthetic_room(tmp_path):
+    write_rio10_scene(tmp_path, n_frames=3, scale=0.1, content="synthetic", inf_pose_frames=(1,))
+    ds = Rio10Dataset(tmp_path)
+    train, val = list(ds.sequence("seq01_01")), list(ds.sequence("seq01_02"))
+    assert [f.has_pose for f in val] == [True, False, True]
+    assert not any(f.has_pose for f in ds.sequence("seq01_03"))
+    f = train[0]
+    assert f.color.shape == (96, 54, 3) and (f.depth > 0).mean() > 0.9 and f.color.std() > 10
+    # Depth is written in millimetres: the loader gives the rendered depth back to 0.5 mm.
+    from nr_reloc.datasets.synthetic import SyntheticRoom
+
+    room = SyntheticRoom(0)
+    _, depth = room.render(f.T_world_cam, f.intrinsics)
+    np.testing.assert_allclose(f.depth, depth, atol=0.0005 + 1e-6)
+    with pytest.raises(ValueError, match="content must be"):
+        write_rio10_scene(tmp_path / "x", content="nope")

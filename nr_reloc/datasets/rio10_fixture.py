@@ -3,8 +3,11 @@
 :func:`write_rio10_scene` writes ``<root>/seqNN/seqNN_MM/frame-XXXXXX.{color.jpg,depth.png,
 rendered.depth.png,pose.txt}``, ``<root>/intrinsics.txt`` and ``<root>/metadata.json`` (see
 :mod:`nr_reloc.datasets.rio10`). Frames come from the caller (e.g. the synthetic room renderer) or,
-by default, from :func:`box_room_frames`: a textured box-shaped room rendered analytically along a
-smooth seeded trajectory, so depth of different frames is geometrically consistent.
+generated: ``content="box"`` (default, fast, no Open3D) renders :func:`box_room_frames`, a textured
+box-shaped room rendered analytically along a smooth seeded trajectory, so depth of different
+frames is geometrically consistent; ``content="synthetic"`` renders the procedural furnished room of
+:mod:`nr_reloc.datasets.synthetic`: the mapped room in the train sequence ``_01`` and the changed
+room (moved/removed/added objects, a person) in the val and test sequences, as in RIO-10.
 
 Conventions copied from RIO-10: portrait images (540x960 at ``scale=1``; tests use a smaller
 ``scale``), uint16 millimetre depth, camera-to-world pose files, ``INF`` pose files for frames
@@ -88,6 +91,21 @@ def box_room_frames(n_frames: int, intr: Intrinsics, seed: int = 0, name: str = 
     return frames
 
 
+def synthetic_room_frames(names: Sequence[str], n_frames: int, intr: Intrinsics, seed: int = 0) -> dict[str, list[Frame]]:
+    """Frames of the synthetic furnished room: the first name gets the mapped room along the mapping
+    loop, the others the changed room along the query loop (each test sequence starting further on)."""
+    from nr_reloc.datasets.synthetic import SyntheticRoom
+
+    room = SyntheticRoom(seed)
+    out = {}
+    for k, nm in enumerate(names):
+        changed = k > 0
+        poses = room.trajectory(n_frames, query=changed)
+        poses = np.roll(poses, -(k - 1) * max(1, n_frames // 4), axis=0) if k > 1 else poses
+        out[nm] = [room.render_frame(T, intr, changed, frame_id=f"{nm}/frame-{i:06d}", timestamp=i / 30.0) for i, T in enumerate(poses)]
+    return out
+
+
 def write_rio10_sequence(
     seq_dir: str | os.PathLike,
     frames: Iterable[Frame],
@@ -127,6 +145,7 @@ def write_rio10_scene(
     inf_pose_frames: Sequence[int] = (2,),
     frames: Mapping[str, Sequence[Frame]] | None = None,
     seed: int = 0,
+    content: str = "box",
 ) -> Path:
     """Write one RIO-10-layout scene: ``seqNN_01`` (train), ``seqNN_02`` (val), ``seqNN_03``... (test).
 
@@ -139,7 +158,8 @@ def write_rio10_scene(
         inf_pose_frames: positions whose pose file holds INF in the train and val sequences.
         frames: optional ``{"seqNN_MM": frames}`` to write instead of the generated box room; its
             keys then define the sequences (``_01`` train, ``_02`` val, others test).
-        seed: seed of the generated trajectories and textures.
+        seed: seed of the generated trajectories and textures (or of the synthetic room).
+        content: ``"box"`` or ``"synthetic"`` (see the module docstring); ignored with ``frames``.
     Returns:
         ``root``.
     """
@@ -149,7 +169,12 @@ def write_rio10_scene(
     if frames is None:
         intr = rio10_intrinsics(scale)
         names = [f"{sname}_{m:02d}" for m in range(1, 3 + n_test_sequences)]
-        frames = {nm: box_room_frames(n_frames, intr, seed=seed * 1000 + k) for k, nm in enumerate(names)}
+        if content == "box":
+            frames = {nm: box_room_frames(n_frames, intr, seed=seed * 1000 + k) for k, nm in enumerate(names)}
+        elif content == "synthetic":
+            frames = synthetic_room_frames(names, n_frames, intr, seed)
+        else:
+            raise ValueError(f"content must be 'box' or 'synthetic', got {content!r}")
     names = sorted(frames)
     for nm in names:
         is_test = not nm.endswith(("_01", "_02"))
