@@ -29,7 +29,7 @@ from scipy.spatial import cKDTree
 
 from nr_reloc.camera import Intrinsics, backproject_pixels
 from nr_reloc.configtools import config_from_dict
-from nr_reloc.geometry import transform_points
+from nr_reloc.geometry import project_to_so3, transform_points
 from nr_reloc.ransac import twist_covariance_to_ros
 
 RenderDepthFn = Callable[[np.ndarray, Intrinsics], np.ndarray]
@@ -52,8 +52,11 @@ class PoseRefinerConfig:
         min_frame_points: fewer valid frame points than this fails refinement.
         o3d_max_distances: Open3D correspondence distances, coarse to fine, metres.
         o3d_iterations: Open3D ICP iterations per stage (same length as o3d_max_distances).
-        o3d_crop_margin: the Open3D target is cropped to the frame's box under the initial pose
-            grown by this margin, metres (0 = whole map); must exceed the initial pose error.
+        o3d_target_voxels: voxel size of the map used as the target of each Open3D stage, metres
+            (coarse stages need no fine map; the target's KD-tree is rebuilt on every call).
+        o3d_crop_margin: the first stage's target is cropped to the frame's box under the
+            initial pose grown by this margin, metres (0 = whole map; must exceed the initial
+            pose error); later stages crop to twice the previous stage's distance.
         kiss_voxel_sizes: kiss-icp voxel map sizes per stage, metres.
         kiss_max_distances: kiss-icp correspondence distances per stage, metres.
         kiss_kernels: kiss-icp robust kernel scales per stage, metres.
@@ -81,6 +84,7 @@ class PoseRefinerConfig:
     min_frame_points: int = 100
     o3d_max_distances: tuple[float, ...] = (0.15, 0.06, 0.025)
     o3d_iterations: tuple[int, ...] = (15, 15, 20)
+    o3d_target_voxels: tuple[float, ...] = (0.05, 0.03, 0.015)
     o3d_crop_margin: float = 0.3
     kiss_voxel_sizes: tuple[float, ...] = (0.3, 0.1, 0.04)
     kiss_max_distances: tuple[float, ...] = (0.3, 0.1, 0.04)
@@ -99,8 +103,8 @@ class PoseRefinerConfig:
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
-        if len(self.o3d_max_distances) != len(self.o3d_iterations):
-            raise ValueError("o3d_max_distances and o3d_iterations must have the same length")
+        if not (len(self.o3d_max_distances) == len(self.o3d_iterations) == len(self.o3d_target_voxels)):
+            raise ValueError("o3d_max_distances, o3d_iterations and o3d_target_voxels must have the same length")
         if not (len(self.kiss_voxel_sizes) == len(self.kiss_max_distances) == len(self.kiss_kernels)):
             raise ValueError("kiss_voxel_sizes, kiss_max_distances and kiss_kernels must have the same length")
         if self.n_candidates < 1 or self.depth_stride < 1:
@@ -148,16 +152,18 @@ def voxel_downsample(points: np.ndarray, voxel: float, normals: np.ndarray | Non
     """Mean of the points in each voxel of size ``voxel`` metres; (N,3) -> (M,3) (normals averaged too)."""
     if voxel <= 0 or len(points) == 0:
         return points, normals
-    keys = np.floor(points / voxel).astype(np.int64)
-    _, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    cell = np.floor(points / voxel).astype(np.int64)
+    cell -= cell.min(axis=0)
+    dims = cell.max(axis=0) + 1
+    # One int64 key per voxel: a 1-D unique is much faster than unique over rows.
+    keys = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
+    _, inv, counts = np.unique(keys, return_inverse=True, return_counts=True)
     inv = inv.reshape(-1)
-    out = np.zeros((len(counts), 3))
-    np.add.at(out, inv, points)
+    out = np.stack([np.bincount(inv, weights=points[:, i], minlength=len(counts)) for i in range(3)], axis=1)
     out /= counts[:, None]
     if normals is None:
         return out.astype(points.dtype), None
-    nout = np.zeros((len(counts), 3))
-    np.add.at(nout, inv, normals)
+    nout = np.stack([np.bincount(inv, weights=normals[:, i], minlength=len(counts)) for i in range(3)], axis=1)
     nout /= np.maximum(np.linalg.norm(nout, axis=1, keepdims=True), 1e-12)
     return out.astype(points.dtype), nout.astype(np.float32)
 
@@ -199,7 +205,7 @@ class PoseRefiner:
         self.map_points, self.map_normals = voxel_downsample(pts, self.config.map_voxel_size, nrm)
         self.render_depth_fn = render_depth_fn
         self._tree = cKDTree(self.map_points)
-        self._o3d_target = None
+        self._o3d_targets: list[tuple[np.ndarray, np.ndarray]] | None = None
         self._kiss_maps = None
 
     @classmethod
@@ -208,41 +214,49 @@ class PoseRefiner:
         return cls(scene.points, getattr(scene, "normals", None), getattr(scene, "render_depth", None), config)
 
     # ------------------------------------------------------------------ backends
-    def _open3d_target(self):
-        if self._o3d_target is None:
-            import open3d as o3d
+    def _open3d_targets(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """(points, normals) of the map at each Open3D stage's voxel size (built once)."""
+        if self._o3d_targets is None:
+            if self.map_normals is None:
+                import open3d as o3d
 
-            pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.map_points))
-            if self.map_normals is not None:
-                pc.normals = o3d.utility.Vector3dVector(self.map_normals.astype(np.float64))
-            else:
+                pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.map_points))
                 pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.05, max_nn=30))
                 self.map_normals = np.asarray(pc.normals).astype(np.float32)
-            self._o3d_target = pc
-        return self._o3d_target
+            self._o3d_targets = []
+            for voxel in self.config.o3d_target_voxels:
+                if voxel > self.config.map_voxel_size:
+                    p, n = voxel_downsample(self.map_points, float(voxel), self.map_normals)
+                else:
+                    p, n = self.map_points, self.map_normals
+                self._o3d_targets.append((np.ascontiguousarray(p, np.float64), np.ascontiguousarray(n, np.float64)))
+        return self._o3d_targets
 
     def _align_open3d(self, pts_cam: np.ndarray, T0: np.ndarray) -> np.ndarray:
         import open3d as o3d
 
         reg = o3d.pipelines.registration
-        target = self._open3d_target()
+        cfg = self.config
+        targets = self._open3d_targets()
         source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts_cam))
         T = np.asarray(T0, np.float64).copy()
-        if self.config.o3d_crop_margin > 0:
-            # Open3D rebuilds the target's KD-tree on every call: hand it only the part of the
-            # map near the frame (its box under the initial pose, plus a margin).
-            q = transform_points(T, pts_cam)
-            lo = q.min(axis=0) - self.config.o3d_crop_margin
-            hi = q.max(axis=0) + self.config.o3d_crop_margin
-            keep = np.all((self.map_points >= lo) & (self.map_points <= hi), axis=1)
-            if keep.sum() >= 3:
-                target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.map_points[keep]))
-                target.normals = o3d.utility.Vector3dVector(self.map_normals[keep].astype(np.float64))
-        for dist, iters in zip(self.config.o3d_max_distances, self.config.o3d_iterations):
+        margin = cfg.o3d_crop_margin
+        for (tp, tn), dist, iters in zip(targets, cfg.o3d_max_distances, cfg.o3d_iterations):
+            if margin > 0:
+                # Open3D rebuilds the target's KD-tree on every call: hand it only the part of
+                # the map near the frame (its box under the current pose, plus a margin).
+                q = transform_points(T, pts_cam)
+                keep = np.all((tp >= q.min(axis=0) - margin) & (tp <= q.max(axis=0) + margin), axis=1)
+                if keep.sum() >= 3:
+                    tp, tn = tp[keep], tn[keep]
+            target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(tp))
+            target.normals = o3d.utility.Vector3dVector(tn)
             res = reg.registration_icp(
                 source, target, float(dist), T, reg.TransformationEstimationPointToPlane(), reg.ICPConvergenceCriteria(max_iteration=int(iters))
             )
             T = np.asarray(res.transformation).copy()
+            # Later stages start close to the result: a margin of twice this stage's reach suffices.
+            margin = 2.0 * float(dist) if margin > 0 else 0.0
         return T
 
     def _kiss(self):
@@ -270,6 +284,11 @@ class PoseRefiner:
     def align(self, pts_cam: np.ndarray, T0: np.ndarray, backend: str | None = None) -> np.ndarray:
         """ICP of camera-frame points (N,3) from initial T_world_cam ``T0`` with the chosen backend."""
         b = backend or self.config.backend
+        # Recorded poses are often orthonormal only to ~1e-4; kiss-icp (Sophus) aborts the
+        # process on such a rotation, so every initial guess is projected onto SO(3) first.
+        T0 = np.asarray(T0, np.float64).copy()
+        T0[:3, :3] = project_to_so3(T0[:3, :3])
+        T0[3] = (0.0, 0.0, 0.0, 1.0)
         if b == "open3d":
             return self._align_open3d(pts_cam, T0)
         if b == "kiss":
@@ -316,7 +335,7 @@ class PoseRefiner:
     def covariance(self, pts_cam: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
         """ROS-order (6,6) pose covariance from the point-to-plane Gauss-Newton Hessian at the pose."""
         if self.map_normals is None:
-            self._open3d_target()
+            self._open3d_targets()
         q = transform_points(T_world_cam, pts_cam)
         d, idx = self._tree.query(q, k=1, distance_upper_bound=self.config.fitness_distance, workers=self.config.n_threads)
         ok = np.isfinite(d)

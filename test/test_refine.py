@@ -38,6 +38,17 @@ def test_refinement_converges_from_10cm_5deg(room, view, backend):
     assert np.all(np.sqrt(np.diag(cov)) < 0.01)
 
 
+def test_slightly_non_orthonormal_initial_guesses_are_accepted(room, view):
+    """Recorded poses are orthonormal to ~1e-4 only; kiss-icp would abort the process on them."""
+    T, frame = view
+    T0 = perturb(T, 0.05, 2.0, np.random.default_rng(3))
+    T0[:3, :3] *= 0.9997
+    for backend in ("kiss", "open3d"):
+        refiner = PoseRefiner(room.points, room.normals, room.render_depth, PoseRefinerConfig(backend=backend))
+        res = refiner.refine(frame.depth, frame.intrinsics, T0[None])
+        assert res.success and translation_error_m(res.T_world_cam, T) < 0.01
+
+
 def test_refinement_keeps_the_candidate_whose_depth_agrees(room, view):
     T, frame = view
     refiner = PoseRefiner(room.points, room.normals, room.render_depth, PoseRefinerConfig(n_candidates=3))
@@ -104,5 +115,7 @@ def test_config_validation():
         PoseRefinerConfig.from_dict({"backend": "icp9000"})
     with pytest.raises(ConfigError, match="unknown key"):
         PoseRefinerConfig.from_dict({"fitnes_distance": 0.1})
-    cfg = PoseRefinerConfig.from_dict({"o3d_max_distances": [0.1, 0.05], "o3d_iterations": [10, 10]})
+    cfg = PoseRefinerConfig.from_dict({"o3d_max_distances": [0.1, 0.05], "o3d_iterations": [10, 10], "o3d_target_voxels": [0.03, 0.015]})
+    with pytest.raises(ConfigError, match="same length"):
+        PoseRefinerConfig.from_dict({"o3d_max_distances": [0.1, 0.05]})
     assert cfg.o3d_max_distances == (0.1, 0.05)

@@ -1,0 +1,172 @@
+"""Pose solving downstream of routing on 7-Scenes redkitchen, with a ground-truth oracle router.
+
+What it measures: leaf-mode fitting time for a whole room, and how well leaf modes + preemptive
+RANSAC + refinement recover the pose when routing is right for a known share of the queries. The
+routing stage is an oracle (leaf from the ground-truth pose and the space partition tree); a chosen
+fraction of queries is misrouted to random leaves on purpose, and the other top-k leaves are random.
+It is an upper bound for the downstream stages, not a figure of the neural router.
+
+Map: TSDF scene model of frames 0-599 (cached in bench/work/map_7scenes, shared with
+bench_baseline.py), tree nr_reloc.partition defaults, leaf points from every 10th mapping frame at
+every 4th pixel. Queries: every 10th frame of 600-999.
+
+Writes bench/results/pose_solver_oracle.json and .md.
+Usage: nice -n 10 scripts/env.sh python bench/bench_pose_solver_oracle.py [--misroute 0.3] [--frames 40]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+DEFAULT_DATA = ROOT.parent / "shared" / "data" / "7scenes_redkitchen_seq01"
+RESULTS = ROOT / "bench" / "results"
+WORK = ROOT / "bench" / "work"
+
+
+class GroundTruthOracleRouter:
+    """Routes query pixels with the ground-truth pose: true leaf first for (1 - misroute) of them."""
+
+    def __init__(self, tree, nonempty_leaves: np.ndarray, misroute: float, stride: int = 4):
+        self.tree = tree
+        self.nonempty = nonempty_leaves
+        self.misroute = misroute
+        self.stride = stride
+
+    def route(self, frame, n_queries=1024, top_k=4, rng=None):
+        from nr_reloc.camera import backproject_pixels
+        from nr_reloc.geometry import transform_points
+
+        t0 = time.perf_counter()
+        rng = rng or np.random.default_rng(0)
+        s = self.stride
+        sub = frame.depth[::s, ::s]
+        v, u = np.nonzero(sub > 0)
+        pick = np.sort(rng.choice(len(u), min(n_queries, len(u)), replace=False))
+        uv = np.stack([u[pick] * s, v[pick] * s], 1)
+        pc = backproject_pixels(uv, frame.depth[uv[:, 1], uv[:, 0]], frame.intrinsics)
+        leaf = self.tree.labels(transform_points(frame.T_world_cam, pc))[:, -1]
+        q = len(pc)
+        ids = self.nonempty[rng.integers(0, len(self.nonempty), (q, top_k))]
+        right = (rng.random(q) >= self.misroute) & (leaf >= 0)
+        ids[right, 0] = leaf[right]
+        probs = np.tile(np.array([0.6, 0.2, 0.1, 0.1][:top_k], np.float32), (q, 1))
+        return SimpleNamespace(pixels=uv, points_cam=pc.astype(np.float32), colors=frame.color[uv[:, 1], uv[:, 0]],
+                               leaf_ids=ids, leaf_probs=probs, inlier_mask=np.ones(q, bool),
+                               timings_ms={"total": (time.perf_counter() - t0) * 1e3})
+
+
+def leaf_points(data: Path, stride_frames: int = 10, stride_px: int = 4):
+    from nr_reloc.camera import backproject
+    from nr_reloc.datasets import open_sequence
+    from nr_reloc.geometry import transform_points
+
+    seq = open_sequence(str(data), indices=range(0, 600, stride_frames))
+    out = []
+    for f in seq:
+        p = backproject(f.depth, f.intrinsics)[::stride_px, ::stride_px].reshape(-1, 3)
+        p = p[p[:, 2] > 0]
+        out.append(transform_points(f.T_world_cam, p.astype(np.float64)))
+    return np.concatenate(out)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", default=str(DEFAULT_DATA))
+    ap.add_argument("--map-dir", default=str(WORK / "map_7scenes"))
+    ap.add_argument("--frames", type=int, default=40)
+    ap.add_argument("--misroute", type=float, default=0.3, help="fraction of queries sent to a random leaf")
+    args = ap.parse_args()
+
+    from bench_baseline import load_or_fuse_scene
+
+    from nr_reloc.datasets import open_sequence
+    from nr_reloc.geometry import rotation_error_deg, translation_error_m
+    from nr_reloc.leaves import LeafModes
+    from nr_reloc.partition import SpacePartitionTree, TreeConfig
+    from nr_reloc.pipeline import Relocalizer, RelocalizerConfig
+
+    scene, _ = load_or_fuse_scene(Path(args.map_dir), Path(args.data), 600)
+    tree = SpacePartitionTree.build(scene.points, TreeConfig())
+    pts = leaf_points(Path(args.data))
+    labels = tree.labels(pts)[:, -1]
+    t0 = time.perf_counter()
+    leaves = LeafModes.fit(pts, labels, n_leaves=tree.n_nodes)
+    fit_s = time.perf_counter() - t0
+    counts = leaves.modes_per_leaf_count[tree.leaves]
+    print(f"leaf modes: {len(pts)} points, {int((counts > 0).sum())} leaves with modes, {leaves.n_modes} modes, "
+          f"{int(leaves.uninformative.sum())} uninformative, {fit_s:.1f} s", flush=True)
+    nonempty = np.flatnonzero(leaves.modes_per_leaf_count > 0)
+    router = GroundTruthOracleRouter(tree, nonempty, args.misroute)
+
+    seq = open_sequence(args.data, indices=list(range(600, 1000, 10))[: args.frames])
+    frames = [seq[i] for i in range(len(seq))]
+    rows = {}
+    for name, cfg in (("full", RelocalizerConfig()), ("without refinement", RelocalizerConfig.from_dict({"use_refinement": False}))):
+        reloc = Relocalizer(scene, router, leaves, cfg)
+        ok, wrong, te, re, tm = 0, 0, [], [], {k: [] for k in ("routing", "ransac", "refine", "total")}
+        for f in frames:
+            r = reloc.relocalize(f)
+            for k in tm:
+                tm[k].append(r.timings_ms.get(k, 0.0))
+            if r.T_world_cam is None:
+                continue
+            t_err, r_err = translation_error_m(r.T_world_cam, f.T_world_cam), rotation_error_deg(r.T_world_cam, f.T_world_cam)
+            good = t_err < 0.05 and r_err < 5.0
+            ok += int(r.success and good)
+            wrong += int(r.success and not good)
+            if r.success:
+                te.append(t_err)
+                re.append(r_err)
+        rows[name] = {
+            "pose_5cm5deg": ok / len(frames), "accepted_wrong": wrong / len(frames),
+            "median_trans_cm": float(np.median(te) * 100) if te else None, "median_rot_deg": float(np.median(re)) if re else None,
+            "median_ms": {k: float(np.median(v)) for k, v in tm.items()},
+        }
+        print(name, rows[name], flush=True)
+
+    cmd = "nice -n 10 scripts/env.sh python bench/bench_pose_solver_oracle.py" + (f" --misroute {args.misroute}" if args.misroute != 0.3 else "") + (f" --frames {args.frames}" if args.frames != 40 else "")
+    out = {
+        "frames": len(frames), "misroute": args.misroute,
+        "tree": {"levels": tree.levels, "branching": tree.branching, "n_leaves": int(len(tree.leaves))},
+        "leaf_modes": {"points": int(len(pts)), "leaves_with_modes": int((counts > 0).sum()), "modes": int(leaves.n_modes),
+                       "uninformative": int(leaves.uninformative.sum()), "fit_s": fit_s},
+        "results": rows, "command": cmd, "machine": f"{platform.machine()}, 2 cores shared with other jobs during the run",
+    }
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    (RESULTS / "pose_solver_oracle.json").write_text(json.dumps(out, indent=2))
+    lm = out["leaf_modes"]
+    lines = [
+        "# Pose solving with an oracle router, 7-Scenes redkitchen",
+        "",
+        f"Routing replaced by the ground truth with {args.misroute:.0%} of the queries misrouted to random leaves (the other",
+        "top-k leaves random too): an upper bound for leaf modes + RANSAC + refinement, not a figure of the neural router.",
+        f"Tree {tree.levels} levels x {tree.branching}-way, {out['tree']['n_leaves']} leaves; leaf modes fitted on {lm['points']} points",
+        f"in {lm['fit_s']:.1f} s ({lm['leaves_with_modes']} leaves, {lm['modes']} modes, {lm['uninformative']} uninformative).",
+        "",
+        "| variant | frames | Pose(5cm,5deg) | accepted but wrong | median t (cm) | median r (deg) | routing ms | RANSAC ms | refine ms | total ms |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, r in rows.items():
+        ms = r["median_ms"]
+        tcm = "-" if r["median_trans_cm"] is None else f"{r['median_trans_cm']:.1f}"
+        rdg = "-" if r["median_rot_deg"] is None else f"{r['median_rot_deg']:.2f}"
+        lines.append(f"| {name} | {len(frames)} | {r['pose_5cm5deg']:.3f} | {r['accepted_wrong']:.3f} | {tcm} | {rdg} | {ms['routing']:.0f} | {ms['ransac']:.0f} | {ms['refine']:.0f} | {ms['total']:.0f} |")
+    lines += ["", f"Machine: {out['machine']}.", "", f"Reproduce: `{cmd}`", ""]
+    (RESULTS / "pose_solver_oracle.md").write_text("\n".join(lines))
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
