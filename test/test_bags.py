@@ -334,3 +334,18 @@ def test_replay_errors(tmp_path):
     assert r.returncode == 1 and "metadata.yaml is missing" in r.stderr and "Traceback" not in r.stderr
     r = subprocess.run([sys.executable, "-c", CLI, "replay", str(tmp_path), "--rate", "0"], capture_output=True, text=True, env=env, timeout=60)
     assert r.returncode == 1 and "rate must be > 0" in r.stderr
+
+
+def test_convert_wrong_layouts(rio10_root, tmp_path, capsys):
+    from test_datasets import write_seven_scenes
+
+    write_seven_scenes(tmp_path / "7s", n=2)
+    assert cli_main(["convert", "rio10", str(tmp_path / "7s"), "seq01_01", str(tmp_path / "a")]) == 1
+    assert "seq01/seq01_01 does not exist" in capsys.readouterr().err
+    assert cli_main(["convert", "7scenes", str(rio10_root), str(tmp_path / "b")]) == 1
+    assert "not a 7-Scenes sequence" in capsys.readouterr().err
+    assert cli_main(["convert", "tum", str(tmp_path / "7s"), str(tmp_path / "c")]) == 1
+    assert "rgb.txt is missing" in capsys.readouterr().err
+    assert cli_main(["convert", "rio10", str(rio10_root), "kitchen", str(tmp_path / "d")]) == 1
+    assert "look like 'seq01_02'" in capsys.readouterr().err
+    assert not any(p.name in "abcd" for p in tmp_path.iterdir())
