@@ -198,8 +198,16 @@ class BagPlayer:
                     time.sleep(target - now)
                 else:
                     self._stats.max_late_s = max(self._stats.max_late_s, now - target)
-                pubs[conn.topic].publish(bytes(raw))
+                if not node.context.ok():  # rclpy's SIGINT handler shut the context down: stop cleanly
+                    return self._stats
+                try:
+                    pubs[conn.topic].publish(bytes(raw))
+                except Exception:
+                    if node.context.ok():
+                        raise
+                    return self._stats
                 published[cfg.remap.get(conn.topic, conn.topic)] += 1
+                self._stats.seconds = time.perf_counter() - wall0
             loops += 1
             self._stats.loops = loops
             self._stats.seconds = time.perf_counter() - wall0
