@@ -64,9 +64,12 @@ class SceneModelConfig:
         depth_max_m: depth beyond this is ignored: Kinect-class noise grows with the square of
             the distance, and 7-Scenes' valid depth ends at about 3.5 m.
         frame_stride: fuse every ``frame_stride``-th frame of the sequence given. Consecutive
-            frames at 30 Hz overlap almost fully; 2 halves the fusion time at no measurable
-            loss of quality on 7-Scenes (see bench/results/scene_model.md).
-        block_resolution: voxels per edge of one sparse block (Open3D's default, 16).
+            frames at 30 Hz overlap almost fully: on 7-Scenes, 2 fuses in about half the time of 1
+            with the same depth error (8.7 vs 8.8 mm) and coverage 0.950 vs 0.956, while 4 loses
+            more coverage (0.939); see bench/results/scene_model.md.
+        block_resolution: voxels per edge of one sparse block. 8 (8 cm blocks at 1 cm voxels) wraps
+            the truncation band more tightly than Open3D's default 16: on 7-Scenes it halved the
+            fusion time and cut peak memory by a third at equal quality.
         initial_block_count: initial capacity of the block hash map; it grows on demand, and
             every reserved block costs ~80 KB, so this stays modest.
         min_weight: extraction keeps surface voxels whose fusion weight (number of frames that
@@ -79,7 +82,7 @@ class SceneModelConfig:
     depth_min_m: float = 0.1
     depth_max_m: float = 4.0
     frame_stride: int = 2
-    block_resolution: int = 16
+    block_resolution: int = 8
     initial_block_count: int = 1000
     min_weight: float = 2.0
     device: str = "CPU:0"
@@ -122,15 +125,13 @@ def pinhole_rays(T_world_cam: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
     """
     T = np.asarray(T_world_cam, dtype=np.float64)
     h, w = intrinsics.height, intrinsics.width
-    u = (np.arange(w, dtype=np.float64) - intrinsics.cx) / intrinsics.fx
-    v = (np.arange(h, dtype=np.float64) - intrinsics.cy) / intrinsics.fy
-    d_cam = np.empty((h, w, 3), dtype=np.float64)
-    d_cam[..., 0] = u[None, :]
-    d_cam[..., 1] = v[:, None]
-    d_cam[..., 2] = 1.0
+    R = T[:3, :3].astype(np.float32)
+    u = ((np.arange(w) - intrinsics.cx) / intrinsics.fx).astype(np.float32)
+    v = ((np.arange(h) - intrinsics.cy) / intrinsics.fy).astype(np.float32)
     rays = np.empty((h, w, 6), dtype=np.float32)
     rays[..., :3] = T[:3, 3]
-    rays[..., 3:] = d_cam @ T[:3, :3].T
+    # R @ (u, v, 1) = u * R[:, 0] + v * R[:, 1] + R[:, 2], as two broadcasts.
+    rays[..., 3:] = (u[:, None] * R[:, 0])[None, :, :] + (v[:, None] * R[:, 1])[:, None, :] + R[:, 2]
     return rays
 
 

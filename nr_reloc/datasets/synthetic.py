@@ -625,7 +625,7 @@ def paste_occluders(frame: Frame, rng: np.random.Generator | int, coverage: tupl
     intr = frame.intrinsics
     rays = pinhole_rays(np.eye(4), intr).reshape(-1, 6)
     # A coarse grid of every 4th pixel for the scale search; the final check is at full resolution.
-    step = 4 if min(intr.width, intr.height) >= 64 else 1
+    step = 4 if min(intr.width, intr.height) >= 64 and (depth[::4, ::4] > 0).sum() >= 100 else 1
     coarse = pinhole_rays(np.eye(4), intr)[::step, ::step].reshape(-1, 6)
     d_coarse = depth[::step, ::step].reshape(-1)
     v_coarse = d_coarse > 0
