@@ -336,3 +336,24 @@ def test_rio10_fixture_with_synthetic_room(tmp_path):
     np.testing.assert_allclose(f.depth, depth, atol=0.0005 + 1e-6)
     with pytest.raises(ValueError, match="content must be"):
         write_rio10_scene(tmp_path / "x", content="nope")
+
+
+def test_rio10_release_style_sequence(tmp_path):
+    """As released: rendered depth only, intrinsics in the sequence's camera.yaml."""
+    write_rio10_scene(tmp_path, n_frames=3, scale=0.1, inf_pose_frames=())
+    seq_dir = tmp_path / "seq01" / "seq01_02"
+    expected = Rio10Dataset(tmp_path).sequence("seq01_02", depth="rendered")[1]
+    for p in seq_dir.glob("*.depth.png"):
+        if not p.name.endswith(".rendered.depth.png"):
+            p.unlink()
+    (seq_dir / "camera.yaml").write_text("camera_intrinsics:\n  height: 96\n  width: 54\n  model: [75.5, 75.6, 27.0, 49.0]\n")
+    seq = Rio10Dataset(tmp_path).sequence("seq01_02")
+    assert seq.depth_kind == "rendered"
+    f = seq[1]
+    np.testing.assert_array_equal(f.depth, expected.depth)
+    assert (f.intrinsics.fx, f.intrinsics.fy, f.intrinsics.cx, f.intrinsics.cy) == (75.5, 75.6, 27.0, 49.0)
+    with pytest.raises(DatasetError, match="depth.png is missing"):
+        Rio10Dataset(tmp_path).sequence("seq01_02", depth="sensor")[0]
+    (seq_dir / "camera.yaml").write_text("camera_intrinsics: {width: 54}\n")
+    with pytest.raises(DatasetError, match="camera.yaml"):
+        Rio10Dataset(tmp_path).sequence("seq01_02")

@@ -212,12 +212,12 @@ def write_bag(
     return ConvertStats(out, n, n_poses, time.perf_counter() - t0, size)
 
 
-def convert_rio10(root, sequence: str, out, *, rate: float = DEFAULT_RATE_HZ, depth: str = "sensor", indices=None, **kw) -> ConvertStats:
+def convert_rio10(root, sequence: str, out, *, rate: float = DEFAULT_RATE_HZ, depth: str = "auto", indices=None, **kw) -> ConvertStats:
     """RIO-10 ``<root>/seqNN/seqNN_MM`` -> bag (stamps synthesized at ``rate``)."""
     from nr_reloc.datasets.rio10 import Rio10Dataset
 
     seq = Rio10Dataset(root).sequence(sequence, indices=indices, depth=depth)
-    src = {"layout": "rio10", "root": str(Path(root).resolve()), "sequence": sequence, "depth": depth}
+    src = {"layout": "rio10", "root": str(Path(root).resolve()), "sequence": sequence, "depth": seq.depth_kind}
     return write_bag(seq, out, rate=rate, source=src, **kw)
 
 

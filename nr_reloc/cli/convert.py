@@ -26,7 +26,8 @@ def register(subparsers) -> None:
     p.add_argument("root", help="RIO-10 root (holding intrinsics.txt, metadata.json, seqNN/)")
     p.add_argument("sequence", help="sequence name, e.g. seq01_02")
     p.add_argument("out", help="output bag directory")
-    p.add_argument("--depth", choices=("sensor", "rendered"), default="sensor", help="which depth images to store (default sensor)")
+    p.add_argument("--depth", choices=("sensor", "rendered", "auto"), default="auto",
+                   help="depth images to store: depth.png (sensor), rendered.depth.png, or auto (sensor where present; default)")
     _add_common(p, "default 30; RIO-10 has no timestamps")
     p = sub.add_parser("7scenes", help="7-Scenes sequence directory: <seq_dir> <out>")
     p.add_argument("root", help="sequence directory with frame-XXXXXX.{color.jpg,depth.png,pose.txt}")
@@ -65,7 +66,7 @@ def run(args) -> int:
         seq = Rio10Dataset(args.root).sequence(args.sequence, depth=args.depth)
         seq._select(_indices(args.frames, len(seq)))
         rate = args.rate or conv.DEFAULT_RATE_HZ
-        source = {"layout": "rio10", "root": args.root, "sequence": args.sequence, "depth": args.depth}
+        source = {"layout": "rio10", "root": args.root, "sequence": args.sequence, "depth": seq.depth_kind}
     elif args.layout == "7scenes":
         seq = SevenScenesSequence(args.root)
         seq._select(_indices(args.frames, len(seq)))

@@ -10,8 +10,11 @@ Layout::
     <root>/seqNN/seqNN_MM/frame-XXXXXX.rendered.depth.png  uint16 mm depth rendered from the mesh
     <root>/seqNN/seqNN_MM/frame-XXXXXX.pose.txt            4x4 camera-to-world, metres
 
-A sequence directory may instead carry its own ``intrinsics.txt`` (``[seqNN_MM] fx fy cx cy`` or a
-3x3 matrix). Pose files holding INF mark frames without valid ground truth: they load with
+A sequence directory may instead carry its own ``camera.yaml`` (as the RIO-10 release does:
+``camera_intrinsics: {width, height, model: [fx, fy, cx, cy]}``) or ``intrinsics.txt``
+(``[seqNN_MM] fx fy cx cy`` or a 3x3 matrix). Released sequences may lack the sensor
+``depth.png`` and ship only ``rendered.depth.png``: ``depth="auto"`` (the default) then uses the
+rendered depth. Pose files holding INF mark frames without valid ground truth: they load with
 ``T_world_cam = None``. Test sequences (``_03`` on) ship without pose files: every frame then has
 ``T_world_cam = None``. Colour and depth share the intrinsics.
 
@@ -83,6 +86,20 @@ def _read_sequence_intrinsics(path: Path, name: str) -> tuple[float, float, floa
     raise DatasetError(f"intrinsics file {path} holds {len(values)} values, expected 'fx fy cx cy' or a 3x3 matrix")
 
 
+def read_camera_yaml(path: Path) -> tuple[float, float, float, float]:
+    """(fx, fy, cx, cy) from a RIO-10 ``camera.yaml`` (``camera_intrinsics: {model: [fx, fy, cx, cy]}``)."""
+    import yaml
+
+    try:
+        model = yaml.safe_load(path.read_text())["camera_intrinsics"]["model"]
+        fx, fy, cx, cy = (float(v) for v in model[:4])
+    except (yaml.YAMLError, KeyError, TypeError, ValueError, UnicodeDecodeError) as e:
+        raise DatasetError(f"{path}: expected 'camera_intrinsics: {{model: [fx, fy, cx, cy], ...}}' ({e})") from None
+    if not (fx > 0 and fy > 0 and np.isfinite([fx, fy, cx, cy]).all()):
+        raise DatasetError(f"{path}: invalid intrinsics {model!r}")
+    return fx, fy, cx, cy
+
+
 @dataclass(frozen=True)
 class Rio10Split:
     """The sequences of one RIO-10 scene: ``train`` (seqNN_01), ``val`` (seqNN_02), ``test`` (seqNN_03...)."""
@@ -144,7 +161,9 @@ class Rio10Sequence(IndexedFileSequence):
         intrinsics: (fx, fy, cx, cy) or :class:`Intrinsics`; when None, read from ``intrinsics.txt`` in
             the sequence directory or the dataset root (two levels up).
         indices: positions (in frame-number order) to keep.
-        depth: ``"sensor"`` (``depth.png``) or ``"rendered"`` (``rendered.depth.png``).
+        depth: ``"sensor"`` (``depth.png``), ``"rendered"`` (``rendered.depth.png``) or ``"auto"``
+            (sensor depth where the first frame has it, else rendered depth); ``self.depth_kind``
+            tells which was chosen.
         fps: rate of the synthesized timestamps (frame number / fps seconds).
     Frames: colour (H, W, 3) uint8 RGB; depth (H, W) float32 metres (0 = invalid); ``T_world_cam``
     (4, 4) float64 or None (INF pose, or a sequence without poses); ``frame_id``
@@ -156,15 +175,15 @@ class Rio10Sequence(IndexedFileSequence):
         seq_dir: str | os.PathLike,
         intrinsics: Intrinsics | Sequence[float] | None = None,
         indices: Sequence[int] | None = None,
-        depth: str = "sensor",
+        depth: str = "auto",
         fps: float = RIO10_FPS,
     ):
         self.root = Path(seq_dir)
         self.name = self.root.name
         if not self.root.is_dir():
             raise DatasetError(f"RIO-10 sequence directory {self.root} does not exist")
-        if depth not in ("sensor", "rendered"):
-            raise ValueError(f"depth must be 'sensor' or 'rendered', got {depth!r}")
+        if depth not in ("sensor", "rendered", "auto"):
+            raise ValueError(f"depth must be 'sensor', 'rendered' or 'auto', got {depth!r}")
         if intrinsics is None:
             intrinsics = self._find_intrinsics()
         if isinstance(intrinsics, Intrinsics):
@@ -173,6 +192,11 @@ class Rio10Sequence(IndexedFileSequence):
         frames = list_frames(self.root)
         if not frames:
             raise DatasetError(f"{self.root} holds no frame-XXXXXX.color.jpg files: not a RIO-10 sequence")
+        if depth == "auto":
+            first = frames[0][1]
+            has_sensor = (self.root / f"{first}.depth.png").exists()
+            depth = "rendered" if not has_sensor and (self.root / f"{first}.rendered.depth.png").exists() else "sensor"
+        self.depth_kind = depth
         suffix = "depth.png" if depth == "sensor" else "rendered.depth.png"
         # A sequence either ships poses (train/val) or none at all (test); a missing pose file in a
         # sequence that has poses is an error, not silently a query frame.
@@ -191,6 +215,9 @@ class Rio10Sequence(IndexedFileSequence):
         self._intrinsics: Intrinsics | None = None
 
     def _find_intrinsics(self) -> tuple[float, float, float, float]:
+        cam = self.root / "camera.yaml"
+        if cam.is_file():
+            return read_camera_yaml(cam)
         own = self.root / "intrinsics.txt"
         if own.is_file():
             return _read_sequence_intrinsics(own, self.name)
@@ -276,9 +303,11 @@ class Rio10Dataset:
         """Sequence names ``seqNN_MM`` whose directories exist under the root."""
         return sorted(p.name for p in self.root.glob("seq*/seq*_*") if p.is_dir() and SEQUENCE_RE.match(p.name))
 
-    def sequence(self, sequence: str, indices: Sequence[int] | None = None, depth: str = "sensor", fps: float = RIO10_FPS) -> Rio10Sequence:
+    def sequence(self, sequence: str, indices: Sequence[int] | None = None, depth: str = "auto", fps: float = RIO10_FPS) -> Rio10Sequence:
         d = self.sequence_dir(sequence)
         if not d.is_dir():
             raise DatasetError(f"RIO-10 sequence directory {d} does not exist")
-        intr = self.intrinsics.get(sequence)
+        # A sequence's own camera.yaml / intrinsics.txt wins over the root table.
+        own = (d / "camera.yaml").is_file() or (d / "intrinsics.txt").is_file()
+        intr = None if own else self.intrinsics.get(sequence)
         return Rio10Sequence(d, intrinsics=intr, indices=indices, depth=depth, fps=fps)
