@@ -82,7 +82,7 @@ class Texture:
 
     def blend(self, p: np.ndarray) -> np.ndarray:
         """Mixing weight in [0, 1] of ``color_b`` at object-frame points ``p`` (N, 3) metres."""
-        q = (p + np.asarray(self.phase)) / self.scale_m
+        q = (np.asarray(p, np.float32) + np.asarray(self.phase, np.float32)) * np.float32(1.0 / self.scale_m)
         if self.kind == "checker":
             return (np.floor(q).sum(axis=1) % 2).astype(np.float32)
         if self.kind == "stripes":
@@ -272,6 +272,13 @@ class _Slot:
     depth: float
 
 
+def _rigid(T: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """``T`` (4, 4) applied to (N, 3) float32 points, as broadcasts (a BLAS matmul with an inner size
+    of 3 is many times slower here)."""
+    R = T[:3, :3].astype(np.float32)
+    return p[:, :1] * R[:, 0] + p[:, 1:2] * R[:, 1] + p[:, 2:3] * R[:, 2] + T[:3, 3].astype(np.float32)
+
+
 class _RayScene:
     """An Open3D RaycastingScene over a list of objects, mapping hits back to object keys."""
 
@@ -297,26 +304,31 @@ class _RayScene:
             int32 (-1 = miss).
         """
         out = self.scene.cast_rays(o3c.Tensor(np.ascontiguousarray(rays, dtype=np.float32)))
-        gid = out["geometry_ids"].numpy().astype(np.int64)
+        gid = out["geometry_ids"].numpy()
         t = out["t_hit"].numpy()
         hit = (gid != _INVALID) & np.isfinite(t)
         obj = np.full(len(rays), -1, dtype=np.int32)
         obj[hit] = self.geom_to_obj[gid[hit]]
-        normals = out["primitive_normals"].numpy()
-        pts = rays[:, :3] + rays[:, 3:] * np.where(hit, t, 0.0)[:, None]
-        color = np.zeros((len(rays), 3), dtype=np.float32)
+        idx = np.flatnonzero(hit)
+        pts = rays[idx, :3] + rays[idx, 3:] * t[idx, None]
+        # Group hit pixels by object once, then texture each object's contiguous run.
+        order = np.argsort(obj[idx], kind="stable")
+        bounds = np.searchsorted(obj[idx][order], np.arange(len(self.objects) + 1))
+        n = out["primitive_normals"].numpy()[idx]
+        shade = 0.55 + 0.45 * np.abs(n[:, 0] * light_dir[0] + n[:, 1] * light_dir[1] + n[:, 2] * light_dir[2])
+        color = np.zeros((len(rays), 3), dtype=np.uint8)
+        col_hit = np.empty((len(idx), 3), dtype=np.float32)
         for i, o in enumerate(self.objects):
-            sel = np.flatnonzero(obj == i)
+            sel = order[bounds[i]:bounds[i + 1]]
             if sel.size == 0:
                 continue
-            T = self.T_obj_world[i]
-            local = pts[sel] @ T[:3, :3].T + T[:3, 3]
-            color[sel] = o.texture.colors(local)
-        shade = 0.55 + 0.45 * np.abs(normals @ light_dir)
-        color = np.clip(color * shade[:, None], 0, 255)
-        keys = np.where(obj >= 0, self.keys[np.maximum(obj, 0)], -1).astype(np.int32)
-        depth = np.where(hit, t, 0.0).astype(np.float32)
-        return depth, (color + 0.5).astype(np.uint8), keys
+            col_hit[sel] = o.texture.colors(_rigid(self.T_obj_world[i], pts[sel]))
+        color[idx] = np.clip(col_hit * shade[:, None] + 0.5, 0, 255).astype(np.uint8)
+        keys = np.full(len(rays), -1, dtype=np.int32)
+        keys[idx] = self.keys[obj[idx]]
+        depth = np.zeros(len(rays), dtype=np.float32)
+        depth[idx] = t[idx]
+        return depth, color, keys
 
 
 # ------------------------------------------------------------------------------------------ rooms
