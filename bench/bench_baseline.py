@@ -2,7 +2,7 @@
 
 Map: TSDF scene model (nr_reloc.scene defaults) of frames 0-599; queries: every 10th frame of 600-999.
 Reports the RIO-10 metrics (DCRE from depth rendered from the scene model at the ground-truth pose)
-and the median per-stage time per frame (the median over the query frames, one run each).
+and the median per-stage time per frame (median over ``--repeats`` runs of the median over the queries).
 
 Writes bench/results/baseline_7scenes.json and .md; per-frame CSV, submission file and plots go to
 bench/work/baseline_7scenes_eval/. The scene model is cached in bench/work/map_7scenes (delete it
@@ -80,6 +80,7 @@ def main() -> int:
     ap.add_argument("--query-step", type=int, default=10)
     ap.add_argument("--config", help="relocalizer YAML (refine settings; optional 'baseline:' section)")
     ap.add_argument("--out", type=Path, default=RESULTS, help="results directory")
+    ap.add_argument("--repeats", type=int, default=3, help="runs over the queries; times are the median over runs (default 3)")
     args = ap.parse_args()
 
     if not (args.data / "camera-intrinsics.txt").exists():
@@ -95,8 +96,18 @@ def main() -> int:
     scene, scene_section = load_or_fuse_scene(args.map_dir, args.data, args.n_map)
     query_idx = list(range(args.query_start, args.query_stop, args.query_step))
     queries = open_sequence(str(args.data), indices=query_idx)
-    report, setup_s, bcfg, cfg = measure_baseline(scene, queries, args.config, out_dir=WORK / "baseline_7scenes_eval")
+    runs = []
+    for i in range(max(1, args.repeats)):
+        print(f"run {i + 1}/{max(1, args.repeats)}")
+        runs.append(measure_baseline(scene, queries, args.config, out_dir=WORK / "baseline_7scenes_eval" if i == 0 else None))
+    report, setup_s, bcfg, cfg = runs[0]
     s = report.summary_dict()
+    # Accuracy is deterministic (fixed seeds); check it, and take each stage's time as the median over runs
+    # of the per-run median over the query frames.
+    metric_keys = ("pose_5cm5deg", "dcre_005", "dcre_015", "outlier_05", "na", "score")
+    deterministic = all(all(r[0].summary_dict()[k] == s[k] for k in metric_keys) for r in runs[1:])
+    per_run_ms = [r[0].median_ms for r in runs]
+    s["median_ms"] = {k: float(np.median([m[k] for m in per_run_ms if k in m])) for k in per_run_ms[0]}
     cmd = "scripts/env.sh nice -n 10 python bench/bench_baseline.py" + (f" --config {args.config}" if args.config else "")
     out = {
         "method": "Open3D FPFH + RANSAC global registration, then the pipeline's PoseRefiner",
@@ -110,6 +121,9 @@ def main() -> int:
         "n_frames": s["n_with_ground_truth"],
         "n_pose_5cm5deg": int(round(s["pose_5cm5deg"] * s["n_with_ground_truth"])),
         "median_ms": s["median_ms"],
+        "median_ms_per_run": per_run_ms,
+        "runs": len(runs),
+        "accuracy_identical_across_runs": deterministic,
         "dcre_depth": s["dcre_depth"],
         "baseline_setup_s": round(setup_s, 2),
         "config": {"baseline": config_to_dict(bcfg), "refine": config_to_dict(cfg.refine), "use_refinement": cfg.use_refinement},
@@ -127,6 +141,7 @@ def main() -> int:
             "note": "2-core machine shared with other developers' jobs during the measurement (run under nice -n 10)",
         },
         "command": cmd,
+        "code": _git_state(),
     }
     args.out.mkdir(parents=True, exist_ok=True)
     jpath = args.out / "baseline_7scenes.json"
@@ -137,7 +152,8 @@ def main() -> int:
         "",
         f"Map frames 0-{args.n_map - 1} (TSDF scene model), queries every {args.query_step}th frame of "
         f"{args.query_start}-{args.query_stop - 1} ({len(query_idx)} frames). DCRE from depth rendered from the scene model "
-        "at the ground-truth pose. Times: median over the query frames on a 2-core machine shared with other jobs.",
+        f"at the ground-truth pose. Times: per stage, the median over {len(runs)} runs of the median over the query frames, "
+        "on a 2-core machine shared with other jobs.",
         "",
         summary_markdown({"baseline": s}).rstrip(),
         "",
@@ -154,6 +170,18 @@ def main() -> int:
     print(f"wrote {jpath} and {args.out / 'baseline_7scenes.md'}")
     print(f"reproduce: {cmd}")
     return 0
+
+
+def _git_state() -> dict:
+    import subprocess
+
+    def git(*a):
+        try:
+            return subprocess.run(["git", *a], cwd=ROOT, capture_output=True, text=True, timeout=10).stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            return ""
+
+    return {"commit": git("rev-parse", "HEAD"), "modified_library_files": git("status", "--porcelain", "--", "nr_reloc").splitlines()}
 
 
 def _reasons(report) -> dict[str, int]:
