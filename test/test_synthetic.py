@@ -14,6 +14,7 @@ from nr_reloc.datasets.synthetic import (
     MaskedFrame,
     SyntheticRoom,
     make_synthetic_scene,
+    open_synthetic,
     paste_occluders,
     synthetic_intrinsics,
 )
@@ -56,6 +57,21 @@ def test_frames_follow_the_conventions(scene):
         map_seq[8]
     with pytest.raises(ValueError, match="changed_mask"):
         MaskedFrame(f.color, f.depth, f.intrinsics, f.T_world_cam, "x", 0.0, changed_mask=np.zeros((2, 2), bool))
+
+
+def test_spec_reopens_the_same_sequence(scene):
+    map_seq, query_seq, _ = scene
+    assert map_seq.spec == "synthetic:seed=0,path=map,n=8,size=160x120"
+    for seq in (map_seq, query_seq):
+        again = open_synthetic(seq.spec)
+        assert len(again) == len(seq) and again.name == seq.name
+        np.testing.assert_array_equal(again[5].color, seq[5].color)
+        np.testing.assert_array_equal(again.poses, seq.poses)
+    assert isinstance(open_synthetic(query_seq.spec)[0], MaskedFrame)
+    with pytest.raises(DatasetError, match="not a synthetic sequence"):
+        open_synthetic("/data/seq")
+    with pytest.raises(DatasetError, match="bad synthetic sequence spec"):
+        open_synthetic("synthetic:seed=0,colour=red")
 
 
 def test_colour_is_informative(scene):

@@ -507,21 +507,24 @@ class SyntheticRoom:
         return np.stack([look_at(e, t) for e, t in zip(eye, target)])
 
 
+SPEC_PREFIX = "synthetic:"
+
+
 class SyntheticSequence:
     """A lazy FrameSequence rendering a SyntheticRoom along given poses.
 
-    Frames of the changed room are MaskedFrame. ``spec`` describes how to regenerate it.
+    Frames of the changed room are MaskedFrame. ``spec`` is a string that :func:`open_synthetic`
+    turns back into the same sequence (None for custom poses).
     """
 
     def __init__(self, room: SyntheticRoom, poses: np.ndarray, intrinsics: Intrinsics, changed: bool = False,
-                 name: str = "synthetic"):
+                 name: str = "synthetic", spec: str | None = None):
         self.room = room
         self.poses = np.asarray(poses, dtype=np.float64)
         self.intrinsics = intrinsics
         self.changed = bool(changed)
         self.name = name
-        self.spec = (f"synthetic:seed={room.seed}:{'changed' if changed else 'static'}:"
-                     f"{len(self.poses)}:{intrinsics.width}x{intrinsics.height}")
+        self.spec = spec
 
     def __len__(self) -> int:
         return len(self.poses)
@@ -543,6 +546,39 @@ class SyntheticSequence:
         return f"SyntheticSequence({self.name!r}, {len(self)} frames)"
 
 
+def synthetic_sequence(seed: int = 0, path: str = "map", n: int = 60, width: int = 160, height: int = 120,
+                       ceiling: bool = True, room: SyntheticRoom | None = None) -> SyntheticSequence:
+    """The mapped room along the mapping loop (``path="map"``) or the changed room along the query
+    loop (``path="query"``), ``n`` frames of ``width`` x ``height``."""
+    if path not in ("map", "query"):
+        raise ValueError(f"path must be 'map' or 'query', got {path!r}")
+    room = room if room is not None else SyntheticRoom(seed, ceiling=ceiling)
+    spec = f"{SPEC_PREFIX}seed={room.seed},path={path},n={n},size={width}x{height}" + ("" if room.ceiling else ",ceiling=0")
+    query = path == "query"
+    return SyntheticSequence(room, room.trajectory(n, query=query), synthetic_intrinsics(width, height), changed=query,
+                             name=f"synthetic{room.seed}_{path}", spec=spec)
+
+
+def open_synthetic(spec: str) -> SyntheticSequence:
+    """Rebuild a sequence from its ``spec``, e.g. ``"synthetic:seed=0,path=map,n=60,size=160x120"``.
+
+    Raises:
+        DatasetError: the string is not a synthetic sequence spec.
+    """
+    if not spec.startswith(SPEC_PREFIX):
+        raise DatasetError(f"{spec!r} is not a synthetic sequence (expected {SPEC_PREFIX}seed=...,path=...,n=...,size=WxH)")
+    try:
+        kv = dict(item.split("=", 1) for item in spec[len(SPEC_PREFIX):].split(",") if item)
+        unknown = set(kv) - {"seed", "path", "n", "size", "ceiling"}
+        if unknown:
+            raise ValueError(f"unknown key(s) {sorted(unknown)}")
+        w, h = (int(x) for x in kv.get("size", "160x120").split("x"))
+        return synthetic_sequence(int(kv.get("seed", 0)), kv.get("path", "map"), int(kv.get("n", 60)), w, h,
+                                  ceiling=kv.get("ceiling", "1") != "0")
+    except ValueError as e:
+        raise DatasetError(f"bad synthetic sequence spec {spec!r}: {e}") from None
+
+
 def make_synthetic_scene(seed: int = 0, n_map: int = 60, n_query: int = 20, width: int = 160, height: int = 120,
                          ceiling: bool = True) -> tuple[SyntheticSequence, SyntheticSequence, SyntheticRoom]:
     """The mapped room along the mapping loop and the changed room along the query loop.
@@ -552,10 +588,8 @@ def make_synthetic_scene(seed: int = 0, n_map: int = 60, n_query: int = 20, widt
         changed room, room). Both render lazily at ``width`` x ``height`` with synthetic_intrinsics.
     """
     room = SyntheticRoom(seed, ceiling=ceiling)
-    intr = synthetic_intrinsics(width, height)
-    map_seq = SyntheticSequence(room, room.trajectory(n_map), intr, changed=False, name=f"synthetic{seed}_map")
-    query_seq = SyntheticSequence(room, room.trajectory(n_query, query=True), intr, changed=True,
-                                  name=f"synthetic{seed}_query")
+    map_seq = synthetic_sequence(seed, "map", n_map, width, height, room=room)
+    query_seq = synthetic_sequence(seed, "query", n_query, width, height, room=room)
     return map_seq, query_seq, room
 
 
@@ -705,5 +739,5 @@ def paste_occluders(frame: Frame, rng: np.random.Generator | int, coverage: tupl
 
 __all__ = [
     "MaskedFrame", "Texture", "Part", "RoomObject", "SyntheticRoom", "SyntheticSequence", "make_synthetic_scene",
-    "paste_occluders", "synthetic_intrinsics", "look_at", "person_parts", "random_texture",
+    "synthetic_sequence", "open_synthetic", "paste_occluders", "synthetic_intrinsics", "look_at", "person_parts", "random_texture",
 ]
