@@ -78,6 +78,11 @@ def open_sequence(path: str | os.PathLike, indices: Sequence[int] | None = None,
         **kw: passed to the loader (e.g. ``intrinsics=`` or ``max_dt=`` for TUM, ``depth="rendered"``
             for RIO-10).
     """
+    if str(path).startswith("synthetic:"):
+        from nr_reloc.datasets.synthetic import open_synthetic
+
+        seq = open_synthetic(str(path))
+        return seq if indices is None else SubSequence(seq, indices, name=f"{seq.name}[{len(indices)}]")
     p, sl = parse_sliced_path(path)
     layout = detect_layout(p)
     if layout == "7scenes":

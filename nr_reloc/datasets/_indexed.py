@@ -19,16 +19,22 @@ class IndexedFileSequence:
     _records: list[Any]
 
     def _select(self, indices: Sequence[int] | None) -> None:
+        """Keep only ``indices`` (positions in the current selection); ``self.indices`` keeps the
+        positions in the full on-disk sequence, so a map can record which frames it was built from."""
+        current = getattr(self, "indices", None) or list(range(len(self._records)))
         if indices is None:
+            self.indices = current
             return
         n = len(self._records)
-        picked = []
+        picked, positions = [], []
         for i in indices:
             i = int(i)
             if not -n <= i < n:
                 raise IndexError(f"frame index {i} out of range for {self.name} ({n} frames)")
             picked.append(self._records[i])
+            positions.append(current[i])
         self._records = picked
+        self.indices = positions
 
     def __len__(self) -> int:
         return len(self._records)
