@@ -1,0 +1,257 @@
+"""The routing function of one tree level (Dong et al., CVPR 2021, sec. 3.3.2).
+
+One ``RoutingNetwork`` serves every node of its level:
+
+- query branch: MLP on the query pixel's colour (3 -> 64 -> 128 -> 32 in the paper);
+- context branch: MLP on each of the N context points (colour + point-pair feature, 7 -> 64 -> 128 -> 512)
+  followed by a max-pool over the usable points;
+- classifier on the concatenation (544 -> 2048 -> 1024 -> m + 1), each hidden layer normalised by a
+  one-group GroupNorm whose per-channel scale and shift come from a HyperNetwork fed with the node's
+  identity (its route from the root, one-hot per depth). The last class is "outlier": the pixel does not
+  belong to this node. Children that do not exist (empty) are masked out of the softmax.
+
+The context branch depends only on the query pixel, not on the node, so :meth:`RoutingNetwork.encode` runs
+once per query and :meth:`RoutingNetwork.classify` once per (query, candidate node) pair.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import torch
+from torch import nn
+
+from nr_reloc.features import COLOR_FEATURES, CONTEXT_FEATURES
+from nr_reloc.configtools import ConfigError, config_from_dict
+
+MASKED_LOGIT = -1e9
+
+
+@dataclass
+class RoutingNetworkConfig:
+    """Sizes of a routing network and of its context (defaults: the paper's, preset ``paper``).
+
+    Attributes:
+        n_context: context points per query (paper: 600).
+        query_widths: query-branch MLP widths (the last one is the query embedding size).
+        context_widths: context-branch MLP widths (the last one is the pooled context size).
+        classifier_widths: hidden widths of the classifier (each followed by GroupNorm + ReLU).
+        hyper_widths: hidden widths of the HyperNetwork.
+        context_extent: metres at 1 m depth spanned by the context pattern's radius (the authors' code:
+            200 px at fx = 585, i.e. 0.342); capped per level by the level radius.
+        min_context_points: a query with fewer usable context points is not routed (too little evidence).
+    """
+
+    n_context: int = 600
+    query_widths: tuple = (64, 128, 32)
+    context_widths: tuple = (64, 128, 512)
+    classifier_widths: tuple = (2048, 1024)
+    hyper_widths: tuple = (128,)
+    context_extent: float = 0.342
+    min_context_points: int = 8
+
+    def __post_init__(self) -> None:
+        for name in ("query_widths", "context_widths", "classifier_widths", "hyper_widths"):
+            v = tuple(int(x) for x in getattr(self, name))
+            if not v or min(v) < 1:
+                raise ConfigError(f"RoutingNetworkConfig.{name} must be non-empty positive widths, got {v}")
+            setattr(self, name, v)
+        if self.n_context < 1 or self.context_extent <= 0 or self.min_context_points < 0:
+            raise ConfigError("RoutingNetworkConfig: n_context >= 1, context_extent > 0, min_context_points >= 0")
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any] | None) -> "RoutingNetworkConfig":
+        return config_from_dict(cls, d)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+
+PRESETS: dict[str, RoutingNetworkConfig] = {
+    # The paper's sizes; meant for a GPU (one 256-query step with N = 600 takes seconds on two CPU cores).
+    "paper": RoutingNetworkConfig(),
+    # Sized by measurement so the whole tree trains on a 2-core CPU in under 30 min and 1024 queries route
+    # in about 100 ms (see bench/bench_neural_tree.py).
+    "cpu": RoutingNetworkConfig(
+        n_context=48,
+        query_widths=(32, 32),
+        context_widths=(32, 64, 96),
+        classifier_widths=(192, 128),
+        hyper_widths=(64,),
+    ),
+}
+
+
+def preset(name: str) -> RoutingNetworkConfig:
+    if name not in PRESETS:
+        raise ConfigError(f"unknown routing preset {name!r}; choose one of {sorted(PRESETS)}")
+    return RoutingNetworkConfig.from_dict(PRESETS[name].to_dict())
+
+
+def mlp(widths: list[int], last_relu: bool = True) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i in range(len(widths) - 1):
+        layers.append(nn.Linear(widths[i], widths[i + 1]))
+        if i < len(widths) - 2 or last_relu:
+            layers.append(nn.ReLU(inplace=True))
+    return nn.Sequential(*layers)
+
+
+class HyperNetwork(nn.Module):
+    """Node identity -> per-channel (scale, shift) of every classifier GroupNorm.
+
+    Input: (U, depth * branching) float one-hot route of U nodes (a constant for the root).
+    Output: list over normalisation layers of ((U, c) scale, (U, c) shift); scale starts near 1, shift near 0.
+    """
+
+    def __init__(self, in_dim: int, hidden: tuple, norm_widths: tuple):
+        super().__init__()
+        self.norm_widths = tuple(norm_widths)
+        self.body = mlp([in_dim, *hidden], last_relu=True)
+        self.head = nn.Linear(hidden[-1], 2 * sum(norm_widths))
+        nn.init.normal_(self.head.weight, std=1e-2)
+        nn.init.zeros_(self.head.bias)
+
+    def forward(self, identity: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        out = self.head(self.body(identity))
+        params, i = [], 0
+        for c in self.norm_widths:
+            params.append((1.0 + out[:, i:i + c], out[:, i + c:i + 2 * c]))
+            i += 2 * c
+        return params
+
+
+class RoutingNetwork(nn.Module):
+    """Routing function of the nodes of depth ``depth`` of a ``branching``-way tree.
+
+    Classes ``0 .. branching - 1`` are child slots, class ``branching`` is the outlier class.
+    """
+
+    def __init__(self, config: RoutingNetworkConfig, depth: int, branching: int):
+        super().__init__()
+        self.config = config
+        self.depth = int(depth)
+        self.branching = int(branching)
+        self.identity_dim = max(self.depth, 1) * self.branching
+        self.query_mlp = mlp([COLOR_FEATURES, *config.query_widths])
+        self.context_mlp = mlp([CONTEXT_FEATURES, *config.context_widths])
+        emb = config.query_widths[-1] + config.context_widths[-1]
+        widths = [emb, *config.classifier_widths]
+        self.hidden = nn.ModuleList(nn.Linear(widths[i], widths[i + 1]) for i in range(len(widths) - 1))
+        self.out = nn.Linear(widths[-1], self.branching + 1)
+        self.hyper = HyperNetwork(self.identity_dim, config.hyper_widths, tuple(config.classifier_widths))
+
+    @property
+    def n_classes(self) -> int:
+        return self.branching + 1
+
+    def encode(self, query: torch.Tensor, context: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """Node-independent embedding of Q queries.
+
+        Args: query (Q, 3) colour input; context (Q, N, 7); mask (Q, N) bool usable context points.
+        Returns: (Q, query_width + context_width) float32.
+        """
+        q = self.query_mlp(query)
+        c = self.context_mlp(context) * mask.unsqueeze(-1).to(context.dtype)
+        # Post-ReLU features are >= 0, so zeroing masked points before the max-pool ignores them.
+        return torch.cat([q, c.amax(dim=1)], dim=1)
+
+    def identity(self, routes: torch.Tensor) -> torch.Tensor:
+        """(U, levels - 1) int64 routes (slots, -1 beyond the node's depth) -> (U, identity_dim) one-hot."""
+        U = routes.shape[0]
+        out = torch.zeros(U, self.identity_dim, dtype=torch.float32, device=routes.device)
+        if self.depth == 0:
+            return out
+        r = routes[:, : self.depth]
+        cols = torch.arange(self.depth, device=routes.device) * self.branching + r.clamp(min=0)
+        out.scatter_(1, cols, (r >= 0).to(torch.float32))
+        return out
+
+    def classify(self, embedding: torch.Tensor, node_params: list, pair_node: torch.Tensor,
+                 child_mask: torch.Tensor) -> torch.Tensor:
+        """Logits of P (query, node) pairs.
+
+        Args:
+            embedding: (P, D) query embeddings (rows repeated per candidate node as needed).
+            node_params: HyperNetwork output for U unique nodes.
+            pair_node: (P,) int64 index into the U nodes.
+            child_mask: (P, branching) bool, existing children of each pair's node.
+        Returns: (P, branching + 1) logits, empty children set to a large negative value.
+        """
+        x = embedding
+        for layer, (scale, shift) in zip(self.hidden, node_params):
+            x = layer(x)
+            x = nn.functional.group_norm(x, 1)
+            x = torch.relu(x * scale[pair_node] + shift[pair_node])
+        logits = self.out(x)
+        full_mask = torch.cat([child_mask, torch.ones_like(child_mask[:, :1])], dim=1)
+        return logits.masked_fill(~full_mask, MASKED_LOGIT)
+
+    def forward(self, query, context, mask, routes, child_mask) -> torch.Tensor:
+        """One (query, node) pair per row: query (Q, 3), context (Q, N, 7), mask (Q, N), routes (Q, levels-1)
+        int64 node identity, child_mask (Q, branching) bool -> (Q, branching + 1) logits."""
+        uniq, inverse = torch.unique(routes, dim=0, return_inverse=True)
+        params = self.hyper(self.identity(uniq))
+        return self.classify(self.encode(query, context, mask), params, inverse, child_mask)
+
+
+# ---------------------------------------------------------------------- checkpoints (map section "routing")
+CHECKPOINT_FORMAT_VERSION = 1
+CHECKPOINT_KIND = "nr_reloc.routing_network"
+SECTION = "routing"
+
+
+def checkpoint_name(depth: int) -> str:
+    return f"level_{depth}.pt"
+
+
+def save_checkpoint(path, payload: dict[str, Any]) -> None:
+    """Write a checkpoint atomically; ``payload`` holds only tensors, numbers, strings, lists and dicts
+    (so it loads with ``torch.load(weights_only=True)``)."""
+    from pathlib import Path
+
+    path = Path(path)
+    payload = dict(payload, format_version=CHECKPOINT_FORMAT_VERSION, kind=CHECKPOINT_KIND)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(payload, tmp)
+    tmp.replace(path)
+
+
+def load_checkpoint(path, map_location="cpu") -> dict[str, Any]:
+    """Read a routing checkpoint with ``torch.load(weights_only=True)``.
+
+    Raises:
+        MapError: the file is missing, corrupt, not a routing checkpoint, or of another format version.
+    """
+    from pathlib import Path
+
+    from nr_reloc.mapdir import MapError
+
+    path = Path(path)
+    if not path.is_file():
+        raise MapError(f"routing checkpoint {path} does not exist (train the map first: nr-reloc train)")
+    try:
+        ck = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # torch.load raises many kinds for a damaged file (UnpicklingError, KeyError, ...)
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise MapError(f"routing checkpoint {path} is corrupt or not a checkpoint ({first})") from None
+    if not isinstance(ck, dict) or ck.get("kind") != CHECKPOINT_KIND:
+        raise MapError(f"{path} is not an nr_reloc routing checkpoint")
+    if ck.get("format_version") != CHECKPOINT_FORMAT_VERSION:
+        raise MapError(f"routing checkpoint {path} has format_version {ck.get('format_version')!r}; "
+                       f"this nr_reloc reads version {CHECKPOINT_FORMAT_VERSION}")
+    return ck
+
+
+def network_from_checkpoint(ck: dict[str, Any], path="checkpoint") -> RoutingNetwork:
+    """Rebuild the RoutingNetwork stored in a loaded checkpoint."""
+    from nr_reloc.mapdir import MapError
+
+    try:
+        net = RoutingNetwork(RoutingNetworkConfig.from_dict(ck["network_config"]), int(ck["depth"]),
+                             int(ck["branching"]))
+        net.load_state_dict(ck["model"])
+    except (KeyError, RuntimeError, ConfigError) as e:
+        raise MapError(f"routing checkpoint {path} does not match its network ({e})") from None
+    return net
