@@ -3,7 +3,8 @@ shared-memory profile): start-up checks, on-demand and continuous operation, mal
 
 Most behaviour tests run the node with a test-double solver (test/node_helpers/coord_room.py,
 a real Kabsch pose from coordinate-coloured frames), so the node logic is covered without a
-trained map; test_node_integration.py runs the installed executable on a real map.
+trained map; the tests at the end run the installed executable on a tiny real map built with
+the library's stages (cached between runs, rebuilt when their code changes).
 """
 
 from __future__ import annotations
@@ -46,12 +47,14 @@ def map_stub(tmp_path) -> Path:
 class Running:
     """A double-solver node + probe on a fresh domain; everything is stopped by pid at the end."""
 
-    def __init__(self, tmp_path: Path, map_dir: Path, params: list[str], delay_s: float = 0.0):
+    def __init__(self, tmp_path: Path, map_dir: Path, params: list[str], delay_s: float = 0.0, real: bool = False):
         self.tmp = tmp_path
         self.domain = new_domain_id()
         self.env = ros_env(self.domain)
-        self.node = Spawned(node_command(PARAMS, ["-p", f"map_dir:={map_dir}"] + params, double=True, delay_s=delay_s),
-                            self.env, tmp_path / "node.log")
+        if real and not INSTALLED_NODE.exists():
+            pytest.skip(f"installed executable {INSTALLED_NODE.relative_to(ROOT)} missing (colcon build first)")
+        cmd = node_command(PARAMS, ["-p", f"map_dir:={map_dir}"] + params, double=not real, delay_s=delay_s)
+        self.node = Spawned(cmd, self.env, tmp_path / "node.log")
         self.extra: list[Spawned] = []
         self.probe = RosProbe(self.domain)
         if not self.probe.wait_for_node(NODE_START_S):
@@ -74,8 +77,8 @@ class Running:
 def running(tmp_path, map_stub):
     started: list[Running] = []
 
-    def start(params: list[str] = (), delay_s: float = 0.0) -> Running:
-        r = Running(tmp_path, map_stub, list(params), delay_s)
+    def start(params: list[str] = (), delay_s: float = 0.0, map_dir: Path | None = None) -> Running:
+        r = Running(tmp_path, map_dir or map_stub, list(params), delay_s, real=map_dir is not None)
         started.append(r)
         return r
 
@@ -351,7 +354,16 @@ def test_continuous_mode_drops_stale_frames_and_keeps_latency_bounded(running, t
 
 
 def test_malformed_frames_are_rejected_per_reason_and_the_node_recovers(running):
-    r = running(["-p", "qos:=reliable", "-p", "warn_throttle_s:=60.0"])
+    r = running(MALFORMED_PARAMS)
+    good = [coord_room.make_frame(T) for T in coord_room.trajectory(6)[3:]]
+    malformed_scenario(r, good, max_error_m=0.01)
+
+
+MALFORMED_PARAMS = ["-p", "qos:=reliable", "-p", "warn_throttle_s:=60.0"]
+
+
+def malformed_scenario(r: Running, good_frames: list, max_error_m: float, timeout: float = 20.0) -> None:
+    """Send every kind of bad frame, check the per-reason counters, then relocalize a good one."""
     probe = r.probe
     T = coord_room.trajectory(6)[2]
     k = [0]
@@ -428,22 +440,26 @@ def test_malformed_frames_are_rejected_per_reason_and_the_node_recovers(running)
     assert st.frames_rejected == n_bad and st.frames_processed == 0
     assert r.node.running()
 
-    # A good frame afterwards (32FC1 depth, rgba8 colour this time) is relocalized.
-    good_T = coord_room.trajectory(6)[4]
+    # Good frames afterwards (32FC1 depth, rgba8 colour this time) are relocalized.
     sent: dict[int, np.ndarray] = {}
 
     def good(i):
         s = stamp()
-        sent[stamp_ns(s)] = good_T
-        c, d, _ = frame_messages(good_T, s, color_encoding="rgba8", depth_encoding="32FC1")
-        return c, d, None
+        f = good_frames[i % len(good_frames)]
+        sent[stamp_ns(s)] = f.T_world_cam
+        c = conv.color_to_image(f.color, "rgba8", stamp=s, frame_id="cam_optical")
+        d = conv.depth_to_image(f.depth, "32FC1", stamp=s, frame_id="cam_optical")
+        return c, d, conv.camera_info_from_intrinsics(f.intrinsics, stamp=s)
 
+    # The good frames' own camera_info first (the real map's camera differs from the test room's).
+    probe.info_pub.publish(conv.camera_info_from_intrinsics(good_frames[0].intrinsics, stamp()))
+    time.sleep(0.5)
     req = probe.Relocalize.Request()
-    req.timeout_s = 10.0
-    resp = call_while_publishing(probe, probe.relocalize, req, good, 20, period=0.2)
+    req.timeout_s, req.max_attempts = timeout, 2 * len(good_frames)
+    resp = call_while_publishing(probe, probe.relocalize, req, good, timeout + 10, period=0.2)
     assert resp is not None and resp.success, (resp, r.node.output())
     T_est, _ = conv.pose_msg_to_matrix_and_covariance(resp.pose)
-    assert translation_error_m(T_est, sent[stamp_ns(resp.pose.header.stamp)]) < 0.01
+    assert translation_error_m(T_est, sent[stamp_ns(resp.pose.header.stamp)]) < max_error_m
     assert dict(zip(probe.latest_status().reject_reasons, probe.latest_status().reject_counts)) == expected
 
     assert r.close() == 0
@@ -452,3 +468,103 @@ def test_malformed_frames_are_rejected_per_reason_and_the_node_recovers(running)
         assert f"rejected frame ({reason}, 1 so far)" in log, reason
     # Throttled: the second unsupported encoding and the later size mismatches were not logged.
     assert "(unsupported_encoding, 2 so far)" not in log and "(size_mismatch, 2 so far)" not in log
+
+
+# ------------------------------------------------------------------------------------ real map
+
+
+MAP_STAGE_MODULES = ("datasets/synthetic.py", "scene.py", "partition.py", "features.py", "routing.py", "training.py",
+                     "router.py", "leaves.py", "mapdir.py")
+
+
+@pytest.fixture(scope="module")
+def tiny_map(request) -> Path:
+    """A real map of the synthetic room (scene + tree + routing + leaves), built once and cached
+    under .pytest_cache keyed by the code of the stages that write it."""
+    import hashlib
+
+    from node_helpers.tiny_map import build_tiny_map, library_ready
+
+    why = library_ready()
+    if why:
+        pytest.skip(why)
+    h = hashlib.sha1()
+    for rel in MAP_STAGE_MODULES:
+        h.update((ROOT / "nr_reloc" / rel).read_bytes())
+    h.update((HELPERS / "tiny_map.py").read_bytes())
+    cache = Path(request.config.cache.mkdir("nr_reloc_node_tiny_map"))
+    target = cache / h.hexdigest()[:16]
+    if not (target / "manifest.json").exists() or not all(MapDirectory(target).has_section(s)
+                                                          for s in ("scene", "tree", "routing", "leaves")):
+        import shutil
+
+        for old in cache.iterdir():
+            shutil.rmtree(old, ignore_errors=True)
+        tmp = cache / (target.name + ".building")
+        build_tiny_map(tmp)
+        tmp.rename(target)
+    return target
+
+
+@pytest.fixture(scope="module")
+def good_frame_indices(tiny_map) -> list[int]:
+    """Mapping frames the tiny map's Relocalizer solves correctly (cached beside the map)."""
+    import json
+
+    from node_helpers.tiny_map import relocalizable_frames
+
+    f = tiny_map / "node_test_good_frames.json"
+    if not f.exists():
+        f.write_text(json.dumps(relocalizable_frames(tiny_map)))
+    good = json.loads(f.read_text())
+    if len(good) < 2:
+        pytest.fail(f"the tiny map relocalizes only frames {good} of its own mapping trajectory correctly")
+    return good
+
+
+REAL_PARAMS = ["-p", "relocalizer.routing.n_queries:=512", "-p", "default_timeout_s:=60.0"]
+
+
+def _synthetic_map_frames(indices):
+    from node_helpers.tiny_map import HEIGHT, N_MAP, SCENE_SEED, WIDTH
+
+    from nr_reloc.datasets.synthetic import make_synthetic_scene
+
+    map_seq, _, _ = make_synthetic_scene(seed=SCENE_SEED, n_map=N_MAP, n_query=4, width=WIDTH, height=HEIGHT)
+    return [map_seq[i] for i in indices]
+
+
+def test_installed_node_relocalizes_a_synthetic_stream_on_a_real_map(running, tiny_map, good_frame_indices, tmp_path):
+    from node_helpers.tiny_map import HEIGHT, N_MAP, SCENE_SEED, WIDTH
+
+    r = running(REAL_PARAMS, map_dir=tiny_map)
+    gt_file = tmp_path / "gt.jsonl"
+    r.spawn([sys.executable, str(HELPERS / "stream_frames.py"), "--scene", "synthetic", "--split", "map",
+             "--seed", str(SCENE_SEED), "--n-map", str(N_MAP), "--indices", ",".join(map(str, good_frame_indices)),
+             "--width", str(WIDTH),
+             "--height", str(HEIGHT), "--rate", "5", "--duration", "120", "--best-effort",
+             "--gt-out", str(gt_file)], "stream")
+    probe = r.probe
+    assert probe.wait_until(lambda: probe.statuses and probe.statuses[-1].frames_received >= 2, 30), r.node.output()
+    req = probe.Relocalize.Request()
+    req.timeout_s, req.max_attempts = 90.0, 8
+    resp = probe.call(probe.relocalize, req, 100)
+    assert resp is not None and resp.success, (resp, r.node.output())
+    gt = read_ground_truth(gt_file)
+    T, cov = conv.pose_msg_to_matrix_and_covariance(resp.pose)
+    T_gt = gt[stamp_ns(resp.pose.header.stamp)]
+    assert translation_error_m(T, T_gt) < 0.05 and rotation_error_deg(T, T_gt) < 5.0
+    assert resp.pose.header.frame_id == "map" and np.all(np.isfinite(cov)) and np.all(np.diag(cov) > 0)
+    assert resp.inlier_count > 0 and resp.total_ms > 0 and resp.routing_ms > 0
+    assert probe.wait_until(lambda: probe.poses and probe.inliers and probe.outliers, 20)
+    assert stamp_ns(probe.poses[-1].header.stamp) == stamp_ns(resp.pose.header.stamp)
+    assert probe.inliers[-1].header.frame_id == "camera_color_optical_frame" and probe.inliers[-1].width > 0
+    assert probe.wait_until(lambda: probe.statuses[-1].state == RelocalizationStatus.LOCALIZED, 10)
+    st = probe.latest_status()
+    assert st.has_pose and st.frames_processed >= 1 and 0 < st.fitness <= 1
+    assert r.close() == 0, r.node.output()
+
+
+def test_installed_node_on_a_real_map_survives_malformed_input(running, tiny_map, good_frame_indices):
+    r = running(MALFORMED_PARAMS + REAL_PARAMS, map_dir=tiny_map)
+    malformed_scenario(r, _synthetic_map_frames(good_frame_indices), max_error_m=0.05, timeout=90.0)

@@ -27,7 +27,8 @@ def load_frames(args):
     map_seq, query_seq, _ = make_synthetic_scene(seed=args.seed, n_map=args.n_map, n_query=args.n_frames,
                                                  width=args.width, height=args.height)
     seq = query_seq if args.split == "query" else map_seq
-    return [seq[i] for i in range(min(args.n_frames, len(seq)))]
+    indices = [int(i) for i in args.indices.split(",")] if args.indices else range(min(args.n_frames, len(seq)))
+    return [seq[i] for i in indices]
 
 
 def main() -> int:
@@ -37,6 +38,7 @@ def main() -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--n-map", type=int, default=60)
     p.add_argument("--n-frames", type=int, default=20)
+    p.add_argument("--indices", default="", help="comma-separated frame indices of the synthetic split (default: all)")
     p.add_argument("--width", type=int, default=160)
     p.add_argument("--height", type=int, default=120)
     p.add_argument("--rate", type=float, default=10.0)

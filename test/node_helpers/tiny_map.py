@@ -1,0 +1,93 @@
+"""Build a tiny but real nr_reloc map of a synthetic room with the library's own stages
+(scene fusion, space partition, routing training, leaf modes), for node integration tests and
+the node benchmark. Small on purpose: 160x120 frames, a 3-level 8-way tree, a tiny network."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+SCENE_SEED = 0
+N_MAP = 24
+WIDTH, HEIGHT = 160, 120
+
+
+def library_ready() -> str | None:
+    """None when every stage the map needs is importable, else why not (for pytest.skip)."""
+    missing = []
+    for mod in ("nr_reloc.datasets.synthetic", "nr_reloc.scene", "nr_reloc.partition", "nr_reloc.training",
+                "nr_reloc.routing", "nr_reloc.router", "nr_reloc.leaves", "nr_reloc.pipeline"):
+        try:
+            __import__(mod)
+        except Exception as e:  # ImportError, or a half-written module
+            missing.append(f"{mod} ({type(e).__name__}: {e})")
+    return "map-building stages not available yet: " + "; ".join(missing) if missing else None
+
+
+def build_tiny_map(map_dir: Path, seed: int = SCENE_SEED, n_map: int = N_MAP, epochs: int = 3,
+                   steps_per_epoch: int = 60, log=print) -> dict:
+    """Fuse, partition, train and fit leaves for the synthetic room ``seed``; returns timings (s)."""
+    import torch
+
+    from nr_reloc.datasets.synthetic import make_synthetic_scene
+    from nr_reloc.leaves import LeafModes
+    from nr_reloc.mapdir import MapDirectory
+    from nr_reloc.partition import SpacePartitionTree, TreeConfig
+    from nr_reloc.routing import RoutingNetworkConfig
+    from nr_reloc.scene import SceneModel, SceneModelConfig
+    from nr_reloc.training import TrainingConfig, train_tree
+
+    torch.set_num_threads(2)
+    torch.manual_seed(seed)
+    times = {}
+    map_seq, _, _ = make_synthetic_scene(seed=seed, n_map=n_map, n_query=4, width=WIDTH, height=HEIGHT)
+    frames = list(map_seq)
+    md = MapDirectory(map_dir, create=True)
+    t = time.perf_counter()
+    scene = SceneModel.fuse(frames, SceneModelConfig(voxel_size_m=0.03, sdf_trunc_m=0.12, frame_stride=1,
+                                                     depth_max_m=8.0), source=map_seq.spec, progress=False)
+    scene.save(md)
+    times["scene_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    tree = SpacePartitionTree.build(scene.points, TreeConfig(levels=3, branching=8))
+    tree.save(md)
+    net = RoutingNetworkConfig(n_context=24, query_widths=(16, 16), context_widths=(16, 32),
+                               classifier_widths=(64, 64), hyper_widths=(32,), min_context_points=4)
+    cfg = TrainingConfig.from_dict(dict(frame_step=1, stride=2, batch_size=128, epochs=epochs, steps_per_epoch=steps_per_epoch,
+                                        lr_step_epochs=3, lr=3e-3, seed=seed, device="cpu"))
+    train_tree(frames, tree, md, net, cfg, preset_name="tiny", progress=False)
+    times["routing_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    pts = np.asarray(scene.points, dtype=np.float64)[::2]  # half the points give the same modes, twice as fast
+    leaves = LeafModes.fit(pts, tree.labels(pts)[:, -1], n_leaves=tree.n_nodes, progress=False)
+    leaves.save(md)
+    times["leaves_s"] = time.perf_counter() - t
+    log(f"tiny map built in {sum(times.values()):.1f} s: {times}")
+    return times
+
+
+def relocalizable_frames(map_dir: Path, candidates=range(1, N_MAP, 3), max_error_m: float = 0.03,
+                         max_error_deg: float = 2.0) -> list[int]:
+    """Indices of mapping frames the map's Relocalizer (default config) solves within the bounds.
+
+    A tiny map is not an accurate one: tests that check the node's plumbing against ground truth
+    stream only frames the library itself gets right (the pipeline is seeded, so a frame's result
+    is reproducible).
+    """
+    from nr_reloc.datasets.synthetic import make_synthetic_scene
+    from nr_reloc.geometry import rotation_error_deg, translation_error_m
+    from nr_reloc.pipeline import Relocalizer, RelocalizerConfig
+
+    cfg = RelocalizerConfig.from_dict({"routing": {"n_queries": 512}})
+    reloc = Relocalizer.from_map_dir(map_dir, config=cfg)
+    map_seq, _, _ = make_synthetic_scene(seed=SCENE_SEED, n_map=N_MAP, n_query=4, width=WIDTH, height=HEIGHT)
+    good = []
+    for i in candidates:
+        f = map_seq[i]
+        res = reloc.relocalize(f)
+        if (res.success and translation_error_m(res.T_world_cam, f.T_world_cam) < max_error_m
+                and rotation_error_deg(res.T_world_cam, f.T_world_cam) < max_error_deg):
+            good.append(int(i))
+    return good
