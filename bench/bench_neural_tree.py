@@ -1,0 +1,303 @@
+"""Benchmark of the outlier-aware neural tree: training time, routing accuracy, latency, outlier rejection.
+
+Parts (run all by default; each merges its keys into bench/results/neural_tree.json):
+
+- ``seven``: 7-Scenes redkitchen seq-01, map frames 0-599 (tree over the scene model's points, routing
+  networks trained with the chosen preset), query frames 600-999: per-level routing accuracy (the network
+  of each level asked about the true node of the pixel, as in the paper's appendix D), end-to-end top-1
+  accuracy per depth, top-4 leaf accuracy of multi-leaf routing, and routing latency for 1024 queries.
+- ``outliers``: the synthetic room mapped static and queried changed (moved/removed/added objects and a
+  person): fraction of changed pixels rejected and of static pixels wrongly rejected, for trees trained
+  with and without outlier labels.
+
+Usage:  nice -n 10 scripts/env.sh python bench/bench_neural_tree.py [--part seven|outliers|all]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from nr_reloc.datasets import SubSequence  # noqa: E402
+from nr_reloc.geometry import transform_points  # noqa: E402
+from nr_reloc.mapdir import MapDirectory  # noqa: E402
+from nr_reloc.partition import SpacePartitionTree, TreeConfig  # noqa: E402
+from nr_reloc.router import NeuralRouter  # noqa: E402
+from nr_reloc.routing import RoutingNetwork, preset  # noqa: E402
+from nr_reloc.training import DEFAULT_TRAINING, TrainingConfig, TrainingData, LevelSpec, sample_batch, train_tree  # noqa: E402
+
+RESULTS = ROOT / "bench" / "results"
+WORK = ROOT / "bench" / "work"
+SEVEN = ROOT.parent / "shared" / "data" / "7scenes_redkitchen_seq01"
+
+
+def evaluate_routing(router: NeuralRouter, frames, n_queries: int = 1024, top_k: int = 4, seed: int = 0):
+    """Per-level accuracy given the true node, end-to-end top-1 per depth, top-k leaf accuracy, latency."""
+    tree = router.tree
+    L = tree.levels - 1
+    correct = np.zeros(L)
+    seen = np.zeros(L)
+    e2e_correct = np.zeros(L)
+    topk_hits = 0
+    topk_total = 0
+    totals, per_level = [], []
+    for i, f in enumerate(frames):
+        rng = np.random.default_rng([seed, i])
+        out = router.route(f, n_queries, top_k, rng=rng)
+        totals.append(out.timings_ms["total"])
+        per_level.append([out.timings_ms["prepare"]] + [out.timings_ms[f"level_{d + 1}"] for d in range(L)])
+        pw = transform_points(f.T_world_cam, out.points_cam.astype(np.float64))
+        gt = tree.labels(pw)
+        has_leaf = gt[:, -1] >= 0
+        topk_hits += int(np.sum((out.leaf_ids[has_leaf] == gt[has_leaf, -1:]).any(axis=1)))
+        topk_total += int(has_leaf.sum())
+        # Teacher-forced per-level accuracy on the same query pixels.
+        im = router.prepare(f)
+        rc = np.stack([(out.pixels[:, 1] - im.offset) // im.stride, (out.pixels[:, 0] - im.offset) // im.stride], 1)
+        for d in range(L):
+            ok = (gt[:, d] >= 0) & (gt[:, d + 1] >= 0)
+            if not ok.any():
+                continue
+            p = router.node_probabilities(im, rc[ok], d, gt[ok, d])
+            correct[d] += np.sum(p.argmax(axis=1) == tree.slot[gt[ok, d + 1]])
+            seen[d] += ok.sum()
+        # End-to-end: the best route's node at each depth equals the true one.
+        best = out.leaf_ids[:, 0]
+        anc = np.full((len(best), L), -1, np.int64)
+        cur = best.copy()
+        for d in range(L - 1, -1, -1):
+            anc[:, d] = cur
+            cur = np.where(cur >= 0, tree.parent[np.maximum(cur, 0)], -1)
+        for d in range(L):
+            e2e_correct[d] += np.sum((anc[has_leaf, d] == gt[has_leaf, d + 1]) & (anc[has_leaf, d] >= 0))
+    per_level = np.array(per_level)
+    return {
+        "level_accuracy": (correct / np.maximum(seen, 1)).round(4).tolist(),
+        "end_to_end_top1_accuracy_per_depth": (e2e_correct / max(topk_total, 1)).round(4).tolist(),
+        f"top{top_k}_leaf_accuracy": round(topk_hits / max(topk_total, 1), 4),
+        "routing_ms_1024": round(float(np.median(totals)), 2),
+        "routing_ms_1024_per_stage": {k: round(float(v), 2) for k, v in
+                                      zip(["prepare"] + [f"level_{d + 1}" for d in range(L)], np.median(per_level, 0))},
+        "n_query_frames": len(frames),
+    }
+
+
+def paper_step_seconds(tree: SpacePartitionTree, data: TrainingData, steps: int = 4) -> float:
+    """Median wall time of one 256-sample training step of the paper-size network (deepest level)."""
+    cfg = preset("paper")
+    d = tree.levels - 2
+    spec = LevelSpec.for_level(tree, d, cfg)
+    net = RoutingNetwork(cfg, d, tree.branching)
+    opt = torch.optim.Adam(net.parameters(), 1e-3)
+    rng = np.random.default_rng(0)
+    el = data.eligible(d)
+    ra, cm = tree.routes(np.arange(tree.n_nodes)), tree.child_mask()
+    times = []
+    for _ in range(steps):
+        b = sample_batch(data, tree, spec, el, ra, cm, cfg, TrainingConfig(), 256, rng)
+        t0 = time.perf_counter()
+        loss = torch.nn.functional.cross_entropy(net(b.query, b.context, b.mask, b.routes, b.child_mask), b.target)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times[1:]))
+
+
+def part_seven(args) -> dict:
+    from nr_reloc.datasets.seven_scenes import SevenScenesSequence
+    from nr_reloc.scene import SceneModel, SceneModelConfig
+
+    if not SEVEN.exists():
+        raise SystemExit(f"7-Scenes data not found at {SEVEN}")
+    full = SevenScenesSequence(SEVEN)
+    mapping = SubSequence(full, range(0, 600), name="redkitchen_map")
+    query = SubSequence(full, range(600, 1000, args.query_step), name="redkitchen_query")
+    md_path = WORK / f"neural_tree_7scenes_{args.preset}"
+    if md_path.exists() and not args.reuse:
+        shutil.rmtree(md_path)
+    md = MapDirectory(md_path, create=True)
+    t0 = time.perf_counter()
+    if not md.has_section("scene"):
+        scene = SceneModel.fuse(mapping, SceneModelConfig(frame_stride=args.scene_stride), source=str(SEVEN),
+                                frame_indices=list(range(600)), progress=False)
+        scene.save(md)
+    scene = SceneModel.load(md)
+    scene_seconds = time.perf_counter() - t0
+    tree = SpacePartitionTree.build(scene.points, TreeConfig(levels=args.levels, branching=args.branching))
+    tree.save(md)
+    tdict = dict(DEFAULT_TRAINING[args.preset])
+    if args.epochs:
+        tdict.update(epochs=args.epochs, steps_per_epoch=args.steps_per_epoch or tdict["steps_per_epoch"])
+    tcfg = TrainingConfig.from_dict(tdict)
+    print(f"partition {tree.summary()}; training preset {args.preset}: {tcfg}", flush=True)
+    t0 = time.perf_counter()
+    results = train_tree(mapping, tree, md, preset(args.preset), tcfg, preset_name=args.preset,
+                         resume=args.reuse, progress=True)
+    train_seconds = time.perf_counter() - t0
+    router = NeuralRouter.load(md)
+    torch.set_num_threads(args.route_threads)
+    ev = evaluate_routing(router, query)
+    torch.set_num_threads(args.threads)
+    out = {
+        "preset": args.preset,
+        "tree": {"levels": tree.levels, "branching": tree.branching,
+                 "nodes_per_depth": [int(np.sum(tree.depth == d)) for d in range(tree.levels)],
+                 "leaf_edge_m": round(tree.node_radius(tree.levels - 1), 3)},
+        "network_config": preset(args.preset).to_dict(),
+        "training_config": tdict,
+        "train_seconds": round(train_seconds, 1),
+        "train_seconds_per_level": [round(r.seconds, 1) for r in results],
+        "training_accuracy_per_level": [round(r.final_accuracy, 4) for r in results],
+        "scene_model_seconds": round(scene_seconds, 1),
+        **ev,
+    }
+    if args.paper_step:
+        data = TrainingData.from_frames([mapping[i] for i in range(0, 600, 60)], tree)
+        out["paper_preset"] = {
+            "ran": False,
+            "step_seconds_256": round(paper_step_seconds(tree, data), 3),
+            "steps_in_paper_schedule": int(sum(DEFAULT_TRAINING["paper"]["epochs"][: tree.levels - 1])
+                                           * DEFAULT_TRAINING["paper"]["steps_per_epoch"]),
+        }
+    return out
+
+
+def part_outliers(args) -> dict:
+    from nr_reloc.datasets.synthetic import make_synthetic_scene
+    from nr_reloc.camera import backproject
+
+    mapping, query, _room = make_synthetic_scene(seed=0, n_map=args.syn_map, n_query=args.syn_query, width=640, height=480)
+    map_frames = list(mapping)
+    query_frames = list(query)
+    pts = []
+    for f in map_frames[::2]:
+        p = backproject(f.depth[::4, ::4], f.intrinsics.scaled(0.25))
+        pts.append(transform_points(f.T_world_cam, p[p[..., 2] > 0].astype(np.float64)))
+    tree = SpacePartitionTree.build(np.concatenate(pts), TreeConfig(levels=args.levels, branching=args.branching))
+    # The preset's schedule, on every synthetic mapping frame (there are few).
+    tcfg = dict(DEFAULT_TRAINING[args.preset], frame_step=1)
+    if args.epochs:
+        tcfg.update(epochs=args.epochs, steps_per_epoch=args.steps_per_epoch or tcfg["steps_per_epoch"])
+    data = TrainingData.from_frames(map_frames, tree, tcfg.get("stride", 4))
+    res = {}
+    for with_labels in (True, False):
+        key = "with_outlier_labels" if with_labels else "without_outlier_labels"
+        md_path = WORK / f"neural_tree_synthetic_{key}"
+        if md_path.exists():
+            shutil.rmtree(md_path)
+        md = MapDirectory(md_path, create=True)
+        tree.save(md)
+        t0 = time.perf_counter()
+        train_tree(map_frames, tree, md, preset(args.preset), TrainingConfig.from_dict(dict(tcfg, outlier_labels=with_labels)),
+                   preset_name=args.preset, progress=True, data=data)
+        secs = time.perf_counter() - t0
+        router = NeuralRouter.load(md)
+        ch_rej = ch_n = st_rej = st_n = 0
+        for i, f in enumerate(query_frames):
+            out = router.route(f, 1024, 4, rng=np.random.default_rng([1, i]))
+            changed = f.changed_mask[out.pixels[:, 1], out.pixels[:, 0]]
+            rej = ~out.inlier_mask
+            ch_rej += int(np.sum(rej & changed))
+            ch_n += int(changed.sum())
+            st_rej += int(np.sum(rej & ~changed))
+            st_n += int((~changed).sum())
+        ev = evaluate_routing(router, [SyntheticStatic(f) for f in query_frames[:: max(1, len(query_frames) // 10)]])
+        res[key] = {"changed_rejected": round(ch_rej / max(ch_n, 1), 4),
+                    "static_rejected": round(st_rej / max(st_n, 1), 4),
+                    "changed_pixels": ch_n, "static_pixels": st_n, "train_seconds": round(secs, 1),
+                    "top4_leaf_accuracy_static_pixels": ev["top4_leaf_accuracy"]}
+        print(key, res[key], flush=True)
+    return {"outlier_rejection": res, "outlier_rejection_setup": {
+        "scene": "make_synthetic_scene(seed=0) 640x480, mapped static, queried changed",
+        "n_map_frames": args.syn_map, "n_query_frames": args.syn_query, "training_config": tcfg,
+        "tree_nodes_per_depth": [int(np.sum(tree.depth == d)) for d in range(tree.levels)], "preset": args.preset}}
+
+
+class SyntheticStatic:
+    """A changed-room query frame for accuracy: its changed pixels get invalid depth (no true node)."""
+
+    def __new__(cls, f):
+        from nr_reloc.datasets.frame import Frame
+
+        depth = np.where(f.changed_mask, 0.0, f.depth).astype(np.float32)
+        return Frame(f.color, depth, f.intrinsics, f.T_world_cam, f.frame_id, f.timestamp)
+
+
+def write_markdown(res: dict) -> None:
+    lines = ["# Neural tree (routing) benchmark", ""]
+    if "level_accuracy" in res:
+        lines += [f"Preset `{res['preset']}`, tree {res['tree']['levels']} levels x {res['tree']['branching']}-way "
+                  f"(nodes per depth {res['tree']['nodes_per_depth']}), 7-Scenes redkitchen seq-01, map 0-599, "
+                  f"query 600-999 (every {res.get('query_step', 1)}th, {res['n_query_frames']} frames). "
+                  "Shared 2-core machine.", "",
+                  "| metric | value |", "| --- | --- |",
+                  f"| train_seconds | {res['train_seconds']} |",
+                  f"| level_accuracy (true node given) | {res['level_accuracy']} |",
+                  f"| end-to-end top-1 per depth | {res['end_to_end_top1_accuracy_per_depth']} |",
+                  f"| top4_leaf_accuracy | {res['top4_leaf_accuracy']} |",
+                  f"| routing_ms_1024 (median) | {res['routing_ms_1024']} |",
+                  f"| per stage (median ms) | {res['routing_ms_1024_per_stage']} |", ""]
+        if "paper_preset" in res:
+            p = res["paper_preset"]
+            lines += [f"Paper preset: not trained here; one 256-query step takes {p['step_seconds_256']} s on this "
+                      f"machine, and its schedule has {p['steps_in_paper_schedule']} steps.", ""]
+    if "outlier_rejection" in res:
+        lines += ["Outlier rejection, synthetic changed room:", "",
+                  "| tree | changed pixels rejected | static pixels rejected |", "| --- | --- | --- |"]
+        for k, v in res["outlier_rejection"].items():
+            lines.append(f"| {k.replace('_', ' ')} | {v['changed_rejected']} | {v['static_rejected']} |")
+        lines.append("")
+    lines.append(f"Reproduce: `{res.get('command', '')}`")
+    (RESULTS / "neural_tree.md").write_text("\n".join(lines) + "\n")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--part", choices=["all", "seven", "outliers"], default="all")
+    ap.add_argument("--preset", default="cpu", choices=["cpu", "paper"])
+    ap.add_argument("--levels", type=int, default=4)
+    ap.add_argument("--branching", type=int, default=16)
+    ap.add_argument("--query-step", type=int, default=2, help="use every N-th query frame of 600-999")
+    ap.add_argument("--scene-stride", type=int, default=5, help="fuse every N-th mapping frame for the scene model")
+    ap.add_argument("--reuse", action="store_true", help="reuse the scene model and checkpoints in bench/work")
+    ap.add_argument("--no-paper-step", dest="paper_step", action="store_false")
+    ap.add_argument("--syn-map", type=int, default=100)
+    ap.add_argument("--syn-query", type=int, default=30)
+    ap.add_argument("--threads", type=int, default=2, help="torch threads for training")
+    ap.add_argument("--route-threads", type=int, default=1,
+                    help="torch threads for routing (1 is faster than 2 on a loaded shared machine)")
+    ap.add_argument("--epochs", type=int, help="override the preset's epochs per level (smoke tests)")
+    ap.add_argument("--steps-per-epoch", type=int, help="with --epochs: override steps per epoch")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    WORK.mkdir(parents=True, exist_ok=True)
+    path = RESULTS / "neural_tree.json"
+    res = json.loads(path.read_text()) if path.exists() else {}
+    if args.part in ("all", "seven"):
+        res.update(part_seven(args))
+        res["query_step"] = args.query_step
+    if args.part in ("all", "outliers"):
+        res.update(part_outliers(args))
+    res["command"] = "nice -n 10 scripts/env.sh python bench/bench_neural_tree.py " + " ".join(sys.argv[1:])
+    res["machine"] = "shared 2-core CPU machine (other developers' jobs running), torch threads: training %d, routing %d" % (args.threads, args.route_threads)
+    path.write_text(json.dumps(res, indent=2) + "\n")
+    write_markdown(res)
+    print(json.dumps(res, indent=2))
+    print("reproduce:", res["command"])
+
+
+if __name__ == "__main__":
+    main()
