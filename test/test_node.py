@@ -136,15 +136,19 @@ def _run_installed(args: list[str], tmp_path: Path, timeout: float = 30.0) -> tu
         ("missing map", ["-p", "map_dir:={tmp}/nowhere"], "does not exist"),
         ("incompatible map", ["-p", "map_dir:={tmp}/oldmap"], "format_version"),
         ("not a map", ["-p", "map_dir:={tmp}"], "manifest.json is missing"),
+        ("empty map", ["-p", "map_dir:={tmp}/emptymap"], "section"),
         ("unknown parameter", ["-p", "map_dir:={tmp}/oldmap", "-p", "n_querys:=5"], "unknown parameter(s) n_querys"),
         ("bad mode", ["-p", "map_dir:={tmp}/oldmap", "-p", "mode:=sometimes"], "parameter mode is 'sometimes'"),
         ("out of range", ["-p", "map_dir:={tmp}/oldmap", "-p", "sync_queue_size:=0"], "sync_queue_size out of range"),
     ],
 )
 def test_startup_problems_exit_1_with_one_clear_line(tmp_path, case, args, expected):
+    if case == "empty map":
+        pytest.importorskip("nr_reloc.pipeline", reason="nr_reloc.pipeline not available yet")
     old = tmp_path / "oldmap"
     old.mkdir()
     (old / "manifest.json").write_text('{"format_version": 99, "sections": {}}')
+    MapDirectory(tmp_path / "emptymap", create=True)
     args = ["--params-file", str(PARAMS)] + [a.replace("{tmp}", str(tmp_path)) for a in args]
     rc, out = _run_installed(args, tmp_path)
     assert rc == 1, f"{case}: rc={rc}\n{out}"
@@ -223,7 +227,11 @@ def test_parameters_reach_the_relocalizer_config(tmp_path, map_stub):
 
 
 def test_on_demand_service_relocalizes_streamed_frames(running, tmp_path):
-    r = running(["-p", "status_rate_hz:=5.0"])
+    r = running(["-p", "status_rate_hz:=5.0", "-p", "publish_initialpose:=true"])
+    from geometry_msgs.msg import PoseWithCovarianceStamped
+
+    initialposes = []
+    r.probe.node.create_subscription(PoseWithCovarianceStamped, "/initialpose", initialposes.append, 10)
     gt_file = tmp_path / "gt.jsonl"
     stream = r.spawn([sys.executable, str(HELPERS / "stream_frames.py"), "--scene", "coord_room", "--rate", "15",
                       "--duration", "40", "--gt-out", str(gt_file)], "stream")
@@ -252,6 +260,8 @@ def test_on_demand_service_relocalizes_streamed_frames(running, tmp_path):
     with probe.lock:
         pose_msg, inl, outl = probe.poses[-1], probe.inliers[-1], probe.outliers[-1]
     assert stamp_ns(pose_msg.header.stamp) == stamp_ns(resp.pose.header.stamp)
+    assert probe.wait_until(lambda: initialposes, 5)
+    assert initialposes[0].pose.pose == pose_msg.pose.pose and initialposes[0].header.frame_id == "map"
     assert inl.header.frame_id == "camera_color_optical_frame" and inl.width == resp.inlier_count
     pts, cols = conv.cloud_to_points(inl)
     world = pts.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
@@ -316,7 +326,8 @@ def test_failed_attempts_and_timeouts_are_reported(running):
 
 def test_continuous_mode_drops_stale_frames_and_keeps_latency_bounded(running, tmp_path):
     delay = 0.3  # the double solver takes at least this long; frames come 6x faster
-    r = running(["-p", "mode:=continuous"], delay_s=delay)
+    r = running(["-p", "mode:=continuous", "-p", "sync_camera_info:=true", "-p", "camera_frame:=cam_override"],
+                delay_s=delay)
     gt_file = tmp_path / "gt.jsonl"
     duration = 4.0
     stream = r.spawn([sys.executable, str(HELPERS / "stream_frames.py"), "--scene", "coord_room", "--rate", "20",
@@ -328,7 +339,7 @@ def test_continuous_mode_drops_stale_frames_and_keeps_latency_bounded(running, t
     st = probe.latest_status()
     n_pub = sum(1 for _ in gt_file.read_text().splitlines())
     assert st is not None and st.frames_received > 0.8 * n_pub
-    assert st.frames_rejected <= 1  # at most the first pair, before camera_info arrived
+    assert st.frames_rejected == 0  # camera_info is paired by stamp, so never missing
     assert 3 <= st.frames_processed < st.frames_received / 3
     assert st.frames_dropped > st.frames_processed
     assert st.frames_processed + st.frames_dropped + st.frames_rejected == st.frames_received
@@ -336,6 +347,7 @@ def test_continuous_mode_drops_stale_frames_and_keeps_latency_bounded(running, t
     with probe.lock:
         poses = list(probe.poses)
     assert len(poses) == st.frames_processed
+    assert probe.inliers and all(c.header.frame_id == "cam_override" for c in probe.inliers)
     stamps = [stamp_ns(p.header.stamp) for p in poses]
     assert stamps == sorted(stamps)
     for p in poses:
@@ -478,7 +490,7 @@ MAP_STAGE_MODULES = ("datasets/synthetic.py", "scene.py", "partition.py", "featu
 
 
 @pytest.fixture(scope="module")
-def tiny_map(request) -> Path:
+def tiny_map(request, tmp_path_factory) -> Path:
     """A real map of the synthetic room (scene + tree + routing + leaves), built once and cached
     under .pytest_cache keyed by the code of the stages that write it."""
     import hashlib
@@ -492,7 +504,8 @@ def tiny_map(request) -> Path:
     for rel in MAP_STAGE_MODULES:
         h.update((ROOT / "nr_reloc" / rel).read_bytes())
     h.update((HELPERS / "tiny_map.py").read_bytes())
-    cache = Path(request.config.cache.mkdir("nr_reloc_node_tiny_map"))
+    cache_provider = getattr(request.config, "cache", None)  # None under -p no:cacheprovider
+    cache = Path(cache_provider.mkdir("nr_reloc_node_tiny_map")) if cache_provider else tmp_path_factory.mktemp("tiny_map")
     target = cache / h.hexdigest()[:16]
     if not (target / "manifest.json").exists() or not all(MapDirectory(target).has_section(s)
                                                           for s in ("scene", "tree", "routing", "leaves")):

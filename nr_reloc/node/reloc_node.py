@@ -507,7 +507,9 @@ class RelocNode(Node):
             if job is None:
                 continue
             with self._lock:
-                active = list(self._requests)
+                # Requests answered by the previous frame are finished even if their service
+                # thread has not yet woken up to remove them: never solve a frame for nobody.
+                active = [r for r in self._requests if not r.done.is_set()]
                 if self.settings.mode == "on_demand" and not active:
                     self.counters["ignored"] += 1
                     continue
@@ -564,8 +566,12 @@ class RelocNode(Node):
                 req.pose_msg = pose_msg
                 if pose_msg is not None or req.attempts >= req.max_attempts or time.monotonic() >= req.deadline:
                     req.done.set()
-            if any(not r.done.is_set() for r in self._requests) and s.mode == "on_demand":
-                self._state = RelocalizationStatus.RELOCALIZING
+            self._requests = [r for r in self._requests if not r.done.is_set()]
+            if s.mode == "on_demand":
+                if self._requests:
+                    self._state = RelocalizationStatus.RELOCALIZING
+                else:
+                    self._mailbox.discard()  # frames that came in during the solve are for nobody
         self.publish_status()
 
     def _broadcast(self, pose_msg: PoseWithCovarianceStamped, camera_frame: str) -> None:
@@ -643,7 +649,8 @@ def run(args: list[str] | None = None, relocalizer_factory: Callable[[NodeSettin
         except Exception as e:  # e.g. a bad parameter type or range from the params file
             logger.fatal(f"cannot start: {type(e).__name__}: {e}")
             return 1
-        executor = MultiThreadedExecutor(num_threads=4)
+        # Each waiting service call holds a thread; keep enough for inputs and timers besides.
+        executor = MultiThreadedExecutor(num_threads=8)
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
