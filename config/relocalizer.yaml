@@ -37,7 +37,8 @@ ransac:                    # nr_reloc.ransac.PreemptiveRansacConfig (Grove v2 de
   samples_per_round: 500   # fresh queries per preemption round
   inlier_threshold: 0.2    # query-to-mode distance of an inlier
   energy_cap: 16.0         # truncation of the squared Mahalanobis energy
-  lm_iterations: 6         # Levenberg-Marquardt iterations per refinement
+  lm_iterations: 3         # Levenberg-Marquardt iterations per round and survivor
+  final_lm_iterations: 10  # LM iterations of the winner's final refinement (on all queries)
   lm_lambda: 0.001
   min_refine_inliers: 6
   final_refinement: true   # refine the winner on all queries (gives the covariance)
@@ -47,6 +48,8 @@ ransac:                    # nr_reloc.ransac.PreemptiveRansacConfig (Grove v2 de
 refine:                    # nr_reloc.refine.PoseRefinerConfig
   backend: open3d          # open3d (point-to-plane) or kiss (kiss-icp); open3d measured faster and as accurate
   n_candidates: 4          # RANSAC candidates refined
+  dedupe_distance: 0.05    # skip a candidate within 5 cm ...
+  dedupe_angle_deg: 3.0    # ... and 3 deg of a better one (ICP would reach the same pose)
   depth_stride: 4          # depth subsampling before back-projection
   frame_voxel_size: 0.04   # frame cloud voxel downsampling
   map_voxel_size: 0.015    # scene points used as ICP target / for fitness

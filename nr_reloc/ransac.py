@@ -119,7 +119,8 @@ class PreemptiveRansacConfig:
             this distance of one of its modes, metres (Grove v2: 0.2).
         energy_cap: per-sample energy is the squared Mahalanobis distance to the nearest mode,
             truncated here (an outlier costs the same however far off it is).
-        lm_iterations: Levenberg-Marquardt iterations per refinement.
+        lm_iterations: Levenberg-Marquardt iterations per round and survivor.
+        final_lm_iterations: LM iterations of the winner's final refinement.
         lm_lambda: initial LM damping (relative to the Hessian diagonal).
         min_refine_inliers: a hypothesis with fewer inliers is not refined in that round.
         final_refinement: refine the winner once more on every query (its Hessian gives the
@@ -139,7 +140,8 @@ class PreemptiveRansacConfig:
     samples_per_round: int = 500
     inlier_threshold: float = 0.2
     energy_cap: float = 16.0
-    lm_iterations: int = 6
+    lm_iterations: int = 3
+    final_lm_iterations: int = 10
     lm_lambda: float = 1e-3
     min_refine_inliers: int = 6
     final_refinement: bool = True
@@ -225,7 +227,7 @@ class _Modes:
 
 def _transform(T: np.ndarray, p: np.ndarray) -> np.ndarray:
     """(H,4,4) poses, (S,3) points -> (H,S,3)."""
-    return np.einsum("hij,sj->hsi", T[:, :3, :3], p) + T[:, None, :3, 3]
+    return np.matmul(p[None], np.swapaxes(T[:, :3, :3], 1, 2)) + T[:, None, :3, 3]
 
 
 class PreemptiveRansac:
@@ -248,7 +250,7 @@ class PreemptiveRansac:
             out[a : a + chunk] = np.minimum(d2.min(axis=2), cap).mean(axis=1)
         return out
 
-    def _refine(self, T: np.ndarray, p: np.ndarray, modes: _Modes, idx: np.ndarray):
+    def _refine(self, T: np.ndarray, p: np.ndarray, modes: _Modes, idx: np.ndarray, iterations: int):
         """LM on the Mahalanobis distance of each pose's inliers among queries idx.
 
         Returns refined poses (H,4,4), Hessians (H,6,6), final costs (H,), inlier counts (H,).
@@ -258,31 +260,40 @@ class PreemptiveRansac:
         q = _transform(T, ps)
         d2 = modes.euclidean2(q, idx)
         best = np.argmin(d2, axis=2)  # (H,S)
-        w = (np.take_along_axis(d2, best[..., None], axis=2)[..., 0] <= cfg.inlier_threshold**2).astype(np.float64)
-        n_inl = w.sum(axis=1)
-        s_idx = np.broadcast_to(idx[None, :], best.shape)
-        mu = modes.mu[s_idx, best]  # (H,S,3)
-        white = modes.white[s_idx, best]  # (H,S,3,3)
+        inl = np.take_along_axis(d2, best[..., None], axis=2)[..., 0] <= cfg.inlier_threshold**2
+        n_inl = inl.sum(axis=1).astype(np.float64)
+        # Only inliers enter LM: move them to the front of each row and cut to the widest row.
+        order = np.argsort(~inl, axis=1, kind="stable")[:, : max(int(n_inl.max()), 1)]
+        w = np.take_along_axis(inl, order, axis=1).astype(np.float64)
+        best = np.take_along_axis(best, order, axis=1)
+        s_idx = idx[order]  # (H,S') query index of each kept sample
+        ps_h = p[s_idx]  # (H,S',3)
+        mu = modes.mu[s_idx, best]  # (H,S',3)
+        white = modes.white[s_idx, best]  # (H,S',3,3)
         active = n_inl >= max(cfg.min_refine_inliers, 3)
 
         def cost_and_terms(Tc: np.ndarray, sel: np.ndarray, need_terms: bool):
-            qc = _transform(Tc, ps)
+            qc = np.matmul(ps_h[sel], np.swapaxes(Tc[:, :3, :3], 1, 2)) + Tc[:, None, :3, 3]
             wh, ws = white[sel], w[sel]
-            r = np.einsum("hsij,hsj->hsi", wh, qc - mu[sel])
-            cost = 0.5 * np.einsum("hs,hsi,hsi->h", ws, r, r)
+            # r = W (q - mu), written elementwise: tiny stacked matmuls are slow in numpy.
+            r = np.sum(wh * (qc - mu[sel])[..., None, :], axis=-1)
+            cost = 0.5 * np.sum(ws * np.sum(r * r, axis=-1), axis=1)
             if not need_terms:
                 return cost, None, None
-            jw = np.concatenate([wh, -wh @ _skew(qc)], axis=-1)  # (H,S,3,6)
-            jww = jw * ws[..., None, None]
-            hess = np.einsum("hsij,hsik->hjk", jww, jw)
-            grad = np.einsum("hsij,hsi->hj", jww, r)
+            # Whitened Jacobian [W, -W [q]x]; row i of -W [q]x is q x w_i.
+            jw = np.concatenate([wh, np.cross(qc[..., None, :], wh)], axis=-1)  # (H,S,3,6)
+            h, n = jw.shape[0], jw.shape[1] * 3
+            jw = jw.reshape(h, n, 6)
+            jww = jw * np.repeat(ws, 3, axis=1)[..., None]
+            hess = np.matmul(np.swapaxes(jww, 1, 2), jw)
+            grad = np.matmul(np.swapaxes(jww, 1, 2), r.reshape(h, n, 1))[..., 0]
             return cost, hess, grad
 
         lam = np.full(len(T), cfg.lm_lambda)
         T = T.copy()
         every = np.ones(len(T), bool)
         cost, hess, grad = cost_and_terms(T, every, True)
-        for _ in range(cfg.lm_iterations):
+        for _ in range(iterations):
             damp = hess + lam[:, None, None] * (np.eye(6) * np.diagonal(hess, axis1=1, axis2=2)[:, None, :]) + np.eye(6) * 1e-9
             delta = -np.linalg.solve(damp, grad[..., None])[..., 0]
             delta[~active] = 0.0
@@ -380,27 +391,26 @@ class PreemptiveRansac:
         if n_hyp == 0:
             return RansacResult(False, "no rigid 3-point hypothesis among the routed correspondences", inlier_mask=empty_mask)
 
-        # Samples drawn without replacement while the pool lasts (fresh queries each round).
+        # Each round adds fresh queries, drawn without replacement; once every query has been
+        # drawn the rounds go on with all of them (no duplicates, which would only reweight).
         pool = rng.permutation(eligible)
         cursor = 0
 
         def draw(n: int) -> np.ndarray:
             nonlocal cursor
-            if cursor + n <= len(pool):
-                out = pool[cursor : cursor + n]
-                cursor += n
-                return out
-            return rng.choice(eligible, n, replace=True)
+            out = pool[cursor : cursor + n]
+            cursor += len(out)
+            return out
 
-        samples = draw(min(cfg.samples_per_round, len(eligible)))
+        samples = draw(cfg.samples_per_round)
         energy = self._energies(hyps, p, modes, samples)
         order = np.argsort(energy, kind="stable")[: cfg.n_keep]
         T, energy = hyps[order], energy[order]
         dropped_T: list[np.ndarray] = []
         dropped_e: list[np.ndarray] = []
         while len(T) > 1:
-            samples = np.concatenate([samples, draw(min(cfg.samples_per_round, len(eligible)))])
-            T, _, _, _ = self._refine(T, p, modes, samples)
+            samples = np.concatenate([samples, draw(cfg.samples_per_round)])
+            T, _, _, _ = self._refine(T, p, modes, samples, cfg.lm_iterations)
             energy = self._energies(T, p, modes, samples)
             order = np.argsort(energy, kind="stable")
             keep = (len(T) + 1) // 2
@@ -409,9 +419,9 @@ class PreemptiveRansac:
             T, energy = T[order[:keep]], energy[order[:keep]]
 
         if cfg.final_refinement:
-            T, hess, cost, n_inl = self._refine(T, p, modes, eligible)
+            T, hess, cost, n_inl = self._refine(T, p, modes, eligible, cfg.final_lm_iterations)
         else:
-            _, hess, cost, n_inl = self._refine(T, p, modes, eligible)
+            _, hess, cost, n_inl = self._refine(T, p, modes, eligible, 0)
         T_best = T[0]
         dof = max(3.0 * float(n_inl[0]) - 6.0, 1.0)
         sigma2 = max(2.0 * float(cost[0]) / dof, 1e-12)

@@ -44,6 +44,8 @@ class PoseRefinerConfig:
         backend: ``"open3d"`` (point-to-plane, default: as accurate as kiss-icp from RANSAC
             candidates and several times faster, see bench/bench_refine_backends.py) or ``"kiss"``.
         n_candidates: RANSAC candidates refined (best first; Grove v2 refines 16).
+        dedupe_distance / dedupe_angle_deg: a candidate within both limits of a better one is
+            skipped (ICP would reach the same pose); metres / degrees, 0 and 0 disable it.
         depth_stride: the frame's depth image is subsampled by this step before back-projection.
         frame_voxel_size: voxel size of the frame cloud's downsampling, metres (0 = none).
         map_voxel_size: voxel size of the scene points used as the Open3D target and for the
@@ -77,6 +79,8 @@ class PoseRefinerConfig:
 
     backend: str = "open3d"
     n_candidates: int = 4
+    dedupe_distance: float = 0.05
+    dedupe_angle_deg: float = 3.0
     depth_stride: int = 4
     frame_voxel_size: float = 0.04
     map_voxel_size: float = 0.015
@@ -356,6 +360,23 @@ class PoseRefiner:
         return twist_covariance_to_ros(cov_xi, T_world_cam)
 
     # ------------------------------------------------------------------ main
+    def _distinct(self, cands: np.ndarray) -> np.ndarray:
+        """Candidates (in order) that differ from every earlier one by more than the dedupe limits.
+
+        RANSAC's best poses often agree to a few millimetres; ICP from each would land on the same pose.
+        """
+        cfg = self.config
+        if len(cands) < 2 or (cfg.dedupe_distance <= 0 and cfg.dedupe_angle_deg <= 0):
+            return cands
+        dt = np.linalg.norm(cands[:, None, :3, 3] - cands[None, :, :3, 3], axis=-1)
+        rel = np.einsum("aji,bjk->abik", cands[:, :3, :3], cands[:, :3, :3])
+        cos = np.clip((np.trace(rel, axis1=2, axis2=3) - 1.0) / 2.0, -1.0, 1.0)
+        near = (dt <= cfg.dedupe_distance) & (np.degrees(np.arccos(cos)) <= cfg.dedupe_angle_deg)
+        keep = np.ones(len(cands), bool)
+        for i in range(1, len(cands)):  # a handful of candidates
+            keep[i] = not np.any(near[i, :i] & keep[:i])
+        return cands[keep]
+
     def prepare_frame_points(self, depth: np.ndarray, intr: Intrinsics) -> np.ndarray:
         """The frame cloud ICP uses: (N,3) float64 camera-frame points."""
         pts = frame_points(depth, intr, self.config.depth_stride, self.config.max_depth)
@@ -376,7 +397,8 @@ class PoseRefiner:
         t0 = time.perf_counter()
         cfg = self.config
         cands = np.asarray(candidates, np.float64).reshape(-1, 4, 4)
-        cands = cands[np.all(np.isfinite(cands), axis=(1, 2))][: n_candidates or cfg.n_candidates]
+        cands = cands[np.all(np.isfinite(cands), axis=(1, 2))]
+        cands = self._distinct(cands)[: n_candidates or cfg.n_candidates]
         if len(cands) == 0:
             return RefineResult(False, "no candidate pose to refine", timings_ms={"total": 0.0})
         pts = self.prepare_frame_points(depth, intr)

@@ -119,3 +119,15 @@ def test_config_validation():
     with pytest.raises(ConfigError, match="same length"):
         PoseRefinerConfig.from_dict({"o3d_max_distances": [0.1, 0.05]})
     assert cfg.o3d_max_distances == (0.1, 0.05)
+
+
+def test_near_duplicate_candidates_are_refined_once(room, view):
+    T, frame = view
+    refiner = PoseRefiner(room.points, room.normals, room.render_depth, PoseRefinerConfig(n_candidates=3))
+    rng = np.random.default_rng(4)
+    a = perturb(T, 0.05, 2.0, rng)
+    b = perturb(a, 0.005, 0.5, rng)  # same basin as a
+    c = perturb(T, 0.5, 20.0, rng)
+    res = refiner.refine(frame.depth, frame.intrinsics, np.stack([a, b, c]))
+    assert res.refined.shape == (2, 4, 4)
+    np.testing.assert_allclose(res.refined[1][:3, 3], refiner.align(refiner.prepare_frame_points(frame.depth, frame.intrinsics), c)[:3, 3], atol=1e-6)
