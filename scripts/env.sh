@@ -11,5 +11,7 @@ set +u
 source "$root/install/setup.bash"
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
 export FASTRTPS_DEFAULT_PROFILES_FILE="${FASTRTPS_DEFAULT_PROFILES_FILE:-$root/config/fastdds_localhost_shm.xml}"
+# The nr-reloc command line and reloc_node live in the package's lib directory (what `ros2 run` executes).
+export PATH="$root/install/nr_reloc/lib/nr_reloc:$PATH"
 export PYTHONPATH="$root${PYTHONPATH:+:$PYTHONPATH}"
 exec "$@"

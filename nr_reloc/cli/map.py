@@ -1,0 +1,64 @@
+"""``nr-reloc map <sequence> <map_dir>``: scene model, space partition, routing networks and leaf modes in one go."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import time
+from pathlib import Path
+
+from nr_reloc.errors import NrRelocError
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "map",
+        help="build a relocalization map from a posed RGB-D sequence",
+        description="Fuse the mapping frames into a TSDF scene model, partition the scene, train one routing "
+        "network per tree level and fit the leaf modes; everything is written to MAP_DIR. "
+        "Example: nr-reloc map ../data/7scenes_redkitchen_seq01:0:600 maps/redkitchen",
+    )
+    p.add_argument("sequence", help="mapping sequence: a 7-Scenes/RIO-10/TUM directory or a converted bag, "
+                   "PATH[:start:stop:step] selects frames (e.g. seq:0:600)")
+    p.add_argument("map_dir", help="output map directory")
+    p.add_argument("--config", help="map-building YAML (keys of config/map_cpu.yaml; default: built-in defaults)")
+    p.add_argument("--preset", choices=["cpu", "paper"], help="routing network sizes (overrides the config)")
+    p.add_argument("--stages", nargs="+", choices=["scene", "tree", "routing", "leaves"],
+                   help="run only these stages on an existing map (later stages load what earlier ones left)")
+    p.add_argument("--resume", action="store_true", help="continue training from the map's checkpoints")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing map directory")
+    p.add_argument("--no-outlier-labels", action="store_true", help="train without the outlier class (ablation)")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], help="training device (default: GPU if present)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from nr_reloc.datasets import open_sequence
+    from nr_reloc.mapping import STAGES, MapBuildConfig, build_map
+
+    out = Path(args.map_dir)
+    partial = bool(args.stages) or args.resume
+    if out.exists() and any(out.iterdir()) and not partial:
+        if not args.overwrite:
+            raise NrRelocError(f"{out} exists and is not empty: pass --overwrite to replace it, or --stages/--resume to update it")
+        if not (out / "manifest.json").exists():
+            raise NrRelocError(f"{out} is not an nr_reloc map directory; refusing to delete it")
+        shutil.rmtree(out)
+    config = MapBuildConfig.from_yaml(args.config) if args.config else MapBuildConfig()
+    if args.preset:
+        config.preset = args.preset
+    if args.no_outlier_labels:
+        config.training["outlier_labels"] = False
+    if args.device:
+        config.training["device"] = args.device
+    frames = open_sequence(args.sequence)
+    t = time.perf_counter()
+    report = build_map(frames, out, config, stages=tuple(args.stages or STAGES),
+                       resume=args.resume, progress=not args.no_progress)
+    summary = {"map_dir": str(out), "seconds_total": round(time.perf_counter() - t, 1),
+               "seconds": {k: round(v, 1) for k, v in report.seconds.items()}, "scene_points": report.scene_points,
+               "tree_nodes": report.tree_nodes, "leaves_with_modes": report.leaves_with_modes, "modes": report.modes}
+    print(json.dumps(summary, indent=2))
+    return 0

@@ -1,0 +1,177 @@
+"""Build a relocalization map from a posed RGB-D mapping sequence, stage by stage.
+
+One function wires the stages that each module implements:
+
+1. scene model: TSDF fusion, mesh and point cloud (:mod:`nr_reloc.scene`);
+2. space partition over the scene points (:mod:`nr_reloc.partition`);
+3. routing networks, one per level (:mod:`nr_reloc.training`);
+4. leaf modes: mean shift + Gaussians over the scene points of every leaf (:mod:`nr_reloc.leaves`).
+
+Everything lands in one map directory (:mod:`nr_reloc.mapdir`), which
+:meth:`nr_reloc.pipeline.Relocalizer.from_map_dir` loads.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from nr_reloc.configtools import ConfigError, config_from_dict
+from nr_reloc.datasets.frame import FrameSequence
+from nr_reloc.leaves import LeafModes, LeafModesConfig
+from nr_reloc.mapdir import MapDirectory, MapError
+from nr_reloc.partition import SpacePartitionTree, TreeConfig
+from nr_reloc.scene import SceneModel, SceneModelConfig
+
+log = logging.getLogger("nr_reloc.mapping")
+
+STAGES = ("scene", "tree", "routing", "leaves")
+
+
+@dataclass
+class MapBuildConfig:
+    """Settings of every map-building stage (``config/map_cpu.yaml`` documents the shipped values).
+
+    Attributes:
+        scene: TSDF fusion settings.
+        tree: shape of the space partition.
+        preset: routing network sizes, ``"cpu"`` (trains on two CPU cores in under 30 minutes) or
+            ``"paper"`` (the paper's sizes, for a GPU).
+        network: overrides of the preset's :class:`nr_reloc.routing.RoutingNetworkConfig` fields.
+        training: overrides of the preset's default :class:`nr_reloc.training.TrainingConfig` fields.
+        leaves: mean shift and Gaussian fitting per leaf.
+        leaf_point_step: use every n-th scene point for the leaf modes (the TSDF cloud at 1 cm is
+            denser than the 5 cm mean-shift bandwidth needs).
+    """
+
+    scene: SceneModelConfig = field(default_factory=SceneModelConfig)
+    tree: TreeConfig = field(default_factory=TreeConfig)
+    preset: str = "cpu"
+    network: dict = field(default_factory=dict)
+    training: dict = field(default_factory=dict)
+    leaves: LeafModesConfig = field(default_factory=LeafModesConfig)
+    leaf_point_step: int = 1
+
+    def __post_init__(self) -> None:
+        if self.leaf_point_step < 1:
+            raise ConfigError(f"MapBuildConfig.leaf_point_step must be >= 1, got {self.leaf_point_step}")
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any] | None, where: str = "map config") -> "MapBuildConfig":
+        return config_from_dict(cls, data, where)
+
+    @classmethod
+    def from_yaml(cls, path: str | os.PathLike) -> "MapBuildConfig":
+        p = Path(path)
+        try:
+            data = yaml.safe_load(p.read_text()) or {}
+        except FileNotFoundError:
+            raise ConfigError(f"map config {p} does not exist") from None
+        except yaml.YAMLError as e:
+            raise ConfigError(f"map config {p} is not valid YAML: {e}") from None
+        return cls.from_dict(data, where=str(p))
+
+    def network_config(self):
+        from nr_reloc.routing import RoutingNetworkConfig, preset
+
+        base = preset(self.preset).to_dict()
+        base.update(self.network)
+        return RoutingNetworkConfig.from_dict(base)
+
+    def training_config(self):
+        from nr_reloc.training import DEFAULT_TRAINING, TrainingConfig
+
+        base = dict(DEFAULT_TRAINING.get(self.preset, {}))
+        base.update(self.training)
+        return TrainingConfig.from_dict(base)
+
+
+@dataclass
+class MapBuildReport:
+    """Seconds per stage (skipped stages absent) and a few sizes of the map built."""
+
+    seconds: dict[str, float] = field(default_factory=dict)
+    scene_points: int = 0
+    tree_nodes: int = 0
+    leaves_with_modes: int = 0
+    modes: int = 0
+
+
+def build_map(frames: FrameSequence, map_dir: str | os.PathLike | MapDirectory, config: MapBuildConfig | None = None,
+              *, source: str | None = None, stages: tuple[str, ...] = STAGES, resume: bool = False,
+              progress: bool = True) -> MapBuildReport:
+    """Build (or rebuild ``stages`` of) a map from posed mapping frames.
+
+    Args:
+        frames: mapping frames with ``T_world_cam`` (frames without a pose are skipped by every stage).
+        map_dir: output map directory (created if missing).
+        config: stage settings; defaults to :class:`MapBuildConfig`.
+        source: how to reopen ``frames`` later (a sequence path or ``synthetic:`` spec), recorded in the
+            map so ``nr-reloc train`` can retrain without being told the sequence again.
+        stages: which stages to run; a later stage loads what earlier ones left in the map.
+        resume: continue training from the checkpoints in the map instead of starting over.
+    Raises:
+        MapError / ConfigError / DatasetError: for unusable input, with the reason.
+    """
+    from nr_reloc.training import train_tree
+
+    config = config or MapBuildConfig()
+    unknown = set(stages) - set(STAGES)
+    if unknown:
+        raise ConfigError(f"unknown map stage(s) {sorted(unknown)}; stages are {list(STAGES)}")
+    md = map_dir if isinstance(map_dir, MapDirectory) else MapDirectory(map_dir, create=True)
+    if len(frames) == 0:
+        raise MapError("the mapping sequence is empty")
+    report = MapBuildReport()
+
+    t = time.perf_counter()
+    if "scene" in stages:
+        log.info("stage 1/4: fusing %d frames into the scene model", len(frames))
+        scene = SceneModel.fuse(frames, config.scene, source=source, progress=progress)
+        scene.save(md)
+        report.seconds["scene"] = time.perf_counter() - t
+    else:
+        scene = SceneModel.load(md)
+    report.scene_points = len(scene.points)
+
+    t = time.perf_counter()
+    if "tree" in stages:
+        log.info("stage 2/4: space partition over %d scene points", len(scene.points))
+        tree = SpacePartitionTree.build(scene.points, config.tree)
+        tree.save(md)
+        report.seconds["tree"] = time.perf_counter() - t
+    else:
+        tree = SpacePartitionTree.load(md)
+    report.tree_nodes = tree.n_nodes
+    log.info("partition: %s", tree.summary())
+
+    if "routing" in stages:
+        t = time.perf_counter()
+        log.info("stage 3/4: training the routing networks (preset %s)", config.preset)
+        train_tree(frames, tree, md, config.network_config(), config.training_config(), preset_name=config.preset,
+                   resume=resume, progress=progress)
+        report.seconds["routing"] = time.perf_counter() - t
+
+    if "leaves" in stages:
+        t = time.perf_counter()
+        pts = np.asarray(scene.points, dtype=np.float64)[:: config.leaf_point_step]
+        log.info("stage 4/4: leaf modes from %d scene points", len(pts))
+        leaves = LeafModes.fit(pts, tree.labels(pts)[:, -1], config.leaves, n_leaves=tree.n_nodes, progress=progress)
+        leaves.save(md)
+        report.seconds["leaves"] = time.perf_counter() - t
+        report.modes = leaves.n_modes
+        report.leaves_with_modes = int(np.count_nonzero(leaves.modes_per_leaf_count > 0))
+    return report
+
+
+def config_to_dict(config: MapBuildConfig) -> dict[str, Any]:
+    """Plain-dict form of a config (for reports and manifests)."""
+    return dataclasses.asdict(config)
