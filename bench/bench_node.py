@@ -111,8 +111,9 @@ def continuous_run(args, map_dir: Path, node_params: list[str]) -> dict:
                                        QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
         gt_file = WORK / "gt_continuous.jsonl"
         t_start = time.monotonic()
-        stream = Spawned(stream_cmd(args, gt_file, args.duration), env, WORK / "stream_continuous.log")
-        if stream.wait(args.duration + 60) is None:
+        total = args.warmup + args.duration
+        stream = Spawned(stream_cmd(args, gt_file, total), env, WORK / "stream_continuous.log")
+        if stream.wait(total + 60) is None:
             raise RuntimeError("publisher did not finish")
         t_end_stream = time.monotonic()
         time.sleep(5.0)  # let the solver finish the frame it holds
@@ -134,7 +135,10 @@ def continuous_run(args, map_dir: Path, node_params: list[str]) -> dict:
             if T_gt is not None:
                 T, _ = conv.pose_msg_to_matrix_and_covariance(p)
                 errs.append((translation_error_m(T, T_gt), rotation_error_deg(T, T_gt)))
-        cpu_start, rss_start = sampler.window(t_start, t_start + 10)
+        rss_curve = [round(sampler.window(t, t + 10)[1], 1) for t in np.arange(t_start, t_end_stream - 5, 10.0)]
+        # "start" is the first 10 s after the warm-up (the first solves allocate the solver's buffers).
+        cpu_warm, rss_warm = sampler.window(t_start, t_start + 10)
+        cpu_start, rss_start = sampler.window(t_start + args.warmup, t_start + args.warmup + 10)
         cpu_end, rss_end = sampler.window(t_end_stream - 10, t_end_stream)
         errs = np.array(errs) if errs else np.zeros((0, 2))
         return {
@@ -143,17 +147,22 @@ def continuous_run(args, map_dir: Path, node_params: list[str]) -> dict:
             "frames_processed": int(st.frames_processed),
             "frames_dropped": int(st.frames_dropped),
             "frames_rejected": int(st.frames_rejected),
+            # Best-effort input: pairs lost in transport, or left unpaired, never reach the node's counters.
+            "frames_not_received": len(gt) - int(st.frames_received),
             "poses_published": len(pairs),
             "latency_ms_p50": float(np.percentile(lat, 50)) if lat.size else None,
             "latency_ms_p95": float(np.percentile(lat, 95)) if lat.size else None,
             "latency_ms_max": float(lat.max()) if lat.size else None,
             "median_translation_error_m": float(np.median(errs[:, 0])) if len(errs) else None,
             "median_rotation_error_deg": float(np.median(errs[:, 1])) if len(errs) else None,
+            "cpu_percent_first_10s": cpu_warm,
+            "rss_mb_first_10s": rss_warm,
             "cpu_percent_start": cpu_start,
             "cpu_percent_end": cpu_end,
             "rss_mb_idle": rss_idle,
             "rss_mb_start": rss_start,
             "rss_mb_end": rss_end,
+            "rss_mb_every_10s": rss_curve,
             "stream_seconds": t_end_stream - t_start,
         }
     finally:
@@ -201,6 +210,7 @@ def on_demand_run(args, map_dir: Path, node_params: list[str]) -> dict:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--duration", type=float, default=60.0, help="continuous-mode stream length, s (>= 60 for the report)")
+    p.add_argument("--warmup", type=float, default=10.0, help="stream this long before the measured period, s")
     p.add_argument("--rate", type=float, default=30.0)
     p.add_argument("--width", type=int, default=WIDTH)
     p.add_argument("--height", type=int, default=HEIGHT)
@@ -238,6 +248,7 @@ def main() -> int:
         "on_demand": ond,
         "setup": {
             "image_size": f"{args.width}x{args.height}", "rate_hz": args.rate, "duration_s": args.duration,
+            "warmup_s": args.warmup,
             "frames": f"synthetic room seed {SCENE_SEED}, {args.split} trajectory, {args.n_frames} frames cycled",
             "map": "tiny synthetic map (3-level 8-way tree, tiny routing network)" if args.map_dir is None else str(args.map_dir),
             "n_queries": args.n_queries, "transport": "Fast DDS, localhost, shared-memory profile",
@@ -254,7 +265,8 @@ def main() -> int:
     md = [
         "# reloc_node latency and resources",
         "",
-        f"{args.width}x{args.height} RGB-D at {args.rate:g} Hz for {args.duration:g} s (continuous mode), "
+        f"{args.width}x{args.height} RGB-D at {args.rate:g} Hz for {args.warmup:g} s warm-up + {args.duration:g} s "
+        "(continuous mode; counts and latencies over the whole stream, CPU/RSS 'start' = first 10 s after warm-up), "
         f"{out['setup']['map']}, n_queries {args.n_queries}; machine shared with other jobs.",
         "",
         "| metric | value |",
@@ -265,9 +277,11 @@ def main() -> int:
         f"| poses published (accepted) | {cont['poses_published']} |",
         f"| median pose error of published poses (m / deg) | {f(cont['median_translation_error_m'], 3)} / "
         f"{f(cont['median_rotation_error_deg'], 2)} |",
-        f"| node CPU, first / last 10 s (% of one core) | {f(cont['cpu_percent_start'])} / {f(cont['cpu_percent_end'])} |",
-        f"| node RSS idle / first 10 s / last 10 s (MB) | {f(cont['rss_mb_idle'])} / {f(cont['rss_mb_start'])} / "
-        f"{f(cont['rss_mb_end'])} |",
+        f"| node CPU, warm-up / start / end 10 s (% of one core) | {f(cont['cpu_percent_first_10s'])} / "
+        f"{f(cont['cpu_percent_start'])} / {f(cont['cpu_percent_end'])} |",
+        f"| node RSS idle / warm-up / start / end (MB) | {f(cont['rss_mb_idle'])} / {f(cont['rss_mb_first_10s'])} / "
+        f"{f(cont['rss_mb_start'])} / {f(cont['rss_mb_end'])} |",
+        f"| node RSS median per 10 s window (MB) | {', '.join(f(v) for v in cont['rss_mb_every_10s'])} |",
         f"| ~/relocalize round trip, median / p95 (ms), on demand | {f(ond['service_rtt_ms'])} / "
         f"{f(ond['service_rtt_ms_p95'])} ({ond['service_successes']}/{ond['service_calls']} succeeded) |",
         f"| solver total per frame, median (ms) | {f(ond['solver_total_ms_median'])} |",

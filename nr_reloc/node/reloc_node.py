@@ -517,7 +517,12 @@ class RelocNode(Node):
                     self._state = RelocalizationStatus.RELOCALIZING
             prior = next((r.prior for r in active if r.prior is not None), None)
             result = self._solve(job.frame, prior)
-            self._handle_result(job, result, active)
+            try:
+                self._handle_result(job, result, active)
+            except Exception:
+                if self._stop.is_set():  # shutting down: publishers may already be gone
+                    return
+                raise
 
     def _solve(self, frame: Frame, prior: np.ndarray | None) -> RelocalizationResult:
         try:
