@@ -66,20 +66,6 @@ class GroundTruthOracleRouter:
                                timings_ms={"total": (time.perf_counter() - t0) * 1e3})
 
 
-def leaf_points(data: Path, stride_frames: int = 10, stride_px: int = 4):
-    from nr_reloc.camera import backproject
-    from nr_reloc.datasets import open_sequence
-    from nr_reloc.geometry import transform_points
-
-    seq = open_sequence(str(data), indices=range(0, 600, stride_frames))
-    out = []
-    for f in seq:
-        p = backproject(f.depth, f.intrinsics)[::stride_px, ::stride_px].reshape(-1, 3)
-        p = p[p[:, 2] > 0]
-        out.append(transform_points(f.T_world_cam, p.astype(np.float64)))
-    return np.concatenate(out)
-
-
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", default=str(DEFAULT_DATA))
@@ -92,16 +78,15 @@ def main() -> int:
 
     from nr_reloc.datasets import open_sequence
     from nr_reloc.geometry import rotation_error_deg, translation_error_m
-    from nr_reloc.leaves import LeafModes
+    from nr_reloc.leaves import LeafModes, collect_leaf_points
     from nr_reloc.partition import SpacePartitionTree, TreeConfig
     from nr_reloc.pipeline import Relocalizer, RelocalizerConfig
 
     scene, _ = load_or_fuse_scene(Path(args.map_dir), Path(args.data), 600)
     tree = SpacePartitionTree.build(scene.points, TreeConfig())
-    pts = leaf_points(Path(args.data))
-    labels = tree.labels(pts)[:, -1]
+    pts = collect_leaf_points(open_sequence(args.data, indices=range(600)))
     t0 = time.perf_counter()
-    leaves = LeafModes.fit(pts, labels, n_leaves=tree.n_nodes)
+    leaves = LeafModes.fit_tree(pts, tree)
     fit_s = time.perf_counter() - t0
     counts = leaves.modes_per_leaf_count[tree.leaves]
     print(f"leaf modes: {len(pts)} points, {int((counts > 0).sum())} leaves with modes, {leaves.n_modes} modes, "

@@ -31,6 +31,13 @@ DEFAULT_DATA = ROOT.parent / "shared" / "data" / "7scenes_redkitchen_seq01"
 RESULTS = ROOT / "bench" / "results"
 WORK = ROOT / "bench" / "work"
 LEVELS = [(0.05, 2.5), (0.10, 5.0), (0.20, 10.0)]  # (metres, degrees)
+# Variants: the shipped defaults of each backend, and kiss-icp with a lighter two-stage schedule.
+VARIANTS = {
+    "open3d": {"backend": "open3d"},
+    "kiss": {"backend": "kiss"},
+    "kiss-2stage": {"backend": "kiss", "kiss_voxel_sizes": (0.15, 0.05), "kiss_max_distances": (0.15, 0.05),
+                    "kiss_kernels": (0.05, 0.015), "kiss_points_per_voxel": 5, "kiss_iterations": 30},
+}
 
 
 def perturb(T, trans_m, rot_deg, rng):
@@ -69,9 +76,9 @@ def main() -> int:
     cands = np.stack([np.stack([perturb(f.T_world_cam, t, r, rng) for (t, r) in LEVELS for _ in range(2)]) for f in frames])
 
     out: dict = {"frames": len(frames), "levels": [{"trans_m": t, "rot_deg": r} for t, r in LEVELS], "backends": {}}
-    for backend in ("open3d", "kiss"):
+    for backend, options in VARIANTS.items():
         t0 = time.perf_counter()
-        refiner = PoseRefiner.from_scene(scene, PoseRefinerConfig(backend=backend))
+        refiner = PoseRefiner.from_scene(scene, PoseRefinerConfig(**options))
         build_s = time.perf_counter() - t0
         # Warm-up builds the backend's target structure (KD-tree / voxel maps) outside the timings.
         pts0 = refiner.prepare_frame_points(frames[0].depth, frames[0].intrinsics)
@@ -118,6 +125,7 @@ def main() -> int:
             "refine_median_ms_6_candidates": float(np.median(fms)),
             "median_fitness": float(np.median(fit)),
             "accepted_wrong_frames": wrong_frames,
+            "options": {k: list(v) if isinstance(v, tuple) else v for k, v in options.items()},
             "setup_s": build_s,
             "first_align_s": warm_s,
         }
@@ -135,6 +143,9 @@ def main() -> int:
         f"Scene model of map frames 0-599; {len(frames)} query frames (every 10th of 600-999); ground truth perturbed",
         "by the listed error (fixed seed), two candidates per level and frame, identical for both backends.",
         "Converged = ICP result within 5 cm / 5 deg of the recorded pose (its floor vs the map is ~1-2 cm, ~1.5 deg).",
+        "",
+        "Variants: `open3d` and `kiss` are the PoseRefinerConfig defaults of each backend; `kiss-2stage` is kiss-icp with",
+        "voxel maps 0.15 / 0.05 m, kernels 0.05 / 0.015 m, 5 points per voxel, 30 iterations.",
         "",
         "| backend | initial error | converged | median t (cm) | median r (deg) | median ICP ms |",
         "|---|---|---|---|---|---|",

@@ -21,6 +21,8 @@ leaves:                    # nr_reloc.leaves.LeafModesConfig
   max_modes: 20            # leaves with at least this many modes are uninformative
   covariance_regularization: 0.0001  # m^2 added to each covariance diagonal
   seed: 0
+  frame_stride: 10         # leaf points from every 10th mapping frame ...
+  pixel_stride: 4          # ... and every 4th pixel (collect_leaf_points)
   # query time
   modes_per_leaf: 10       # modes (largest weight first) of each routed leaf used as candidates
   skip_uninformative: true

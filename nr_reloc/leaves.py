@@ -16,13 +16,16 @@ from __future__ import annotations
 
 import sys
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Iterable
 
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from nr_reloc.camera import backproject
 from nr_reloc.configtools import config_from_dict, config_to_dict
+from nr_reloc.datasets.frame import Frame
+from nr_reloc.geometry import transform_points
 from nr_reloc.mapdir import MapDirectory, MapError
 
 SECTION = "leaves"
@@ -50,6 +53,8 @@ class LeafModesConfig:
         covariance_regularization: added to the covariance diagonal, m^2 (keeps thin modes, e.g.
             on a wall, invertible and tolerant to depth noise).
         seed: subsampling seed.
+        frame_stride, pixel_stride: collect_leaf_points takes every ``frame_stride``-th mapping
+            frame and every ``pixel_stride``-th pixel of it (the authors' code: 10 and 4).
     Query time (nr_reloc.pipeline):
         modes_per_leaf: at most this many modes (largest weight first) of each routed leaf become
             correspondence candidates.
@@ -70,6 +75,8 @@ class LeafModesConfig:
     seed: int = 0
     modes_per_leaf: int = 10
     skip_uninformative: bool = True
+    frame_stride: int = 10
+    pixel_stride: int = 4
 
     def __post_init__(self) -> None:
         if not self.bandwidth > 0:
@@ -108,6 +115,33 @@ class ModeCandidates:
 
     def subset(self, mask: np.ndarray) -> "ModeCandidates":
         return ModeCandidates(self.means[mask], self.covariances[mask], self.weights[mask], self.valid[mask], self.mode_index[mask])
+
+
+def collect_leaf_points(frames: Iterable[Frame], config: LeafModesConfig | None = None) -> np.ndarray:
+    """World points of the mapping frames to fit leaf modes on.
+
+    Args:
+        frames: posed RGB-D frames (an indexable FrameSequence is read only at the strided
+            positions); frames without a pose are skipped.
+        config: ``frame_stride`` and ``pixel_stride`` select frames and pixels.
+    Returns:
+        (P,3) float32 world points, metres, of the valid depth pixels.
+    """
+    cfg = config or LeafModesConfig()
+    if hasattr(frames, "__getitem__") and hasattr(frames, "__len__"):
+        seq = frames
+        selected = (seq[i] for i in range(0, len(seq), cfg.frame_stride))
+    else:
+        selected = (f for i, f in enumerate(frames) if i % cfg.frame_stride == 0)
+    s = cfg.pixel_stride
+    out = []
+    for f in selected:
+        if f.T_world_cam is None:
+            continue
+        p = backproject(f.depth, f.intrinsics)[::s, ::s].reshape(-1, 3)
+        p = p[np.isfinite(p[:, 2]) & (p[:, 2] > 0)]
+        out.append(transform_points(f.T_world_cam, p.astype(np.float64)).astype(np.float32))
+    return np.concatenate(out) if out else np.zeros((0, 3), np.float32)
 
 
 def _mean_shift(points: np.ndarray, seeds: np.ndarray, cfg: LeafModesConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -268,6 +302,17 @@ class LeafModes:
         else:
             means, covs, weights, support = np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros(0), np.zeros(0, np.int64)
         return cls(offsets, means, covs, weights, support, counts, n_modes >= cfg.max_modes, cfg)
+
+    @classmethod
+    def fit_tree(cls, points_world: np.ndarray, tree: Any, config: LeafModesConfig | None = None, progress: bool | None = None) -> "LeafModes":
+        """Fit with leaf ids from a SpacePartitionTree (its last-level node of each point).
+
+        The CSR arrays are indexed by tree node id (``n_leaves = tree.n_nodes``), which is what
+        the router's ``leaf_ids`` hold.
+        """
+        pts = np.asarray(points_world, np.float32).reshape(-1, 3)
+        ids = tree.labels(pts)[:, -1]
+        return cls.fit(pts, ids, config, n_leaves=tree.n_nodes, progress=progress)
 
     def modes_of(self, leaf_ids: np.ndarray, leaf_probs: np.ndarray | None = None, modes_per_leaf: int | None = None, skip_uninformative: bool | None = None) -> ModeCandidates:
         """Correspondence candidates for routed queries.

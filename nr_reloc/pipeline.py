@@ -165,7 +165,7 @@ class Relocalizer:
         timings["routing"] = _stage_ms(t)
         pts = np.asarray(routed.points_cam, np.float32).reshape(-1, 3)
         cols = np.asarray(routed.colors, np.uint8).reshape(-1, 3)
-        cand = self.leaves.modes_of(routed.leaf_ids, routed.leaf_probs)
+        cand = self.leaves.modes_of(routed.leaf_ids, routed.leaf_probs, modes_per_leaf=cfg.leaves.modes_per_leaf, skip_uninformative=cfg.leaves.skip_uninformative)
         usable = cand.has_any & np.all(np.isfinite(pts), axis=1)
         if cfg.routing.use_inlier_mask:
             usable &= np.asarray(routed.inlier_mask, bool)

@@ -267,26 +267,31 @@ class PreemptiveRansac:
         w = np.take_along_axis(inl, order, axis=1).astype(np.float64)
         best = np.take_along_axis(best, order, axis=1)
         s_idx = idx[order]  # (H,S') query index of each kept sample
-        ps_h = p[s_idx]  # (H,S',3)
-        mu = modes.mu[s_idx, best]  # (H,S',3)
-        white = modes.white[s_idx, best]  # (H,S',3,3)
+        # The normal equations are accumulated in float32 (half the memory traffic; ample for
+        # pose increments), the increments solved and applied in float64.
+        ps_h = p[s_idx].astype(np.float32)  # (H,S',3)
+        mu = modes.mu[s_idx, best].astype(np.float32)  # (H,S',3)
+        white = modes.white[s_idx, best].astype(np.float32)  # (H,S',3,3)
+        w = w.astype(np.float32)
         active = n_inl >= max(cfg.min_refine_inliers, 3)
 
         def cost_and_terms(Tc: np.ndarray, sel: np.ndarray, need_terms: bool):
-            qc = np.matmul(ps_h[sel], np.swapaxes(Tc[:, :3, :3], 1, 2)) + Tc[:, None, :3, 3]
+            qc = np.matmul(ps_h[sel], np.swapaxes(Tc[:, :3, :3], 1, 2).astype(np.float32)) + Tc[:, None, :3, 3].astype(np.float32)
             wh, ws = white[sel], w[sel]
             # r = W (q - mu), written elementwise: tiny stacked matmuls are slow in numpy.
             r = np.sum(wh * (qc - mu[sel])[..., None, :], axis=-1)
-            cost = 0.5 * np.sum(ws * np.sum(r * r, axis=-1), axis=1)
+            cost = 0.5 * np.sum(ws * np.sum(r * r, axis=-1), axis=1, dtype=np.float64)
             if not need_terms:
                 return cost, None, None
             # Whitened Jacobian [W, -W [q]x]; row i of -W [q]x is q x w_i.
-            jw = np.concatenate([wh, np.cross(qc[..., None, :], wh)], axis=-1)  # (H,S,3,6)
+            q0, q1, q2 = (qc[..., None, i] for i in range(3))
+            w0, w1, w2 = wh[..., 0], wh[..., 1], wh[..., 2]
+            jw = np.stack([w0, w1, w2, q1 * w2 - q2 * w1, q2 * w0 - q0 * w2, q0 * w1 - q1 * w0], axis=-1)  # (H,S,3,6)
             h, n = jw.shape[0], jw.shape[1] * 3
             jw = jw.reshape(h, n, 6)
             jww = jw * np.repeat(ws, 3, axis=1)[..., None]
-            hess = np.matmul(np.swapaxes(jww, 1, 2), jw)
-            grad = np.matmul(np.swapaxes(jww, 1, 2), r.reshape(h, n, 1))[..., 0]
+            hess = np.matmul(np.swapaxes(jww, 1, 2), jw).astype(np.float64)
+            grad = np.matmul(np.swapaxes(jww, 1, 2), r.reshape(h, n, 1))[..., 0].astype(np.float64)
             return cost, hess, grad
 
         lam = np.full(len(T), cfg.lm_lambda)

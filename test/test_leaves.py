@@ -91,3 +91,20 @@ def test_config_rejects_unknown_keys_and_bad_values():
     with pytest.raises(ConfigError, match="bandwidth"):
         LeafModesConfig.from_dict({"bandwidth": -1.0})
     assert LeafModesConfig.from_dict({"max_modes": 12}).max_modes == 12
+
+
+def test_collect_leaf_points_strides_frames_and_pixels():
+    from nr_reloc.camera import Intrinsics
+    from nr_reloc.datasets.frame import Frame
+    from nr_reloc.leaves import collect_leaf_points
+
+    intr = Intrinsics(50.0, 50.0, 9.5, 7.5, 20, 16)
+    depth = np.full((16, 20), 2.0, np.float32)
+    depth[0, 0] = 0.0
+    T = np.eye(4)
+    T[:3, 3] = [1.0, 2.0, 3.0]
+    frames = [Frame(np.zeros((16, 20, 3), np.uint8), depth, intr, T if i != 2 else None, f"f{i}", 0.0) for i in range(4)]
+    pts = collect_leaf_points(frames, LeafModesConfig(frame_stride=2, pixel_stride=4))
+    # frames 0 and 2 selected, frame 2 has no pose; 4x5 pixels, pixel (0, 0) invalid
+    assert pts.shape == (19, 3)
+    np.testing.assert_allclose(pts[:, 2], 5.0)
