@@ -19,6 +19,8 @@ import numpy as np
 
 from nr_reloc.configtools import ConfigError, config_from_dict, config_to_dict
 from nr_reloc.datasets.frame import Frame
+from nr_reloc.errors import NrRelocError
+from nr_reloc.geometry import rigidity_error
 from nr_reloc.leaves import LeafModes, LeafModesConfig
 from nr_reloc.ransac import PreemptiveRansac, PreemptiveRansacConfig
 from nr_reloc.refine import PoseRefiner, PoseRefinerConfig
@@ -143,10 +145,16 @@ class Relocalizer:
                 more candidate beside RANSAC's.
         Returns:
             RelocalizationResult; ``success`` only if the pose passed the acceptance test.
+        Raises:
+            NrRelocError: ``prior_T_world_cam`` is given but not a rigid 4x4 transform.
         """
         t_total = time.perf_counter()
         cfg = self.config
         timings: dict[str, float] = {"routing": 0.0, "ransac": 0.0, "refine": 0.0}
+        if prior_T_world_cam is not None:
+            why = rigidity_error(prior_T_world_cam)
+            if why is not None:
+                raise NrRelocError(f"prior_T_world_cam is not a rigid transform: {why}")
 
         def fail(reason: str, **kw) -> RelocalizationResult:
             timings["total"] = _stage_ms(t_total)
@@ -199,8 +207,7 @@ class Relocalizer:
         t = time.perf_counter()
         cands = rres.candidates[: cfg.refine.n_candidates]
         if prior_T_world_cam is not None:
-            prior = np.asarray(prior_T_world_cam, np.float64).reshape(1, 4, 4)
-            cands = np.concatenate([cands, prior])
+            cands = np.concatenate([cands, np.asarray(prior_T_world_cam, np.float64)[None]])
         fres = self.refiner.refine(depth, frame.intrinsics, cands, n_candidates=len(cands))
         timings["refine"] = _stage_ms(t)
         if fres.T_world_cam is not None:

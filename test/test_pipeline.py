@@ -145,3 +145,23 @@ def test_from_map_dir_reports_missing_sections(tmp_path):
     md = MapDirectory(tmp_path / "map", create=True)
     with pytest.raises(MapError):
         Relocalizer.from_map_dir(md.path)
+
+
+def test_a_prior_pose_is_refined_as_a_candidate_and_checked(room, leaves):
+    from _analytic_room import perturb
+    from nr_reloc.errors import NrRelocError
+
+    T = look_at(*VIEWS[0])
+    frame = room.frame(T, small_intrinsics())
+    reloc = Relocalizer(room, GroundTruthOracleRouter(leaves), leaves, RelocalizerConfig.from_dict({"routing": {"n_queries": 256}}))
+    prior = perturb(T, 0.08, 4.0, np.random.default_rng(0))
+    res = reloc.relocalize(frame, prior_T_world_cam=prior)
+    assert res.success and translation_error_m(res.T_world_cam, T) < 0.02
+    # The prior is refined like a RANSAC candidate: with refinement limited to one candidate and
+    # a wrong prior beside it, the result still comes from the candidate that fits.
+    wrong_prior = perturb(T, 1.5, 60.0, np.random.default_rng(1))
+    cfg = RelocalizerConfig.from_dict({"routing": {"n_queries": 256}, "refine": {"n_candidates": 1}})
+    res = Relocalizer(room, GroundTruthOracleRouter(leaves), leaves, cfg).relocalize(frame, prior_T_world_cam=wrong_prior)
+    assert res.success and translation_error_m(res.T_world_cam, T) < 0.02
+    with pytest.raises(NrRelocError, match="prior_T_world_cam"):
+        reloc.relocalize(frame, prior_T_world_cam=np.ones((4, 4)))
