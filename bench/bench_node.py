@@ -35,6 +35,7 @@ from node_helpers.tiny_map import HEIGHT, N_MAP, SCENE_SEED, WIDTH, build_tiny_m
 RESULTS = ROOT / "bench" / "results"
 WORK = ROOT / "bench" / "work" / "node"
 PARAMS = ROOT / "config" / "reloc_node.yaml"
+MAP_EPOCHS, MAP_STEPS = 3, 60  # routing training of the benchmark's tiny map, per level
 
 
 def stamp_ns(stamp) -> int:
@@ -235,7 +236,7 @@ def main() -> int:
             import shutil
 
             shutil.rmtree(map_dir, ignore_errors=True)
-            build_tiny_map(map_dir)
+            build_tiny_map(map_dir, epochs=MAP_EPOCHS, steps_per_epoch=MAP_STEPS)
     node_params = ["-p", f"relocalizer.routing.n_queries:={args.n_queries}", "-p", "status_rate_hz:=2.0"]
     cont = continuous_run(args, map_dir, node_params)
     ond = on_demand_run(args, map_dir, node_params)
@@ -250,7 +251,8 @@ def main() -> int:
             "image_size": f"{args.width}x{args.height}", "rate_hz": args.rate, "duration_s": args.duration,
             "warmup_s": args.warmup,
             "frames": f"synthetic room seed {SCENE_SEED}, {args.split} trajectory, {args.n_frames} frames cycled",
-            "map": "tiny synthetic map (3-level 8-way tree, tiny routing network)" if args.map_dir is None else str(args.map_dir),
+            "map": (f"tiny synthetic map (3-level 8-way tree, tiny routing network, {MAP_EPOCHS} epochs x {MAP_STEPS} "
+                    "steps per level)") if args.map_dir is None else str(args.map_dir),
             "n_queries": args.n_queries, "transport": "Fast DDS, localhost, shared-memory profile",
             "machine": f"{platform.machine()}, {__import__('os').cpu_count()} cores, shared with other jobs during the run",
         },

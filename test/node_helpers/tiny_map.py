@@ -26,8 +26,8 @@ def library_ready() -> str | None:
     return "map-building stages not available yet: " + "; ".join(missing) if missing else None
 
 
-def build_tiny_map(map_dir: Path, seed: int = SCENE_SEED, n_map: int = N_MAP, epochs: int = 3,
-                   steps_per_epoch: int = 60, log=print) -> dict:
+def build_tiny_map(map_dir: Path, seed: int = SCENE_SEED, n_map: int = N_MAP, epochs: int = 2,
+                   steps_per_epoch: int = 50, log=print) -> dict:
     """Fuse, partition, train and fit leaves for the synthetic room ``seed``; returns timings (s)."""
     import torch
 
