@@ -116,6 +116,29 @@ def call_while_publishing(probe: RosProbe, client, request, make_msgs, timeout: 
     return future.result() if done.is_set() else None
 
 
+# ------------------------------------------------------------------------------------ mailbox
+
+
+def test_latest_frame_mailbox_keeps_only_the_newest_item():
+    from nr_reloc.node.reloc_node import LatestFrameMailbox
+
+    box = LatestFrameMailbox()
+    assert box.take(timeout=0.01) is None
+    assert box.put("a") is False
+    assert box.put("b") is True  # "a" was replaced: the caller counts it as dropped
+    assert box.take(timeout=0.01) == "b"
+    assert box.take(timeout=0.01) is None
+    box.put("c")
+    assert box.discard() is True and box.discard() is False
+    got = []
+    t = threading.Thread(target=lambda: got.append(box.take(timeout=5.0)))
+    t.start()
+    time.sleep(0.05)
+    box.put("d")  # wakes the waiting taker
+    t.join(timeout=5)
+    assert got == ["d"]
+
+
 # ------------------------------------------------------------------------------------ start-up
 
 
