@@ -66,18 +66,47 @@ class GroundTruthOracleRouter:
                                timings_ms={"total": (time.perf_counter() - t0) * 1e3})
 
 
+def evaluate(reloc, frames) -> dict:
+    """Pose(5cm,5deg), wrong acceptances (with their errors), median errors and stage times."""
+    from nr_reloc.geometry import rotation_error_deg, translation_error_m
+
+    ok, te, re, wrong = 0, [], [], []
+    tm = {k: [] for k in ("routing", "ransac", "refine", "total")}
+    for f in frames:
+        r = reloc.relocalize(f)
+        for k in tm:
+            tm[k].append(r.timings_ms.get(k, 0.0))
+        if r.T_world_cam is None or not r.success:
+            continue
+        t_err, r_err = translation_error_m(r.T_world_cam, f.T_world_cam), rotation_error_deg(r.T_world_cam, f.T_world_cam)
+        if t_err < 0.05 and r_err < 5.0:
+            ok += 1
+        else:
+            wrong.append({"frame": f.frame_id, "trans_cm": round(100 * t_err, 2), "rot_deg": round(r_err, 2)})
+        te.append(t_err)
+        re.append(r_err)
+    row = {
+        "pose_5cm5deg": ok / len(frames), "accepted_wrong": len(wrong) / len(frames), "accepted_wrong_frames": wrong,
+        "median_trans_cm": float(np.median(te) * 100) if te else None, "median_rot_deg": float(np.median(re)) if re else None,
+        "median_ms": {k: float(np.median(v)) for k, v in tm.items()},
+    }
+    print(row, flush=True)
+    return row
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", default=str(DEFAULT_DATA))
     ap.add_argument("--map-dir", default=str(WORK / "map_7scenes"))
     ap.add_argument("--frames", type=int, default=40)
     ap.add_argument("--misroute", type=float, default=0.3, help="fraction of queries sent to a random leaf")
+    ap.add_argument("--neural-map", default=None, help="also run the neural router of this trained map directory "
+                    "(copied to bench/work/pose_solver_neural_map; leaf modes fitted on its tree)")
     args = ap.parse_args()
 
     from bench_baseline import load_or_fuse_scene
 
     from nr_reloc.datasets import open_sequence
-    from nr_reloc.geometry import rotation_error_deg, translation_error_m
     from nr_reloc.leaves import LeafModes, collect_leaf_points
     from nr_reloc.partition import SpacePartitionTree, TreeConfig
     from nr_reloc.pipeline import Relocalizer, RelocalizerConfig
@@ -97,30 +126,27 @@ def main() -> int:
     seq = open_sequence(args.data, indices=list(range(600, 1000, 10))[: args.frames])
     frames = [seq[i] for i in range(len(seq))]
     rows = {}
-    for name, cfg in (("full", RelocalizerConfig()), ("without refinement", RelocalizerConfig.from_dict({"use_refinement": False}))):
-        reloc = Relocalizer(scene, router, leaves, cfg)
-        ok, wrong, te, re, tm = 0, 0, [], [], {k: [] for k in ("routing", "ransac", "refine", "total")}
-        for f in frames:
-            r = reloc.relocalize(f)
-            for k in tm:
-                tm[k].append(r.timings_ms.get(k, 0.0))
-            if r.T_world_cam is None:
-                continue
-            t_err, r_err = translation_error_m(r.T_world_cam, f.T_world_cam), rotation_error_deg(r.T_world_cam, f.T_world_cam)
-            good = t_err < 0.05 and r_err < 5.0
-            ok += int(r.success and good)
-            wrong += int(r.success and not good)
-            if r.success:
-                te.append(t_err)
-                re.append(r_err)
-        rows[name] = {
-            "pose_5cm5deg": ok / len(frames), "accepted_wrong": wrong / len(frames),
-            "median_trans_cm": float(np.median(te) * 100) if te else None, "median_rot_deg": float(np.median(re)) if re else None,
-            "median_ms": {k: float(np.median(v)) for k, v in tm.items()},
-        }
-        print(name, rows[name], flush=True)
+    variants = (("full", RelocalizerConfig()), ("without refinement", RelocalizerConfig.from_dict({"use_refinement": False})))
+    for name, cfg in variants:
+        rows[f"oracle router, {name}"] = evaluate(Relocalizer(scene, router, leaves, cfg), frames)
+    if args.neural_map:
+        # The neural router of a trained map (copied, so the leaf modes are added to the copy only).
+        import shutil
 
-    cmd = "nice -n 10 scripts/env.sh python bench/bench_pose_solver_oracle.py" + (f" --misroute {args.misroute}" if args.misroute != 0.3 else "") + (f" --frames {args.frames}" if args.frames != 40 else "")
+        from nr_reloc.mapdir import MapDirectory
+
+        dst = WORK / "pose_solver_neural_map"
+        shutil.rmtree(dst, ignore_errors=True)
+        shutil.copytree(args.neural_map, dst)
+        md = MapDirectory(dst)
+        ntree = SpacePartitionTree.load(md)
+        t0 = time.perf_counter()
+        LeafModes.fit_tree(pts, ntree).save(md)
+        print(f"leaf modes of {args.neural_map}'s tree: {time.perf_counter() - t0:.1f} s", flush=True)
+        for name, cfg in variants:
+            rows[f"neural router, {name}"] = evaluate(Relocalizer.from_map_dir(dst, cfg), frames)
+
+    cmd = "nice -n 10 scripts/env.sh python bench/bench_pose_solver_oracle.py" + (f" --misroute {args.misroute}" if args.misroute != 0.3 else "") + (f" --frames {args.frames}" if args.frames != 40 else "") + (f" --neural-map {args.neural_map}" if args.neural_map else "")
     out = {
         "frames": len(frames), "misroute": args.misroute,
         "tree": {"levels": tree.levels, "branching": tree.branching, "n_leaves": int(len(tree.leaves))},
@@ -132,12 +158,15 @@ def main() -> int:
     (RESULTS / "pose_solver_oracle.json").write_text(json.dumps(out, indent=2))
     lm = out["leaf_modes"]
     lines = [
-        "# Pose solving with an oracle router, 7-Scenes redkitchen",
+        "# Pose solving (leaf modes, RANSAC, refinement) on 7-Scenes redkitchen",
         "",
         f"Routing replaced by the ground truth with {args.misroute:.0%} of the queries misrouted to random leaves (the other",
         "top-k leaves random too): an upper bound for leaf modes + RANSAC + refinement, not a figure of the neural router.",
         f"Tree {tree.levels} levels x {tree.branching}-way, {out['tree']['n_leaves']} leaves; leaf modes fitted on {lm['points']} points",
         f"in {lm['fit_s']:.1f} s ({lm['leaves_with_modes']} leaves, {lm['modes']} modes, {lm['uninformative']} uninformative).",
+        "",
+        "Rows \"neural router\" (if present) use the trained routing networks of the map given with --neural-map instead.",
+        "Accepted but wrong: success reported, yet farther than 5 cm / 5 deg from the recorded pose (see the JSON for the frames).",
         "",
         "| variant | frames | Pose(5cm,5deg) | accepted but wrong | median t (cm) | median r (deg) | routing ms | RANSAC ms | refine ms | total ms |",
         "|---|---|---|---|---|---|---|---|---|---|",

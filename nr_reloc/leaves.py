@@ -14,6 +14,7 @@ Map section ``"leaves"``: ``<map_dir>/leaves/leaf_modes.npz``.
 
 from __future__ import annotations
 
+import os
 import sys
 from dataclasses import dataclass
 from typing import Any, Iterable
@@ -365,7 +366,9 @@ class LeafModes:
         return ModeCandidates(means, covs, weights, valid, np.where(valid, idx, -1))
 
     # ----------------------------------------------------------------- persistence
-    def save(self, map_dir: MapDirectory) -> None:
+    def save(self, map_dir: MapDirectory | str | os.PathLike) -> None:
+        """Write ``<map_dir>/leaves/leaf_modes.npz`` and the manifest's ``leaves`` section."""
+        map_dir = map_dir if isinstance(map_dir, MapDirectory) else MapDirectory(map_dir)
         d = map_dir.section_dir(SECTION, create=True)
         np.savez_compressed(
             d / FILE_NAME,
@@ -390,7 +393,9 @@ class LeafModes:
         )
 
     @classmethod
-    def load(cls, map_dir: MapDirectory) -> "LeafModes":
+    def load(cls, map_dir: MapDirectory | str | os.PathLike) -> "LeafModes":
+        """Read the ``leaves`` section. Raises MapError if it is missing or corrupt."""
+        map_dir = map_dir if isinstance(map_dir, MapDirectory) else MapDirectory(map_dir)
         summary = map_dir.section(SECTION)
         f = map_dir.section_dir(SECTION) / summary.get("file", FILE_NAME)
         if not f.exists():

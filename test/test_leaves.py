@@ -75,7 +75,7 @@ def test_save_load_roundtrip_and_errors(tmp_path):
     with pytest.raises(MapError, match="leaves"):
         LeafModes.load(md)
     lm.save(md)
-    back = LeafModes.load(MapDirectory(tmp_path / "map"))
+    back = LeafModes.load(tmp_path / "map")
     for name in ("leaf_offsets", "means", "covariances", "weights", "uninformative"):
         np.testing.assert_array_equal(getattr(back, name), getattr(lm, name))
     assert back.config.bandwidth == 0.04
