@@ -77,4 +77,6 @@ refine:                    # nr_reloc.refine.PoseRefinerConfig
 
 use_refinement: true       # false: accept the RANSAC pose as is (ablation)
 min_ransac_inliers: 10     # routed queries a pose must explain (RANSAC and after refinement)
+covariance_floor_m: 0.01   # std added to the reported position covariance (map error the fit cannot see)
+covariance_floor_deg: 0.5  # std added to the reported orientation covariance
 seed: 0                    # query sampling and RANSAC seed: same frame, same result

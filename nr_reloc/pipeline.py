@@ -62,6 +62,10 @@ class RelocalizerConfig:
             judged only by its inlier count; for ablations).
         min_ransac_inliers: a pose (from RANSAC, and again after refinement) explaining fewer
             routed queries than this is rejected.
+        covariance_floor_m / covariance_floor_deg: standard deviations added (as variances) to the
+            position / orientation diagonal of the reported covariance. The Hessian-based
+            covariances only reflect the residual noise of the fit, not how far the map itself
+            may be off (on 7-Scenes, 1-2 cm and ~1 deg); consumers fusing the pose need that floor.
         seed: seeds query sampling and RANSAC; the same frame gives the same result.
     """
 
@@ -71,6 +75,8 @@ class RelocalizerConfig:
     refine: PoseRefinerConfig = field(default_factory=PoseRefinerConfig)
     use_refinement: bool = True
     min_ransac_inliers: int = 10
+    covariance_floor_m: float = 0.01
+    covariance_floor_deg: float = 0.5
     seed: int = 0
 
     @classmethod
@@ -156,6 +162,10 @@ class Relocalizer:
             if why is not None:
                 raise NrRelocError(f"prior_T_world_cam is not a rigid transform: {why}")
 
+        def floor(cov: np.ndarray) -> np.ndarray:
+            add = np.array([cfg.covariance_floor_m**2] * 3 + [np.radians(cfg.covariance_floor_deg) ** 2] * 3)
+            return np.asarray(cov, np.float64) + np.diag(add)
+
         def fail(reason: str, **kw) -> RelocalizationResult:
             timings["total"] = _stage_ms(t_total)
             return RelocalizationResult(False, reason, timings_ms=dict(timings), **kw)
@@ -202,7 +212,7 @@ class Relocalizer:
 
         if self.refiner is None:
             timings["total"] = _stage_ms(t_total)
-            return RelocalizationResult(True, "ok", T_world_cam=rres.T_world_cam, covariance=rres.covariance, timings_ms=dict(timings), **split(inliers))
+            return RelocalizationResult(True, "ok", T_world_cam=rres.T_world_cam, covariance=floor(rres.covariance), timings_ms=dict(timings), **split(inliers))
 
         t = time.perf_counter()
         cands = rres.candidates[: cfg.refine.n_candidates]
@@ -225,4 +235,4 @@ class Relocalizer:
             # ICP slid into a pose the routed correspondences do not support (e.g. a symmetric room).
             return fail(f"refined pose explains only {extra['n_inliers']} routed queries (< {cfg.min_ransac_inliers})", T_world_cam=fres.T_world_cam, fitness=fres.fitness, **extra)
         timings["total"] = _stage_ms(t_total)
-        return RelocalizationResult(True, "ok", T_world_cam=fres.T_world_cam, covariance=fres.covariance, fitness=fres.fitness, timings_ms=dict(timings), **extra)
+        return RelocalizationResult(True, "ok", T_world_cam=fres.T_world_cam, covariance=floor(fres.covariance), fitness=fres.fitness, timings_ms=dict(timings), **extra)

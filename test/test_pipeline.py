@@ -94,6 +94,9 @@ def test_oracle_routed_frames_are_relocalized(room, leaves, view):
     assert res.outlier_points_cam.shape == (res.n_outliers, 3)
     assert set(res.timings_ms) == {"routing", "ransac", "refine", "total"}
     assert res.covariance.shape == (6, 6) and np.all(np.linalg.eigvalsh(res.covariance) > 0)
+    # The configured floor (1 cm, 0.5 deg) bounds the reported uncertainty from below.
+    std = np.sqrt(np.diag(res.covariance))
+    assert np.all(std[:3] >= 0.01) and np.all(std[3:] >= np.radians(0.5)) and np.all(std[:3] < 0.02)
     # Same frame, same seed, same answer.
     again = reloc.relocalize(frame)
     np.testing.assert_allclose(again.T_world_cam, res.T_world_cam, atol=1e-9)  # ICP sums run multithreaded
