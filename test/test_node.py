@@ -509,7 +509,7 @@ def malformed_scenario(r: Running, good_frames: list, max_error_m: float, timeou
 
 
 MAP_STAGE_MODULES = ("datasets/synthetic.py", "scene.py", "partition.py", "features.py", "routing.py", "training.py",
-                     "router.py", "leaves.py", "mapdir.py")
+                     "router.py", "leaves.py", "mapdir.py", "mapping.py")
 
 
 @pytest.fixture(scope="module")

@@ -1,13 +1,10 @@
-"""Build a tiny but real nr_reloc map of a synthetic room with the library's own stages
+"""Build a tiny but real nr_reloc map of a synthetic room with the library's own map builder
 (scene fusion, space partition, routing training, leaf modes), for node integration tests and
 the node benchmark. Small on purpose: 160x120 frames, a 3-level 8-way tree, a tiny network."""
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
-
-import numpy as np
 
 SCENE_SEED = 0
 N_MAP = 24
@@ -18,7 +15,7 @@ def library_ready() -> str | None:
     """None when every stage the map needs is importable, else why not (for pytest.skip)."""
     missing = []
     for mod in ("nr_reloc.datasets.synthetic", "nr_reloc.scene", "nr_reloc.partition", "nr_reloc.training",
-                "nr_reloc.routing", "nr_reloc.router", "nr_reloc.leaves", "nr_reloc.pipeline"):
+                "nr_reloc.routing", "nr_reloc.router", "nr_reloc.leaves", "nr_reloc.mapping", "nr_reloc.pipeline"):
         try:
             __import__(mod)
         except Exception as e:  # ImportError, or a half-written module
@@ -28,44 +25,29 @@ def library_ready() -> str | None:
 
 def build_tiny_map(map_dir: Path, seed: int = SCENE_SEED, n_map: int = N_MAP, epochs: int = 2,
                    steps_per_epoch: int = 50, log=print) -> dict:
-    """Fuse, partition, train and fit leaves for the synthetic room ``seed``; returns timings (s)."""
+    """Build the map of the synthetic room ``seed`` with nr_reloc.mapping.build_map; returns seconds per stage."""
     import torch
 
     from nr_reloc.datasets.synthetic import make_synthetic_scene
-    from nr_reloc.leaves import LeafModes
-    from nr_reloc.mapdir import MapDirectory
-    from nr_reloc.partition import SpacePartitionTree, TreeConfig
-    from nr_reloc.routing import RoutingNetworkConfig
-    from nr_reloc.scene import SceneModel, SceneModelConfig
-    from nr_reloc.training import TrainingConfig, train_tree
+    from nr_reloc.mapping import MapBuildConfig, build_map
 
     torch.set_num_threads(2)
     torch.manual_seed(seed)
-    times = {}
     map_seq, _, _ = make_synthetic_scene(seed=seed, n_map=n_map, n_query=4, width=WIDTH, height=HEIGHT)
-    frames = list(map_seq)
-    md = MapDirectory(map_dir, create=True)
-    t = time.perf_counter()
-    scene = SceneModel.fuse(frames, SceneModelConfig(voxel_size_m=0.03, sdf_trunc_m=0.12, frame_stride=1,
-                                                     depth_max_m=8.0), source=map_seq.spec, progress=False)
-    scene.save(md)
-    times["scene_s"] = time.perf_counter() - t
-    t = time.perf_counter()
-    tree = SpacePartitionTree.build(scene.points, TreeConfig(levels=3, branching=8))
-    tree.save(md)
-    net = RoutingNetworkConfig(n_context=24, query_widths=(16, 16), context_widths=(16, 32),
-                               classifier_widths=(64, 64), hyper_widths=(32,), min_context_points=4)
-    cfg = TrainingConfig.from_dict(dict(frame_step=1, stride=2, batch_size=128, epochs=epochs, steps_per_epoch=steps_per_epoch,
-                                        lr_step_epochs=3, lr=3e-3, seed=seed, device="cpu"))
-    train_tree(frames, tree, md, net, cfg, preset_name="tiny", progress=False)
-    times["routing_s"] = time.perf_counter() - t
-    t = time.perf_counter()
-    pts = np.asarray(scene.points, dtype=np.float64)[::2]  # half the points give the same modes, twice as fast
-    leaves = LeafModes.fit(pts, tree.labels(pts)[:, -1], n_leaves=tree.n_nodes, progress=False)
-    leaves.save(md)
-    times["leaves_s"] = time.perf_counter() - t
-    log(f"tiny map built in {sum(times.values()):.1f} s: {times}")
-    return times
+    config = MapBuildConfig.from_dict({
+        "scene": {"voxel_size_m": 0.03, "sdf_trunc_m": 0.12, "frame_stride": 1, "depth_max_m": 8.0},
+        "tree": {"levels": 3, "branching": 8},
+        "network": {"n_context": 24, "query_widths": [16, 16], "context_widths": [16, 32],
+                    "classifier_widths": [64, 64], "hyper_widths": [32], "min_context_points": 4},
+        "training": {"frame_step": 1, "stride": 2, "batch_size": 128, "epochs": epochs,
+                     "steps_per_epoch": steps_per_epoch, "lr_step_epochs": 3, "lr": 3e-3, "seed": seed,
+                     "device": "cpu"},
+        # Half the points give the same modes, twice as fast.
+        "leaf_point_step": 2,
+    })
+    report = build_map(map_seq, map_dir, config, source=map_seq.spec, progress=False)
+    log(f"tiny map built in {sum(report.seconds.values()):.1f} s: {report.seconds}")
+    return report.seconds
 
 
 def relocalizable_frames(map_dir: Path, candidates=range(1, N_MAP, 3), max_error_m: float = 0.03,
