@@ -142,9 +142,13 @@ def part_seven(args) -> dict:
     tcfg = TrainingConfig.from_dict(tdict)
     print(f"partition {tree.summary()}; training preset {args.preset}: {tcfg}", flush=True)
     t0 = time.perf_counter()
+    data = TrainingData.from_frames([mapping[i] for i in range(0, len(mapping), tcfg.frame_step)], tree,
+                                    tcfg.stride, tcfg.normal_window, progress=True)
+    prepare_seconds = time.perf_counter() - t0
     results = train_tree(mapping, tree, md, preset(args.preset), tcfg, preset_name=args.preset,
-                         resume=args.reuse, progress=True)
-    train_seconds = time.perf_counter() - t0
+                         resume=args.reuse, progress=True, data=data)
+    # Level seconds accumulate over resumed runs (the checkpoints carry them).
+    train_seconds = prepare_seconds + sum(r.seconds for r in results)
     router = NeuralRouter.load(md)
     torch.set_num_threads(args.route_threads)
     ev = evaluate_routing(router, query)
@@ -157,6 +161,7 @@ def part_seven(args) -> dict:
         "network_config": preset(args.preset).to_dict(),
         "training_config": tdict,
         "train_seconds": round(train_seconds, 1),
+        "train_prepare_seconds": round(prepare_seconds, 1),
         "train_seconds_per_level": [round(r.seconds, 1) for r in results],
         "training_accuracy_per_level": [round(r.final_accuracy, 4) for r in results],
         "scene_model_seconds": round(scene_seconds, 1),
@@ -258,7 +263,9 @@ def write_markdown(res: dict) -> None:
         for k, v in res["outlier_rejection"].items():
             lines.append(f"| {k.replace('_', ' ')} | {v['changed_rejected']} | {v['static_rejected']} |")
         lines.append("")
-    lines.append(f"Reproduce: `{res.get('command', '')}`")
+    for key in ("command_seven", "command_outliers"):
+        if key in res:
+            lines.append(f"Reproduce ({key.split('_')[1]}): `{res[key]}`")
     (RESULTS / "neural_tree.md").write_text("\n".join(lines) + "\n")
 
 
@@ -286,12 +293,15 @@ def main() -> None:
     WORK.mkdir(parents=True, exist_ok=True)
     path = RESULTS / "neural_tree.json"
     res = json.loads(path.read_text()) if path.exists() else {}
+    command = "nice -n 10 scripts/env.sh python bench/bench_neural_tree.py " + " ".join(sys.argv[1:])
     if args.part in ("all", "seven"):
         res.update(part_seven(args))
         res["query_step"] = args.query_step
+        res["command_seven"] = command
     if args.part in ("all", "outliers"):
         res.update(part_outliers(args))
-    res["command"] = "nice -n 10 scripts/env.sh python bench/bench_neural_tree.py " + " ".join(sys.argv[1:])
+        res["command_outliers"] = command
+    res["command"] = command
     res["machine"] = "shared 2-core CPU machine (other developers' jobs running), torch threads: training %d, routing %d" % (args.threads, args.route_threads)
     path.write_text(json.dumps(res, indent=2) + "\n")
     write_markdown(res)

@@ -74,10 +74,10 @@ PRESETS: dict[str, RoutingNetworkConfig] = {
     # Sized by measurement so the whole tree trains on a 2-core CPU in under 30 min and 1024 queries route
     # in about 100 ms (see bench/bench_neural_tree.py).
     "cpu": RoutingNetworkConfig(
-        n_context=48,
+        n_context=32,
         query_widths=(32, 32),
-        context_widths=(32, 64, 96),
-        classifier_widths=(192, 128),
+        context_widths=(32, 64, 64),
+        classifier_widths=(128, 128),
         hyper_widths=(64,),
     ),
 }

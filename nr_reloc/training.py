@@ -412,7 +412,7 @@ def _jsonable(d: dict[str, Any]) -> dict[str, Any]:
 # Training schedules shipped with the network presets (nr_reloc.routing.PRESETS). "cpu" was sized by
 # measurement on a shared 2-core machine (bench/bench_neural_tree.py); "paper" is the authors' schedule.
 DEFAULT_TRAINING: dict[str, dict[str, Any]] = {
-    "cpu": {"frame_step": 2, "batch_size": 128, "epochs": 4, "steps_per_epoch": 250, "lr_step_epochs": 2},
+    "cpu": {"frame_step": 2, "batch_size": 128, "epochs": 6, "steps_per_epoch": 300, "lr_step_epochs": 2},
     "paper": {"frame_step": 1, "batch_size": 256, "epochs": [60, 60, 60, 70, 80], "steps_per_epoch": 1000,
               "lr_step_epochs": 20},
 }

@@ -152,7 +152,8 @@ def synthetic_map(tmp_path_factory):
     """A 3-level 8-way tree trained on a small synthetic room (module-scoped: trained once)."""
     from nr_reloc.datasets.synthetic import make_synthetic_scene
 
-    torch.set_num_threads(2)
+    # One thread: on a loaded 2-core machine a second intra-op thread mostly spins.
+    torch.set_num_threads(1)
     map_seq, query_seq, _ = make_synthetic_scene(seed=0, n_map=16, n_query=4, width=160, height=120)
     frames = list(map_seq)
     pts = np.concatenate([transform_points(f.T_world_cam, prepare_image(f, 2).points_cam[prepare_image(f, 2).valid])

@@ -31,7 +31,7 @@ def register(subparsers) -> None:
     p.add_argument("--epochs", type=int, nargs="+", help="epochs per level (one value, or one per level)")
     p.add_argument("--steps-per-epoch", type=int, help="optimisation steps per epoch")
     p.add_argument("--frame-step", type=int, help="use every N-th mapping frame")
-    p.add_argument("--levels", type=int, help="tree levels including the root (default 4)")
+    p.add_argument("--levels", type=int, help="tree levels including the root (default 4; 5 with --preset paper)")
     p.add_argument("--branching", type=int, help="children per node, a power of two (default 16)")
     p.add_argument("--root-box", choices=["aabb", "pca"], help="root box of the partition (default aabb)")
     p.add_argument("--rebuild-tree", action="store_true", help="rebuild the partition even if the map has one")
@@ -112,6 +112,8 @@ def run(args: argparse.Namespace) -> int:
     if md.has_section("tree") and not args.rebuild_tree and not tree_opts:
         tree = SpacePartitionTree.load(md)
     else:
+        if args.preset == "paper":
+            tree_opts.setdefault("levels", 5)  # the paper's 5-level 16-way tree
         if args.resume and md.has_section("routing"):
             raise MapError("--resume with a new partition would mix trees: drop --resume or --rebuild-tree")
         tree = SpacePartitionTree.build(scene_points(md, frames), TreeConfig.from_dict(tree_opts))
