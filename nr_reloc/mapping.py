@@ -5,7 +5,9 @@ One function wires the stages that each module implements:
 1. scene model: TSDF fusion, mesh and point cloud (:mod:`nr_reloc.scene`);
 2. space partition over the scene points (:mod:`nr_reloc.partition`);
 3. routing networks, one per level (:mod:`nr_reloc.training`);
-4. leaf modes: mean shift + Gaussians over the scene points of every leaf (:mod:`nr_reloc.leaves`).
+4. leaf modes: mean shift + Gaussians over the mapping frames' world points in every leaf, as the
+   authors' code does (every ``leaves.frame_stride``-th frame, every ``leaves.pixel_stride``-th pixel;
+   :mod:`nr_reloc.leaves`).
 
 Everything lands in one map directory (:mod:`nr_reloc.mapdir`), which
 :meth:`nr_reloc.pipeline.Relocalizer.from_map_dir` loads.
@@ -26,7 +28,7 @@ import yaml
 
 from nr_reloc.configtools import ConfigError, config_from_dict
 from nr_reloc.datasets.frame import FrameSequence
-from nr_reloc.leaves import LeafModes, LeafModesConfig
+from nr_reloc.leaves import LeafModes, LeafModesConfig, collect_leaf_points
 from nr_reloc.mapdir import MapDirectory, MapError
 from nr_reloc.partition import SpacePartitionTree, TreeConfig
 from nr_reloc.scene import SceneModel, SceneModelConfig
@@ -47,9 +49,7 @@ class MapBuildConfig:
             ``"paper"`` (the paper's sizes, for a GPU).
         network: overrides of the preset's :class:`nr_reloc.routing.RoutingNetworkConfig` fields.
         training: overrides of the preset's default :class:`nr_reloc.training.TrainingConfig` fields.
-        leaves: mean shift and Gaussian fitting per leaf.
-        leaf_point_step: use every n-th scene point for the leaf modes (the TSDF cloud at 1 cm is
-            denser than the 5 cm mean-shift bandwidth needs).
+        leaves: mean shift and Gaussian fitting per leaf, and which mapping pixels feed it.
     """
 
     scene: SceneModelConfig = field(default_factory=SceneModelConfig)
@@ -58,11 +58,6 @@ class MapBuildConfig:
     network: dict = field(default_factory=dict)
     training: dict = field(default_factory=dict)
     leaves: LeafModesConfig = field(default_factory=LeafModesConfig)
-    leaf_point_step: int = 1
-
-    def __post_init__(self) -> None:
-        if self.leaf_point_step < 1:
-            raise ConfigError(f"MapBuildConfig.leaf_point_step must be >= 1, got {self.leaf_point_step}")
 
     @classmethod
     def from_dict(cls, data: dict[str, Any] | None, where: str = "map config") -> "MapBuildConfig":
@@ -162,9 +157,9 @@ def build_map(frames: FrameSequence, map_dir: str | os.PathLike | MapDirectory, 
 
     if "leaves" in stages:
         t = time.perf_counter()
-        pts = np.asarray(scene.points, dtype=np.float64)[:: config.leaf_point_step]
-        log.info("stage 4/4: leaf modes from %d scene points", len(pts))
-        leaves = LeafModes.fit(pts, tree.labels(pts)[:, -1], config.leaves, n_leaves=tree.n_nodes, progress=progress)
+        pts = collect_leaf_points(frames, config.leaves)
+        log.info("stage 4/4: leaf modes from %d mapping points", len(pts))
+        leaves = LeafModes.fit_tree(pts, tree, config.leaves, progress=progress)
         leaves.save(md)
         report.seconds["leaves"] = time.perf_counter() - t
         report.modes = leaves.n_modes
