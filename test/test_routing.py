@@ -354,7 +354,9 @@ DDP_SCRIPT = textwrap.dedent("""
     training.sample_batch = spy
     train_tree(frames, tree, md, net, TrainingConfig(frame_step=1, stride=2, batch_size=64, epochs=1,
                steps_per_epoch=6), progress=False)
-    print("RANK", os.environ["RANK"], "WORLD", os.environ["WORLD_SIZE"], "BATCH", seen["n"], flush=True)
+    # One file per rank: both ranks share torchrun's stdout, where lines can interleave.
+    with open(os.path.join({out_dir!r}, "rank" + os.environ["RANK"] + ".txt"), "w") as f:
+        f.write(" ".join(["RANK", os.environ["RANK"], "WORLD", os.environ["WORLD_SIZE"], "BATCH", str(seen["n"])]))
 """)
 
 
@@ -362,7 +364,7 @@ def test_ddp_training_with_two_cpu_processes(tmp_path):
     script = tmp_path / "ddp_train.py"
     map_dir = tmp_path / "ddp_map"
     MapDirectory(map_dir, create=True)
-    script.write_text(DDP_SCRIPT.format(root=str(ROOT), map_dir=str(map_dir)))
+    script.write_text(DDP_SCRIPT.format(root=str(ROOT), map_dir=str(map_dir), out_dir=str(tmp_path)))
     env = dict(os.environ, OMP_NUM_THREADS="1", MASTER_ADDR="127.0.0.1")
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", str(script)]
     try:
@@ -370,7 +372,7 @@ def test_ddp_training_with_two_cpu_processes(tmp_path):
     except subprocess.TimeoutExpired as e:
         pytest.fail(f"torchrun did not finish in 150 s: {e.stdout} {e.stderr}")
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    lines = [l.split() for l in proc.stdout.splitlines() if l.startswith("RANK")]
+    lines = [p.read_text().split() for p in sorted(tmp_path.glob("rank*.txt"))]
     assert sorted(l[1] for l in lines) == ["0", "1"] and all(l[3] == "2" for l in lines)
     assert all(l[5] == "32" for l in lines)  # the 64-sample batch is split between the two ranks
     md = MapDirectory(map_dir)
