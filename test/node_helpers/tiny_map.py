@@ -23,8 +23,8 @@ def library_ready() -> str | None:
     return "map-building stages not available yet: " + "; ".join(missing) if missing else None
 
 
-def build_tiny_map(map_dir: Path, seed: int = SCENE_SEED, n_map: int = N_MAP, epochs: int = 2,
-                   steps_per_epoch: int = 50, log=print) -> dict:
+def build_tiny_map(map_dir: Path, seed: int = SCENE_SEED, n_map: int = N_MAP, epochs: int = 3,
+                   steps_per_epoch: int = 100, log=print) -> dict:
     """Build the map of the synthetic room ``seed`` with nr_reloc.mapping.build_map; returns seconds per stage."""
     import torch
 
@@ -42,15 +42,13 @@ def build_tiny_map(map_dir: Path, seed: int = SCENE_SEED, n_map: int = N_MAP, ep
         "training": {"frame_step": 1, "stride": 2, "batch_size": 128, "epochs": epochs,
                      "steps_per_epoch": steps_per_epoch, "lr_step_epochs": 3, "lr": 3e-3, "seed": seed,
                      "device": "cpu"},
-        # Half the points give the same modes, twice as fast.
-        "leaf_point_step": 2,
     })
     report = build_map(map_seq, map_dir, config, source=map_seq.spec, progress=False)
     log(f"tiny map built in {sum(report.seconds.values()):.1f} s: {report.seconds}")
     return report.seconds
 
 
-def relocalizable_frames(map_dir: Path, candidates=range(1, N_MAP, 3), max_error_m: float = 0.03,
+def relocalizable_frames(map_dir: Path, candidates=range(1, N_MAP, 2), max_error_m: float = 0.03,
                          max_error_deg: float = 2.0) -> list[int]:
     """Indices of mapping frames the map's Relocalizer (default config) solves within the bounds.
 
