@@ -137,6 +137,8 @@ def build_map(frames: FrameSequence, map_dir: str | os.PathLike | MapDirectory, 
         scene = SceneModel.load(md)
     report.scene_points = len(scene.points)
 
+    if not set(stages) & {"tree", "routing", "leaves"}:
+        return report
     t = time.perf_counter()
     if "tree" in stages:
         log.info("stage 2/4: space partition over %d scene points", len(scene.points))

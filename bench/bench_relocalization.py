@@ -1,0 +1,239 @@
+"""Relocalization on 7-Scenes redkitchen: the full pipeline, occluded queries, the baseline, ablations.
+
+Map: frames 0-599; queries: frames 600-999 (every ``--query-step``-th). For each query the pipeline
+(``nr_reloc.pipeline.Relocalizer``) and the baseline (Open3D FPFH + RANSAC global registration with the
+same refinement) are scored with the RIO-10 metrics (DCRE from depth rendered from the scene model at
+the ground-truth pose). Occluded queries: objects absent at mapping time pasted into colour and depth
+(``nr_reloc.datasets.synthetic.paste_occluders``, 20-40 % of valid pixels, seed = frame index).
+
+Ablations (paper table form): full; without the outlier class (trained without outlier labels);
+without multi-leaf (top-1 routing); without refinement; tree depth 3 / 4 / 5 (levels incl. the root).
+
+Writes bench/results/relocalization_7scenes.json and .md, per-run reports (CSV, plots, submission
+lines) under bench/work/reloc_7scenes/, and the main run's plots to bench/results/.
+Reproduce: scripts/env.sh nice -n 10 python bench/bench_relocalization.py
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+DATA = ROOT.parent / "shared" / "data" / "7scenes_redkitchen_seq01"
+RESULTS = ROOT / "bench" / "results"
+KEYS = ("pose_5cm5deg", "dcre_005", "dcre_015", "outlier_05", "na", "score", "median_translation_m", "median_rotation_deg")
+
+
+class OccludedSequence:
+    """Query frames with pasted occluders; deterministic per frame (seed = on-disk frame index)."""
+
+    def __init__(self, base, coverage=(0.2, 0.4)):
+        self.base, self.coverage = base, coverage
+        self.name = base.name + "+occluders"
+        self.indices = list(getattr(base, "indices", range(len(base))))
+        self.coverages: dict[str, float] = {}
+
+    def __len__(self):
+        return len(self.base)
+
+    def __getitem__(self, i):
+        from nr_reloc.datasets.synthetic import paste_occluders
+
+        f = self.base[i]
+        occ = paste_occluders(f, np.random.default_rng(self.indices[i]), self.coverage)
+        valid = f.depth > 0
+        self.coverages[f.frame_id] = float(np.count_nonzero(occ.changed_mask & valid) / max(1, np.count_nonzero(valid)))
+        return occ
+
+    def __iter__(self):
+        for i in range(len(self)):
+            yield self[i]
+
+
+def build_maps(work: Path, map_frames, variants: dict[str, dict], progress: bool) -> dict[str, dict]:
+    """Build the scene once, then one tree + routing + leaves per variant (reusing maps already built)."""
+    from nr_reloc.mapdir import MapDirectory
+    from nr_reloc.mapping import MapBuildConfig, build_map
+
+    base_cfg = MapBuildConfig.from_yaml(ROOT / "config" / "map_cpu.yaml")
+    scene_dir = work / "scene_only"
+    info = {}
+    if not (scene_dir / "manifest.json").exists() or not MapDirectory(scene_dir).has_section("scene"):
+        t = time.perf_counter()
+        build_map(map_frames, scene_dir, base_cfg, stages=("scene",), progress=progress)
+        info["scene_seconds"] = time.perf_counter() - t
+    for name, overrides in variants.items():
+        d = work / f"map_{name}"
+        done = d / "build.json"
+        if done.exists():
+            info[name] = json.loads(done.read_text())
+            continue
+        if d.exists():
+            shutil.rmtree(d)
+        shutil.copytree(scene_dir, d)
+        cfg = MapBuildConfig.from_yaml(ROOT / "config" / "map_cpu.yaml")
+        if "levels" in overrides:
+            cfg.tree.levels = overrides["levels"]
+        cfg.training.update(overrides.get("training", {}))
+        t = time.perf_counter()
+        rep = build_map(map_frames, d, cfg, stages=("tree", "routing", "leaves"), progress=progress)
+        info[name] = {"seconds": rep.seconds, "total_seconds": time.perf_counter() - t, "tree_nodes": rep.tree_nodes,
+                      "modes": rep.modes, "leaves_with_modes": rep.leaves_with_modes}
+        done.write_text(json.dumps(info[name]))
+        print(f"map {name}: {info[name]}", flush=True)
+    return info
+
+
+def run_eval(method, queries, scene, out_dir: Path, name: str, progress: bool) -> dict:
+    from nr_reloc.evaluation import evaluate
+
+    t = time.perf_counter()
+    rep = evaluate(method, queries, render_depth=scene.render_depth, out_dir=out_dir, progress=progress, method=name)
+    s = rep.summary_dict()
+    row = {"name": name, **{k: s.get(k) for k in KEYS}, "median_ms": s["median_ms"], "n_frames": s["n_frames"],
+           "wall_seconds": round(time.perf_counter() - t, 1)}
+    print(f"{name}: " + ", ".join(f"{k}={row[k]:.3f}" for k in KEYS[:6] if row[k] is not None)
+          + f", total {row['median_ms'].get('total', float('nan')):.0f} ms", flush=True)
+    return row
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", type=Path, default=DATA)
+    ap.add_argument("--query-step", type=int, default=4, help="every N-th query frame of 600-999 (default 4: 100 frames)")
+    ap.add_argument("--work", type=Path, default=ROOT / "bench" / "work" / "reloc_7scenes")
+    ap.add_argument("--skip-ablation", action="store_true")
+    ap.add_argument("--skip-baseline", action="store_true")
+    ap.add_argument("--progress", action="store_true")
+    args = ap.parse_args()
+    if not (args.data / "camera-intrinsics.txt").exists():
+        raise SystemExit(f"7-Scenes data not found at {args.data}")
+
+    import torch
+
+    from nr_reloc.baseline import GlobalRegistrationBaseline
+    from nr_reloc.datasets import open_sequence
+    from nr_reloc.pipeline import Relocalizer, RelocalizerConfig
+    from nr_reloc.scene import SceneModel
+
+    torch.manual_seed(0)
+    args.work.mkdir(parents=True, exist_ok=True)
+    map_frames = open_sequence(str(args.data), indices=range(600))
+    q_idx = list(range(600, 1000, args.query_step))
+    clean = open_sequence(str(args.data), indices=q_idx)
+    occluded = OccludedSequence(open_sequence(str(args.data), indices=q_idx))
+    t0 = time.perf_counter()
+    results: dict = {"setup": {"map_frames": "0-599", "query_frames": f"600-999 every {args.query_step} ({len(q_idx)} frames)",
+                               "config": "config/map_cpu.yaml + config/relocalizer.yaml defaults",
+                               "machine": platform.machine(), "cores": __import__("os").cpu_count(),
+                               "command": "scripts/env.sh nice -n 10 python bench/bench_relocalization.py"
+                                          + (f" --query-step {args.query_step}" if args.query_step != 4 else "")},
+                     "ablation": []}
+
+    def write():
+        results["setup"]["wall_seconds"] = round(time.perf_counter() - t0, 1)
+        (RESULTS / "relocalization_7scenes.json").write_text(json.dumps(results, indent=2, default=float))
+        (RESULTS / "relocalization_7scenes.md").write_text(markdown(results))
+
+    results["maps"] = build_maps(args.work, map_frames, {"full": {}}, args.progress)
+    scene = SceneModel.load(args.work / "map_full")
+
+    def reloc(map_name, **cfg):
+        c = RelocalizerConfig().to_dict()
+        for k, v in cfg.items():
+            if isinstance(v, dict):
+                c[k].update(v)
+            else:
+                c[k] = v
+        return Relocalizer.from_map_dir(args.work / f"map_{map_name}", RelocalizerConfig.from_dict(c))
+
+    out = args.work / "eval"
+    main_clean = run_eval(reloc("full"), clean, scene, out / "full_clean", "full", args.progress)
+    main_occ = run_eval(reloc("full"), occluded, scene, out / "full_occluded", "full (occluded)", args.progress)
+    for f in ("trajectory.png", "error_curves.png"):
+        shutil.copy(out / "full_clean" / f, RESULTS / f"relocalization_7scenes_{f}")
+        shutil.copy(out / "full_occluded" / f, RESULTS / f"relocalization_7scenes_occluded_{f}")
+    results.update({k: main_clean[k] for k in KEYS}, median_ms=main_clean["median_ms"])
+    cov = list(occluded.coverages.values())
+    results["occluded"] = {**{k: main_occ[k] for k in KEYS}, "median_ms": main_occ["median_ms"],
+                           "coverage_median": float(np.median(cov)), "coverage_range": [float(min(cov)), float(max(cov))]}
+    results["occluded_drop_points"] = round(100 * (main_clean["pose_5cm5deg"] - main_occ["pose_5cm5deg"]), 1)
+    results["ablation"].append({"name": "full", "clean": main_clean, "occluded": main_occ})
+    write()
+
+    if not args.skip_baseline:
+        base = GlobalRegistrationBaseline.from_scene(scene)
+        b_clean = run_eval(base, clean, scene, out / "baseline_clean", "baseline", args.progress)
+        b_occ = run_eval(base, occluded, scene, out / "baseline_occluded", "baseline (occluded)", args.progress)
+        results["baseline"] = {**{k: b_clean[k] for k in KEYS}, "median_ms": b_clean["median_ms"],
+                               "occluded": {**{k: b_occ[k] for k in KEYS}, "median_ms": b_occ["median_ms"]}}
+        write()
+
+    if not args.skip_ablation:
+        runs = [("without outlier class", "no_outlier", {"training": {"outlier_labels": False}}, {}),
+                ("without multi-leaf (top-1)", "full", None, {"routing": {"top_k": 1}}),
+                ("without refinement", "full", None, {"use_refinement": False}),
+                ("tree depth 3", "depth3", {"levels": 3}, {}),
+                ("tree depth 5", "depth5", {"levels": 5}, {})]
+        for label, map_name, variant, cfg in runs:
+            if variant is not None:
+                results["maps"].update(build_maps(args.work, map_frames, {map_name: variant}, args.progress))
+            tag = label.split(" (")[0].replace(" ", "_")
+            r = reloc(map_name, **cfg)
+            results["ablation"].append({"name": label,
+                                        "clean": run_eval(r, clean, scene, out / f"{tag}_clean", label, args.progress),
+                                        "occluded": run_eval(r, occluded, scene, out / f"{tag}_occluded", label + " (occluded)", args.progress)})
+            write()
+    print(markdown(results))
+    return 0
+
+
+def _fmt(v, pct=False):
+    if v is None:
+        return "n/a"
+    return f"{100 * v:.1f}" if pct else f"{v:.3f}"
+
+
+def markdown(r: dict) -> str:
+    s = r["setup"]
+    lines = [f"# Relocalization on 7-Scenes redkitchen (map {s['map_frames']}, queries {s['query_frames']})", "",
+             "| method | queries | Pose(5cm,5deg) % | DCRE(0.05) | DCRE(0.15) | Outlier(0.5) | N/A | Score | median t cm | median r deg | routing ms | RANSAC ms | refine ms | total ms |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+
+    def row(name, q, m):
+        ms = m["median_ms"]
+        t = m.get("median_translation_m")
+        lines.append(f"| {name} | {q} | {_fmt(m['pose_5cm5deg'], True)} | {_fmt(m['dcre_005'])} | {_fmt(m['dcre_015'])} | "
+                     f"{_fmt(m['outlier_05'])} | {_fmt(m['na'])} | {_fmt(m['score'])} | {'n/a' if t is None else f'{100 * t:.1f}'} | "
+                     f"{_fmt(m.get('median_rotation_deg'))} | {ms.get('routing', ms.get('features', float('nan'))):.0f} | "
+                     f"{ms.get('ransac', ms.get('registration', float('nan'))):.0f} | {ms.get('refine', float('nan')):.0f} | {ms.get('total', float('nan')):.0f} |")
+
+    row("nr_reloc", "clean", r)
+    row("nr_reloc", "occluded", r["occluded"])
+    if "baseline" in r:
+        row("FPFH+RANSAC+refine", "clean", r["baseline"])
+        row("FPFH+RANSAC+refine", "occluded", r["baseline"]["occluded"])
+    lines += ["", f"Occluders cover {100 * r['occluded']['coverage_median']:.0f} % of valid pixels (median; range "
+              f"{100 * r['occluded']['coverage_range'][0]:.0f}-{100 * r['occluded']['coverage_range'][1]:.0f} %). "
+              f"Accuracy drop under occlusion: {r['occluded_drop_points']} points. Baseline stage columns: features / registration.", ""]
+    if len(r["ablation"]) > 1:
+        lines += ["## Ablation (Pose(5cm,5deg) %, DCRE(0.05), total ms)", "", "| variant | clean | occluded |", "|---|---|---|"]
+        for a in r["ablation"]:
+            c, o = a["clean"], a["occluded"]
+            lines.append(f"| {a['name']} | {_fmt(c['pose_5cm5deg'], True)} / {_fmt(c['dcre_005'])} / {c['median_ms'].get('total', 0):.0f} | "
+                         f"{_fmt(o['pose_5cm5deg'], True)} / {_fmt(o['dcre_005'])} / {o['median_ms'].get('total', 0):.0f} |")
+    lines += ["", f"2-core machine, other jobs running ({s['wall_seconds']:.0f} s in all). Reproduce: `{s['command']}`", ""]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
