@@ -1,4 +1,7 @@
-scene: {voxel_size_m: 0.03, sdf_trunc_m: 0.12, frame_stride: 1, depth_max_m: 8.0}
-tree: {levels: 3, branching: 8}
-network: {n_context: 24, query_widths: [16, 16], context_widths: [16, 32], classifier_widths: [64, 64], hyper_widths: [32], min_context_points: 4}
-training: {frame_step: 1, stride: 2, batch_size: 128, epochs: 2, steps_per_epoch: 40, lr: 0.003, device: cpu}
+# Map-building settings of `nr-reloc demo` (the synthetic room at 320x240): the cpu preset with a
+# shorter schedule so that mapping takes a few minutes on two CPU cores.
+scene: {voxel_size_m: 0.02, sdf_trunc_m: 0.08, frame_stride: 1, depth_max_m: 6.0}
+tree: {levels: 4, branching: 16}
+preset: cpu
+training: {frame_step: 1, stride: 4, epochs: 4, steps_per_epoch: 250, lr_step_epochs: 2}
+leaves: {frame_stride: 2, pixel_stride: 4}
