@@ -142,7 +142,10 @@ def depth_from_image(msg: Image, min_valid_fraction: float = 0.0) -> np.ndarray:
         raise FrameRejected(UNSUPPORTED_ENCODING, f"depth encoding {msg.encoding!r} is not one of {', '.join(DEPTH_ENCODINGS)}")
     raw = image_to_array(msg)
     if msg.encoding == "16UC1":
-        depth = raw.astype(np.float32) * np.float32(0.001)
+        # Divide, as nr_reloc.datasets.imageio.depth_to_metres and the bag reader do: multiplying by
+        # float32(0.001) differs in the last bit for most values, and the seeded solver then gives
+        # another pose for a frame received here than for the same frame read from a file or bag.
+        depth = raw.astype(np.float32) / np.float32(1000.0)
     else:
         finite = np.isfinite(raw)
         if not finite.any():
