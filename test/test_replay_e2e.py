@@ -132,6 +132,8 @@ def test_replayed_bag_through_the_node_matches_eval_bag(tiny_map, good_frame_ind
     ev = Spawned([str(NR_RELOC), "eval", str(tiny_map), "--bag", str(bag), "--config", str(cfg), "--out", str(eval_out),
                   "--no-progress"], env, tmp_path / "eval.log")
     processes.append(ev)
+    # sync_camera_info: a bag's camera_info shares its frame's stamp but is stored after the images,
+    # so with the newest-camera_info policy the first frame would arrive before any camera_info.
     remaps = [f"color/image:={COLOR_TOPIC}", f"depth/image:={DEPTH_TOPIC}", f"color/camera_info:={CAMERA_INFO_TOPIC}"]
     node = Spawned(node_command(PARAMS, ["-p", f"map_dir:={tiny_map}", "-p", f"relocalizer_config:={cfg}",
                                          "-p", "mode:=continuous", "-p", "qos:=reliable", "-p", "sync_camera_info:=true",
