@@ -281,7 +281,8 @@ def main() -> None:
     ap.add_argument("--no-paper-step", dest="paper_step", action="store_false")
     ap.add_argument("--syn-map", type=int, default=100)
     ap.add_argument("--syn-query", type=int, default=30)
-    ap.add_argument("--threads", type=int, default=2, help="torch threads for training")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch threads for training (2 threads ran 10-70x slower than 1 on the loaded shared machine)")
     ap.add_argument("--route-threads", type=int, default=1,
                     help="torch threads for routing (1 is faster than 2 on a loaded shared machine)")
     ap.add_argument("--epochs", type=int, help="override the preset's epochs per level (smoke tests)")

@@ -71,8 +71,9 @@ class RoutingNetworkConfig:
 PRESETS: dict[str, RoutingNetworkConfig] = {
     # The paper's sizes; meant for a GPU (one 256-query step with N = 600 takes seconds on two CPU cores).
     "paper": RoutingNetworkConfig(),
-    # Sized by measurement so the whole tree trains on a 2-core CPU in under 30 min and 1024 queries route
-    # in about 100 ms (see bench/bench_neural_tree.py).
+    # Sized by measurement on a shared 2-core CPU (bench/bench_neural_tree.py): N = 48 with wider layers
+    # routed 1024 queries in 122-125 ms; these sizes route them in 75-85 ms (one torch thread) and train a
+    # 4-level 16-way tree on 7-Scenes in about 5 min.
     "cpu": RoutingNetworkConfig(
         n_context=32,
         query_widths=(32, 32),

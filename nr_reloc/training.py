@@ -410,9 +410,10 @@ def _jsonable(d: dict[str, Any]) -> dict[str, Any]:
 
 
 # Training schedules shipped with the network presets (nr_reloc.routing.PRESETS). "cpu" was sized by
-# measurement on a shared 2-core machine (bench/bench_neural_tree.py); "paper" is the authors' schedule.
+# measurement on a shared 2-core machine (bench/bench_neural_tree.py): 18,000 steps of 128 samples took
+# about 5 min with one torch thread; "paper" is the authors' schedule (60-80 epochs of 1000 steps per level).
 DEFAULT_TRAINING: dict[str, dict[str, Any]] = {
-    "cpu": {"frame_step": 2, "batch_size": 128, "epochs": 6, "steps_per_epoch": 300, "lr_step_epochs": 2},
+    "cpu": {"frame_step": 2, "batch_size": 128, "epochs": 12, "steps_per_epoch": 500, "lr_step_epochs": 3},
     "paper": {"frame_step": 1, "batch_size": 256, "epochs": [60, 60, 60, 70, 80], "steps_per_epoch": 1000,
               "lr_step_epochs": 20},
 }
