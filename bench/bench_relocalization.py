@@ -126,6 +126,7 @@ def main() -> int:
     from nr_reloc.scene import SceneModel
 
     torch.manual_seed(0)
+    torch.set_num_threads(1)  # as the CLI and the node default to: much faster when the cores are shared
     args.work.mkdir(parents=True, exist_ok=True)
     map_frames = open_sequence(str(args.data), indices=range(600))
     q_idx = list(range(600, 1000, args.query_step))

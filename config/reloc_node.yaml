@@ -11,6 +11,9 @@ reloc_node:
     map_dir: ""
     # Torch device for the routing networks: cpu, cuda or cuda:N.
     device: cpu
+    # CPU threads of torch in the solver (1-256). The routing networks are small: one thread is as
+    # fast as two on an idle 2-core machine and many times faster when other work shares the cores.
+    torch_threads: 1
     # Relocalizer settings file in the layout of config/relocalizer.yaml; "" = library defaults.
     relocalizer_config: ""
     # on_demand: idle until ~/relocalize or ~/trigger is called, then relocalize the next frames.

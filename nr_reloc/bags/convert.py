@@ -193,9 +193,11 @@ def write_bag(
                 if stamp_ns <= last_ns:
                     raise BagError(f"frame {f.frame_id} has timestamp {f.timestamp} not after the previous frame's")
                 last_ns = stamp_ns
+                # camera_info first: a subscriber that pairs images with the newest camera_info then
+                # has it before the first image pair arrives.
+                writer.write(conn["info"], stamp_ns, msgs.camera_info(f.intrinsics, stamp_ns))
                 writer.write(conn["color"], stamp_ns, msgs.color(f.color, stamp_ns))
                 writer.write(conn["depth"], stamp_ns, msgs.depth(f.depth, stamp_ns))
-                writer.write(conn["info"], stamp_ns, msgs.camera_info(f.intrinsics, stamp_ns))
                 if f.T_world_cam is not None:
                     writer.write(conn["pose"], stamp_ns, msgs.pose(f.T_world_cam, stamp_ns))
                     n_poses += 1

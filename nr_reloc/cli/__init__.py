@@ -22,6 +22,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Camera relocalization by neural routing through space partitions (Dong et al., CVPR 2021).",
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    parser.add_argument("--threads", type=int, default=1, metavar="N",
+                        help="CPU threads of torch (default 1: the routing networks are small, and one thread per "
+                        "process is as fast as two on an idle 2-core machine and much faster on a busy one)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for info in sorted(pkgutil.iter_modules(__path__), key=lambda m: m.name):
         if info.name.startswith("_"):
@@ -35,9 +38,14 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if args.threads < 1:
+        parser.error("--threads must be >= 1")
     if not getattr(args, "func", None):
         parser.print_help()
         return 0 if args.command is None else 2
+    import torch
+
+    torch.set_num_threads(args.threads)
     try:
         return int(args.func(args) or 0)
     except NrRelocError as e:

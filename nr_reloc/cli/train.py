@@ -38,7 +38,6 @@ def register(subparsers) -> None:
     p.add_argument("--no-outlier-labels", action="store_true", help="train without the outlier class (ablation)")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto", help="default: GPU if present")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--threads", type=int, help="torch CPU threads (on a busy shared machine 1 can be faster than 2)")
     p.set_defaults(func=run)
 
 
@@ -104,8 +103,6 @@ def run(args: argparse.Namespace) -> int:
         tcfg["frame_step"] = args.frame_step
     config = TrainingConfig.from_dict(tcfg)
     torch.manual_seed(args.seed)
-    if args.threads:
-        torch.set_num_threads(args.threads)
 
     import os
 

@@ -93,6 +93,8 @@ def _desc(text: str, *, int_range: tuple[int, int] | None = None, float_range: t
 NODE_PARAMETERS: dict[str, tuple[Any, str, tuple | None, tuple | None]] = {
     "map_dir": ("", "Map directory built by nr-reloc (scene, tree, routing, leaves). Required.", None, None),
     "device": ("cpu", "Torch device for routing: 'cpu', 'cuda' or 'cuda:N'.", None, None),
+    "torch_threads": (1, "CPU threads of torch in the solver. The routing networks are small: one thread is as fast "
+                         "as two on an idle 2-core machine and many times faster when other work shares the cores.", (1, 256), None),
     "relocalizer_config": ("", "Relocalizer YAML (config/relocalizer.yaml layout); empty = library defaults. "
                                "The relocalizer.* parameters override single keys of it.", None, None),
     "mode": ("on_demand", "on_demand: relocalize only when ~/relocalize or ~/trigger is called; "
@@ -142,6 +144,7 @@ class NodeSettings:
 
     map_dir: str
     device: str
+    torch_threads: int
     relocalizer_config: str
     mode: str
     map_frame: str
@@ -214,6 +217,9 @@ def load_relocalizer(map_dir: str, config_file: str, overrides: dict, device: st
 
 
 def default_factory(settings: NodeSettings) -> FrameRelocalizer:
+    import torch
+
+    torch.set_num_threads(settings.torch_threads)
     return load_relocalizer(settings.map_dir, settings.relocalizer_config, settings.relocalizer_overrides, settings.device)
 
 
