@@ -70,3 +70,23 @@ def config_to_dict(config: Any) -> dict[str, Any]:
         return v
 
     return conv(dataclasses.asdict(config))
+
+
+def config_from_yaml(cls: type[T], path, what: str = "config") -> T:
+    """Build dataclass ``cls`` from a YAML file (see :func:`config_from_dict`).
+
+    Raises:
+        ConfigError: the file is missing, not valid YAML, or holds unknown keys.
+    """
+    from pathlib import Path
+
+    import yaml
+
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"{what} {p} does not exist")
+    try:
+        data = yaml.safe_load(p.read_text())
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{what} {p} is not valid YAML: {e}") from None
+    return config_from_dict(cls, data or {}, str(p))

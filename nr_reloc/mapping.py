@@ -20,13 +20,10 @@ import logging
 import os
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
-
-from nr_reloc.configtools import ConfigError, config_from_dict
+from nr_reloc.configtools import ConfigError, config_from_dict, config_from_yaml
 from nr_reloc.datasets.frame import FrameSequence
 from nr_reloc.leaves import LeafModes, LeafModesConfig, collect_leaf_points
 from nr_reloc.mapdir import MapDirectory, MapError
@@ -65,14 +62,7 @@ class MapBuildConfig:
 
     @classmethod
     def from_yaml(cls, path: str | os.PathLike) -> "MapBuildConfig":
-        p = Path(path)
-        try:
-            data = yaml.safe_load(p.read_text()) or {}
-        except FileNotFoundError:
-            raise ConfigError(f"map config {p} does not exist") from None
-        except yaml.YAMLError as e:
-            raise ConfigError(f"map config {p} is not valid YAML: {e}") from None
-        return cls.from_dict(data, where=str(p))
+        return config_from_yaml(cls, path, "map config")
 
     def network_config(self):
         from nr_reloc.routing import RoutingNetworkConfig, preset

@@ -12,12 +12,11 @@ from __future__ import annotations
 import os
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
 
-from nr_reloc.configtools import ConfigError, config_from_dict, config_to_dict
+from nr_reloc.configtools import ConfigError, config_from_dict, config_from_yaml, config_to_dict
 from nr_reloc.datasets.frame import Frame
 from nr_reloc.errors import NrRelocError
 from nr_reloc.geometry import rigidity_error
@@ -86,16 +85,7 @@ class RelocalizerConfig:
 
     @classmethod
     def from_yaml(cls, path: str | os.PathLike) -> "RelocalizerConfig":
-        import yaml
-
-        p = Path(path)
-        if not p.is_file():
-            raise ConfigError(f"relocalizer config {p} does not exist")
-        try:
-            data = yaml.safe_load(p.read_text())
-        except yaml.YAMLError as e:
-            raise ConfigError(f"{p} is not valid YAML: {e}") from None
-        return cls.from_dict(data or {}, str(p))
+        return config_from_yaml(cls, path, "relocalizer config")
 
     def to_dict(self) -> dict[str, Any]:
         return config_to_dict(self)

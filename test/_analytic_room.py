@@ -12,6 +12,7 @@ import numpy as np
 
 from nr_reloc.camera import Intrinsics
 from nr_reloc.datasets.frame import Frame
+from nr_reloc.geometry import look_at
 
 ROOM_MIN = np.array([0.0, 0.0, 0.0])
 ROOM_MAX = np.array([4.0, 3.5, 2.6])
@@ -26,18 +27,6 @@ BOXES = np.array(
 )
 
 
-def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """T_world_cam of an optical camera (z forward, y down) at ``eye`` looking at ``target``."""
-    eye, target, up = (np.asarray(a, np.float64) for a in (eye, target, up))
-    z = target - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, y, z], axis=1)
-    T[:3, 3] = eye
-    return T
 
 
 def _texture(p: np.ndarray) -> np.ndarray:

@@ -9,7 +9,7 @@ from nr_reloc.camera import Intrinsics, backproject
 from nr_reloc.configtools import ConfigError
 from nr_reloc.datasets.frame import Frame
 from nr_reloc.evaluation import evaluate
-from nr_reloc.geometry import rotation_error_deg, se3_exp, so3_exp, translation_error_m
+from nr_reloc.geometry import look_at, rotation_error_deg, se3_exp, so3_exp, translation_error_m
 from nr_reloc.refine import PoseRefiner
 
 QUERY_INTR = Intrinsics(100.0, 100.0, 79.5, 59.5, 160, 120)
@@ -63,14 +63,6 @@ def render(scene, T, intr):
     return np.where(np.isfinite(t), t, 0).astype(np.float32), ans["primitive_normals"].numpy()
 
 
-def look_at(eye, target):
-    z = np.asarray(target, float) - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, [0, 0, 1.0])
-    x /= np.linalg.norm(x)
-    T = np.eye(4)
-    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, np.cross(z, x), z, eye
-    return T
 
 
 @pytest.fixture(scope="module")

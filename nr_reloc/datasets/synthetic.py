@@ -33,7 +33,7 @@ import open3d.core as o3c
 
 from nr_reloc.camera import Intrinsics
 from nr_reloc.datasets.frame import DatasetError, Frame
-from nr_reloc.geometry import invert
+from nr_reloc.geometry import look_at, invert
 from nr_reloc.scene import pinhole_rays
 
 SYNTHETIC_FPS = 30.0
@@ -194,17 +194,6 @@ def _pose(x: float, y: float, z: float = 0.0, yaw: float = 0.0) -> np.ndarray:
     return T
 
 
-def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
-    """(4, 4) camera-to-world pose of an optical-frame camera (x right, y down, z forward) at ``eye``
-    looking at ``target``; ``up`` is the world direction that appears upwards in the image."""
-    f = np.asarray(target, np.float64) - np.asarray(eye, np.float64)
-    f /= np.linalg.norm(f)
-    r = np.cross(f, up)
-    r /= np.linalg.norm(r)
-    d = np.cross(f, r)
-    T = np.eye(4)
-    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = r, d, f, eye
-    return T
 
 
 def _furniture(kind: str, width: float, depth: float, rng: np.random.Generator) -> tuple[Part, ...]:

@@ -15,6 +15,8 @@ import numpy as np
 
 from nr_reloc.camera import Intrinsics, backproject
 from nr_reloc.datasets.frame import Frame
+from nr_reloc.geometry import look_at
+from nr_reloc.ransac import kabsch
 from nr_reloc.result import RelocalizationResult
 
 ROOM_LO = np.array([-2.0, -1.5, -1.0])
@@ -22,17 +24,6 @@ ROOM_HI = np.array([2.0, 1.5, 1.5])
 INTRINSICS = Intrinsics(130.0, 130.0, 79.5, 59.5, 160, 120)
 
 
-def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """T_world_cam of an optical camera (z forward, y down) at ``eye`` looking at ``target``, world z up."""
-    z = np.asarray(target, float) - np.asarray(eye, float)
-    z /= np.linalg.norm(z)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, y, z], axis=1)
-    T[:3, 3] = eye
-    return T
 
 
 def trajectory(n: int) -> np.ndarray:
@@ -67,16 +58,6 @@ def make_frame(T_world_cam: np.ndarray, frame_id: str = "coord_room", timestamp:
     return Frame(color, depth, INTRINSICS, T_world_cam, frame_id, timestamp)
 
 
-def kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """(4, 4) rigid T minimising |T src - dst| for (N, 3) point pairs."""
-    cs, cd = src.mean(0), dst.mean(0)
-    U, _, Vt = np.linalg.svd((src - cs).T @ (dst - cd))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    R = Vt.T @ D @ U.T
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = cd - R @ cs
-    return T
 
 
 class CoordinateColourRelocalizer:
