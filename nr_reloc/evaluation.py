@@ -29,7 +29,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Protocol
+from typing import Any, Callable, Iterable, Mapping, Protocol
 
 import numpy as np
 
@@ -170,6 +170,7 @@ def evaluate(
     *,
     sensor_depth_fallback: bool = False,
     method: str | None = None,
+    on_result: Callable[[Frame, RelocalizationResult], None] | None = None,
 ) -> EvaluationReport:
     """Relocalize every frame of ``frames`` and score the results.
 
@@ -184,6 +185,8 @@ def evaluate(
         sensor_depth_fallback: without ``render_depth``, compute DCRE from the frame's sensor depth
             instead (recorded as ``dcre_depth: "sensor"``). Without either, DCRE figures are None.
         method: name recorded in the summary (default: the relocalizer's class name).
+        on_result: called with ``(frame, result)`` after each frame, outside the timed region
+            (e.g. :meth:`nr_reloc.bags.record.ResultRecorder.add`); None calls nothing.
     """
     from tqdm import tqdm
 
@@ -207,6 +210,8 @@ def evaluate(
         result = relocalizer.relocalize(frame)
         wall_ms = (time.perf_counter() - t0) * 1e3
         records.append(_record(frame, result, wall_ms, render_depth, sensor_depth_fallback))
+        if on_result is not None:
+            on_result(frame, result)
         bar.update(1)
         ok = sum(r.success for r in records)
         bar.set_postfix(success=f"{ok}/{len(records)}")
