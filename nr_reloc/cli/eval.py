@@ -2,6 +2,12 @@
 
 Writes ``frames.csv``, ``summary.json``, ``submission.txt`` (RIO-10 lines), ``trajectory.png``,
 ``error_curves.png`` and ``summary.md`` to ``--out`` and prints the summary table.
+
+``--record BAG_DIR`` also writes a rosbag2 MCAP bag for Foxglove Studio with, per frame and at the
+frame's stamp: ``/nr_reloc/pose`` (PoseWithCovarianceStamped in ``map``, accepted poses only),
+``/nr_reloc/ground_truth`` (PoseStamped, where known), ``/nr_reloc/inliers`` and
+``/nr_reloc/outliers`` (PointCloud2 xyz + rgb in ``map``, with accepted poses) and
+``/camera/color/image_raw`` (rgb8); see :mod:`nr_reloc.bags.record`.
 """
 
 from __future__ import annotations
@@ -30,6 +36,14 @@ def register(subparsers) -> None:
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="cpu", help="device of the routing networks (default cpu)")
     p.add_argument("--dcre-depth", choices=["scene", "sensor"], default="scene",
                    help="depth for DCRE: rendered from the map's scene model at the true pose (RIO-10, default) or the sensor depth")
+    p.add_argument(
+        "--record", metavar="BAG_DIR",
+        help="also write the results as a rosbag2 MCAP bag (opens in Foxglove Studio), stamped with each frame's "
+        "timestamp (a query bag's own stamps): /nr_reloc/pose (PoseWithCovarianceStamped, frame map, accepted poses "
+        "only), /nr_reloc/ground_truth (PoseStamped, where known), /nr_reloc/inliers and /nr_reloc/outliers "
+        "(PointCloud2 xyz + rgb moved into map with the accepted pose) and /camera/color/image_raw (rgb8)",
+    )
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --record bag")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -39,15 +53,32 @@ def run(args) -> int:
     from nr_reloc.evaluation import evaluate, print_summary
 
     frames = open_query(args.query_sequence, args.bag, args.frames)
-    reloc, scene = build_method(args.method, args.map_dir, args.config, resolve_device(args.device))
     out = args.out or f"reports/eval_{args.method}"
-    report = evaluate(
-        reloc, frames,
-        render_depth=scene.render_depth if args.dcre_depth == "scene" else None,
-        out_dir=out, progress=not args.no_progress,
-        sensor_depth_fallback=args.dcre_depth == "sensor", method=args.method,
-    )
+    recorder = None
+    if args.record:
+        from nr_reloc.bags.record import ResultRecorder
+
+        # Created before the map is loaded so that an existing output is refused before any work.
+        recorder = ResultRecorder(args.record, overwrite=args.overwrite, info={
+            "method": args.method, "map": str(args.map_dir), "query": args.bag or args.query_sequence, "frames": args.frames,
+        })
+    try:
+        reloc, scene = build_method(args.method, args.map_dir, args.config, resolve_device(args.device))
+        report = evaluate(
+            reloc, frames,
+            render_depth=scene.render_depth if args.dcre_depth == "scene" else None,
+            out_dir=out, progress=not args.no_progress,
+            sensor_depth_fallback=args.dcre_depth == "sensor", method=args.method,
+            on_result=recorder.add if recorder is not None else None,
+        )
+        rec_stats = recorder.close() if recorder is not None else None
+    except BaseException:
+        if recorder is not None:
+            recorder.abort()
+        raise
     print_summary(report)
+    if rec_stats is not None:
+        print(f"recorded {rec_stats.frames} frames ({rec_stats.poses} poses, {rec_stats.ground_truth} ground truth) to {rec_stats.path}")
     s = report.summary_dict()
     ms = ", ".join(f"{k} {v:.0f}" for k, v in s["median_ms"].items())
     print(f"median ms per frame: {ms}")
