@@ -27,7 +27,7 @@ from typing import Any, Callable
 import numpy as np
 from scipy.spatial import cKDTree
 
-from nr_reloc.camera import Intrinsics, backproject_pixels
+from nr_reloc.camera import Intrinsics, backproject_pixels, project
 from nr_reloc.configtools import config_from_dict
 from nr_reloc.geometry import project_to_so3, transform_points
 from nr_reloc.ransac import twist_covariance_to_ros
@@ -56,6 +56,12 @@ class PoseRefinerConfig:
         o3d_iterations: Open3D ICP iterations per stage (same length as o3d_max_distances).
         o3d_target_voxels: voxel size of the map used as the target of each Open3D stage, metres
             (coarse stages need no fine map; the target's KD-tree is rebuilt on every call).
+        o3d_foreground_factor: before each Open3D stage, frame points nearer to the camera than
+            the model rendered at the current pose by more than this factor times the stage's
+            correspondence distance are left out of that stage (0 = off). Objects that were not
+            there at mapping time (people, moved furniture) otherwise pull point-to-plane ICP
+            towards themselves; on 7-Scenes queries with pasted occluders ICP started at the
+            recorded pose drifted 9.5 cm without it. Needs the intrinsics (``align(..., intr=)``).
         o3d_crop_margin: the first stage's target is cropped to the frame's box under the
             initial pose grown by this margin, metres (0 = whole map; must exceed the initial
             pose error); later stages crop to twice the previous stage's distance.
@@ -89,6 +95,7 @@ class PoseRefinerConfig:
     o3d_max_distances: tuple[float, ...] = (0.15, 0.06, 0.025)
     o3d_iterations: tuple[int, ...] = (15, 15, 20)
     o3d_target_voxels: tuple[float, ...] = (0.05, 0.03, 0.015)
+    o3d_foreground_factor: float = 1.0
     o3d_crop_margin: float = 0.3
     kiss_voxel_sizes: tuple[float, ...] = (0.3, 0.1, 0.04)
     kiss_max_distances: tuple[float, ...] = (0.3, 0.1, 0.04)
@@ -236,7 +243,7 @@ class PoseRefiner:
                 self._o3d_targets.append((np.ascontiguousarray(p, np.float64), np.ascontiguousarray(n, np.float64)))
         return self._o3d_targets
 
-    def _align_open3d(self, pts_cam: np.ndarray, T0: np.ndarray) -> np.ndarray:
+    def _align_open3d(self, pts_cam: np.ndarray, T0: np.ndarray, intr: Intrinsics | None = None) -> np.ndarray:
         import open3d as o3d
 
         reg = o3d.pipelines.registration
@@ -253,10 +260,15 @@ class PoseRefiner:
                 keep = np.all((tp >= q.min(axis=0) - margin) & (tp <= q.max(axis=0) + margin), axis=1)
                 if keep.sum() >= 3:
                     tp, tn = tp[keep], tn[keep]
+            src = source
+            if cfg.o3d_foreground_factor > 0 and self.render_depth_fn is not None and intr is not None:
+                static = self.without_foreground(pts_cam, intr, T, cfg.o3d_foreground_factor * float(dist))
+                if len(static) >= cfg.min_frame_points:
+                    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(static))
             target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(tp))
             target.normals = o3d.utility.Vector3dVector(tn)
             res = reg.registration_icp(
-                source, target, float(dist), T, reg.TransformationEstimationPointToPlane(), reg.ICPConvergenceCriteria(max_iteration=int(iters))
+                src, target, float(dist), T, reg.TransformationEstimationPointToPlane(), reg.ICPConvergenceCriteria(max_iteration=int(iters))
             )
             T = np.asarray(res.transformation).copy()
             # Later stages start close to the result: a margin of twice this stage's reach suffices.
@@ -285,8 +297,11 @@ class PoseRefiner:
             T = np.asarray(reg.align_points_to_map(pts_cam, m, T, float(dist), float(kernel)), np.float64)
         return T
 
-    def align(self, pts_cam: np.ndarray, T0: np.ndarray, backend: str | None = None) -> np.ndarray:
-        """ICP of camera-frame points (N,3) from initial T_world_cam ``T0`` with the chosen backend."""
+    def align(self, pts_cam: np.ndarray, T0: np.ndarray, backend: str | None = None, intr: Intrinsics | None = None) -> np.ndarray:
+        """ICP of camera-frame points (N,3) from initial T_world_cam ``T0`` with the chosen backend.
+
+        ``intr`` (the frame's intrinsics) enables the Open3D backend's foreground filtering
+        (``o3d_foreground_factor``)."""
         b = backend or self.config.backend
         # Recorded poses are often orthonormal only to ~1e-4; kiss-icp (Sophus) aborts the
         # process on such a rotation, so every initial guess is projected onto SO(3) first.
@@ -294,7 +309,7 @@ class PoseRefiner:
         T0[:3, :3] = project_to_so3(T0[:3, :3])
         T0[3] = (0.0, 0.0, 0.0, 1.0)
         if b == "open3d":
-            return self._align_open3d(pts_cam, T0)
+            return self._align_open3d(pts_cam, T0, intr)
         if b == "kiss":
             return self._align_kiss(pts_cam, T0)
         raise ValueError(f"unknown refinement backend {b!r}; expected one of {BACKENDS}")
@@ -335,6 +350,20 @@ class PoseRefiner:
         if self.config.depth_error_cap > 0:
             diff = np.minimum(diff, self.config.depth_error_cap)
         return float(diff.mean()), overlap, see_through
+
+    def without_foreground(self, pts_cam: np.ndarray, intr: Intrinsics, T_world_cam: np.ndarray, margin: float) -> np.ndarray:
+        """The camera-frame points (N,3) that do not lie more than ``margin`` metres in front of the
+        model rendered at ``T_world_cam`` (points where the model renders nothing are kept)."""
+        s = self.config.render_scale
+        small = intr.scaled(s) if s != 1.0 else intr
+        ren = np.asarray(self.render_depth_fn(T_world_cam, small), np.float32)
+        uv, z = project(pts_cam, small)
+        u = np.round(uv[:, 0]).astype(np.int64)
+        v = np.round(uv[:, 1]).astype(np.int64)
+        inside = (z > 0) & (u >= 0) & (u < small.width) & (v >= 0) & (v < small.height)
+        r = np.zeros(len(pts_cam), np.float32)
+        r[inside] = ren[v[inside], u[inside]]
+        return pts_cam[~((r > 0) & (z < r - margin))]
 
     def covariance(self, pts_cam: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
         """ROS-order (6,6) pose covariance from the point-to-plane Gauss-Newton Hessian at the pose."""
@@ -413,7 +442,7 @@ class PoseRefiner:
         see = np.ones(len(cands))
         for i, T0 in enumerate(cands):  # a handful of candidates; each ICP is internally vectorized
             a = time.perf_counter()
-            refined[i] = self.align(pts, T0, backend)
+            refined[i] = self.align(pts, T0, backend, intr)
             fit[i] = self.fitness(pts, refined[i])
             b = time.perf_counter()
             derr[i], overlap[i], see[i] = self.depth_agreement(depth, intr, refined[i])

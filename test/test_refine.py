@@ -130,4 +130,26 @@ def test_near_duplicate_candidates_are_refined_once(room, view):
     c = perturb(T, 0.5, 20.0, rng)
     res = refiner.refine(frame.depth, frame.intrinsics, np.stack([a, b, c]))
     assert res.refined.shape == (2, 4, 4)
-    np.testing.assert_allclose(res.refined[1][:3, 3], refiner.align(refiner.prepare_frame_points(frame.depth, frame.intrinsics), c)[:3, 3], atol=1e-6)
+    np.testing.assert_allclose(res.refined[1][:3, 3], refiner.align(refiner.prepare_frame_points(frame.depth, frame.intrinsics), c, intr=frame.intrinsics)[:3, 3], atol=1e-6)
+
+
+def test_foreground_points_are_left_out(room, view):
+    """Points of an object that is not in the map (a slab 30 cm in front of the scene over the left
+    third of the image) are exactly the ones the foreground filter drops at the true pose."""
+    from nr_reloc.camera import backproject
+
+    T_true, frame = view
+    depth = frame.depth.copy()
+    w = depth.shape[1]
+    slab = np.zeros(depth.shape, bool)
+    slab[:, : w // 3] = depth[:, : w // 3] > 0.5
+    depth[slab] -= 0.30
+    refiner = PoseRefiner(room.points, room.normals, room.render_depth, PoseRefinerConfig(render_scale=1.0))
+    pts = backproject(depth, frame.intrinsics)
+    valid = depth > 0
+    kept = refiner.without_foreground(pts[valid].astype(np.float64), frame.intrinsics, T_true, margin=0.15)
+    assert len(kept) == np.count_nonzero(valid & ~slab)
+    np.testing.assert_allclose(np.sort(kept[:, 2]), np.sort(depth[valid & ~slab].astype(np.float64)), atol=1e-6)
+    # nothing is dropped from the unchanged frame
+    clean = backproject(frame.depth, frame.intrinsics)[frame.depth > 0].astype(np.float64)
+    assert len(refiner.without_foreground(clean, frame.intrinsics, T_true, margin=0.15)) == len(clean)
