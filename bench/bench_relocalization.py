@@ -11,7 +11,7 @@ without multi-leaf (top-1 routing); without refinement; tree depth 3 / 4 / 5 (le
 
 Writes bench/results/relocalization_7scenes.json and .md, per-run reports (CSV, plots, submission
 lines) under bench/work/reloc_7scenes/, and the main run's plots to bench/results/.
-Reproduce: scripts/env.sh nice -n 5 python bench/bench_relocalization.py
+Reproduce: scripts/env.sh python bench/bench_relocalization.py
 """
 
 from __future__ import annotations
@@ -136,7 +136,7 @@ def main() -> int:
     results: dict = {"setup": {"map_frames": "0-599", "query_frames": f"600-999 every {args.query_step} ({len(q_idx)} frames)",
                                "config": "config/map_cpu.yaml + config/relocalizer.yaml defaults",
                                "machine": platform.machine(), "cores": __import__("os").cpu_count(),
-                               "command": "scripts/env.sh nice -n 5 python bench/bench_relocalization.py"
+                               "command": "scripts/env.sh python bench/bench_relocalization.py"
                                           + (f" --query-step {args.query_step}" if args.query_step != 4 else "")},
                      "ablation": []}
 
