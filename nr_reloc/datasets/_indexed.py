@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Any, Iterator, Sequence
 
+from nr_reloc.camera import Intrinsics
 from nr_reloc.datasets.frame import Frame
 
 
@@ -57,3 +58,27 @@ class IndexedFileSequence:
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.name!r}, {len(self)} frames)"
+
+
+class FixedPinholeSequence(IndexedFileSequence):
+    """A file sequence whose frames share one pinhole (fx, fy, cx, cy); the image size is read from
+    the files. Subclasses implement ``_pinhole()`` and have records with a ``depth`` path."""
+
+    _intrinsics: Intrinsics | None = None
+
+    def _pinhole(self) -> tuple[float, float, float, float]:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _intrinsics_for(self, width: int, height: int) -> Intrinsics:
+        if self._intrinsics is None or (self._intrinsics.width, self._intrinsics.height) != (width, height):
+            fx, fy, cx, cy = self._pinhole()
+            self._intrinsics = Intrinsics(float(fx), float(fy), float(cx), float(cy), int(width), int(height))
+        return self._intrinsics
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        """Intrinsics of the sequence (image size read from the first depth image)."""
+        from nr_reloc.datasets.imageio import read_depth_raw
+
+        h, w = read_depth_raw(self._records[0].depth).shape
+        return self._intrinsics_for(w, h)

@@ -34,7 +34,7 @@ from typing import Sequence
 import numpy as np
 
 from nr_reloc.camera import Intrinsics
-from nr_reloc.datasets._indexed import IndexedFileSequence
+from nr_reloc.datasets._indexed import FixedPinholeSequence
 from nr_reloc.datasets.frame import DatasetError, Frame
 from nr_reloc.datasets.imageio import check_same_size, depth_to_metres, read_color, read_depth_raw, read_pose_matrix
 from nr_reloc.datasets.seven_scenes import list_frames
@@ -153,7 +153,7 @@ class _Record:
     timestamp: float
 
 
-class Rio10Sequence(IndexedFileSequence):
+class Rio10Sequence(FixedPinholeSequence):
     """One RIO-10 sequence directory ``seqNN/seqNN_MM`` as a lazy FrameSequence.
 
     Args:
@@ -212,7 +212,6 @@ class Rio10Sequence(IndexedFileSequence):
             for num, stem, c in frames
         ]
         self._select(indices)
-        self._intrinsics: Intrinsics | None = None
 
     def _find_intrinsics(self) -> tuple[float, float, float, float]:
         cam = self.root / "camera.yaml"
@@ -231,16 +230,8 @@ class Rio10Sequence(IndexedFileSequence):
             f"no intrinsics.txt for RIO-10 sequence {self.root} (looked in the sequence directory and the dataset root)"
         )
 
-    def _intrinsics_for(self, width: int, height: int) -> Intrinsics:
-        if self._intrinsics is None or (self._intrinsics.width, self._intrinsics.height) != (width, height):
-            self._intrinsics = Intrinsics(self.fx, self.fy, self.cx, self.cy, width, height)
-        return self._intrinsics
-
-    @property
-    def intrinsics(self) -> Intrinsics:
-        """Intrinsics of the sequence (image size read from the first depth image)."""
-        h, w = read_depth_raw(self._records[0].depth).shape
-        return self._intrinsics_for(w, h)
+    def _pinhole(self) -> tuple[float, float, float, float]:
+        return self.fx, self.fy, self.cx, self.cy
 
     def _load(self, r: _Record) -> Frame:
         color = read_color(r.color)

@@ -21,8 +21,7 @@ from typing import Sequence
 
 import numpy as np
 
-from nr_reloc.camera import Intrinsics
-from nr_reloc.datasets._indexed import IndexedFileSequence
+from nr_reloc.datasets._indexed import FixedPinholeSequence
 from nr_reloc.datasets.frame import DatasetError, Frame
 from nr_reloc.datasets.imageio import check_same_size, depth_to_metres, read_color, read_depth_raw, read_pose_matrix
 
@@ -67,7 +66,7 @@ class _Record:
     timestamp: float
 
 
-class SevenScenesSequence(IndexedFileSequence):
+class SevenScenesSequence(FixedPinholeSequence):
     """A 7-Scenes sequence directory as a lazy FrameSequence.
 
     Args:
@@ -93,18 +92,9 @@ class SevenScenesSequence(IndexedFileSequence):
             for num, stem, c in frames
         ]
         self._select(indices)
-        self._intrinsics: Intrinsics | None = None
 
-    def _intrinsics_for(self, width: int, height: int) -> Intrinsics:
-        if self._intrinsics is None or (self._intrinsics.width, self._intrinsics.height) != (width, height):
-            self._intrinsics = Intrinsics.from_K(self.K, width, height)
-        return self._intrinsics
-
-    @property
-    def intrinsics(self) -> Intrinsics:
-        """Intrinsics of the sequence (image size read from the first depth image)."""
-        h, w = read_depth_raw(self._records[0].depth).shape
-        return self._intrinsics_for(w, h)
+    def _pinhole(self) -> tuple[float, float, float, float]:
+        return self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
 
     def _load(self, r: _Record) -> Frame:
         color = read_color(r.color)
