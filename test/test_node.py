@@ -359,10 +359,18 @@ def test_continuous_mode_drops_stale_frames_and_keeps_latency_bounded(running, t
                       "--duration", str(duration), "--gt-out", str(gt_file)], "stream")
     assert stream.wait(duration + 30) == 0, stream.output()
     probe = r.probe
-    # Wait for the solver to finish what it holds.
-    time.sleep(2 * delay + 0.5)
-    st = probe.latest_status()
     n_pub = sum(1 for _ in gt_file.read_text().splitlines())
+
+    def settled() -> bool:
+        # every published frame delivered (reliable inputs) and accounted for, solver idle
+        st = probe.statuses[-1] if probe.statuses else None  # wait_until holds probe.lock
+        return (st is not None and st.frames_received >= n_pub
+                and st.frames_processed + st.frames_dropped + st.frames_rejected == st.frames_received)
+
+    # Wait for delivery and for the solver to finish what it holds (a busy machine takes longer).
+    time.sleep(2 * delay + 0.5)
+    probe.wait_until(settled, 20)
+    st = probe.latest_status()
     assert st is not None and st.frames_received > 0.8 * n_pub
     assert st.frames_rejected == 0  # camera_info is paired by stamp, so never missing
     assert 3 <= st.frames_processed < st.frames_received / 3
