@@ -349,10 +349,10 @@ def test_failed_attempts_and_timeouts_are_reported(running):
 
 def test_continuous_mode_drops_stale_frames_and_keeps_latency_bounded(running, tmp_path):
     delay = 0.3  # the double solver takes at least this long; frames come 6x faster
-    # Reliable inputs: the frames the node drops must be its own stale-frame drops, not losses of
-    # best-effort transport on a busy machine.
+    # Reliable inputs with a deep history: the frames the node drops must be its own stale-frame
+    # drops, not losses of best-effort transport or of an overwritten reader history on a busy machine.
     r = running(["-p", "mode:=continuous", "-p", "sync_camera_info:=true", "-p", "camera_frame:=cam_override",
-                 "-p", "qos:=reliable"], delay_s=delay)
+                 "-p", "qos:=reliable", "-p", "input_queue_depth:=100"], delay_s=delay)
     gt_file = tmp_path / "gt.jsonl"
     duration = 4.0
     stream = r.spawn([sys.executable, str(HELPERS / "stream_frames.py"), "--scene", "coord_room", "--rate", "20",
