@@ -155,7 +155,11 @@ class BagPlayer:
                     continue
                 pubs[c.topic] = node.create_publisher(_message_class(c.msgtype), cfg.remap.get(c.topic, c.topic), qos_from_bag(c.ext.offered_qos_profiles))
             try:
-                return self._publish(reader, conns, pubs, node)
+                stats = self._publish(reader, conns, pubs, node)
+                # Reliable subscribers may not have received the last messages yet: destroying the
+                # publishers at once would lose them.
+                time.sleep(0.5)
+                return stats
             except (KeyboardInterrupt, ExternalShutdownException):
                 return self._stats
             finally:
