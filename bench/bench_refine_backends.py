@@ -40,17 +40,7 @@ VARIANTS = {
 }
 
 
-def perturb(T, trans_m, rot_deg, rng):
-    from nr_reloc.geometry import so3_exp
-
-    a = rng.normal(size=3)
-    a /= np.linalg.norm(a)
-    b = rng.normal(size=3)
-    b /= np.linalg.norm(b)
-    out = T.copy()
-    out[:3, :3] = so3_exp(a * np.radians(rot_deg)) @ T[:3, :3]
-    out[:3, 3] = T[:3, 3] + b * trans_m
-    return out
+from nr_reloc.geometry import perturb_pose as perturb  # noqa: E402,F401
 
 
 def main() -> int:

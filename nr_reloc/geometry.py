@@ -138,3 +138,16 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0
     T = np.eye(4)
     T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = r, np.cross(f, r), f, eye
     return T
+
+
+def perturb_pose(T: np.ndarray, trans_m: float, rot_deg: float, rng: np.random.Generator) -> np.ndarray:
+    """(4, 4) pose ``T`` with its camera centre moved by ``trans_m`` metres and its rotation turned by
+    ``rot_deg`` degrees, both in random directions (for convergence tests and benchmarks)."""
+    a = rng.normal(size=3)
+    a /= np.linalg.norm(a)
+    b = rng.normal(size=3)
+    b /= np.linalg.norm(b)
+    out = np.array(T, dtype=np.float64)
+    out[:3, :3] = so3_exp(a * np.radians(rot_deg)) @ out[:3, :3]
+    out[:3, 3] = out[:3, 3] + b * trans_m
+    return out

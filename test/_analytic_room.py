@@ -108,15 +108,4 @@ def small_intrinsics() -> Intrinsics:
     return Intrinsics(120.0, 120.0, 79.5, 59.5, 160, 120)
 
 
-def perturb(T: np.ndarray, trans_m: float, rot_deg: float, rng: np.random.Generator) -> np.ndarray:
-    """T with its camera centre moved by ``trans_m`` and rotated by ``rot_deg`` about a random axis."""
-    from nr_reloc.geometry import so3_exp
-
-    a = rng.normal(size=3)
-    a /= np.linalg.norm(a)
-    b = rng.normal(size=3)
-    b /= np.linalg.norm(b)
-    out = T.copy()
-    out[:3, :3] = so3_exp(a * np.radians(rot_deg)) @ T[:3, :3]
-    out[:3, 3] = T[:3, 3] + b * trans_m
-    return out
+from nr_reloc.geometry import perturb_pose as perturb  # noqa: E402,F401
