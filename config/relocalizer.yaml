@@ -29,7 +29,7 @@ leaves:                    # nr_reloc.leaves.LeafModesConfig
 
 ransac:                    # nr_reloc.ransac.PreemptiveRansacConfig (Grove v2 defaults)
   n_hypotheses: 1024
-  oversampling: 4          # triples drawn per generation batch, x n_hypotheses
+  oversampling: 4          # pairs drawn per generation batch, x n_hypotheses
   max_generation_batches: 16
   min_world_distance: 0.3  # modes of a hypothesis pairwise at least this far apart
   min_camera_distance: 0.3 # camera points likewise
@@ -45,11 +45,13 @@ ransac:                    # nr_reloc.ransac.PreemptiveRansacConfig (Grove v2 de
   min_refine_inliers: 6
   final_refinement: true   # refine the winner on all queries (gives the covariance)
   n_candidates: 16         # best poses handed to refinement, winner first
+  third_point_tries: 16    # third points drawn per rigid pair; the first rigid one completes the hypothesis
   seed: 0                  # only when solve() gets no rng (the pipeline passes its own)
 
 refine:                    # nr_reloc.refine.PoseRefinerConfig
   backend: open3d          # open3d (point-to-plane) or kiss (kiss-icp); open3d measured faster and as accurate
   n_candidates: 4          # RANSAC candidates refined
+  fallback_candidates: 8   # further candidates refined, one at a time, while none passes the acceptance test
   dedupe_distance: 0.05    # skip a candidate within 5 cm ...
   dedupe_angle_deg: 3.0    # ... and 3 deg of a better one (ICP would reach the same pose)
   depth_stride: 4          # depth subsampling before back-projection

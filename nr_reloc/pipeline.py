@@ -205,10 +205,13 @@ class Relocalizer:
             return RelocalizationResult(True, "ok", T_world_cam=rres.T_world_cam, covariance=floor(rres.covariance), timings_ms=dict(timings), **split(inliers))
 
         t = time.perf_counter()
-        cands = rres.candidates[: cfg.refine.n_candidates]
+        cands = rres.candidates
+        n_first = cfg.refine.n_candidates
         if prior_T_world_cam is not None:
-            cands = np.concatenate([cands, np.asarray(prior_T_world_cam, np.float64)[None]])
-        fres = self.refiner.refine(depth, frame.intrinsics, cands, n_candidates=len(cands))
+            # First, so it is always refined (RANSAC candidates near it would reach the same pose).
+            cands = np.concatenate([np.asarray(prior_T_world_cam, np.float64)[None], cands])
+            n_first += 1
+        fres = self.refiner.refine(depth, frame.intrinsics, cands, n_candidates=n_first)
         timings["refine"] = _stage_ms(t)
         if fres.T_world_cam is not None:
             # Inliers / outliers of the point clouds follow the final pose.

@@ -106,7 +106,7 @@ class PreemptiveRansacConfig:
 
     Attributes:
         n_hypotheses: hypotheses generated (paper: 1024).
-        oversampling: candidate triples drawn per generation batch, times n_hypotheses.
+        oversampling: candidate pairs drawn per generation batch, times n_hypotheses.
         max_generation_batches: generation batches tried before giving up on filling n_hypotheses.
         min_world_distance: the three modes must be pairwise at least this far apart, metres.
         min_camera_distance: the three camera points likewise, metres.
@@ -126,6 +126,8 @@ class PreemptiveRansacConfig:
         final_refinement: refine the winner once more on every query (its Hessian gives the
             covariance).
         n_candidates: best poses returned (the winner first) for refinement downstream.
+        third_point_tries: hypotheses grow from rigid pairs; this many third points are drawn
+            for each pair and the first that keeps the triple rigid completes it.
         seed: default seed when solve() is given no rng.
     """
 
@@ -146,10 +148,11 @@ class PreemptiveRansacConfig:
     min_refine_inliers: int = 6
     final_refinement: bool = True
     n_candidates: int = 16
+    third_point_tries: int = 16
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("n_hypotheses", "oversampling", "max_generation_batches", "n_keep", "samples_per_round", "n_candidates"):
+        for name in ("n_hypotheses", "oversampling", "max_generation_batches", "n_keep", "samples_per_round", "n_candidates", "third_point_tries"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not self.inlier_threshold > 0:
@@ -208,13 +211,20 @@ class _Modes:
         # Quadratic form q^T A q = sum over the 6 unique products with doubled off-diagonals.
         self.info_upper = (self.info * (2.0 - np.eye(3)))[..., iu[0], iu[1]]  # (Q,K,6)
         self._iu = iu
+        # Scoring runs in float32 (half the memory traffic of the (H,S,K) products). With room
+        # coordinates of a few metres and 5 cm modes the expanded quadratic form keeps its error
+        # near 1e-3, far below the energy cap and the inlier threshold it is compared with.
+        self._info_upper32 = self.info_upper.astype(np.float32)
+        self._info_mu32 = self.info_mu.astype(np.float32)
+        self._mu_info_mu32 = self.mu_info_mu.astype(np.float32)
 
     def mahalanobis2(self, q: np.ndarray, idx: np.ndarray) -> np.ndarray:
         """q (H,S,3) world points of sampled queries ``idx`` (S,) -> (H,S,K) squared Mahalanobis."""
+        q = q.astype(np.float32)
         qq = (q[..., self._iu[0]] * q[..., self._iu[1]]).transpose(1, 0, 2)  # (S,H,6)
-        quad = qq @ np.swapaxes(self.info_upper[idx], 1, 2)  # (S,H,K)
-        lin = q.transpose(1, 0, 2) @ np.swapaxes(self.info_mu[idx], 1, 2)  # (S,H,K)
-        d2 = quad - 2.0 * lin + self.mu_info_mu[idx][:, None, :]
+        quad = qq @ np.swapaxes(self._info_upper32[idx], 1, 2)  # (S,H,K)
+        lin = q.transpose(1, 0, 2) @ np.swapaxes(self._info_mu32[idx], 1, 2)  # (S,H,K)
+        d2 = quad - 2.0 * lin + self._mu_info_mu32[idx][:, None, :]
         return np.maximum(d2, 0.0).transpose(1, 0, 2)
 
     def euclidean2(self, q: np.ndarray, idx: np.ndarray) -> np.ndarray:
@@ -327,25 +337,47 @@ class PreemptiveRansac:
         found_src, found_dst = [], []
         n_found = 0
         n_batch = cfg.oversampling * cfg.n_hypotheses
+        n_third = cfg.third_point_tries
+
+        def pick_modes(qi: np.ndarray) -> np.ndarray:
+            u = rng.random(qi.shape)
+            return np.minimum((cdf[qi] < u[..., None]).sum(axis=-1), count[qi] - 1)
+
+        def rigid(sa, sb, da, db) -> np.ndarray:
+            dc = np.linalg.norm(sa - sb, axis=-1)
+            dw = np.linalg.norm(da - db, axis=-1)
+            return (dc >= cfg.min_camera_distance) & (dw >= cfg.min_world_distance) & (np.abs(dc - dw) <= cfg.rigidity_tolerance)
+
+        # Two stages: pairs first, then a few third points for each rigid pair. Only a few per
+        # cent of random pairs pass the rigidity test; drawing whole triples at once wasted
+        # almost every draw (about 55 of 1024 hypotheses from 65k triples on 7-Scenes queries).
         for _ in range(cfg.max_generation_batches):
-            qi = eligible[rng.integers(0, len(eligible), (n_batch, 3))]
-            u = rng.random((n_batch, 3))
-            ki = np.minimum((cdf[qi] < u[..., None]).sum(axis=-1), count[qi] - 1)
-            src = p[qi]  # (N,3,3)
-            dst = modes.mu[qi, ki]
-            dc = np.linalg.norm(src[:, _PAIRS[:, 0]] - src[:, _PAIRS[:, 1]], axis=-1)
-            dw = np.linalg.norm(dst[:, _PAIRS[:, 0]] - dst[:, _PAIRS[:, 1]], axis=-1)
-            ok = (
-                (qi[:, 0] != qi[:, 1]) & (qi[:, 0] != qi[:, 2]) & (qi[:, 1] != qi[:, 2])
-                & np.all(dc >= cfg.min_camera_distance, axis=1)
-                & np.all(dw >= cfg.min_world_distance, axis=1)
-                & np.all(np.abs(dc - dw) <= cfg.rigidity_tolerance, axis=1)
+            qi = eligible[rng.integers(0, len(eligible), (n_batch, 2))]
+            ki = pick_modes(qi)
+            src, dst = p[qi], modes.mu[qi, ki]
+            ok = (qi[:, 0] != qi[:, 1]) & rigid(src[:, 0], src[:, 1], dst[:, 0], dst[:, 1])
+            qi, src, dst = qi[ok], src[ok], dst[ok]
+            if len(qi) == 0:
+                continue
+            q3 = eligible[rng.integers(0, len(eligible), (len(qi), n_third))]
+            k3 = pick_modes(q3)
+            s3, d3 = p[q3], modes.mu[q3, k3]  # (M,n_third,3)
+            ok3 = (
+                (q3 != qi[:, :1]) & (q3 != qi[:, 1:2])
+                & rigid(s3, src[:, None, 0], d3, dst[:, None, 0])
+                & rigid(s3, src[:, None, 1], d3, dst[:, None, 1])
             )
-            found_src.append(src[ok])
-            found_dst.append(dst[ok])
-            n_found += int(ok.sum())
+            # The first rigid third of each pair: one hypothesis per pair keeps them diverse.
+            has = ok3.any(axis=1)
+            first = np.argmax(ok3, axis=1)[has]
+            rows = np.nonzero(has)[0]
+            found_src.append(np.concatenate([src[has], s3[rows, first][:, None]], axis=1))
+            found_dst.append(np.concatenate([dst[has], d3[rows, first][:, None]], axis=1))
+            n_found += int(has.sum())
             if n_found >= cfg.n_hypotheses:
                 break
+        if not found_src:
+            return np.zeros((0, 4, 4))
         src = np.concatenate(found_src)[: cfg.n_hypotheses]
         dst = np.concatenate(found_dst)[: cfg.n_hypotheses]
         if len(src) == 0:

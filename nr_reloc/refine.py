@@ -11,9 +11,10 @@ backends:
   voxel sizes (kiss-icp's neighbour search covers the 27 voxels around a point, so the
   correspondence distance of a stage is bounded by its voxel size).
 
-Of the refined candidates the one whose depth, rendered from the scene model, agrees best with
-the observed depth (mean absolute difference over pixels valid in both; a candidate overlapping
-fewer than ``min_overlap`` of the observed pixels is invalid) is kept. It is accepted only when
+Of the refined candidates that pass the acceptance test below, the one whose depth, rendered
+from the scene model, agrees best with the observed depth (mean absolute difference over pixels
+valid in both; a candidate overlapping fewer than ``min_overlap`` of the observed pixels is
+invalid) is kept; when none passes, the best-agreeing one is reported with the failure. It is accepted only when
 at least ``min_fitness`` of the frame's points lie within ``fitness_distance`` of the model;
 otherwise the result is a failure with the reason, and the pose is kept only for diagnostics.
 """
@@ -44,6 +45,9 @@ class PoseRefinerConfig:
         backend: ``"open3d"`` (point-to-plane, default: as accurate as kiss-icp from RANSAC
             candidates and several times faster, see bench/bench_refine_backends.py) or ``"kiss"``.
         n_candidates: RANSAC candidates refined (best first; Grove v2 refines 16).
+        fallback_candidates: when none of those passes the acceptance test, up to this many
+            further distinct candidates are refined, one at a time, until one passes (costs
+            time only on hard frames; 0 = off).
         dedupe_distance / dedupe_angle_deg: a candidate within both limits of a better one is
             skipped (ICP would reach the same pose); metres / degrees, 0 and 0 disable it.
         depth_stride: the frame's depth image is subsampled by this step before back-projection.
@@ -85,6 +89,7 @@ class PoseRefinerConfig:
 
     backend: str = "open3d"
     n_candidates: int = 4
+    fallback_candidates: int = 8
     dedupe_distance: float = 0.05
     dedupe_angle_deg: float = 3.0
     depth_stride: int = 4
@@ -419,7 +424,8 @@ class PoseRefiner:
             depth: (H,W) float32 observed depth, metres, 0 = invalid.
             intr: its intrinsics.
             candidates: (C,4,4) or (4,4) T_world_cam initial poses, best first; the first
-                ``n_candidates`` are refined.
+                ``n_candidates`` distinct ones are refined, then up to ``fallback_candidates``
+                more while none passes the acceptance test.
             backend: override of ``config.backend``.
             n_candidates: override of ``config.n_candidates``.
         """
@@ -427,7 +433,8 @@ class PoseRefiner:
         cfg = self.config
         cands = np.asarray(candidates, np.float64).reshape(-1, 4, 4)
         cands = cands[np.all(np.isfinite(cands), axis=(1, 2))]
-        cands = self._distinct(cands)[: n_candidates or cfg.n_candidates]
+        n_first = n_candidates or cfg.n_candidates
+        cands = self._distinct(cands)[: n_first + cfg.fallback_candidates]
         if len(cands) == 0:
             return RefineResult(False, "no candidate pose to refine", timings_ms={"total": 0.0})
         pts = self.prepare_frame_points(depth, intr)
@@ -440,7 +447,15 @@ class PoseRefiner:
         derr = np.full(len(cands), np.nan)
         overlap = np.zeros(len(cands))
         see = np.ones(len(cands))
+
+        def passing(n: int) -> np.ndarray:
+            ok = (fit[:n] >= cfg.min_fitness) & (see[:n] <= cfg.max_see_through)
+            return ok & np.isfinite(derr[:n]) if self.render_depth_fn is not None else ok
+
+        n_done = 0
         for i, T0 in enumerate(cands):  # a handful of candidates; each ICP is internally vectorized
+            if i >= n_first and passing(i).any():
+                break  # fallback candidates only while none of the refined ones is acceptable
             a = time.perf_counter()
             refined[i] = self.align(pts, T0, backend, intr)
             fit[i] = self.fitness(pts, refined[i])
@@ -448,10 +463,17 @@ class PoseRefiner:
             derr[i], overlap[i], see[i] = self.depth_agreement(depth, intr, refined[i])
             t_render += time.perf_counter() - b
             t_icp += b - a
-        if self.render_depth_fn is not None and np.any(np.isfinite(derr)):
-            best = int(np.nanargmin(derr))
+            n_done = i + 1
+        refined, fit, derr, overlap, see = refined[:n_done], fit[:n_done], derr[:n_done], overlap[:n_done], see[:n_done]
+        # Candidates that pass the acceptance test come first: with objects in front of the
+        # model a wrong pose can agree better on average depth (the occluders' pixels weigh on
+        # every candidate) while it looks through mapped walls, and would hide a good one.
+        passes = passing(n_done)
+        pool = passes if passes.any() else np.ones(n_done, bool)
+        if self.render_depth_fn is not None and np.any(np.isfinite(derr[pool])):
+            best = int(np.nanargmin(np.where(pool, derr, np.nan)))
         else:
-            best = int(np.argmax(fit))
+            best = int(np.argmax(np.where(pool, fit, -np.inf)))
         T = refined[best]
         timings = {"icp": t_icp * 1e3, "render": t_render * 1e3}
         common = dict(
