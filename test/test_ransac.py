@@ -96,3 +96,20 @@ def test_ransac_reports_failures_instead_of_raising():
     pc = rng.normal(0, 0.01, (50, 3)) + [0, 0, 2]
     res = ransac.solve(pc, pc[:, None, :].copy(), np.tile(np.eye(3) * 1e-4, (50, 1, 1, 1)), np.ones((50, 1), bool))
     assert not res.success and "rigid" in res.reason
+
+
+def test_hypothesis_generation_is_not_starved_by_outliers():
+    """Hypotheses grow from rigid pairs. With 70 % outliers and 3 modes per query only about one
+    random triple in a thousand is all-correct, so drawing whole triples (16 batches of 4096)
+    gave some 60 hypotheses; growing them from rigid pairs gives hundreds from the same draws."""
+    rng = np.random.default_rng(5)
+    pc, means, covs, valid, _ = _correspondences(rng, k=3, noise=0.005)
+    from nr_reloc.ransac import _Modes
+
+    cfg = PreemptiveRansacConfig()
+    hyps = PreemptiveRansac(cfg)._generate(pc, _Modes(means, covs, valid), np.ones(valid.shape), np.arange(len(pc)), np.random.default_rng(1))
+    assert len(hyps) >= 256
+    assert np.allclose(np.linalg.det(hyps[:, :3, :3]), 1.0)
+    # most of them are near the true pose (those grown from correct pairs)
+    near = [translation_error_m(h, T_TRUE) < 0.05 and rotation_error_deg(h, T_TRUE) < 3.0 for h in hyps]
+    assert np.mean(near) > 0.5

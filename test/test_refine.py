@@ -153,3 +153,34 @@ def test_foreground_points_are_left_out(room, view):
     # nothing is dropped from the unchanged frame
     clean = backproject(frame.depth, frame.intrinsics)[frame.depth > 0].astype(np.float64)
     assert len(refiner.without_foreground(clean, frame.intrinsics, T_true, margin=0.15)) == len(clean)
+
+
+def test_fallback_candidates_are_refined_only_while_none_passes(room, view):
+    T, frame = view
+    outside = look_at([6.0, 1.7, 1.3], [9.0, 1.7, 1.3])  # sees nothing of the model
+    good = perturb(T, 0.05, 3.0, np.random.default_rng(6))
+    cands = np.stack([outside, perturb(outside, 0.5, 30.0, np.random.default_rng(7)), good, perturb(T, 0.4, 20.0, np.random.default_rng(8))])
+    strict = PoseRefiner(room.points, room.normals, room.render_depth, PoseRefinerConfig(n_candidates=1, fallback_candidates=0))
+    res = strict.refine(frame.depth, frame.intrinsics, cands)
+    assert not res.success and res.refined.shape[0] == 1
+    fallback = PoseRefiner(room.points, room.normals, room.render_depth, PoseRefinerConfig(n_candidates=1, fallback_candidates=8))
+    res = fallback.refine(frame.depth, frame.intrinsics, cands)
+    assert res.success and res.candidate_index == 2
+    assert res.refined.shape[0] == 3  # stopped at the first acceptable candidate
+    assert translation_error_m(res.T_world_cam, T) < 0.01
+
+
+def test_an_acceptable_candidate_wins_over_a_better_agreeing_unacceptable_one(room, view):
+    """A wrong pose can agree better on mean depth (objects in front of the model weigh on every
+    candidate) while it looks through mapped surfaces; the acceptable candidate must be kept."""
+    T, frame = view
+
+    class Scripted(PoseRefiner):
+        verdicts = iter([(0.10, 0.9, 0.5), (0.20, 0.9, 0.0)])  # (depth error, overlap, see-through)
+
+        def depth_agreement(self, depth, intr, T_world_cam):
+            return next(self.verdicts)
+
+    refiner = Scripted(room.points, room.normals, room.render_depth, PoseRefinerConfig(n_candidates=2, dedupe_distance=0, dedupe_angle_deg=0))
+    res = refiner.refine(frame.depth, frame.intrinsics, np.stack([perturb(T, 0.05, 3.0, np.random.default_rng(9)), T]))
+    assert res.success and res.candidate_index == 1, res.reason
