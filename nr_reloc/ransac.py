@@ -216,10 +216,12 @@ class _Modes:
         # near 1e-3, far below the energy cap and the inlier threshold it is compared with.
         self._info_upper32 = self.info_upper.astype(np.float32)
         self._info_mu32 = self.info_mu.astype(np.float32)
-        self._mu_info_mu32 = self.mu_info_mu.astype(np.float32)
+        # Invalid slots get an infinite constant term, so their distance is inf without a mask pass.
+        self._mu_info_mu32 = np.where(self.valid, self.mu_info_mu, np.inf).astype(np.float32)
 
     def mahalanobis2(self, q: np.ndarray, idx: np.ndarray) -> np.ndarray:
-        """q (H,S,3) world points of sampled queries ``idx`` (S,) -> (H,S,K) squared Mahalanobis."""
+        """q (H,S,3) world points of sampled queries ``idx`` (S,) -> (H,S,K) squared Mahalanobis
+        (float32; inf for invalid slots)."""
         q = q.astype(np.float32)
         qq = (q[..., self._iu[0]] * q[..., self._iu[1]]).transpose(1, 0, 2)  # (S,H,6)
         quad = qq @ np.swapaxes(self._info_upper32[idx], 1, 2)  # (S,H,K)
@@ -256,8 +258,7 @@ class PreemptiveRansac:
         chunk = max(1, int(4e6 // max(1, len(idx) * k)))
         for a in range(0, len(T), chunk):
             q = _transform(T[a : a + chunk], p[idx])
-            d2 = np.where(modes.valid[idx][None], modes.mahalanobis2(q, idx), np.inf)
-            out[a : a + chunk] = np.minimum(d2.min(axis=2), cap).mean(axis=1)
+            out[a : a + chunk] = np.minimum(modes.mahalanobis2(q, idx).min(axis=2), cap).mean(axis=1)
         return out
 
     def _refine(self, T: np.ndarray, p: np.ndarray, modes: _Modes, idx: np.ndarray, iterations: int):
@@ -288,9 +289,9 @@ class PreemptiveRansac:
         def cost_and_terms(Tc: np.ndarray, sel: np.ndarray, need_terms: bool):
             qc = np.matmul(ps_h[sel], np.swapaxes(Tc[:, :3, :3], 1, 2).astype(np.float32)) + Tc[:, None, :3, 3].astype(np.float32)
             wh, ws = white[sel], w[sel]
-            # r = W (q - mu), written elementwise: tiny stacked matmuls are slow in numpy.
-            r = np.sum(wh * (qc - mu[sel])[..., None, :], axis=-1)
-            cost = 0.5 * np.sum(ws * np.sum(r * r, axis=-1), axis=1, dtype=np.float64)
+            # r = W (q - mu); einsum beats both stacked tiny matmuls and broadcast-and-sum here.
+            r = np.einsum("hsij,hsj->hsi", wh, qc - mu[sel])
+            cost = 0.5 * np.einsum("hs,hsi,hsi->h", ws, r, r).astype(np.float64)
             if not need_terms:
                 return cost, None, None
             # Whitened Jacobian [W, -W [q]x]; row i of -W [q]x is q x w_i.
