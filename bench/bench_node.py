@@ -80,10 +80,12 @@ def start_node(env, log: Path, map_dir: Path, mode: str, extra: list[str]) -> Sp
 
 
 def stream_cmd(args, gt: Path, duration: float) -> list[str]:
+    common = ["--rate", str(args.rate), "--duration", str(duration), "--best-effort", "--gt-out", str(gt)]
+    if args.sequence:
+        return [sys.executable, str(HELPERS / "stream_frames.py"), "--scene", "sequence", "--sequence", args.sequence] + common
     return [sys.executable, str(HELPERS / "stream_frames.py"), "--scene", "synthetic", "--split", args.split,
             "--seed", str(SCENE_SEED), "--n-map", str(N_MAP), "--n-frames", str(args.n_frames),
-            "--width", str(args.width), "--height", str(args.height), "--rate", str(args.rate),
-            "--duration", str(duration), "--best-effort", "--gt-out", str(gt)]
+            "--width", str(args.width), "--height", str(args.height)] + common
 
 
 def continuous_run(args, map_dir: Path, node_params: list[str]) -> dict:
@@ -220,7 +222,12 @@ def main() -> int:
     p.add_argument("--service-calls", type=int, default=10)
     p.add_argument("--n-queries", type=int, default=512)
     p.add_argument("--map-dir", type=Path, help="existing map (default: build the tiny synthetic map)")
+    p.add_argument("--sequence", default="", help="stream this open_sequence spec (e.g. a 7-Scenes directory with "
+                   ":600:1000:4) at its own resolution instead of the synthetic room; needs --map-dir")
+    p.add_argument("--name", default="node_latency", help="results file name under bench/results (default node_latency)")
     args = p.parse_args()
+    if args.sequence and args.map_dir is None:
+        p.error("--sequence needs --map-dir (a map of that scene)")
     if not INSTALLED_NODE.exists():
         print(f"bench_node: {INSTALLED_NODE} missing: colcon build first", file=sys.stderr)
         return 1
@@ -248,18 +255,20 @@ def main() -> int:
         "continuous": cont,
         "on_demand": ond,
         "setup": {
-            "image_size": f"{args.width}x{args.height}", "rate_hz": args.rate, "duration_s": args.duration,
-            "warmup_s": args.warmup,
-            "frames": f"synthetic room seed {SCENE_SEED}, {args.split} trajectory, {args.n_frames} frames cycled",
+            "image_size": "as recorded" if args.sequence else f"{args.width}x{args.height}", "rate_hz": args.rate,
+            "duration_s": args.duration, "warmup_s": args.warmup,
+            "frames": (f"{args.sequence} cycled" if args.sequence else
+                       f"synthetic room seed {SCENE_SEED}, {args.split} trajectory, {args.n_frames} frames cycled"),
             "map": (f"tiny synthetic map (3-level 8-way tree, tiny routing network, {MAP_EPOCHS} epochs x {MAP_STEPS} "
                     "steps per level)") if args.map_dir is None else str(args.map_dir),
             "n_queries": args.n_queries, "transport": "Fast DDS, localhost, shared-memory profile",
-            "machine": f"{platform.machine()}, {__import__('os').cpu_count()} cores, shared with other jobs during the run",
+            "machine": f"{platform.machine()}, {__import__('os').cpu_count()} cores",
+            "load_average_1min_at_end": round(__import__("os").getloadavg()[0], 2),
         },
         "command": cmd,
     }
     RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "node_latency.json").write_text(json.dumps(out, indent=2) + "\n")
+    (RESULTS / f"{args.name}.json").write_text(json.dumps(out, indent=2) + "\n")
 
     def f(v, nd=1):
         return "n/a" if v is None else f"{v:.{nd}f}"
@@ -267,9 +276,10 @@ def main() -> int:
     md = [
         "# reloc_node latency and resources",
         "",
-        f"{args.width}x{args.height} RGB-D at {args.rate:g} Hz for {args.warmup:g} s warm-up + {args.duration:g} s "
+        f"{out['setup']['frames'] if args.sequence else f'{args.width}x{args.height}'} RGB-D at {args.rate:g} Hz for {args.warmup:g} s warm-up + {args.duration:g} s "
         "(continuous mode; counts and latencies over the whole stream, CPU/RSS 'start' = first 10 s after warm-up), "
-        f"{out['setup']['map']}, n_queries {args.n_queries}; machine shared with other jobs.",
+        f"{out['setup']['map']}, n_queries {args.n_queries}; 1-min load average at the end "
+        f"{out['setup']['load_average_1min_at_end']} on {__import__('os').cpu_count()} cores.",
         "",
         "| metric | value |",
         "|---|---|",
@@ -291,7 +301,7 @@ def main() -> int:
         f"Reproduce: `{cmd}`",
         "",
     ]
-    (RESULTS / "node_latency.md").write_text("\n".join(md))
+    (RESULTS / f"{args.name}.md").write_text("\n".join(md))
     print("\n".join(md))
     return 0
 

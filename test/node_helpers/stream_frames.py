@@ -3,8 +3,10 @@
 Writes one JSON line per published frame to --gt-out: {"stamp_ns", "index", "T_world_cam"}, so a
 test can compare the node's pose for a stamp with the ground truth of that frame.
 
-Scenes: ``coord_room`` (the coordinate-coloured test room) or ``synthetic`` (the query frames of
-nr_reloc.datasets.synthetic.make_synthetic_scene with --seed/--width/--height/--n-frames).
+Scenes: ``coord_room`` (the coordinate-coloured test room), ``synthetic`` (the query frames of
+nr_reloc.datasets.synthetic.make_synthetic_scene with --seed/--width/--height/--n-frames), or
+``sequence`` (any ``nr_reloc.datasets.open_sequence`` spec given with --sequence, e.g. a 7-Scenes
+directory with ``:start:stop:step``; frames at their own resolution).
 """
 
 import argparse
@@ -22,6 +24,11 @@ def load_frames(args):
         import coord_room
 
         return [coord_room.make_frame(T, f"coord_room/{i}") for i, T in enumerate(coord_room.trajectory(args.n_frames))]
+    if args.scene == "sequence":
+        from nr_reloc.datasets import open_sequence
+
+        seq = open_sequence(args.sequence)
+        return [seq[i] for i in range(len(seq))]
     from nr_reloc.datasets.synthetic import make_synthetic_scene
 
     map_seq, query_seq, _ = make_synthetic_scene(seed=args.seed, n_map=args.n_map, n_query=args.n_frames,
@@ -33,7 +40,8 @@ def load_frames(args):
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--scene", choices=["coord_room", "synthetic"], default="coord_room")
+    p.add_argument("--scene", choices=["coord_room", "synthetic", "sequence"], default="coord_room")
+    p.add_argument("--sequence", default="", help="open_sequence spec for --scene sequence")
     p.add_argument("--split", choices=["map", "query"], default="query")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--n-map", type=int, default=60)
