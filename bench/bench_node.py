@@ -186,7 +186,7 @@ def on_demand_run(args, map_dir: Path, node_params: list[str]) -> dict:
             raise RuntimeError(f"node did not start:\n{node.output()}")
         stream = Spawned(stream_cmd(args, WORK / "gt_on_demand.jsonl", 600), env, WORK / "stream_on_demand.log")
         probe.wait_until(lambda: probe.statuses and probe.statuses[-1].frames_received > 5, 60)
-        rtts, ok, solve_ms = [], 0, []
+        rtts, ok, solve_ms, calls = [], 0, [], []
         for _ in range(args.service_calls):
             req = probe.Relocalize.Request()
             req.timeout_s, req.max_attempts = 60.0, 1
@@ -196,12 +196,15 @@ def on_demand_run(args, map_dir: Path, node_params: list[str]) -> dict:
             if resp is not None:
                 ok += int(resp.success)
                 solve_ms.append(resp.total_ms)
+                calls.append({"rtt_ms": round(rtts[-1], 1), "success": bool(resp.success), "attempts": int(resp.attempts),
+                              **{k: round(float(getattr(resp, f"{k}_ms")), 1) for k in ("routing", "ransac", "refine", "total")}})
         return {
             "service_rtt_ms": float(np.median(rtts)),
             "service_rtt_ms_p95": float(np.percentile(rtts, 95)),
             "service_calls": len(rtts),
             "service_successes": ok,
             "solver_total_ms_median": float(np.median(solve_ms)) if solve_ms else None,
+            "calls": calls,
         }
     finally:
         if stream is not None:

@@ -40,7 +40,8 @@ from geometry_msgs.msg import PoseWithCovarianceStamped, TransformStamped
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.exceptions import ParameterUninitializedException
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import (ConditionReachedException, ExternalShutdownException, MultiThreadedExecutor,
+                             ShutdownException, TimeoutException)
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
@@ -636,6 +637,38 @@ def _job_stamp_ns(job: _Job) -> int:
     return int(job.stamp.sec) * 1_000_000_000 + int(job.stamp.nanosec)
 
 
+class QueueAwareExecutor(MultiThreadedExecutor):
+    """MultiThreadedExecutor that never hands its thread pool a callback task already waiting there.
+
+    rclpy 7.1 (Jazzy) yields a task that sits in the pool's queue, not yet started, again on every
+    spin: the spin thread then loops without waiting, submits the task over and over, grows its
+    list of futures and holds the GIL most of the time (ros2/rclpy#1452, changed upstream in
+    ros2/rclpy#1547). Here it starved the solver thread: with 640x480 input at 30 Hz and a service
+    call waiting, a 0.4 s solve took 2-24 s. A task still queued is not resubmitted; the spin
+    thread sleeps a millisecond instead so the pool's workers get the GIL to start it.
+    """
+
+    def __init__(self, num_threads: int | None = None):
+        super().__init__(num_threads=num_threads)
+        self._queued: dict = {}  # rclpy Task -> concurrent.futures.Future of its latest submission
+
+    def _spin_once_impl(self, timeout_sec=None, wait_condition=lambda: False) -> None:
+        try:
+            handler, _, _ = self.wait_for_ready_callbacks(timeout_sec, None, wait_condition)
+        except (ExternalShutdownException, ShutdownException, TimeoutException, ConditionReachedException):
+            return
+        pending = self._queued.get(handler)
+        if pending is not None and not pending.done():
+            time.sleep(0.001)
+        else:
+            # A coroutine task that awaits is yielded again to resume it: submit it again then.
+            self._queued[handler] = self._executor.submit(handler)
+        for task in [t for t, f in self._queued.items() if f.done()]:
+            del self._queued[task]
+            if task.done():
+                task.result()  # raise any exception of the callback
+
+
 def run(args: list[str] | None = None, relocalizer_factory: Callable[[NodeSettings], FrameRelocalizer] | None = None) -> int:
     """Start rclpy, build the node, spin until shutdown. Returns the process exit code."""
     try:
@@ -661,7 +694,7 @@ def run(args: list[str] | None = None, relocalizer_factory: Callable[[NodeSettin
             logger.fatal(f"cannot start: {type(e).__name__}: {e}")
             return 1
         # Each waiting service call holds a thread; keep enough for inputs and timers besides.
-        executor = MultiThreadedExecutor(num_threads=8)
+        executor = QueueAwareExecutor(num_threads=8)
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
