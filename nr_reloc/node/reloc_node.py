@@ -648,8 +648,8 @@ class QueueAwareExecutor(MultiThreadedExecutor):
     thread sleeps a millisecond instead so the pool's workers get the GIL to start it.
     """
 
-    def __init__(self, num_threads: int | None = None):
-        super().__init__(num_threads=num_threads)
+    def __init__(self, num_threads: int | None = None, *, context=None):
+        super().__init__(num_threads=num_threads, context=context)
         self._queued: dict = {}  # rclpy Task -> concurrent.futures.Future of its latest submission
 
     def _spin_once_impl(self, timeout_sec=None, wait_condition=lambda: False) -> None:
