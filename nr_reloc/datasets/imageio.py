@@ -88,6 +88,21 @@ def metres_to_depth_raw(depth_m: np.ndarray, units_per_metre: float = 1000.0) ->
     return raw.astype(np.uint16)
 
 
+def read_matrix_text(path: Path, n: int, what: str) -> np.ndarray:
+    """An (n,n) float64 matrix from a whitespace-separated text file (``what`` names it in errors).
+
+    Raises:
+        DatasetError: the file does not hold numbers, or not n*n of them.
+    """
+    try:
+        values = np.array(Path(path).read_text().split(), dtype=np.float64)
+    except (ValueError, UnicodeDecodeError):
+        raise DatasetError(f"{what} file {path} does not hold numbers (expected a {n}x{n} matrix)") from None
+    if values.size != n * n:
+        raise DatasetError(f"{what} file {path} holds {values.size} values, expected {n * n} (a {n}x{n} matrix)")
+    return values.reshape(n, n)
+
+
 def read_pose_matrix(path: str | os.PathLike, allow_inf: bool = False) -> np.ndarray | None:
     """Read a text file holding a 4x4 camera-to-world matrix (whitespace separated, metres).
 
@@ -99,13 +114,7 @@ def read_pose_matrix(path: str | os.PathLike, allow_inf: bool = False) -> np.nda
     """
     path = Path(path)
     _require_file(path, "pose")
-    try:
-        values = np.array(path.read_text().split(), dtype=np.float64)
-    except (ValueError, UnicodeDecodeError):
-        raise DatasetError(f"pose file {path} does not hold numbers (expected a 4x4 matrix)") from None
-    if values.size != 16:
-        raise DatasetError(f"pose file {path} holds {values.size} values, expected 16 (a 4x4 matrix)")
-    T = values.reshape(4, 4)
+    T = read_matrix_text(path, 4, "pose")
     if not np.all(np.isfinite(T)):
         if allow_inf:
             return None

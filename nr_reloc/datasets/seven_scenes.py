@@ -23,7 +23,7 @@ import numpy as np
 
 from nr_reloc.datasets._indexed import FixedPinholeSequence
 from nr_reloc.datasets.frame import DatasetError, Frame
-from nr_reloc.datasets.imageio import check_same_size, depth_to_metres, read_color, read_depth_raw, read_pose_matrix
+from nr_reloc.datasets.imageio import check_same_size, depth_to_metres, read_color, read_depth_raw, read_matrix_text, read_pose_matrix
 
 SEVEN_SCENES_DEFAULT_K = np.array([[585.0, 0.0, 320.0], [0.0, 585.0, 240.0], [0.0, 0.0, 1.0]])
 SEVEN_SCENES_FPS = 30.0
@@ -34,13 +34,7 @@ _FRAME_RE = re.compile(r"^frame-(\d+)\.color\.(jpg|png)$")
 
 def read_camera_matrix(path: Path) -> np.ndarray:
     """Read a 3x3 camera matrix from a whitespace-separated text file."""
-    try:
-        values = np.array(path.read_text().split(), dtype=np.float64)
-    except (ValueError, UnicodeDecodeError):
-        raise DatasetError(f"intrinsics file {path} does not hold numbers (expected a 3x3 matrix)") from None
-    if values.size != 9:
-        raise DatasetError(f"intrinsics file {path} holds {values.size} values, expected 9 (a 3x3 matrix)")
-    K = values.reshape(3, 3)
+    K = read_matrix_text(path, 3, "intrinsics")
     if not (np.all(np.isfinite(K)) and K[0, 0] > 0 and K[1, 1] > 0):
         raise DatasetError(f"intrinsics file {path} does not hold a valid camera matrix: {K.tolist()}")
     return K
