@@ -34,11 +34,12 @@ KEYS = ("pose_5cm5deg", "dcre_005", "dcre_015", "outlier_05", "na", "score", "me
 
 
 class OccludedSequence:
-    """Query frames with pasted occluders; deterministic per frame (seed = on-disk frame index)."""
+    """Query frames with pasted occluders; deterministic per frame (seed = on-disk frame index, plus
+    ``seed_offset`` x 100003 for further independent occluder sets)."""
 
-    def __init__(self, base, coverage=(0.2, 0.4)):
-        self.base, self.coverage = base, coverage
-        self.name = base.name + "+occluders"
+    def __init__(self, base, coverage=(0.2, 0.4), seed_offset: int = 0):
+        self.base, self.coverage, self.seed_offset = base, coverage, int(seed_offset)
+        self.name = base.name + "+occluders" + (f"{self.seed_offset}" if self.seed_offset else "")
         self.indices = list(getattr(base, "indices", range(len(base))))
         self.coverages: dict[str, float] = {}
 
@@ -49,7 +50,7 @@ class OccludedSequence:
         from nr_reloc.datasets.synthetic import paste_occluders
 
         f = self.base[i]
-        occ = paste_occluders(f, np.random.default_rng(self.indices[i]), self.coverage)
+        occ = paste_occluders(f, np.random.default_rng(self.indices[i] + 100003 * self.seed_offset), self.coverage)
         valid = f.depth > 0
         self.coverages[f.frame_id] = float(np.count_nonzero(occ.changed_mask & valid) / max(1, np.count_nonzero(valid)))
         return occ
@@ -114,6 +115,8 @@ def main() -> int:
     ap.add_argument("--skip-ablation", action="store_true")
     ap.add_argument("--skip-baseline", action="store_true")
     ap.add_argument("--progress", action="store_true")
+    ap.add_argument("--occluder-sets", type=int, default=3, help="independent occluder sets for the full pipeline (default 3; "
+                    "the first is the one of the per-frame reports and the ablation)")
     args = ap.parse_args()
     if not (args.data / "camera-intrinsics.txt").exists():
         raise SystemExit(f"7-Scenes data not found at {args.data}")
@@ -169,6 +172,14 @@ def main() -> int:
                            "coverage_median": float(np.median(cov)), "coverage_range": [float(min(cov)), float(max(cov))]}
     results["occluded_drop_points"] = round(100 * (main_clean["pose_5cm5deg"] - main_occ["pose_5cm5deg"]), 1)
     results["ablation"].append({"name": "full", "clean": main_clean, "occluded": main_occ})
+    write()
+    sets = [{"seed_offset": 0, **{k: main_occ[k] for k in KEYS}}]
+    for k in range(1, args.occluder_sets):
+        occ_k = OccludedSequence(open_sequence(str(args.data), indices=q_idx), seed_offset=k)
+        row = run_eval(reloc("full"), occ_k, scene, out / f"full_occluded_set{k}", f"full (occluder set {k})", args.progress)
+        sets.append({"seed_offset": k, **{m: row[m] for m in KEYS}})
+    results["occluder_sets"] = sets
+    results["occluded_drop_points_median"] = round(float(np.median([100 * (main_clean["pose_5cm5deg"] - r["pose_5cm5deg"]) for r in sets])), 1)
     write()
 
     if not args.skip_baseline:
@@ -226,6 +237,10 @@ def markdown(r: dict) -> str:
     lines += ["", f"Occluders cover {100 * r['occluded']['coverage_median']:.0f} % of valid pixels (median; range "
               f"{100 * r['occluded']['coverage_range'][0]:.0f}-{100 * r['occluded']['coverage_range'][1]:.0f} %). "
               f"Accuracy drop under occlusion: {r['occluded_drop_points']} points. Baseline stage columns: features / registration.", ""]
+    if len(r.get("occluder_sets", [])) > 1:
+        lines += [f"Over {len(r['occluder_sets'])} independent occluder sets: Pose(5cm,5deg) "
+                  + " / ".join(_fmt(o["pose_5cm5deg"], True) for o in r["occluder_sets"])
+                  + f" %; median drop {r['occluded_drop_points_median']} points.", ""]
     if len(r["ablation"]) > 1:
         lines += ["## Ablation (Pose(5cm,5deg) %, DCRE(0.05), total ms)", "", "| variant | clean | occluded |", "|---|---|---|"]
         for a in r["ablation"]:
