@@ -113,6 +113,8 @@ def main() -> int:
     occluded = OccludedSequence(open_sequence(str(args.data), indices=q_idx))
     refiner = PoseRefiner.from_scene(SceneModel.load(args.map_dir))
     runs = {k: read_frames_csv(args.eval_dir / k / "frames.csv") for k in ("full_clean", "full_occluded")}
+    # Further occluder sets of bench_relocalization.py (--occluder-sets), scored on the same split.
+    extra_sets = {d.name: read_frames_csv(d / "frames.csv") for d in sorted(args.eval_dir.glob("full_occluded_set*"))}
 
     rows = []
     for i in tqdm(range(len(q_idx)), desc="query frames"):
@@ -129,6 +131,8 @@ def main() -> int:
             r = res.get(c.frame_id)
             row[f"{k}_ok"] = pose_ok(r)
             row[f"{k}_translation_m"] = float(r["translation_m"]) if r and r.get("translation_m") else None
+        for k, res in extra_sets.items():
+            row[f"{k}_ok"] = pose_ok(res.get(c.frame_id))
         rows.append(row)
 
     def frac(sel, key):
@@ -148,6 +152,15 @@ def main() -> int:
         po, _ = frac(sel, "full_occluded_ok")
         summary[name] = {"n_frames": n, "pose_5cm5deg_clean": pc, "pose_5cm5deg_occluded": po,
                          "drop_points": None if pc is None or po is None else round(100 * (pc - po), 1)}
+    summary["occluder_sets"] = []
+    for k in ["full_occluded"] + list(extra_sets):
+        a = [r for r in rows if agree(r)]
+        d = [r for r in rows if not agree(r)]
+        summary["occluder_sets"].append({
+            "run": k, "pose_5cm5deg": sum(r[f"{k}_ok"] for r in rows) / len(rows),
+            "pose_5cm5deg_recorded_poses_agree": sum(r[f"{k}_ok"] for r in a) / len(a) if a else None,
+            "misses_recorded_poses_disagree": sum(not r[f"{k}_ok"] for r in d),
+            "misses_recorded_poses_agree": sum(not r[f"{k}_ok"] for r in a)})
     summary["median_pairwise_shift_m"] = float(np.median([r["pairwise_shift_m"] for r in rows]))
     summary["frames_pairwise_shift_over_5cm"] = int(sum(r["pairwise_shift_m"] > 0.05 for r in rows))
     summary["frames_map_occluded_shift_over_5cm"] = int(sum(r["map_occluded_shift_m"] > 0.05 for r in rows))
@@ -182,6 +195,12 @@ def markdown(out: dict) -> str:
         r = s[name]
         lines.append(f"| {label} | {r['n_frames']} | {pct(r['pose_5cm5deg_clean'])} | {pct(r['pose_5cm5deg_occluded'])} | "
                      f"{'n/a' if r['drop_points'] is None else r['drop_points']} |")
+    if len(s.get("occluder_sets", [])) > 1:
+        lines += ["", "| occluder set | Pose(5cm,5deg) % all | where recorded poses agree | misses where they agree / disagree |",
+                  "|---|---|---|---|"]
+        for o in s["occluder_sets"]:
+            lines.append(f"| {o['run']} | {pct(o['pose_5cm5deg'])} | {pct(o['pose_5cm5deg_recorded_poses_agree'])} | "
+                         f"{o['misses_recorded_poses_agree']} / {o['misses_recorded_poses_disagree']} |")
     lines += ["", f"Reproduce: `{out['setup']['command']}` (after bench/bench_relocalization.py).", ""]
     return "\n".join(lines)
 
