@@ -76,6 +76,9 @@ refine:                    # nr_reloc.refine.PoseRefinerConfig
   max_see_through: 0.2     # reject poses with more see-through pixels than this fraction
   fitness_distance: 0.05   # a frame point within this of the model is explained
   min_fitness: 0.5         # fraction of explained frame points needed to accept
+  min_colour_agreement: 0.5  # grey-level correlation of frame and model needed to accept (-1 = off)
+  colour_distance: 0.02    # a frame point takes the colour of the nearest model point this close
+  colour_stride: 8         # pixel step of the colour check
   n_threads: 2
 
 use_refinement: true       # false: accept the RANSAC pose as is (ablation)

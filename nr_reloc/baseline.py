@@ -242,7 +242,7 @@ class GlobalRegistrationBaseline:
         timings["registration"] = (t2 - t1) * 1e3
         covariance = None
         if self.refiner is not None:
-            out = self.refiner.refine(np.asarray(frame.depth, np.float32), frame.intrinsics, T[None])
+            out = self.refiner.refine(np.asarray(frame.depth, np.float32), frame.intrinsics, T[None], color=frame.color)
             timings["refine"] = (time.perf_counter() - t2) * 1e3
             T_final = out.T_world_cam if out.T_world_cam is not None else T
             success, fitness = bool(out.success), float(out.fitness)

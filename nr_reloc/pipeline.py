@@ -211,7 +211,7 @@ class Relocalizer:
             # First, so it is always refined (RANSAC candidates near it would reach the same pose).
             cands = np.concatenate([np.asarray(prior_T_world_cam, np.float64)[None], cands])
             n_first += 1
-        fres = self.refiner.refine(depth, frame.intrinsics, cands, n_candidates=n_first)
+        fres = self.refiner.refine(depth, frame.intrinsics, cands, n_candidates=n_first, color=frame.color)
         timings["refine"] = _stage_ms(t)
         if fres.T_world_cam is not None:
             # Inliers / outliers of the point clouds follow the final pose.

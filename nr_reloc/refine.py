@@ -84,6 +84,15 @@ class PoseRefinerConfig:
         max_see_through: a pose with a larger fraction of see-through pixels is rejected.
         fitness_distance: a frame point is explained by the model if it lies this close, metres.
         min_fitness: fraction of explained frame points a pose needs to be accepted.
+        min_colour_agreement: when the frame's colour and the model's colours are given, a pose is
+            accepted only if the grey levels of the frame's pixels and of the model points they
+            land on (within ``colour_distance``) correlate at least this much (normalized cross-
+            correlation, -1..1; robust to a global gain and offset; -1 = off). Geometry alone
+            cannot tell a nearly symmetric room from its mirror: on the synthetic changed room
+            a pose turned by 180 degrees fitted the geometry (fitness 0.77) at a correlation of
+            -0.09, against 0.94-0.98 for correct poses there and 0.69-0.91 on 7-Scenes queries.
+        colour_distance: a frame point takes the colour of the nearest model point this close, metres.
+        colour_stride: every this-many-th pixel (in both directions) enters the colour check.
         n_threads: threads of the kiss-icp registration (Open3D uses its OpenMP default).
     """
 
@@ -114,6 +123,9 @@ class PoseRefinerConfig:
     max_see_through: float = 0.2
     fitness_distance: float = 0.05
     min_fitness: float = 0.5
+    min_colour_agreement: float = 0.5
+    colour_distance: float = 0.02
+    colour_stride: int = 8
     n_threads: int = 2
 
     def __post_init__(self) -> None:
@@ -123,8 +135,11 @@ class PoseRefinerConfig:
             raise ValueError("o3d_max_distances, o3d_iterations and o3d_target_voxels must have the same length")
         if not (len(self.kiss_voxel_sizes) == len(self.kiss_max_distances) == len(self.kiss_kernels)):
             raise ValueError("kiss_voxel_sizes, kiss_max_distances and kiss_kernels must have the same length")
-        if self.n_candidates < 1 or self.depth_stride < 1:
-            raise ValueError("n_candidates and depth_stride must be >= 1")
+        if self.n_candidates < 1 or self.depth_stride < 1 or self.colour_stride < 1:
+            raise ValueError("n_candidates, depth_stride and colour_stride must be >= 1")
+        if not -1.0 <= self.min_colour_agreement <= 1.0 or not self.colour_distance > 0:
+            raise ValueError(f"min_colour_agreement must lie in [-1, 1] and colour_distance be positive, got "
+                             f"{self.min_colour_agreement}, {self.colour_distance}")
 
     @classmethod
     def from_dict(cls, data: dict[str, Any] | None) -> "PoseRefinerConfig":
@@ -144,8 +159,10 @@ class RefineResult:
         overlap: fraction of observed valid pixels the rendered depth covers.
         see_through: fraction of overlapping pixels observed behind the rendered model surface.
         covariance: (6,6) ROS order (x y z roll pitch yaw), from the point-to-plane Hessian.
+        colour_agreement: grey-level correlation of frame and model at that pose (nan if not checked).
         candidate_index: index of the chosen candidate among those refined (-1 if none).
-        refined: (C,4,4) every refined candidate; candidate_fitness / candidate_depth_error (C,).
+        refined: (C,4,4) every refined candidate; candidate_fitness / candidate_depth_error /
+            candidate_colour_agreement (C,).
         timings_ms: ``icp``, ``render``, ``total``.
     """
 
@@ -161,6 +178,8 @@ class RefineResult:
     refined: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))
     candidate_fitness: np.ndarray = field(default_factory=lambda: np.zeros(0))
     candidate_depth_error: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    colour_agreement: float = float("nan")
+    candidate_colour_agreement: np.ndarray = field(default_factory=lambda: np.zeros(0))
     timings_ms: dict[str, float] = field(default_factory=dict)
 
 
@@ -204,7 +223,8 @@ def sample_depth(depth: np.ndarray, intr_small: Intrinsics, scale: float) -> np.
 class PoseRefiner:
     """ICP of frames against one scene model (construct once per map, refine per frame)."""
 
-    def __init__(self, scene_points: np.ndarray, scene_normals: np.ndarray | None, render_depth_fn: RenderDepthFn | None, config: PoseRefinerConfig | None = None):
+    def __init__(self, scene_points: np.ndarray, scene_normals: np.ndarray | None, render_depth_fn: RenderDepthFn | None,
+                 config: PoseRefinerConfig | None = None, scene_colors: np.ndarray | None = None):
         """
         Args:
             scene_points: (P,3) world points of the scene model, metres.
@@ -212,9 +232,18 @@ class PoseRefiner:
             render_depth_fn: ``(T_world_cam, intrinsics) -> (H,W) float32 depth, 0 = no hit``,
                 e.g. SceneModel.render_depth; None selects candidates by fitness instead.
             config: refinement settings.
+            scene_colors: (P,3) uint8 RGB of the scene points, or None (no colour check).
         """
         self.config = config or PoseRefinerConfig()
         pts = np.asarray(scene_points, np.float64).reshape(-1, 3)
+        self._colour_points = None
+        if scene_colors is not None:
+            cols = np.asarray(scene_colors).reshape(-1, 3)
+            if len(cols) != len(pts):
+                raise ValueError(f"scene_colors has {len(cols)} rows for {len(pts)} scene points")
+            self._colour_points = pts
+            self._colour_grey = cols.astype(np.float32).mean(axis=1)
+        self._colour_tree = None
         if len(pts) == 0:
             raise ValueError("the scene model has no points")
         nrm = None if scene_normals is None else np.asarray(scene_normals, np.float64).reshape(-1, 3)
@@ -227,7 +256,8 @@ class PoseRefiner:
     @classmethod
     def from_scene(cls, scene: Any, config: PoseRefinerConfig | None = None) -> "PoseRefiner":
         """From an object with ``points``, ``normals`` and ``render_depth`` (nr_reloc.scene.SceneModel)."""
-        return cls(scene.points, getattr(scene, "normals", None), getattr(scene, "render_depth", None), config)
+        return cls(scene.points, getattr(scene, "normals", None), getattr(scene, "render_depth", None), config,
+                   scene_colors=getattr(scene, "colors", None))
 
     # ------------------------------------------------------------------ backends
     def _open3d_targets(self) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -370,6 +400,41 @@ class PoseRefiner:
         r[inside] = ren[v[inside], u[inside]]
         return pts_cam[~((r > 0) & (z < r - margin))]
 
+    def colour_samples(self, depth: np.ndarray, color: np.ndarray, intr: Intrinsics) -> tuple[np.ndarray, np.ndarray] | None:
+        """(N,3) camera points and (N,) grey levels of every ``colour_stride``-th valid pixel, or
+        None when the colour check cannot run (no model colours, no or mis-sized colour image)."""
+        cfg = self.config
+        if self._colour_points is None or color is None or cfg.min_colour_agreement <= -1.0:
+            return None
+        color = np.asarray(color)
+        if color.ndim != 3 or color.shape[:2] != np.asarray(depth).shape:
+            return None
+        st = max(1, int(cfg.colour_stride))
+        pts = frame_points(depth, intr, st, cfg.max_depth)
+        uv, _ = project(pts, intr)
+        u = np.clip(np.round(uv[:, 0]).astype(np.int64), 0, color.shape[1] - 1)
+        v = np.clip(np.round(uv[:, 1]).astype(np.int64), 0, color.shape[0] - 1)
+        return pts, color[v, u, :3].astype(np.float32).mean(axis=1)
+
+    def colour_agreement(self, samples: tuple[np.ndarray, np.ndarray] | None, T_world_cam: np.ndarray) -> float:
+        """Normalized cross-correlation (-1..1) of the frame's grey levels and those of the model
+        points within ``colour_distance`` of them under the pose; nan if fewer than 50 pairs or
+        no samples."""
+        if samples is None:
+            return float("nan")
+        if self._colour_tree is None:
+            self._colour_tree = cKDTree(self._colour_points)
+        pts, grey = samples
+        d, idx = self._colour_tree.query(transform_points(T_world_cam, pts), k=1, distance_upper_bound=self.config.colour_distance,
+                                         workers=self.config.n_threads)
+        ok = np.isfinite(d)
+        if ok.sum() < 50:
+            return float("nan")
+        a = grey[ok] - grey[ok].mean()
+        b = self._colour_grey[idx[ok]] - self._colour_grey[idx[ok]].mean()
+        den = float(np.sqrt((a @ a) * (b @ b)))
+        return float(a @ b) / den if den > 0 else float("nan")
+
     def covariance(self, pts_cam: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
         """ROS-order (6,6) pose covariance from the point-to-plane Gauss-Newton Hessian at the pose."""
         if self.map_normals is None:
@@ -417,7 +482,8 @@ class PoseRefiner:
         pts, _ = voxel_downsample(pts, self.config.frame_voxel_size)
         return pts
 
-    def refine(self, depth: np.ndarray, intr: Intrinsics, candidates: np.ndarray, backend: str | None = None, n_candidates: int | None = None) -> RefineResult:
+    def refine(self, depth: np.ndarray, intr: Intrinsics, candidates: np.ndarray, backend: str | None = None, n_candidates: int | None = None,
+               color: np.ndarray | None = None) -> RefineResult:
         """Refine candidate poses of one frame and accept or reject the best.
 
         Args:
@@ -428,6 +494,8 @@ class PoseRefiner:
                 more while none passes the acceptance test.
             backend: override of ``config.backend``.
             n_candidates: override of ``config.n_candidates``.
+            color: (H,W,3) uint8 RGB of the frame, registered to ``depth``; enables the colour
+                check (``min_colour_agreement``) when the model has colours.
         """
         t0 = time.perf_counter()
         cfg = self.config
@@ -447,9 +515,15 @@ class PoseRefiner:
         derr = np.full(len(cands), np.nan)
         overlap = np.zeros(len(cands))
         see = np.ones(len(cands))
+        ncc = np.full(len(cands), np.nan)
+        samples = self.colour_samples(depth, color, intr) if color is not None else None
+
+        def colour_ok(n: int) -> np.ndarray:
+            # A pose the check could not score (too few points near the model) is not rejected by it.
+            return ~(ncc[:n] < cfg.min_colour_agreement)
 
         def passing(n: int) -> np.ndarray:
-            ok = (fit[:n] >= cfg.min_fitness) & (see[:n] <= cfg.max_see_through)
+            ok = (fit[:n] >= cfg.min_fitness) & (see[:n] <= cfg.max_see_through) & colour_ok(n)
             return ok & np.isfinite(derr[:n]) if self.render_depth_fn is not None else ok
 
         n_done = 0
@@ -461,10 +535,12 @@ class PoseRefiner:
             fit[i] = self.fitness(pts, refined[i])
             b = time.perf_counter()
             derr[i], overlap[i], see[i] = self.depth_agreement(depth, intr, refined[i])
+            ncc[i] = self.colour_agreement(samples, refined[i])
             t_render += time.perf_counter() - b
             t_icp += b - a
             n_done = i + 1
-        refined, fit, derr, overlap, see = refined[:n_done], fit[:n_done], derr[:n_done], overlap[:n_done], see[:n_done]
+        refined, fit, derr, overlap, see, ncc = (refined[:n_done], fit[:n_done], derr[:n_done], overlap[:n_done], see[:n_done],
+                                                 ncc[:n_done])
         # Candidates that pass the acceptance test come first: with objects in front of the
         # model a wrong pose can agree better on average depth (the occluders' pixels weigh on
         # every candidate) while it looks through mapped walls, and would hide a good one.
@@ -486,6 +562,8 @@ class PoseRefiner:
             refined=refined,
             candidate_fitness=fit,
             candidate_depth_error=derr,
+            colour_agreement=float(ncc[best]),
+            candidate_colour_agreement=ncc,
         )
         if self.render_depth_fn is not None and not np.isfinite(derr[best]):
             timings["total"] = (time.perf_counter() - t0) * 1e3
@@ -496,6 +574,10 @@ class PoseRefiner:
         if fit[best] < cfg.min_fitness:
             timings["total"] = (time.perf_counter() - t0) * 1e3
             return RefineResult(False, f"only {fit[best]:.0%} of the frame lies within {cfg.fitness_distance * 100:.0f} cm of the scene model (< {cfg.min_fitness:.0%})", timings_ms=timings, **common)
+        if not colour_ok(n_done)[best]:
+            timings["total"] = (time.perf_counter() - t0) * 1e3
+            return RefineResult(False, f"the frame's colours do not match the scene model at this pose (correlation {ncc[best]:.2f} < "
+                                f"{cfg.min_colour_agreement:.2f}): likely a symmetric or repeated structure", timings_ms=timings, **common)
         cov = self.covariance(pts, T)
         timings["total"] = (time.perf_counter() - t0) * 1e3
         return RefineResult(True, "ok", covariance=cov, timings_ms=timings, **common)

@@ -184,3 +184,32 @@ def test_an_acceptable_candidate_wins_over_a_better_agreeing_unacceptable_one(ro
     refiner = Scripted(room.points, room.normals, room.render_depth, PoseRefinerConfig(n_candidates=2, dedupe_distance=0, dedupe_angle_deg=0))
     res = refiner.refine(frame.depth, frame.intrinsics, np.stack([perturb(T, 0.05, 3.0, np.random.default_rng(9)), T]))
     assert res.success and res.candidate_index == 1, res.reason
+
+
+def test_colours_that_do_not_match_the_model_reject_a_geometrically_good_pose(room, view):
+    """A mirror-symmetric room fits its mirrored pose geometrically; only colour tells them apart.
+    Here the geometry is right and the frame's colours are inverted: the colour check must reject it,
+    the true colours must pass, and without a colour image the check is skipped."""
+    T, frame = view
+    refiner = PoseRefiner(room.points, room.normals, room.render_depth, PoseRefinerConfig(), scene_colors=room.colors)
+    T0 = perturb(T, 0.03, 1.0, np.random.default_rng(10))
+    good = refiner.refine(frame.depth, frame.intrinsics, T0[None], color=frame.color)
+    assert good.success, good.reason
+    assert good.colour_agreement > 0.8
+    inverted = refiner.refine(frame.depth, frame.intrinsics, T0[None], color=255 - frame.color)
+    assert not inverted.success and "colours" in inverted.reason
+    assert inverted.colour_agreement < 0.0
+    assert translation_error_m(inverted.T_world_cam, T) < 0.01  # the geometry was right
+    skipped = refiner.refine(frame.depth, frame.intrinsics, T0[None])
+    assert skipped.success and np.isnan(skipped.colour_agreement)
+    off = PoseRefiner(room.points, room.normals, room.render_depth, PoseRefinerConfig(min_colour_agreement=-1.0), scene_colors=room.colors)
+    assert off.refine(frame.depth, frame.intrinsics, T0[None], color=255 - frame.color).success
+
+
+def test_colour_check_configuration_is_validated(room):
+    with pytest.raises(ValueError):
+        PoseRefinerConfig(min_colour_agreement=1.5)
+    with pytest.raises(ValueError):
+        PoseRefinerConfig(colour_stride=0)
+    with pytest.raises(ValueError, match="rows"):
+        PoseRefiner(room.points, room.normals, room.render_depth, scene_colors=room.colors[:10])
