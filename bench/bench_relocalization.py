@@ -247,7 +247,7 @@ def markdown(r: dict) -> str:
             c, o = a["clean"], a["occluded"]
             lines.append(f"| {a['name']} | {_fmt(c['pose_5cm5deg'], True)} / {_fmt(c['dcre_005'])} / {c['median_ms'].get('total', 0):.0f} | "
                          f"{_fmt(o['pose_5cm5deg'], True)} / {_fmt(o['dcre_005'])} / {o['median_ms'].get('total', 0):.0f} |")
-    lines += ["", f"2-core machine, other jobs running ({s['wall_seconds']:.0f} s in all). Reproduce: `{s['command']}`", ""]
+    lines += ["", f"{s.get('cores', 2)}-core {s.get('machine', '')} machine ({s['wall_seconds']:.0f} s in all). Reproduce: `{s['command']}`", ""]
     return "\n".join(lines)
 
 
