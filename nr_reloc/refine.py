@@ -203,13 +203,15 @@ def voxel_downsample(points: np.ndarray, voxel: float, normals: np.ndarray | Non
     return out.astype(points.dtype), nout.astype(np.float32)
 
 
-def frame_points(depth: np.ndarray, intr: Intrinsics, stride: int, max_depth: float) -> np.ndarray:
-    """(N,3) float64 camera-frame points of every ``stride``-th valid pixel of a depth image."""
+def frame_points(depth: np.ndarray, intr: Intrinsics, stride: int, max_depth: float, return_pixels: bool = False):
+    """(N,3) float64 camera-frame points of every ``stride``-th valid pixel of a depth image
+    (with ``return_pixels``, also their (N,2) int pixel coordinates u, v)."""
     d = np.asarray(depth, np.float32)
     sub = d[::stride, ::stride]
     v, u = np.nonzero(np.isfinite(sub) & (sub > 0) & (sub < max_depth))
     uv = np.stack([u * stride, v * stride], axis=1)
-    return backproject_pixels(uv, sub[v, u], intr)
+    pts = backproject_pixels(uv, sub[v, u], intr)
+    return (pts, uv) if return_pixels else pts
 
 
 def sample_depth(depth: np.ndarray, intr_small: Intrinsics, scale: float) -> np.ndarray:
@@ -409,12 +411,8 @@ class PoseRefiner:
         color = np.asarray(color)
         if color.ndim != 3 or color.shape[:2] != np.asarray(depth).shape:
             return None
-        st = max(1, int(cfg.colour_stride))
-        pts = frame_points(depth, intr, st, cfg.max_depth)
-        uv, _ = project(pts, intr)
-        u = np.clip(np.round(uv[:, 0]).astype(np.int64), 0, color.shape[1] - 1)
-        v = np.clip(np.round(uv[:, 1]).astype(np.int64), 0, color.shape[0] - 1)
-        return pts, color[v, u, :3].astype(np.float32).mean(axis=1)
+        pts, uv = frame_points(depth, intr, max(1, int(cfg.colour_stride)), cfg.max_depth, return_pixels=True)
+        return pts, color[uv[:, 1], uv[:, 0], :3].astype(np.float32).mean(axis=1)
 
     def colour_agreement(self, samples: tuple[np.ndarray, np.ndarray] | None, T_world_cam: np.ndarray) -> float:
         """Normalized cross-correlation (-1..1) of the frame's grey levels and those of the model
