@@ -17,6 +17,13 @@ For every query frame (600-999, every ``--query-step``-th):
   occluders (``bench_relocalization.OccludedSequence``): how far the model-consistent pose of the
   whole frame, and of its unoccluded part, lies from the recorded one.
 
+- ``map_masked``: the same on the occluded frame with the occluder pixels removed (a mask only the
+  generator knows): where even this ends more than 5 cm from the recorded pose, the visible part of
+  the frame and the map agree on a pose the reference calls wrong: a better pose search cannot
+  score that frame while the refinement stays as it is. Counted for every occluder set.
+- ``sensitivity``: the same counts under equally reasonable refinement settings (finer frame
+  voxels, denser depth sampling, tighter foreground filter), to show how settled they are.
+
 With the per-frame results of ``bench_relocalization.py`` (bench/work/reloc_7scenes/eval/full_*),
 Pose(5cm,5deg) is then split by whether the occluded frame's unoccluded part agrees with the map
 within 5 cm at the recorded pose.
@@ -29,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -111,10 +119,25 @@ def main() -> int:
     q_idx = list(range(600, 1000, args.query_step))
     clean = open_sequence(str(args.data), indices=q_idx)
     occluded = OccludedSequence(open_sequence(str(args.data), indices=q_idx))
-    refiner = PoseRefiner.from_scene(SceneModel.load(args.map_dir))
+    scene = SceneModel.load(args.map_dir)
+    refiner = PoseRefiner.from_scene(scene)
     runs = {k: read_frames_csv(args.eval_dir / k / "frames.csv") for k in ("full_clean", "full_occluded")}
     # Further occluder sets of bench_relocalization.py (--occluder-sets), scored on the same split.
     extra_sets = {d.name: read_frames_csv(d / "frames.csv") for d in sorted(args.eval_dir.glob("full_occluded_set*"))}
+
+    # Occluder sets: set 0 is ``occluded``; bench_relocalization names further ones full_occluded_set<k>.
+    set_runs = {0: "full_occluded", **{int(k.removeprefix("full_occluded_set")): k for k in extra_sets}}
+    occluder_sets = {k: occluded if k == 0 else OccludedSequence(open_sequence(str(args.data), indices=q_idx), seed_offset=k)
+                     for k in set_runs}
+
+    def shift_from_recorded(ref, frame, G, remove_occluders: bool = False) -> float:
+        depth = np.where(frame.changed_mask, 0.0, frame.depth).astype(np.float32) if remove_occluders else frame.depth
+        return translation_error_m(ref.refine(depth, frame.intrinsics, G[None]).T_world_cam, G)
+
+    variants = {"frame_voxel_size 0.02": {"frame_voxel_size": 0.02}, "depth_stride 2": {"depth_stride": 2},
+                "o3d_foreground_factor 0.5": {"o3d_foreground_factor": 0.5}}
+    base_cfg = refiner.config
+    var_refiners = {name: PoseRefiner.from_scene(scene, dataclasses.replace(base_cfg, **over)) for name, over in variants.items()}
 
     rows = []
     for i in tqdm(range(len(q_idx)), desc="query frames"):
@@ -127,6 +150,14 @@ def main() -> int:
             T = refiner.refine(f.depth, f.intrinsics, G[None]).T_world_cam
             row[f"{name}_shift_m"] = translation_error_m(T, G)
             row[f"{name}_rotation_deg"] = rotation_error_deg(T, G)
+        for k, seq in occluder_sets.items():
+            f = o if k == 0 else seq[i]
+            if k != 0:
+                row[f"map_occluded{k}_shift_m"] = shift_from_recorded(refiner, f, G)
+            row[f"map_masked{k if k else ''}_shift_m"] = shift_from_recorded(refiner, f, G, remove_occluders=True)
+        for name, ref in var_refiners.items():
+            row[f"sensitivity {name}"] = {"clean": shift_from_recorded(ref, c, G), "occluded": shift_from_recorded(ref, o, G),
+                                          "occluders_removed": shift_from_recorded(ref, o, G, remove_occluders=True)}
         for k, res in runs.items():
             r = res.get(c.frame_id)
             row[f"{k}_ok"] = pose_ok(r)
@@ -153,14 +184,22 @@ def main() -> int:
         summary[name] = {"n_frames": n, "pose_5cm5deg_clean": pc, "pose_5cm5deg_occluded": po,
                          "drop_points": None if pc is None or po is None else round(100 * (pc - po), 1)}
     summary["occluder_sets"] = []
-    for k in ["full_occluded"] + list(extra_sets):
+    for n, k in sorted(set_runs.items()):
         a = [r for r in rows if agree(r)]
         d = [r for r in rows if not agree(r)]
+        sfx = str(n) if n else ""
+        unreachable = [r for r in rows if r[f"map_masked{sfx}_shift_m"] > 0.05]
         summary["occluder_sets"].append({
-            "run": k, "pose_5cm5deg": sum(r[f"{k}_ok"] for r in rows) / len(rows),
+            "run": k, "seed_offset": n, "pose_5cm5deg": sum(r[f"{k}_ok"] for r in rows) / len(rows),
             "pose_5cm5deg_recorded_poses_agree": sum(r[f"{k}_ok"] for r in a) / len(a) if a else None,
             "misses_recorded_poses_disagree": sum(not r[f"{k}_ok"] for r in d),
-            "misses_recorded_poses_agree": sum(not r[f"{k}_ok"] for r in a)})
+            "misses_recorded_poses_agree": sum(not r[f"{k}_ok"] for r in a),
+            "from_recorded_over_5cm": sum(r[f"map_occluded{sfx}_shift_m"] > 0.05 for r in rows),
+            "from_recorded_occluders_removed_over_5cm": len(unreachable),
+            "frames_from_recorded_occluders_removed_over_5cm": [r["frame"] for r in unreachable]})
+    summary["sensitivity"] = [{"setting": name, **{k: int(sum(r[f"sensitivity {name}"][k] > 0.05 for r in rows))
+                                                    for k in ("clean", "occluded", "occluders_removed")}}
+                              for name in variants]
     summary["median_pairwise_shift_m"] = float(np.median([r["pairwise_shift_m"] for r in rows]))
     summary["frames_pairwise_shift_over_5cm"] = int(sum(r["pairwise_shift_m"] > 0.05 for r in rows))
     summary["frames_map_occluded_shift_over_5cm"] = int(sum(r["map_occluded_shift_m"] > 0.05 for r in rows))
@@ -195,12 +234,24 @@ def markdown(out: dict) -> str:
         r = s[name]
         lines.append(f"| {label} | {r['n_frames']} | {pct(r['pose_5cm5deg_clean'])} | {pct(r['pose_5cm5deg_occluded'])} | "
                      f"{'n/a' if r['drop_points'] is None else r['drop_points']} |")
-    if len(s.get("occluder_sets", [])) > 1:
-        lines += ["", "| occluder set | Pose(5cm,5deg) % all | where recorded poses agree | misses where they agree / disagree |",
-                  "|---|---|---|---|"]
+    if s.get("occluder_sets"):
+        lines += ["", "Per occluder set. *From the recorded pose*: the library's refinement started at the recorded pose "
+                  "ends more than 5 cm from it on the occluded frame / on the occluded frame with the occluder pixels removed "
+                  "(with the pose search taken out of the way, the frame's unoccluded part and the map agree on a pose more than 5 cm from the reference: a better search cannot turn these into hits while the refinement stays as it is).", "",
+                  "| occluder set | Pose(5cm,5deg) % all | where recorded poses agree | misses where they agree / disagree "
+                  "| from the recorded pose > 5 cm: occluded / occluders removed |",
+                  "|---|---|---|---|---|"]
         for o in s["occluder_sets"]:
             lines.append(f"| {o['run']} | {pct(o['pose_5cm5deg'])} | {pct(o['pose_5cm5deg_recorded_poses_agree'])} | "
-                         f"{o['misses_recorded_poses_agree']} / {o['misses_recorded_poses_disagree']} |")
+                         f"{o['misses_recorded_poses_agree']} / {o['misses_recorded_poses_disagree']} | "
+                         f"{o['from_recorded_over_5cm']} / {o['from_recorded_occluders_removed_over_5cm']} |")
+    if s.get("sensitivity"):
+        lines += ["", "Frames (of the 100) where refinement from the recorded pose ends more than 5 cm away, under other refinement "
+                  "settings (occluder set 0):", "", "| setting | clean | occluded | occluders removed |", "|---|---|---|---|",
+                  f"| defaults | {s['frames_map_clean_shift_over_5cm']} | {s['frames_map_occluded_shift_over_5cm']} | "
+                  f"{s['occluder_sets'][0]['from_recorded_occluders_removed_over_5cm']} |"]
+        for v in s["sensitivity"]:
+            lines.append(f"| {v['setting']} | {v['clean']} | {v['occluded']} | {v['occluders_removed']} |")
     lines += ["", f"Reproduce: `{out['setup']['command']}` (after bench/bench_relocalization.py).", ""]
     return "\n".join(lines)
 
