@@ -52,6 +52,7 @@ refine:                    # nr_reloc.refine.PoseRefinerConfig
   backend: open3d          # open3d (point-to-plane) or kiss (kiss-icp); open3d measured faster and as accurate
   n_candidates: 4          # RANSAC candidates refined
   fallback_candidates: 8   # further candidates refined, one at a time, while none passes the acceptance test
+  fine_only_candidates: 1  # first candidates also refined with the finest ICP stage alone (moved objects pull the coarse stages)
   dedupe_distance: 0.05    # skip a candidate within 5 cm ...
   dedupe_angle_deg: 3.0    # ... and 3 deg of a better one (ICP would reach the same pose)
   depth_stride: 4          # depth subsampling before back-projection
@@ -77,6 +78,8 @@ refine:                    # nr_reloc.refine.PoseRefinerConfig
   fitness_distance: 0.05   # a frame point within this of the model is explained
   min_fitness: 0.5         # fraction of explained frame points needed to accept
   min_colour_agreement: 0.5  # grey-level correlation of frame and model needed to accept (-1 = off)
+  colour_tie_depth_tolerance: 0.01  # mean depth errors within this of the best (m) count as a tie (0 = no colour tie-break)
+  colour_tie_margin: 0.1   # a tied candidate with colour agreement higher by this much wins
   colour_distance: 0.02    # a frame point takes the colour of the nearest model point this close
   colour_stride: 8         # pixel step of the colour check
   n_threads: 2

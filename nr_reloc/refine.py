@@ -48,6 +48,12 @@ class PoseRefinerConfig:
         fallback_candidates: when none of those passes the acceptance test, up to this many
             further distinct candidates are refined, one at a time, until one passes (costs
             time only on hard frames; 0 = off).
+        fine_only_candidates: the first this-many candidates are refined a second time with the
+            finest ICP stage alone. The coarse stages reach 15 cm: where the static geometry
+            leaves a direction free (a wall and the floor, a corridor), they pull the pose along
+            it towards objects moved since mapping; from a close RANSAC pose the finest stage does
+            not reach them. In the demo room a vase moved 10 cm on a table dragged four poses
+            5.5 cm along the wall (found within 2 mm by RANSAC). Both results compete for selection.
         dedupe_distance / dedupe_angle_deg: a candidate within both limits of a better one is
             skipped (ICP would reach the same pose); metres / degrees, 0 and 0 disable it.
         depth_stride: the frame's depth image is subsampled by this step before back-projection.
@@ -91,6 +97,13 @@ class PoseRefinerConfig:
             cannot tell a nearly symmetric room from its mirror: on the synthetic changed room
             a pose turned by 180 degrees fitted the geometry (fitness 0.77) at a correlation of
             -0.09, against 0.94-0.98 for correct poses there and 0.69-0.91 on 7-Scenes queries.
+        colour_tie_depth_tolerance: candidates whose mean depth error is within this many metres of
+            the best one's count as equally good geometrically; among them, one whose colour
+            agreement exceeds the best one's by ``colour_tie_margin`` or more wins (0 = no colour
+            tie-break).
+            Sliding along free directions changes the rendered depth little but the colours a lot
+            (demo room: depth error 0.085 vs 0.089 m, colour agreement 0.97 vs 0.76).
+        colour_tie_margin: see ``colour_tie_depth_tolerance``.
         colour_distance: a frame point takes the colour of the nearest model point this close, metres.
         colour_stride: every this-many-th pixel (in both directions) enters the colour check.
         n_threads: threads of the kiss-icp registration (Open3D uses its OpenMP default).
@@ -99,6 +112,7 @@ class PoseRefinerConfig:
     backend: str = "open3d"
     n_candidates: int = 4
     fallback_candidates: int = 8
+    fine_only_candidates: int = 1
     dedupe_distance: float = 0.05
     dedupe_angle_deg: float = 3.0
     depth_stride: int = 4
@@ -124,6 +138,8 @@ class PoseRefinerConfig:
     fitness_distance: float = 0.05
     min_fitness: float = 0.5
     min_colour_agreement: float = 0.5
+    colour_tie_depth_tolerance: float = 0.01
+    colour_tie_margin: float = 0.1
     colour_distance: float = 0.02
     colour_stride: int = 8
     n_threads: int = 2
@@ -137,6 +153,10 @@ class PoseRefinerConfig:
             raise ValueError("kiss_voxel_sizes, kiss_max_distances and kiss_kernels must have the same length")
         if self.n_candidates < 1 or self.depth_stride < 1 or self.colour_stride < 1:
             raise ValueError("n_candidates, depth_stride and colour_stride must be >= 1")
+        if self.fine_only_candidates < 0 or self.fallback_candidates < 0:
+            raise ValueError("fine_only_candidates and fallback_candidates must be >= 0")
+        if self.colour_tie_depth_tolerance < 0 or self.colour_tie_margin < 0:
+            raise ValueError("colour_tie_depth_tolerance and colour_tie_margin must be >= 0")
         if not -1.0 <= self.min_colour_agreement <= 1.0 or not self.colour_distance > 0:
             raise ValueError(f"min_colour_agreement must lie in [-1, 1] and colour_distance be positive, got "
                              f"{self.min_colour_agreement}, {self.colour_distance}")
@@ -160,9 +180,11 @@ class RefineResult:
         see_through: fraction of overlapping pixels observed behind the rendered model surface.
         covariance: (6,6) ROS order (x y z roll pitch yaw), from the point-to-plane Hessian.
         colour_agreement: grey-level correlation of frame and model at that pose (nan if not checked).
-        candidate_index: index of the chosen candidate among those refined (-1 if none).
-        refined: (C,4,4) every refined candidate; candidate_fitness / candidate_depth_error /
-            candidate_colour_agreement (C,).
+        candidate_index: index into ``refined`` of the chosen pose (-1 if none).
+        refined: (R,4,4) every refined pose; candidate_fitness / candidate_depth_error /
+            candidate_colour_agreement (R,); refined_from (R,) the index of the input candidate
+            each started from (among the distinct ones), refined_fine_only (R,) whether only the
+            finest ICP stage ran.
         timings_ms: ``icp``, ``render``, ``total``.
     """
 
@@ -176,6 +198,8 @@ class RefineResult:
     covariance: np.ndarray = field(default_factory=lambda: np.eye(6) * 1e3)
     candidate_index: int = -1
     refined: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))
+    refined_from: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    refined_fine_only: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
     candidate_fitness: np.ndarray = field(default_factory=lambda: np.zeros(0))
     candidate_depth_error: np.ndarray = field(default_factory=lambda: np.zeros(0))
     colour_agreement: float = float("nan")
@@ -280,7 +304,7 @@ class PoseRefiner:
                 self._o3d_targets.append((np.ascontiguousarray(p, np.float64), np.ascontiguousarray(n, np.float64)))
         return self._o3d_targets
 
-    def _align_open3d(self, pts_cam: np.ndarray, T0: np.ndarray, intr: Intrinsics | None = None) -> np.ndarray:
+    def _align_open3d(self, pts_cam: np.ndarray, T0: np.ndarray, intr: Intrinsics | None = None, first_stage: int = 0) -> np.ndarray:
         import open3d as o3d
 
         reg = o3d.pipelines.registration
@@ -289,7 +313,8 @@ class PoseRefiner:
         source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts_cam))
         T = np.asarray(T0, np.float64).copy()
         margin = cfg.o3d_crop_margin
-        for (tp, tn), dist, iters in zip(targets, cfg.o3d_max_distances, cfg.o3d_iterations):
+        stages = list(zip(targets, cfg.o3d_max_distances, cfg.o3d_iterations))[first_stage:]
+        for (tp, tn), dist, iters in stages:
             if margin > 0:
                 # Open3D rebuilds the target's KD-tree on every call: hand it only the part of
                 # the map near the frame (its box under the current pose, plus a margin).
@@ -327,18 +352,19 @@ class PoseRefiner:
             self._kiss_maps = (maps, reg)
         return self._kiss_maps
 
-    def _align_kiss(self, pts_cam: np.ndarray, T0: np.ndarray) -> np.ndarray:
+    def _align_kiss(self, pts_cam: np.ndarray, T0: np.ndarray, first_stage: int = 0) -> np.ndarray:
         maps, reg = self._kiss()
         T = np.asarray(T0, np.float64).copy()
-        for m, dist, kernel in zip(maps, self.config.kiss_max_distances, self.config.kiss_kernels):
+        for m, dist, kernel in list(zip(maps, self.config.kiss_max_distances, self.config.kiss_kernels))[first_stage:]:
             T = np.asarray(reg.align_points_to_map(pts_cam, m, T, float(dist), float(kernel)), np.float64)
         return T
 
-    def align(self, pts_cam: np.ndarray, T0: np.ndarray, backend: str | None = None, intr: Intrinsics | None = None) -> np.ndarray:
+    def align(self, pts_cam: np.ndarray, T0: np.ndarray, backend: str | None = None, intr: Intrinsics | None = None,
+              fine_only: bool = False) -> np.ndarray:
         """ICP of camera-frame points (N,3) from initial T_world_cam ``T0`` with the chosen backend.
 
         ``intr`` (the frame's intrinsics) enables the Open3D backend's foreground filtering
-        (``o3d_foreground_factor``)."""
+        (``o3d_foreground_factor``); ``fine_only`` runs the finest stage alone."""
         b = backend or self.config.backend
         # Recorded poses are often orthonormal only to ~1e-4; kiss-icp (Sophus) aborts the
         # process on such a rotation, so every initial guess is projected onto SO(3) first.
@@ -346,9 +372,9 @@ class PoseRefiner:
         T0[:3, :3] = project_to_so3(T0[:3, :3])
         T0[3] = (0.0, 0.0, 0.0, 1.0)
         if b == "open3d":
-            return self._align_open3d(pts_cam, T0, intr)
+            return self._align_open3d(pts_cam, T0, intr, len(self.config.o3d_max_distances) - 1 if fine_only else 0)
         if b == "kiss":
-            return self._align_kiss(pts_cam, T0)
+            return self._align_kiss(pts_cam, T0, len(self.config.kiss_max_distances) - 1 if fine_only else 0)
         raise ValueError(f"unknown refinement backend {b!r}; expected one of {BACKENDS}")
 
     # ------------------------------------------------------------------ checks
@@ -488,7 +514,8 @@ class PoseRefiner:
             depth: (H,W) float32 observed depth, metres, 0 = invalid.
             intr: its intrinsics.
             candidates: (C,4,4) or (4,4) T_world_cam initial poses, best first; the first
-                ``n_candidates`` distinct ones are refined, then up to ``fallback_candidates``
+                ``n_candidates`` distinct ones are refined (the first ``fine_only_candidates``
+                of them also with the finest stage alone), then up to ``fallback_candidates``
                 more while none passes the acceptance test.
             backend: override of ``config.backend``.
             n_candidates: override of ``config.n_candidates``.
@@ -508,12 +535,15 @@ class PoseRefiner:
             return RefineResult(False, f"too few valid depth points for refinement ({len(pts)} < {cfg.min_frame_points})", timings_ms={"total": (time.perf_counter() - t0) * 1e3})
         t_icp = 0.0
         t_render = 0.0
-        refined = np.zeros_like(cands)
-        fit = np.zeros(len(cands))
-        derr = np.full(len(cands), np.nan)
-        overlap = np.zeros(len(cands))
-        see = np.ones(len(cands))
-        ncc = np.full(len(cands), np.nan)
+        # Refinement jobs in order: (candidate index, finest stage only?).
+        jobs = [(i, fine) for i in range(len(cands)) for fine in ((False, True) if i < cfg.fine_only_candidates else (False,))]
+        n_jobs = len(jobs)
+        refined = np.zeros((n_jobs, 4, 4))
+        fit = np.zeros(n_jobs)
+        derr = np.full(n_jobs, np.nan)
+        overlap = np.zeros(n_jobs)
+        see = np.ones(n_jobs)
+        ncc = np.full(n_jobs, np.nan)
         samples = self.colour_samples(depth, color, intr) if color is not None else None
 
         def colour_ok(n: int) -> np.ndarray:
@@ -525,18 +555,18 @@ class PoseRefiner:
             return ok & np.isfinite(derr[:n]) if self.render_depth_fn is not None else ok
 
         n_done = 0
-        for i, T0 in enumerate(cands):  # a handful of candidates; each ICP is internally vectorized
-            if i >= n_first and passing(i).any():
+        for j, (i, fine) in enumerate(jobs):  # a handful of candidates; each ICP is internally vectorized
+            if i >= n_first and passing(j).any():
                 break  # fallback candidates only while none of the refined ones is acceptable
             a = time.perf_counter()
-            refined[i] = self.align(pts, T0, backend, intr)
-            fit[i] = self.fitness(pts, refined[i])
+            refined[j] = self.align(pts, cands[i], backend, intr, fine_only=fine)
+            fit[j] = self.fitness(pts, refined[j])
             b = time.perf_counter()
-            derr[i], overlap[i], see[i] = self.depth_agreement(depth, intr, refined[i])
-            ncc[i] = self.colour_agreement(samples, refined[i])
+            derr[j], overlap[j], see[j] = self.depth_agreement(depth, intr, refined[j])
+            ncc[j] = self.colour_agreement(samples, refined[j])
             t_render += time.perf_counter() - b
             t_icp += b - a
-            n_done = i + 1
+            n_done = j + 1
         refined, fit, derr, overlap, see, ncc = (refined[:n_done], fit[:n_done], derr[:n_done], overlap[:n_done], see[:n_done],
                                                  ncc[:n_done])
         # Candidates that pass the acceptance test come first: with objects in front of the
@@ -546,6 +576,11 @@ class PoseRefiner:
         pool = passes if passes.any() else np.ones(n_done, bool)
         if self.render_depth_fn is not None and np.any(np.isfinite(derr[pool])):
             best = int(np.nanargmin(np.where(pool, derr, np.nan)))
+            if cfg.colour_tie_depth_tolerance > 0 and np.isfinite(ncc[best]):
+                # Geometry cannot tell these apart; colour can.
+                tied = pool & (derr <= derr[best] + cfg.colour_tie_depth_tolerance) & (ncc >= ncc[best] + cfg.colour_tie_margin)
+                if tied.any():
+                    best = int(np.nanargmax(np.where(tied, ncc, np.nan)))
         else:
             best = int(np.argmax(np.where(pool, fit, -np.inf)))
         T = refined[best]
@@ -558,6 +593,8 @@ class PoseRefiner:
             see_through=float(see[best]),
             candidate_index=best,
             refined=refined,
+            refined_from=np.array([jobs[j][0] for j in range(n_done)], np.int64),
+            refined_fine_only=np.array([jobs[j][1] for j in range(n_done)], bool),
             candidate_fitness=fit,
             candidate_depth_error=derr,
             colour_agreement=float(ncc[best]),

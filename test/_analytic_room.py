@@ -38,13 +38,17 @@ def _texture(p: np.ndarray) -> np.ndarray:
 
 
 class AnalyticRoom:
-    """Room interior + boxes; ``points``/``normals``/``colors`` sample every visible surface."""
+    """Room interior + boxes; ``points``/``normals``/``colors`` sample every visible surface.
 
-    def __init__(self, spacing: float = 0.03):
+    ``boxes``: (B,2,3) furniture boxes (min, max corners), default ``BOXES``.
+    """
+
+    def __init__(self, spacing: float = 0.03, boxes: np.ndarray | None = None):
+        self.boxes = BOXES if boxes is None else np.asarray(boxes, float).reshape(-1, 2, 3)
         pts, nrm = [], []
         # Room walls, normals pointing inward.
         faces = self._box_faces(ROOM_MIN, ROOM_MAX, spacing, inward=True)
-        for b in BOXES:
+        for b in self.boxes:
             faces += self._box_faces(b[0], b[1], spacing, inward=False)
         for p, n in faces:
             pts.append(p)
@@ -85,7 +89,7 @@ class AnalyticRoom:
             t_lo = (ROOM_MIN - c) * inv
             t_hi = (ROOM_MAX - c) * inv
             t = np.nanmin(np.maximum(t_lo, t_hi), axis=1)  # leaving the room
-            for lo, hi in BOXES:
+            for lo, hi in self.boxes:
                 t1, t2 = (lo - c) * inv, (hi - c) * inv
                 t_near = np.nanmax(np.minimum(t1, t2), axis=1)
                 t_far = np.nanmin(np.maximum(t1, t2), axis=1)

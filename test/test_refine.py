@@ -56,9 +56,11 @@ def test_refinement_keeps_the_candidate_whose_depth_agrees(room, view):
     wrong = perturb(T, 1.2, 40.0, rng)
     cands = np.stack([wrong, perturb(T, 0.05, 3.0, rng), perturb(wrong, 0.1, 5.0, rng)])
     res = refiner.refine(frame.depth, frame.intrinsics, cands)
-    assert res.success and res.candidate_index == 1
+    assert res.success and res.refined_from[res.candidate_index] == 1
     assert translation_error_m(res.T_world_cam, T) < 0.01
-    assert res.refined.shape == (3, 4, 4) and np.isfinite(res.candidate_depth_error).any()
+    # every candidate refined, the first also with the finest stage alone
+    assert res.refined_from.tolist() == [0, 0, 1, 2] and res.refined_fine_only.tolist() == [False, True, False, False]
+    assert res.refined.shape == (4, 4, 4) and np.isfinite(res.candidate_depth_error).any()
 
 
 def test_a_pose_that_does_not_see_the_model_is_rejected_with_a_reason(room, view):
@@ -97,7 +99,7 @@ def test_refinement_without_renderer_selects_by_fitness(room, view):
     refiner = PoseRefiner(room.points, None, None)  # normals estimated, no depth rendering
     rng = np.random.default_rng(2)
     res = refiner.refine(frame.depth, frame.intrinsics, np.stack([perturb(T, 1.0, 30, rng), perturb(T, 0.05, 2, rng)]))
-    assert res.success and res.candidate_index == 1
+    assert res.success and res.refined_from[res.candidate_index] == 1
     assert translation_error_m(res.T_world_cam, T) < 0.01
 
 
@@ -129,8 +131,9 @@ def test_near_duplicate_candidates_are_refined_once(room, view):
     b = perturb(a, 0.005, 0.5, rng)  # same basin as a
     c = perturb(T, 0.5, 20.0, rng)
     res = refiner.refine(frame.depth, frame.intrinsics, np.stack([a, b, c]))
-    assert res.refined.shape == (2, 4, 4)
-    np.testing.assert_allclose(res.refined[1][:3, 3], refiner.align(refiner.prepare_frame_points(frame.depth, frame.intrinsics), c, intr=frame.intrinsics)[:3, 3], atol=1e-6)
+    assert sorted(set(res.refined_from.tolist())) == [0, 1]  # b skipped; the kept ones renumbered
+    from_c = res.refined[(res.refined_from == 1) & ~res.refined_fine_only][0]
+    np.testing.assert_allclose(from_c[:3, 3], refiner.align(refiner.prepare_frame_points(frame.depth, frame.intrinsics), c, intr=frame.intrinsics)[:3, 3], atol=1e-6)
 
 
 def test_foreground_points_are_left_out(room, view):
@@ -162,11 +165,11 @@ def test_fallback_candidates_are_refined_only_while_none_passes(room, view):
     cands = np.stack([outside, perturb(outside, 0.5, 30.0, np.random.default_rng(7)), good, perturb(T, 0.4, 20.0, np.random.default_rng(8))])
     strict = PoseRefiner(room.points, room.normals, room.render_depth, PoseRefinerConfig(n_candidates=1, fallback_candidates=0))
     res = strict.refine(frame.depth, frame.intrinsics, cands)
-    assert not res.success and res.refined.shape[0] == 1
+    assert not res.success and set(res.refined_from.tolist()) == {0}
     fallback = PoseRefiner(room.points, room.normals, room.render_depth, PoseRefinerConfig(n_candidates=1, fallback_candidates=8))
     res = fallback.refine(frame.depth, frame.intrinsics, cands)
-    assert res.success and res.candidate_index == 2
-    assert res.refined.shape[0] == 3  # stopped at the first acceptable candidate
+    assert res.success and res.refined_from[res.candidate_index] == 2
+    assert res.refined_from.max() == 2  # stopped at the first acceptable candidate
     assert translation_error_m(res.T_world_cam, T) < 0.01
 
 
@@ -181,7 +184,8 @@ def test_an_acceptable_candidate_wins_over_a_better_agreeing_unacceptable_one(ro
         def depth_agreement(self, depth, intr, T_world_cam):
             return next(self.verdicts)
 
-    refiner = Scripted(room.points, room.normals, room.render_depth, PoseRefinerConfig(n_candidates=2, dedupe_distance=0, dedupe_angle_deg=0))
+    refiner = Scripted(room.points, room.normals, room.render_depth,
+                       PoseRefinerConfig(n_candidates=2, fine_only_candidates=0, dedupe_distance=0, dedupe_angle_deg=0))
     res = refiner.refine(frame.depth, frame.intrinsics, np.stack([perturb(T, 0.05, 3.0, np.random.default_rng(9)), T]))
     assert res.success and res.candidate_index == 1, res.reason
 
@@ -213,3 +217,87 @@ def test_colour_check_configuration_is_validated(room):
         PoseRefinerConfig(colour_stride=0)
     with pytest.raises(ValueError, match="rows"):
         PoseRefiner(room.points, room.normals, room.render_depth, scene_colors=room.colors[:10])
+    with pytest.raises(ValueError, match="fine_only_candidates"):
+        PoseRefinerConfig(fine_only_candidates=-1)
+    with pytest.raises(ValueError, match="colour_tie"):
+        PoseRefinerConfig(colour_tie_margin=-0.1)
+
+
+def test_fine_only_runs_the_finest_stage_alone(room, view):
+    """``fine_only`` is the finest stage of the schedule and nothing else, for both backends."""
+    T, frame = view
+    pts = PoseRefiner(room.points, room.normals, room.render_depth).prepare_frame_points(frame.depth, frame.intrinsics)
+    T0 = perturb(T, 0.03, 2.0, np.random.default_rng(11))
+    for backend in ("open3d", "kiss"):
+        cfg = PoseRefinerConfig(backend=backend)
+        last = PoseRefinerConfig(backend=backend, o3d_max_distances=cfg.o3d_max_distances[-1:], o3d_iterations=cfg.o3d_iterations[-1:],
+                                 o3d_target_voxels=cfg.o3d_target_voxels[-1:], kiss_voxel_sizes=cfg.kiss_voxel_sizes[-1:],
+                                 kiss_max_distances=cfg.kiss_max_distances[-1:], kiss_kernels=cfg.kiss_kernels[-1:])
+        full = PoseRefiner(room.points, room.normals, room.render_depth, cfg)
+        single = PoseRefiner(room.points, room.normals, room.render_depth, last)
+        a = full.align(pts, T0, intr=frame.intrinsics, fine_only=True)
+        np.testing.assert_allclose(a, single.align(pts, T0, intr=frame.intrinsics), atol=1e-9)
+        assert not np.allclose(a, full.align(pts, T0, intr=frame.intrinsics), atol=1e-6)
+
+
+class _ScriptedAgreement(PoseRefiner):
+    """Refiner whose depth and colour verdicts come from a script, one per refined pose."""
+
+    def __init__(self, room, script, **cfg):
+        super().__init__(room.points, room.normals, room.render_depth, PoseRefinerConfig(fine_only_candidates=0, dedupe_distance=0,
+                                                                                     dedupe_angle_deg=0, **cfg), scene_colors=room.colors)
+        self.depth_script = iter([(d, 0.9, 0.0) for d, _ in script])
+        self.colour_script = iter([c for _, c in script])
+
+    def depth_agreement(self, depth, intr, T_world_cam):
+        return next(self.depth_script)
+
+    def colour_agreement(self, samples, T_world_cam):
+        return next(self.colour_script)
+
+
+@pytest.mark.parametrize("script, tolerance, winner", [
+    ([(0.100, 0.75), (0.105, 0.95)], 0.01, 1),  # depth ties within 1 cm: the far better colours win
+    ([(0.100, 0.75), (0.105, 0.80)], 0.01, 0),  # colours barely better: depth decides
+    ([(0.100, 0.75), (0.130, 0.95)], 0.01, 0),  # depth clearly worse: depth decides
+    ([(0.100, 0.75), (0.105, 0.95)], 0.0, 0),   # tie-break off
+])
+def test_colour_breaks_depth_ties(room, view, script, tolerance, winner):
+    T, frame = view
+    rng = np.random.default_rng(13)
+    refiner = _ScriptedAgreement(room, script, n_candidates=2, colour_tie_depth_tolerance=tolerance)
+    res = refiner.refine(frame.depth, frame.intrinsics, np.stack([perturb(T, 0.01, 0.5, rng), perturb(T, 0.01, 0.5, rng)]), color=frame.color)
+    assert res.success and res.candidate_index == winner, res.reason
+
+
+@pytest.fixture(scope="module")
+def changed_room_scene(tmp_path_factory):
+    """Scene model of the synthetic room (the demo's, smaller) and query frames of its changed state."""
+    from nr_reloc.cli.demo import DEFAULT_CONFIG
+    from nr_reloc.datasets import open_sequence
+    from nr_reloc.mapping import MapBuildConfig, build_map
+    from nr_reloc.scene import SceneModel
+
+    d = tmp_path_factory.mktemp("changed_room") / "map"
+    build_map(open_sequence("synthetic:seed=0,path=map,n=40,size=160x120"), d, MapBuildConfig.from_yaml(DEFAULT_CONFIG),
+              stages=("scene",), progress=False)
+    return SceneModel.load(d), open_sequence("synthetic:seed=0,path=query,n=20,size=160x120")
+
+
+def test_moved_objects_do_not_drag_a_close_pose_along_a_free_direction(changed_room_scene):
+    """Query frames 15-18 of the changed room look at a wall, the floor and a table whose vase was
+    moved 8-12 cm; little else fixes the pose along the wall. The coarse ICP stages reach the vase
+    and drag a pose that starts 5 mm off by ~6 cm; the finest stage alone (with the colour
+    tie-break) keeps it."""
+    scene, queries = changed_room_scene
+    coarse_only = PoseRefiner.from_scene(scene, PoseRefinerConfig(fine_only_candidates=0, colour_tie_depth_tolerance=0.0))
+    default = PoseRefiner.from_scene(scene)
+    for i in (15, 16, 17, 18):
+        f = queries[i]
+        T0 = perturb(f.T_world_cam, 0.005, 0.3, np.random.default_rng(i))[None]
+        dragged = coarse_only.refine(f.depth, f.intrinsics, T0, color=f.color)
+        assert translation_error_m(dragged.T_world_cam, f.T_world_cam) > 0.04
+        kept = default.refine(f.depth, f.intrinsics, T0, color=f.color)
+        assert kept.success, kept.reason
+        assert translation_error_m(kept.T_world_cam, f.T_world_cam) < 0.01
+        assert kept.refined_fine_only[kept.candidate_index]
