@@ -313,6 +313,9 @@ class PoseRefiner:
         source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts_cam))
         T = np.asarray(T0, np.float64).copy()
         margin = cfg.o3d_crop_margin
+        if first_stage > 0 and margin > 0:
+            # The margin the whole schedule would give this stage: the start is meant to be close.
+            margin = min(margin, 2.0 * float(cfg.o3d_max_distances[first_stage - 1]))
         stages = list(zip(targets, cfg.o3d_max_distances, cfg.o3d_iterations))[first_stage:]
         for (tp, tn), dist, iters in stages:
             if margin > 0:
@@ -573,16 +576,21 @@ class PoseRefiner:
         # model a wrong pose can agree better on average depth (the occluders' pixels weigh on
         # every candidate) while it looks through mapped walls, and would hide a good one.
         passes = passing(n_done)
+        fine_only = np.array([jobs[j][1] for j in range(n_done)], bool)
         pool = passes if passes.any() else np.ones(n_done, bool)
-        if self.render_depth_fn is not None and np.any(np.isfinite(derr[pool])):
-            best = int(np.nanargmin(np.where(pool, derr, np.nan)))
+        # A finest-stage-only result is often short of convergence, and mean depth error is too
+        # coarse a judge at the centimetre level (on 7-Scenes choosing them by it cost 20 points of
+        # Pose(5cm,5deg)): they win only through the colour tie-break, or when nothing else passes.
+        first_pool = pool & ~fine_only if (pool & ~fine_only).any() else pool
+        if self.render_depth_fn is not None and np.any(np.isfinite(derr[first_pool])):
+            best = int(np.nanargmin(np.where(first_pool, derr, np.nan)))
             if cfg.colour_tie_depth_tolerance > 0 and np.isfinite(ncc[best]):
                 # Geometry cannot tell these apart; colour can.
                 tied = pool & (derr <= derr[best] + cfg.colour_tie_depth_tolerance) & (ncc >= ncc[best] + cfg.colour_tie_margin)
                 if tied.any():
                     best = int(np.nanargmax(np.where(tied, ncc, np.nan)))
         else:
-            best = int(np.argmax(np.where(pool, fit, -np.inf)))
+            best = int(np.argmax(np.where(first_pool, fit, -np.inf)))
         T = refined[best]
         timings = {"icp": t_icp * 1e3, "render": t_render * 1e3}
         common = dict(
@@ -594,7 +602,7 @@ class PoseRefiner:
             candidate_index=best,
             refined=refined,
             refined_from=np.array([jobs[j][0] for j in range(n_done)], np.int64),
-            refined_fine_only=np.array([jobs[j][1] for j in range(n_done)], bool),
+            refined_fine_only=fine_only,
             candidate_fitness=fit,
             candidate_depth_error=derr,
             colour_agreement=float(ncc[best]),

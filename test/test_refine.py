@@ -229,8 +229,8 @@ def test_fine_only_runs_the_finest_stage_alone(room, view):
     pts = PoseRefiner(room.points, room.normals, room.render_depth).prepare_frame_points(frame.depth, frame.intrinsics)
     T0 = perturb(T, 0.03, 2.0, np.random.default_rng(11))
     for backend in ("open3d", "kiss"):
-        cfg = PoseRefinerConfig(backend=backend)
-        last = PoseRefinerConfig(backend=backend, o3d_max_distances=cfg.o3d_max_distances[-1:], o3d_iterations=cfg.o3d_iterations[-1:],
+        cfg = PoseRefinerConfig(backend=backend, o3d_crop_margin=0.0)
+        last = PoseRefinerConfig(backend=backend, o3d_crop_margin=0.0, o3d_max_distances=cfg.o3d_max_distances[-1:], o3d_iterations=cfg.o3d_iterations[-1:],
                                  o3d_target_voxels=cfg.o3d_target_voxels[-1:], kiss_voxel_sizes=cfg.kiss_voxel_sizes[-1:],
                                  kiss_max_distances=cfg.kiss_max_distances[-1:], kiss_kernels=cfg.kiss_kernels[-1:])
         full = PoseRefiner(room.points, room.normals, room.render_depth, cfg)
