@@ -150,6 +150,7 @@ def continuous_run(args, map_dir: Path, node_params: list[str]) -> dict:
             "frames_processed": int(st.frames_processed),
             "frames_dropped": int(st.frames_dropped),
             "frames_rejected": int(st.frames_rejected),
+            "rejected_by_reason": dict(zip(st.reject_reasons, (int(c) for c in st.reject_counts))),
             # Best-effort input: pairs lost in transport, or left unpaired, never reach the node's counters.
             "frames_not_received": len(gt) - int(st.frames_received),
             "poses_published": len(pairs),
@@ -288,7 +289,9 @@ def main() -> int:
         "|---|---|",
         f"| latency stamp -> pose received, p50 / p95 (ms) | {f(cont['latency_ms_p50'])} / {f(cont['latency_ms_p95'])} |",
         f"| frames published / received / processed / dropped / rejected | {cont['frames_published']} / "
-        f"{cont['frames_received']} / {cont['frames_processed']} / {cont['frames_dropped']} / {cont['frames_rejected']} |",
+        f"{cont['frames_received']} / {cont['frames_processed']} / {cont['frames_dropped']} / {cont['frames_rejected']}"
+        + "".join(f" ({', '.join(f'{k}: {v}' for k, v in why.items())})" for why in [{k: v for k, v in cont.get("rejected_by_reason", {}).items() if v}] if why)
+        + " |",
         f"| poses published (accepted) | {cont['poses_published']} |",
         f"| median pose error of published poses (m / deg) | {f(cont['median_translation_error_m'], 3)} / "
         f"{f(cont['median_rotation_error_deg'], 2)} |",
