@@ -53,7 +53,9 @@ class PoseRefinerConfig:
             leaves a direction free (a wall and the floor, a corridor), they pull the pose along
             it towards objects moved since mapping; from a close RANSAC pose the finest stage does
             not reach them. In the demo room a vase moved 10 cm on a table dragged four poses
-            5.5 cm along the wall (found within 2 mm by RANSAC). Both results compete for selection.
+            5.5 cm along the wall (found within 2 mm by RANSAC). Such a result is chosen only
+            through the colour tie-break (``colour_tie_depth_tolerance``) or when no other refined
+            pose passes the acceptance test.
         dedupe_distance / dedupe_angle_deg: a candidate within both limits of a better one is
             skipped (ICP would reach the same pose); metres / degrees, 0 and 0 disable it.
         depth_stride: the frame's depth image is subsampled by this step before back-projection.
