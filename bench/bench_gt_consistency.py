@@ -46,6 +46,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
+
+from nr_reloc.metrics import POSE_THRESHOLD_DEG, POSE_THRESHOLD_M  # noqa: E402
+
 DATA = ROOT.parent / "shared" / "data" / "7scenes_redkitchen_seq01"
 RESULTS = ROOT / "bench" / "results"
 WORK = ROOT / "bench" / "work" / "reloc_7scenes"
@@ -90,7 +93,7 @@ def read_frames_csv(path: Path) -> dict[str, dict]:
 def pose_ok(row: dict | None) -> bool:
     if not row or row.get("success") != "1" or not row.get("translation_m"):
         return False
-    return float(row["translation_m"]) < 0.05 and float(row["rotation_deg"]) < 5.0
+    return float(row["translation_m"]) < POSE_THRESHOLD_M and float(row["rotation_deg"]) < POSE_THRESHOLD_DEG
 
 
 def main() -> int:

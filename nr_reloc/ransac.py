@@ -21,8 +21,6 @@ import numpy as np
 
 from nr_reloc.configtools import config_from_dict
 
-_PAIRS = np.array([[0, 1], [0, 2], [1, 2]])
-
 
 def kabsch(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
     """Least-squares rigid transforms mapping ``src`` onto ``dst``, batched.

@@ -549,7 +549,7 @@ class PoseRefiner:
         overlap = np.zeros(n_jobs)
         see = np.ones(n_jobs)
         ncc = np.full(n_jobs, np.nan)
-        samples = self.colour_samples(depth, color, intr) if color is not None else None
+        samples = self.colour_samples(depth, color, intr)
 
         def colour_ok(n: int) -> np.ndarray:
             # A pose the check could not score (too few points near the model) is not rejected by it.
@@ -578,7 +578,8 @@ class PoseRefiner:
         # model a wrong pose can agree better on average depth (the occluders' pixels weigh on
         # every candidate) while it looks through mapped walls, and would hide a good one.
         passes = passing(n_done)
-        fine_only = np.array([jobs[j][1] for j in range(n_done)], bool)
+        refined_from = np.array([i for i, _ in jobs[:n_done]], np.int64)
+        fine_only = np.array([fine for _, fine in jobs[:n_done]], bool)
         pool = passes if passes.any() else np.ones(n_done, bool)
         # A finest-stage-only result is often short of convergence, and mean depth error is too
         # coarse a judge at the centimetre level (on 7-Scenes choosing them by it cost 20 points of
@@ -603,7 +604,7 @@ class PoseRefiner:
             see_through=float(see[best]),
             candidate_index=best,
             refined=refined,
-            refined_from=np.array([jobs[j][0] for j in range(n_done)], np.int64),
+            refined_from=refined_from,
             refined_fine_only=fine_only,
             candidate_fitness=fit,
             candidate_depth_error=derr,
