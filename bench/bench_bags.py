@@ -27,7 +27,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 DEFAULT_DATA = ROOT.parent / "shared" / "data" / "7scenes_redkitchen_seq01"
-RESULTS = ROOT / "bench" / "results"
+
+from bench.common import BenchRun  # noqa: E402
 
 
 def replay_once(bag: Path, tmp: Path, n_frames: int, env: dict) -> dict:
@@ -74,6 +75,7 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=3, help="conversion runs (median reported)")
     ap.add_argument("--replays", type=int, default=2, help="replay runs (median rate, worst drops reported)")
     args = ap.parse_args()
+    run = BenchRun(__file__)
     if not (args.data / "camera-intrinsics.txt").exists():
         print(f"7-Scenes data not found at {args.data}", file=sys.stderr)
         return 1
@@ -114,7 +116,6 @@ def main() -> int:
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
-    cmdline = ("scripts/env.sh nice -n 10 python bench/bench_bags.py " + " ".join(sys.argv[1:])).strip()
     dropped_color = max(r["dropped"][COLOR_TOPIC] for r in replays)
     result = {
         "convert_seconds_7scenes": statistics.median(times),
@@ -130,11 +131,7 @@ def main() -> int:
         "replay_publisher_rate_hz": statistics.median(r["publish_rate_hz"] for r in replays),
         "replay_max_late_ms": max(r["max_late_ms"] for r in replays),
         "replay_runs": len(replays),
-        "machine": f"{os.cpu_count()} CPU cores, shared with other jobs during the measurement",
-        "command": cmdline,
     }
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "bags.json").write_text(json.dumps(result, indent=2) + "\n")
     lines = [
         "# Bags: 7-Scenes redkitchen seq-01 (1000 frames, 640x480) to MCAP and replay",
         "",
@@ -146,11 +143,8 @@ def main() -> int:
         f"| replay at 30 Hz: rate at subscriber (median of {len(replays)}) | {result['replay_rate_hz']:.2f} Hz |",
         f"| replay: colour images dropped (worst run) | {dropped_color} of {n_frames} |",
         f"| replay: publisher worst lateness | {result['replay_max_late_ms']:.1f} ms |",
-        "",
-        f"Machine: {result['machine']}. Reproduce: `{cmdline}`",
-        "",
     ]
-    (RESULTS / "bags.md").write_text("\n".join(lines))
+    run.write("bags", result, lines)
     print("\n".join(lines))
     return 0
 

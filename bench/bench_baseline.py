@@ -12,9 +12,6 @@ to re-fuse), or pass --map-dir to use an existing map (e.g. one built by ``nr-re
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -24,6 +21,8 @@ sys.path.insert(0, str(ROOT))
 DEFAULT_DATA = ROOT.parent / "shared" / "data" / "7scenes_redkitchen_seq01"
 RESULTS = ROOT / "bench" / "results"
 WORK = ROOT / "bench" / "work"
+
+from bench.common import BenchRun  # noqa: E402
 
 
 def load_or_fuse_scene(map_dir: Path, data: Path, n_map: int):
@@ -82,6 +81,7 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=RESULTS, help="results directory")
     ap.add_argument("--repeats", type=int, default=3, help="runs over the queries; times are the median over runs (default 3)")
     args = ap.parse_args()
+    run = BenchRun(__file__)
 
     if not (args.data / "camera-intrinsics.txt").exists():
         print(f"7-Scenes data not found at {args.data}", file=sys.stderr)
@@ -108,7 +108,6 @@ def main() -> int:
     deterministic = all(all(r[0].summary_dict()[k] == s[k] for k in metric_keys) for r in runs[1:])
     per_run_ms = [r[0].median_ms for r in runs]
     s["median_ms"] = {k: float(np.median([m[k] for m in per_run_ms if k in m])) for k in per_run_ms[0]}
-    cmd = "scripts/env.sh nice -n 10 python bench/bench_baseline.py" + (f" --config {args.config}" if args.config else "")
     out = {
         "method": "Open3D FPFH + RANSAC global registration, then the pipeline's PoseRefiner",
         "dataset": "7-Scenes redkitchen seq-01",
@@ -135,53 +134,27 @@ def main() -> int:
             for r in report.records
             if r.success and r.errors is not None and not (r.errors.translation_m < 0.05 and r.errors.rotation_deg < 5)
         ],
-        "machine": {
-            "platform": platform.platform(), "cpus": os.cpu_count(), "open3d": o3d.__version__,
-            "numpy": np.__version__,
-            "note": "2-core machine shared with other developers' jobs during the measurement (run under nice -n 10)",
-        },
-        "command": cmd,
-        "code": _git_state(),
+        "versions": {"open3d": o3d.__version__, "numpy": np.__version__},
     }
-    args.out.mkdir(parents=True, exist_ok=True)
-    jpath = args.out / "baseline_7scenes.json"
-    jpath.write_text(json.dumps(out, indent=2) + "\n")
     ms = s["median_ms"]
     md = [
         "# Baseline: FPFH + RANSAC global registration + refinement, 7-Scenes redkitchen",
         "",
         f"Map frames 0-{args.n_map - 1} (TSDF scene model), queries every {args.query_step}th frame of "
         f"{args.query_start}-{args.query_stop - 1} ({len(query_idx)} frames). DCRE from depth rendered from the scene model "
-        f"at the ground-truth pose. Times: per stage, the median over {len(runs)} runs of the median over the query frames, "
-        "on a 2-core machine shared with other jobs.",
+        f"at the ground-truth pose. Times: per stage, the median over {len(runs)} runs of the median over the query frames.",
         "",
         summary_markdown({"baseline": s}).rstrip(),
         "",
         "| stage | median ms |",
         "|---|---|",
         *[f"| {k} | {v:.0f} |" for k, v in ms.items() if k != "wall"],
-        "",
-        f"Reproduce: `{cmd}`",
-        "",
     ]
-    (args.out / "baseline_7scenes.md").write_text("\n".join(md))
+    jpath, mpath = run.write("baseline_7scenes", out, md, results_dir=args.out)
     print(summary_markdown({"baseline": s}))
     print("median ms:", {k: round(v) for k, v in ms.items()})
-    print(f"wrote {jpath} and {args.out / 'baseline_7scenes.md'}")
-    print(f"reproduce: {cmd}")
+    print(f"wrote {jpath} and {mpath}")
     return 0
-
-
-def _git_state() -> dict:
-    import subprocess
-
-    def git(*a):
-        try:
-            return subprocess.run(["git", *a], cwd=ROOT, capture_output=True, text=True, timeout=10).stdout.strip()
-        except (OSError, subprocess.SubprocessError):
-            return ""
-
-    return {"commit": git("rev-parse", "HEAD"), "modified_library_files": git("status", "--porcelain", "--", "nr_reloc").splitlines()}
 
 
 def _reasons(report) -> dict[str, int]:

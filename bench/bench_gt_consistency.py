@@ -37,7 +37,6 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
-import json
 import sys
 from pathlib import Path
 
@@ -47,6 +46,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
+from bench.common import BenchRun  # noqa: E402
 from nr_reloc.metrics import POSE_THRESHOLD_DEG, POSE_THRESHOLD_M  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data" / "7scenes_redkitchen_seq01"
@@ -103,6 +103,7 @@ def main() -> int:
     ap.add_argument("--map-dir", type=Path, default=WORK / "map_full", help="scene model (built by bench_relocalization.py)")
     ap.add_argument("--eval-dir", type=Path, default=WORK / "eval", help="bench_relocalization.py per-run reports")
     args = ap.parse_args()
+    run = BenchRun(__file__)
     if not (args.data / "camera-intrinsics.txt").exists():
         raise SystemExit(f"7-Scenes data not found at {args.data}")
     if not (args.map_dir / "manifest.json").exists():
@@ -207,11 +208,9 @@ def main() -> int:
     summary["frames_pairwise_shift_over_5cm"] = int(sum(r["pairwise_shift_m"] > 0.05 for r in rows))
     summary["frames_map_occluded_shift_over_5cm"] = int(sum(r["map_occluded_shift_m"] > 0.05 for r in rows))
     summary["frames_map_clean_shift_over_5cm"] = int(sum(r["map_clean_shift_m"] > 0.05 for r in rows))
-    out = {"setup": {"map_frames": "0-599 (every 2nd fused)", "query_frames": f"600-999 every {args.query_step}",
-                     "command": "scripts/env.sh python bench/bench_gt_consistency.py"}, "summary": summary, "frames": rows}
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "gt_consistency_7scenes.json").write_text(json.dumps(out, indent=2, default=float))
-    (RESULTS / "gt_consistency_7scenes.md").write_text(markdown(out))
+    out = {"setup": {"map_frames": "0-599 (every 2nd fused)", "query_frames": f"600-999 every {args.query_step}"},
+           "summary": summary, "frames": rows}
+    run.write("gt_consistency_7scenes", out, markdown(out), json_default=float)
     plot(rows, RESULTS / "gt_consistency_7scenes.png")
     print(markdown(out))
     return 0
@@ -255,7 +254,7 @@ def markdown(out: dict) -> str:
                   f"{s['occluder_sets'][0]['from_recorded_occluders_removed_over_5cm']} |"]
         for v in s["sensitivity"]:
             lines.append(f"| {v['setting']} | {v['clean']} | {v['occluded']} | {v['occluders_removed']} |")
-    lines += ["", f"Reproduce: `{out['setup']['command']}` (after bench/bench_relocalization.py).", ""]
+    lines += ["", "Run after bench/bench_relocalization.py (it reads that bench's per-frame reports)."]
     return "\n".join(lines)
 
 

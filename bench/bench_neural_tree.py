@@ -28,8 +28,10 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench.common import BenchRun  # noqa: E402
 from nr_reloc.datasets import SubSequence  # noqa: E402
 from nr_reloc.geometry import transform_points  # noqa: E402
+from nr_reloc.mapcache import cached_map, map_build_key  # noqa: E402
 from nr_reloc.mapdir import MapDirectory  # noqa: E402
 from nr_reloc.partition import SpacePartitionTree, TreeConfig  # noqa: E402
 from nr_reloc.router import NeuralRouter  # noqa: E402
@@ -114,7 +116,7 @@ def paper_step_seconds(tree: SpacePartitionTree, data: TrainingData, steps: int 
     return float(np.median(times[1:]))
 
 
-def part_seven(args) -> dict:
+def part_seven(args, run: BenchRun) -> dict:
     from nr_reloc.datasets.seven_scenes import SevenScenesSequence
     from nr_reloc.scene import SceneModel, SceneModelConfig
 
@@ -123,32 +125,45 @@ def part_seven(args) -> dict:
     full = SevenScenesSequence(SEVEN)
     mapping = SubSequence(full, range(0, 600), name="redkitchen_map")
     query = SubSequence(full, range(600, 1000, args.query_step), name="redkitchen_query")
-    md_path = WORK / f"neural_tree_7scenes_{args.preset}"
-    if md_path.exists() and not args.reuse:
-        shutil.rmtree(md_path)
-    md = MapDirectory(md_path, create=True)
-    t0 = time.perf_counter()
-    if not md.has_section("scene"):
-        scene = SceneModel.fuse(mapping, SceneModelConfig(frame_stride=args.scene_stride), source=str(SEVEN),
-                                frame_indices=list(range(600)), progress=False)
-        scene.save(md)
-    scene = SceneModel.load(md)
-    scene_seconds = time.perf_counter() - t0
-    tree = SpacePartitionTree.build(scene.points, TreeConfig(levels=args.levels, branching=args.branching))
-    tree.save(md)
     tdict = dict(DEFAULT_TRAINING[args.preset])
     if args.epochs:
         tdict.update(epochs=args.epochs, steps_per_epoch=args.steps_per_epoch or tdict["steps_per_epoch"])
     tcfg = TrainingConfig.from_dict(tdict)
-    print(f"partition {tree.summary()}; training preset {args.preset}: {tcfg}", flush=True)
-    t0 = time.perf_counter()
-    data = TrainingData.from_frames([mapping[i] for i in range(0, len(mapping), tcfg.frame_step)], tree,
-                                    tcfg.stride, tcfg.normal_window, progress=True)
-    prepare_seconds = time.perf_counter() - t0
-    results = train_tree(mapping, tree, md, preset(args.preset), tcfg, preset_name=args.preset,
-                         resume=args.reuse, progress=True, data=data)
-    # Level seconds accumulate over resumed runs (the checkpoints carry them).
-    train_seconds = prepare_seconds + sum(r.seconds for r in results)
+    tree_cfg = TreeConfig(levels=args.levels, branching=args.branching)
+    md_path = WORK / f"neural_tree_7scenes_{args.preset}"
+    key = map_build_key({"map_frames": [0, 600], "scene_stride": args.scene_stride, "tree": tree_cfg,
+                         "network": preset(args.preset).to_dict(), "training": tdict, "threads": args.threads})
+
+    def build(path: Path) -> None:
+        md = MapDirectory(path, create=True)
+        t0 = time.perf_counter()
+        scene = SceneModel.fuse(mapping, SceneModelConfig(frame_stride=args.scene_stride), source=str(SEVEN),
+                                frame_indices=list(range(600)), progress=False)
+        scene.save(md)
+        scene_seconds = time.perf_counter() - t0
+        tree = SpacePartitionTree.build(scene.points, tree_cfg)
+        tree.save(md)
+        print(f"partition {tree.summary()}; training preset {args.preset}: {tcfg}", flush=True)
+        t0 = time.perf_counter()
+        data = TrainingData.from_frames([mapping[i] for i in range(0, len(mapping), tcfg.frame_step)], tree,
+                                        tcfg.stride, tcfg.normal_window, progress=True)
+        prepare_seconds = time.perf_counter() - t0
+        results = train_tree(mapping, tree, md, preset(args.preset), tcfg, preset_name=args.preset,
+                             progress=True, data=data)
+        built = {"train_seconds": round(prepare_seconds + sum(r.seconds for r in results), 1),
+                 "train_prepare_seconds": round(prepare_seconds, 1),
+                 "train_seconds_per_level": [round(r.seconds, 1) for r in results],
+                 "training_accuracy_per_level": [round(r.final_accuracy, 4) for r in results],
+                 "scene_model_seconds": round(scene_seconds, 1),
+                 "built_by": run.provenance()}
+        (path / "bench_build.json").write_text(json.dumps(built, indent=2))
+
+    if not args.reuse and md_path.exists():
+        shutil.rmtree(md_path)
+    reused = cached_map(md_path, key, build)
+    built = json.loads((md_path / "bench_build.json").read_text())
+    md = MapDirectory(md_path)
+    tree = SpacePartitionTree.load(md)
     router = NeuralRouter.load(md)
     torch.set_num_threads(args.route_threads)
     ev = evaluate_routing(router, query)
@@ -160,11 +175,11 @@ def part_seven(args) -> dict:
                  "leaf_edge_m": round(tree.node_radius(tree.levels - 1), 3)},
         "network_config": preset(args.preset).to_dict(),
         "training_config": tdict,
-        "train_seconds": round(train_seconds, 1),
-        "train_prepare_seconds": round(prepare_seconds, 1),
-        "train_seconds_per_level": [round(r.seconds, 1) for r in results],
-        "training_accuracy_per_level": [round(r.final_accuracy, 4) for r in results],
-        "scene_model_seconds": round(scene_seconds, 1),
+        # Training figures come from the run that built the map (the same run unless --reuse found a
+        # map built by the same code and settings; ``built_by`` is that run's provenance).
+        "map_build_key": key,
+        "map_reused_from_earlier_run": reused,
+        **built,
         **ev,
     }
     if args.paper_step:
@@ -239,15 +254,15 @@ class SyntheticStatic:
         return Frame(f.color, depth, f.intrinsics, f.T_world_cam, f.frame_id, f.timestamp)
 
 
-def write_markdown(res: dict) -> None:
+def markdown(res: dict) -> list[str]:
     lines = ["# Neural tree (routing) benchmark", ""]
     if "level_accuracy" in res:
         lines += [f"Preset `{res['preset']}`, tree {res['tree']['levels']} levels x {res['tree']['branching']}-way "
                   f"(nodes per depth {res['tree']['nodes_per_depth']}), 7-Scenes redkitchen seq-01, map 0-599, "
-                  f"query 600-999 (every {res.get('query_step', 1)}th, {res['n_query_frames']} frames). "
-                  "Shared 2-core machine.", "",
+                  f"query 600-999 (every {res.get('query_step', 1)}th, {res['n_query_frames']} frames).", "",
                   "| metric | value |", "| --- | --- |",
-                  f"| train_seconds | {res['train_seconds']} |",
+                  f"| train_seconds (torch threads {res['built_by']['torch_threads']}, load average "
+                  f"{res['built_by']['load_average_before'][0]} before) | {res['train_seconds']} |",
                   f"| level_accuracy (true node given) | {res['level_accuracy']} |",
                   f"| end-to-end top-1 per depth | {res['end_to_end_top1_accuracy_per_depth']} |",
                   f"| top4_leaf_accuracy | {res['top4_leaf_accuracy']} |",
@@ -263,10 +278,13 @@ def write_markdown(res: dict) -> None:
         for k, v in res["outlier_rejection"].items():
             lines.append(f"| {k.replace('_', ' ')} | {v['changed_rejected']} | {v['static_rejected']} |")
         lines.append("")
-    for key in ("command_seven", "command_outliers"):
-        if key in res:
-            lines.append(f"Reproduce ({key.split('_')[1]}): `{res[key]}`")
-    (RESULTS / "neural_tree.md").write_text("\n".join(lines) + "\n")
+    if res.get("map_reused_from_earlier_run"):
+        lines += [f"The 7-Scenes map and its training figures are from an earlier run (`--reuse`, same code and "
+                  f"settings): {res['built_by']['written_utc']}, command `{res['built_by']['command']}`.", ""]
+    for part, prov in res.get("part_provenance", {}).items():
+        lines.append(f"Part `{part}` measured at {prov['written_utc']} by `{prov['command']}` "
+                     f"(load average {'/'.join(map(str, prov['load_average_before']))} before).")
+    return lines
 
 
 def main() -> None:
@@ -277,7 +295,8 @@ def main() -> None:
     ap.add_argument("--branching", type=int, default=16)
     ap.add_argument("--query-step", type=int, default=2, help="use every N-th query frame of 600-999")
     ap.add_argument("--scene-stride", type=int, default=5, help="fuse every N-th mapping frame for the scene model")
-    ap.add_argument("--reuse", action="store_true", help="reuse the scene model and checkpoints in bench/work")
+    ap.add_argument("--reuse", action="store_true", help="reuse the 7-Scenes map in bench/work when the code of the map "
+                    "stages and the settings are the ones it was built with (else it is built again)")
     ap.add_argument("--no-paper-step", dest="paper_step", action="store_false")
     ap.add_argument("--syn-map", type=int, default=100)
     ap.add_argument("--syn-query", type=int, default=30)
@@ -288,26 +307,28 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, help="override the preset's epochs per level (smoke tests)")
     ap.add_argument("--steps-per-epoch", type=int, help="with --epochs: override steps per epoch")
     args = ap.parse_args()
+    run = BenchRun(__file__)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    RESULTS.mkdir(parents=True, exist_ok=True)
     WORK.mkdir(parents=True, exist_ok=True)
+    # A run of one part keeps the other part's figures of an earlier run; ``part_provenance`` says
+    # which run measured each part.
     path = RESULTS / "neural_tree.json"
-    res = json.loads(path.read_text()) if path.exists() else {}
-    command = "nice -n 10 scripts/env.sh python bench/bench_neural_tree.py " + " ".join(sys.argv[1:])
+    res = json.loads(path.read_text()) if path.exists() and args.part != "all" else {}
+    if res.get("provenance", {}).get("written_by") != run.written_by:
+        res = {}  # not written by this bench: nothing of it is kept
+    res.pop("provenance", None)
+    res.setdefault("part_provenance", {})
     if args.part in ("all", "seven"):
-        res.update(part_seven(args))
+        res.update(part_seven(args, run))
         res["query_step"] = args.query_step
-        res["command_seven"] = command
+        res["part_provenance"]["seven"] = run.provenance()
     if args.part in ("all", "outliers"):
         res.update(part_outliers(args))
-        res["command_outliers"] = command
-    res["command"] = command
-    res["machine"] = "shared 2-core CPU machine (other developers' jobs running), torch threads: training %d, routing %d" % (args.threads, args.route_threads)
-    path.write_text(json.dumps(res, indent=2) + "\n")
-    write_markdown(res)
+        res["part_provenance"]["outliers"] = run.provenance()
+    res["torch_threads"] = {"training": args.threads, "routing": args.route_threads}
+    run.write("neural_tree", res, markdown(res))
     print(json.dumps(res, indent=2))
-    print("reproduce:", res["command"])
 
 
 if __name__ == "__main__":

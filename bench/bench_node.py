@@ -15,8 +15,6 @@ Writes bench/results/node_latency.json and .md and prints the command that repro
 from __future__ import annotations
 
 import argparse
-import json
-import platform
 import sys
 import threading
 import time
@@ -32,7 +30,8 @@ from node_helpers.ros_procs import (  # noqa: E402
     HELPERS, INSTALLED_NODE, RosProbe, Spawned, new_domain_id, node_command, read_ground_truth, ros_env)
 from node_helpers.tiny_map import HEIGHT, N_MAP, SCENE_SEED, WIDTH, build_tiny_map, library_ready  # noqa: E402
 
-RESULTS = ROOT / "bench" / "results"
+from bench.common import BenchRun  # noqa: E402
+
 WORK = ROOT / "bench" / "work" / "node"
 PARAMS = ROOT / "config" / "reloc_node.yaml"
 MAP_EPOCHS, MAP_STEPS = 3, 60  # routing training of the benchmark's tiny map, per level
@@ -230,6 +229,7 @@ def main() -> int:
                    ":600:1000:4) at its own resolution instead of the synthetic room; needs --map-dir")
     p.add_argument("--name", default="node_latency", help="results file name under bench/results (default node_latency)")
     args = p.parse_args()
+    run = BenchRun(__file__)
     if args.sequence and args.map_dir is None:
         p.error("--sequence needs --map-dir (a map of that scene)")
     if not INSTALLED_NODE.exists():
@@ -242,16 +242,14 @@ def main() -> int:
         if why:
             print(f"bench_node: {why}", file=sys.stderr)
             return 1
-        map_dir = WORK / "tiny_map"
-        if not (map_dir / "leaves").exists():
-            import shutil
+        from nr_reloc.mapcache import cached_map, map_build_key
 
-            shutil.rmtree(map_dir, ignore_errors=True)
-            build_tiny_map(map_dir, epochs=MAP_EPOCHS, steps_per_epoch=MAP_STEPS)
+        map_dir = WORK / "tiny_map"
+        key = map_build_key({"epochs": MAP_EPOCHS, "steps_per_epoch": MAP_STEPS}, extra_files=[HELPERS / "tiny_map.py"])
+        cached_map(map_dir, key, lambda d: build_tiny_map(d, epochs=MAP_EPOCHS, steps_per_epoch=MAP_STEPS))
     node_params = ["-p", f"relocalizer.routing.n_queries:={args.n_queries}", "-p", "status_rate_hz:=2.0"]
     cont = continuous_run(args, map_dir, node_params)
     ond = on_demand_run(args, map_dir, node_params)
-    cmd = "nice -n 10 scripts/env.sh python bench/bench_node.py " + " ".join(sys.argv[1:])
     out = {
         **{k: cont[k] for k in ("latency_ms_p50", "latency_ms_p95", "frames_processed", "frames_dropped",
                                 "rss_mb_start", "rss_mb_end")},
@@ -266,13 +264,8 @@ def main() -> int:
             "map": (f"tiny synthetic map (3-level 8-way tree, tiny routing network, {MAP_EPOCHS} epochs x {MAP_STEPS} "
                     "steps per level)") if args.map_dir is None else str(args.map_dir),
             "n_queries": args.n_queries, "transport": "Fast DDS, localhost, shared-memory profile",
-            "machine": f"{platform.machine()}, {__import__('os').cpu_count()} cores",
-            "load_average_1min_at_end": round(__import__("os").getloadavg()[0], 2),
         },
-        "command": cmd,
     }
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / f"{args.name}.json").write_text(json.dumps(out, indent=2) + "\n")
 
     def f(v, nd=1):
         return "n/a" if v is None else f"{v:.{nd}f}"
@@ -282,8 +275,7 @@ def main() -> int:
         "",
         f"{out['setup']['frames'] if args.sequence else f'{args.width}x{args.height}'} RGB-D at {args.rate:g} Hz for {args.warmup:g} s warm-up + {args.duration:g} s "
         "(continuous mode; counts and latencies over the whole stream, CPU/RSS 'start' = first 10 s after warm-up), "
-        f"{out['setup']['map']}, n_queries {args.n_queries}; 1-min load average at the end "
-        f"{out['setup']['load_average_1min_at_end']} on {__import__('os').cpu_count()} cores.",
+        f"{out['setup']['map']}, n_queries {args.n_queries}.",
         "",
         "| metric | value |",
         "|---|---|",
@@ -303,11 +295,8 @@ def main() -> int:
         f"| ~/relocalize round trip, median / p95 (ms), on demand | {f(ond['service_rtt_ms'])} / "
         f"{f(ond['service_rtt_ms_p95'])} ({ond['service_successes']}/{ond['service_calls']} succeeded) |",
         f"| solver total per frame, median (ms) | {f(ond['solver_total_ms_median'])} |",
-        "",
-        f"Reproduce: `{cmd}`",
-        "",
     ]
-    (RESULTS / f"{args.name}.md").write_text("\n".join(md))
+    run.write(args.name, out, md)
     print("\n".join(md))
     return 0
 

@@ -17,8 +17,6 @@ Usage: nice -n 10 scripts/env.sh python bench/bench_pose_solver_oracle.py [--mis
 from __future__ import annotations
 
 import argparse
-import json
-import platform
 import sys
 import time
 from pathlib import Path
@@ -30,8 +28,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 DEFAULT_DATA = ROOT.parent / "shared" / "data" / "7scenes_redkitchen_seq01"
-RESULTS = ROOT / "bench" / "results"
 WORK = ROOT / "bench" / "work"
+
+from bench.common import BenchRun  # noqa: E402
 
 
 class GroundTruthOracleRouter:
@@ -103,6 +102,7 @@ def main() -> int:
     ap.add_argument("--neural-map", default=None, help="also run the neural router of this trained map directory "
                     "(copied to bench/work/pose_solver_neural_map; leaf modes fitted on its tree)")
     args = ap.parse_args()
+    run = BenchRun(__file__)
 
     from bench_baseline import load_or_fuse_scene
 
@@ -146,16 +146,13 @@ def main() -> int:
         for name, cfg in variants:
             rows[f"neural router, {name}"] = evaluate(Relocalizer.from_map_dir(dst, cfg), frames)
 
-    cmd = "nice -n 10 scripts/env.sh python bench/bench_pose_solver_oracle.py" + (f" --misroute {args.misroute}" if args.misroute != 0.3 else "") + (f" --frames {args.frames}" if args.frames != 40 else "") + (f" --neural-map {args.neural_map}" if args.neural_map else "")
     out = {
         "frames": len(frames), "misroute": args.misroute,
         "tree": {"levels": tree.levels, "branching": tree.branching, "n_leaves": int(len(tree.leaves))},
         "leaf_modes": {"points": int(len(pts)), "leaves_with_modes": int((counts > 0).sum()), "modes": int(leaves.n_modes),
                        "uninformative": int(leaves.uninformative.sum()), "fit_s": fit_s},
-        "results": rows, "command": cmd, "machine": f"{platform.machine()}, 2 cores shared with other jobs during the run",
+        "results": rows,
     }
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "pose_solver_oracle.json").write_text(json.dumps(out, indent=2))
     lm = out["leaf_modes"]
     lines = [
         "# Pose solving (leaf modes, RANSAC, refinement) on 7-Scenes redkitchen",
@@ -176,8 +173,7 @@ def main() -> int:
         tcm = "-" if r["median_trans_cm"] is None else f"{r['median_trans_cm']:.1f}"
         rdg = "-" if r["median_rot_deg"] is None else f"{r['median_rot_deg']:.2f}"
         lines.append(f"| {name} | {len(frames)} | {r['pose_5cm5deg']:.3f} | {r['accepted_wrong']:.3f} | {tcm} | {rdg} | {ms['routing']:.0f} | {ms['ransac']:.0f} | {ms['refine']:.0f} | {ms['total']:.0f} |")
-    lines += ["", f"Machine: {out['machine']}.", "", f"Reproduce: `{cmd}`", ""]
-    (RESULTS / "pose_solver_oracle.md").write_text("\n".join(lines))
+    run.write("pose_solver_oracle", out, lines)
     print("\n".join(lines))
     return 0
 

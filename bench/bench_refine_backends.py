@@ -17,8 +17,6 @@ Usage: nice -n 10 scripts/env.sh python bench/bench_refine_backends.py [--frames
 from __future__ import annotations
 
 import argparse
-import json
-import platform
 import sys
 import time
 from pathlib import Path
@@ -28,7 +26,6 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 DEFAULT_DATA = ROOT.parent / "shared" / "data" / "7scenes_redkitchen_seq01"
-RESULTS = ROOT / "bench" / "results"
 WORK = ROOT / "bench" / "work"
 LEVELS = [(0.05, 2.5), (0.10, 5.0), (0.20, 10.0)]  # (metres, degrees)
 # Variants: the shipped defaults of each backend, and kiss-icp with a lighter two-stage schedule.
@@ -40,6 +37,7 @@ VARIANTS = {
 }
 
 
+from bench.common import BenchRun  # noqa: E402
 from nr_reloc.geometry import perturb_pose as perturb  # noqa: E402,F401
 
 
@@ -50,6 +48,7 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=40, help="query frames (every 10th from 600)")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
+    run = BenchRun(__file__)
 
     sys.path.insert(0, str(ROOT / "bench"))
     from bench_baseline import load_or_fuse_scene
@@ -122,11 +121,6 @@ def main() -> int:
         print(backend, {k: v for k, v in out["backends"][backend].items() if k != "levels"}, flush=True)
         del refiner
 
-    cmd = "nice -n 10 scripts/env.sh python bench/bench_refine_backends.py" + (f" --frames {args.frames}" if args.frames != 40 else "")
-    out["command"] = cmd
-    out["machine"] = f"{platform.machine()}, 2 cores shared with other jobs during the run"
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "refine_backends.json").write_text(json.dumps(out, indent=2))
     lines = [
         "# Refinement backends: Open3D point-to-plane vs kiss-icp, 7-Scenes redkitchen",
         "",
@@ -149,8 +143,7 @@ def main() -> int:
               "| backend | accepted and correct | accepted but wrong | median ms/frame |", "|---|---|---|---|"]
     for b, r in out["backends"].items():
         lines.append(f"| {b} | {r['refine_accepted_correct']:.3f} | {r['refine_accepted_wrong']:.3f} | {r['refine_median_ms_6_candidates']:.0f} |")
-    lines += ["", f"Machine: {out['machine']}.", "", f"Reproduce: `{cmd}`", ""]
-    (RESULTS / "refine_backends.md").write_text("\n".join(lines))
+    run.write("refine_backends", out, lines)
     print("\n".join(lines))
     return 0
 

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import shutil
 import sys
 import time
@@ -30,6 +29,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 DATA = ROOT.parent / "shared" / "data" / "7scenes_redkitchen_seq01"
 RESULTS = ROOT / "bench" / "results"
+
+from bench.common import BenchRun  # noqa: E402
+
 KEYS = ("pose_5cm5deg", "dcre_005", "dcre_015", "outlier_05", "na", "score", "median_translation_m", "median_rotation_deg")
 
 
@@ -60,37 +62,40 @@ class OccludedSequence:
             yield self[i]
 
 
-def build_maps(work: Path, map_frames, variants: dict[str, dict], progress: bool) -> dict[str, dict]:
-    """Build the scene once, then one tree + routing + leaves per variant (reusing maps already built)."""
-    from nr_reloc.mapdir import MapDirectory
+def build_maps(work: Path, data: Path, map_frames, variants: dict[str, dict], progress: bool) -> dict[str, dict]:
+    """Build the scene once, then one tree + routing + leaves per variant. A map of an earlier run is
+    reused only when the code of the map stages and its settings are the ones it was built with
+    (:func:`nr_reloc.mapcache.map_build_key`); otherwise it is built again."""
+    from nr_reloc.configtools import config_to_dict
+    from nr_reloc.mapcache import cached_map, map_build_key
     from nr_reloc.mapping import MapBuildConfig, build_map
 
     base_cfg = MapBuildConfig.from_yaml(ROOT / "config" / "map_cpu.yaml")
+    source = {"data": data.name, "frames": list(getattr(map_frames, "indices", range(len(map_frames))))}
+    scene_key = map_build_key({"source": source, "scene": config_to_dict(base_cfg.scene)})
     scene_dir = work / "scene_only"
     info = {}
-    if not (scene_dir / "manifest.json").exists() or not MapDirectory(scene_dir).has_section("scene"):
-        t = time.perf_counter()
-        build_map(map_frames, scene_dir, base_cfg, stages=("scene",), progress=progress)
+    t = time.perf_counter()
+    if not cached_map(scene_dir, scene_key, lambda d: build_map(map_frames, d, base_cfg, stages=("scene",), progress=progress)):
         info["scene_seconds"] = time.perf_counter() - t
     for name, overrides in variants.items():
-        d = work / f"map_{name}"
-        done = d / "build.json"
-        if done.exists():
-            info[name] = json.loads(done.read_text())
-            continue
-        if d.exists():
-            shutil.rmtree(d)
-        shutil.copytree(scene_dir, d)
         cfg = MapBuildConfig.from_yaml(ROOT / "config" / "map_cpu.yaml")
         if "levels" in overrides:
             cfg.tree.levels = overrides["levels"]
         cfg.training.update(overrides.get("training", {}))
-        t = time.perf_counter()
-        rep = build_map(map_frames, d, cfg, stages=("tree", "routing", "leaves"), progress=progress)
-        info[name] = {"seconds": rep.seconds, "total_seconds": time.perf_counter() - t, "tree_nodes": rep.tree_nodes,
-                      "modes": rep.modes, "leaves_with_modes": rep.leaves_with_modes}
-        done.write_text(json.dumps(info[name]))
-        print(f"map {name}: {info[name]}", flush=True)
+        d = work / f"map_{name}"
+
+        def build(path: Path, cfg=cfg, name=name) -> None:
+            t = time.perf_counter()
+            rep = build_map(map_frames, path, cfg, stages=("tree", "routing", "leaves"), progress=progress)
+            built = {"seconds": rep.seconds, "total_seconds": time.perf_counter() - t, "tree_nodes": rep.tree_nodes,
+                     "modes": rep.modes, "leaves_with_modes": rep.leaves_with_modes}
+            (path / "build.json").write_text(json.dumps(built))
+            print(f"map {name}: {built}", flush=True)
+
+        key = map_build_key({"scene": scene_key, "config": config_to_dict(cfg)})
+        reused = cached_map(d, key, build, seed_from=scene_dir)
+        info[name] = {**json.loads((d / "build.json").read_text()), "build_key": key, "reused_from_earlier_run": reused}
     return info
 
 
@@ -118,6 +123,7 @@ def main() -> int:
     ap.add_argument("--occluder-sets", type=int, default=3, help="independent occluder sets for the full pipeline (default 3; "
                     "the first is the one of the per-frame reports and the ablation)")
     args = ap.parse_args()
+    run = BenchRun(__file__)
     if not (args.data / "camera-intrinsics.txt").exists():
         raise SystemExit(f"7-Scenes data not found at {args.data}")
 
@@ -135,20 +141,14 @@ def main() -> int:
     q_idx = list(range(600, 1000, args.query_step))
     clean = open_sequence(str(args.data), indices=q_idx)
     occluded = OccludedSequence(open_sequence(str(args.data), indices=q_idx))
-    t0 = time.perf_counter()
     results: dict = {"setup": {"map_frames": "0-599", "query_frames": f"600-999 every {args.query_step} ({len(q_idx)} frames)",
-                               "config": "config/map_cpu.yaml + config/relocalizer.yaml defaults",
-                               "machine": platform.machine(), "cores": __import__("os").cpu_count(),
-                               "command": "scripts/env.sh python bench/bench_relocalization.py"
-                                          + (f" --query-step {args.query_step}" if args.query_step != 4 else "")},
+                               "config": "config/map_cpu.yaml + config/relocalizer.yaml defaults"},
                      "ablation": []}
 
     def write():
-        results["setup"]["wall_seconds"] = round(time.perf_counter() - t0, 1)
-        (RESULTS / "relocalization_7scenes.json").write_text(json.dumps(results, indent=2, default=float))
-        (RESULTS / "relocalization_7scenes.md").write_text(markdown(results))
+        run.write("relocalization_7scenes", results, markdown(results), json_default=float)
 
-    results["maps"] = build_maps(args.work, map_frames, {"full": {}}, args.progress)
+    results["maps"] = build_maps(args.work, args.data, map_frames, {"full": {}}, args.progress)
     scene = SceneModel.load(args.work / "map_full")
 
     def reloc(map_name, **cfg):
@@ -198,7 +198,7 @@ def main() -> int:
                 ("tree depth 5", "depth5", {"levels": 5}, {})]
         for label, map_name, variant, cfg in runs:
             if variant is not None:
-                results["maps"].update(build_maps(args.work, map_frames, {map_name: variant}, args.progress))
+                results["maps"].update(build_maps(args.work, args.data, map_frames, {map_name: variant}, args.progress))
             tag = label.split(" (")[0].replace(" ", "_")
             r = reloc(map_name, **cfg)
             results["ablation"].append({"name": label,
@@ -247,7 +247,6 @@ def markdown(r: dict) -> str:
             c, o = a["clean"], a["occluded"]
             lines.append(f"| {a['name']} | {_fmt(c['pose_5cm5deg'], True)} / {_fmt(c['dcre_005'])} / {c['median_ms'].get('total', 0):.0f} | "
                          f"{_fmt(o['pose_5cm5deg'], True)} / {_fmt(o['dcre_005'])} / {o['median_ms'].get('total', 0):.0f} |")
-    lines += ["", f"{s.get('cores', 2)}-core {s.get('machine', '')} machine ({s['wall_seconds']:.0f} s in all). Reproduce: `{s['command']}`", ""]
     return "\n".join(lines)
 
 

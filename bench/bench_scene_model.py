@@ -27,7 +27,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 DEFAULT_DATA = ROOT.parent / "shared" / "data" / "7scenes_redkitchen_seq01"
-RESULTS = ROOT / "bench" / "results"
+
+from bench.common import BenchRun  # noqa: E402
 
 
 def run_single(args: argparse.Namespace) -> dict:
@@ -117,6 +118,7 @@ def main() -> int:
     if args.single:
         print(json.dumps(run_single(args)))
         return 0
+    run = BenchRun(__file__)
     if not (args.data / "camera-intrinsics.txt").exists():
         print(f"7-Scenes data not found at {args.data}", file=sys.stderr)
         return 1
@@ -153,7 +155,6 @@ def main() -> int:
     fuse_runs = [r["fuse_seconds"] for r in repeats]
     rss_runs = [r["peak_rss_mb"] for r in repeats]
 
-    cmdline = "scripts/env.sh nice -n 10 python bench/bench_scene_model.py " + " ".join(sys.argv[1:])
     result = {
         "dataset": "7-Scenes redkitchen seq-01: map frames 0-599, held-out query frames 600-999 every "
                    f"{args.query_step}th",
@@ -171,12 +172,8 @@ def main() -> int:
                           f"within {args.coverage_tolerance * 100:.0f} points of stride {min(strides)}, then the faster "
                           "block resolution if as accurate",
         "notes": "fuse_seconds includes reading the frames from disk; peak_rss_mb is the process peak (ru_maxrss) "
-                 "over fusion, save/load and evaluation; measured on a 2-core machine shared with other work "
-                 "(nice -n 10), so times are indicative",
-        "command": cmdline.strip(),
+                 "over fusion, save/load and evaluation, each in a process of its own",
     }
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "scene_model.json").write_text(json.dumps(result, indent=2) + "\n")
     lines = [
         "# Scene model on 7-Scenes redkitchen (map frames 0-599; query frames 600-999 every "
         f"{args.query_step}th)",
@@ -197,8 +194,8 @@ def main() -> int:
     lines += ["", f"Voxel {args.voxel * 100:g} cm, truncation {args.trunc * 100:g} cm. "
               f"Depth rendering of a 640x480 frame: {chosen['render_ms_median_640x480']:.0f} ms median "
               f"(ray-casting structure built once in {chosen['raycasting_build_seconds']:.1f} s).",
-              "", result["notes"] + ".", "", f"Reproduce: `{result['command']}`", ""]
-    (RESULTS / "scene_model.md").write_text("\n".join(lines))
+              "", result["notes"] + "."]
+    run.write("scene_model", result, lines)
     print("\n".join(lines))
     return 0
 
