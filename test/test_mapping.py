@@ -60,10 +60,67 @@ def test_map_cli_refuses_to_overwrite(tmp_path, capsys):
     assert (other / "precious.txt").exists()
 
 
-def test_shipped_map_configs_load():
+@pytest.mark.parametrize("name", ["map_cpu.yaml", "map_demo.yaml"])
+def test_shipped_map_configs_load(name):
+    """Every value written in a shipped file reaches the config the stages read, and differs from
+    the default wherever the file sets something else (a key silently ignored would fail here)."""
+    import dataclasses
     from pathlib import Path
 
-    root = Path(__file__).resolve().parents[1] / "config"
-    for name in ("map_cpu.yaml", "map_demo.yaml"):
-        cfg = MapBuildConfig.from_yaml(root / name)
-        cfg.network_config(), cfg.training_config()
+    import yaml
+
+    path = Path(__file__).resolve().parents[1] / "config" / name
+    raw = yaml.safe_load(path.read_text())
+    cfg = MapBuildConfig.from_yaml(path)
+    default = MapBuildConfig()
+    assert raw, name
+    overrides = 0
+    for section, value in raw.items():
+        got = getattr(cfg, section)
+        if dataclasses.is_dataclass(got):
+            for key, v in value.items():
+                assert getattr(got, key) == (tuple(v) if isinstance(v, list) else v), f"{name}: {section}.{key}"
+                overrides += getattr(got, key) != getattr(getattr(default, section), key)
+        else:
+            assert got == value, f"{name}: {section}"
+    net, train = cfg.network_config(), cfg.training_config()
+    for key, v in raw.get("network", {}).items():
+        assert getattr(net, key) == v, f"{name}: network.{key}"
+    for key, v in raw.get("training", {}).items():
+        assert getattr(train, key) == v, f"{name}: training.{key}"
+    assert net.n_context > 0 and train.epochs > 0
+    if name == "map_demo.yaml":
+        # the demo's smaller, faster map: coarser voxels, every frame fused, its own schedule
+        assert overrides >= 4 and cfg.scene.voxel_size_m == 0.02 and train.epochs == 8 and train.steps_per_epoch == 400
+
+
+def test_cached_maps_are_rebuilt_when_code_or_settings_change(tmp_path):
+    from nr_reloc.mapcache import cached_map, map_build_key, stored_key
+
+    builds = []
+
+    def build(path):
+        builds.append(path.name)
+        (path / "content.txt").write_text(str(len(builds)))
+
+    key = map_build_key({"tree": {"levels": 3}})
+    assert key == map_build_key({"tree": {"levels": 3}}) != map_build_key({"tree": {"levels": 4}})
+    code = tmp_path / "builder.py"
+    code.write_text("a = 1\n")
+    with_code = map_build_key({"tree": {"levels": 3}}, extra_files=[code])
+    code.write_text("a = 2\n")
+    assert map_build_key({"tree": {"levels": 3}}, extra_files=[code]) not in (with_code, key)
+
+    target = tmp_path / "cache" / "map"
+    assert cached_map(target, key, build) is False and builds == ["map.building"]
+    assert cached_map(target, key, build) is True and len(builds) == 1 and stored_key(target) == key
+    other = map_build_key({"tree": {"levels": 4}})
+    assert cached_map(target, other, build) is False and (target / "content.txt").read_text() == "2"
+
+    def interrupted(path):
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        cached_map(target, key, interrupted)
+    assert stored_key(target) != key  # a half-built map is never taken for the finished one
+    assert cached_map(target, key, build) is False and (target / "content.txt").read_text() == "3"

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 pytest.importorskip("rclpy", reason="ROS 2 Python packages are not importable")
-pytest.importorskip("nr_reloc_msgs.srv", reason="nr_reloc_msgs is not built (colcon build, then source install/setup.bash)")
+import nr_reloc_msgs.srv  # noqa: E402,F401  (our own package: not built is an error, never a skip)
 
 from node_helpers import coord_room  # noqa: E402
 from node_helpers.ros_procs import (  # noqa: E402
@@ -166,8 +166,6 @@ def _run_installed(args: list[str], tmp_path: Path, timeout: float = 30.0) -> tu
     ],
 )
 def test_startup_problems_exit_1_with_one_clear_line(tmp_path, case, args, expected):
-    if case == "empty map":
-        pytest.importorskip("nr_reloc.pipeline", reason="nr_reloc.pipeline not available yet")
     old = tmp_path / "oldmap"
     old.mkdir()
     (old / "manifest.json").write_text('{"format_version": 99, "sections": {}}')
@@ -182,7 +180,7 @@ def test_startup_problems_exit_1_with_one_clear_line(tmp_path, case, args, expec
 
 
 def test_every_relocalizer_parameter_is_a_key_of_the_library_config():
-    pipeline = pytest.importorskip("nr_reloc.pipeline", reason="nr_reloc.pipeline not available yet")
+    from nr_reloc import pipeline
     import dataclasses
     import typing
 
@@ -204,7 +202,6 @@ def test_every_relocalizer_parameter_is_a_key_of_the_library_config():
 
 
 def test_parameters_reach_the_relocalizer_config(tmp_path, map_stub):
-    pytest.importorskip("nr_reloc.pipeline", reason="nr_reloc.pipeline not available yet")
     import rclpy
     from rclpy.parameter import Parameter
 
@@ -518,37 +515,21 @@ def malformed_scenario(r: Running, good_frames: list, max_error_m: float, timeou
 # ------------------------------------------------------------------------------------ real map
 
 
-MAP_STAGE_MODULES = ("datasets/synthetic.py", "scene.py", "partition.py", "features.py", "routing.py", "training.py",
-                     "router.py", "leaves.py", "mapdir.py", "mapping.py")
-
-
 @pytest.fixture(scope="module")
 def tiny_map(request, tmp_path_factory) -> Path:
     """A real map of the synthetic room (scene + tree + routing + leaves), built once and cached
-    under .pytest_cache keyed by the code of the stages that write it."""
-    import hashlib
-
+    under .pytest_cache keyed by the code of the stages that write it (nr_reloc.mapcache)."""
     from node_helpers.tiny_map import build_tiny_map, library_ready
+
+    from nr_reloc.mapcache import cached_map, map_build_key
 
     why = library_ready()
     if why:
-        pytest.skip(why)
-    h = hashlib.sha1()
-    for rel in MAP_STAGE_MODULES:
-        h.update((ROOT / "nr_reloc" / rel).read_bytes())
-    h.update((HELPERS / "tiny_map.py").read_bytes())
+        pytest.fail(why)
     cache_provider = getattr(request.config, "cache", None)  # None under -p no:cacheprovider
     cache = Path(cache_provider.mkdir("nr_reloc_node_tiny_map")) if cache_provider else tmp_path_factory.mktemp("tiny_map")
-    target = cache / h.hexdigest()[:16]
-    if not (target / "manifest.json").exists() or not all(MapDirectory(target).has_section(s)
-                                                          for s in ("scene", "tree", "routing", "leaves")):
-        import shutil
-
-        for old in cache.iterdir():
-            shutil.rmtree(old, ignore_errors=True)
-        tmp = cache / (target.name + ".building")
-        build_tiny_map(tmp)
-        tmp.rename(target)
+    target = cache / "map"
+    cached_map(target, map_build_key(extra_files=[HELPERS / "tiny_map.py"]), build_tiny_map)
     return target
 
 

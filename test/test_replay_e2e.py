@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 pytest.importorskip("rclpy", reason="ROS 2 Python packages are not importable")
-pytest.importorskip("nr_reloc_msgs.srv", reason="nr_reloc_msgs is not built (colcon build, then source install/setup.bash)")
+import nr_reloc_msgs.srv  # noqa: E402,F401  (our own package: not built is an error, never a skip)
 pytest.importorskip("rosbags", reason="rosbags is not installed")
 
 from node_helpers.ros_procs import INSTALLED_NODE, ROOT, RosProbe, Spawned, new_domain_id, node_command, ros_env  # noqa: E402

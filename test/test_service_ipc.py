@@ -7,7 +7,7 @@ import sys
 import pytest
 
 pytest.importorskip("rclpy", reason="ROS 2 Python packages are not importable")
-pytest.importorskip("nr_reloc_msgs.srv", reason="nr_reloc_msgs is not built (colcon build, then source install/setup.bash)")
+import nr_reloc_msgs.srv  # noqa: E402,F401  (our own package: not built is an error, never a skip)
 
 from node_helpers.ros_procs import HELPERS, Spawned, new_domain_id, ros_env  # noqa: E402
 
