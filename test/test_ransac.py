@@ -24,12 +24,35 @@ def test_kabsch_is_exact_on_noiseless_data_batched_and_weighted():
     np.testing.assert_allclose(kabsch(src, dst_bad, w), Ts, atol=1e-10)
 
 
-def test_kabsch_never_returns_a_reflection():
+def _cost(R, t, src, dst, w):
+    return float(np.sum(w * np.sum((src @ R.T + t - dst) ** 2, axis=-1)))
+
+
+def test_kabsch_never_returns_a_reflection_and_returns_the_least_squares_rotation():
+    """On mirrored points the unconstrained optimum is a reflection; Kabsch must return the best
+    proper rotation instead: scipy's independent solver (Rotation.align_vectors) agrees, and no
+    nearby or random rotation fits better."""
+    from scipy.spatial.transform import Rotation
+
     rng = np.random.default_rng(1)
-    src = rng.normal(size=(4, 6, 3))
-    dst = src * np.array([1.0, 1.0, -1.0])  # mirror image: best proper rotation, not the mirror
-    T = kabsch(src, dst)
-    assert np.allclose(np.linalg.det(T[:, :3, :3]), 1.0)
+    src = rng.normal(size=(4, 6, 3)) * [3.0, 1.5, 0.5]  # distinct spreads: a unique optimum
+    dst = src * np.array([1.0, 1.0, -1.0]) + [0.3, -0.2, 1.0]  # mirror image
+    w = rng.uniform(0.2, 1.0, (4, 6))
+    for weights in (None, w):
+        T = kabsch(src, dst, weights)
+        assert np.allclose(np.linalg.det(T[:, :3, :3]), 1.0)
+        for b in range(len(src)):
+            wb = np.ones(6) if weights is None else weights[b]
+            cs, cd = np.average(src[b], 0, wb), np.average(dst[b], 0, wb)
+            R_ref, _ = Rotation.align_vectors(dst[b] - cd, src[b] - cs, weights=wb)
+            np.testing.assert_allclose(T[b, :3, :3], R_ref.as_matrix(), atol=1e-8)
+            np.testing.assert_allclose(T[b, :3, 3], cd - R_ref.as_matrix() @ cs, atol=1e-8)
+            best = _cost(T[b, :3, :3], T[b, :3, 3], src[b], dst[b], wb)
+            for R in Rotation.random(200, random_state=b).as_matrix():
+                assert best <= _cost(R, cd - R @ cs, src[b], dst[b], wb) + 1e-9
+            for d in rng.normal(0, 0.02, (50, 3)):
+                R = Rotation.from_rotvec(d).as_matrix() @ T[b, :3, :3]
+                assert best <= _cost(R, cd - R @ cs, src[b], dst[b], wb) + 1e-9
 
 
 def _correspondences(rng, n=800, k=1, outlier_fraction=0.7, noise=0.005):
@@ -73,17 +96,25 @@ def test_ransac_is_deterministic_under_a_seed():
     np.testing.assert_array_equal(a.candidates, b.candidates)
 
 
-def test_ransac_prefers_the_mode_weights():
-    """With two candidate modes per query, half of them a consistent decoy, weights pick the truth."""
+def test_ransac_follows_the_mode_weights_where_they_alone_decide():
+    """Every query has two modes, one on the true pose and one on a decoy pose; both poses explain
+    every query equally well, so only the sampling weights can tell them apart: the heavy mode's
+    pose wins, and reversing the weights on the same data and seed reverses the answer."""
     rng = np.random.default_rng(4)
     n = 400
     pc = rng.uniform([-1.5, -1.0, 0.8], [1.5, 1.0, 4.0], (n, 3))
-    decoy = se3_exp([0.0, 0.0, 0.0, 0.0, 0.0, 0.5])
+    decoy = se3_exp([0.6, 0.3, -0.2, 0.1, -0.2, 0.8]) @ T_TRUE
     means = np.stack([pc @ T_TRUE[:3, :3].T + T_TRUE[:3, 3], pc @ decoy[:3, :3].T + decoy[:3, 3]], axis=1)
-    means[n // 2 :, 1] = rng.uniform(-3, 3, (n - n // 2, 3))  # the decoy explains only half
+    means += rng.normal(0, 0.003, means.shape)
     covs = np.broadcast_to(np.eye(3) * 0.02**2, (n, 2, 3, 3)).copy()
-    res = PreemptiveRansac().solve(pc, means, covs, np.ones((n, 2), bool), np.random.default_rng(0), mode_weights=np.tile([0.8, 0.2], (n, 1)))
-    assert translation_error_m(res.T_world_cam, T_TRUE) < 0.01
+    valid = np.ones((n, 2), bool)
+    assert translation_error_m(decoy, T_TRUE) > 0.5
+    for weights, expected in (([0.97, 0.03], T_TRUE), ([0.03, 0.97], decoy)):
+        res = PreemptiveRansac().solve(pc, means, covs, valid, np.random.default_rng(0),
+                                       mode_weights=np.tile(weights, (n, 1)))
+        assert res.success, res.reason
+        assert translation_error_m(res.T_world_cam, expected) < 0.01, weights
+        assert rotation_error_deg(res.T_world_cam, expected) < 0.5, weights
 
 
 def test_ransac_reports_failures_instead_of_raising():
