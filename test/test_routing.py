@@ -1,6 +1,5 @@
 """Routing inputs, networks, training (incl. DDP), checkpoints and query-time routing of the neural tree."""
 
-import hashlib
 import os
 import subprocess
 import sys
@@ -204,6 +203,24 @@ def test_tiny_tree_learns_the_synthetic_room(synthetic_map):
     assert out.inlier_mask.mean() > 0.8
 
 
+def test_tiny_tree_routes_views_it_was_not_trained_on(synthetic_map):
+    """Learning, not memorising: on the query trajectory of the changed room (views not among the
+    training frames), the static pixels' true leaf is among the top 4 for most of them (chance:
+    about 4 of the tree's leaves) and they are kept as inliers."""
+    md, tree, _, queries, _ = synthetic_map
+    router = NeuralRouter.load(md.path)
+    hits = []
+    for i, q in enumerate(queries):
+        out = router.route(q, n_queries=300, top_k=4, rng=np.random.default_rng(i))
+        gt = tree.labels(transform_points(q.T_world_cam, out.points_cam.astype(np.float64)))[:, -1]
+        static = ~q.changed_mask[out.pixels[:, 1], out.pixels[:, 0]]
+        has = (gt >= 0) & static
+        hits.append(np.mean((out.leaf_ids[has] == gt[has, None]).any(1)))
+        assert out.inlier_mask[static].mean() > 0.8
+    print("top-4 leaf accuracy on held-out views", hits)
+    assert len(tree.leaves) >= 32 and min(hits) > 0.45 and np.mean(hits) > 0.55, hits
+
+
 def test_outlier_class_rejects_the_wrong_node(synthetic_map):
     md, tree, frames, _, _ = synthetic_map
     router = NeuralRouter.load(md.path)
@@ -334,15 +351,20 @@ DDP_SCRIPT = textwrap.dedent("""
     from nr_reloc.geometry import transform_points
     from nr_reloc.mapdir import MapDirectory
     from nr_reloc.partition import SpacePartitionTree, TreeConfig
-    from nr_reloc.routing import RoutingNetworkConfig, load_checkpoint
+    from nr_reloc.routing import RoutingNetworkConfig
     from nr_reloc import training
     from nr_reloc.training import TrainingConfig, train_tree
+    # Run by torchrun (two ranks, a 64-sample batch: 32 per rank), or alone with one 32-sample
+    # batch: the data rank 0 gets under torchrun (same seeds, same initial weights), trained alone.
+    alone = sys.argv[1] == "alone"
+    rank = os.environ.get("RANK", "0")
+    tag = "alone" if alone else "rank" + rank
     torch.set_num_threads(1)
     frames = list(make_synthetic_scene(seed=2, n_map=6, n_query=1, width=96, height=72)[0])
     pts = np.concatenate([transform_points(f.T_world_cam, prepare_image(f, 2).points_cam[prepare_image(f, 2).valid])
                           for f in frames])
     tree = SpacePartitionTree.build(pts, TreeConfig(levels=3, branching=8))
-    md = MapDirectory({map_dir!r}, create=int(os.environ["RANK"]) == 0)
+    md = MapDirectory(sys.argv[2], create=alone or rank == "0")
     net = RoutingNetworkConfig(n_context=16, query_widths=(8,), context_widths=(8, 16), classifier_widths=(32,),
                                hyper_widths=(16,), min_context_points=2)
     seen = {{}}
@@ -352,90 +374,62 @@ DDP_SCRIPT = textwrap.dedent("""
         seen.setdefault("n", b.query.shape[0])
         return b
     training.sample_batch = spy
-    train_tree(frames, tree, md, net, TrainingConfig(frame_step=1, stride=2, batch_size=64, epochs=1,
+    nets = []
+    class Recorded(training.RoutingNetwork):  # keeps every level's network to read its final weights
+        def __init__(self, *a, **k):
+            super().__init__(*a, **k)
+            nets.append(self)
+    training.RoutingNetwork = Recorded
+    train_tree(frames, tree, md, net, TrainingConfig(frame_step=1, stride=2, batch_size=32 if alone else 64, epochs=1,
                steps_per_epoch=6), progress=False)
+    torch.save([{{k: v.detach().cpu() for k, v in n.state_dict().items()}} for n in nets],
+               os.path.join({out_dir!r}, tag + "_weights.pt"))
     # One file per rank: both ranks share torchrun's stdout, where lines can interleave.
-    with open(os.path.join({out_dir!r}, "rank" + os.environ["RANK"] + ".txt"), "w") as f:
-        f.write(" ".join(["RANK", os.environ["RANK"], "WORLD", os.environ["WORLD_SIZE"], "BATCH", str(seen["n"])]))
+    with open(os.path.join({out_dir!r}, tag + ".txt"), "w") as f:
+        f.write(" ".join(["RANK", rank, "WORLD", os.environ.get("WORLD_SIZE", "1"), "BATCH", str(seen["n"])]))
 """)
 
 
-def test_ddp_training_with_two_cpu_processes(tmp_path):
+def test_ddp_training_keeps_the_ranks_in_sync(tmp_path):
+    """Under torchrun the two ranks draw different samples yet end with the same weights (DDP averages
+    their gradients), and those weights differ from rank 0's samples trained alone: without the DDP wrap
+    each rank would train alone on its shard."""
     script = tmp_path / "ddp_train.py"
     map_dir = tmp_path / "ddp_map"
     MapDirectory(map_dir, create=True)
-    script.write_text(DDP_SCRIPT.format(root=str(ROOT), map_dir=str(map_dir), out_dir=str(tmp_path)))
+    script.write_text(DDP_SCRIPT.format(root=str(ROOT), out_dir=str(tmp_path)))
     env = dict(os.environ, OMP_NUM_THREADS="1", MASTER_ADDR="127.0.0.1")
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", str(script)]
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", str(script), "ddp",
+           str(map_dir)]
     try:
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=150, env=env, cwd=tmp_path)
+        alone_env = {k: v for k, v in env.items() if k not in ("RANK", "WORLD_SIZE", "LOCAL_RANK")}
+        solo = subprocess.run([sys.executable, str(script), "alone", str(tmp_path / "alone_map")], capture_output=True,
+                              text=True, timeout=150, env=alone_env, cwd=tmp_path)
     except subprocess.TimeoutExpired as e:
-        pytest.fail(f"torchrun did not finish in 150 s: {e.stdout} {e.stderr}")
+        pytest.fail(f"training did not finish in 150 s: {e.stdout} {e.stderr}")
     assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert solo.returncode == 0, solo.stdout + solo.stderr
     lines = [p.read_text().split() for p in sorted(tmp_path.glob("rank*.txt"))]
     assert sorted(l[1] for l in lines) == ["0", "1"] and all(l[3] == "2" for l in lines)
     assert all(l[5] == "32" for l in lines)  # the 64-sample batch is split between the two ranks
+    assert (tmp_path / "alone.txt").read_text().split()[5] == "32"
     md = MapDirectory(map_dir)
     assert md.section("routing")["levels"] == ["level_0.pt", "level_1.pt"]
     for name in md.section("routing")["levels"]:
         assert load_checkpoint(md.section_dir("routing") / name)["complete"]
 
-
-def test_ddp_ranks_end_with_identical_weights(tmp_path):
-    """Two ranks that see different samples still end with the same weights only because of DDP."""
-    import torch.multiprocessing as mp
-
-    ctx = mp.get_context("spawn")
-    q = ctx.Queue()
-    port = _free_port()
-    procs = [ctx.Process(target=_ddp_worker, args=(r, 2, port, str(tmp_path), q)) for r in range(2)]
-    for p in procs:
-        p.start()
-    for p in procs:
-        p.join(timeout=150)
-    alive = [p for p in procs if p.is_alive()]
-    for p in alive:
-        p.kill()
-    assert not alive, "DDP workers did not finish in 150 s"
-    assert all(p.exitcode == 0 for p in procs)
-    digests = sorted(q.get(timeout=5) for _ in range(2))
-    assert digests[0][1] == digests[1][1]
-
-
-def _free_port():
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _ddp_worker(rank, world, port, out_dir, q):
-    os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
-                      MASTER_PORT=str(port))
-    torch.set_num_threads(1)
-    sys.path.insert(0, str(ROOT))
-    from nr_reloc.training import DistributedContext
-    from torch.nn.parallel import DistributedDataParallel as DDP
-
-    ctx = DistributedContext.from_env("cpu")
-    torch.manual_seed(0)
-    net = RoutingNetwork(TINY_NET, 1, 8)
-    model = DDP(net)
-    opt = torch.optim.Adam(net.parameters(), 1e-2)
-    g = torch.Generator().manual_seed(100 + rank)  # different data on each rank
-    for _ in range(3):
-        q_, c = torch.rand(16, 3, generator=g), torch.rand(16, 24, 7, generator=g)
-        m = torch.ones(16, 24, dtype=torch.bool)
-        routes = torch.randint(0, 8, (16, 2), generator=g)
-        logits = model(q_, c, m, routes, torch.ones(16, 8, dtype=torch.bool))
-        loss = torch.nn.functional.cross_entropy(logits, torch.randint(0, 9, (16,), generator=g))
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    w = b"".join(p.detach().numpy().tobytes() for p in net.parameters())
-    q.put((rank, hashlib.sha1(w).hexdigest()))
-    ctx.close()
+    w0, w1, alone = (torch.load(tmp_path / f"{t}_weights.pt", weights_only=True) for t in ("rank0", "rank1", "alone"))
+    assert len(w0) == len(w1) == len(alone) == 2  # one network per routing level
+    for level, (a, b, s) in enumerate(zip(w0, w1, alone)):
+        for k in a:
+            torch.testing.assert_close(a[k], b[k], rtol=1e-6, atol=1e-7, msg=f"level {level} {k}: ranks differ")
+        ck = load_checkpoint(md.section_dir("routing") / f"level_{level}.pt")["model"]
+        for k in a:
+            assert torch.equal(ck[k], a[k]), f"level {level} {k}: checkpoint is not rank 0's network"
+        # Trained together they moved away from what rank 0's shard alone gives.
+        diff = max(float((a[k] - s[k]).abs().max()) for k in a if a[k].is_floating_point())
+        assert diff > 1e-4, f"level {level}: DDP weights equal rank 0 trained alone (max diff {diff})"
 
 
 # ---------------------------------------------------------------------- command line
