@@ -50,6 +50,29 @@ def test_slightly_non_orthonormal_initial_guesses_are_accepted(room, view):
 
 
 def test_refinement_keeps_the_candidate_whose_depth_agrees(room, view):
+    """Three candidates that all pass the acceptance test (every frame point within 5 cm of the model),
+    the correct one last: only the rendered-depth agreement tells them apart, and it picks the truth.
+    ICP is held still (no iterations) so the candidates reach the choice as given."""
+    T, frame = view
+    cfg = PoseRefinerConfig(n_candidates=3, dedupe_distance=0.01, o3d_max_distances=(0.004,), o3d_iterations=(0,),
+                            o3d_target_voxels=(0.015,))
+    refiner = PoseRefiner(room.points, room.normals, room.render_depth, cfg)
+    along_view, sideways = np.eye(4), np.eye(4)
+    along_view[2, 3], sideways[0, 3] = 0.04, 0.04  # camera frame: 4 cm along the optical axis / to the side
+    cands = np.stack([T @ along_view, T @ sideways, T])
+    res = refiner.refine(frame.depth, frame.intrinsics, cands)
+    assert res.success, res.reason
+    assert np.all(res.candidate_fitness >= cfg.min_fitness), res.candidate_fitness  # the fitness gate passes them all
+    assert res.refined_from[res.candidate_index] == 2, (res.refined_from, res.candidate_depth_error)
+    assert translation_error_m(res.T_world_cam, T) < 0.005
+    errs = res.candidate_depth_error
+    assert errs[res.candidate_index] + 0.005 < np.min(np.delete(errs, res.candidate_index))
+    # every candidate refined, the first also with the finest stage alone
+    assert res.refined_from.tolist() == [0, 0, 1, 2] and res.refined_fine_only.tolist() == [False, True, False, False]
+    assert res.refined.shape == (4, 4, 4)
+
+
+def test_refinement_refines_every_candidate_and_drops_those_that_fail_the_gate(room, view):
     T, frame = view
     refiner = PoseRefiner(room.points, room.normals, room.render_depth, PoseRefinerConfig(n_candidates=3))
     rng = np.random.default_rng(1)
@@ -58,7 +81,6 @@ def test_refinement_keeps_the_candidate_whose_depth_agrees(room, view):
     res = refiner.refine(frame.depth, frame.intrinsics, cands)
     assert res.success and res.refined_from[res.candidate_index] == 1
     assert translation_error_m(res.T_world_cam, T) < 0.01
-    # every candidate refined, the first also with the finest stage alone
     assert res.refined_from.tolist() == [0, 0, 1, 2] and res.refined_fine_only.tolist() == [False, True, False, False]
     assert res.refined.shape == (4, 4, 4) and np.isfinite(res.candidate_depth_error).any()
 
