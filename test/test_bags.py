@@ -264,7 +264,9 @@ def _bag_raw(bag, topic):
 
 
 def _replay_into_probe(tmp_path, probe_topics, replay_args, probe_args, timeout=60.0):
-    """Start a probe subscriber, then ``nr-reloc replay``; return the probe's JSON record."""
+    """Start a probe subscriber, then ``nr-reloc replay``; return the probe's JSON record and the replay
+    process, with ``running_when_probe_finished`` set; a replay still running then is stopped with
+    SIGINT (Ctrl-C), as a user would, and killed only if it does not stop within 10 s."""
     env = _ros_env()
     ready = tmp_path / "probe.ready"
     probe = subprocess.Popen(
@@ -284,8 +286,17 @@ def _replay_into_probe(tmp_path, probe_topics, replay_args, probe_args, timeout=
         )
         out, err = probe.communicate(timeout=timeout + 10)
         assert probe.returncode == 0, err
+        replay.running_when_probe_finished = replay.poll() is None
         return json.loads(out), replay
     finally:
+        if replay is not None and replay.poll() is None:
+            import signal
+
+            replay.send_signal(signal.SIGINT)
+            try:
+                replay.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                pass
         for p in (probe, replay):
             if p is not None and p.poll() is None:
                 p.kill()
@@ -325,7 +336,13 @@ def test_replay_loop_start_and_topic_filter(rio10_bag, tmp_path):
     # --start 0.09 s skips frames 0-2 (stamped 0, 1/30, 2/30 s); three passes of frames 3-5 follow.
     assert rec[COLOR_TOPIC]["stamps"][:9] == [t for t, _ in color[3:]] * 3
     assert rec[DEPTH_TOPIC]["count"] == 0
-    assert replay.poll() is None or replay.returncode != 0  # looping until stopped
+    # Three passes done and the replay still looping; Ctrl-C then stops it cleanly, with its summary.
+    assert replay.running_when_probe_finished
+    out, err = replay.communicate(timeout=10)
+    assert replay.returncode == 0, err
+    assert "Traceback" not in err
+    n_published = int(out.split("published ")[1].split()[0])
+    assert n_published >= 9 and "pass(es)" in out, out
 
 
 def test_replay_errors(tmp_path):

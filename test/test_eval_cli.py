@@ -72,10 +72,19 @@ def test_relocalize_cli_json(seq_and_map, capsys):
     assert len(lines) == 1
     d = json.loads(lines[0])
     assert d["frame_id"] == "frame-000009"
-    assert isinstance(d["success"], bool) and d["reason"]
+    assert d["success"] is True and d["reason"]
     assert "total" in d["timings_ms"]
-    if "q_wxyz" in d:
-        assert len(d["q_wxyz"]) == 4 and len(d["t"]) == 3 and "translation_error_m" in d
+    # The pose is printed, and it is the one the errors were computed from (the recorded pose of frame 9).
+    from nr_reloc.datasets.imageio import read_pose_matrix
+    from nr_reloc.geometry import pose_from_quat_trans, rotation_error_deg, translation_error_m
+
+    assert len(d["q_wxyz"]) == 4 and len(d["t"]) == 3 and len(d["position_std_m"]) == 3
+    assert abs(np.linalg.norm(d["q_wxyz"]) - 1.0) < 1e-6
+    T = pose_from_quat_trans(np.array(d["q_wxyz"]), np.array(d["t"]))
+    gt = read_pose_matrix(seq / "frame-000009.pose.txt")
+    assert d["translation_error_m"] == pytest.approx(translation_error_m(T, gt), abs=1e-6)
+    assert d["rotation_error_deg"] == pytest.approx(rotation_error_deg(T, gt), abs=1e-3)
+    assert d["translation_error_m"] < 0.05 and d["rotation_error_deg"] < 5.0
 
 
 def test_eval_cli_user_errors_are_one_line(seq_and_map, tmp_path, capsys):
