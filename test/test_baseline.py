@@ -127,10 +127,12 @@ def test_baseline_ransac_alone_is_coarse_but_close(room):
     for f in frames:
         r = base.relocalize(f)
         assert "refine" not in r.timings_ms
-        if r.success:
-            errs.append((translation_error_m(r.T_world_cam, f.T_world_cam), rotation_error_deg(r.T_world_cam, f.T_world_cam)))
-    # 5 cm voxels: the RANSAC pose is within a few voxels where it is right at all
-    assert sum(t < 0.2 and r < 10 for t, r in errs) >= 2, errs
+        assert r.success, (f.frame_id, r.reason)
+        errs.append((translation_error_m(r.T_world_cam, f.T_world_cam), rotation_error_deg(r.T_world_cam, f.T_world_cam)))
+    # 5 cm voxels: every RANSAC pose lands within about two voxels and a few degrees (measured:
+    # 1.7-10.4 cm, 0.7-3.1 deg), half of them within about one voxel
+    assert all(t < 0.15 and r < 5.0 for t, r in errs), errs
+    assert np.median([t for t, _ in errs]) < 0.07, errs
 
 
 def test_baseline_fails_cleanly_on_empty_depth_and_bad_input(room):

@@ -208,8 +208,19 @@ def test_random_jittered_streams_respect_the_invariants():
             assert m.tag.startswith(f"{pos}:")  # one message from each input, in input order
             assert id(m) not in seen
             seen.add(id(m))
-    # Jitter (10 ms peak to peak) stays within what an 8 ms slop can pair most of the time.
-    assert len(sets) > 0.5 * 200 * 0.9**3
+    # Messages of different periods are 23 ms or more apart, beyond the 8 ms slop: a set can only be
+    # one period's three messages, and every period whose three arrived within the slop can be paired
+    # (about 0.9**3 * 0.9 of the 200). The synchronizer must find nearly all of them.
+    by_k = {}
+    for i, stream in enumerate(streams):
+        for st, m in stream:
+            by_k.setdefault(int(m.tag.split(":")[1]), {})[i] = st
+    pairable = {k for k, d in by_k.items() if len(d) == 3 and max(d.values()) - min(d.values()) < slop * 1e9}
+    found = [int(s[0].tag.split(":")[1]) for s in sets]
+    assert all(int(m.tag.split(":")[1]) == k for s, k in zip(sets, found) for m in s)
+    assert set(found) <= pairable and 115 < len(pairable) < 150
+    print(f"{len(sets)} sets of {len(pairable)} pairable periods")
+    assert len(sets) >= 0.95 * len(pairable), (len(sets), len(pairable))
 
 
 def test_concurrent_adds_emit_each_set_once():
