@@ -24,7 +24,6 @@ from bench.common import MARKDOWN_MARKER, PROVENANCE_KEYS, BenchRun  # noqa: E40
 PENDING_RERUN = {
     "relocalization_7scenes": "bench/bench_relocalization.py",
     "gt_consistency_7scenes": "bench/bench_gt_consistency.py",
-    "neural_tree": "bench/bench_neural_tree.py",
     "node_latency_7scenes": "bench/bench_node.py",
 }
 
