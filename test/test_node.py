@@ -120,7 +120,7 @@ def call_while_publishing(probe: RosProbe, client, request, make_msgs, timeout: 
 
 
 def test_latest_frame_mailbox_keeps_only_the_newest_item():
-    from nr_reloc.node.reloc_node import LatestFrameMailbox
+    from nr_reloc.node.mailbox import LatestFrameMailbox
 
     box = LatestFrameMailbox()
     assert box.take(timeout=0.01) is None
@@ -188,7 +188,7 @@ def test_every_relocalizer_parameter_is_a_key_of_the_library_config():
 
     from rclpy.parameter import Parameter
 
-    from nr_reloc.node.reloc_node import RELOCALIZER_PARAMETERS
+    from nr_reloc.node.parameters import RELOCALIZER_PARAMETERS
 
     expected_type = {Parameter.Type.INTEGER: int, Parameter.Type.DOUBLE: float, Parameter.Type.BOOL: bool,
                      Parameter.Type.STRING: str}
@@ -208,7 +208,8 @@ def test_parameters_reach_the_relocalizer_config(tmp_path, map_stub):
     import rclpy
     from rclpy.parameter import Parameter
 
-    from nr_reloc.node.reloc_node import RelocNode, build_relocalizer_config
+    from nr_reloc.node.parameters import build_relocalizer_config
+    from nr_reloc.node.reloc_node import RelocNode
 
     cfg_file = tmp_path / "reloc.yaml"
     cfg_file.write_text("routing:\n  top_k: 2\n  n_queries: 111\nransac:\n  n_keep: 7\n")

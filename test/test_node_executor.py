@@ -11,7 +11,7 @@ rclpy = pytest.importorskip("rclpy", reason="rclpy is not importable here (ROS 2
 from rclpy.callback_groups import ReentrantCallbackGroup  # noqa: E402
 from rclpy.context import Context  # noqa: E402
 
-from nr_reloc.node.reloc_node import QueueAwareExecutor  # noqa: E402
+from nr_reloc.node.executor import QueueAwareExecutor  # noqa: E402
 
 
 @pytest.fixture

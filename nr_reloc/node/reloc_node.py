@@ -31,19 +31,14 @@ import sys
 import threading
 import time
 import traceback
-from dataclasses import dataclass, field
-from typing import Any, Callable, Protocol
+from typing import Callable
 
 import numpy as np
 import rclpy
 from geometry_msgs.msg import PoseWithCovarianceStamped, TransformStamped
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
-from rclpy.exceptions import ParameterUninitializedException
-from rclpy.executors import (ConditionReachedException, ExternalShutdownException, MultiThreadedExecutor,
-                             ShutdownException, TimeoutException)
+from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from std_srvs.srv import Trigger
@@ -52,6 +47,11 @@ from nr_reloc.datasets.frame import Frame
 from nr_reloc.errors import NrRelocError
 from nr_reloc.mapdir import MapDirectory
 from nr_reloc.node import conversions as conv
+from nr_reloc.node.executor import QueueAwareExecutor
+from nr_reloc.node.mailbox import Job, LatestFrameMailbox
+from nr_reloc.node.parameters import (FrameRelocalizer, NodeSettings, check_unknown_parameters, declare_parameters,
+                                      default_factory)
+from nr_reloc.node.requests import PendingRequest
 from nr_reloc.node.sync import ApproximateTimeSynchronizer
 from nr_reloc.result import RelocalizationResult
 from nr_reloc_msgs.msg import RelocalizationStatus
@@ -63,224 +63,7 @@ except ImportError:  # pragma: no cover - depends on the installation
     TransformBroadcaster = None
 
 NODE_NAME = "reloc_node"
-MODES = ("on_demand", "continuous")
-QOS_CHOICES = ("best_effort", "reliable")
 
-
-class NodeConfigError(NrRelocError, ValueError):
-    """A node parameter has a value the node cannot work with."""
-
-
-class FrameRelocalizer(Protocol):
-    """What the node needs from the solver (nr_reloc.pipeline.Relocalizer satisfies it)."""
-
-    def relocalize(self, frame: Frame, prior_T_world_cam: np.ndarray | None = None) -> RelocalizationResult: ...
-
-
-# ---------------------------------------------------------------------------------------------
-# parameters
-
-def _desc(text: str, *, int_range: tuple[int, int] | None = None, float_range: tuple[float, float] | None = None,
-          read_only: bool = True) -> ParameterDescriptor:
-    d = ParameterDescriptor(description=text, read_only=read_only)
-    if int_range is not None:
-        d.integer_range = [IntegerRange(from_value=int_range[0], to_value=int_range[1], step=1)]
-    if float_range is not None:
-        d.floating_point_range = [FloatingPointRange(from_value=float(float_range[0]), to_value=float(float_range[1]), step=0.0)]
-    return d
-
-
-# name -> (default, description, int range, float range)
-NODE_PARAMETERS: dict[str, tuple[Any, str, tuple | None, tuple | None]] = {
-    "map_dir": ("", "Map directory built by nr-reloc (scene, tree, routing, leaves). Required.", None, None),
-    "device": ("cpu", "Torch device for routing: 'cpu', 'cuda' or 'cuda:N'.", None, None),
-    "torch_threads": (1, "CPU threads of torch in the solver. The routing networks are small: one thread is as fast "
-                         "as two on an idle 2-core machine and many times faster when other work shares the cores.", (1, 256), None),
-    "relocalizer_config": ("", "Relocalizer YAML (config/relocalizer.yaml layout); empty = library defaults. "
-                               "The relocalizer.* parameters override single keys of it.", None, None),
-    "mode": ("on_demand", "on_demand: relocalize only when ~/relocalize or ~/trigger is called; "
-                          "continuous: relocalize the newest frame whenever the previous one is done.", None, None),
-    "map_frame": ("map", "frame_id of published poses and parent frame of the TF.", None, None),
-    "camera_frame": ("", "Camera (optical) frame of the clouds and TF child; empty = the colour image's frame_id.", None, None),
-    "qos": ("best_effort", "Input QoS: best_effort (sensor data profile) or reliable.", None, None),
-    "input_queue_depth": (5, "History depth of the input subscriptions.", (1, 100), None),
-    "sync_slop_s": (0.02, "Largest stamp difference between colour and depth (and camera_info) of one frame, seconds.", None, (0.0, 1.0)),
-    "sync_queue_size": (10, "Messages kept per input while waiting for a stamp match.", (1, 1000), None),
-    "sync_camera_info": (False, "Pair camera_info by stamp too (three-way); false = use the newest camera_info.", None, None),
-    "min_valid_depth_fraction": (0.05, "Reject frames with fewer valid depth pixels than this fraction.", None, (0.0, 1.0)),
-    "default_timeout_s": (5.0, "Service timeout when a request gives 0, seconds.", None, (0.01, 3600.0)),
-    "default_attempts": (5, "Frames tried per service request when the request gives 0.", (1, 10000), None),
-    "publish_clouds": (True, "Publish ~/inliers and ~/outliers point clouds.", None, None),
-    "publish_initialpose": (False, "Also publish accepted poses on /initialpose (nav2 / AMCL). The pose is the camera's.", None, None),
-    "broadcast_tf": (True, "Broadcast map_frame -> camera TF for accepted poses (needs tf2_ros; skipped without it).", None, None),
-    "tf_child_frame": ("", "Child frame of the TF; empty = camera frame. Use a separate name if the camera already has a TF parent.", None, None),
-    "status_rate_hz": (2.0, "Rate of ~/status messages (also sent after every processed frame); 0 = only after frames.", None, (0.0, 100.0)),
-    "warn_throttle_s": (5.0, "Shortest interval between two warnings for the same rejection reason, seconds.", None, (0.0, 3600.0)),
-}
-
-# Parameters rclpy itself may declare or read.
-_ROS_PARAMETERS = {"use_sim_time", "start_type_description_service"}
-
-# Single relocalizer settings exposed as typed ROS parameters without a default: unset ones keep
-# the value of relocalizer_config (or the library default). path -> (type, description, range)
-# The ROS name is ``relocalizer.<path in RelocalizerConfig>``, e.g. ``relocalizer.routing.n_queries``.
-_P = Parameter.Type
-RELOCALIZER_PARAMETERS: dict[str, tuple[_P, str, tuple | None]] = {
-    "routing.n_queries": (_P.INTEGER, "Query pixels sampled and routed per frame.", (3, 1_000_000)),
-    "routing.top_k": (_P.INTEGER, "Leaves kept per query (multi-leaf routing; 1 disables it).", (1, 64)),
-    "ransac.n_hypotheses": (_P.INTEGER, "Pose hypotheses of the preemptive RANSAC.", (1, 1_000_000)),
-    "ransac.n_keep": (_P.INTEGER, "Hypotheses kept after the first scoring round.", (1, 1_000_000)),
-    "ransac.inlier_threshold": (_P.DOUBLE, "RANSAC inlier distance, metres.", (1e-4, 10.0)),
-    "use_refinement": (_P.BOOL, "Refine RANSAC poses against the scene model (ICP + acceptance checks).", None),
-    "refine.backend": (_P.STRING, "Refinement backend: open3d (point-to-plane) or kiss (kiss-icp).", None),
-    "refine.min_fitness": (_P.DOUBLE, "Fraction of frame points the model must explain to accept a pose.", (0.0, 1.0)),
-    "refine.fitness_distance": (_P.DOUBLE, "A frame point is explained by the model within this distance, metres.", (1e-4, 10.0)),
-    "seed": (_P.INTEGER, "Seed of query sampling and RANSAC (the same frame gives the same result).", (0, 2**31 - 1)),
-}
-
-
-@dataclass
-class NodeSettings:
-    """Validated node parameters (see NODE_PARAMETERS for their meaning)."""
-
-    map_dir: str
-    device: str
-    torch_threads: int
-    relocalizer_config: str
-    mode: str
-    map_frame: str
-    camera_frame: str
-    qos: str
-    input_queue_depth: int
-    sync_slop_s: float
-    sync_queue_size: int
-    sync_camera_info: bool
-    min_valid_depth_fraction: float
-    default_timeout_s: float
-    default_attempts: int
-    publish_clouds: bool
-    publish_initialpose: bool
-    broadcast_tf: bool
-    tf_child_frame: str
-    status_rate_hz: float
-    warn_throttle_s: float
-    relocalizer_overrides: dict = field(default_factory=dict)
-
-    def validate(self) -> None:
-        if not self.map_dir:
-            raise NodeConfigError("parameter map_dir is not set (give the map directory built by nr-reloc)")
-        if self.mode not in MODES:
-            raise NodeConfigError(f"parameter mode is {self.mode!r}; expected one of {', '.join(MODES)}")
-        if self.qos not in QOS_CHOICES:
-            raise NodeConfigError(f"parameter qos is {self.qos!r}; expected one of {', '.join(QOS_CHOICES)}")
-        if not (self.device == "cpu" or self.device == "cuda" or (self.device.startswith("cuda:") and self.device[5:].isdigit())):
-            raise NodeConfigError(f"parameter device is {self.device!r}; expected 'cpu', 'cuda' or 'cuda:N'")
-        if not self.map_frame:
-            raise NodeConfigError("parameter map_frame must not be empty")
-
-
-def _set_nested(d: dict, path: tuple[str, ...], value: Any) -> None:
-    for key in path[:-1]:
-        d = d.setdefault(key, {})
-    d[path[-1]] = value
-
-
-def build_relocalizer_config(config_file: str, overrides: dict):
-    """RelocalizerConfig from a YAML file ("" = defaults) with nested ``overrides`` applied on top.
-
-    Raises:
-        ConfigError: unknown keys or invalid values (in the file or the overrides).
-    """
-    from nr_reloc.configtools import config_from_dict, config_to_dict
-    from nr_reloc.pipeline import RelocalizerConfig
-
-    config = RelocalizerConfig.from_yaml(config_file) if config_file else RelocalizerConfig()
-    if not overrides:
-        return config
-    merged = config_to_dict(config)
-
-    def merge(dst: dict, src: dict) -> None:
-        for k, v in src.items():
-            if isinstance(v, dict) and isinstance(dst.get(k), dict):
-                merge(dst[k], v)
-            else:
-                dst[k] = v
-
-    merge(merged, overrides)
-    return config_from_dict(RelocalizerConfig, merged, "reloc_node relocalizer.* parameters")
-
-
-def load_relocalizer(map_dir: str, config_file: str, overrides: dict, device: str) -> FrameRelocalizer:
-    """The real solver: ``Relocalizer.from_map_dir`` with the configured settings."""
-    from nr_reloc.pipeline import Relocalizer
-
-    return Relocalizer.from_map_dir(map_dir, config=build_relocalizer_config(config_file, overrides), device=device)
-
-
-def default_factory(settings: NodeSettings) -> FrameRelocalizer:
-    import torch
-
-    torch.set_num_threads(settings.torch_threads)
-    return load_relocalizer(settings.map_dir, settings.relocalizer_config, settings.relocalizer_overrides, settings.device)
-
-
-# ---------------------------------------------------------------------------------------------
-# worker plumbing
-
-class LatestFrameMailbox:
-    """One-slot hand-over from the subscription thread to the solver thread.
-
-    ``put`` replaces whatever is waiting (returning True when it did: that frame was dropped);
-    ``take`` blocks until an item arrives or the timeout passes.
-    """
-
-    def __init__(self) -> None:
-        self._cond = threading.Condition()
-        self._item: Any = None
-
-    def put(self, item: Any) -> bool:
-        with self._cond:
-            replaced = self._item is not None
-            self._item = item
-            self._cond.notify()
-            return replaced
-
-    def take(self, timeout: float) -> Any:
-        with self._cond:
-            if self._item is None:
-                self._cond.wait(timeout)
-            item, self._item = self._item, None
-            return item
-
-    def discard(self) -> bool:
-        with self._cond:
-            had = self._item is not None
-            self._item = None
-            return had
-
-
-@dataclass
-class _PendingRequest:
-    """One service call waiting for results from the next processed frames."""
-
-    deadline: float  # time.monotonic()
-    max_attempts: int
-    prior: np.ndarray | None
-    attempts: int = 0
-    result: RelocalizationResult | None = None
-    pose_msg: PoseWithCovarianceStamped | None = None
-    done: threading.Event = field(default_factory=threading.Event)
-
-
-@dataclass
-class _Job:
-    frame: Frame
-    stamp: Any  # builtin_interfaces/Time of the colour image
-    camera_frame: str
-
-
-# ---------------------------------------------------------------------------------------------
-# the node
 
 class RelocNode(Node):
     """The relocalization node; see the module docstring for topics, services and threading.
@@ -293,9 +76,9 @@ class RelocNode(Node):
 
     def __init__(self, relocalizer_factory: Callable[[NodeSettings], FrameRelocalizer] | None = None, **node_kwargs):
         super().__init__(NODE_NAME, **node_kwargs)
-        self.settings = self._read_parameters()
+        self.settings = declare_parameters(self)
         self.settings.validate()
-        self._check_unknown_parameters()
+        check_unknown_parameters(self)
         # Fail fast on a missing / incompatible map before the (slow) solver load.
         MapDirectory(self.settings.map_dir)
         factory = relocalizer_factory or default_factory
@@ -303,7 +86,7 @@ class RelocNode(Node):
 
         s = self.settings
         self._lock = threading.Lock()
-        self._requests: list[_PendingRequest] = []
+        self._requests: list[PendingRequest] = []
         self._mailbox = LatestFrameMailbox()
         self._stop = threading.Event()
         self._latest_info: CameraInfo | None = None
@@ -366,35 +149,6 @@ class RelocNode(Node):
             f"{self.resolve_service_name('~/relocalize')} and {self.resolve_service_name('~/trigger')}"
         )
 
-    # -- parameters ----------------------------------------------------------------------
-
-    def _read_parameters(self) -> NodeSettings:
-        values = {}
-        for name, (default, text, irange, frange) in NODE_PARAMETERS.items():
-            values[name] = self.declare_parameter(name, default, _desc(text, int_range=irange, float_range=frange)).value
-        overrides: dict = {}
-        for name, (ptype, text, rng) in RELOCALIZER_PARAMETERS.items():
-            full = f"relocalizer.{name}"
-            path = tuple(name.split("."))
-            kw = {}
-            if rng is not None:
-                kw = {"int_range": rng} if ptype == Parameter.Type.INTEGER else {"float_range": rng}
-            self.declare_parameter(full, ptype, _desc(text + " (unset = relocalizer_config / library default)", **kw))
-            try:
-                _set_nested(overrides, path, self.get_parameter(full).value)
-            except ParameterUninitializedException:
-                pass
-        return NodeSettings(**values, relocalizer_overrides=overrides)
-
-    def _check_unknown_parameters(self) -> None:
-        given = set(getattr(self, "_parameter_overrides", {}) or {})
-        declared = set(self._parameters)
-        unknown = sorted(n for n in given - declared if not n.startswith("qos_overrides.") and n not in _ROS_PARAMETERS)
-        if unknown:
-            raise NodeConfigError(
-                f"unknown parameter(s) {', '.join(unknown)}; known: {', '.join(sorted(declared - _ROS_PARAMETERS))}"
-            )
-
     # -- inputs --------------------------------------------------------------------------
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
@@ -416,7 +170,7 @@ class RelocNode(Node):
                 self.counters["ignored"] += 1
                 return
         cam_frame = s.camera_frame or color.header.frame_id or "camera"
-        if self._mailbox.put(_Job(frame, color.header.stamp, cam_frame)):
+        if self._mailbox.put(Job(frame, color.header.stamp, cam_frame)):
             with self._lock:
                 self.counters["dropped"] += 1
 
@@ -435,8 +189,8 @@ class RelocNode(Node):
 
     # -- services ------------------------------------------------------------------------
 
-    def _wait_for_result(self, timeout_s: float, max_attempts: int, prior: np.ndarray | None) -> _PendingRequest:
-        req = _PendingRequest(deadline=time.monotonic() + timeout_s, max_attempts=max_attempts, prior=prior)
+    def _wait_for_result(self, timeout_s: float, max_attempts: int, prior: np.ndarray | None) -> PendingRequest:
+        req = PendingRequest(deadline=time.monotonic() + timeout_s, max_attempts=max_attempts, prior=prior)
         with self._lock:
             self._requests.append(req)
             if self.settings.mode == "on_demand":
@@ -543,7 +297,7 @@ class RelocNode(Node):
                 self.get_logger().error(f"solver raised {type(e).__name__}: {e}\n{traceback.format_exc()}")
             return RelocalizationResult(success=False, reason=f"solver error {type(e).__name__}: {e}")
 
-    def _handle_result(self, job: _Job, result: RelocalizationResult, active: list[_PendingRequest]) -> None:
+    def _handle_result(self, job: Job, result: RelocalizationResult, active: list[PendingRequest]) -> None:
         s = self.settings
         pose_msg = None
         if result.success and result.T_world_cam is not None:
@@ -557,7 +311,7 @@ class RelocNode(Node):
                 self._initialpose_pub.publish(pose_msg)
             if self._tf is not None:
                 self._broadcast(pose_msg, job.camera_frame)
-        latency_ms = (self.get_clock().now().nanoseconds - _job_stamp_ns(job)) / 1e6
+        latency_ms = (self.get_clock().now().nanoseconds - job.stamp_ns()) / 1e6
         if s.publish_clouds:
             self._inlier_pub.publish(conv.points_to_cloud(result.inlier_points_cam, result.inlier_colors, job.stamp, job.camera_frame))
             self._outlier_pub.publish(conv.points_to_cloud(result.outlier_points_cam, result.outlier_colors, job.stamp, job.camera_frame))
@@ -632,41 +386,6 @@ class RelocNode(Node):
                 r.done.set()
         self._worker.join(timeout=5.0)
 
-
-def _job_stamp_ns(job: _Job) -> int:
-    return int(job.stamp.sec) * 1_000_000_000 + int(job.stamp.nanosec)
-
-
-class QueueAwareExecutor(MultiThreadedExecutor):
-    """MultiThreadedExecutor that never hands its thread pool a callback task already waiting there.
-
-    rclpy 7.1 (Jazzy) yields a task that sits in the pool's queue, not yet started, again on every
-    spin: the spin thread then loops without waiting, submits the task over and over, grows its
-    list of futures and holds the GIL most of the time (ros2/rclpy#1452, changed upstream in
-    ros2/rclpy#1547). Here it starved the solver thread: with 640x480 input at 30 Hz and a service
-    call waiting, a 0.4 s solve took 2-24 s. A task still queued is not resubmitted; the spin
-    thread sleeps a millisecond instead so the pool's workers get the GIL to start it.
-    """
-
-    def __init__(self, num_threads: int | None = None, *, context=None):
-        super().__init__(num_threads=num_threads, context=context)
-        self._queued: dict = {}  # rclpy Task -> concurrent.futures.Future of its latest submission
-
-    def _spin_once_impl(self, timeout_sec=None, wait_condition=lambda: False) -> None:
-        try:
-            handler, _, _ = self.wait_for_ready_callbacks(timeout_sec, None, wait_condition)
-        except (ExternalShutdownException, ShutdownException, TimeoutException, ConditionReachedException):
-            return
-        pending = self._queued.get(handler)
-        if pending is not None and not pending.done():
-            time.sleep(0.001)
-        else:
-            # A coroutine task that awaits is yielded again to resume it: submit it again then.
-            self._queued[handler] = self._executor.submit(handler)
-        for task in [t for t, f in self._queued.items() if f.done()]:
-            del self._queued[task]
-            if task.done():
-                task.result()  # raise any exception of the callback
 
 
 def run(args: list[str] | None = None, relocalizer_factory: Callable[[NodeSettings], FrameRelocalizer] | None = None) -> int:

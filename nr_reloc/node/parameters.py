@@ -1,0 +1,215 @@
+"""reloc_node's parameters: declarations with descriptions and ranges, their validation, and
+the settings dataclass the node works from (plus the solver built from those settings).
+
+Every parameter is declared with a default and a description; ``config/reloc_node.yaml``
+documents the same names. ``relocalizer.*`` parameters override single keys of the relocalizer
+configuration (``nr_reloc.pipeline.RelocalizerConfig``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.exceptions import ParameterUninitializedException
+from rclpy.parameter import Parameter
+
+from nr_reloc.datasets.frame import Frame
+from nr_reloc.errors import NrRelocError
+from nr_reloc.result import RelocalizationResult
+
+MODES = ("on_demand", "continuous")
+QOS_CHOICES = ("best_effort", "reliable")
+
+
+class NodeConfigError(NrRelocError, ValueError):
+    """A node parameter has a value the node cannot work with."""
+
+
+class FrameRelocalizer(Protocol):
+    """What the node needs from the solver (nr_reloc.pipeline.Relocalizer satisfies it)."""
+
+    def relocalize(self, frame: Frame, prior_T_world_cam: np.ndarray | None = None) -> RelocalizationResult: ...
+
+
+def _desc(text: str, *, int_range: tuple[int, int] | None = None, float_range: tuple[float, float] | None = None,
+          read_only: bool = True) -> ParameterDescriptor:
+    d = ParameterDescriptor(description=text, read_only=read_only)
+    if int_range is not None:
+        d.integer_range = [IntegerRange(from_value=int_range[0], to_value=int_range[1], step=1)]
+    if float_range is not None:
+        d.floating_point_range = [FloatingPointRange(from_value=float(float_range[0]), to_value=float(float_range[1]), step=0.0)]
+    return d
+
+
+# name -> (default, description, int range, float range)
+NODE_PARAMETERS: dict[str, tuple[Any, str, tuple | None, tuple | None]] = {
+    "map_dir": ("", "Map directory built by nr-reloc (scene, tree, routing, leaves). Required.", None, None),
+    "device": ("cpu", "Torch device for routing: 'cpu', 'cuda' or 'cuda:N'.", None, None),
+    "torch_threads": (1, "CPU threads of torch in the solver. The routing networks are small: one thread is as fast "
+                         "as two on an idle 2-core machine and many times faster when other work shares the cores.", (1, 256), None),
+    "relocalizer_config": ("", "Relocalizer YAML (config/relocalizer.yaml layout); empty = library defaults. "
+                               "The relocalizer.* parameters override single keys of it.", None, None),
+    "mode": ("on_demand", "on_demand: relocalize only when ~/relocalize or ~/trigger is called; "
+                          "continuous: relocalize the newest frame whenever the previous one is done.", None, None),
+    "map_frame": ("map", "frame_id of published poses and parent frame of the TF.", None, None),
+    "camera_frame": ("", "Camera (optical) frame of the clouds and TF child; empty = the colour image's frame_id.", None, None),
+    "qos": ("best_effort", "Input QoS: best_effort (sensor data profile) or reliable.", None, None),
+    "input_queue_depth": (5, "History depth of the input subscriptions.", (1, 100), None),
+    "sync_slop_s": (0.02, "Largest stamp difference between colour and depth (and camera_info) of one frame, seconds.", None, (0.0, 1.0)),
+    "sync_queue_size": (10, "Messages kept per input while waiting for a stamp match.", (1, 1000), None),
+    "sync_camera_info": (False, "Pair camera_info by stamp too (three-way); false = use the newest camera_info.", None, None),
+    "min_valid_depth_fraction": (0.05, "Reject frames with fewer valid depth pixels than this fraction.", None, (0.0, 1.0)),
+    "default_timeout_s": (5.0, "Service timeout when a request gives 0, seconds.", None, (0.01, 3600.0)),
+    "default_attempts": (5, "Frames tried per service request when the request gives 0.", (1, 10000), None),
+    "publish_clouds": (True, "Publish ~/inliers and ~/outliers point clouds.", None, None),
+    "publish_initialpose": (False, "Also publish accepted poses on /initialpose (nav2 / AMCL). The pose is the camera's.", None, None),
+    "broadcast_tf": (True, "Broadcast map_frame -> camera TF for accepted poses (needs tf2_ros; skipped without it).", None, None),
+    "tf_child_frame": ("", "Child frame of the TF; empty = camera frame. Use a separate name if the camera already has a TF parent.", None, None),
+    "status_rate_hz": (2.0, "Rate of ~/status messages (also sent after every processed frame); 0 = only after frames.", None, (0.0, 100.0)),
+    "warn_throttle_s": (5.0, "Shortest interval between two warnings for the same rejection reason, seconds.", None, (0.0, 3600.0)),
+}
+
+# Parameters rclpy itself may declare or read.
+ROS_PARAMETERS = {"use_sim_time", "start_type_description_service"}
+
+# Single relocalizer settings exposed as typed ROS parameters without a default: unset ones keep
+# the value of relocalizer_config (or the library default). path -> (type, description, range)
+# The ROS name is ``relocalizer.<path in RelocalizerConfig>``, e.g. ``relocalizer.routing.n_queries``.
+_P = Parameter.Type
+RELOCALIZER_PARAMETERS: dict[str, tuple[_P, str, tuple | None]] = {
+    "routing.n_queries": (_P.INTEGER, "Query pixels sampled and routed per frame.", (3, 1_000_000)),
+    "routing.top_k": (_P.INTEGER, "Leaves kept per query (multi-leaf routing; 1 disables it).", (1, 64)),
+    "ransac.n_hypotheses": (_P.INTEGER, "Pose hypotheses of the preemptive RANSAC.", (1, 1_000_000)),
+    "ransac.n_keep": (_P.INTEGER, "Hypotheses kept after the first scoring round.", (1, 1_000_000)),
+    "ransac.inlier_threshold": (_P.DOUBLE, "RANSAC inlier distance, metres.", (1e-4, 10.0)),
+    "use_refinement": (_P.BOOL, "Refine RANSAC poses against the scene model (ICP + acceptance checks).", None),
+    "refine.backend": (_P.STRING, "Refinement backend: open3d (point-to-plane) or kiss (kiss-icp).", None),
+    "refine.min_fitness": (_P.DOUBLE, "Fraction of frame points the model must explain to accept a pose.", (0.0, 1.0)),
+    "refine.fitness_distance": (_P.DOUBLE, "A frame point is explained by the model within this distance, metres.", (1e-4, 10.0)),
+    "seed": (_P.INTEGER, "Seed of query sampling and RANSAC (the same frame gives the same result).", (0, 2**31 - 1)),
+}
+
+
+@dataclass
+class NodeSettings:
+    """Validated node parameters (see NODE_PARAMETERS for their meaning)."""
+
+    map_dir: str
+    device: str
+    torch_threads: int
+    relocalizer_config: str
+    mode: str
+    map_frame: str
+    camera_frame: str
+    qos: str
+    input_queue_depth: int
+    sync_slop_s: float
+    sync_queue_size: int
+    sync_camera_info: bool
+    min_valid_depth_fraction: float
+    default_timeout_s: float
+    default_attempts: int
+    publish_clouds: bool
+    publish_initialpose: bool
+    broadcast_tf: bool
+    tf_child_frame: str
+    status_rate_hz: float
+    warn_throttle_s: float
+    relocalizer_overrides: dict = field(default_factory=dict)
+
+    def validate(self) -> None:
+        if not self.map_dir:
+            raise NodeConfigError("parameter map_dir is not set (give the map directory built by nr-reloc)")
+        if self.mode not in MODES:
+            raise NodeConfigError(f"parameter mode is {self.mode!r}; expected one of {', '.join(MODES)}")
+        if self.qos not in QOS_CHOICES:
+            raise NodeConfigError(f"parameter qos is {self.qos!r}; expected one of {', '.join(QOS_CHOICES)}")
+        if not (self.device == "cpu" or self.device == "cuda" or (self.device.startswith("cuda:") and self.device[5:].isdigit())):
+            raise NodeConfigError(f"parameter device is {self.device!r}; expected 'cpu', 'cuda' or 'cuda:N'")
+        if not self.map_frame:
+            raise NodeConfigError("parameter map_frame must not be empty")
+
+
+def _set_nested(d: dict, path: tuple[str, ...], value: Any) -> None:
+    for key in path[:-1]:
+        d = d.setdefault(key, {})
+    d[path[-1]] = value
+
+
+def build_relocalizer_config(config_file: str, overrides: dict):
+    """RelocalizerConfig from a YAML file ("" = defaults) with nested ``overrides`` applied on top.
+
+    Raises:
+        ConfigError: unknown keys or invalid values (in the file or the overrides).
+    """
+    from nr_reloc.configtools import config_from_dict, config_to_dict
+    from nr_reloc.pipeline import RelocalizerConfig
+
+    config = RelocalizerConfig.from_yaml(config_file) if config_file else RelocalizerConfig()
+    if not overrides:
+        return config
+    merged = config_to_dict(config)
+
+    def merge(dst: dict, src: dict) -> None:
+        for k, v in src.items():
+            if isinstance(v, dict) and isinstance(dst.get(k), dict):
+                merge(dst[k], v)
+            else:
+                dst[k] = v
+
+    merge(merged, overrides)
+    return config_from_dict(RelocalizerConfig, merged, "reloc_node relocalizer.* parameters")
+
+
+def load_relocalizer(map_dir: str, config_file: str, overrides: dict, device: str) -> FrameRelocalizer:
+    """The real solver: ``Relocalizer.from_map_dir`` with the configured settings."""
+    from nr_reloc.pipeline import Relocalizer
+
+    return Relocalizer.from_map_dir(map_dir, config=build_relocalizer_config(config_file, overrides), device=device)
+
+
+def default_factory(settings: NodeSettings) -> FrameRelocalizer:
+    import torch
+
+    torch.set_num_threads(settings.torch_threads)
+    return load_relocalizer(settings.map_dir, settings.relocalizer_config, settings.relocalizer_overrides, settings.device)
+
+
+
+def declare_parameters(node) -> NodeSettings:
+    """Declare every node and ``relocalizer.*`` parameter on ``node``; the settings they give.
+
+    Raises:
+        rclpy's InvalidParameterValueException / ParameterException for a value of the wrong
+        type or out of range (given by a params file or ``-p``).
+    """
+    values = {}
+    for name, (default, text, irange, frange) in NODE_PARAMETERS.items():
+        values[name] = node.declare_parameter(name, default, _desc(text, int_range=irange, float_range=frange)).value
+    overrides: dict = {}
+    for name, (ptype, text, rng) in RELOCALIZER_PARAMETERS.items():
+        full = f"relocalizer.{name}"
+        path = tuple(name.split("."))
+        kw = {}
+        if rng is not None:
+            kw = {"int_range": rng} if ptype == Parameter.Type.INTEGER else {"float_range": rng}
+        node.declare_parameter(full, ptype, _desc(text + " (unset = relocalizer_config / library default)", **kw))
+        try:
+            _set_nested(overrides, path, node.get_parameter(full).value)
+        except ParameterUninitializedException:
+            pass
+    return NodeSettings(**values, relocalizer_overrides=overrides)
+
+
+def check_unknown_parameters(node) -> None:
+    """Refuse parameters given to ``node`` (params file, ``-p``) that it does not declare."""
+    given = set(getattr(node, "_parameter_overrides", {}) or {})
+    declared = set(node._parameters)
+    unknown = sorted(n for n in given - declared if not n.startswith("qos_overrides.") and n not in ROS_PARAMETERS)
+    if unknown:
+        raise NodeConfigError(
+            f"unknown parameter(s) {', '.join(unknown)}; known: {', '.join(sorted(declared - ROS_PARAMETERS))}"
+        )
