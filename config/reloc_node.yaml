@@ -40,6 +40,19 @@ reloc_node:
     # Service defaults used when a request gives 0: timeout in seconds (0.01-3600) and frames tried (1-10000).
     default_timeout_s: 5.0
     default_attempts: 5
+    # A request's timeout above this is clamped to it (the answer says so), seconds (0.01-86400).
+    # A negative, NaN or infinite timeout, or a prior that is not a finite rigid pose in map_frame,
+    # is answered success=false with the reason.
+    max_request_timeout_s: 600.0
+    # Service requests waiting at once (1-256); every waiting request is answered from the same
+    # frames. One more is answered "busy" at once. Waiting requests run on a thread pool of their
+    # own, so they never hold the threads that deliver frames.
+    max_pending_requests: 16
+    # Largest image accepted, width x height (default 1280x720); larger frames are rejected as
+    # too_large before they are decoded. Frames narrower or lower than min_image_side pixels are
+    # rejected as too_small.
+    max_pixels: 921600
+    min_image_side: 16
     # Publish ~/inliers and ~/outliers (PointCloud2, camera frame, xyz + rgb) for every processed frame.
     publish_clouds: true
     # Also publish accepted poses on /initialpose (nav2 / AMCL). Note: it is the camera's pose.

@@ -9,8 +9,12 @@ RelocalizationResult with the reason; it never raises for bad luck or empty dept
 
 from __future__ import annotations
 
+import dataclasses
+import math
+import numbers
 import os
 import time
+import typing
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -78,6 +82,14 @@ class RelocalizerConfig:
     covariance_floor_deg: float = 0.5
     seed: int = 0
 
+    def __post_init__(self) -> None:
+        # Checked here, not where the values are used: a NaN floor or a negative seed otherwise
+        # passes every frame through the solver and fails (or prints NaN) only there.
+        _check_config_values(self)
+        for name in ("min_ransac_inliers", "covariance_floor_m", "covariance_floor_deg"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+
     @classmethod
     def from_dict(cls, data: dict[str, Any] | None, where: str = "relocalizer config") -> "RelocalizerConfig":
         """Build from a nested dict; unknown keys at any level raise ConfigError."""
@@ -89,6 +101,46 @@ class RelocalizerConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return config_to_dict(self)
+
+
+def _check_config_values(config: Any, prefix: str = "") -> None:
+    """Every value of a (nested) config dataclass has its declared type; numbers are finite and
+    seeds (fields named ``seed``) are >= 0.
+
+    Raises:
+        ValueError: naming the first offending key by its dotted path (e.g. ``refine.min_fitness``).
+    """
+    hints = typing.get_type_hints(type(config))
+    for f in dataclasses.fields(config):
+        name, value, kind = prefix + f.name, getattr(config, f.name), hints.get(f.name)
+        if isinstance(kind, type) and dataclasses.is_dataclass(kind):
+            _check_config_values(value, name + ".")
+            continue
+        if typing.get_origin(kind) is tuple:
+            args = [a for a in typing.get_args(kind) if a is not Ellipsis]
+            if not isinstance(value, (tuple, list)):
+                raise ValueError(f"{name} must be a list, got {value!r}")
+            for item in value:
+                _check_scalar(f"{name} item", item, args[0] if len(args) == 1 else None)
+            continue
+        _check_scalar(name, value, kind)
+
+
+def _check_scalar(name: str, value: Any, kind: Any) -> None:
+    if kind is bool and not isinstance(value, bool):
+        raise ValueError(f"{name} must be true or false, got {value!r}")
+    if kind is int:
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+            raise ValueError(f"{name} must be an integer, got {value!r}")
+        if name.split(".")[-1] == "seed" and value < 0:
+            raise ValueError(f"{name} must be >= 0, got {value}")
+    if kind is float:
+        if isinstance(value, bool) or not isinstance(value, numbers.Real):
+            raise ValueError(f"{name} must be a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ValueError(f"{name} must be a finite number, got {value}")
+    if kind is str and not isinstance(value, str):
+        raise ValueError(f"{name} must be a string, got {value!r}")
 
 
 class RouterLike(Protocol):

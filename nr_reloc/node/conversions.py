@@ -38,8 +38,11 @@ MISSING_CAMERA_INFO = "missing_camera_info"
 BAD_CAMERA_INFO = "bad_camera_info"
 DEPTH_NAN = "depth_nan"
 DEPTH_ALL_INVALID = "depth_all_invalid"
+TOO_LARGE = "too_large"
+TOO_SMALL = "too_small"
 
-REJECT_REASONS = (UNSUPPORTED_ENCODING, SIZE_MISMATCH, MISSING_CAMERA_INFO, BAD_CAMERA_INFO, DEPTH_NAN, DEPTH_ALL_INVALID)
+REJECT_REASONS = (UNSUPPORTED_ENCODING, SIZE_MISMATCH, MISSING_CAMERA_INFO, BAD_CAMERA_INFO, DEPTH_NAN, DEPTH_ALL_INVALID,
+                  TOO_LARGE, TOO_SMALL)
 """Every reason a frame can be rejected for, in the order the status message lists them."""
 
 COLOR_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8", "mono8")
@@ -258,14 +261,32 @@ def camera_info_from_intrinsics(intr: Intrinsics, stamp: Time | None = None, fra
     return msg
 
 
+def check_image_size(msg: Image, max_pixels: int | None = None, min_side: int = 1) -> None:
+    """Refuse an image by its header alone, before its buffer is decoded.
+
+    Raises:
+        FrameRejected: ``too_large`` when width x height exceeds ``max_pixels`` (None = no limit),
+            ``too_small`` when the width or height is below ``min_side`` pixels.
+    """
+    w, h = int(msg.width), int(msg.height)
+    if max_pixels is not None and w * h > max_pixels:
+        raise FrameRejected(TOO_LARGE, f"image is {w}x{h} = {w * h} pixels, more than max_pixels {max_pixels}")
+    if w < min_side or h < min_side:
+        raise FrameRejected(TOO_SMALL, f"image is {w}x{h}, smaller than min_image_side {min_side} pixels")
+
+
 def frame_from_messages(
-    color: Image, depth: Image, info: CameraInfo | None, min_valid_depth_fraction: float = 0.0
+    color: Image, depth: Image, info: CameraInfo | None, min_valid_depth_fraction: float = 0.0,
+    max_pixels: int | None = None, min_side: int = 1,
 ) -> Frame:
     """One nr_reloc Frame (no ground truth) from synchronized colour, depth and camera_info.
 
     ``frame_id`` is ``"<header.frame_id>@<sec>.<nanosec>"`` of the colour image and ``timestamp``
-    its stamp in seconds. Raises :class:`FrameRejected` for anything that does not fit.
+    its stamp in seconds. Both images are first checked against ``max_pixels`` / ``min_side``
+    (see :func:`check_image_size`). Raises :class:`FrameRejected` for anything that does not fit.
     """
+    check_image_size(color, max_pixels, min_side)
+    check_image_size(depth, max_pixels, min_side)
     intr = intrinsics_from_camera_info(info)
     rgb = color_from_image(color)
     d = depth_from_image(depth, min_valid_depth_fraction)

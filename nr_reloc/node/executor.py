@@ -1,8 +1,12 @@
-"""The node's executor (a fix of rclpy 7.1's MultiThreadedExecutor resubmitting queued tasks)."""
+"""The node's executor: rclpy 7.1's MultiThreadedExecutor without resubmitting queued tasks, and
+with thread pools of their own for chosen callback groups."""
 
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
+
+from rclpy.callback_groups import CallbackGroup
 
 from rclpy.executors import (ConditionReachedException, ExternalShutdownException, MultiThreadedExecutor,
                              ShutdownException, TimeoutException)
@@ -17,15 +21,32 @@ class QueueAwareExecutor(MultiThreadedExecutor):
     ros2/rclpy#1547). Here it starved the solver thread: with 640x480 input at 30 Hz and a service
     call waiting, a 0.4 s solve took 2-24 s. A task still queued is not resubmitted; the spin
     thread sleeps a millisecond instead so the pool's workers get the GIL to start it.
+
+    Callbacks of a group given to :meth:`dedicate` run on a pool of their own: the node's service
+    calls block their thread until a frame answers them, and on the shared pool ten waiting calls
+    took every thread, so no frame arrived to answer them (issue: 6 frames in 8 s at 10 Hz). An
+    ``async`` callback awaiting a future would not help here: rclpy 7.1 yields such a task again
+    on every spin, so waiting calls would keep the spin thread busy instead.
     """
 
     def __init__(self, num_threads: int | None = None, *, context=None):
         super().__init__(num_threads=num_threads, context=context)
         self._queued: dict = {}  # rclpy Task -> concurrent.futures.Future of its latest submission
+        self._dedicated: dict[CallbackGroup, ThreadPoolExecutor] = {}
+
+    def dedicate(self, group: CallbackGroup, num_threads: int, name: str = "dedicated") -> None:
+        """Run the callbacks of ``group`` on a pool of ``num_threads`` threads of their own."""
+        self._dedicated[group] = ThreadPoolExecutor(num_threads, thread_name_prefix=name)
+
+    def shutdown(self, timeout_sec: float | None = None) -> bool:
+        done = super().shutdown(timeout_sec)
+        for pool in self._dedicated.values():
+            pool.shutdown(wait=False, cancel_futures=True)
+        return done
 
     def _spin_once_impl(self, timeout_sec=None, wait_condition=lambda: False) -> None:
         try:
-            handler, _, _ = self.wait_for_ready_callbacks(timeout_sec, None, wait_condition)
+            handler, entity, _ = self.wait_for_ready_callbacks(timeout_sec, None, wait_condition)
         except (ExternalShutdownException, ShutdownException, TimeoutException, ConditionReachedException):
             return
         pending = self._queued.get(handler)
@@ -33,7 +54,9 @@ class QueueAwareExecutor(MultiThreadedExecutor):
             time.sleep(0.001)
         else:
             # A coroutine task that awaits is yielded again to resume it: submit it again then.
-            self._queued[handler] = self._executor.submit(handler)
+            group = getattr(entity, "callback_group", None)
+            pool = self._dedicated.get(group, self._executor) if group is not None else self._executor
+            self._queued[handler] = pool.submit(handler)
         for task in [t for t, f in self._queued.items() if f.done()]:
             del self._queued[task]
             if task.done():

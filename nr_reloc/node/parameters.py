@@ -64,6 +64,15 @@ NODE_PARAMETERS: dict[str, tuple[Any, str, tuple | None, tuple | None]] = {
     "min_valid_depth_fraction": (0.05, "Reject frames with fewer valid depth pixels than this fraction.", None, (0.0, 1.0)),
     "default_timeout_s": (5.0, "Service timeout when a request gives 0, seconds.", None, (0.01, 3600.0)),
     "default_attempts": (5, "Frames tried per service request when the request gives 0.", (1, 10000), None),
+    "max_request_timeout_s": (600.0, "Longest wait a service request may ask for; longer timeouts are clamped to it "
+                                     "(and the answer says so), seconds.", None, (0.01, 86400.0)),
+    "max_pending_requests": (16, "Service requests waiting at once (all are served from the same frames); "
+                                 "a request beyond it is answered 'busy' at once.", (1, 256), None),
+    "max_pixels": (1280 * 720, "Largest image (width x height) accepted; larger frames are rejected (too_large) "
+                               "before they are decoded. The default fits 1280x720 RGB-D.", (1, 100_000_000), None),
+    "min_image_side": (16, "Frames narrower or lower than this many pixels are rejected (too_small): too few "
+                           "pixels for query sampling, context features and the refinement's subsampled depth.",
+                       (1, 4096), None),
     "publish_clouds": (True, "Publish ~/inliers and ~/outliers point clouds.", None, None),
     "publish_initialpose": (False, "Also publish accepted poses on /initialpose (nav2 / AMCL). The pose is the camera's.", None, None),
     "broadcast_tf": (True, "Broadcast map_frame -> camera TF for accepted poses (needs tf2_ros; skipped without it).", None, None),
@@ -112,6 +121,10 @@ class NodeSettings:
     min_valid_depth_fraction: float
     default_timeout_s: float
     default_attempts: int
+    max_request_timeout_s: float
+    max_pending_requests: int
+    max_pixels: int
+    min_image_side: int
     publish_clouds: bool
     publish_initialpose: bool
     broadcast_tf: bool
@@ -131,6 +144,12 @@ class NodeSettings:
             raise NodeConfigError(f"parameter device is {self.device!r}; expected 'cpu', 'cuda' or 'cuda:N'")
         if not self.map_frame:
             raise NodeConfigError("parameter map_frame must not be empty")
+        if self.default_timeout_s > self.max_request_timeout_s:
+            raise NodeConfigError(f"parameter default_timeout_s ({self.default_timeout_s:g}) is above "
+                                  f"max_request_timeout_s ({self.max_request_timeout_s:g})")
+        if self.min_image_side ** 2 > self.max_pixels:
+            raise NodeConfigError(f"parameters min_image_side ({self.min_image_side}) and max_pixels ({self.max_pixels}) "
+                                  "leave no image size that is accepted")
 
 
 def _set_nested(d: dict, path: tuple[str, ...], value: Any) -> None:

@@ -17,16 +17,17 @@ Outputs (private names):
     ``/initialpose`` and the TF ``map_frame -> camera``.
 Services: ``~/relocalize`` (nr_reloc_msgs/srv/Relocalize), ``~/trigger`` (std_srvs/srv/Trigger).
 
-Threading: subscriptions run in one mutually exclusive callback group, services in a reentrant
-group (a request waits for its result without blocking frame delivery), all on a
-MultiThreadedExecutor. The solver runs on its own worker thread fed through a one-slot mailbox
-that always holds the newest accepted frame; a frame replaced before the worker took it is
-counted as dropped, so latency stays bounded when frames arrive faster than they are solved.
+Threading: subscriptions run in one mutually exclusive callback group on a small thread pool;
+services in a reentrant group on a pool of their own (:func:`make_executor`), so requests waiting
+for a result never hold a thread that delivers frames. At most ``max_pending_requests`` wait at
+once (all answered from the same frames); one more is answered "busy" at once. The solver runs
+on its own worker thread fed through a one-slot mailbox that always holds the newest accepted
+frame; a frame replaced before the worker took it is counted as dropped, so latency stays
+bounded when frames arrive faster than they are solved.
 """
 
 from __future__ import annotations
 
-import math
 import sys
 import threading
 import time
@@ -49,9 +50,10 @@ from nr_reloc.mapdir import MapDirectory
 from nr_reloc.node import conversions as conv
 from nr_reloc.node.executor import QueueAwareExecutor
 from nr_reloc.node.mailbox import Job, LatestFrameMailbox
-from nr_reloc.node.parameters import (FrameRelocalizer, NodeSettings, check_unknown_parameters, declare_parameters,
-                                      default_factory)
-from nr_reloc.node.requests import PendingRequest
+from nr_reloc.node.parameters import (FrameRelocalizer, NodeSettings, build_relocalizer_config, check_unknown_parameters,
+                                      declare_parameters, default_factory)
+from nr_reloc.node.requests import (PendingRequest, PendingRequests, RequestLimits, RequestPlan, RequestRefused,
+                                    busy_message, fill_relocalize_response, fill_trigger_response, plan_request)
 from nr_reloc.node.sync import ApproximateTimeSynchronizer
 from nr_reloc.result import RelocalizationResult
 from nr_reloc_msgs.msg import RelocalizationStatus
@@ -79,6 +81,8 @@ class RelocNode(Node):
         self.settings = declare_parameters(self)
         self.settings.validate()
         check_unknown_parameters(self)
+        # A relocalizer config with a bad value would fail every frame: refuse it at start-up.
+        build_relocalizer_config(self.settings.relocalizer_config, self.settings.relocalizer_overrides)
         # Fail fast on a missing / incompatible map before the (slow) solver load.
         MapDirectory(self.settings.map_dir)
         factory = relocalizer_factory or default_factory
@@ -86,7 +90,9 @@ class RelocNode(Node):
 
         s = self.settings
         self._lock = threading.Lock()
-        self._requests: list[PendingRequest] = []
+        self._requests = PendingRequests(s.max_pending_requests)
+        self._limits = RequestLimits(s.default_timeout_s, s.default_attempts, s.max_request_timeout_s,
+                                     s.max_pending_requests, s.map_frame)
         self._mailbox = LatestFrameMailbox()
         self._stop = threading.Event()
         self._latest_info: CameraInfo | None = None
@@ -100,7 +106,7 @@ class RelocNode(Node):
         self._last_latency_ms = 0.0
 
         self._input_group = MutuallyExclusiveCallbackGroup()
-        self._service_group = ReentrantCallbackGroup()
+        self.service_group = ReentrantCallbackGroup()
         self._timer_group = MutuallyExclusiveCallbackGroup()
 
         if s.qos == "best_effort":
@@ -134,8 +140,8 @@ class RelocNode(Node):
             else:
                 self.get_logger().info("tf2_ros is not importable here: the map -> camera TF is not broadcast")
 
-        self.create_service(Relocalize, "~/relocalize", self._on_relocalize, callback_group=self._service_group)
-        self.create_service(Trigger, "~/trigger", self._on_trigger, callback_group=self._service_group)
+        self.create_service(Relocalize, "~/relocalize", self._on_relocalize, callback_group=self.service_group)
+        self.create_service(Trigger, "~/trigger", self._on_trigger, callback_group=self.service_group)
         if s.status_rate_hz > 0:
             self.create_timer(1.0 / s.status_rate_hz, self.publish_status, callback_group=self._timer_group)
 
@@ -160,7 +166,8 @@ class RelocNode(Node):
             self.counters["received"] += 1
         try:
             frame = conv.frame_from_messages(color, depth, info if s.sync_camera_info else self._latest_info,
-                                             s.min_valid_depth_fraction)
+                                             s.min_valid_depth_fraction, max_pixels=s.max_pixels,
+                                             min_side=s.min_image_side)
         except conv.FrameRejected as e:
             self._reject(e)
             return
@@ -189,76 +196,44 @@ class RelocNode(Node):
 
     # -- services ------------------------------------------------------------------------
 
-    def _wait_for_result(self, timeout_s: float, max_attempts: int, prior: np.ndarray | None) -> PendingRequest:
-        req = PendingRequest(deadline=time.monotonic() + timeout_s, max_attempts=max_attempts, prior=prior)
+    def _wait_for_result(self, plan: RequestPlan) -> PendingRequest | None:
+        """Register a request and block its (service-pool) thread until it is answered; None = busy."""
         with self._lock:
-            self._requests.append(req)
+            req = self._requests.open(plan, time.monotonic())
+            if req is None:
+                return None
             if self.settings.mode == "on_demand":
                 self._state, self._state_message = RelocalizationStatus.RELOCALIZING, "relocalizing on request"
         self.publish_status()
-        req.done.wait(timeout_s)
+        req.done.wait(plan.timeout_s)
         with self._lock:
-            if req in self._requests:
-                self._requests.remove(req)
+            self._requests.close(req)
             if not self._requests and self.settings.mode == "on_demand":
                 self._mailbox.discard()
                 if req.result is None or not req.done.is_set():
                     self._state = RelocalizationStatus.FAILED
-                    self._state_message = f"request timed out after {timeout_s:.2f} s ({req.attempts} frames tried)"
+                    self._state_message = f"request timed out after {plan.timeout_s:.2f} s ({req.attempts} frames tried)"
         return req
 
     def _on_relocalize(self, request: Relocalize.Request, response: Relocalize.Response) -> Relocalize.Response:
-        s = self.settings
-        timeout = float(request.timeout_s) if request.timeout_s > 0 else s.default_timeout_s
-        attempts = int(request.max_attempts) if request.max_attempts > 0 else s.default_attempts
-        prior = None
-        if request.use_prior:
-            try:
-                prior = conv.pose_to_matrix(request.prior.pose.pose)
-            except ValueError as e:
-                response.success, response.message = False, f"invalid prior: {e}"
-                return response
-            if request.prior.header.frame_id and request.prior.header.frame_id != s.map_frame:
-                response.success = False
-                response.message = f"prior is in frame {request.prior.header.frame_id!r}, expected the map frame {s.map_frame!r}"
-                return response
-        if not math.isfinite(timeout):
-            response.success, response.message = False, f"invalid timeout {request.timeout_s}"
+        try:
+            plan = plan_request(request.timeout_s, request.max_attempts, request.use_prior, request.prior, self._limits)
+        except RequestRefused as e:
+            response.success, response.message = False, str(e)
             return response
-        req = self._wait_for_result(timeout, attempts, prior)
-        response.attempts = req.attempts
-        res = req.result
-        if res is not None:
-            t = res.timings_ms or {}
-            response.routing_ms = float(t.get("routing", 0.0))
-            response.ransac_ms = float(t.get("ransac", 0.0))
-            response.refine_ms = float(t.get("refine", 0.0))
-            response.total_ms = float(t.get("total", 0.0))
-            response.inlier_count = int(res.n_inliers)
-            response.inlier_ratio = float(res.inlier_ratio)
-        if res is not None and res.success and req.pose_msg is not None:
-            response.success, response.message, response.pose = True, "ok", req.pose_msg
-        elif not req.done.is_set():
-            last = f"; last attempt: {res.reason}" if res is not None else "; no usable frame arrived"
-            response.success = False
-            response.message = f"timed out after {timeout:.2f} s ({req.attempts} of {attempts} attempts){last}"
-        else:
-            response.success = False
-            response.message = f"failed after {req.attempts} attempts: {res.reason if res else 'no result'}"
-        return response
+        req = self._wait_for_result(plan)
+        if req is None:
+            response.success, response.message = False, busy_message(self._limits)
+            return response
+        return fill_relocalize_response(response, req, plan)
 
     def _on_trigger(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
-        req = self._wait_for_result(self.settings.default_timeout_s, self.settings.default_attempts, None)
-        res = req.result
-        if res is not None and res.success and req.pose_msg is not None:
-            p = req.pose_msg.pose.pose.position
-            response.success = True
-            response.message = f"ok: position ({p.x:.3f}, {p.y:.3f}, {p.z:.3f}) in {self.settings.map_frame}, {res.n_inliers} inliers"
-        else:
-            response.success = False
-            why = res.reason if res is not None else "no usable frame arrived"
-            response.message = f"failed after {req.attempts} attempts: {why}"
-        return response
+        plan = plan_request(0.0, 0, False, None, self._limits)
+        req = self._wait_for_result(plan)
+        if req is None:
+            response.success, response.message = False, busy_message(self._limits)
+            return response
+        return fill_trigger_response(response, req, self.settings.map_frame)
 
     # -- solver thread -------------------------------------------------------------------
 
@@ -270,7 +245,7 @@ class RelocNode(Node):
             with self._lock:
                 # Requests answered by the previous frame are finished even if their service
                 # thread has not yet woken up to remove them: never solve a frame for nobody.
-                active = [r for r in self._requests if not r.done.is_set()]
+                active = self._requests.active()
                 if self.settings.mode == "on_demand" and not active:
                     self.counters["ignored"] += 1
                     continue
@@ -324,15 +299,7 @@ class RelocNode(Node):
                 self._state, self._state_message = RelocalizationStatus.LOCALIZED, "ok"
             else:
                 self._state, self._state_message = RelocalizationStatus.FAILED, result.reason
-            for req in active:
-                if req.done.is_set():
-                    continue
-                req.attempts += 1
-                req.result = result
-                req.pose_msg = pose_msg
-                if pose_msg is not None or req.attempts >= req.max_attempts or time.monotonic() >= req.deadline:
-                    req.done.set()
-            self._requests = [r for r in self._requests if not r.done.is_set()]
+            self._requests.record(active, result, pose_msg, time.monotonic())
             if s.mode == "on_demand":
                 if self._requests:
                     self._state = RelocalizationStatus.RELOCALIZING
@@ -382,10 +349,22 @@ class RelocNode(Node):
         """Stop the solver thread and release waiting service calls."""
         self._stop.set()
         with self._lock:
-            for r in self._requests:
-                r.done.set()
+            self._requests.release_all()
         self._worker.join(timeout=5.0)
 
+
+
+def make_executor(node: RelocNode) -> QueueAwareExecutor:
+    """The executor the node runs on: inputs and timers on a small pool, service calls on their own.
+
+    Each waiting service call holds a thread of the service pool until a frame answers it; the
+    pool has one thread more than ``max_pending_requests``, so a call beyond the limit is still
+    answered "busy" at once, and no waiting call can take a thread that delivers frames.
+    """
+    executor = QueueAwareExecutor(num_threads=4)
+    executor.dedicate(node.service_group, node.settings.max_pending_requests + 1, name="reloc_services")
+    executor.add_node(node)
+    return executor
 
 
 def run(args: list[str] | None = None, relocalizer_factory: Callable[[NodeSettings], FrameRelocalizer] | None = None) -> int:
@@ -412,9 +391,7 @@ def run(args: list[str] | None = None, relocalizer_factory: Callable[[NodeSettin
         except Exception as e:  # e.g. a bad parameter type or range from the params file
             logger.fatal(f"cannot start: {type(e).__name__}: {e}")
             return 1
-        # Each waiting service call holds a thread; keep enough for inputs and timers besides.
-        executor = QueueAwareExecutor(num_threads=8)
-        executor.add_node(node)
+        executor = make_executor(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
