@@ -382,6 +382,15 @@ def malformed_scenario(r: Running, good_frames: list, max_error_m: float, timeou
     d = conv.array_to_image(np.zeros((120, 160), np.uint16), "16UC1", stamp=st)
     send(c, d)
     expected[conv.DEPTH_ALL_INVALID] += 1
+    # 6. Larger than max_pixels (the default: 1280x720) and smaller than min_image_side.
+    st = stamp()
+    send(conv.color_to_image(np.zeros((721, 1280, 3), np.uint8), "rgb8", stamp=st),
+         conv.depth_to_image(np.ones((721, 1280), np.float32), "16UC1", stamp=st))
+    expected[conv.TOO_LARGE] += 1
+    st = stamp()
+    send(conv.color_to_image(np.zeros((2, 2, 3), np.uint8), "rgb8", stamp=st),
+         conv.depth_to_image(np.ones((2, 2), np.float32), "16UC1", stamp=st))
+    expected[conv.TOO_SMALL] += 1
 
     n_bad = sum(expected.values())
     assert probe.wait_until(lambda: probe.statuses[-1].frames_rejected >= n_bad, 15), r.node.output()
