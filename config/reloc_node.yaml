@@ -2,9 +2,11 @@
 #   ros2 run nr_reloc reloc_node --ros-args --params-file config/reloc_node.yaml -p map_dir:=/path/to/map
 # Inputs (remap with -r): color/image, depth/image (registered to colour), color/camera_info.
 # Outputs: ~/pose, ~/inliers, ~/outliers, ~/status; services ~/relocalize, ~/trigger.
-# Every parameter is read once at start-up; an unknown name or a value out of range stops the
-# node with one error line and exit code 1.
-reloc_node:
+# An unknown name or a value out of range stops the node with one error line and exit code 1.
+# Marked [live]: changes while the node runs (ros2 param set /reloc_node mode continuous), checked
+# first (a bad value is refused with the reason); every other parameter is read-only after start-up.
+# `/**:` applies this file to the node under any name or namespace (launch remaps, namespaces).
+/**:
   ros__parameters:
     # Map directory built by nr-reloc (sections scene, tree, routing, leaves). Required: the node
     # exits at start-up with one error line when it is missing or of another format version.
@@ -19,7 +21,7 @@ reloc_node:
     # on_demand: idle until ~/relocalize or ~/trigger is called, then relocalize the next frames.
     # continuous: relocalize the newest frame whenever the previous one is done (stale frames are
     # dropped and counted, so latency stays bounded when frames arrive faster than they are solved).
-    mode: on_demand
+    mode: on_demand  # [live]
     # frame_id of the published poses and parent frame of the TF.
     map_frame: map
     # Camera (optical) frame of the point clouds and TF child; "" = the colour image's frame_id.
@@ -36,10 +38,10 @@ reloc_node:
     # true: pair camera_info by stamp too (three-way); false: use the newest camera_info received.
     sync_camera_info: false
     # Frames with fewer valid depth pixels than this fraction are rejected (0-1).
-    min_valid_depth_fraction: 0.05
+    min_valid_depth_fraction: 0.05  # [live]
     # Service defaults used when a request gives 0: timeout in seconds (0.01-3600) and frames tried (1-10000).
-    default_timeout_s: 5.0
-    default_attempts: 5
+    default_timeout_s: 5.0  # [live]
+    default_attempts: 5  # [live]
     # A request's timeout above this is clamped to it (the answer says so), seconds (0.01-86400).
     # A negative, NaN or infinite timeout, or a prior that is not a finite rigid pose in map_frame,
     # is answered success=false with the reason.
@@ -54,9 +56,9 @@ reloc_node:
     max_pixels: 921600
     min_image_side: 16
     # Publish ~/inliers and ~/outliers (PointCloud2, camera frame, xyz + rgb) for every processed frame.
-    publish_clouds: true
+    publish_clouds: true  # [live]
     # Also publish accepted poses on /initialpose (nav2 / AMCL). Note: it is the camera's pose.
-    publish_initialpose: false
+    publish_initialpose: false  # [live]
     # Broadcast map_frame -> camera TF for accepted poses. Needs tf2_ros (a full ROS install);
     # where it is not importable the node logs one line and carries on without TF.
     broadcast_tf: true
@@ -66,9 +68,12 @@ reloc_node:
     # ~/status rate in Hz (0-100); status is also published after every processed frame; 0 = only then.
     status_rate_hz: 2.0
     # Shortest interval between two warnings for the same frame rejection reason, seconds.
-    warn_throttle_s: 5.0
-    # Single relocalizer settings (names = keys of config/relocalizer.yaml). Left out, they keep
-    # the value of relocalizer_config, or the library default. Uncomment to override.
+    warn_throttle_s: 5.0  # [live]
+    # Single relocalizer settings (names = keys of config/relocalizer.yaml). Left out, they take
+    # the value of relocalizer_config, or the library default (so every parameter has a value and
+    # `ros2 param dump` round-trips). Live: routing.n_queries, routing.top_k,
+    # ransac.inlier_threshold, refine.min_fitness, refine.fitness_distance (applied between frames).
+    # Uncomment to override.
     # relocalizer:
     #   routing:
     #     n_queries: 1024          # query pixels sampled and routed per frame

@@ -142,7 +142,10 @@ def test_parameters_reach_the_relocalizer_config(tmp_path, map_stub):
     finally:
         rclpy.try_shutdown(context=ctx)
     s = captured["settings"]
-    assert s.relocalizer_overrides == {"routing": {"n_queries": 256}, "use_refinement": False}
+    # Every relocalizer.* parameter has a value: the given ones, else the file's, else the default.
+    assert s.relocalizer_overrides["routing"] == {"n_queries": 256, "top_k": 2}
+    assert s.relocalizer_overrides["use_refinement"] is False and s.relocalizer_overrides["ransac"]["n_keep"] == 7
+    assert s.relocalizer_overrides["seed"] == 0
     config = build_relocalizer_config(s.relocalizer_config, s.relocalizer_overrides)
     assert config.routing.n_queries == 256  # parameter beats the file
     assert config.routing.top_k == 2  # file value kept

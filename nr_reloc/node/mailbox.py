@@ -48,6 +48,7 @@ class Job:
     frame: Frame
     stamp: Any  # builtin_interfaces/Time of the colour image
     camera_frame: str
+    received_at: float = 0.0  # time.monotonic() when the synchronized frame reached the node, seconds
 
     def stamp_ns(self) -> int:
         return int(self.stamp.sec) * 1_000_000_000 + int(self.stamp.nanosec)

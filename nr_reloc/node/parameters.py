@@ -8,12 +8,12 @@ configuration (``nr_reloc.pipeline.RelocalizerConfig``).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
-from rclpy.exceptions import ParameterUninitializedException
 from rclpy.parameter import Parameter
 
 from nr_reloc.datasets.frame import Frame
@@ -81,12 +81,32 @@ NODE_PARAMETERS: dict[str, tuple[Any, str, tuple | None, tuple | None]] = {
     "warn_throttle_s": (5.0, "Shortest interval between two warnings for the same rejection reason, seconds.", None, (0.0, 3600.0)),
 }
 
+# Parameters fixed while the node runs, and why (shown in their descriptions); every other one
+# changes live through ``ros2 param set``, validated by :func:`refuse_live_change`.
+_LOADED = "the map and the solver are loaded with it at start-up"
+_INPUTS = "it shapes the input subscriptions and their synchronizer, created at start-up"
+_FRAMES = "consumers of the poses, clouds and TF rely on the frames staying the same while it runs"
+_LIMITS = "it sizes the service thread pool and the request limits at start-up"
+_SOLVER = "the solver's stages are built with it at start-up"
+READ_ONLY_BECAUSE: dict[str, str] = {
+    "map_dir": _LOADED, "device": _LOADED, "torch_threads": _LOADED, "relocalizer_config": _LOADED,
+    "qos": _INPUTS, "input_queue_depth": _INPUTS, "sync_slop_s": _INPUTS, "sync_queue_size": _INPUTS,
+    "sync_camera_info": _INPUTS, "max_pixels": _INPUTS, "min_image_side": _INPUTS,
+    "map_frame": _FRAMES, "camera_frame": _FRAMES, "broadcast_tf": _FRAMES, "tf_child_frame": _FRAMES,
+    "max_request_timeout_s": _LIMITS, "max_pending_requests": _LIMITS,
+    "status_rate_hz": "the status timer is created at start-up",
+    "relocalizer.ransac.n_hypotheses": _SOLVER, "relocalizer.ransac.n_keep": _SOLVER,
+    "relocalizer.use_refinement": _SOLVER, "relocalizer.refine.backend": _SOLVER, "relocalizer.seed": _SOLVER,
+}
+
 # Parameters rclpy itself may declare or read.
 ROS_PARAMETERS = {"use_sim_time", "start_type_description_service"}
 
-# Single relocalizer settings exposed as typed ROS parameters without a default: unset ones keep
-# the value of relocalizer_config (or the library default). path -> (type, description, range)
-# The ROS name is ``relocalizer.<path in RelocalizerConfig>``, e.g. ``relocalizer.routing.n_queries``.
+# Single relocalizer settings exposed as typed ROS parameters. Each is declared with the value of
+# relocalizer_config (or the library default) so that every parameter has a value (``ros2 param
+# dump`` fetches all or nothing); one given on the command line or in a params file wins.
+# path -> (type, description, range). The ROS name is ``relocalizer.<path in RelocalizerConfig>``,
+# e.g. ``relocalizer.routing.n_queries``.
 _P = Parameter.Type
 RELOCALIZER_PARAMETERS: dict[str, tuple[_P, str, tuple | None]] = {
     "routing.n_queries": (_P.INTEGER, "Query pixels sampled and routed per frame.", (3, 1_000_000)),
@@ -132,6 +152,7 @@ class NodeSettings:
     status_rate_hz: float
     warn_throttle_s: float
     relocalizer_overrides: dict = field(default_factory=dict)
+    """Nested {key: value} of every relocalizer.* parameter, applied on top of relocalizer_config."""
 
     def validate(self) -> None:
         if not self.map_dir:
@@ -198,16 +219,34 @@ def default_factory(settings: NodeSettings) -> FrameRelocalizer:
 
 
 
+def _described(name: str, text: str) -> str:
+    why = READ_ONLY_BECAUSE.get(name)
+    return f"{text} Read-only: {why}." if why else f"{text} Changes live (ros2 param set)."
+
+
+def _get_nested(d: dict, path: tuple[str, ...]) -> Any:
+    for key in path:
+        d = d[key]
+    return d
+
+
 def declare_parameters(node) -> NodeSettings:
-    """Declare every node and ``relocalizer.*`` parameter on ``node``; the settings they give.
+    """Declare every node and ``relocalizer.*`` parameter on ``node``, each with a value; the
+    settings they give.
 
     Raises:
         rclpy's InvalidParameterValueException / ParameterException for a value of the wrong
-        type or out of range (given by a params file or ``-p``).
+        type or out of range (given by a params file or ``-p``); ConfigError for a
+        relocalizer_config file that cannot be read or holds invalid values.
     """
+    from nr_reloc.configtools import config_to_dict
+
     values = {}
     for name, (default, text, irange, frange) in NODE_PARAMETERS.items():
-        values[name] = node.declare_parameter(name, default, _desc(text, int_range=irange, float_range=frange)).value
+        desc = _desc(_described(name, text), int_range=irange, float_range=frange, read_only=name in READ_ONLY_BECAUSE)
+        values[name] = node.declare_parameter(name, default, desc).value
+    base = config_to_dict(build_relocalizer_config(values["relocalizer_config"], {}))
+    cast = {Parameter.Type.INTEGER: int, Parameter.Type.DOUBLE: float, Parameter.Type.BOOL: bool, Parameter.Type.STRING: str}
     overrides: dict = {}
     for name, (ptype, text, rng) in RELOCALIZER_PARAMETERS.items():
         full = f"relocalizer.{name}"
@@ -215,12 +254,42 @@ def declare_parameters(node) -> NodeSettings:
         kw = {}
         if rng is not None:
             kw = {"int_range": rng} if ptype == Parameter.Type.INTEGER else {"float_range": rng}
-        node.declare_parameter(full, ptype, _desc(text + " (unset = relocalizer_config / library default)", **kw))
-        try:
-            _set_nested(overrides, path, node.get_parameter(full).value)
-        except ParameterUninitializedException:
-            pass
+        text = _described(full, text + " Default: the value in relocalizer_config, else the library's.")
+        default = cast[ptype](_get_nested(base, path))
+        value = node.declare_parameter(full, default, _desc(text, read_only=full in READ_ONLY_BECAUSE, **kw)).value
+        _set_nested(overrides, path, value)
     return NodeSettings(**values, relocalizer_overrides=overrides)
+
+
+def refuse_live_change(settings: NodeSettings, changes: dict[str, Any]) -> str | None:
+    """Why ``changes`` ({parameter name: new value}) cannot be applied to a running node, or None.
+
+    Ranges, types and read-only flags are checked by rclpy from the descriptors; this checks what
+    they cannot express (choices, relations between parameters, the relocalizer's own rules).
+    """
+    merged = {**{f.name: getattr(settings, f.name) for f in dataclasses.fields(settings)}, **changes}
+    if merged["mode"] not in MODES:
+        return f"mode {merged['mode']!r} is not one of {', '.join(MODES)}"
+    if merged["default_timeout_s"] > merged["max_request_timeout_s"]:
+        return (f"default_timeout_s {merged['default_timeout_s']:g} is above max_request_timeout_s "
+                f"{merged['max_request_timeout_s']:g}")
+    reloc = {k[len("relocalizer."):]: v for k, v in changes.items() if k.startswith("relocalizer.")}
+    if reloc:
+        try:
+            build_relocalizer_config(settings.relocalizer_config, apply_relocalizer_changes(settings.relocalizer_overrides, reloc))
+        except NrRelocError as e:
+            return str(e)
+    return None
+
+
+def apply_relocalizer_changes(overrides: dict, changes: dict[str, Any]) -> dict:
+    """A copy of the nested ``overrides`` with {dotted path: value} ``changes`` set."""
+    import copy
+
+    out = copy.deepcopy(overrides)
+    for path, value in changes.items():
+        _set_nested(out, tuple(path.split(".")), value)
+    return out
 
 
 def check_unknown_parameters(node) -> None:

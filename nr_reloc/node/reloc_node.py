@@ -28,6 +28,7 @@ bounded when frames arrive faster than they are solved.
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import threading
 import time
@@ -37,9 +38,12 @@ from typing import Callable
 import numpy as np
 import rclpy
 from geometry_msgs.msg import PoseWithCovarianceStamped, TransformStamped
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
+from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from std_srvs.srv import Trigger
@@ -50,8 +54,9 @@ from nr_reloc.mapdir import MapDirectory
 from nr_reloc.node import conversions as conv
 from nr_reloc.node.executor import QueueAwareExecutor
 from nr_reloc.node.mailbox import Job, LatestFrameMailbox
-from nr_reloc.node.parameters import (FrameRelocalizer, NodeSettings, build_relocalizer_config, check_unknown_parameters,
-                                      declare_parameters, default_factory)
+from nr_reloc.node.parameters import (NODE_PARAMETERS, READ_ONLY_BECAUSE, FrameRelocalizer, NodeSettings,
+                                      apply_relocalizer_changes, build_relocalizer_config, check_unknown_parameters,
+                                      declare_parameters, default_factory, refuse_live_change)
 from nr_reloc.node.requests import (PendingRequest, PendingRequests, RequestLimits, RequestPlan, RequestRefused,
                                     busy_message, fill_relocalize_response, fill_trigger_response, plan_request)
 from nr_reloc.node.sync import ApproximateTimeSynchronizer
@@ -91,8 +96,7 @@ class RelocNode(Node):
         s = self.settings
         self._lock = threading.Lock()
         self._requests = PendingRequests(s.max_pending_requests)
-        self._limits = RequestLimits(s.default_timeout_s, s.default_attempts, s.max_request_timeout_s,
-                                     s.max_pending_requests, s.map_frame)
+        self._config_changes: dict = {}  # relocalizer.* changes for the solver thread to apply between frames
         self._mailbox = LatestFrameMailbox()
         self._stop = threading.Event()
         self._latest_info: CameraInfo | None = None
@@ -123,7 +127,7 @@ class RelocNode(Node):
         else:
             self.create_subscription(CameraInfo, "color/camera_info", self._on_camera_info, in_qos, callback_group=self._input_group)
 
-        out_qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        out_qos = self._out_qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         self._pose_pub = self.create_publisher(PoseWithCovarianceStamped, "~/pose", out_qos)
         self._inlier_pub = self.create_publisher(PointCloud2, "~/inliers", QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE))
         self._outlier_pub = self.create_publisher(PointCloud2, "~/outliers", QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE))
@@ -142,8 +146,13 @@ class RelocNode(Node):
 
         self.create_service(Relocalize, "~/relocalize", self._on_relocalize, callback_group=self.service_group)
         self.create_service(Trigger, "~/trigger", self._on_trigger, callback_group=self.service_group)
+        # Timers on the steady clock: with use_sim_time and no /clock (yet) they keep running.
+        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         if s.status_rate_hz > 0:
-            self.create_timer(1.0 / s.status_rate_hz, self.publish_status, callback_group=self._timer_group)
+            self.create_timer(1.0 / s.status_rate_hz, self.publish_status, callback_group=self._timer_group,
+                              clock=self._steady)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.add_post_set_parameters_callback(self._after_set_parameters)
 
         self._worker = threading.Thread(target=self._worker_loop, name="reloc_solver", daemon=True)
         self._worker.start()
@@ -155,12 +164,63 @@ class RelocNode(Node):
             f"{self.resolve_service_name('~/relocalize')} and {self.resolve_service_name('~/trigger')}"
         )
 
+    @property
+    def _limits(self) -> RequestLimits:
+        s = self.settings
+        return RequestLimits(s.default_timeout_s, s.default_attempts, s.max_request_timeout_s, s.max_pending_requests,
+                             s.map_frame)
+
+    # -- live parameters -----------------------------------------------------------------
+
+    def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
+        changes = {p.name: p.value for p in params if p.name in NODE_PARAMETERS or p.name.startswith("relocalizer.")}
+        for name in changes:
+            if name in READ_ONLY_BECAUSE:
+                return SetParametersResult(successful=False, reason=f"{name} is read-only: {READ_ONLY_BECAUSE[name]}")
+        why = refuse_live_change(self.settings, changes)
+        return SetParametersResult(successful=why is None, reason=why or "")
+
+    def _after_set_parameters(self, params: list[Parameter]) -> None:
+        node_changes = {p.name: p.value for p in params if p.name in NODE_PARAMETERS}
+        reloc = {p.name[len("relocalizer."):]: p.value for p in params if p.name.startswith("relocalizer.")}
+        if not node_changes and not reloc:
+            return
+        with self._lock:
+            old = self.settings
+            self.settings = dataclasses.replace(
+                old, **node_changes, relocalizer_overrides=apply_relocalizer_changes(old.relocalizer_overrides, reloc))
+            self._config_changes.update(reloc)
+            if "mode" in node_changes and node_changes["mode"] != old.mode and not self._requests:
+                if node_changes["mode"] == "on_demand":
+                    self._mailbox.discard()
+                    self._state, self._state_message = RelocalizationStatus.IDLE, "waiting for a request"
+                else:
+                    self._state, self._state_message = RelocalizationStatus.IDLE, "waiting for frames"
+        for name, value in {**node_changes, **{f"relocalizer.{k}": v for k, v in reloc.items()}}.items():
+            self.get_logger().info(f"parameter {name} set to {value!r}")
+        self.publish_status()
+
+    def _apply_config_changes(self) -> None:
+        """Relocalizer settings changed live, set on the solver's config between two frames."""
+        with self._lock:
+            changes, self._config_changes = self._config_changes, {}
+        config = getattr(self.relocalizer, "config", None)
+        if config is None:  # a solver without a config (test doubles): nothing to set
+            return
+        for path, value in changes.items():
+            *parents, key = path.split(".")
+            target = config
+            for name in parents:
+                target = getattr(target, name)
+            setattr(target, key, value)
+
     # -- inputs --------------------------------------------------------------------------
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
         self._latest_info = msg
 
     def _on_synchronized(self, color: Image, depth: Image, info: CameraInfo | None = None) -> None:
+        received_at = time.monotonic()
         s = self.settings
         with self._lock:
             self.counters["received"] += 1
@@ -177,7 +237,7 @@ class RelocNode(Node):
                 self.counters["ignored"] += 1
                 return
         cam_frame = s.camera_frame or color.header.frame_id or "camera"
-        if self._mailbox.put(Job(frame, color.header.stamp, cam_frame)):
+        if self._mailbox.put(Job(frame, color.header.stamp, cam_frame, received_at)):
             with self._lock:
                 self.counters["dropped"] += 1
 
@@ -251,6 +311,8 @@ class RelocNode(Node):
                     continue
                 if self.settings.mode == "continuous":
                     self._state = RelocalizationStatus.RELOCALIZING
+            if self._config_changes:
+                self._apply_config_changes()
             prior = next((r.prior for r in active if r.prior is not None), None)
             result = self._solve(job.frame, prior)
             try:
@@ -282,11 +344,15 @@ class RelocNode(Node):
                 result = RelocalizationResult(success=False, reason=f"solver returned an unusable pose: {e}")
         if pose_msg is not None:
             self._pose_pub.publish(pose_msg)
-            if self._initialpose_pub is not None:
+            if s.publish_initialpose:
+                if self._initialpose_pub is None:  # switched on live
+                    self._initialpose_pub = self.create_publisher(PoseWithCovarianceStamped, "/initialpose", self._out_qos)
                 self._initialpose_pub.publish(pose_msg)
             if self._tf is not None:
                 self._broadcast(pose_msg, job.camera_frame)
-        latency_ms = (self.get_clock().now().nanoseconds - job.stamp_ns()) / 1e6
+        # Processing latency on the steady clock (frame receipt to publication): image stamps may
+        # come from a bag or another machine's clock, so their age says nothing about the node.
+        latency_ms = (time.monotonic() - job.received_at) * 1e3
         if s.publish_clouds:
             self._inlier_pub.publish(conv.points_to_cloud(result.inlier_points_cam, result.inlier_colors, job.stamp, job.camera_frame))
             self._outlier_pub.publish(conv.points_to_cloud(result.outlier_points_cam, result.outlier_colors, job.stamp, job.camera_frame))

@@ -15,7 +15,8 @@ uint32 inlier_count
 uint32 outlier_count
 # Fraction of the frame's valid points that agree with the map after refinement, 0..1.
 float32 fitness
-# Image stamp to result, milliseconds, of the last processed frame.
+# Processing latency of the last processed frame: its receipt by the node to the publication of
+# its result, steady clock, milliseconds.
 float32 latency_ms
 # Frames received, processed, dropped (stale or skipped) and rejected (bad input) since start.
 uint64 frames_received
