@@ -8,8 +8,12 @@
 # `/**:` applies this file to the node under any name or namespace (launch remaps, namespaces).
 /**:
   ros__parameters:
+    # Configure and activate at start-up (lifecycle node). false: stay unconfigured until a
+    # lifecycle manager (nav2 lifecycle_manager) or `ros2 lifecycle set` drives the transitions.
+    autostart: true
     # Map directory built by nr-reloc (sections scene, tree, routing, leaves). Required: the node
     # exits at start-up with one error line when it is missing or of another format version.
+    # Changes while unconfigured: deactivate, cleanup, set map_dir, configure, activate switches maps.
     map_dir: ""
     # Torch device for the routing networks: cpu, cuda or cuda:N.
     device: cpu

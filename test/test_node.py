@@ -137,6 +137,7 @@ def test_parameters_reach_the_relocalizer_config(tmp_path, map_stub):
             Parameter("relocalizer.routing.n_queries", value=256),
             Parameter("relocalizer.use_refinement", value=False),
         ])
+        node.trigger_configure()
         node.shutdown()
         node.destroy_node()
     finally:

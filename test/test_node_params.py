@@ -83,7 +83,8 @@ def test_read_only_parameters_say_why_and_live_ones_say_so(tmp_path, map_stub):
         node = RelocNode(lambda settings: _Dummy(), context=ctx)
         try:
             d = {p.name: node.describe_parameter(p.name) for p in node.get_parameters(node.list_parameters([], 0).names)}
-            assert d["map_dir"].read_only and "Read-only: the map and the solver are loaded" in d["map_dir"].description
+            assert d["torch_threads"].read_only and "Read-only: the map and the solver are loaded" in d["torch_threads"].description
+            assert not d["map_dir"].read_only and "only while the node is unconfigured" in d["map_dir"].description
             assert d["qos"].read_only and "Read-only:" in d["qos"].description
             for live in ("mode", "publish_clouds", "publish_initialpose", "warn_throttle_s", "relocalizer.routing.n_queries",
                          "relocalizer.routing.top_k", "relocalizer.ransac.inlier_threshold", "relocalizer.refine.min_fitness"):
@@ -120,7 +121,9 @@ def test_live_parameters_change_a_running_node_and_bad_values_are_refused(runnin
     [(ok, why)] = _set(probe, "reloc_node", mode="sometimes")
     assert not ok and "mode 'sometimes' is not one of on_demand, continuous" in why
     [(ok, why)] = _set(probe, "reloc_node", map_dir="/elsewhere")
-    assert not ok and "read-only" in why
+    assert not ok and "map_dir changes only while the node is unconfigured (it is active" in why
+    [(ok, why)] = _set(probe, "reloc_node", qos="reliable")
+    assert not ok and "read-only" in why  # rclpy refuses it from the descriptor; the reason is in its description
     [(ok, why)] = _set(probe, "reloc_node", relocalizer__refine__min_fitness=1.5)
     assert not ok  # out of the declared range 0..1
     [(ok, why)] = _set(probe, "reloc_node", default_timeout_s=1000.0)
@@ -183,6 +186,8 @@ def test_live_relocalizer_changes_reach_the_solver_config_between_frames(map_stu
     try:
         node = RelocNode(lambda settings: solver, context=ctx)
         try:
+            node.trigger_configure()
+            assert node.relocalizer is solver
             results = node.set_parameters([Parameter("relocalizer.routing.top_k", value=2),
                                            Parameter("relocalizer.ransac.inlier_threshold", value=0.1)])
             assert all(r.successful for r in results), results

@@ -46,6 +46,8 @@ def _desc(text: str, *, int_range: tuple[int, int] | None = None, float_range: t
 
 # name -> (default, description, int range, float range)
 NODE_PARAMETERS: dict[str, tuple[Any, str, tuple | None, tuple | None]] = {
+    "autostart": (True, "Configure and activate at start-up; false: stay unconfigured until a lifecycle manager or "
+                        "`ros2 lifecycle set` drives the transitions.", None, None),
     "map_dir": ("", "Map directory built by nr-reloc (scene, tree, routing, leaves). Required.", None, None),
     "device": ("cpu", "Torch device for routing: 'cpu', 'cuda' or 'cuda:N'.", None, None),
     "torch_threads": (1, "CPU threads of torch in the solver. The routing networks are small: one thread is as fast "
@@ -88,8 +90,11 @@ _INPUTS = "it shapes the input subscriptions and their synchronizer, created at 
 _FRAMES = "consumers of the poses, clouds and TF rely on the frames staying the same while it runs"
 _LIMITS = "it sizes the service thread pool and the request limits at start-up"
 _SOLVER = "the solver's stages are built with it at start-up"
+# Parameters that change only while the node is unconfigured (lifecycle cleanup, set, configure
+# switches maps without restarting the process).
+WHILE_UNCONFIGURED = {"map_dir", "device"}
 READ_ONLY_BECAUSE: dict[str, str] = {
-    "map_dir": _LOADED, "device": _LOADED, "torch_threads": _LOADED, "relocalizer_config": _LOADED,
+    "autostart": "it is read once, at start-up", "torch_threads": _LOADED, "relocalizer_config": _LOADED,
     "qos": _INPUTS, "input_queue_depth": _INPUTS, "sync_slop_s": _INPUTS, "sync_queue_size": _INPUTS,
     "sync_camera_info": _INPUTS, "max_pixels": _INPUTS, "min_image_side": _INPUTS,
     "map_frame": _FRAMES, "camera_frame": _FRAMES, "broadcast_tf": _FRAMES, "tf_child_frame": _FRAMES,
@@ -126,6 +131,7 @@ RELOCALIZER_PARAMETERS: dict[str, tuple[_P, str, tuple | None]] = {
 class NodeSettings:
     """Validated node parameters (see NODE_PARAMETERS for their meaning)."""
 
+    autostart: bool
     map_dir: str
     device: str
     torch_threads: int
@@ -220,6 +226,8 @@ def default_factory(settings: NodeSettings) -> FrameRelocalizer:
 
 
 def _described(name: str, text: str) -> str:
+    if name in WHILE_UNCONFIGURED:
+        return f"{text} Changes only while the node is unconfigured (lifecycle cleanup, set, configure)."
     why = READ_ONLY_BECAUSE.get(name)
     return f"{text} Read-only: {why}." if why else f"{text} Changes live (ros2 param set)."
 

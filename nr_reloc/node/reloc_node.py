@@ -42,7 +42,11 @@ from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException
-from rclpy.node import Node
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rclpy.publisher import Publisher
+from rclpy.service import Service
+from rclpy.task import Future
+from rclpy.timer import Timer
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
@@ -54,7 +58,7 @@ from nr_reloc.mapdir import MapDirectory
 from nr_reloc.node import conversions as conv
 from nr_reloc.node.executor import QueueAwareExecutor
 from nr_reloc.node.mailbox import Job, LatestFrameMailbox
-from nr_reloc.node.parameters import (NODE_PARAMETERS, READ_ONLY_BECAUSE, FrameRelocalizer, NodeSettings,
+from nr_reloc.node.parameters import (NODE_PARAMETERS, READ_ONLY_BECAUSE, WHILE_UNCONFIGURED, FrameRelocalizer, NodeSettings,
                                       apply_relocalizer_changes, build_relocalizer_config, check_unknown_parameters,
                                       declare_parameters, default_factory, refuse_live_change)
 from nr_reloc.node.requests import (PendingRequest, PendingRequests, RequestLimits, RequestPlan, RequestRefused,
@@ -72,7 +76,7 @@ except ImportError:  # pragma: no cover - depends on the installation
 NODE_NAME = "reloc_node"
 
 
-class RelocNode(Node):
+class RelocNode(LifecycleNode):
     """The relocalization node; see the module docstring for topics, services and threading.
 
     Args:
@@ -86,12 +90,11 @@ class RelocNode(Node):
         self.settings = declare_parameters(self)
         self.settings.validate()
         check_unknown_parameters(self)
-        # A relocalizer config with a bad value would fail every frame: refuse it at start-up.
-        build_relocalizer_config(self.settings.relocalizer_config, self.settings.relocalizer_overrides)
-        # Fail fast on a missing / incompatible map before the (slow) solver load.
-        MapDirectory(self.settings.map_dir)
-        factory = relocalizer_factory or default_factory
-        self.relocalizer = factory(self.settings)
+        self._factory = relocalizer_factory or default_factory
+        self.relocalizer: FrameRelocalizer | None = None
+        self.configure_error = ""  # why the last configure failed (run() prints it at autostart)
+        self.quiet_configure = False  # run() reports an autostart failure itself, as one fatal line
+        self.finalized = Future()  # done after the shutdown transition: run() then exits
 
         s = self.settings
         self._lock = threading.Lock()
@@ -99,12 +102,14 @@ class RelocNode(Node):
         self._config_changes: dict = {}  # relocalizer.* changes for the solver thread to apply between frames
         self._mailbox = LatestFrameMailbox()
         self._stop = threading.Event()
+        self._worker: threading.Thread | None = None
+        self._active = False
         self._latest_info: CameraInfo | None = None
         self._last_warn: dict[str, float] = {}
         self.counters = {"received": 0, "processed": 0, "dropped": 0, "rejected": 0, "ignored": 0}
         self.reject_counts: dict[str, int] = {r: 0 for r in conv.REJECT_REASONS}
         self._state = RelocalizationStatus.IDLE
-        self._state_message = "waiting for a request" if s.mode == "on_demand" else "waiting for frames"
+        self._state_message = "unconfigured"
         self._last_result: RelocalizationResult | None = None
         self._last_pose_msg: PoseWithCovarianceStamped | None = None
         self._last_latency_ms = 0.0
@@ -112,7 +117,77 @@ class RelocNode(Node):
         self._input_group = MutuallyExclusiveCallbackGroup()
         self.service_group = ReentrantCallbackGroup()
         self._timer_group = MutuallyExclusiveCallbackGroup()
+        # Timers on the steady clock: with use_sim_time and no /clock (yet) they keep running.
+        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._status_pub = None
+        self._configured: list = []  # publishers and services made by configure, destroyed by cleanup
+        self._activated: list = []  # subscriptions and timers made by activate, destroyed by deactivate
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.add_post_set_parameters_callback(self._after_set_parameters)
 
+    # -- lifecycle -----------------------------------------------------------------------
+
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Load and validate the relocalizer config and the map, create publishers and services."""
+        try:
+            self._configure()
+        except Exception as e:  # the node stays unconfigured and says why
+            if isinstance(e, NrRelocError):
+                self.configure_error = str(e)
+            elif isinstance(e, ImportError):
+                self.configure_error = f"the relocalizer is not available ({e})"
+            else:
+                self.configure_error = f"{type(e).__name__}: {e}"
+            self._destroy(self._configured)
+            self.relocalizer = None
+            if not self.quiet_configure:
+                self.get_logger().error(f"configure failed: {self.configure_error}")
+            return TransitionCallbackReturn.FAILURE
+        self.configure_error = ""
+        return TransitionCallbackReturn.SUCCESS
+
+    def _configure(self) -> None:
+        s = self.settings
+        # A relocalizer config with a bad value would fail every frame: refuse it here.
+        build_relocalizer_config(s.relocalizer_config, s.relocalizer_overrides)
+        # Fail fast on a missing / incompatible map before the (slow) solver load.
+        MapDirectory(s.map_dir)
+        self.relocalizer = self._factory(s)
+
+        out_qos = self._out_qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        cloud_qos = QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE)
+        self._pose_pub = self.create_publisher(PoseWithCovarianceStamped, "~/pose", out_qos)
+        self._inlier_pub = self.create_publisher(PointCloud2, "~/inliers", cloud_qos)
+        self._outlier_pub = self.create_publisher(PointCloud2, "~/outliers", cloud_qos)
+        self._status_pub = self.create_publisher(
+            RelocalizationStatus, "~/status",
+            QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        self._initialpose_pub = (
+            self.create_publisher(PoseWithCovarianceStamped, "/initialpose", out_qos) if s.publish_initialpose else None
+        )
+        self._configured = [self._pose_pub, self._inlier_pub, self._outlier_pub, self._status_pub]
+        if self._initialpose_pub is not None:
+            self._configured.append(self._initialpose_pub)
+        self._tf = None
+        if s.broadcast_tf:
+            if TransformBroadcaster is not None:
+                self._tf = TransformBroadcaster(self)
+            else:
+                self.get_logger().info("tf2_ros is not importable here: the map -> camera TF is not broadcast")
+        self._configured += [
+            self.create_service(Relocalize, "~/relocalize", self._on_relocalize, callback_group=self.service_group),
+            self.create_service(Trigger, "~/trigger", self._on_trigger, callback_group=self.service_group),
+        ]
+        self._stop = threading.Event()
+        self._worker = threading.Thread(target=self._worker_loop, args=(self._stop,), name="reloc_solver", daemon=True)
+        self._worker.start()
+        with self._lock:
+            self._state, self._state_message = RelocalizationStatus.IDLE, "inactive"
+        self.publish_status()
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Start the input subscriptions and the status timer: frames are processed from now on."""
+        s = self.settings
         if s.qos == "best_effort":
             in_qos = QoSProfile(depth=s.input_queue_depth, reliability=ReliabilityPolicy.BEST_EFFORT,
                                 history=qos_profile_sensor_data.history, durability=qos_profile_sensor_data.durability)
@@ -120,49 +195,78 @@ class RelocNode(Node):
             in_qos = QoSProfile(depth=s.input_queue_depth, reliability=ReliabilityPolicy.RELIABLE)
         n_inputs = 3 if s.sync_camera_info else 2
         self._sync = ApproximateTimeSynchronizer(n_inputs, s.sync_queue_size, s.sync_slop_s, callback=self._on_synchronized)
-        self.create_subscription(Image, "color/image", lambda m: self._sync.add(m, 0), in_qos, callback_group=self._input_group)
-        self.create_subscription(Image, "depth/image", lambda m: self._sync.add(m, 1), in_qos, callback_group=self._input_group)
+        group = self._input_group
+        self._activated = [
+            self.create_subscription(Image, "color/image", lambda m: self._sync.add(m, 0), in_qos, callback_group=group),
+            self.create_subscription(Image, "depth/image", lambda m: self._sync.add(m, 1), in_qos, callback_group=group),
+        ]
         if s.sync_camera_info:
-            self.create_subscription(CameraInfo, "color/camera_info", lambda m: self._sync.add(m, 2), in_qos, callback_group=self._input_group)
+            info_cb = lambda m: self._sync.add(m, 2)  # noqa: E731
         else:
-            self.create_subscription(CameraInfo, "color/camera_info", self._on_camera_info, in_qos, callback_group=self._input_group)
-
-        out_qos = self._out_qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-        self._pose_pub = self.create_publisher(PoseWithCovarianceStamped, "~/pose", out_qos)
-        self._inlier_pub = self.create_publisher(PointCloud2, "~/inliers", QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE))
-        self._outlier_pub = self.create_publisher(PointCloud2, "~/outliers", QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE))
-        self._status_pub = self.create_publisher(
-            RelocalizationStatus, "~/status",
-            QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL))
-        self._initialpose_pub = (
-            self.create_publisher(PoseWithCovarianceStamped, "/initialpose", out_qos) if s.publish_initialpose else None
-        )
-        self._tf = None
-        if s.broadcast_tf:
-            if TransformBroadcaster is not None:
-                self._tf = TransformBroadcaster(self)
-            else:
-                self.get_logger().info("tf2_ros is not importable here: the map -> camera TF is not broadcast")
-
-        self.create_service(Relocalize, "~/relocalize", self._on_relocalize, callback_group=self.service_group)
-        self.create_service(Trigger, "~/trigger", self._on_trigger, callback_group=self.service_group)
-        # Timers on the steady clock: with use_sim_time and no /clock (yet) they keep running.
-        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
+            info_cb = self._on_camera_info
+        self._activated.append(self.create_subscription(CameraInfo, "color/camera_info", info_cb, in_qos, callback_group=group))
         if s.status_rate_hz > 0:
-            self.create_timer(1.0 / s.status_rate_hz, self.publish_status, callback_group=self._timer_group,
-                              clock=self._steady)
-        self.add_on_set_parameters_callback(self._on_set_parameters)
-        self.add_post_set_parameters_callback(self._after_set_parameters)
-
-        self._worker = threading.Thread(target=self._worker_loop, name="reloc_solver", daemon=True)
-        self._worker.start()
+            self._activated.append(self.create_timer(1.0 / s.status_rate_hz, self.publish_status,
+                                                     callback_group=self._timer_group, clock=self._steady))
+        with self._lock:
+            self._active = True
+            self._state = RelocalizationStatus.IDLE
+            self._state_message = "waiting for a request" if s.mode == "on_demand" else "waiting for frames"
         self.publish_status()
         self.get_logger().info(
-            f"ready: map {s.map_dir}, mode {s.mode}, device {s.device}, inputs "
+            f"active: map {s.map_dir}, mode {s.mode}, device {s.device}, inputs "
             f"{self.resolve_topic_name('color/image')} + {self.resolve_topic_name('depth/image')} + "
             f"{self.resolve_topic_name('color/camera_info')} ({s.qos}), services "
             f"{self.resolve_service_name('~/relocalize')} and {self.resolve_service_name('~/trigger')}"
         )
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Stop processing: inputs and timers go, waiting requests are answered "inactive"."""
+        self._deactivate()
+        return TransitionCallbackReturn.SUCCESS
+
+    def _deactivate(self) -> None:
+        with self._lock:
+            self._active = False
+            self._requests.release_all("inactive: the node was deactivated")
+            self._mailbox.discard()
+            self._state, self._state_message = RelocalizationStatus.IDLE, "inactive"
+        self._destroy(self._activated)
+        self.publish_status()
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Free the map and the solver; publishers and services go."""
+        self._cleanup()
+        return TransitionCallbackReturn.SUCCESS
+
+    def _cleanup(self) -> None:
+        self.shutdown()
+        self._destroy(self._configured)
+        self._status_pub = None
+        self.relocalizer = None
+        with self._lock:
+            self._state, self._state_message = RelocalizationStatus.IDLE, "unconfigured"
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        if self._active:
+            self._deactivate()
+        if self._status_pub is not None:
+            self._cleanup()
+        self.finalized.set_result(True)
+        return TransitionCallbackReturn.SUCCESS
+
+    def _destroy(self, entities: list) -> None:
+        for e in entities:
+            if isinstance(e, Timer):
+                self.destroy_timer(e)
+            elif isinstance(e, Service):
+                self.destroy_service(e)
+            elif isinstance(e, Publisher):
+                self.destroy_publisher(e)
+            else:
+                self.destroy_subscription(e)
+        entities.clear()
 
     @property
     def _limits(self) -> RequestLimits:
@@ -177,6 +281,10 @@ class RelocNode(Node):
         for name in changes:
             if name in READ_ONLY_BECAUSE:
                 return SetParametersResult(successful=False, reason=f"{name} is read-only: {READ_ONLY_BECAUSE[name]}")
+            state = self._state_machine.current_state[1]
+            if name in WHILE_UNCONFIGURED and state != "unconfigured":
+                return SetParametersResult(successful=False, reason=f"{name} changes only while the node is unconfigured "
+                                                                    f"(it is {state}: deactivate and clean it up first)")
         why = refuse_live_change(self.settings, changes)
         return SetParametersResult(successful=why is None, reason=why or "")
 
@@ -190,7 +298,7 @@ class RelocNode(Node):
             self.settings = dataclasses.replace(
                 old, **node_changes, relocalizer_overrides=apply_relocalizer_changes(old.relocalizer_overrides, reloc))
             self._config_changes.update(reloc)
-            if "mode" in node_changes and node_changes["mode"] != old.mode and not self._requests:
+            if "mode" in node_changes and node_changes["mode"] != old.mode and self._active and not self._requests:
                 if node_changes["mode"] == "on_demand":
                     self._mailbox.discard()
                     self._state, self._state_message = RelocalizationStatus.IDLE, "waiting for a request"
@@ -222,6 +330,8 @@ class RelocNode(Node):
     def _on_synchronized(self, color: Image, depth: Image, info: CameraInfo | None = None) -> None:
         received_at = time.monotonic()
         s = self.settings
+        if not self._active:  # delivered while deactivating
+            return
         with self._lock:
             self.counters["received"] += 1
         try:
@@ -275,7 +385,13 @@ class RelocNode(Node):
                     self._state_message = f"request timed out after {plan.timeout_s:.2f} s ({req.attempts} frames tried)"
         return req
 
+    def _inactive_message(self) -> str:
+        return f"inactive: the node is {self._state_machine.current_state[1]} (ros2 lifecycle set {self.get_fully_qualified_name()} activate)"
+
     def _on_relocalize(self, request: Relocalize.Request, response: Relocalize.Response) -> Relocalize.Response:
+        if not self._active:
+            response.success, response.message = False, self._inactive_message()
+            return response
         try:
             plan = plan_request(request.timeout_s, request.max_attempts, request.use_prior, request.prior, self._limits)
         except RequestRefused as e:
@@ -288,6 +404,9 @@ class RelocNode(Node):
         return fill_relocalize_response(response, req, plan)
 
     def _on_trigger(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        if not self._active:
+            response.success, response.message = False, self._inactive_message()
+            return response
         plan = plan_request(0.0, 0, False, None, self._limits)
         req = self._wait_for_result(plan)
         if req is None:
@@ -297,8 +416,8 @@ class RelocNode(Node):
 
     # -- solver thread -------------------------------------------------------------------
 
-    def _worker_loop(self) -> None:
-        while not self._stop.is_set():
+    def _worker_loop(self, stop: threading.Event) -> None:
+        while not stop.is_set():
             job = self._mailbox.take(timeout=0.1)
             if job is None:
                 continue
@@ -318,7 +437,7 @@ class RelocNode(Node):
             try:
                 self._handle_result(job, result, active)
             except Exception:
-                if self._stop.is_set():  # shutting down: publishers may already be gone
+                if stop.is_set():  # shutting down: publishers may already be gone
                     return
                 raise
 
@@ -409,14 +528,18 @@ class RelocNode(Node):
         return msg
 
     def publish_status(self) -> None:
-        self._status_pub.publish(self.status_message())
+        pub = self._status_pub
+        if pub is not None:  # configured
+            pub.publish(self.status_message())
 
     def shutdown(self) -> None:
         """Stop the solver thread and release waiting service calls."""
         self._stop.set()
         with self._lock:
-            self._requests.release_all()
-        self._worker.join(timeout=5.0)
+            self._requests.release_all("the node is shutting down")
+        if self._worker is not None:
+            self._worker.join(timeout=5.0)
+            self._worker = None
 
 
 
@@ -458,7 +581,17 @@ def run(args: list[str] | None = None, relocalizer_factory: Callable[[NodeSettin
             logger.fatal(f"cannot start: {type(e).__name__}: {e}")
             return 1
         executor = make_executor(node)
-        executor.spin()
+        if node.settings.autostart:
+            node.quiet_configure = True
+            if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+                logger.fatal(f"cannot start: {node.configure_error}")
+                return 1
+            node.quiet_configure = False
+            node.trigger_activate()
+        else:
+            node.get_logger().info(f"unconfigured, waiting for lifecycle transitions "
+                                   f"(ros2 lifecycle set {node.get_fully_qualified_name()} configure)")
+        executor.spin_until_future_complete(node.finalized)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:

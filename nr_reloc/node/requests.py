@@ -130,6 +130,7 @@ class PendingRequest:
     attempts: int = 0
     result: RelocalizationResult | None = None
     pose_msg: PoseWithCovarianceStamped | None = None
+    aborted: str = ""  # why the node let the request go before it was answered (deactivated, shutting down)
     done: threading.Event = field(default_factory=threading.Event)
 
 
@@ -172,10 +173,13 @@ class PendingRequests:
                 req.done.set()
         self._items = self.active()
 
-    def release_all(self) -> None:
-        """Wake every waiting request (shutdown)."""
+    def release_all(self, reason: str) -> None:
+        """Answer every waiting request now with ``reason`` (deactivation, shutdown)."""
         for r in self._items:
-            r.done.set()
+            if not r.done.is_set():
+                r.aborted = reason
+                r.done.set()
+        self._items = []
 
     def __len__(self) -> int:
         return len(self._items)
@@ -206,7 +210,9 @@ def fill_relocalize_response(response, req: PendingRequest, plan: RequestPlan):
         response.total_ms = float(t.get("total", 0.0))
         response.inlier_count = int(res.n_inliers)
         response.inlier_ratio = float(res.inlier_ratio)
-    if res is not None and res.success and req.pose_msg is not None:
+    if req.aborted:
+        response.success, response.message = False, req.aborted
+    elif res is not None and res.success and req.pose_msg is not None:
         response.success, response.message, response.pose = True, with_notes("ok", plan), req.pose_msg
     elif not req.done.is_set():
         last = f"; last attempt: {res.reason}" if res is not None else "; no usable frame arrived"
@@ -222,7 +228,9 @@ def fill_relocalize_response(response, req: PendingRequest, plan: RequestPlan):
 def fill_trigger_response(response, req: PendingRequest, map_frame: str):
     """std_srvs/Trigger answer: the position in ``map_frame`` or the reason."""
     res = req.result
-    if res is not None and res.success and req.pose_msg is not None:
+    if req.aborted:
+        response.success, response.message = False, req.aborted
+    elif res is not None and res.success and req.pose_msg is not None:
         p = req.pose_msg.pose.pose.position
         response.success = True
         response.message = f"ok: position ({p.x:.3f}, {p.y:.3f}, {p.z:.3f}) in {map_frame}, {res.n_inliers} inliers"
