@@ -22,7 +22,7 @@ setup(
     extras_require={"test": ["pytest"]},
     entry_points={
         "console_scripts": [
-            "reloc_node = nr_reloc.node.reloc_node:main",
+            "reloc_node = nr_reloc.node.main:main",
             "nr-reloc = nr_reloc.cli:main",
         ],
     },

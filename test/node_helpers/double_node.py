@@ -12,7 +12,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from coord_room import CoordinateColourRelocalizer  # noqa: E402
 
-from nr_reloc.node.reloc_node import run  # noqa: E402
+from nr_reloc.node.main import run  # noqa: E402
 
 
 def main() -> int:
