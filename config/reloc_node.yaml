@@ -61,13 +61,20 @@
     min_image_side: 16
     # Publish ~/inliers and ~/outliers (PointCloud2, camera frame, xyz + rgb) for every processed frame.
     publish_clouds: true  # [live]
-    # Also publish accepted poses on /initialpose (nav2 / AMCL). Note: it is the camera's pose.
+    # Also publish accepted poses on /initialpose (nav2 / AMCL): the pose of base_frame where the
+    # camera -> base_frame transform is in TF (needs tf2_ros), else the camera's pose.
     publish_initialpose: false  # [live]
-    # Broadcast map_frame -> camera TF for accepted poses. Needs tf2_ros (a full ROS install);
-    # where it is not importable the node logs one line and carries on without TF.
+    # TF per REP-105 (needs tf2_ros, a full ROS install; without it: none, with one log line).
+    #   map_to_odom: publish map_frame -> odom_frame so that odom -> camera (from odometry / URDF,
+    #     looked up at the image stamp) lands on the relocalized pose; what localization nodes do.
+    #   map_to_camera: publish map_frame -> tf_child_frame, a frame of its own ("" = <camera>_reloc),
+    #     never the driver's optical frame (it already has a parent).
+    #   none: no TF.
+    tf_mode: map_to_odom
+    # false: no TF whatever tf_mode says (the switch of configurations written before tf_mode).
     broadcast_tf: true
-    # Child frame of that TF; "" = the camera frame. Set another name (e.g. camera_reloc) when the
-    # camera already has a parent in the TF tree.
+    odom_frame: odom
+    base_frame: base_link
     tf_child_frame: ""
     # ~/status rate in Hz (0-100); status is also published after every processed frame; 0 = only then.
     status_rate_hz: 2.0

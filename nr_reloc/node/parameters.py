@@ -77,8 +77,16 @@ NODE_PARAMETERS: dict[str, tuple[Any, str, tuple | None, tuple | None]] = {
                        (1, 4096), None),
     "publish_clouds": (True, "Publish ~/inliers and ~/outliers point clouds.", None, None),
     "publish_initialpose": (False, "Also publish accepted poses on /initialpose (nav2 / AMCL). The pose is the camera's.", None, None),
-    "broadcast_tf": (True, "Broadcast map_frame -> camera TF for accepted poses (needs tf2_ros; skipped without it).", None, None),
-    "tf_child_frame": ("", "Child frame of the TF; empty = camera frame. Use a separate name if the camera already has a TF parent.", None, None),
+    "tf_mode": ("map_to_odom", "TF per REP-105: map_to_odom (map_frame -> odom_frame from the relocalized camera and "
+                               "odom -> camera at the image stamp), map_to_camera (map_frame -> tf_child_frame), or none. "
+                               "Without tf2_ros (pip ROS wheels) it falls back to none with one log line.", None, None),
+    "broadcast_tf": (True, "false: no TF whatever tf_mode says (the switch of configurations written before tf_mode).",
+                     None, None),
+    "odom_frame": ("odom", "Odometry frame: the child of map_frame in tf_mode map_to_odom.", None, None),
+    "base_frame": ("base_link", "Robot base frame: /initialpose carries its pose where camera -> base_frame is known in TF, "
+                                "else the camera's.", None, None),
+    "tf_child_frame": ("", "Child frame of tf_mode map_to_camera; empty = '<camera frame>_reloc', a frame of its own "
+                           "(the driver's optical frame already has a parent).", None, None),
     "status_rate_hz": (2.0, "Rate of ~/status messages (also sent after every processed frame); 0 = only after frames.", None, (0.0, 100.0)),
     "warn_throttle_s": (5.0, "Shortest interval between two warnings for the same rejection reason, seconds.", None, (0.0, 3600.0)),
 }
@@ -97,7 +105,8 @@ READ_ONLY_BECAUSE: dict[str, str] = {
     "autostart": "it is read once, at start-up", "torch_threads": _LOADED, "relocalizer_config": _LOADED,
     "qos": _INPUTS, "input_queue_depth": _INPUTS, "sync_slop_s": _INPUTS, "sync_queue_size": _INPUTS,
     "sync_camera_info": _INPUTS, "max_pixels": _INPUTS, "min_image_side": _INPUTS,
-    "map_frame": _FRAMES, "camera_frame": _FRAMES, "broadcast_tf": _FRAMES, "tf_child_frame": _FRAMES,
+    "map_frame": _FRAMES, "camera_frame": _FRAMES, "tf_mode": _FRAMES, "broadcast_tf": _FRAMES, "odom_frame": _FRAMES,
+    "base_frame": _FRAMES, "tf_child_frame": _FRAMES,
     "max_request_timeout_s": _LIMITS, "max_pending_requests": _LIMITS,
     "status_rate_hz": "the status timer is created at start-up",
     "relocalizer.ransac.n_hypotheses": _SOLVER, "relocalizer.ransac.n_keep": _SOLVER,
@@ -153,7 +162,10 @@ class NodeSettings:
     min_image_side: int
     publish_clouds: bool
     publish_initialpose: bool
+    tf_mode: str
     broadcast_tf: bool
+    odom_frame: str
+    base_frame: str
     tf_child_frame: str
     status_rate_hz: float
     warn_throttle_s: float
@@ -169,6 +181,10 @@ class NodeSettings:
             raise NodeConfigError(f"parameter qos is {self.qos!r}; expected one of {', '.join(QOS_CHOICES)}")
         if not (self.device == "cpu" or self.device == "cuda" or (self.device.startswith("cuda:") and self.device[5:].isdigit())):
             raise NodeConfigError(f"parameter device is {self.device!r}; expected 'cpu', 'cuda' or 'cuda:N'")
+        from nr_reloc.node.tf import TF_MODES
+
+        if self.tf_mode not in TF_MODES:
+            raise NodeConfigError(f"parameter tf_mode is {self.tf_mode!r}; expected one of {', '.join(TF_MODES)}")
         if not self.map_frame:
             raise NodeConfigError("parameter map_frame must not be empty")
         if self.default_timeout_s > self.max_request_timeout_s:

@@ -35,7 +35,7 @@ import traceback
 from typing import Callable
 
 import numpy as np
-from geometry_msgs.msg import PoseWithCovarianceStamped, TransformStamped
+from geometry_msgs.msg import PoseWithCovarianceStamped
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.clock import Clock, ClockType
@@ -60,14 +60,10 @@ from nr_reloc.node.parameters import (NODE_PARAMETERS, READ_ONLY_BECAUSE, WHILE_
 from nr_reloc.node.requests import (PendingRequest, PendingRequests, RequestLimits, RequestPlan, RequestRefused,
                                     busy_message, fill_relocalize_response, fill_trigger_response, plan_request)
 from nr_reloc.node.sync import ApproximateTimeSynchronizer
+from nr_reloc.node.tf import TfOutput
 from nr_reloc.result import RelocalizationResult
 from nr_reloc_msgs.msg import RelocalizationStatus
 from nr_reloc_msgs.srv import Relocalize
-
-try:  # only on a full ROS install; the pip wheels used in CI have no tf2_ros
-    from tf2_ros import TransformBroadcaster
-except ImportError:  # pragma: no cover - depends on the installation
-    TransformBroadcaster = None
 
 NODE_NAME = "reloc_node"
 
@@ -164,12 +160,7 @@ class RelocNode(LifecycleNode):
         self._configured = [self._pose_pub, self._inlier_pub, self._outlier_pub, self._status_pub]
         if self._initialpose_pub is not None:
             self._configured.append(self._initialpose_pub)
-        self._tf = None
-        if s.broadcast_tf:
-            if TransformBroadcaster is not None:
-                self._tf = TransformBroadcaster(self)
-            else:
-                self.get_logger().info("tf2_ros is not importable here: the map -> camera TF is not broadcast")
+        self._tf = TfOutput(self, s.tf_mode if s.broadcast_tf else "none", s.map_frame, s.odom_frame, s.base_frame, s.tf_child_frame)
         self._configured += [
             self.create_service(Relocalize, "~/relocalize", self._on_relocalize, callback_group=self.service_group),
             self.create_service(Trigger, "~/trigger", self._on_trigger, callback_group=self.service_group),
@@ -462,9 +453,8 @@ class RelocNode(LifecycleNode):
             if s.publish_initialpose:
                 if self._initialpose_pub is None:  # switched on live
                     self._initialpose_pub = self.create_publisher(PoseWithCovarianceStamped, "/initialpose", self._out_qos)
-                self._initialpose_pub.publish(pose_msg)
-            if self._tf is not None:
-                self._broadcast(pose_msg, job.camera_frame)
+                self._initialpose_pub.publish(self._tf.initial_pose(pose_msg, job.camera_frame))
+            self._tf.publish(result.T_world_cam, job.stamp, job.camera_frame)
         # Processing latency on the steady clock (frame receipt to publication): image stamps may
         # come from a bag or another machine's clock, so their age says nothing about the node.
         latency_ms = (time.monotonic() - job.received_at) * 1e3
@@ -487,15 +477,6 @@ class RelocNode(LifecycleNode):
                 else:
                     self._mailbox.discard()  # frames that came in during the solve are for nobody
         self.publish_status()
-
-    def _broadcast(self, pose_msg: PoseWithCovarianceStamped, camera_frame: str) -> None:
-        t = TransformStamped()
-        t.header = pose_msg.header
-        t.child_frame_id = self.settings.tf_child_frame or camera_frame
-        p, o = pose_msg.pose.pose.position, pose_msg.pose.pose.orientation
-        t.transform.translation.x, t.transform.translation.y, t.transform.translation.z = p.x, p.y, p.z
-        t.transform.rotation = o
-        self._tf.sendTransform(t)
 
     # -- status --------------------------------------------------------------------------
 
