@@ -396,6 +396,20 @@ def points_to_cloud(points: np.ndarray, colors: np.ndarray, stamp: Time, frame_i
     return msg
 
 
+def voxel_subsample(points: np.ndarray, voxel: float) -> np.ndarray:
+    """Indices of one point (the first) per cube of edge ``voxel`` metres of (N, 3) ``points``,
+    in input order; keeps each kept point's own colour (a mean would blend them)."""
+    pts = np.asarray(points, np.float64).reshape(-1, 3)
+    if len(pts) == 0 or voxel <= 0:
+        return np.arange(len(pts))
+    cell = np.floor(pts / voxel).astype(np.int64)
+    cell -= cell.min(axis=0)
+    dims = cell.max(axis=0) + 1
+    keys = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
+    _, first = np.unique(keys, return_index=True)
+    return np.sort(first)
+
+
 def cloud_to_points(msg: PointCloud2) -> tuple[np.ndarray, np.ndarray]:
     """(points (N, 3) float32, colours (N, 3) uint8 RGB) of a PointCloud2 with x, y, z and rgb
     (FLOAT32 or UINT32 packed) fields at any offsets; missing rgb gives zeros."""

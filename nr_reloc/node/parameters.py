@@ -75,6 +75,8 @@ NODE_PARAMETERS: dict[str, tuple[Any, str, tuple | None, tuple | None]] = {
     "min_image_side": (16, "Frames narrower or lower than this many pixels are rejected (too_small): too few "
                            "pixels for query sampling, context features and the refinement's subsampled depth.",
                        (1, 4096), None),
+    "map_cloud_voxel_m": (0.05, "The scene model is published once per loaded map on ~/map_cloud (latched), one point "
+                                "per cube of this edge, metres; 0 = no ~/map_cloud.", None, (0.0, 10.0)),
     "publish_clouds": (True, "Publish ~/inliers and ~/outliers point clouds.", None, None),
     "publish_initialpose": (False, "Also publish accepted poses on /initialpose (nav2 / AMCL). The pose is the camera's.", None, None),
     "tf_mode": ("map_to_odom", "TF per REP-105: map_to_odom (map_frame -> odom_frame from the relocalized camera and "
@@ -102,7 +104,7 @@ _SOLVER = "the solver's stages are built with it at start-up"
 # switches maps without restarting the process).
 WHILE_UNCONFIGURED = {"map_dir", "device"}
 READ_ONLY_BECAUSE: dict[str, str] = {
-    "autostart": "it is read once, at start-up", "torch_threads": _LOADED, "relocalizer_config": _LOADED,
+    "autostart": "it is read once, at start-up", "torch_threads": _LOADED, "map_cloud_voxel_m": _LOADED, "relocalizer_config": _LOADED,
     "qos": _INPUTS, "input_queue_depth": _INPUTS, "sync_slop_s": _INPUTS, "sync_queue_size": _INPUTS,
     "sync_camera_info": _INPUTS, "max_pixels": _INPUTS, "min_image_side": _INPUTS,
     "map_frame": _FRAMES, "camera_frame": _FRAMES, "tf_mode": _FRAMES, "broadcast_tf": _FRAMES, "odom_frame": _FRAMES,
@@ -160,6 +162,7 @@ class NodeSettings:
     max_pending_requests: int
     max_pixels: int
     min_image_side: int
+    map_cloud_voxel_m: float
     publish_clouds: bool
     publish_initialpose: bool
     tf_mode: str

@@ -10,15 +10,22 @@ Inputs (relative names, remap them with ``-r color/image:=/camera/color/image_ra
     Colour and depth (and camera_info with ``sync_camera_info``) are paired by header stamp with
     the approximate-time policy of :mod:`nr_reloc.node.sync`; otherwise the newest camera_info
     is used.
-Outputs (private names):
+Outputs (private names; :mod:`nr_reloc.node.outputs`):
     ``~/pose`` (geometry_msgs/PoseWithCovarianceStamped, ``map_frame``, stamp of the image),
     ``~/inliers``, ``~/outliers`` (sensor_msgs/PointCloud2, camera frame, xyz + rgb),
-    ``~/status`` (nr_reloc_msgs/RelocalizationStatus, transient local), optionally
-    ``/initialpose`` and the TF ``map_frame -> camera``.
+    ``~/status`` (nr_reloc_msgs/RelocalizationStatus, transient local), ``~/map_cloud`` (the
+    scene model, transient local, once per map), ``/diagnostics`` at 1 Hz, optionally
+    ``/initialpose`` and the TF of ``tf_mode`` (:mod:`nr_reloc.node.tf`).
 Services: ``~/relocalize`` (nr_reloc_msgs/srv/Relocalize), ``~/trigger`` (std_srvs/srv/Trigger).
 
+Lifecycle (nav2 style; ``autostart`` runs configure + activate at start-up): configure validates
+the relocalizer config, loads the map and creates publishers and services; activate starts the
+input subscriptions and the status timer; deactivate stops processing (services answer
+"inactive", waiting requests are released); cleanup frees the map (``map_dir`` may then change);
+shutdown ends the process.
+
 Threading: subscriptions run in one mutually exclusive callback group on a small thread pool;
-services in a reentrant group on a pool of their own (:func:`make_executor`), so requests waiting
+services in a reentrant group on a pool of their own (:func:`nr_reloc.node.main.make_executor`), so requests waiting
 for a result never hold a thread that delivers frames. At most ``max_pending_requests`` wait at
 once (all answered from the same frames); one more is answered "busy" at once. The solver runs
 on its own worker thread fed through a one-slot mailbox that always holds the newest accepted
@@ -35,6 +42,7 @@ import traceback
 from typing import Callable
 
 import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseWithCovarianceStamped
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
@@ -42,8 +50,8 @@ from rclpy.clock import Clock, ClockType
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.parameter import Parameter
 from rclpy.publisher import Publisher
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
-from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from sensor_msgs.msg import CameraInfo, Image
 from rclpy.service import Service
 from rclpy.task import Future
 from rclpy.timer import Timer
@@ -53,14 +61,15 @@ from nr_reloc.datasets.frame import Frame
 from nr_reloc.errors import NrRelocError
 from nr_reloc.mapdir import MapDirectory
 from nr_reloc.node import conversions as conv
+from nr_reloc.node.diagnostics import DiagnosticsReporter, DiagnosticsSnapshot, diagnostic_array
 from nr_reloc.node.mailbox import Job, LatestFrameMailbox
+from nr_reloc.node.outputs import Outputs
 from nr_reloc.node.parameters import (NODE_PARAMETERS, READ_ONLY_BECAUSE, WHILE_UNCONFIGURED, FrameRelocalizer, NodeSettings,
                                       apply_relocalizer_changes, build_relocalizer_config, check_unknown_parameters,
                                       declare_parameters, default_factory, refuse_live_change)
 from nr_reloc.node.requests import (PendingRequest, PendingRequests, RequestLimits, RequestPlan, RequestRefused,
                                     busy_message, fill_relocalize_response, fill_trigger_response, plan_request)
 from nr_reloc.node.sync import ApproximateTimeSynchronizer
-from nr_reloc.node.tf import TfOutput
 from nr_reloc.result import RelocalizationResult
 from nr_reloc_msgs.msg import RelocalizationStatus
 from nr_reloc_msgs.srv import Relocalize
@@ -111,9 +120,14 @@ class RelocNode(LifecycleNode):
         self._timer_group = MutuallyExclusiveCallbackGroup()
         # Timers on the steady clock: with use_sim_time and no /clock (yet) they keep running.
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
-        self._status_pub = None
+        self._outputs: Outputs | None = None
         self._configured: list = []  # publishers and services made by configure, destroyed by cleanup
         self._activated: list = []  # subscriptions and timers made by activate, destroyed by deactivate
+        self._last_pose_at: float | None = None  # time.monotonic() of the last accepted pose
+        # /diagnostics in every lifecycle state (an unconfigured node reports the missing map).
+        self._diag = DiagnosticsReporter(f"{self.get_name()}: relocalization", s.map_dir)
+        self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", QoSProfile(depth=10))
+        self.create_timer(1.0, self.publish_diagnostics, callback_group=self._timer_group, clock=self._steady)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.add_post_set_parameters_callback(self._after_set_parameters)
 
@@ -131,6 +145,9 @@ class RelocNode(LifecycleNode):
             else:
                 self.configure_error = f"{type(e).__name__}: {e}"
             self._destroy(self._configured)
+            if self._outputs is not None:
+                self._outputs.destroy()
+                self._outputs = None
             self.relocalizer = None
             if not self.quiet_configure:
                 self.get_logger().error(f"configure failed: {self.configure_error}")
@@ -146,21 +163,9 @@ class RelocNode(LifecycleNode):
         MapDirectory(s.map_dir)
         self.relocalizer = self._factory(s)
 
-        out_qos = self._out_qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-        cloud_qos = QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE)
-        self._pose_pub = self.create_publisher(PoseWithCovarianceStamped, "~/pose", out_qos)
-        self._inlier_pub = self.create_publisher(PointCloud2, "~/inliers", cloud_qos)
-        self._outlier_pub = self.create_publisher(PointCloud2, "~/outliers", cloud_qos)
-        self._status_pub = self.create_publisher(
-            RelocalizationStatus, "~/status",
-            QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL))
-        self._initialpose_pub = (
-            self.create_publisher(PoseWithCovarianceStamped, "/initialpose", out_qos) if s.publish_initialpose else None
-        )
-        self._configured = [self._pose_pub, self._inlier_pub, self._outlier_pub, self._status_pub]
-        if self._initialpose_pub is not None:
-            self._configured.append(self._initialpose_pub)
-        self._tf = TfOutput(self, s.tf_mode if s.broadcast_tf else "none", s.map_frame, s.odom_frame, s.base_frame, s.tf_child_frame)
+        self._outputs = Outputs(self, s)
+        self._outputs.publish_map_cloud(getattr(self.relocalizer, "scene", None), s.map_cloud_voxel_m, s.map_frame)
+        self._configured = []
         self._configured += [
             self.create_service(Relocalize, "~/relocalize", self._on_relocalize, callback_group=self.service_group),
             self.create_service(Trigger, "~/trigger", self._on_trigger, callback_group=self.service_group),
@@ -230,7 +235,9 @@ class RelocNode(LifecycleNode):
     def _cleanup(self) -> None:
         self.shutdown()
         self._destroy(self._configured)
-        self._status_pub = None
+        if self._outputs is not None:
+            self._outputs.destroy()
+            self._outputs = None
         self.relocalizer = None
         with self._lock:
             self._state, self._state_message = RelocalizationStatus.IDLE, "unconfigured"
@@ -238,7 +245,7 @@ class RelocNode(LifecycleNode):
     def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
         if self._active:
             self._deactivate()
-        if self._status_pub is not None:
+        if self._outputs is not None:
             self._cleanup()
         self.finalized.set_result(True)
         return TransitionCallbackReturn.SUCCESS
@@ -442,31 +449,17 @@ class RelocNode(LifecycleNode):
 
     def _handle_result(self, job: Job, result: RelocalizationResult, active: list[PendingRequest]) -> None:
         s = self.settings
-        pose_msg = None
-        if result.success and result.T_world_cam is not None:
-            try:
-                pose_msg = conv.result_to_pose_msg(result, job.stamp, s.map_frame)
-            except ValueError as e:
-                result = RelocalizationResult(success=False, reason=f"solver returned an unusable pose: {e}")
-        if pose_msg is not None:
-            self._pose_pub.publish(pose_msg)
-            if s.publish_initialpose:
-                if self._initialpose_pub is None:  # switched on live
-                    self._initialpose_pub = self.create_publisher(PoseWithCovarianceStamped, "/initialpose", self._out_qos)
-                self._initialpose_pub.publish(self._tf.initial_pose(pose_msg, job.camera_frame))
-            self._tf.publish(result.T_world_cam, job.stamp, job.camera_frame)
+        result, pose_msg = self._outputs.publish_result(job, result, s)
         # Processing latency on the steady clock (frame receipt to publication): image stamps may
         # come from a bag or another machine's clock, so their age says nothing about the node.
         latency_ms = (time.monotonic() - job.received_at) * 1e3
-        if s.publish_clouds:
-            self._inlier_pub.publish(conv.points_to_cloud(result.inlier_points_cam, result.inlier_colors, job.stamp, job.camera_frame))
-            self._outlier_pub.publish(conv.points_to_cloud(result.outlier_points_cam, result.outlier_colors, job.stamp, job.camera_frame))
         with self._lock:
             self.counters["processed"] += 1
             self._last_result = result
             self._last_latency_ms = latency_ms
             if pose_msg is not None:
                 self._last_pose_msg = pose_msg
+                self._last_pose_at = time.monotonic()
                 self._state, self._state_message = RelocalizationStatus.LOCALIZED, "ok"
             else:
                 self._state, self._state_message = RelocalizationStatus.FAILED, result.reason
@@ -504,10 +497,22 @@ class RelocNode(LifecycleNode):
             msg.reject_counts = [int(v) for v in self.reject_counts.values()]
         return msg
 
+    def publish_diagnostics(self) -> None:
+        with self._lock:
+            r = self._last_result
+            snap = DiagnosticsSnapshot(
+                lifecycle_state=self._state_machine.current_state[1], map_dir=self.settings.map_dir,
+                mode=self.settings.mode,
+                counters={k: v for k, v in self.counters.items() if k != "ignored"},
+                reject_counts=dict(self.reject_counts),
+                last_pose_age_s=None if self._last_pose_at is None else time.monotonic() - self._last_pose_at,
+                latency_ms=self._last_latency_ms, last_reason="" if r is None else r.reason)
+        self._diag_pub.publish(diagnostic_array(self._diag.status(snap, time.monotonic()), self.get_clock().now().to_msg()))
+
     def publish_status(self) -> None:
-        pub = self._status_pub
-        if pub is not None:  # configured
-            pub.publish(self.status_message())
+        outputs = self._outputs
+        if outputs is not None:  # configured
+            outputs.status.publish(self.status_message())
 
     def shutdown(self) -> None:
         """Stop the solver thread and release waiting service calls."""

@@ -60,6 +60,25 @@ def make_frame(T_world_cam: np.ndarray, frame_id: str = "coord_room", timestamp:
 
 
 
+class RoomSurface:
+    """The room's walls as a scene model stand-in: ``points`` (P, 3) float32 world metres on a 5 cm
+    grid of every wall, ``colors`` (P, 3) uint8 their coordinate colours (what ~/map_cloud shows)."""
+
+    def __init__(self, step: float = 0.05):
+        pts = []
+        for axis in range(3):
+            a, b = [i for i in range(3) if i != axis]
+            ga = np.arange(ROOM_LO[a], ROOM_HI[a] + 1e-9, step)
+            gb = np.arange(ROOM_LO[b], ROOM_HI[b] + 1e-9, step)
+            A, B = np.meshgrid(ga, gb)
+            for side in (ROOM_LO[axis], ROOM_HI[axis]):
+                p = np.zeros((A.size, 3))
+                p[:, a], p[:, b], p[:, axis] = A.ravel(), B.ravel(), side
+                pts.append(p)
+        self.points = np.concatenate(pts).astype(np.float32)
+        self.colors = np.round((self.points - ROOM_LO) / (ROOM_HI - ROOM_LO) * 255).clip(0, 255).astype(np.uint8)
+
+
 class CoordinateColourRelocalizer:
     """Solves T_world_cam from the coordinate colours of :func:`render` (test double).
 
@@ -73,6 +92,7 @@ class CoordinateColourRelocalizer:
         self.delay_s = delay_s
         self.n_samples = n_samples
         self.inlier_distance = inlier_distance
+        self.scene = RoomSurface()
 
     def relocalize(self, frame: Frame, prior_T_world_cam: np.ndarray | None = None) -> RelocalizationResult:
         t0 = time.perf_counter()
