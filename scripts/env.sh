@@ -9,6 +9,12 @@ source "$root/.venv/bin/activate"
 set +u
 # shellcheck disable=SC1091
 source "$root/install/setup.bash"
+# The pip ROS wheels install the core packages (geometry_msgs, ...) into .venv itself: ROS tools
+# (ros2 interface, ros2 launch) look packages up on AMENT_PREFIX_PATH, so .venv goes on it too.
+case ":${AMENT_PREFIX_PATH:-}:" in
+  *":$VIRTUAL_ENV:"*) ;;
+  *) export AMENT_PREFIX_PATH="${AMENT_PREFIX_PATH:+$AMENT_PREFIX_PATH:}$VIRTUAL_ENV" ;;
+esac
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
 export FASTRTPS_DEFAULT_PROFILES_FILE="${FASTRTPS_DEFAULT_PROFILES_FILE:-$root/config/fastdds_localhost_shm.xml}"
 # The nr-reloc command line and reloc_node live in the package's lib directory (what `ros2 run` executes).

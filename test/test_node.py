@@ -24,7 +24,8 @@ from node_helpers import coord_room  # noqa: E402
 from node_helpers.ros_procs import (  # noqa: E402
     HELPERS, INSTALLED_NODE, ROOT, Spawned, new_domain_id, read_ground_truth, ros_env)
 from node_helpers.running import (  # noqa: E402, F401 (fixtures)
-    PARAMS, Running, call_while_publishing, frame_messages, map_stub, run_installed, running, stamp_ns)
+    PARAMS, Running, call_while_publishing, frame_messages, good_frame_indices, map_stub, run_installed, running,
+    stamp_ns, tiny_map)
 
 from nr_reloc.geometry import rotation_error_deg, translation_error_m  # noqa: E402
 from nr_reloc.mapdir import MapDirectory  # noqa: E402
@@ -435,56 +436,6 @@ def malformed_scenario(r: Running, good_frames: list, max_error_m: float, timeou
 
 
 # ------------------------------------------------------------------------------------ real map
-
-
-MAP_STAGE_MODULES = ("datasets/synthetic.py", "scene.py", "partition.py", "features.py", "routing.py", "training.py",
-                     "router.py", "leaves.py", "mapdir.py", "mapping.py")
-
-
-@pytest.fixture(scope="module")
-def tiny_map(request, tmp_path_factory) -> Path:
-    """A real map of the synthetic room (scene + tree + routing + leaves), built once and cached
-    under .pytest_cache keyed by the code of the stages that write it."""
-    import hashlib
-
-    from node_helpers.tiny_map import build_tiny_map, library_ready
-
-    why = library_ready()
-    if why:
-        pytest.skip(why)
-    h = hashlib.sha1()
-    for rel in MAP_STAGE_MODULES:
-        h.update((ROOT / "nr_reloc" / rel).read_bytes())
-    h.update((HELPERS / "tiny_map.py").read_bytes())
-    cache_provider = getattr(request.config, "cache", None)  # None under -p no:cacheprovider
-    cache = Path(cache_provider.mkdir("nr_reloc_node_tiny_map")) if cache_provider else tmp_path_factory.mktemp("tiny_map")
-    target = cache / h.hexdigest()[:16]
-    if not (target / "manifest.json").exists() or not all(MapDirectory(target).has_section(s)
-                                                          for s in ("scene", "tree", "routing", "leaves")):
-        import shutil
-
-        for old in cache.iterdir():
-            shutil.rmtree(old, ignore_errors=True)
-        tmp = cache / (target.name + ".building")
-        build_tiny_map(tmp)
-        tmp.rename(target)
-    return target
-
-
-@pytest.fixture(scope="module")
-def good_frame_indices(tiny_map) -> list[int]:
-    """Mapping frames the tiny map's Relocalizer solves correctly (cached beside the map)."""
-    import json
-
-    from node_helpers.tiny_map import relocalizable_frames
-
-    f = tiny_map / "node_test_good_frames.json"
-    if not f.exists():
-        f.write_text(json.dumps(relocalizable_frames(tiny_map)))
-    good = json.loads(f.read_text())
-    if len(good) < 2:
-        pytest.fail(f"the tiny map relocalizes only frames {good} of its own mapping trajectory correctly")
-    return good
 
 
 REAL_PARAMS = ["-p", "relocalizer.routing.n_queries:=512", "-p", "default_timeout_s:=60.0"]

@@ -80,3 +80,31 @@ def test_diagnostics_and_map_cloud_on_a_running_node(running, tmp_path):
     assert values["last_pose_age_s"] != "never" and float(values["last_pose_age_s"]) < 5
     assert diags[-1].status[0].name == "reloc_node: relocalization"
     assert r.close() == 0
+
+
+RVIZ_TYPES = {
+    "rviz_default_plugins/PointCloud2": "sensor_msgs/msg/PointCloud2",
+    "rviz_default_plugins/PoseWithCovariance": "geometry_msgs/msg/PoseWithCovarianceStamped",
+}
+
+
+def test_rviz_config_shows_topics_the_node_publishes(running):
+    import yaml
+    from node_helpers.ros_procs import ROOT
+
+    view = yaml.safe_load((ROOT / "config" / "reloc.rviz").read_text())["Visualization Manager"]
+    assert view["Global Options"]["Fixed Frame"] == "map"
+    shown = {d["Topic"]["Value"]: RVIZ_TYPES[d["Class"]] for d in view["Displays"] if "Topic" in d}
+    assert set(shown) == {"/reloc_node/map_cloud", "/reloc_node/pose", "/reloc_node/inliers", "/reloc_node/outliers"}
+    r = running()
+    probe = r.probe
+
+    def published() -> dict:
+        return {name: types for name, types in probe.node.get_topic_names_and_types()}
+
+    assert probe.wait_until(lambda: all(t in published() for t in shown), 10), published()
+    topics = published()
+    for topic, msg_type in shown.items():
+        assert msg_type in topics[topic], (topic, topics[topic])
+        assert probe.node.get_publishers_info_by_topic(topic), f"nobody publishes {topic}"
+    assert r.close() == 0

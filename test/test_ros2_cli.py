@@ -1,0 +1,157 @@
+"""reloc_node driven by the real ROS 2 command line (from ../shared/ros2-tools, installed into the
+build tree): ``ros2 launch`` of the installed launch file on a real tiny map, ``ros2 lifecycle``
+transitions, ``ros2 param set / dump`` (a dump restarts an identical node), ``ros2 service call``
+with a streamed scene, and ``ros2 topic echo --once`` of the pose, /diagnostics and the map cloud.
+Also ``ros2 interface show`` under scripts/env.sh (the venv on AMENT_PREFIX_PATH)."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import yaml
+
+pytest.importorskip("rclpy", reason="ROS 2 Python packages are not importable")
+pytest.importorskip("nr_reloc_msgs.srv", reason="nr_reloc_msgs is not built (colcon build, then source install/setup.bash)")
+
+from node_helpers import ros2_tools  # noqa: E402
+from node_helpers.ros_procs import HELPERS, INSTALLED_NODE, ROOT, Spawned, new_domain_id, read_ground_truth, ros_env  # noqa: E402
+from node_helpers.running import good_frame_indices, tiny_map  # noqa: E402, F401 (fixtures)
+
+from nr_reloc.geometry import translation_error_m  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def cli():
+    why = ros2_tools.ensure_installed()
+    if why:
+        pytest.skip(why)
+    if not (ROOT / "install" / "nr_reloc" / "share" / "nr_reloc" / "launch" / "reloc.launch.py").exists():
+        pytest.skip("the launch file is not installed (colcon build first)")
+    return ros2_tools
+
+
+def _until(fn, timeout: float, poll: float = 0.5):
+    end = time.monotonic() + timeout
+    while True:
+        out = fn()
+        if out or time.monotonic() > end:
+            return out
+        time.sleep(poll)
+
+
+def test_interface_show_works_under_env_sh():
+    # scripts/env.sh puts the venv (where the pip wheels install geometry_msgs) on AMENT_PREFIX_PATH.
+    why = ros2_tools.ensure_installed()
+    if why:
+        pytest.skip(why)
+    p = subprocess.run([str(ROOT / "scripts" / "env.sh"), str(ros2_tools.ROS2), "interface", "show",
+                        "nr_reloc_msgs/srv/Relocalize"], capture_output=True, text=True, timeout=60,
+                       env=ros2_tools.cli_env(ros_env(new_domain_id())) | {"AMENT_PREFIX_PATH": ""})
+    assert p.returncode == 0, p.stderr
+    assert "geometry_msgs/PoseWithCovarianceStamped prior" in p.stdout and "Unknown package" not in p.stderr
+
+
+def _response_pose(text: str) -> tuple[int, np.ndarray]:
+    """(stamp ns, position) of the pose in a `ros2 service call` answer of Relocalize."""
+    m = re.search(r"pose=geometry_msgs\.msg\.PoseWithCovarianceStamped\(header=std_msgs\.msg\.Header\("
+                  r"stamp=builtin_interfaces\.msg\.Time\(sec=(\d+), nanosec=(\d+)\).*?position=geometry_msgs\.msg\."
+                  r"Point\(x=([-\d.e+]+), y=([-\d.e+]+), z=([-\d.e+]+)\)", text, re.S)
+    assert m, text
+    return int(m.group(1)) * 10**9 + int(m.group(2)), np.array([float(m.group(i)) for i in (3, 4, 5)])
+
+
+def test_launch_lifecycle_params_service_and_topics_with_the_ros2_cli(cli, tiny_map, good_frame_indices, tmp_path):
+    from node_helpers.tiny_map import HEIGHT, N_MAP, SCENE_SEED, WIDTH
+
+    env = cli.cli_env(ros_env(new_domain_id()))
+    launch = Spawned([str(cli.ROS2), "launch", "nr_reloc", "reloc.launch.py", f"map_dir:={tiny_map}", "autostart:=false",
+                      "color_topic:=/color/image", "depth_topic:=/depth/image", "camera_info_topic:=/color/camera_info"],
+                     env, tmp_path / "launch.log")
+    procs: list[Spawned] = []
+    try:
+        run = lambda *a, timeout=60: cli.ros2(list(a), env, timeout)  # noqa: E731
+        state = _until(lambda: "unconfigured" in run("lifecycle", "get", "/reloc_node").stdout, 60)
+        assert state, launch.output()
+        assert "Transitioning successful" in run("lifecycle", "set", "/reloc_node", "configure", timeout=120).stdout
+        assert run("lifecycle", "get", "/reloc_node").stdout.startswith("inactive")
+        out = run("service", "call", "/reloc_node/relocalize", "nr_reloc_msgs/srv/Relocalize", "{timeout_s: 1.0}").stdout
+        assert "success=False" in out and "inactive: the node is inactive" in out, out
+        assert "Transitioning successful" in run("lifecycle", "set", "/reloc_node", "activate").stdout
+        assert run("lifecycle", "get", "/reloc_node").stdout.startswith("active")
+
+        # Live parameters: a bad mode is refused with the reason, a good value is taken.
+        out = run("param", "set", "/reloc_node", "mode", "sometimes")
+        assert "Setting parameter failed" in out.stdout + out.stderr and "not one of on_demand, continuous" in out.stdout + out.stderr
+        assert "Set parameter successful" in run("param", "set", "/reloc_node", "relocalizer.routing.n_queries", "512").stdout
+        out = run("param", "set", "/reloc_node", "map_dir", "/elsewhere")
+        assert "Setting parameter failed" in out.stdout + out.stderr
+
+        # Dump: every parameter, in a file that starts an identical node.
+        dump = run("param", "dump", "/reloc_node")
+        assert dump.returncode == 0, dump.stderr
+        dumped = yaml.safe_load(dump.stdout)["/reloc_node"]["ros__parameters"]
+        (tmp_path / "dump.yaml").write_text(dump.stdout)
+        flat = _flatten(dumped)
+        assert flat["relocalizer.routing.n_queries"] == 512 and flat["map_dir"] == str(tiny_map)
+        assert flat["autostart"] is False and "relocalizer.seed" in flat and len(flat) > 40
+
+        # A streamed scene: the service answers with the right pose.
+        gt_file = tmp_path / "gt.jsonl"
+        procs.append(Spawned([sys.executable, str(HELPERS / "stream_frames.py"), "--scene", "synthetic", "--split", "map",
+                              "--seed", str(SCENE_SEED), "--n-map", str(N_MAP), "--indices",
+                              ",".join(map(str, good_frame_indices)), "--width", str(WIDTH), "--height", str(HEIGHT),
+                              "--rate", "5", "--duration", "240", "--best-effort", "--gt-out", str(gt_file)],
+                             env, tmp_path / "stream.log"))
+        out = run("service", "call", "/reloc_node/relocalize", "nr_reloc_msgs/srv/Relocalize",
+                  "{timeout_s: 90.0, max_attempts: 8}", timeout=120).stdout
+        assert "success=True" in out, out + launch.output()
+        stamp, position = _response_pose(out)
+        T_gt = read_ground_truth(gt_file)[stamp]
+        assert np.linalg.norm(position - T_gt[:3, 3]) < 0.05
+
+        # Topics: the latched map cloud, /diagnostics, and the pose in continuous mode.
+        out = run("topic", "echo", "--once", "--no-arr", "--qos-durability", "transient_local", "--qos-reliability",
+                  "reliable", "/reloc_node/map_cloud", timeout=60).stdout
+        assert "frame_id: map" in out and re.search(r"width: [1-9]\d*", out), out
+        out = run("topic", "echo", "--once", "/diagnostics", timeout=30).stdout
+        assert "reloc_node: relocalization" in out and "input_rate_hz" in out, out
+        assert "Set parameter successful" in run("param", "set", "/reloc_node", "mode", "continuous").stdout
+        out = run("topic", "echo", "--once", "/reloc_node/pose", timeout=90).stdout
+        assert "frame_id: map" in out and "position:" in out, out + launch.output()
+
+        # deactivate / cleanup / shutdown: the launched process ends cleanly.
+        assert "Transitioning successful" in run("lifecycle", "set", "/reloc_node", "deactivate").stdout
+        out = run("service", "call", "/reloc_node/relocalize", "nr_reloc_msgs/srv/Relocalize", "{timeout_s: 1.0}").stdout
+        assert "inactive" in out
+        assert "Transitioning successful" in run("lifecycle", "set", "/reloc_node", "cleanup").stdout
+        assert run("lifecycle", "get", "/reloc_node").stdout.startswith("unconfigured")
+        assert "Transitioning successful" in run("lifecycle", "set", "/reloc_node", "shutdown").stdout
+        assert launch.wait(30) == 0, launch.output()
+        assert "Traceback" not in launch.output()
+
+        # The dumped file starts a node with the same parameters.
+        node = Spawned([str(INSTALLED_NODE), "--ros-args", "--params-file", str(tmp_path / "dump.yaml")], env,
+                       tmp_path / "restart.log")
+        procs.append(node)
+        again = _until(lambda: run("param", "dump", "/reloc_node").stdout or None, 60)
+        assert again, node.output()
+        assert _flatten(yaml.safe_load(again)["/reloc_node"]["ros__parameters"]) == flat
+    finally:
+        for p in procs:
+            p.stop(timeout=10)
+        launch.stop(timeout=15)
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
