@@ -56,9 +56,10 @@
     max_pending_requests: 16
     # Largest image accepted, width x height (default 1280x720); larger frames are rejected as
     # too_large before they are decoded. Frames narrower or lower than min_image_side pixels are
-    # rejected as too_small.
+    # rejected as too_small (the default refinement samples every 4th depth pixel and needs 100 points:
+    # below 40x40 no frame can pass it).
     max_pixels: 921600
-    min_image_side: 16
+    min_image_side: 40
     # The scene model is published once per loaded map on ~/map_cloud (transient local, map_frame,
     # xyz + rgb), one point per cube of this edge in metres (0-10); 0 = no ~/map_cloud.
     map_cloud_voxel_m: 0.05

@@ -72,8 +72,8 @@ NODE_PARAMETERS: dict[str, tuple[Any, str, tuple | None, tuple | None]] = {
                                  "a request beyond it is answered 'busy' at once.", (1, 256), None),
     "max_pixels": (1280 * 720, "Largest image (width x height) accepted; larger frames are rejected (too_large) "
                                "before they are decoded. The default fits 1280x720 RGB-D.", (1, 100_000_000), None),
-    "min_image_side": (16, "Frames narrower or lower than this many pixels are rejected (too_small): too few "
-                           "pixels for query sampling, context features and the refinement's subsampled depth.",
+    "min_image_side": (40, "Frames narrower or lower than this many pixels are rejected (too_small). The refinement "
+                           "samples every 4th depth pixel and needs 100 points (defaults): below 40x40 no frame can pass it.",
                        (1, 4096), None),
     "map_cloud_voxel_m": (0.05, "The scene model is published once per loaded map on ~/map_cloud (latched), one point "
                                 "per cube of this edge, metres; 0 = no ~/map_cloud.", None, (0.0, 10.0)),
