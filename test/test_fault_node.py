@@ -118,11 +118,7 @@ def test_fault_2_waiting_requests_do_not_starve_frames_and_extra_ones_are_busy(r
     futures = [probe.relocalize.call_async(req) for _ in range(n_pending)]
     assert probe.wait_until(lambda: probe.statuses and probe.statuses[-1].state == 1, 10), r.node.output()
     # The status timer keeps running while they wait (it shares no thread with them).
-    with probe.lock:
-        n0 = len(probe.statuses)
-    time.sleep(2.0)
-    with probe.lock:
-        n_timer = len(probe.statuses) - n0
+    n_timer = probe.count_new(probe.statuses, 2.0)
     assert n_timer >= 5, f"{n_timer} status messages in 2 s at 5 Hz with {n_pending} waiting requests"
     # One more is answered at once: busy.
     t0 = time.monotonic()

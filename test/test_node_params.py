@@ -154,11 +154,7 @@ def test_status_timer_runs_without_clock_and_latency_is_processing_time(running)
     r = running(["-p", "use_sim_time:=true", "-p", "status_rate_hz:=5.0", "-p", "mode:=continuous"], delay_s=delay)
     probe = r.probe
     time.sleep(1.0)
-    with probe.lock:
-        n0 = len(probe.statuses)
-    time.sleep(2.0)
-    with probe.lock:
-        n_timer = len(probe.statuses) - n0
+    n_timer = probe.count_new(probe.statuses, 2.0)
     assert n_timer >= 5, f"{n_timer} status messages in 2 s at 5 Hz without /clock"
     # Frames stamped far from the node's clock (a bag's stamps): latency is still the processing time.
     r.spawn([sys.executable, str(HELPERS / "stream_frames.py"), "--scene", "coord_room", "--rate", "5",

@@ -158,6 +158,14 @@ class RosProbe:
         with self.lock:
             return bool(predicate())
 
+    def count_new(self, store: list, seconds: float) -> int:
+        """How many messages arrive in ``store`` (e.g. ``self.statuses``) during the next ``seconds``."""
+        with self.lock:
+            n0 = len(store)
+        time.sleep(seconds)
+        with self.lock:
+            return len(store) - n0
+
     def wait_for_node(self, timeout: float = 20.0) -> bool:
         """True once the node's services are reachable and it subscribes to our inputs."""
         end = time.monotonic() + timeout
