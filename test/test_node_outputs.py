@@ -79,6 +79,7 @@ def test_diagnostics_and_map_cloud_on_a_running_node(running, tmp_path):
     assert 3.0 < float(values["input_rate_hz"]) < 20.0, values
     assert values["last_pose_age_s"] != "never" and float(values["last_pose_age_s"]) < 5
     assert diags[-1].status[0].name == "reloc_node: relocalization"
+    assert 0 <= float(values["image_stamp_age_ms"]) < 5000  # the stream stamps with this machine's clock
     assert r.close() == 0
 
 

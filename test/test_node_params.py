@@ -162,6 +162,13 @@ def test_status_timer_runs_without_clock_and_latency_is_processing_time(running)
     assert probe.wait_until(lambda: probe.statuses[-1].frames_processed >= 3, 30), r.node.output()
     st = probe.latest_status()
     assert delay * 1000 <= st.latency_ms < 5000, st.latency_ms
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    diags = []
+    probe.node.create_subscription(DiagnosticArray, "/diagnostics", probe._keep(diags), 10)
+    assert probe.wait_until(lambda: diags, 5)
+    values = {kv.key: kv.value for kv in diags[-1].status[0].values}
+    assert values["image_stamp_age_ms"].startswith("n/a")  # wall-clock stamps, sim time 0
     assert r.close() == 0
 
 

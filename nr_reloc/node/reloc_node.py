@@ -75,6 +75,8 @@ from nr_reloc_msgs.msg import RelocalizationStatus
 from nr_reloc_msgs.srv import Relocalize
 
 NODE_NAME = "reloc_node"
+STAMP_AGE_LIMIT_S = 60.0
+"""An image stamp older than this (or in the future) is taken to be in another clock than the node's."""
 
 
 class RelocNode(LifecycleNode):
@@ -114,6 +116,7 @@ class RelocNode(LifecycleNode):
         self._last_result: RelocalizationResult | None = None
         self._last_pose_msg: PoseWithCovarianceStamped | None = None
         self._last_latency_ms = 0.0
+        self._last_stamp_age_ms: float | None = None
 
         self._input_group = MutuallyExclusiveCallbackGroup()
         self.service_group = ReentrantCallbackGroup()
@@ -453,9 +456,13 @@ class RelocNode(LifecycleNode):
         # Processing latency on the steady clock (frame receipt to publication): image stamps may
         # come from a bag or another machine's clock, so their age says nothing about the node.
         latency_ms = (time.monotonic() - job.received_at) * 1e3
+        stamp_age_s = (self.get_clock().now().nanoseconds - job.stamp_ns()) * 1e-9
         with self._lock:
             self.counters["processed"] += 1
             self._last_result = result
+            # The image stamp's age means something only when the stamps are in the node's clock
+            # (a live camera, or a bag replayed with /clock and use_sim_time); else it is left out.
+            self._last_stamp_age_ms = stamp_age_s * 1e3 if 0.0 <= stamp_age_s < STAMP_AGE_LIMIT_S else None
             self._last_latency_ms = latency_ms
             if pose_msg is not None:
                 self._last_pose_msg = pose_msg
@@ -506,7 +513,9 @@ class RelocNode(LifecycleNode):
                 counters={k: v for k, v in self.counters.items() if k != "ignored"},
                 reject_counts=dict(self.reject_counts),
                 last_pose_age_s=None if self._last_pose_at is None else time.monotonic() - self._last_pose_at,
-                latency_ms=self._last_latency_ms, last_reason="" if r is None else r.reason)
+                latency_ms=self._last_latency_ms, last_reason="" if r is None else r.reason,
+                extra={"image_stamp_age_ms": "n/a (stamps not in the node's clock)" if self._last_stamp_age_ms is None
+                       else f"{self._last_stamp_age_ms:.1f}"})
         self._diag_pub.publish(diagnostic_array(self._diag.status(snap, time.monotonic()), self.get_clock().now().to_msg()))
 
     def publish_status(self) -> None:
