@@ -68,7 +68,7 @@ def _response_pose(text: str) -> tuple[int, np.ndarray]:
 def test_launch_lifecycle_params_service_and_topics_with_the_ros2_cli(cli, tiny_map, good_frame_indices, tmp_path):
     from node_helpers.tiny_map import HEIGHT, N_MAP, SCENE_SEED, WIDTH
 
-    env = cli.cli_env(ros_env(new_domain_id()))
+    env = cli.cli_env(ros_env(new_domain_id(), ROS_LOG_DIR=str(tmp_path / "ros_log")))
     launch = Spawned([str(cli.ROS2), "launch", "nr_reloc", "reloc.launch.py", f"map_dir:={tiny_map}", "autostart:=false",
                       "color_topic:=/color/image", "depth_topic:=/depth/image", "camera_info_topic:=/color/camera_info"],
                      env, tmp_path / "launch.log")
