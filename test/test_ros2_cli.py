@@ -71,7 +71,7 @@ def test_launch_lifecycle_params_service_and_topics_with_the_ros2_cli(cli, tiny_
     env = cli.cli_env(ros_env(new_domain_id(), ROS_LOG_DIR=str(tmp_path / "ros_log")))
     launch = Spawned([str(cli.ROS2), "launch", "nr_reloc", "reloc.launch.py", f"map_dir:={tiny_map}", "autostart:=false",
                       "color_topic:=/color/image", "depth_topic:=/depth/image", "camera_info_topic:=/color/camera_info"],
-                     env, tmp_path / "launch.log")
+                     env, tmp_path / "launch.log", group=True)
     procs: list[Spawned] = []
     try:
         run = lambda *a, timeout=60: cli.ros2(list(a), env, timeout)  # noqa: E731
@@ -145,6 +145,7 @@ def test_launch_lifecycle_params_service_and_topics_with_the_ros2_cli(cli, tiny_
         for p in procs:
             p.stop(timeout=10)
         launch.stop(timeout=15)
+        cli.stop_daemon(env)
 
 
 def _flatten(d: dict, prefix: str = "") -> dict:
@@ -155,3 +156,19 @@ def _flatten(d: dict, prefix: str = "") -> dict:
         else:
             out[f"{prefix}{k}"] = v
     return out
+
+
+def test_ros2_run_starts_an_active_node_with_autostart(cli, tiny_map, tmp_path):
+    env = cli.cli_env(ros_env(new_domain_id(), ROS_LOG_DIR=str(tmp_path / "ros_log")))
+    node = Spawned([str(cli.ROS2), "run", "nr_reloc", "reloc_node", "--ros-args", "--params-file",
+                    str(ROOT / "config" / "reloc_node.yaml"), "-p", f"map_dir:={tiny_map}"], env, tmp_path / "run.log",
+                   group=True)
+    try:
+        active = _until(lambda: cli.ros2(["lifecycle", "get", "/reloc_node"], env, 30).stdout.startswith("active"), 90)
+        assert active, node.output()
+        out = cli.ros2(["service", "call", "/reloc_node/trigger", "std_srvs/srv/Trigger"], env, 60).stdout
+        assert "success=False" in out and "no usable frame arrived" in out, out  # up and answering, no camera
+    finally:
+        rc = node.stop(timeout=15)
+        cli.stop_daemon(env)
+    assert rc == 0, node.output()

@@ -86,3 +86,12 @@ def cli_env(env: dict[str, str]) -> dict[str, str]:
 def ros2(args: list[str], env: dict[str, str], timeout: float = 60.0) -> subprocess.CompletedProcess:
     """Run ``ros2 ARGS`` to its end (killed after ``timeout``); stdout and stderr as text."""
     return subprocess.run([str(ROS2)] + args, env=env, capture_output=True, text=True, timeout=timeout, cwd=str(ROOT))
+
+
+def stop_daemon(env: dict[str, str]) -> None:
+    """Stop the ros2 CLI daemon that ``ros2 topic / param / lifecycle`` start for ``env``'s domain
+    (it would otherwise outlive the test)."""
+    try:
+        ros2(["daemon", "stop"], env, timeout=30)
+    except subprocess.TimeoutExpired:
+        pass

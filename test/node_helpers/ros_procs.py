@@ -39,13 +39,19 @@ def ros_env(domain_id: int, **extra: str) -> dict[str, str]:
 
 
 class Spawned:
-    """A child process with a log file; ``stop()`` sends SIGINT, waits, then kills it by pid."""
+    """A child process with a log file; ``stop()`` sends SIGINT, waits, then kills it by pid.
 
-    def __init__(self, cmd: list[str], env: dict[str, str], log: Path):
+    ``group=True`` starts it in a process group of its own and signals the whole group, as
+    Ctrl-C in a terminal does (``ros2 run`` / ``ros2 launch`` expect their children to get it too).
+    """
+
+    def __init__(self, cmd: list[str], env: dict[str, str], log: Path, group: bool = False):
         self.cmd = cmd
         self.log_path = log
+        self.group = group
         self._log = open(log, "wb")
-        self.proc = subprocess.Popen(cmd, env=env, stdout=self._log, stderr=subprocess.STDOUT, cwd=str(ROOT))
+        self.proc = subprocess.Popen(cmd, env=env, stdout=self._log, stderr=subprocess.STDOUT, cwd=str(ROOT),
+                                     start_new_session=group)
 
     @property
     def pid(self) -> int:
@@ -63,12 +69,21 @@ class Spawned:
     def stop(self, timeout: float = 10.0) -> int:
         """SIGINT, then SIGKILL by pid after ``timeout``; returns the exit code (-9 if killed)."""
         if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
+            self._signal(signal.SIGINT)
             if self.wait(timeout) is None:
-                os.kill(self.proc.pid, signal.SIGKILL)
+                self._signal(signal.SIGKILL)
                 self.proc.wait(timeout=10)
         self._log.close()
         return self.proc.returncode
+
+    def _signal(self, sig: int) -> None:
+        try:
+            if self.group:
+                os.killpg(self.proc.pid, sig)  # the group this process leads (start_new_session)
+            else:
+                os.kill(self.proc.pid, sig)
+        except ProcessLookupError:
+            pass
 
     def output(self) -> str:
         if not self._log.closed:
