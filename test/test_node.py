@@ -22,105 +22,21 @@ import nr_reloc_msgs.srv  # noqa: E402,F401  (our own package: not built is an e
 
 from node_helpers import coord_room  # noqa: E402
 from node_helpers.ros_procs import (  # noqa: E402
-    HELPERS, INSTALLED_NODE, ROOT, RosProbe, Spawned, new_domain_id, node_command, read_ground_truth, ros_env)
+    HELPERS, INSTALLED_NODE, ROOT, Spawned, new_domain_id, read_ground_truth, ros_env)
+from node_helpers.running import (  # noqa: E402, F401 (fixtures)
+    PARAMS, Running, call_while_publishing, frame_messages, good_frame_indices, map_stub, run_installed, running,
+    stamp_ns, tiny_map)
 
 from nr_reloc.geometry import rotation_error_deg, translation_error_m  # noqa: E402
 from nr_reloc.mapdir import MapDirectory  # noqa: E402
 from nr_reloc.node import conversions as conv  # noqa: E402
 from nr_reloc_msgs.msg import RelocalizationStatus  # noqa: E402
 
-PARAMS = ROOT / "config" / "reloc_node.yaml"  # the source-tree copy (share/ updates only on rebuild)
-NODE_START_S = 30.0
-
-
-def stamp_ns(stamp) -> int:
-    return stamp.sec * 1_000_000_000 + stamp.nanosec
-
-
-@pytest.fixture
-def map_stub(tmp_path) -> Path:
-    """An empty but valid map directory (the double solver does not read it)."""
-    MapDirectory(tmp_path / "map", create=True)
-    return tmp_path / "map"
-
-
-class Running:
-    """A double-solver node + probe on a fresh domain; everything is stopped by pid at the end."""
-
-    def __init__(self, tmp_path: Path, map_dir: Path, params: list[str], delay_s: float = 0.0, real: bool = False):
-        self.tmp = tmp_path
-        self.domain = new_domain_id()
-        self.env = ros_env(self.domain)
-        if real and not INSTALLED_NODE.exists():
-            pytest.skip(f"installed executable {INSTALLED_NODE.relative_to(ROOT)} missing (colcon build first)")
-        cmd = node_command(PARAMS, ["-p", f"map_dir:={map_dir}"] + params, double=not real, delay_s=delay_s)
-        self.node = Spawned(cmd, self.env, tmp_path / "node.log")
-        self.extra: list[Spawned] = []
-        self.probe = RosProbe(self.domain)
-        if not self.probe.wait_for_node(NODE_START_S):
-            self.close()
-            pytest.fail(f"node did not come up:\n{self.node.output()}")
-
-    def spawn(self, cmd: list[str], name: str) -> Spawned:
-        p = Spawned(cmd, self.env, self.tmp / f"{name}.log")
-        self.extra.append(p)
-        return p
-
-    def close(self) -> int:
-        for p in self.extra:
-            p.stop(timeout=5)
-        self.probe.close()
-        return self.node.stop(timeout=15)
-
-
-@pytest.fixture
-def running(tmp_path, map_stub):
-    started: list[Running] = []
-
-    def start(params: list[str] = (), delay_s: float = 0.0, map_dir: Path | None = None) -> Running:
-        r = Running(tmp_path, map_dir or map_stub, list(params), delay_s, real=map_dir is not None)
-        started.append(r)
-        return r
-
-    yield start
-    for r in started:
-        if r.node.running():
-            r.close()
-
-
-def frame_messages(T: np.ndarray, stamp, color_encoding="bgr8", depth_encoding="16UC1", frame_id="cam_optical"):
-    f = coord_room.make_frame(T)
-    c = conv.color_to_image(f.color, color_encoding, stamp=stamp, frame_id=frame_id)
-    d = conv.depth_to_image(f.depth, depth_encoding, stamp=stamp, frame_id=frame_id)
-    info = conv.camera_info_from_intrinsics(f.intrinsics, stamp=stamp, frame_id=frame_id)
-    return c, d, info
-
-
-def call_while_publishing(probe: RosProbe, client, request, make_msgs, timeout: float, period: float = 0.1):
-    """Call a service and publish frames from ``make_msgs(k)`` until the answer comes."""
-    done = threading.Event()
-    future = client.call_async(request)
-    future.add_done_callback(lambda _f: done.set())
-    k = 0
-    end = time.monotonic() + timeout
-    while not done.is_set() and time.monotonic() < end:
-        msgs = make_msgs(k)
-        if msgs is not None:
-            c, d, info = msgs
-            if info is not None:
-                probe.info_pub.publish(info)
-            probe.color_pub.publish(c)
-            probe.depth_pub.publish(d)
-        k += 1
-        done.wait(period)
-    return future.result() if done.is_set() else None
-
-
 # ------------------------------------------------------------------------------------ mailbox
 
 
 def test_latest_frame_mailbox_keeps_only_the_newest_item():
-    from nr_reloc.node.reloc_node import LatestFrameMailbox
+    from nr_reloc.node.mailbox import LatestFrameMailbox
 
     box = LatestFrameMailbox()
     assert box.take(timeout=0.01) is None
@@ -142,16 +58,6 @@ def test_latest_frame_mailbox_keeps_only_the_newest_item():
 # ------------------------------------------------------------------------------------ start-up
 
 
-def _run_installed(args: list[str], tmp_path: Path, timeout: float = 30.0) -> tuple[int | None, str]:
-    if not INSTALLED_NODE.exists():
-        pytest.skip(f"installed executable {INSTALLED_NODE.relative_to(ROOT)} missing (colcon build first)")
-    p = Spawned([str(INSTALLED_NODE), "--ros-args"] + args, ros_env(new_domain_id()), tmp_path / "startup.log")
-    rc = p.wait(timeout)
-    if rc is None:
-        p.stop(timeout=5)
-    return rc, p.output()
-
-
 @pytest.mark.parametrize(
     "case,args,expected",
     [
@@ -171,7 +77,7 @@ def test_startup_problems_exit_1_with_one_clear_line(tmp_path, case, args, expec
     (old / "manifest.json").write_text('{"format_version": 99, "sections": {}}')
     MapDirectory(tmp_path / "emptymap", create=True)
     args = ["--params-file", str(PARAMS)] + [a.replace("{tmp}", str(tmp_path)) for a in args]
-    rc, out = _run_installed(args, tmp_path)
+    rc, out = run_installed(args, tmp_path)
     assert rc == 1, f"{case}: rc={rc}\n{out}"
     lines = [ln for ln in out.splitlines() if ln.strip()]
     assert len(lines) == 1, f"{case}: expected one line, got:\n{out}"
@@ -186,7 +92,7 @@ def test_every_relocalizer_parameter_is_a_key_of_the_library_config():
 
     from rclpy.parameter import Parameter
 
-    from nr_reloc.node.reloc_node import RELOCALIZER_PARAMETERS
+    from nr_reloc.node.parameters import RELOCALIZER_PARAMETERS
 
     expected_type = {Parameter.Type.INTEGER: int, Parameter.Type.DOUBLE: float, Parameter.Type.BOOL: bool,
                      Parameter.Type.STRING: str}
@@ -205,7 +111,8 @@ def test_parameters_reach_the_relocalizer_config(tmp_path, map_stub):
     import rclpy
     from rclpy.parameter import Parameter
 
-    from nr_reloc.node.reloc_node import RelocNode, build_relocalizer_config
+    from nr_reloc.node.parameters import build_relocalizer_config
+    from nr_reloc.node.reloc_node import RelocNode
 
     cfg_file = tmp_path / "reloc.yaml"
     cfg_file.write_text("routing:\n  top_k: 2\n  n_queries: 111\nransac:\n  n_keep: 7\n")
@@ -228,12 +135,16 @@ def test_parameters_reach_the_relocalizer_config(tmp_path, map_stub):
             Parameter("relocalizer.routing.n_queries", value=256),
             Parameter("relocalizer.use_refinement", value=False),
         ])
+        node.trigger_configure()
         node.shutdown()
         node.destroy_node()
     finally:
         rclpy.try_shutdown(context=ctx)
     s = captured["settings"]
-    assert s.relocalizer_overrides == {"routing": {"n_queries": 256}, "use_refinement": False}
+    # Every relocalizer.* parameter has a value: the given ones, else the file's, else the default.
+    assert s.relocalizer_overrides["routing"] == {"n_queries": 256, "top_k": 2}
+    assert s.relocalizer_overrides["use_refinement"] is False and s.relocalizer_overrides["ransac"]["n_keep"] == 7
+    assert s.relocalizer_overrides["seed"] == 0
     config = build_relocalizer_config(s.relocalizer_config, s.relocalizer_overrides)
     assert config.routing.n_queries == 256  # parameter beats the file
     assert config.routing.top_k == 2  # file value kept
@@ -473,6 +384,15 @@ def malformed_scenario(r: Running, good_frames: list, max_error_m: float, timeou
     d = conv.array_to_image(np.zeros((120, 160), np.uint16), "16UC1", stamp=st)
     send(c, d)
     expected[conv.DEPTH_ALL_INVALID] += 1
+    # 6. Larger than max_pixels (the default: 1280x720) and smaller than min_image_side.
+    st = stamp()
+    send(conv.color_to_image(np.zeros((721, 1280, 3), np.uint8), "rgb8", stamp=st),
+         conv.depth_to_image(np.ones((721, 1280), np.float32), "16UC1", stamp=st))
+    expected[conv.TOO_LARGE] += 1
+    st = stamp()
+    send(conv.color_to_image(np.zeros((2, 2, 3), np.uint8), "rgb8", stamp=st),
+         conv.depth_to_image(np.ones((2, 2), np.float32), "16UC1", stamp=st))
+    expected[conv.TOO_SMALL] += 1
 
     n_bad = sum(expected.values())
     assert probe.wait_until(lambda: probe.statuses[-1].frames_rejected >= n_bad, 15), r.node.output()
@@ -513,40 +433,6 @@ def malformed_scenario(r: Running, good_frames: list, max_error_m: float, timeou
 
 
 # ------------------------------------------------------------------------------------ real map
-
-
-@pytest.fixture(scope="module")
-def tiny_map(request, tmp_path_factory) -> Path:
-    """A real map of the synthetic room (scene + tree + routing + leaves), built once and cached
-    under .pytest_cache keyed by the code of the stages that write it (nr_reloc.mapcache)."""
-    from node_helpers.tiny_map import build_tiny_map, library_ready
-
-    from nr_reloc.mapcache import cached_map, map_build_key
-
-    why = library_ready()
-    if why:
-        pytest.fail(why)
-    cache_provider = getattr(request.config, "cache", None)  # None under -p no:cacheprovider
-    cache = Path(cache_provider.mkdir("nr_reloc_node_tiny_map")) if cache_provider else tmp_path_factory.mktemp("tiny_map")
-    target = cache / "map"
-    cached_map(target, map_build_key(extra_files=[HELPERS / "tiny_map.py"]), build_tiny_map)
-    return target
-
-
-@pytest.fixture(scope="module")
-def good_frame_indices(tiny_map) -> list[int]:
-    """Mapping frames the tiny map's Relocalizer solves correctly (cached beside the map)."""
-    import json
-
-    from node_helpers.tiny_map import relocalizable_frames
-
-    f = tiny_map / "node_test_good_frames.json"
-    if not f.exists():
-        f.write_text(json.dumps(relocalizable_frames(tiny_map)))
-    good = json.loads(f.read_text())
-    if len(good) < 2:
-        pytest.fail(f"the tiny map relocalizes only frames {good} of its own mapping trajectory correctly")
-    return good
 
 
 REAL_PARAMS = ["-p", "relocalizer.routing.n_queries:=512", "-p", "default_timeout_s:=60.0"]
