@@ -243,7 +243,6 @@ BAD_RELOCALIZER_CONFIGS = [
 
 @pytest.mark.parametrize("content,expected", BAD_RELOCALIZER_CONFIGS)
 def test_fault_4_library_refuses_bad_relocalizer_config_values(tmp_path, content, expected):
-    pytest.importorskip("nr_reloc.pipeline", reason="nr_reloc.pipeline not available")
     from nr_reloc.configtools import ConfigError
     from nr_reloc.pipeline import RelocalizerConfig
 

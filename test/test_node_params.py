@@ -53,7 +53,6 @@ def _node_parameters(args: list[str]) -> tuple[dict, object]:
 
 
 def test_every_parameter_has_a_value_and_a_dump_restarts_an_identical_node(tmp_path, map_stub):
-    pytest.importorskip("nr_reloc.pipeline", reason="nr_reloc.pipeline not available")
     from nr_reloc.node.parameters import NODE_PARAMETERS, RELOCALIZER_PARAMETERS
 
     cfg = tmp_path / "reloc.yaml"
@@ -173,7 +172,6 @@ def test_status_timer_runs_without_clock_and_latency_is_processing_time(running)
 
 
 def test_live_relocalizer_changes_reach_the_solver_config_between_frames(map_stub):
-    pytest.importorskip("nr_reloc.pipeline", reason="nr_reloc.pipeline not available")
     import rclpy
     from rclpy.parameter import Parameter
 
