@@ -1,0 +1,204 @@
+"""How far off a relocalized pose may be: the pose covariance and its 1-sigma summaries.
+
+The reported covariance (6x6, ROS order x y z roll pitch yaw, metres and radians, world frame) is
+the sum of two independent terms:
+
+- the **frame term** (:func:`point_to_plane_covariance`): the Gauss-Newton Hessian of the
+  point-to-plane residuals at the refined pose, scaled by the residual variance of the inlier
+  correspondences. It says what the geometry of this view constrains: a view of a wall and the
+  floor, or of a corridor, leaves a direction free and gets a large sigma along it.
+- the **map term** (:class:`MapConsistency`): how well the map agrees with its own recorded poses,
+  measured when the map is built on mapping frames held out of fusion (refined from their recorded
+  pose against the scene model; the spread of the shifts, per world axis). Where a map lacks it
+  (maps built before it existed) a fixed floor stands in.
+
+Errors are compared with the covariance in the same world-frame linearization the Hessian uses:
+position error = estimated minus true camera centre; rotation error = rotation vector of
+``R_est R_true^T`` (:func:`pose_error_vectors`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from nr_reloc.ransac import twist_covariance_to_ros
+
+#: chi-square 95 % quantile with 3 degrees of freedom (the position or rotation ellipsoid)
+CHI2_3DOF_95 = 7.814727903251178
+#: covariance reported when the Hessian cannot be inverted (no constraint at all)
+UNCONSTRAINED = 1e3
+
+
+def point_to_plane_covariance(q_world: np.ndarray, s_world: np.ndarray, n_world: np.ndarray,
+                              T_world_cam: np.ndarray) -> tuple[np.ndarray, float]:
+    """Pose covariance of a point-to-plane fit from its inlier correspondences.
+
+    Args:
+        q_world: (N,3) frame points under the refined pose, world metres.
+        s_world: (N,3) their corresponding model points, world metres.
+        n_world: (N,3) unit model normals at ``s_world``.
+        T_world_cam: (4,4) the refined pose (the twist is taken about the world origin, then
+            moved to the camera centre by :func:`nr_reloc.ransac.twist_covariance_to_ros`).
+    Returns:
+        ((6,6) ROS-order covariance, residual standard deviation in metres). With fewer than 7
+        correspondences, or a singular Hessian, the covariance is ``UNCONSTRAINED`` times the
+        identity.
+    """
+    q = np.asarray(q_world, np.float64)
+    n = np.asarray(n_world, np.float64)
+    if len(q) < 7:
+        return np.eye(6) * UNCONSTRAINED, float("nan")
+    r = np.einsum("ij,ij->i", n, q - np.asarray(s_world, np.float64))
+    # Left world twist: dr/dt = n, dr/dw = q x n.
+    jac = np.concatenate([n, np.cross(q, n)], axis=1)
+    hess = jac.T @ jac
+    sigma2 = max(float(r @ r) / max(len(r) - 6, 1), 1e-10)
+    try:
+        cov_xi = np.linalg.inv(hess) * sigma2
+    except np.linalg.LinAlgError:
+        return np.eye(6) * UNCONSTRAINED, float(np.sqrt(sigma2))
+    if not np.all(np.isfinite(cov_xi)):
+        return np.eye(6) * UNCONSTRAINED, float(np.sqrt(sigma2))
+    # A direction the view leaves free has a near-zero Hessian eigenvalue: cap it at the
+    # "unconstrained" value rather than report an astronomically large variance.
+    cov = twist_covariance_to_ros(cov_xi, T_world_cam)
+    w, v = np.linalg.eigh(cov)
+    return (v * np.minimum(w, UNCONSTRAINED)) @ v.T, float(np.sqrt(sigma2))
+
+
+def sigmas(cov: np.ndarray) -> tuple[float, float]:
+    """1-sigma position (m) and rotation (deg) of a ROS-order (6,6) covariance along its worst
+    direction (square root of the largest eigenvalue of the position / rotation block)."""
+    c = np.asarray(cov, np.float64)
+    pos = float(np.sqrt(max(np.linalg.eigvalsh(c[:3, :3]).max(), 0.0)))
+    rot = float(np.degrees(np.sqrt(max(np.linalg.eigvalsh(c[3:, 3:]).max(), 0.0))))
+    return pos, rot
+
+
+def pose_error_vectors(T_est: np.ndarray, T_true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(3,) position error (m, world) and (3,) rotation error vector (rad, world axes) of an estimate."""
+    T_est = np.asarray(T_est, np.float64)
+    T_true = np.asarray(T_true, np.float64)
+    dR = T_est[:3, :3] @ T_true[:3, :3].T
+    u, _, vt = np.linalg.svd(dR)
+    dR = u @ vt  # recorded poses are orthonormal only to ~1e-4
+    return T_est[:3, 3] - T_true[:3, 3], Rotation.from_matrix(dR).as_rotvec()
+
+
+def nees(error: np.ndarray, cov3: np.ndarray) -> float:
+    """Normalized estimation error squared ``e^T C^-1 e`` of a (3,) error under a (3,3) covariance."""
+    e = np.asarray(error, np.float64)
+    try:
+        return float(e @ np.linalg.solve(np.asarray(cov3, np.float64), e))
+    except np.linalg.LinAlgError:
+        return float("inf")
+
+
+@dataclass
+class MapConsistency:
+    """How far a map's own held-out mapping frames move when refined against it from their recorded pose.
+
+    Attributes:
+        n_frames: held-out frames whose refinement was accepted (the spread is over these).
+        n_tried: held-out frames refined (accepted or not).
+        position_sigma_m: (3,) root mean square shift of the camera centre per world axis, metres.
+        rotation_sigma_deg: (3,) root mean square rotation about each world axis, degrees.
+        shifts: per accepted frame ``{"frame_id", "shift_m", "rotation_deg"}`` (norms).
+        disagreeing: ids of frames whose shift exceeds the build's warning limits, and of held-out
+            frames whose refinement from the recorded pose was rejected.
+        source: ``"held_out_frames"`` (measured at map build) or ``"fixed_floor"`` (a stand-in).
+    """
+
+    n_frames: int
+    n_tried: int
+    position_sigma_m: tuple[float, float, float]
+    rotation_sigma_deg: tuple[float, float, float]
+    shifts: list[dict[str, Any]] = field(default_factory=list)
+    disagreeing: list[str] = field(default_factory=list)
+    source: str = "held_out_frames"
+
+    @classmethod
+    def fixed_floor(cls, position_sigma_m: float, rotation_sigma_deg: float) -> "MapConsistency":
+        """The stand-in for maps without a measured consistency: the same sigma on every axis."""
+        return cls(0, 0, (position_sigma_m,) * 3, (rotation_sigma_deg,) * 3, source="fixed_floor")
+
+    @classmethod
+    def from_shifts(cls, frame_ids: list[str], shifts_m: np.ndarray, rotvecs_rad: np.ndarray, n_tried: int,
+                    rejected: list[str], warn_distance_m: float, warn_angle_deg: float) -> "MapConsistency":
+        """Spread of accepted shifts: (K,3) camera-centre shifts (m) and (K,3) rotation vectors
+        (rad), world axes; ``rejected`` held-out frames and those beyond the warning limits are
+        listed as disagreeing."""
+        t = np.asarray(shifts_m, np.float64).reshape(-1, 3)
+        w = np.degrees(np.asarray(rotvecs_rad, np.float64).reshape(-1, 3))
+        if len(t) == 0:
+            raise ValueError("no held-out frame was refined successfully: the map's consistency cannot be estimated")
+        # RMS about zero, not the standard deviation: a common offset is as much an error of the
+        # map against its recorded poses as scatter is.
+        pos = tuple(float(x) for x in np.sqrt(np.mean(t**2, axis=0)))
+        rot = tuple(float(x) for x in np.sqrt(np.mean(w**2, axis=0)))
+        tn = np.linalg.norm(t, axis=1)
+        wn = np.linalg.norm(w, axis=1)
+        rows = [{"frame_id": f, "shift_m": round(float(a), 5), "rotation_deg": round(float(b), 4)} for f, a, b in zip(frame_ids, tn, wn)]
+        off = [f for f, a, b in zip(frame_ids, tn, wn) if a > warn_distance_m or b > warn_angle_deg]
+        return cls(len(t), int(n_tried), pos, rot, rows, list(rejected) + off)
+
+    def covariance(self) -> np.ndarray:
+        """(6,6) diagonal ROS-order covariance of the map term, metres and radians."""
+        return np.diag([s**2 for s in self.position_sigma_m] + [np.radians(s) ** 2 for s in self.rotation_sigma_deg])
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "MapConsistency":
+        """From the manifest's ``consistency`` section (:meth:`to_dict`)."""
+        return cls(int(d["n_frames"]), int(d.get("n_tried", d["n_frames"])), tuple(float(x) for x in d["position_sigma_m"]),
+                   tuple(float(x) for x in d["rotation_sigma_deg"]), list(d.get("shifts", [])), list(d.get("disagreeing", [])),
+                   str(d.get("source", "held_out_frames")))
+
+    def summary_line(self) -> str:
+        """One line for logs and the CLI."""
+        p = " / ".join(f"{100 * s:.1f}" for s in self.position_sigma_m)
+        r = " / ".join(f"{s:.2f}" for s in self.rotation_sigma_deg)
+        return f"map consistency over {self.n_frames} held-out frames: position {p} cm, rotation {r} deg (x / y / z)"
+
+
+UNCERTAIN_ACTIONS = ("fail", "flag")
+
+
+@dataclass
+class ConfidenceConfig:
+    """What the relocalizer does with a pose whose covariance says it is too uncertain to use.
+
+    Attributes:
+        max_position_sigma_m: a pose whose 1-sigma position (worst direction, :func:`sigmas`)
+            exceeds this, metres, is too uncertain (0 = no limit). 10 cm: beyond it a robot's
+            initial pose is of little use, and an accepted pose in a view that constrains every
+            direction stays far below it.
+        max_rotation_sigma_deg: likewise for the 1-sigma rotation, degrees (0 = no limit).
+        on_uncertain: ``"fail"`` reports such a pose as a failure with the reason (the pose kept
+            for diagnostics), ``"flag"`` reports it as a success with ``uncertain`` set.
+    """
+
+    max_position_sigma_m: float = 0.10
+    max_rotation_sigma_deg: float = 0.0
+    on_uncertain: str = "fail"
+
+    def __post_init__(self) -> None:
+        if not (self.max_position_sigma_m >= 0 and self.max_rotation_sigma_deg >= 0):
+            raise ValueError(f"confidence.max_position_sigma_m and max_rotation_sigma_deg must be >= 0 (0 = no limit), got "
+                             f"{self.max_position_sigma_m}, {self.max_rotation_sigma_deg}")
+        if self.on_uncertain not in UNCERTAIN_ACTIONS:
+            raise ValueError(f"confidence.on_uncertain must be one of {UNCERTAIN_ACTIONS}, got {self.on_uncertain!r}")
+
+    def too_uncertain(self, position_sigma_m: float, rotation_sigma_deg: float) -> str | None:
+        """The reason a pose with these sigmas is too uncertain, or None."""
+        if self.max_position_sigma_m > 0 and not position_sigma_m <= self.max_position_sigma_m:
+            return f"pose too uncertain: 1-sigma position {100 * position_sigma_m:.1f} cm > {100 * self.max_position_sigma_m:.1f} cm"
+        if self.max_rotation_sigma_deg > 0 and not rotation_sigma_deg <= self.max_rotation_sigma_deg:
+            return f"pose too uncertain: 1-sigma rotation {rotation_sigma_deg:.2f} deg > {self.max_rotation_sigma_deg:.2f} deg"
+        return None

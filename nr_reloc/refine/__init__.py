@@ -1,0 +1,293 @@
+"""Refinement of candidate poses against the stored scene model, and the acceptance test.
+
+The frame's depth becomes a (subsampled, voxel-downsampled) camera-frame point cloud. Each of the
+best few RANSAC candidates is refined by ICP against the scene model's points
+(:mod:`nr_reloc.refine.icp`: Open3D point-to-plane or kiss-icp behind one ``align``).
+
+Of the refined candidates that pass the acceptance test (:mod:`nr_reloc.refine.acceptance`:
+overlap, see-through, fitness, colour), the one whose depth, rendered from the scene model, agrees
+best with the observed depth (mean absolute difference over pixels valid in both; a candidate
+overlapping fewer than ``min_overlap`` of the observed pixels is invalid) is kept; when none
+passes, the best-agreeing one is reported with the failure, and the pose is kept only for
+diagnostics. An accepted pose carries the frame term of its covariance (:mod:`nr_reloc.confidence`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from nr_reloc.camera import Intrinsics
+from nr_reloc.confidence import UNCONSTRAINED, point_to_plane_covariance
+from nr_reloc.geometry import transform_points
+from nr_reloc.refine import acceptance
+from nr_reloc.refine.acceptance import ColourCheck, RenderDepthFn, sample_depth
+from nr_reloc.refine.config import BACKENDS, PoseRefinerConfig
+from nr_reloc.refine.icp import IcpAligner, frame_points, voxel_downsample
+
+__all__ = ["BACKENDS", "PoseRefiner", "PoseRefinerConfig", "RefineResult", "frame_points", "sample_depth", "voxel_downsample"]
+
+
+@dataclass
+class RefineResult:
+    """Outcome of PoseRefiner.refine.
+
+    Attributes:
+        success: the chosen pose passed the acceptance test.
+        reason: "ok" or why not.
+        T_world_cam: (4,4) chosen refined pose (also on failure, for diagnostics), None if none.
+        fitness: fraction of the frame's points within fitness_distance of the model at that pose.
+        depth_error: mean absolute rendered-vs-observed depth difference, metres (nan if not rendered).
+        overlap: fraction of observed valid pixels the rendered depth covers.
+        see_through: fraction of overlapping pixels observed behind the rendered model surface.
+        covariance: (6,6) ROS order (x y z roll pitch yaw), the frame term of the pose covariance
+            (point-to-plane Hessian scaled by the inliers' residual variance,
+            :func:`nr_reloc.confidence.point_to_plane_covariance`); set on success only.
+        residual_sigma: standard deviation of the inliers' point-to-plane residuals, metres.
+        colour_agreement: grey-level correlation of frame and model at that pose (nan if not checked).
+        candidate_index: index into ``refined`` of the chosen pose (-1 if none).
+        refined: (R,4,4) every refined pose; candidate_fitness / candidate_depth_error /
+            candidate_colour_agreement (R,); refined_from (R,) the index of the input candidate
+            each started from (among the distinct ones), refined_fine_only (R,) whether only the
+            finest ICP stage ran.
+        timings_ms: ``icp``, ``render``, ``total``.
+    """
+
+    success: bool
+    reason: str
+    T_world_cam: np.ndarray | None = None
+    fitness: float = 0.0
+    depth_error: float = float("nan")
+    overlap: float = 0.0
+    see_through: float = 1.0
+    covariance: np.ndarray = field(default_factory=lambda: np.eye(6) * 1e3)
+    candidate_index: int = -1
+    refined: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))
+    refined_from: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    refined_fine_only: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    candidate_fitness: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    candidate_depth_error: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    colour_agreement: float = float("nan")
+    residual_sigma: float = float("nan")
+    candidate_colour_agreement: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+class PoseRefiner:
+    """ICP of frames against one scene model (construct once per map, refine per frame)."""
+
+    def __init__(self, scene_points: np.ndarray, scene_normals: np.ndarray | None, render_depth_fn: RenderDepthFn | None,
+                 config: PoseRefinerConfig | None = None, scene_colors: np.ndarray | None = None):
+        """
+        Args:
+            scene_points: (P,3) world points of the scene model, metres.
+            scene_normals: (P,3) unit normals beside them, or None (estimated for point-to-plane).
+            render_depth_fn: ``(T_world_cam, intrinsics) -> (H,W) float32 depth, 0 = no hit``,
+                e.g. SceneModel.render_depth; None selects candidates by fitness instead.
+            config: refinement settings.
+            scene_colors: (P,3) uint8 RGB of the scene points, or None (no colour check).
+        """
+        self.config = config or PoseRefinerConfig()
+        pts = np.asarray(scene_points, np.float64).reshape(-1, 3)
+        if len(pts) == 0:
+            raise ValueError("the scene model has no points")
+        self._colour: ColourCheck | None = None
+        if scene_colors is not None:
+            cols = np.asarray(scene_colors).reshape(-1, 3)
+            if len(cols) != len(pts):
+                raise ValueError(f"scene_colors has {len(cols)} rows for {len(pts)} scene points")
+            self._colour = ColourCheck(pts, cols)
+        nrm = None if scene_normals is None else np.asarray(scene_normals, np.float64).reshape(-1, 3)
+        self.map_points, map_normals = voxel_downsample(pts, self.config.map_voxel_size, nrm)
+        self.render_depth_fn = render_depth_fn
+        self._tree = cKDTree(self.map_points)
+        self._icp = IcpAligner(self.map_points, map_normals, self.config,
+                               self.without_foreground if render_depth_fn is not None else None)
+
+    @classmethod
+    def from_scene(cls, scene: Any, config: PoseRefinerConfig | None = None) -> "PoseRefiner":
+        """From an object with ``points``, ``normals`` and ``render_depth`` (nr_reloc.scene.SceneModel)."""
+        return cls(scene.points, getattr(scene, "normals", None), getattr(scene, "render_depth", None), config,
+                   scene_colors=getattr(scene, "colors", None))
+
+    @property
+    def map_normals(self) -> np.ndarray:
+        """(P,3) normals of ``map_points`` (estimated once when the scene model has none)."""
+        return self._icp.normals()
+
+    def align(self, pts_cam: np.ndarray, T0: np.ndarray, backend: str | None = None, intr: Intrinsics | None = None,
+              fine_only: bool = False) -> np.ndarray:
+        """ICP of camera-frame points (N,3) from initial T_world_cam ``T0`` (:meth:`IcpAligner.align`)."""
+        return self._icp.align(pts_cam, T0, backend, intr, fine_only)
+
+    # ------------------------------------------------------------------ checks
+    def fitness(self, pts_cam: np.ndarray, T_world_cam: np.ndarray) -> float:
+        """Fraction of camera points (N,3) within ``fitness_distance`` of the model under the pose."""
+        return acceptance.fitness(self._tree, pts_cam, T_world_cam, self.config.fitness_distance, self.config.n_threads)
+
+    def depth_agreement(self, depth: np.ndarray, intr: Intrinsics, T_world_cam: np.ndarray) -> tuple[float, float, float]:
+        """(mean abs depth difference m, overlap, see-through) at a pose (:func:`acceptance.depth_agreement`);
+        (nan, 0, 0) without a renderer."""
+        if self.render_depth_fn is None:
+            return float("nan"), 0.0, 0.0
+        return acceptance.depth_agreement(self.render_depth_fn, depth, intr, T_world_cam, self.config)
+
+    def without_foreground(self, pts_cam: np.ndarray, intr: Intrinsics, T_world_cam: np.ndarray, margin: float) -> np.ndarray:
+        """The camera-frame points (N,3) that do not lie more than ``margin`` metres in front of the
+        model rendered at ``T_world_cam`` (points where the model renders nothing are kept)."""
+        return acceptance.points_not_in_front(self.render_depth_fn, pts_cam, intr, T_world_cam, margin, self.config.render_scale)
+
+    def colour_samples(self, depth: np.ndarray, color: np.ndarray, intr: Intrinsics) -> tuple[np.ndarray, np.ndarray] | None:
+        """Colour-check samples of a frame, or None when the check cannot run (:meth:`ColourCheck.samples`)."""
+        return None if self._colour is None else self._colour.samples(depth, color, intr, self.config)
+
+    def colour_agreement(self, samples: tuple[np.ndarray, np.ndarray] | None, T_world_cam: np.ndarray) -> float:
+        """Grey-level correlation of frame and model at a pose (:meth:`ColourCheck.agreement`)."""
+        return float("nan") if self._colour is None else self._colour.agreement(samples, T_world_cam, self.config)
+
+    def covariance(self, pts_cam: np.ndarray, T_world_cam: np.ndarray) -> tuple[np.ndarray, float]:
+        """Frame term of the pose covariance at a refined pose: ((6,6) ROS order, residual sigma m).
+
+        The correspondences are those of the last ICP step: each frame point with its nearest
+        model point within the finest correspondence distance of the backend."""
+        cfg = self.config
+        reach = float(cfg.o3d_max_distances[-1] if cfg.backend == "open3d" else cfg.kiss_max_distances[-1])
+        q = transform_points(T_world_cam, pts_cam)
+        d, idx = self._tree.query(q, k=1, distance_upper_bound=reach, workers=cfg.n_threads)
+        ok = np.isfinite(d)
+        if ok.sum() < 7:
+            return np.eye(6) * UNCONSTRAINED, float("nan")
+        return point_to_plane_covariance(q[ok], self.map_points[idx[ok]], self.map_normals[idx[ok]], T_world_cam)
+
+    # ------------------------------------------------------------------ main
+    def _distinct(self, cands: np.ndarray) -> np.ndarray:
+        """Candidates (in order) that differ from every earlier one by more than the dedupe limits.
+
+        RANSAC's best poses often agree to a few millimetres; ICP from each would land on the same pose.
+        """
+        cfg = self.config
+        if len(cands) < 2 or (cfg.dedupe_distance <= 0 and cfg.dedupe_angle_deg <= 0):
+            return cands
+        dt = np.linalg.norm(cands[:, None, :3, 3] - cands[None, :, :3, 3], axis=-1)
+        rel = np.einsum("aji,bjk->abik", cands[:, :3, :3], cands[:, :3, :3])
+        cos = np.clip((np.trace(rel, axis1=2, axis2=3) - 1.0) / 2.0, -1.0, 1.0)
+        near = (dt <= cfg.dedupe_distance) & (np.degrees(np.arccos(cos)) <= cfg.dedupe_angle_deg)
+        keep = np.ones(len(cands), bool)
+        for i in range(1, len(cands)):  # a handful of candidates
+            keep[i] = not np.any(near[i, :i] & keep[:i])
+        return cands[keep]
+
+    def prepare_frame_points(self, depth: np.ndarray, intr: Intrinsics) -> np.ndarray:
+        """The frame cloud ICP uses: (N,3) float64 camera-frame points."""
+        pts = frame_points(depth, intr, self.config.depth_stride, self.config.max_depth)
+        pts, _ = voxel_downsample(pts, self.config.frame_voxel_size)
+        return pts
+
+    def refine(self, depth: np.ndarray, intr: Intrinsics, candidates: np.ndarray, backend: str | None = None, n_candidates: int | None = None,
+               color: np.ndarray | None = None) -> RefineResult:
+        """Refine candidate poses of one frame and accept or reject the best.
+
+        Args:
+            depth: (H,W) float32 observed depth, metres, 0 = invalid.
+            intr: its intrinsics.
+            candidates: (C,4,4) or (4,4) T_world_cam initial poses, best first; the first
+                ``n_candidates`` distinct ones are refined (the first ``fine_only_candidates``
+                of them also with the finest stage alone), then up to ``fallback_candidates``
+                more while none passes the acceptance test.
+            backend: override of ``config.backend``.
+            n_candidates: override of ``config.n_candidates``.
+            color: (H,W,3) uint8 RGB of the frame, registered to ``depth``; enables the colour
+                check (``min_colour_agreement``) when the model has colours.
+        """
+        t0 = time.perf_counter()
+        cfg = self.config
+        cands = np.asarray(candidates, np.float64).reshape(-1, 4, 4)
+        cands = cands[np.all(np.isfinite(cands), axis=(1, 2))]
+        n_first = n_candidates or cfg.n_candidates
+        cands = self._distinct(cands)[: n_first + cfg.fallback_candidates]
+        if len(cands) == 0:
+            return RefineResult(False, "no candidate pose to refine", timings_ms={"total": 0.0})
+        pts = self.prepare_frame_points(depth, intr)
+        if len(pts) < cfg.min_frame_points:
+            return RefineResult(False, f"too few valid depth points for refinement ({len(pts)} < {cfg.min_frame_points})", timings_ms={"total": (time.perf_counter() - t0) * 1e3})
+        t_icp = 0.0
+        t_render = 0.0
+        # Refinement jobs in order: (candidate index, finest stage only?).
+        jobs = [(i, fine) for i in range(len(cands)) for fine in ((False, True) if i < cfg.fine_only_candidates else (False,))]
+        n_jobs = len(jobs)
+        refined = np.zeros((n_jobs, 4, 4))
+        fit = np.zeros(n_jobs)
+        derr = np.full(n_jobs, np.nan)
+        overlap = np.zeros(n_jobs)
+        see = np.ones(n_jobs)
+        ncc = np.full(n_jobs, np.nan)
+        samples = self.colour_samples(depth, color, intr)
+
+        def passing(n: int) -> np.ndarray:
+            ok = (fit[:n] >= cfg.min_fitness) & (see[:n] <= cfg.max_see_through) & acceptance.colour_passes(ncc[:n], cfg)
+            return ok & np.isfinite(derr[:n]) if self.render_depth_fn is not None else ok
+
+        n_done = 0
+        for j, (i, fine) in enumerate(jobs):  # a handful of candidates; each ICP is internally vectorized
+            if i >= n_first and passing(j).any():
+                break  # fallback candidates only while none of the refined ones is acceptable
+            a = time.perf_counter()
+            refined[j] = self.align(pts, cands[i], backend, intr, fine_only=fine)
+            fit[j] = self.fitness(pts, refined[j])
+            b = time.perf_counter()
+            derr[j], overlap[j], see[j] = self.depth_agreement(depth, intr, refined[j])
+            ncc[j] = self.colour_agreement(samples, refined[j])
+            t_render += time.perf_counter() - b
+            t_icp += b - a
+            n_done = j + 1
+        refined, fit, derr, overlap, see, ncc = (refined[:n_done], fit[:n_done], derr[:n_done], overlap[:n_done], see[:n_done],
+                                                 ncc[:n_done])
+        # Candidates that pass the acceptance test come first: with objects in front of the
+        # model a wrong pose can agree better on average depth (the occluders' pixels weigh on
+        # every candidate) while it looks through mapped walls, and would hide a good one.
+        passes = passing(n_done)
+        refined_from = np.array([i for i, _ in jobs[:n_done]], np.int64)
+        fine_only = np.array([fine for _, fine in jobs[:n_done]], bool)
+        pool = passes if passes.any() else np.ones(n_done, bool)
+        # A finest-stage-only result is often short of convergence, and mean depth error is too
+        # coarse a judge at the centimetre level (on 7-Scenes choosing them by it cost 20 points of
+        # Pose(5cm,5deg)): they win only through the colour tie-break, or when nothing else passes.
+        first_pool = pool & ~fine_only if (pool & ~fine_only).any() else pool
+        if self.render_depth_fn is not None and np.any(np.isfinite(derr[first_pool])):
+            best = int(np.nanargmin(np.where(first_pool, derr, np.nan)))
+            if cfg.colour_tie_depth_tolerance > 0 and np.isfinite(ncc[best]):
+                # Geometry cannot tell these apart; colour can.
+                tied = pool & (derr <= derr[best] + cfg.colour_tie_depth_tolerance) & (ncc >= ncc[best] + cfg.colour_tie_margin)
+                if tied.any():
+                    best = int(np.nanargmax(np.where(tied, ncc, np.nan)))
+        else:
+            best = int(np.argmax(np.where(first_pool, fit, -np.inf)))
+        T = refined[best]
+        timings = {"icp": t_icp * 1e3, "render": t_render * 1e3}
+        common = dict(
+            T_world_cam=T,
+            fitness=float(fit[best]),
+            depth_error=float(derr[best]),
+            overlap=float(overlap[best]),
+            see_through=float(see[best]),
+            candidate_index=best,
+            refined=refined,
+            refined_from=refined_from,
+            refined_fine_only=fine_only,
+            candidate_fitness=fit,
+            candidate_depth_error=derr,
+            colour_agreement=float(ncc[best]),
+            candidate_colour_agreement=ncc,
+        )
+        why = acceptance.verdict(cfg, rendered=self.render_depth_fn is not None, fitness=float(fit[best]), depth_error=float(derr[best]),
+                                 overlap=float(overlap[best]), see_through=float(see[best]), colour_agreement=float(ncc[best]))
+        if why is not None:
+            timings["total"] = (time.perf_counter() - t0) * 1e3
+            return RefineResult(False, why, timings_ms=timings, **common)
+        cov, residual_sigma = self.covariance(pts, T)
+        timings["total"] = (time.perf_counter() - t0) * 1e3
+        return RefineResult(True, "ok", covariance=cov, residual_sigma=residual_sigma, timings_ms=timings, **common)

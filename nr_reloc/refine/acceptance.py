@@ -1,0 +1,154 @@
+"""Checks of one refined pose against the scene model, and the verdict drawn from them.
+
+Each check is a small function of (frame, model, pose) returning a value:
+
+- :func:`fitness`: fraction of the frame's points within ``fitness_distance`` of the model;
+- :func:`depth_agreement`: mean rendered-vs-observed depth difference, overlap, see-through fraction;
+- :class:`ColourCheck`: grey-level correlation of the frame and the model's colours;
+
+and :func:`verdict` turns the values into the reason a pose is rejected (None when it passes).
+:func:`points_not_in_front` is the foreground filter ICP uses (same rendering as the depth check).
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from nr_reloc.camera import Intrinsics, project
+from nr_reloc.geometry import transform_points
+from nr_reloc.refine.config import PoseRefinerConfig
+from nr_reloc.refine.icp import frame_points
+
+RenderDepthFn = Callable[[np.ndarray, Intrinsics], np.ndarray]
+
+
+def sample_depth(depth: np.ndarray, intr_small: Intrinsics, scale: float) -> np.ndarray:
+    """Nearest-pixel resampling of a full-resolution depth image onto the grid of ``intr_small``."""
+    h, w = depth.shape
+    u = np.clip(np.round((np.arange(intr_small.width) + 0.5) / scale - 0.5).astype(int), 0, w - 1)
+    v = np.clip(np.round((np.arange(intr_small.height) + 0.5) / scale - 0.5).astype(int), 0, h - 1)
+    return np.asarray(depth, np.float32)[np.ix_(v, u)]
+
+
+def _render_small(render_fn: RenderDepthFn, intr: Intrinsics, T_world_cam: np.ndarray, scale: float) -> tuple[Intrinsics, np.ndarray]:
+    small = intr.scaled(scale) if scale != 1.0 else intr
+    return small, np.asarray(render_fn(T_world_cam, small), np.float32)
+
+
+def fitness(tree: cKDTree, pts_cam: np.ndarray, T_world_cam: np.ndarray, distance: float, workers: int = 1) -> float:
+    """Fraction of camera points (N,3) within ``distance`` metres of the model points in ``tree`` under the pose."""
+    if len(pts_cam) == 0:
+        return 0.0
+    d, _ = tree.query(transform_points(T_world_cam, pts_cam), k=1, distance_upper_bound=distance, workers=workers)
+    return float(np.mean(np.isfinite(d)))
+
+
+def depth_agreement(render_fn: RenderDepthFn, depth: np.ndarray, intr: Intrinsics, T_world_cam: np.ndarray,
+                    cfg: PoseRefinerConfig) -> tuple[float, float, float]:
+    """Rendered vs observed depth (H,W metres) at a pose.
+
+    Returns:
+        (mean abs depth difference m, overlap fraction, see-through fraction). The error is
+        nan where the overlap is below ``min_overlap``. See-through pixels are observed
+        farther than the rendered model surface by more than ``see_through_margin``: the
+        camera would be looking through a mapped surface. Objects added since mapping only
+        ever appear in front of the model, so many see-through pixels mean a wrong pose.
+    """
+    s = cfg.render_scale
+    small, ren = _render_small(render_fn, intr, T_world_cam, s)
+    obs = sample_depth(depth, small, s) if s != 1.0 else np.asarray(depth, np.float32)
+    obs_ok = np.isfinite(obs) & (obs > 0) & (obs < cfg.max_depth)
+    both = obs_ok & np.isfinite(ren) & (ren > 0)
+    n_obs = int(obs_ok.sum())
+    overlap = float(both.sum()) / n_obs if n_obs else 0.0
+    if overlap < cfg.min_overlap:
+        return float("nan"), overlap, 1.0
+    signed = obs[both] - ren[both]
+    see_through = float(np.mean(signed > cfg.see_through_margin)) if both.any() else 1.0
+    diff = np.abs(signed)
+    if cfg.depth_error_cap > 0:
+        diff = np.minimum(diff, cfg.depth_error_cap)
+    return float(diff.mean()), overlap, see_through
+
+
+def points_not_in_front(render_fn: RenderDepthFn, pts_cam: np.ndarray, intr: Intrinsics, T_world_cam: np.ndarray, margin: float,
+                        scale: float) -> np.ndarray:
+    """The camera-frame points (N,3) that do not lie more than ``margin`` metres in front of the
+    model rendered at ``T_world_cam`` (at ``scale`` of the frame's resolution; points where the
+    model renders nothing are kept)."""
+    small, ren = _render_small(render_fn, intr, T_world_cam, scale)
+    uv, z = project(pts_cam, small)
+    u = np.round(uv[:, 0]).astype(np.int64)
+    v = np.round(uv[:, 1]).astype(np.int64)
+    inside = (z > 0) & (u >= 0) & (u < small.width) & (v >= 0) & (v < small.height)
+    r = np.zeros(len(pts_cam), np.float32)
+    r[inside] = ren[v[inside], u[inside]]
+    return pts_cam[~((r > 0) & (z < r - margin))]
+
+
+class ColourCheck:
+    """Grey-level agreement of a frame with the scene model's point colours (KD-tree built on first use)."""
+
+    def __init__(self, points: np.ndarray, colors: np.ndarray):
+        """points (P,3) world metres, colors (P,3) uint8 RGB beside them."""
+        self.points = points
+        self.grey = np.asarray(colors).astype(np.float32).mean(axis=1)
+        self._tree: cKDTree | None = None
+
+    def samples(self, depth: np.ndarray, color: np.ndarray | None, intr: Intrinsics,
+                cfg: PoseRefinerConfig) -> tuple[np.ndarray, np.ndarray] | None:
+        """(N,3) camera points and (N,) grey levels of every ``colour_stride``-th valid pixel, or
+        None when the check cannot run (switched off, no or mis-sized colour image)."""
+        if color is None or cfg.min_colour_agreement <= -1.0:
+            return None
+        color = np.asarray(color)
+        if color.ndim != 3 or color.shape[:2] != np.asarray(depth).shape:
+            return None
+        pts, uv = frame_points(depth, intr, max(1, int(cfg.colour_stride)), cfg.max_depth, return_pixels=True)
+        return pts, color[uv[:, 1], uv[:, 0], :3].astype(np.float32).mean(axis=1)
+
+    def agreement(self, samples: tuple[np.ndarray, np.ndarray] | None, T_world_cam: np.ndarray, cfg: PoseRefinerConfig) -> float:
+        """Normalized cross-correlation (-1..1) of the frame's grey levels and those of the model
+        points within ``colour_distance`` of them under the pose; nan if fewer than 50 pairs or
+        no samples."""
+        if samples is None:
+            return float("nan")
+        if self._tree is None:
+            self._tree = cKDTree(self.points)
+        pts, grey = samples
+        d, idx = self._tree.query(transform_points(T_world_cam, pts), k=1, distance_upper_bound=cfg.colour_distance,
+                                  workers=cfg.n_threads)
+        ok = np.isfinite(d)
+        if ok.sum() < 50:
+            return float("nan")
+        a = grey[ok] - grey[ok].mean()
+        b = self.grey[idx[ok]] - self.grey[idx[ok]].mean()
+        den = float(np.sqrt((a @ a) * (b @ b)))
+        return float(a @ b) / den if den > 0 else float("nan")
+
+
+def colour_passes(ncc: np.ndarray | float, cfg: PoseRefinerConfig) -> np.ndarray:
+    """Whether colour agreements pass; a pose the check could not score (nan) is not rejected by it."""
+    return ~(np.asarray(ncc) < cfg.min_colour_agreement)
+
+
+def verdict(cfg: PoseRefinerConfig, *, rendered: bool, fitness: float, depth_error: float, overlap: float, see_through: float,
+            colour_agreement: float) -> str | None:
+    """Why a pose with these check values is rejected, or None when it passes (``rendered``: the
+    depth checks ran)."""
+    if rendered and not np.isfinite(depth_error):
+        return (f"rendered model overlaps only {overlap:.0%} of the observed depth (< {cfg.min_overlap:.0%}) for every "
+                "candidate")
+    if rendered and see_through > cfg.max_see_through:
+        return (f"{see_through:.0%} of the observed depth lies behind the rendered scene model (> {cfg.max_see_through:.0%}): "
+                "inconsistent pose")
+    if fitness < cfg.min_fitness:
+        return (f"only {fitness:.0%} of the frame lies within {cfg.fitness_distance * 100:.0f} cm of the scene model "
+                f"(< {cfg.min_fitness:.0%})")
+    if not colour_passes(colour_agreement, cfg):
+        return (f"the frame's colours do not match the scene model at this pose (correlation {colour_agreement:.2f} < "
+                f"{cfg.min_colour_agreement:.2f}): likely a symmetric or repeated structure")
+    return None

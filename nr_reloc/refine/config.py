@@ -1,0 +1,143 @@
+"""Settings of the refinement and acceptance test (:class:`PoseRefinerConfig`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from nr_reloc.configtools import config_from_dict
+
+BACKENDS = ("open3d", "kiss")
+
+
+@dataclass
+class PoseRefinerConfig:
+    """ICP refinement and acceptance settings (indoor RGB-D scale).
+
+    Attributes:
+        backend: ``"open3d"`` (point-to-plane, default: as accurate as kiss-icp from RANSAC
+            candidates and several times faster, see bench/bench_refine_backends.py) or ``"kiss"``.
+        n_candidates: RANSAC candidates refined (best first; Grove v2 refines 16).
+        fallback_candidates: when none of those passes the acceptance test, up to this many
+            further distinct candidates are refined, one at a time, until one passes (costs
+            time only on hard frames; 0 = off).
+        fine_only_candidates: the first this-many candidates are refined a second time with the
+            finest ICP stage alone. The coarse stages reach 15 cm: where the static geometry
+            leaves a direction free (a wall and the floor, a corridor), they pull the pose along
+            it towards objects moved since mapping; from a close RANSAC pose the finest stage does
+            not reach them. In the demo room a vase moved 10 cm on a table dragged four poses
+            5.5 cm along the wall (found within 2 mm by RANSAC). Such a result is chosen only
+            through the colour tie-break (``colour_tie_depth_tolerance``) or when no other refined
+            pose passes the acceptance test.
+        dedupe_distance / dedupe_angle_deg: a candidate within both limits of a better one is
+            skipped (ICP would reach the same pose); metres / degrees, 0 and 0 disable it.
+        depth_stride: the frame's depth image is subsampled by this step before back-projection.
+        frame_voxel_size: voxel size of the frame cloud's downsampling, metres (0 = none).
+        map_voxel_size: voxel size of the scene points used as the Open3D target and for the
+            fitness/covariance neighbour search, metres (0 = none).
+        max_depth: frame depths beyond this are ignored, metres.
+        min_frame_points: fewer valid frame points than this fails refinement.
+        o3d_max_distances: Open3D correspondence distances, coarse to fine, metres.
+        o3d_iterations: Open3D ICP iterations per stage (same length as o3d_max_distances).
+        o3d_target_voxels: voxel size of the map used as the target of each Open3D stage, metres
+            (coarse stages need no fine map; the target's KD-tree is rebuilt on every call).
+        o3d_foreground_factor: before each Open3D stage, frame points nearer to the camera than
+            the model rendered at the current pose by more than this factor times the stage's
+            correspondence distance are left out of that stage (0 = off). Objects that were not
+            there at mapping time (people, moved furniture) otherwise pull point-to-plane ICP
+            towards themselves; on 7-Scenes queries with pasted occluders ICP started at the
+            recorded pose drifted 9.5 cm without it. Needs the intrinsics (``align(..., intr=)``).
+        o3d_crop_margin: the first stage's target is cropped to the frame's box under the
+            initial pose grown by this margin, metres (0 = whole map; must exceed the initial
+            pose error); later stages crop to twice the previous stage's distance.
+        kiss_voxel_sizes: kiss-icp voxel map sizes per stage, metres.
+        kiss_max_distances: kiss-icp correspondence distances per stage, metres.
+        kiss_kernels: kiss-icp robust kernel scales per stage, metres.
+        kiss_iterations: kiss-icp iterations per stage at most.
+        kiss_points_per_voxel: kiss-icp voxel map capacity.
+        render_scale: the depth comparison renders at this fraction of the frame's resolution.
+        min_overlap: a candidate's rendered depth must cover at least this fraction of the
+            observed valid pixels (the comparison is invalid otherwise).
+        depth_error_cap: absolute depth differences are clipped here before averaging, metres, so
+            a few moved objects do not outweigh the rest of the frame (0 = no clipping).
+        see_through_margin: an observed depth more than this behind the rendered one counts as
+            seeing through the model, metres.
+        max_see_through: a pose with a larger fraction of see-through pixels is rejected.
+        fitness_distance: a frame point is explained by the model if it lies this close, metres.
+        min_fitness: fraction of explained frame points a pose needs to be accepted.
+        min_colour_agreement: when the frame's colour and the model's colours are given, a pose is
+            accepted only if the grey levels of the frame's pixels and of the model points they
+            land on (within ``colour_distance``) correlate at least this much (normalized cross-
+            correlation, -1..1; robust to a global gain and offset; -1 = off). Geometry alone
+            cannot tell a nearly symmetric room from its mirror: on the synthetic changed room
+            a pose turned by 180 degrees fitted the geometry (fitness 0.77) at a correlation of
+            -0.09, against 0.94-0.98 for correct poses there and 0.69-0.91 on 7-Scenes queries.
+        colour_tie_depth_tolerance: candidates whose mean depth error is within this many metres of
+            the best one's count as equally good geometrically; among them, one whose colour
+            agreement exceeds the best one's by ``colour_tie_margin`` or more wins (0 = no colour
+            tie-break).
+            Sliding along free directions changes the rendered depth little but the colours a lot
+            (demo room: depth error 0.085 vs 0.089 m, colour agreement 0.97 vs 0.76).
+        colour_tie_margin: see ``colour_tie_depth_tolerance``.
+        colour_distance: a frame point takes the colour of the nearest model point this close, metres.
+        colour_stride: every this-many-th pixel (in both directions) enters the colour check.
+        n_threads: threads of the kiss-icp registration (Open3D uses its OpenMP default).
+    """
+
+    backend: str = "open3d"
+    n_candidates: int = 4
+    fallback_candidates: int = 8
+    fine_only_candidates: int = 1
+    dedupe_distance: float = 0.05
+    dedupe_angle_deg: float = 3.0
+    depth_stride: int = 4
+    frame_voxel_size: float = 0.04
+    map_voxel_size: float = 0.015
+    max_depth: float = 8.0
+    min_frame_points: int = 100
+    o3d_max_distances: tuple[float, ...] = (0.15, 0.06, 0.025)
+    o3d_iterations: tuple[int, ...] = (15, 15, 20)
+    o3d_target_voxels: tuple[float, ...] = (0.05, 0.03, 0.015)
+    o3d_foreground_factor: float = 1.0
+    o3d_crop_margin: float = 0.3
+    kiss_voxel_sizes: tuple[float, ...] = (0.3, 0.1, 0.04)
+    kiss_max_distances: tuple[float, ...] = (0.3, 0.1, 0.04)
+    kiss_kernels: tuple[float, ...] = (0.1, 0.03, 0.01)
+    kiss_iterations: int = 50
+    kiss_points_per_voxel: int = 20
+    render_scale: float = 0.25
+    min_overlap: float = 0.1
+    depth_error_cap: float = 1.0
+    see_through_margin: float = 0.1
+    max_see_through: float = 0.2
+    fitness_distance: float = 0.05
+    min_fitness: float = 0.5
+    min_colour_agreement: float = 0.5
+    colour_tie_depth_tolerance: float = 0.01
+    colour_tie_margin: float = 0.1
+    colour_distance: float = 0.02
+    colour_stride: int = 8
+    n_threads: int = 2
+
+    def __post_init__(self) -> None:
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
+        if not (len(self.o3d_max_distances) == len(self.o3d_iterations) == len(self.o3d_target_voxels)):
+            raise ValueError("o3d_max_distances, o3d_iterations and o3d_target_voxels must have the same length")
+        if not (len(self.kiss_voxel_sizes) == len(self.kiss_max_distances) == len(self.kiss_kernels)):
+            raise ValueError("kiss_voxel_sizes, kiss_max_distances and kiss_kernels must have the same length")
+        if self.n_candidates < 1 or self.depth_stride < 1 or self.colour_stride < 1:
+            raise ValueError("n_candidates, depth_stride and colour_stride must be >= 1")
+        if self.fine_only_candidates < 0 or self.fallback_candidates < 0:
+            raise ValueError("fine_only_candidates and fallback_candidates must be >= 0")
+        if self.colour_tie_depth_tolerance < 0 or self.colour_tie_margin < 0:
+            raise ValueError("colour_tie_depth_tolerance and colour_tie_margin must be >= 0")
+        if not -1.0 <= self.min_colour_agreement <= 1.0 or not self.colour_distance > 0:
+            raise ValueError(f"min_colour_agreement must lie in [-1, 1] and colour_distance be positive, got "
+                             f"{self.min_colour_agreement}, {self.colour_distance}")
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any] | None) -> "PoseRefinerConfig":
+        return config_from_dict(cls, data, "refine")
+
+
