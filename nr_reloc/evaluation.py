@@ -6,7 +6,9 @@ given an output directory:
 
 - ``frames.csv``: one row per frame: id, ground truth present, success, reason, errors, DCRE,
   per-stage timings (ms);
-- ``summary.json``: the RIO-10 summary (:mod:`nr_reloc.metrics`) plus median per-stage timings;
+- ``summary.json``: the RIO-10 summary (:mod:`nr_reloc.metrics`), the outcome counts (correct,
+  accepted but wrong, grossly wrong, failed), labelled medians (over accepted frames, and over all
+  frames with failures as infinite), plus median per-stage timings;
 - ``submission.txt``: RIO-10 submission lines ``<frame_id> qw qx qy qz tx ty tz`` (camera-to-world)
   for every frame with an accepted pose, ground truth or not; failed frames are left out, which
   the benchmark counts as N/A;
@@ -36,7 +38,7 @@ import numpy as np
 from nr_reloc.datasets.frame import Frame, FrameSequence
 from nr_reloc.geometry import matrix_to_quat_wxyz, rigidity_error, rotation_error_deg, translation_error_m
 from nr_reloc.metrics import (
-    DCRE_THRESHOLDS, OUTLIER_THRESHOLD, POSE_THRESHOLD_DEG, POSE_THRESHOLD_M, FrameErrors, MetricsSummary,
+    DCRE_THRESHOLDS, GROSS_THRESHOLD_DEG, GROSS_THRESHOLD_M, OUTLIER_THRESHOLD, POSE_THRESHOLD_DEG, POSE_THRESHOLD_M, FrameErrors, MetricsSummary,
     RenderDepth, frame_errors, summarize_errors,
 )
 from nr_reloc.result import RelocalizationResult
@@ -66,6 +68,8 @@ class FrameRecord:
         candidate_translation_m / candidate_rotation_deg: errors of a rejected candidate (NaN if none).
         timings_ms: per-stage times from the result, plus ``wall`` measured around ``relocalize``;
             ``total`` falls back to ``wall`` when the result gives none.
+        position_sigma_m / rotation_sigma_deg: the result's 1-sigma position (m) / rotation (deg).
+        covariance: (6,6) ROS-order covariance of the accepted pose, or None.
     """
 
     frame_id: str
@@ -80,6 +84,9 @@ class FrameRecord:
     n_inliers: int = 0
     fitness: float = 0.0
     timings_ms: dict[str, float] = field(default_factory=dict)
+    position_sigma_m: float = float("nan")
+    rotation_sigma_deg: float = float("nan")
+    covariance: np.ndarray | None = None
 
 
 @dataclass
@@ -121,11 +128,28 @@ class EvaluationReport:
             "median_translation_m", "median_rotation_deg", "median_dcre",
         ):
             out[k] = m.get(k)
+        counts = ("n_correct", "n_accepted_wrong", "n_gross_wrong", "n_failed")
+
+        def finite(v):  # JSON has no infinity: a median beyond every accepted frame is written "inf"
+            return "inf" if isinstance(v, float) and math.isinf(v) else v
+
+        out["accepted_wrong"] = m.get("accepted_wrong")
+        out["gross_wrong"] = m.get("gross_wrong")
+        out["counts"] = {k[2:]: m.get(k) for k in counts}
+        out["median_translation_m_all"] = finite(m.get("median_translation_m_all"))
+        out["medians"] = {
+            "accepted_frames": {"translation_m": m.get("median_translation_m"), "rotation_deg": m.get("median_rotation_deg")},
+            "all_frames_failures_infinite": {"translation_m": finite(m.get("median_translation_m_all")),
+                                             "rotation_deg": finite(m.get("median_rotation_deg_all"))},
+        }
+        sig = [r.position_sigma_m for r in self.records if r.success and math.isfinite(r.position_sigma_m)]
+        out["median_position_sigma_m"] = float(np.median(sig)) if sig else None
         out["median_ms"] = dict(self.median_ms)
         out["dcre_depth"] = self.dcre_depth
         out["thresholds"] = {
             "pose_m": POSE_THRESHOLD_M, "pose_deg": POSE_THRESHOLD_DEG,
             "dcre": list(DCRE_THRESHOLDS), "outlier": OUTLIER_THRESHOLD,
+            "gross_m": GROSS_THRESHOLD_M, "gross_deg": GROSS_THRESHOLD_DEG,
         }
         return out
 
@@ -250,7 +274,9 @@ def _record(
     rec = FrameRecord(
         frame_id=frame.frame_id, success=success, reason=reason, T_world_cam=T_acc, T_candidate=T_cand,
         T_gt=T_gt, errors=None, n_inliers=int(result.n_inliers), fitness=float(result.fitness),
-        timings_ms=timings,
+        timings_ms=timings, position_sigma_m=float(getattr(result, "position_sigma_m", float("nan"))),
+        rotation_sigma_deg=float(getattr(result, "rotation_sigma_deg", float("nan"))),
+        covariance=np.asarray(result.covariance, np.float64) if success and result.covariance is not None else None,
     )
     if T_gt is not None:
         rec.errors = frame_errors(
@@ -279,7 +305,7 @@ def write_csv(report: EvaluationReport, path: str | os.PathLike) -> Path:
     header = [
         "frame_id", "has_ground_truth", "success", "reason", "translation_m", "rotation_deg", "dcre",
         "candidate_translation_m", "candidate_rotation_deg", "n_inliers", "fitness",
-        "qw", "qx", "qy", "qz", "tx", "ty", "tz",
+        "position_sigma_m", "rotation_sigma_deg", "qw", "qx", "qy", "qz", "tx", "ty", "tz",
     ] + [f"ms_{k}" for k in stages]
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
@@ -295,7 +321,7 @@ def write_csv(report: EvaluationReport, path: str | os.PathLike) -> Path:
                     _fmt(e.translation_m if e else None), _fmt(e.rotation_deg if e else None),
                     _fmt(e.dcre if e else None),
                     _fmt(r.candidate_translation_m), _fmt(r.candidate_rotation_deg), r.n_inliers, _fmt(r.fitness),
-                    *pose,
+                    _fmt(r.position_sigma_m), _fmt(r.rotation_sigma_deg), *pose,
                 ]
                 + [_fmt(r.timings_ms.get(k)) for k in stages]
             )
@@ -423,14 +449,18 @@ _TABLE_COLUMNS = (
     ("Outlier(0.5)", "outlier_05", "{:.3f}"),
     ("N/A", "na", "{:.3f}"),
     ("Score", "score", "{:.3f}"),
-    ("median t (cm)", "median_translation_m", "{:.1f}"),
-    ("median r (deg)", "median_rotation_deg", "{:.2f}"),
+    ("median t accepted (cm)", "median_translation_m", "{:.1f}"),
+    ("median r accepted (deg)", "median_rotation_deg", "{:.2f}"),
+    ("median t all frames (cm)", "median_translation_m_all", "{:.1f}"),
+    ("accepted wrong", "accepted_wrong", "{:.3f}"),
+    ("gross wrong", "gross_wrong", "{:.3f}"),
 )
 
 
 def summary_markdown(summaries: Mapping[str, Mapping[str, Any]] | EvaluationReport) -> str:
     """Markdown table, one row per method, of RIO-10 summaries (``EvaluationReport.summary_dict()``
-    dicts keyed by a row name, or one report). Adds the median total time per frame when present."""
+    dicts keyed by a row name, or one report). Median errors are over accepted frames; accepted
+    wrong / gross wrong are fractions of all frames. Adds the median total time per frame when present."""
     if isinstance(summaries, EvaluationReport):
         summaries = {summaries.method: summaries.summary_dict()}
     head = ["method", "frames"] + [c[0] for c in _TABLE_COLUMNS] + ["median ms/frame"]
@@ -441,8 +471,10 @@ def summary_markdown(summaries: Mapping[str, Mapping[str, Any]] | EvaluationRepo
             v = s.get(key)
             if v is None:
                 cells.append("n/a")
+            elif v == "inf" or (isinstance(v, float) and math.isinf(v)):
+                cells.append("inf")
             else:
-                cells.append(fmt.format(v * 100 if key == "median_translation_m" else v))
+                cells.append(fmt.format(v * 100 if key.startswith("median_translation_m") else v))
         total = (s.get("median_ms") or {}).get("total")
         cells.append("n/a" if total is None else f"{total:.0f}")
         lines.append("| " + " | ".join(cells) + " |")

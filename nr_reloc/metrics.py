@@ -22,6 +22,14 @@ Summary over all listed frames with ground truth (each a fraction of that count)
 - ``na``: frames without a prediction (missing, or the method reported failure);
 - ``score`` = 1 + dcre_005 - outlier_05.
 
+Beside them, what a user of the poses cares about, counted separately (``n_*``) and as fractions:
+``correct`` (accepted and within 5 cm / 5 deg), ``accepted_wrong`` (accepted but outside it),
+``gross_wrong`` (accepted and outside 25 cm or 10 deg, or DCRE >= 0.5: a subset of
+accepted_wrong), and ``failed`` (no pose: honest failures). Medians are given over the accepted
+frames (``median_translation_m`` ...) and over all frames with failures counted as infinitely wrong
+(``median_translation_m_all``, ``median_rotation_deg_all``; inf when half or more failed), as the
+benchmark's N/A counting implies.
+
 Missing predictions count as failures of every accuracy measure. These are pure functions on
 arrays; the rendered depth comes from a callable such as ``SceneModel.render_depth``.
 """
@@ -41,6 +49,9 @@ POSE_THRESHOLD_M = 0.05
 POSE_THRESHOLD_DEG = 5.0
 DCRE_THRESHOLDS = (0.05, 0.15)
 OUTLIER_THRESHOLD = 0.5
+#: an accepted pose beyond either of these is grossly wrong (as is one with DCRE >= OUTLIER_THRESHOLD)
+GROSS_THRESHOLD_M = 0.25
+GROSS_THRESHOLD_DEG = 10.0
 
 #: ``render_depth(T_world_cam (4, 4), intrinsics) -> (H, W) float32 metres, 0 = no surface``
 RenderDepth = Callable[[np.ndarray, Intrinsics], np.ndarray]
@@ -158,7 +169,9 @@ class MetricsSummary:
     """RIO-10 summary of a set of frames with ground truth (fractions of ``n_frames``).
 
     DCRE-based fields are None when no DCRE could be computed for any prediction (no depth source).
-    Median errors are over the frames with a prediction (None if there is none).
+    Median errors are over the frames with a prediction (None if there is none); the ``_all``
+    medians over every frame, failures counted as infinite. ``n_correct + n_accepted_wrong +
+    n_failed == n_frames``; ``n_gross_wrong`` counts the grossly wrong among the accepted-but-wrong.
     """
 
     n_frames: int
@@ -172,6 +185,14 @@ class MetricsSummary:
     median_translation_m: float | None
     median_rotation_deg: float | None
     median_dcre: float | None
+    n_correct: int = 0
+    n_accepted_wrong: int = 0
+    n_gross_wrong: int = 0
+    n_failed: int = 0
+    accepted_wrong: float = 0.0
+    gross_wrong: float = 0.0
+    median_translation_m_all: float | None = None
+    median_rotation_deg_all: float | None = None
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -211,6 +232,8 @@ def summarize(
         d005 = have_dcre & (d < DCRE_THRESHOLDS[0])
         d015 = have_dcre & (d < DCRE_THRESHOLDS[1])
         outl = have_dcre & (d >= OUTLIER_THRESHOLD)
+        gross = pred & ((t > GROSS_THRESHOLD_M) | (r > GROSS_THRESHOLD_DEG) | (have_dcre & (d >= OUTLIER_THRESHOLD)))
+    wrong = pred & ~pose_ok
     any_dcre = bool(have_dcre.any()) or not pred.any()
     dcre_005 = float(d005.sum() / n) if any_dcre else None
     outlier_05 = float(outl.sum() / n) if any_dcre else None
@@ -226,6 +249,14 @@ def summarize(
         median_translation_m=_median_or_none(t[pred]),
         median_rotation_deg=_median_or_none(r[pred]),
         median_dcre=_median_or_none(d[pred]),
+        n_correct=int(pose_ok.sum()),
+        n_accepted_wrong=int(wrong.sum()),
+        n_gross_wrong=int(gross.sum()),
+        n_failed=int((~pred).sum()),
+        accepted_wrong=float(wrong.sum() / n),
+        gross_wrong=float(gross.sum() / n),
+        median_translation_m_all=float(np.median(np.where(pred, t, np.inf))),
+        median_rotation_deg_all=float(np.median(np.where(pred, r, np.inf))),
     )
 
 

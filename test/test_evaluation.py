@@ -96,6 +96,10 @@ def test_evaluate_writes_consistent_outputs(tmp_path):
     assert s["median_ms"]["routing"] == pytest.approx(12.5)  # median of 10..15
     assert s["median_ms"]["total"] == pytest.approx(19.5)
     assert s["dcre_depth"] == "rendered"
+    # what users care about: 2 correct, 2 accepted but wrong (10 cm, 10 deg), 1 honest failure
+    assert s["counts"]["correct"] == 2 and s["counts"]["accepted_wrong"] == 2 and s["counts"]["failed"] == 1
+    assert s["accepted_wrong"] == pytest.approx(2 / 5)
+    assert s["medians"]["accepted_frames"]["translation_m"] == pytest.approx(0.0, abs=1e-9)
 
     assert json.loads((tmp_path / "summary.json").read_text()) == json.loads(json.dumps(s))
 
@@ -152,5 +156,5 @@ def test_summary_markdown_rows():
     })
     lines = md.strip().splitlines()
     assert len(lines) == 4
-    assert lines[2] == "| nr | 40 | 0.900 | 0.800 | 0.900 | 0.050 | 0.000 | 1.750 | 2.1 | 1.30 | 420 |"
+    assert lines[2] == "| nr | 40 | 0.900 | 0.800 | 0.900 | 0.050 | 0.000 | 1.750 | 2.1 | 1.30 | n/a | n/a | n/a | 420 |"
     assert "| baseline | 40 | 0.400 | n/a |" in lines[3]

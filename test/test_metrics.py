@@ -115,3 +115,18 @@ def test_summary_without_depth_source_has_no_dcre_figures():
     assert s.dcre_005 is None and s.score is None
     with pytest.raises(ValueError):
         summarize([], [], [], [])
+
+
+def test_summary_counts_correct_wrong_gross_and_failures():
+    # frames: correct; 8 cm off (wrong); 30 cm off (gross); 12 deg off (gross); 20 cm with DCRE 0.6 (gross); failed x2
+    pred = [True, True, True, True, True, False, False]
+    t = [0.01, 0.08, 0.30, 0.01, 0.20, np.nan, np.nan]
+    r = [1.0, 1.0, 1.0, 12.0, 4.0, np.nan, np.nan]
+    d = [0.01, 0.1, 0.3, 0.2, 0.6, np.nan, np.nan]
+    s = summarize(pred, t, r, d)
+    assert (s.n_correct, s.n_accepted_wrong, s.n_gross_wrong, s.n_failed) == (1, 4, 3, 2)
+    assert s.accepted_wrong == pytest.approx(4 / 7) and s.gross_wrong == pytest.approx(3 / 7)
+    assert s.median_translation_m == pytest.approx(0.08)  # accepted frames only
+    assert s.median_translation_m_all == pytest.approx(0.20)  # failures count as infinitely wrong
+    s2 = summarize([True, False, False], [0.01, np.nan, np.nan], [1.0, np.nan, np.nan], [0.0, np.nan, np.nan])
+    assert s2.median_translation_m_all == float("inf") and s2.median_translation_m == pytest.approx(0.01)
