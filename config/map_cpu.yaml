@@ -16,3 +16,8 @@ leaves:                 # leaf modes (nr_reloc.leaves.LeafModesConfig)
   bandwidth: 0.05       # mean shift kernel, metres (paper: 0.05)
   frame_stride: 10      # leaf points from every 10th mapping frame ...
   pixel_stride: 4       # ... and every 4th pixel (the authors' code)
+consistency:            # map consistency estimate (nr_reloc.consistency.ConsistencyConfig)
+  frame_step: 10        # one mapping frame in 10 held out of fusion (chosen among the frames fusion skips)
+  max_frames: 60        # at most this many held-out frames
+  warn_distance_m: 0.05 # held-out frames moved farther than this by refinement are named in a warning
+  warn_angle_deg: 5.0   # ... or turned more than this

@@ -86,6 +86,10 @@ refine:                    # nr_reloc.refine.PoseRefinerConfig
 
 use_refinement: true       # false: accept the RANSAC pose as is (ablation)
 min_ransac_inliers: 10     # routed queries a pose must explain (RANSAC and after refinement)
-covariance_floor_m: 0.01   # std added to the reported position covariance (map error the fit cannot see)
-covariance_floor_deg: 0.5  # std added to the reported orientation covariance
+covariance_floor_m: 0.01   # map term of the covariance (std, m) for maps built without a consistency estimate
+covariance_floor_deg: 0.5  # same for orientation (deg); maps built now measure it on held-out mapping frames
+confidence:                # nr_reloc.confidence.ConfidenceConfig
+  max_position_sigma_m: 0.10   # poses with a larger 1-sigma position (worst direction) are too uncertain (0 = no limit)
+  max_rotation_sigma_deg: 0.0  # same for rotation, degrees (0 = no limit)
+  on_uncertain: fail           # fail: report a failure with the reason | flag: success with `uncertain` set
 seed: 0                    # query sampling and RANSAC seed: same frame, same result

@@ -2,7 +2,9 @@
 
 One function wires the stages that each module implements:
 
-1. scene model: TSDF fusion, mesh and point cloud (:mod:`nr_reloc.scene`);
+1. scene model: TSDF fusion, mesh and point cloud (:mod:`nr_reloc.scene`), then the map's
+   consistency with its recorded poses on mapping frames held out of fusion
+   (:mod:`nr_reloc.consistency`, stage ``consistency``);
 2. space partition over the scene points (:mod:`nr_reloc.partition`);
 3. routing networks, one per level (:mod:`nr_reloc.training`);
 4. leaf modes: mean shift + Gaussians over the mapping frames' world points in every leaf, as the
@@ -23,16 +25,19 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from nr_reloc import consistency as consistency_stage
+from nr_reloc.confidence import MapConsistency
 from nr_reloc.configtools import ConfigError, config_from_dict, config_from_yaml
-from nr_reloc.datasets.frame import FrameSequence
+from nr_reloc.consistency import ConsistencyConfig
+from nr_reloc.datasets.frame import FrameSequence, SubSequence
 from nr_reloc.leaves import LeafModes, LeafModesConfig, collect_leaf_points
 from nr_reloc.mapdir import MapDirectory, MapError
 from nr_reloc.partition import SpacePartitionTree, TreeConfig
-from nr_reloc.scene import SceneModel, SceneModelConfig
+from nr_reloc.scene import SceneModel, SceneModelConfig, _source_of
 
 log = logging.getLogger("nr_reloc.mapping")
 
-STAGES = ("scene", "tree", "routing", "leaves")
+STAGES = ("scene", "consistency", "tree", "routing", "leaves")
 
 
 @dataclass
@@ -47,6 +52,7 @@ class MapBuildConfig:
         network: overrides of the preset's :class:`nr_reloc.routing.RoutingNetworkConfig` fields.
         training: overrides of the preset's default :class:`nr_reloc.training.TrainingConfig` fields.
         leaves: mean shift and Gaussian fitting per leaf, and which mapping pixels feed it.
+        consistency: which mapping frames are held out of fusion to measure the map's consistency.
     """
 
     scene: SceneModelConfig = field(default_factory=SceneModelConfig)
@@ -55,6 +61,7 @@ class MapBuildConfig:
     network: dict = field(default_factory=dict)
     training: dict = field(default_factory=dict)
     leaves: LeafModesConfig = field(default_factory=LeafModesConfig)
+    consistency: ConsistencyConfig = field(default_factory=ConsistencyConfig)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any] | None, where: str = "map config") -> "MapBuildConfig":
@@ -88,6 +95,7 @@ class MapBuildReport:
     tree_nodes: int = 0
     leaves_with_modes: int = 0
     modes: int = 0
+    consistency: MapConsistency | None = None
 
 
 def build_map(frames: FrameSequence, map_dir: str | os.PathLike | MapDirectory, config: MapBuildConfig | None = None,
@@ -118,14 +126,23 @@ def build_map(frames: FrameSequence, map_dir: str | os.PathLike | MapDirectory, 
     report = MapBuildReport()
 
     t = time.perf_counter()
+    held_out = consistency_stage.held_out_positions(len(frames), config.scene.frame_stride, config.consistency)
     if "scene" in stages:
         log.info("stage 1/4: fusing %d frames into the scene model", len(frames))
-        scene = SceneModel.fuse(frames, config.scene, source=source, progress=progress)
+        keep = consistency_stage.fused_positions(len(frames), config.scene.frame_stride, held_out)
+        fuse_frames = frames if keep is None else SubSequence(frames, keep, getattr(frames, "name", None))
+        indices = None if keep is None else [list(getattr(frames, "indices", range(len(frames))))[k] for k in keep]
+        scene = SceneModel.fuse(fuse_frames, config.scene, source=source if source is not None else _source_of(frames),
+                                frame_indices=indices, progress=progress)
         scene.save(md)
         report.seconds["scene"] = time.perf_counter() - t
     else:
         scene = SceneModel.load(md)
     report.scene_points = len(scene.points)
+    if "consistency" in stages and held_out:
+        t = time.perf_counter()
+        report.consistency = consistency_stage.run(frames, held_out, scene, md, config.consistency, progress)
+        report.seconds["consistency"] = time.perf_counter() - t
 
     if not set(stages) & {"tree", "routing", "leaves"}:
         return report

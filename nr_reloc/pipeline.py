@@ -9,6 +9,7 @@ RelocalizationResult with the reason; it never raises for bad luck or empty dept
 
 from __future__ import annotations
 
+import logging
 import os
 import time
 from dataclasses import dataclass, field
@@ -16,6 +17,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from nr_reloc.confidence import ConfidenceConfig, MapConsistency, sigmas
 from nr_reloc.configtools import ConfigError, config_from_dict, config_from_yaml, config_to_dict
 from nr_reloc.datasets.frame import Frame
 from nr_reloc.errors import NrRelocError
@@ -24,6 +26,8 @@ from nr_reloc.leaves import LeafModes, LeafModesConfig
 from nr_reloc.ransac import PreemptiveRansac, PreemptiveRansacConfig
 from nr_reloc.refine import PoseRefiner, PoseRefinerConfig
 from nr_reloc.result import RelocalizationResult
+
+log = logging.getLogger("nr_reloc.pipeline")
 
 
 @dataclass
@@ -61,10 +65,12 @@ class RelocalizerConfig:
             judged only by its inlier count; for ablations).
         min_ransac_inliers: a pose (from RANSAC, and again after refinement) explaining fewer
             routed queries than this is rejected.
-        covariance_floor_m / covariance_floor_deg: standard deviations added (as variances) to the
-            position / orientation diagonal of the reported covariance. The Hessian-based
-            covariances only reflect the residual noise of the fit, not how far the map itself
-            may be off (on 7-Scenes, 1-2 cm and ~1 deg); consumers fusing the pose need that floor.
+        covariance_floor_m / covariance_floor_deg: the map term of the covariance for maps built
+            without a consistency estimate (standard deviations added as variances to the
+            position / orientation diagonal). The Hessian-based term only reflects the residual
+            noise of the fit, not how far the map itself may be off; maps built now measure that
+            on held-out mapping frames (:class:`nr_reloc.confidence.MapConsistency`) instead.
+        confidence: limits on the 1-sigma position / rotation and what to do beyond them.
         seed: seeds query sampling and RANSAC; the same frame gives the same result.
     """
 
@@ -76,6 +82,7 @@ class RelocalizerConfig:
     min_ransac_inliers: int = 10
     covariance_floor_m: float = 0.01
     covariance_floor_deg: float = 0.5
+    confidence: ConfidenceConfig = field(default_factory=ConfidenceConfig)
     seed: int = 0
 
     @classmethod
@@ -102,7 +109,8 @@ def _stage_ms(t: float) -> float:
 class Relocalizer:
     """Frame -> RelocalizationResult, for one map (scene model + router + leaf modes)."""
 
-    def __init__(self, scene: Any, router: RouterLike, leaves: LeafModes, config: RelocalizerConfig | None = None):
+    def __init__(self, scene: Any, router: RouterLike, leaves: LeafModes, config: RelocalizerConfig | None = None,
+                 consistency: MapConsistency | None = None):
         """
         Args:
             scene: the scene model (``points``, ``normals``, ``render_depth``), e.g. SceneModel.
@@ -110,8 +118,12 @@ class Relocalizer:
                 (nr_reloc.router.NeuralRouter).
             leaves: the map's LeafModes.
             config: settings (defaults if None).
+            consistency: the map's measured consistency (the map term of the covariance); None
+                uses the fixed floor ``covariance_floor_m`` / ``covariance_floor_deg``.
         """
         self.config = config or RelocalizerConfig()
+        self.consistency = consistency or MapConsistency.fixed_floor(self.config.covariance_floor_m, self.config.covariance_floor_deg)
+        self._map_cov = self.consistency.covariance()
         self.scene = scene
         self.router = router
         self.leaves = leaves
@@ -130,7 +142,15 @@ class Relocalizer:
         from nr_reloc.scene import SceneModel
 
         md = map_dir if isinstance(map_dir, MapDirectory) else MapDirectory(map_dir)
-        return cls(SceneModel.load(md), NeuralRouter.load(md, device=device), LeafModes.load(md), config)
+        consistency = None
+        if md.has_section("consistency"):
+            consistency = MapConsistency.from_dict(md.section("consistency"))
+        else:
+            c = config or RelocalizerConfig()
+            log.warning("map %s has no consistency estimate (built before it existed): the covariance uses the fixed floor "
+                        "%.1f cm / %.2f deg; rebuild with `nr-reloc map ... --stages consistency`", md.path, 100 * c.covariance_floor_m,
+                        c.covariance_floor_deg)
+        return cls(SceneModel.load(md), NeuralRouter.load(md, device=device), LeafModes.load(md), config, consistency=consistency)
 
     def relocalize(self, frame: Frame, prior_T_world_cam: np.ndarray | None = None) -> RelocalizationResult:
         """Relocalize one frame.
@@ -152,9 +172,17 @@ class Relocalizer:
             if why is not None:
                 raise NrRelocError(f"prior_T_world_cam is not a rigid transform: {why}")
 
-        def floor(cov: np.ndarray) -> np.ndarray:
-            add = np.array([cfg.covariance_floor_m**2] * 3 + [np.radians(cfg.covariance_floor_deg) ** 2] * 3)
-            return np.asarray(cov, np.float64) + np.diag(add)
+        def accepted(T: np.ndarray, frame_cov: np.ndarray, **kw) -> RelocalizationResult:
+            # The frame term (what this view constrains) plus the map term (how far the map may be
+            # off its recorded poses): independent, so their covariances add.
+            cov = np.asarray(frame_cov, np.float64) + self._map_cov
+            ps, rs = sigmas(cov)
+            why = cfg.confidence.too_uncertain(ps, rs)
+            if why is not None and cfg.confidence.on_uncertain == "fail":
+                return fail(why, T_world_cam=T, covariance=cov, position_sigma_m=ps, rotation_sigma_deg=rs, **kw)
+            timings["total"] = _stage_ms(t_total)
+            return RelocalizationResult(True, "ok", T_world_cam=T, covariance=cov, position_sigma_m=ps, rotation_sigma_deg=rs,
+                                        uncertain=why is not None, timings_ms=dict(timings), **kw)
 
         def fail(reason: str, **kw) -> RelocalizationResult:
             timings["total"] = _stage_ms(t_total)
@@ -201,8 +229,7 @@ class Relocalizer:
             return fail(f"RANSAC pose explains only {n_rin} routed queries (< {cfg.min_ransac_inliers})", T_world_cam=rres.T_world_cam, covariance=rres.covariance, **split(inliers))
 
         if self.refiner is None:
-            timings["total"] = _stage_ms(t_total)
-            return RelocalizationResult(True, "ok", T_world_cam=rres.T_world_cam, covariance=floor(rres.covariance), timings_ms=dict(timings), **split(inliers))
+            return accepted(rres.T_world_cam, rres.covariance, **split(inliers))
 
         t = time.perf_counter()
         cands = rres.candidates
@@ -227,5 +254,4 @@ class Relocalizer:
         if extra["n_inliers"] < cfg.min_ransac_inliers:
             # ICP slid into a pose the routed correspondences do not support (e.g. a symmetric room).
             return fail(f"refined pose explains only {extra['n_inliers']} routed queries (< {cfg.min_ransac_inliers})", T_world_cam=fres.T_world_cam, fitness=fres.fitness, **extra)
-        timings["total"] = _stage_ms(t_total)
-        return RelocalizationResult(True, "ok", T_world_cam=fres.T_world_cam, covariance=floor(fres.covariance), fitness=fres.fitness, timings_ms=dict(timings), **extra)
+        return accepted(fres.T_world_cam, fres.covariance, fitness=fres.fitness, **extra)

@@ -25,7 +25,12 @@ class RelocalizationResult:
         T_world_cam: (4, 4) float64 camera-to-world pose, metres; None when no pose was found.
             On failure it may still hold the best rejected candidate for diagnostics.
         covariance: (6, 6) float64 pose covariance in ROS order (x, y, z, roll, pitch, yaw),
-            metres and radians, expressed in the world frame.
+            metres and radians, expressed in the world frame: the refinement's point-to-plane
+            term plus the map's consistency term (:mod:`nr_reloc.confidence`).
+        position_sigma_m / rotation_sigma_deg: 1-sigma position (m) and rotation (deg) of that
+            covariance along its worst direction; nan when no pose was found.
+        uncertain: the pose is a success but its sigma exceeds the configured limit
+            (``confidence.on_uncertain: flag``).
         inlier_points_cam / outlier_points_cam: (N, 3) float32 camera-frame points of query pixels
             kept / rejected by routing and pose verification; colours (N, 3) uint8 RGB beside them.
         n_inliers, n_outliers: counts of the above; inlier_ratio = n_inliers / (n_inliers + n_outliers).
@@ -45,4 +50,7 @@ class RelocalizationResult:
     n_outliers: int = 0
     inlier_ratio: float = 0.0
     fitness: float = 0.0
+    position_sigma_m: float = float("nan")
+    rotation_sigma_deg: float = float("nan")
+    uncertain: bool = False
     timings_ms: dict[str, float] = field(default_factory=dict)

@@ -26,7 +26,7 @@ def test_build_map_writes_every_section(tmp_path):
     md = MapDirectory(tmp_path / "m")
     for section in ("scene", "tree", "routing", "leaves"):
         assert md.has_section(section), section
-    assert set(report.seconds) == {"scene", "tree", "routing", "leaves"}
+    assert set(report.seconds) == {"scene", "consistency", "tree", "routing", "leaves"}
     assert report.scene_points > 0 and report.modes > 0
     # the scene records how to reopen the mapping frames
     assert md.section("scene")["source"].startswith("synthetic:")

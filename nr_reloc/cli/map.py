@@ -24,7 +24,7 @@ def register(subparsers) -> None:
     p.add_argument("map_dir", help="output map directory")
     p.add_argument("--config", help="map-building YAML (keys of config/map_cpu.yaml; default: built-in defaults)")
     p.add_argument("--preset", choices=["cpu", "paper"], help="routing network sizes (overrides the config)")
-    p.add_argument("--stages", nargs="+", choices=["scene", "tree", "routing", "leaves"],
+    p.add_argument("--stages", nargs="+", choices=["scene", "consistency", "tree", "routing", "leaves"],
                    help="run only these stages on an existing map (later stages load what earlier ones left)")
     p.add_argument("--resume", action="store_true", help="continue training from the map's checkpoints")
     p.add_argument("--overwrite", action="store_true", help="replace an existing map directory")
@@ -60,5 +60,9 @@ def run(args: argparse.Namespace) -> int:
     summary = {"map_dir": str(out), "seconds_total": round(time.perf_counter() - t, 1),
                "seconds": {k: round(v, 1) for k, v in report.seconds.items()}, "scene_points": report.scene_points,
                "tree_nodes": report.tree_nodes, "leaves_with_modes": report.leaves_with_modes, "modes": report.modes}
+    c = report.consistency
+    if c is not None:
+        summary["consistency"] = {k: v for k, v in c.to_dict().items() if k != "shifts"}
+        print(c.summary_line())
     print(json.dumps(summary, indent=2))
     return 0

@@ -1,0 +1,162 @@
+"""The map's consistency with its own recorded poses, measured on mapping frames held out of fusion.
+
+Every ``frame_step``-th mapping frame is kept out of the TSDF (:func:`held_out_positions`). After
+fusion each is refined against the scene model from its recorded pose, exactly as a query would be
+(:class:`nr_reloc.refine.PoseRefiner` with the relocalizer's default settings). The shifts of the
+camera centre and orientation it needs to agree with the model show how far the map may be off the
+poses it was built from: tracking drift, a blurred model where drifting passes overlap, depth bias.
+Their spread (:class:`nr_reloc.confidence.MapConsistency`) is stored in the manifest's
+``consistency`` section and is the map term of every reported pose covariance.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from nr_reloc.confidence import MapConsistency, pose_error_vectors
+from nr_reloc.configtools import config_from_dict
+from nr_reloc.datasets.frame import FrameSequence
+
+log = logging.getLogger("nr_reloc.consistency")
+
+
+@dataclass
+class ConsistencyConfig:
+    """Which mapping frames are held out, and when one counts as disagreeing.
+
+    Attributes:
+        frame_step: one held-out frame every this-many mapping frames (0 = no consistency
+            estimate; the relocalizer then uses the fixed covariance floor). Where fusion skips
+            frames (``scene.frame_stride`` > 1) the held-out frames are chosen among the skipped
+            ones, so the scene model is the same as without the estimate.
+        max_frames: at most this many held-out frames (spread evenly over the sequence).
+        min_frames: with fewer accepted held-out frames the spread is not trusted: nothing is
+            stored and the relocalizer uses the fixed floor (with a warning).
+        warn_distance_m / warn_angle_deg: a held-out frame whose refinement moves it farther than
+            this from its recorded pose is named in a warning (and in ``disagreeing``): the map
+            and its recorded poses disagree there.
+    """
+
+    frame_step: int = 10
+    max_frames: int = 60
+    min_frames: int = 5
+    warn_distance_m: float = 0.05
+    warn_angle_deg: float = 5.0
+
+    def __post_init__(self) -> None:
+        if self.frame_step < 0 or self.max_frames < 1 or self.min_frames < 1:
+            raise ValueError(f"consistency.frame_step must be >= 0, max_frames and min_frames >= 1, got {self.frame_step}, "
+                             f"{self.max_frames}, {self.min_frames}")
+        if not (self.warn_distance_m > 0 and self.warn_angle_deg > 0):
+            raise ValueError("consistency.warn_distance_m and warn_angle_deg must be positive")
+
+    @classmethod
+    def from_dict(cls, data) -> "ConsistencyConfig":
+        return config_from_dict(cls, data, "consistency")
+
+
+def held_out_positions(n_frames: int, fuse_stride: int, config: ConsistencyConfig) -> list[int]:
+    """Positions (0..n_frames-1) of the held-out frames.
+
+    With ``fuse_stride`` > 1 they are odd multiples of half a step shifted onto frames fusion skips
+    (position ``p`` with ``p % fuse_stride != 0``); with 1 they must be removed from fusion.
+    """
+    step = config.frame_step
+    if step <= 0 or n_frames < 2:
+        return []
+    offset = step // 2
+    if fuse_stride > 1 and offset % fuse_stride == 0:
+        offset += 1
+    pos = list(range(offset, n_frames, step))
+    if fuse_stride > 1 and step % fuse_stride != 0:
+        pos = [p for p in pos if p % fuse_stride != 0]
+    if len(pos) > config.max_frames:
+        pos = [pos[int(i)] for i in np.linspace(0, len(pos) - 1, config.max_frames).round()]
+    return pos
+
+
+def fused_positions(n_frames: int, fuse_stride: int, held_out: list[int]) -> list[int] | None:
+    """Positions to hand to fusion, or None when fusion's own stride already skips every held-out frame."""
+    if not any(p % fuse_stride == 0 for p in held_out):
+        return None
+    skip = set(held_out)
+    # Fusion keeps its stride over what remains; every position given is one it may fuse.
+    return [p for p in range(n_frames) if p not in skip]
+
+
+def estimate(frames: FrameSequence, positions: list[int], scene, config: ConsistencyConfig, refine_config=None,
+             progress: bool = False, skip_ids: set[str] | frozenset = frozenset()) -> MapConsistency:
+    """Refine each held-out frame from its recorded pose against ``scene`` and summarize the shifts.
+
+    Args:
+        frames: the mapping sequence; ``positions`` index into it.
+        scene: the fused scene model (``points``, ``normals``, ``render_depth``, ``colors``).
+        refine_config: :class:`nr_reloc.refine.PoseRefinerConfig` (default: the relocalizer's).
+        skip_ids: frame ids to leave out (frames the scene model fused: they would agree trivially).
+    Raises:
+        ValueError: no held-out frame could be refined successfully.
+    """
+    from tqdm import tqdm
+
+    from nr_reloc.refine import PoseRefiner
+
+    refiner = PoseRefiner.from_scene(scene, refine_config)
+    ids, shifts, rots, rejected = [], [], [], []
+    n_tried = 0
+    for p in tqdm(positions, desc="consistency", unit="frame", disable=None if progress else True):
+        f = frames[p]
+        if f.T_world_cam is None or str(f.frame_id) in skip_ids:
+            continue
+        n_tried += 1
+        T0 = np.asarray(f.T_world_cam, np.float64)
+        res = refiner.refine(f.depth, f.intrinsics, T0, color=f.color)
+        if not res.success:
+            rejected.append(str(f.frame_id))
+            log.info("held-out frame %s: refinement from its recorded pose rejected: %s", f.frame_id, res.reason)
+            continue
+        dt, dw = pose_error_vectors(res.T_world_cam, T0)
+        ids.append(str(f.frame_id))
+        shifts.append(dt)
+        rots.append(dw)
+    return MapConsistency.from_shifts(ids, np.array(shifts).reshape(-1, 3), np.array(rots).reshape(-1, 3), n_tried, rejected,
+                                      config.warn_distance_m, config.warn_angle_deg)
+
+
+def warn_disagreeing(c: MapConsistency, config: ConsistencyConfig, limit: int = 20) -> None:
+    """Log one warning naming the held-out frames that disagree with the map."""
+    if not c.disagreeing:
+        return
+    names = ", ".join(c.disagreeing[:limit]) + (f" and {len(c.disagreeing) - limit} more" if len(c.disagreeing) > limit else "")
+    log.warning("%d of %d held-out mapping frames disagree with the map (shift > %.0f cm or %.1f deg from the recorded pose, "
+                "or refinement rejected): %s", len(c.disagreeing), c.n_tried, 100 * config.warn_distance_m, config.warn_angle_deg, names)
+
+
+SECTION = "consistency"
+
+
+def run(frames: FrameSequence, positions: list[int], scene, map_dir, config: ConsistencyConfig,
+        progress: bool = False) -> MapConsistency | None:
+    """The map-build stage: estimate on the held-out frames fusion did not use, warn, store in
+    ``map_dir``'s manifest. Returns None (and stores nothing) when fewer than ``min_frames`` held-out
+    frames could be refined."""
+    fused = set(scene.info.get("frame_ids") or [])
+    log.info("consistency: refining %d held-out mapping frames from their recorded poses", len(positions))
+    try:
+        c = estimate(frames, positions, scene, config, progress=progress, skip_ids=fused)
+    except ValueError:
+        c = None
+    if c is None or c.n_frames < config.min_frames:
+        log.warning("only %d held-out mapping frames could be refined against the scene model (< consistency.min_frames = %d): "
+                    "no consistency estimate stored, the relocalizer will use the fixed covariance floor",
+                    0 if c is None else c.n_frames, config.min_frames)
+        return None
+    if c.n_tried < len(positions):
+        log.warning("%d of %d held-out frames have no pose or were fused into this scene model (built with another frame "
+                    "selection); they are left out of the consistency estimate", len(positions) - c.n_tried, len(positions))
+    log.info("%s", c.summary_line())
+    warn_disagreeing(c, config)
+    map_dir.set_section(SECTION, c.to_dict())
+    return c
