@@ -45,8 +45,8 @@ def point_to_plane_covariance(q_world: np.ndarray, s_world: np.ndarray, n_world:
             moved to the camera centre by :func:`nr_reloc.ransac.twist_covariance_to_ros`).
     Returns:
         ((6,6) ROS-order covariance, residual standard deviation in metres). With fewer than 7
-        correspondences, or a singular Hessian, the covariance is ``UNCONSTRAINED`` times the
-        identity.
+        correspondences the covariance is ``UNCONSTRAINED`` times the identity; a direction the
+        correspondences do not constrain gets the variance ``UNCONSTRAINED``.
     """
     q = np.asarray(q_world, np.float64)
     n = np.asarray(n_world, np.float64)
@@ -57,15 +57,14 @@ def point_to_plane_covariance(q_world: np.ndarray, s_world: np.ndarray, n_world:
     jac = np.concatenate([n, np.cross(q, n)], axis=1)
     hess = jac.T @ jac
     sigma2 = max(float(r @ r) / max(len(r) - 6, 1), 1e-10)
-    try:
-        cov_xi = np.linalg.inv(hess) * sigma2
-    except np.linalg.LinAlgError:
+    if not np.all(np.isfinite(hess)):
         return np.eye(6) * UNCONSTRAINED, float(np.sqrt(sigma2))
-    if not np.all(np.isfinite(cov_xi)):
-        return np.eye(6) * UNCONSTRAINED, float(np.sqrt(sigma2))
-    # A direction the view leaves free has a near-zero Hessian eigenvalue: cap it at the
-    # "unconstrained" value rather than report an astronomically large variance.
-    cov = twist_covariance_to_ros(cov_xi, T_world_cam)
+    # Invert along the Hessian's eigenvectors, capping each variance at UNCONSTRAINED: a direction
+    # the view leaves free (a corridor's axis) has a (near-)zero eigenvalue and gets a huge sigma,
+    # while the directions the view does constrain keep theirs.
+    lam, vec = np.linalg.eigh(0.5 * (hess + hess.T))
+    var = sigma2 / np.maximum(lam, sigma2 / UNCONSTRAINED)
+    cov = twist_covariance_to_ros((vec * var) @ vec.T, T_world_cam)
     w, v = np.linalg.eigh(cov)
     return (v * np.minimum(w, UNCONSTRAINED)) @ v.T, float(np.sqrt(sigma2))
 
@@ -108,8 +107,9 @@ class MapConsistency:
         position_sigma_m: (3,) root mean square shift of the camera centre per world axis, metres.
         rotation_sigma_deg: (3,) root mean square rotation about each world axis, degrees.
         shifts: per accepted frame ``{"frame_id", "shift_m", "rotation_deg"}`` (norms).
-        disagreeing: ids of frames whose shift exceeds the build's warning limits, and of held-out
-            frames whose refinement from the recorded pose was rejected.
+        disagreeing: ids of frames whose shift exceeds the build's warning limits.
+        rejected: ids of held-out frames whose refinement from the recorded pose failed the
+            acceptance test (their part of the scene is not seen well enough by the other frames).
         source: ``"held_out_frames"`` (measured at map build) or ``"fixed_floor"`` (a stand-in).
     """
 
@@ -119,6 +119,7 @@ class MapConsistency:
     rotation_sigma_deg: tuple[float, float, float]
     shifts: list[dict[str, Any]] = field(default_factory=list)
     disagreeing: list[str] = field(default_factory=list)
+    rejected: list[str] = field(default_factory=list)
     source: str = "held_out_frames"
 
     @classmethod
@@ -130,8 +131,7 @@ class MapConsistency:
     def from_shifts(cls, frame_ids: list[str], shifts_m: np.ndarray, rotvecs_rad: np.ndarray, n_tried: int,
                     rejected: list[str], warn_distance_m: float, warn_angle_deg: float) -> "MapConsistency":
         """Spread of accepted shifts: (K,3) camera-centre shifts (m) and (K,3) rotation vectors
-        (rad), world axes; ``rejected`` held-out frames and those beyond the warning limits are
-        listed as disagreeing."""
+        (rad), world axes; the frames beyond the warning limits are listed as disagreeing."""
         t = np.asarray(shifts_m, np.float64).reshape(-1, 3)
         w = np.degrees(np.asarray(rotvecs_rad, np.float64).reshape(-1, 3))
         if len(t) == 0:
@@ -144,7 +144,7 @@ class MapConsistency:
         wn = np.linalg.norm(w, axis=1)
         rows = [{"frame_id": f, "shift_m": round(float(a), 5), "rotation_deg": round(float(b), 4)} for f, a, b in zip(frame_ids, tn, wn)]
         off = [f for f, a, b in zip(frame_ids, tn, wn) if a > warn_distance_m or b > warn_angle_deg]
-        return cls(len(t), int(n_tried), pos, rot, rows, list(rejected) + off)
+        return cls(len(t), int(n_tried), pos, rot, rows, off, list(rejected))
 
     def covariance(self) -> np.ndarray:
         """(6,6) diagonal ROS-order covariance of the map term, metres and radians."""
@@ -158,7 +158,7 @@ class MapConsistency:
         """From the manifest's ``consistency`` section (:meth:`to_dict`)."""
         return cls(int(d["n_frames"]), int(d.get("n_tried", d["n_frames"])), tuple(float(x) for x in d["position_sigma_m"]),
                    tuple(float(x) for x in d["rotation_sigma_deg"]), list(d.get("shifts", [])), list(d.get("disagreeing", [])),
-                   str(d.get("source", "held_out_frames")))
+                   list(d.get("rejected", [])), str(d.get("source", "held_out_frames")))
 
     def summary_line(self) -> str:
         """One line for logs and the CLI."""

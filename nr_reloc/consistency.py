@@ -1,10 +1,15 @@
 """The map's consistency with its own recorded poses, measured on mapping frames held out of fusion.
 
-Every ``frame_step``-th mapping frame is kept out of the TSDF (:func:`held_out_positions`). After
-fusion each is refined against the scene model from its recorded pose, exactly as a query would be
-(:class:`nr_reloc.refine.PoseRefiner` with the relocalizer's default settings). The shifts of the
-camera centre and orientation it needs to agree with the model show how far the map may be off the
-poses it was built from: tracking drift, a blurred model where drifting passes overlap, depth bias.
+Every ``frame_step``-th mapping frame is kept out of the TSDF (:func:`held_out_positions`). Each is
+refined from its recorded pose, exactly as a query would be (:class:`nr_reloc.refine.PoseRefiner`
+with the relocalizer's default settings), against a scene model that leaves out the stretch of the
+sequence around it: the sequence is cut into blocks of ``block_frames`` frames, dealt round-robin
+to ``folds`` folds, and the held-out frames of each fold are refined against a model fused from the
+blocks of the other folds. A frame right next to fused frames agrees with the model almost by
+construction (on 7-Scenes 0.8 cm RMS per axis, while queries were off by twice that); a query comes
+back to the scene from elsewhere, and so does a frame checked against the rest of the sequence. The shifts of the camera centre and
+orientation show how far the map may be off the poses it was built from: tracking drift between
+passes, a blurred model where they overlap, depth bias.
 Their spread (:class:`nr_reloc.confidence.MapConsistency`) is stored in the manifest's
 ``consistency`` section and is the map term of every reported pose covariance.
 """
@@ -33,6 +38,14 @@ class ConsistencyConfig:
             frames (``scene.frame_stride`` > 1) the held-out frames are chosen among the skipped
             ones, so the scene model is the same as without the estimate.
         max_frames: at most this many held-out frames (spread evenly over the sequence).
+        folds: held-out frames of one fold are refined against a model fused from the other
+            folds' blocks (one extra fusion per fold). 1 = against the map's own scene model
+            (optimistic: neighbouring frames are fused).
+        block_frames: length of the blocks dealt to the folds, in mapping frames (0 = one
+            contiguous block per fold). 60 (2 s at 30 Hz): long enough that a held-out frame's
+            nearest fused views are some way off (on 7-Scenes up to 0.2 m, where queries were a
+            median 0.27 m from the nearest mapping camera), short enough that the other folds
+            still see what it sees on a path that never comes back.
         min_frames: with fewer accepted held-out frames the spread is not trusted: nothing is
             stored and the relocalizer uses the fixed floor (with a warning).
         warn_distance_m / warn_angle_deg: a held-out frame whose refinement moves it farther than
@@ -42,14 +55,16 @@ class ConsistencyConfig:
 
     frame_step: int = 10
     max_frames: int = 60
+    folds: int = 4
+    block_frames: int = 60
     min_frames: int = 5
     warn_distance_m: float = 0.05
     warn_angle_deg: float = 5.0
 
     def __post_init__(self) -> None:
-        if self.frame_step < 0 or self.max_frames < 1 or self.min_frames < 1:
-            raise ValueError(f"consistency.frame_step must be >= 0, max_frames and min_frames >= 1, got {self.frame_step}, "
-                             f"{self.max_frames}, {self.min_frames}")
+        if self.frame_step < 0 or self.max_frames < 1 or self.min_frames < 1 or self.folds < 1 or self.block_frames < 0:
+            raise ValueError(f"consistency.frame_step must be >= 0, max_frames, min_frames and folds >= 1, got {self.frame_step}, "
+                             f"{self.max_frames}, {self.min_frames}, {self.folds}")
         if not (self.warn_distance_m > 0 and self.warn_angle_deg > 0):
             raise ValueError("consistency.warn_distance_m and warn_angle_deg must be positive")
 
@@ -87,13 +102,14 @@ def fused_positions(n_frames: int, fuse_stride: int, held_out: list[int]) -> lis
     return [p for p in range(n_frames) if p not in skip]
 
 
-def estimate(frames: FrameSequence, positions: list[int], scene, config: ConsistencyConfig, refine_config=None,
+def estimate(frames: FrameSequence, groups: list[tuple[list[int], object]], config: ConsistencyConfig, refine_config=None,
              progress: bool = False, skip_ids: set[str] | frozenset = frozenset()) -> MapConsistency:
-    """Refine each held-out frame from its recorded pose against ``scene`` and summarize the shifts.
+    """Refine each held-out frame from its recorded pose against its group's scene model and summarize the shifts.
 
     Args:
-        frames: the mapping sequence; ``positions`` index into it.
-        scene: the fused scene model (``points``, ``normals``, ``render_depth``, ``colors``).
+        frames: the mapping sequence.
+        groups: (positions into ``frames``, scene model to refine them against) pairs; a scene
+            model has ``points``, ``normals``, ``render_depth``, ``colors`` (SceneModel).
         refine_config: :class:`nr_reloc.refine.PoseRefinerConfig` (default: the relocalizer's).
         skip_ids: frame ids to leave out (frames the scene model fused: they would agree trivially).
     Raises:
@@ -103,10 +119,13 @@ def estimate(frames: FrameSequence, positions: list[int], scene, config: Consist
 
     from nr_reloc.refine import PoseRefiner
 
-    refiner = PoseRefiner.from_scene(scene, refine_config)
     ids, shifts, rots, rejected = [], [], [], []
     n_tried = 0
-    for p in tqdm(positions, desc="consistency", unit="frame", disable=None if progress else True):
+    jobs = [(p, scene) for positions, scene in groups for p in positions]
+    refiner, refiner_of = None, None
+    for p, scene in tqdm(jobs, desc="consistency", unit="frame", disable=None if progress else True):
+        if refiner_of is not scene:
+            refiner, refiner_of = PoseRefiner.from_scene(scene, refine_config), scene
         f = frames[p]
         if f.T_world_cam is None or str(f.frame_id) in skip_ids:
             continue
@@ -130,22 +149,52 @@ def warn_disagreeing(c: MapConsistency, config: ConsistencyConfig, limit: int = 
     if not c.disagreeing:
         return
     names = ", ".join(c.disagreeing[:limit]) + (f" and {len(c.disagreeing) - limit} more" if len(c.disagreeing) > limit else "")
-    log.warning("%d of %d held-out mapping frames disagree with the map (shift > %.0f cm or %.1f deg from the recorded pose, "
-                "or refinement rejected): %s", len(c.disagreeing), c.n_tried, 100 * config.warn_distance_m, config.warn_angle_deg, names)
+    log.warning("%d of %d held-out mapping frames disagree with the map (refinement from the recorded pose moves them more than "
+                "%.0f cm or %.1f deg): %s", len(c.disagreeing), c.n_tried, 100 * config.warn_distance_m, config.warn_angle_deg, names)
 
 
 SECTION = "consistency"
 
 
-def run(frames: FrameSequence, positions: list[int], scene, map_dir, config: ConsistencyConfig,
+def fold_groups(frames: FrameSequence, positions: list[int], scene, scene_config, config: ConsistencyConfig,
+                progress: bool = False) -> list[tuple[list[int], object]]:
+    """(held-out positions of a fold, model fused from the other folds' blocks) for each of
+    ``config.folds`` folds; one fold: the map's own ``scene``. Folds whose complement cannot be
+    fused (no frame with pose and depth) are skipped."""
+    from nr_reloc.datasets.frame import SubSequence
+    from nr_reloc.scene import SceneModel, SceneModelError
+
+    if config.folds <= 1:
+        return [(list(positions), scene)]
+    n = len(frames)
+    held = set(positions)
+    block = config.block_frames if config.block_frames > 0 else -(-n // config.folds)
+    fold_of = (np.arange(n) // block) % config.folds
+    groups = []
+    for k in range(config.folds):
+        part = [p for p in positions if fold_of[p] == k]
+        rest = [i for i in range(n) if fold_of[i] != k and i not in held]
+        if not part or not rest:
+            continue
+        try:
+            model = SceneModel.fuse(SubSequence(frames, rest), scene_config, progress=progress)
+        except SceneModelError as e:
+            log.warning("consistency: no model of the frames outside fold %d (%s); its held-out frames are skipped", k, e)
+            continue
+        groups.append((part, model))
+    return groups
+
+
+def run(frames: FrameSequence, positions: list[int], scene, map_dir, config: ConsistencyConfig, scene_config=None,
         progress: bool = False) -> MapConsistency | None:
     """The map-build stage: estimate on the held-out frames fusion did not use, warn, store in
     ``map_dir``'s manifest. Returns None (and stores nothing) when fewer than ``min_frames`` held-out
     frames could be refined."""
     fused = set(scene.info.get("frame_ids") or [])
-    log.info("consistency: refining %d held-out mapping frames from their recorded poses", len(positions))
+    log.info("consistency: refining %d held-out mapping frames from their recorded poses (%d folds)", len(positions), config.folds)
+    groups = fold_groups(frames, positions, scene, scene_config if scene_config is not None else scene.config, config, progress)
     try:
-        c = estimate(frames, positions, scene, config, progress=progress, skip_ids=fused)
+        c = estimate(frames, groups, config, progress=progress, skip_ids=fused)
     except ValueError:
         c = None
     if c is None or c.n_frames < config.min_frames:

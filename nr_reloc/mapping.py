@@ -141,7 +141,7 @@ def build_map(frames: FrameSequence, map_dir: str | os.PathLike | MapDirectory, 
     report.scene_points = len(scene.points)
     if "consistency" in stages and held_out:
         t = time.perf_counter()
-        report.consistency = consistency_stage.run(frames, held_out, scene, md, config.consistency, progress)
+        report.consistency = consistency_stage.run(frames, held_out, scene, md, config.consistency, config.scene, progress)
         report.seconds["consistency"] = time.perf_counter() - t
 
     if not set(stages) & {"tree", "routing", "leaves"}:

@@ -48,6 +48,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profi
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from std_srvs.srv import Trigger
 
+from nr_reloc.confidence import sigmas
 from nr_reloc.datasets.frame import Frame
 from nr_reloc.errors import NrRelocError
 from nr_reloc.mapdir import MapDirectory
@@ -482,6 +483,8 @@ class RelocNode(Node):
             response.total_ms = float(t.get("total", 0.0))
             response.inlier_count = int(res.n_inliers)
             response.inlier_ratio = float(res.inlier_ratio)
+            response.position_sigma_m, response.rotation_sigma_deg = float(res.position_sigma_m), float(res.rotation_sigma_deg)
+            response.uncertain = bool(res.uncertain)
         if res is not None and res.success and req.pose_msg is not None:
             response.success, response.message, response.pose = True, "ok", req.pose_msg
         elif not req.done.is_set():
@@ -607,6 +610,7 @@ class RelocNode(Node):
             if self._last_pose_msg is not None:
                 msg.has_pose = True
                 msg.last_pose = self._last_pose_msg
+                msg.last_pose_position_sigma_m, msg.last_pose_rotation_sigma_deg = sigmas(np.reshape(self._last_pose_msg.pose.covariance, (6, 6)))
             r = self._last_result
             if r is not None:
                 msg.inlier_count = int(r.n_inliers)

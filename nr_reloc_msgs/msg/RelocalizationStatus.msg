@@ -11,6 +11,9 @@ string message
 # Last accepted pose (map frame); valid when has_pose is true.
 bool has_pose
 geometry_msgs/PoseWithCovarianceStamped last_pose
+# 1-sigma position (m) and rotation (deg) of last_pose's covariance along its worst direction.
+float32 last_pose_position_sigma_m
+float32 last_pose_rotation_sigma_deg
 uint32 inlier_count
 uint32 outlier_count
 # Fraction of the frame's valid points that agree with the map after refinement, 0..1.

@@ -1,0 +1,194 @@
+"""The pose covariance: what a view constrains, the map's consistency, and what is done with both."""
+
+import dataclasses
+import logging
+
+import numpy as np
+import pytest
+
+from _analytic_room import AnalyticRoom, look_at, small_intrinsics
+from nr_reloc.confidence import (
+    CHI2_3DOF_95, ConfidenceConfig, MapConsistency, nees, point_to_plane_covariance, pose_error_vectors, sigmas,
+)
+from nr_reloc.configtools import ConfigError
+from nr_reloc.consistency import ConsistencyConfig, held_out_positions
+from nr_reloc.geometry import se3_exp
+from nr_reloc.leaves import LeafModes
+from nr_reloc.mapdir import MapDirectory
+from nr_reloc.pipeline import Relocalizer, RelocalizerConfig
+from nr_reloc.refine import PoseRefiner
+from test_pipeline import VIEWS, GroundTruthOracleRouter, grid_leaf
+
+
+def test_a_corridor_view_is_uncertain_along_the_corridor():
+    # An empty room seen so that only the wall y = 0 and the floor are in view: like a corridor,
+    # nothing in the frame fixes the camera along x.
+    room = AnalyticRoom(boxes=np.zeros((0, 2, 3)))
+    T = look_at([2.0, 1.6, 1.3], [2.0, 0.0, 0.2])
+    frame = room.frame(T, small_intrinsics(), noise_std=0.003)
+    seen = frame.depth > 0
+    refiner = PoseRefiner.from_scene(room)
+    res = refiner.refine(frame.depth, frame.intrinsics, T, color=frame.color)
+    assert res.success, res.reason
+    pos = res.covariance[:3, :3]
+    sigma_along, sigma_across = np.sqrt(pos[0, 0]), np.sqrt(pos[1, 1])
+    assert sigma_along >= 5 * sigma_across, (sigma_along, sigma_across)
+    assert sigmas(res.covariance)[0] == pytest.approx(sigma_along, rel=0.01)
+    assert seen.mean() > 0.9  # the view is full of geometry; it just leaves x free
+    # The same room seen into a corner constrains every direction.
+    T2 = look_at([3.0, 2.8, 1.5], [0.3, 0.3, 0.4])
+    f2 = room.frame(T2, small_intrinsics(), noise_std=0.003)
+    r2 = refiner.refine(f2.depth, f2.intrinsics, T2, color=f2.color)
+    assert r2.success and sigmas(r2.covariance)[0] < 0.01 * sigma_along
+
+
+def test_point_to_plane_covariance_matches_the_residual_noise():
+    # Points on three orthogonal planes with known normal noise: the predicted sigma of the
+    # translation follows sigma_r / sqrt(points per plane).
+    rng = np.random.default_rng(0)
+    n_per = 2000
+    q, s, n = [], [], []
+    for axis in range(3):
+        p = rng.uniform(0.5, 2.0, (n_per, 3))
+        p[:, axis] = 0.0
+        nn = np.zeros((n_per, 3))
+        nn[:, axis] = 1.0
+        s.append(p)
+        n.append(nn)
+        q.append(p + nn * rng.normal(0, 0.01, (n_per, 1)))
+    cov, sr = point_to_plane_covariance(np.concatenate(q), np.concatenate(s), np.concatenate(n), np.eye(4))
+    assert sr == pytest.approx(0.01, rel=0.05)
+    assert np.all(np.linalg.eigvalsh(cov) > 0)
+    # Rotations share the planes' constraints with the translations, so the translation sigma is
+    # a few times the one-plane figure 0.01 / sqrt(2000), and no more.
+    assert 0.01 / np.sqrt(n_per) <= np.sqrt(cov[0, 0]) <= 5 * 0.01 / np.sqrt(n_per)
+
+
+def test_nees_and_error_vectors():
+    T = look_at([1.0, 2.0, 1.5], [0.0, 0.0, 0.5])
+    d = np.array([0.01, -0.02, 0.005, 0.0, 0.0, 0.0])
+    est = se3_exp(d) @ T
+    dt, dw = pose_error_vectors(est, T)
+    np.testing.assert_allclose(dt, est[:3, 3] - T[:3, 3])
+    assert np.linalg.norm(dw) < 1e-9
+    assert nees(np.array([0.02, 0.0, 0.0]), np.eye(3) * 0.01**2) == pytest.approx(4.0)
+    assert CHI2_3DOF_95 == pytest.approx(7.8147, abs=1e-4)
+
+
+def test_consistency_round_trips_through_the_manifest(tmp_path):
+    c = MapConsistency.from_shifts(["a", "b", "c"], np.array([[0.01, 0, 0], [0, 0.02, 0], [0.06, 0, 0]]),
+                                   np.radians([[0.1, 0, 0], [0, 0.2, 0], [0, 0, 0.3]]), 4, ["d"], 0.05, 5.0)
+    assert c.n_frames == 3 and c.n_tried == 4 and c.disagreeing == ["c"] and c.rejected == ["d"]
+    assert c.position_sigma_m[0] == pytest.approx(np.sqrt((0.01**2 + 0.06**2) / 3))
+    md = MapDirectory(tmp_path / "m", create=True)
+    md.set_section("consistency", c.to_dict())
+    back = MapConsistency.from_dict(MapDirectory(tmp_path / "m").section("consistency"))
+    assert back == c
+    np.testing.assert_allclose(np.diag(back.covariance())[:3], np.square(c.position_sigma_m))
+
+
+def test_held_out_frames_avoid_the_fused_ones():
+    cfg = ConsistencyConfig(frame_step=10, max_frames=60)
+    pos = held_out_positions(600, 2, cfg)
+    assert len(pos) == 60 and all(p % 2 == 1 for p in pos)
+    assert held_out_positions(600, 1, cfg)[:2] == [5, 15]
+    assert len(held_out_positions(600, 2, ConsistencyConfig(frame_step=10, max_frames=7))) == 7
+    assert held_out_positions(600, 2, ConsistencyConfig(frame_step=0)) == []
+    with pytest.raises(ConfigError, match="frame_step"):
+        ConsistencyConfig.from_dict({"frame_step": -1})
+
+
+@pytest.fixture(scope="module")
+def room():
+    return AnalyticRoom()
+
+
+@pytest.fixture(scope="module")
+def leaves(room):
+    return LeafModes.fit(room.points, grid_leaf(room.points))
+
+
+def test_the_map_term_replaces_the_floor_and_uncertain_poses_fail_or_are_flagged(room, leaves):
+    T = look_at(*VIEWS[0])
+    frame = room.frame(T, small_intrinsics(), noise_std=0.003)
+    base = {"routing": {"n_queries": 512}}
+    cons = MapConsistency.fixed_floor(0.03, 1.0)
+    res = Relocalizer(room, GroundTruthOracleRouter(leaves), leaves, RelocalizerConfig.from_dict(base), consistency=cons).relocalize(frame)
+    assert res.success, res.reason
+    std = np.sqrt(np.diag(res.covariance))
+    assert np.all(std[:3] >= 0.03) and np.all(std[:3] < 0.035)
+    assert res.position_sigma_m == pytest.approx(sigmas(res.covariance)[0]) and 0.03 <= res.position_sigma_m < 0.035
+    assert 1.0 <= res.rotation_sigma_deg < 1.2 and not res.uncertain
+
+    strict = {**base, "confidence": {"max_position_sigma_m": 0.02}}
+    failed = Relocalizer(room, GroundTruthOracleRouter(leaves), leaves, RelocalizerConfig.from_dict(strict),
+                         consistency=cons).relocalize(frame)
+    assert not failed.success and failed.reason.startswith("pose too uncertain") and failed.T_world_cam is not None
+    flag = {**base, "confidence": {"max_position_sigma_m": 0.02, "on_uncertain": "flag"}}
+    flagged = Relocalizer(room, GroundTruthOracleRouter(leaves), leaves, RelocalizerConfig.from_dict(flag),
+                          consistency=cons).relocalize(frame)
+    assert flagged.success and flagged.uncertain
+    with pytest.raises(ConfigError, match="on_uncertain"):
+        RelocalizerConfig.from_dict({"confidence": {"on_uncertain": "ignore"}})
+
+
+class NoisyPoses:
+    """A mapping sequence whose recorded poses carry Gaussian noise of known size (per world axis)."""
+
+    def __init__(self, base, sigma_m, sigma_deg, seed=0):
+        self.base, self.name = base, base.name + "+pose noise"
+        rng = np.random.default_rng(seed)
+        self.dt = rng.normal(0, sigma_m, (len(base), 3))
+        self.dw = np.radians(rng.normal(0, sigma_deg, (len(base), 3)))
+
+    def __len__(self):
+        return len(self.base)
+
+    def __getitem__(self, i):
+        from nr_reloc.geometry import so3_exp
+
+        f = self.base[i]
+        T = np.array(f.T_world_cam, np.float64)
+        T[:3, :3] = so3_exp(self.dw[i]) @ T[:3, :3]
+        T[:3, 3] += self.dt[i]
+        return dataclasses.replace(f, T_world_cam=T)
+
+
+@pytest.mark.parametrize("sigma_m, folds", [(0.01, 1), (0.02, 4)])
+def test_injected_pose_noise_is_recovered_by_the_consistency_estimate(tmp_path, sigma_m, folds):
+    from nr_reloc.datasets import open_sequence
+    from nr_reloc.mapping import MapBuildConfig, build_map
+
+    frames = NoisyPoses(open_sequence("synthetic:seed=0,path=map,n=64,size=160x120"), sigma_m, 0.2, seed=1)
+    cfg = MapBuildConfig.from_dict({"scene": {"voxel_size_m": 0.02, "sdf_trunc_m": 0.08, "frame_stride": 2, "depth_max_m": 6.0},
+                                    "consistency": {"frame_step": 4, "folds": folds, "block_frames": 8}})
+    rep = build_map(frames, tmp_path / "m", cfg, stages=("scene", "consistency"), progress=False)
+    c = rep.consistency
+    assert c is not None and c.n_frames >= 12, c
+    est = float(np.sqrt(np.mean(np.square(c.position_sigma_m))))
+    assert est == pytest.approx(sigma_m, rel=0.3), (est, c.position_sigma_m)
+    assert MapConsistency.from_dict(MapDirectory(tmp_path / "m").section("consistency")) == c
+
+
+def test_a_map_without_consistency_loads_with_the_floor_and_a_warning(tmp_path, caplog):
+    from test_mapping import SPEC, TINY
+
+    from nr_reloc.datasets import open_sequence
+    from nr_reloc.mapping import MapBuildConfig, build_map
+
+    cfg = MapBuildConfig.from_dict({**TINY, "consistency": {"frame_step": 0}})
+    build_map(open_sequence(SPEC), tmp_path / "m", cfg, progress=False)
+    assert not MapDirectory(tmp_path / "m").has_section("consistency")
+    with caplog.at_level(logging.WARNING, logger="nr_reloc.pipeline"):
+        reloc = Relocalizer.from_map_dir(tmp_path / "m")
+    assert "no consistency estimate" in caplog.text and "fixed floor" in caplog.text
+    assert reloc.consistency.source == "fixed_floor"
+    np.testing.assert_allclose(np.sqrt(np.diag(reloc.consistency.covariance()))[:3], 0.01)
+    # With the section present it is used instead, and no warning is given.
+    MapDirectory(tmp_path / "m").set_section("consistency", MapConsistency.from_shifts(
+        ["x"] * 5, np.full((5, 3), 0.004), np.zeros((5, 3)), 5, [], 0.05, 5.0).to_dict())
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="nr_reloc.pipeline"):
+        reloc = Relocalizer.from_map_dir(tmp_path / "m")
+    assert "no consistency estimate" not in caplog.text
+    np.testing.assert_allclose(reloc.consistency.position_sigma_m, 0.004)
