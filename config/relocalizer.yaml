@@ -83,6 +83,8 @@ refine:                    # nr_reloc.refine.PoseRefinerConfig
   colour_distance: 0.02    # a frame point takes the colour of the nearest model point this close
   colour_stride: 8         # pixel step of the colour check
   n_threads: 2
+  covariance_cell: 0.2     # frame term of the covariance: residuals in a cell this size (m) count as correlated (0 = independent)
+  covariance_alternatives: true  # add the spread of the other acceptable refined poses to the frame term
 
 use_refinement: true       # false: accept the RANSAC pose as is (ablation)
 min_ransac_inliers: 10     # routed queries a pose must explain (RANSAC and after refinement)

@@ -33,9 +33,17 @@ CHI2_3DOF_95 = 7.814727903251178
 UNCONSTRAINED = 1e3
 
 
-def point_to_plane_covariance(q_world: np.ndarray, s_world: np.ndarray, n_world: np.ndarray,
-                              T_world_cam: np.ndarray) -> tuple[np.ndarray, float]:
+def point_to_plane_covariance(q_world: np.ndarray, s_world: np.ndarray, n_world: np.ndarray, T_world_cam: np.ndarray,
+                              cluster_size: float = 0.0) -> tuple[np.ndarray, float]:
     """Pose covariance of a point-to-plane fit from its inlier correspondences.
+
+    With ``cluster_size`` 0 the residuals are taken as independent: ``sigma_r^2 H^-1``. They are
+    not, on a fused model: blur, sensor depth bias and objects moved since mapping make whole
+    patches of a frame misfit together, and counting each point as a constraint of its own
+    claims millimetres where the pose is off by centimetres. With ``cluster_size`` > 0 the
+    covariance is the cluster-robust (sandwich) estimate ``H^-1 (sum_c g_c g_c^T) H^-1`` with
+    ``g_c = sum_{i in c} J_i^T r_i`` over world cells ``c`` of that size: residuals may correlate
+    freely within a cell, and a patch that pulls the pose one way shows up in it.
 
     Args:
         q_world: (N,3) frame points under the refined pose, world metres.
@@ -43,6 +51,7 @@ def point_to_plane_covariance(q_world: np.ndarray, s_world: np.ndarray, n_world:
         n_world: (N,3) unit model normals at ``s_world``.
         T_world_cam: (4,4) the refined pose (the twist is taken about the world origin, then
             moved to the camera centre by :func:`nr_reloc.ransac.twist_covariance_to_ros`).
+        cluster_size: cell size of the sandwich estimate, metres (0 = independent residuals).
     Returns:
         ((6,6) ROS-order covariance, residual standard deviation in metres). With fewer than 7
         correspondences the covariance is ``UNCONSTRAINED`` times the identity; a direction the
@@ -59,14 +68,46 @@ def point_to_plane_covariance(q_world: np.ndarray, s_world: np.ndarray, n_world:
     sigma2 = max(float(r @ r) / max(len(r) - 6, 1), 1e-10)
     if not np.all(np.isfinite(hess)):
         return np.eye(6) * UNCONSTRAINED, float(np.sqrt(sigma2))
-    # Invert along the Hessian's eigenvectors, capping each variance at UNCONSTRAINED: a direction
-    # the view leaves free (a corridor's axis) has a (near-)zero eigenvalue and gets a huge sigma,
-    # while the directions the view does constrain keep theirs.
+    # Invert along the Hessian's eigenvectors: a direction the view leaves free (a corridor's
+    # axis) has a (near-)zero eigenvalue and gets the variance UNCONSTRAINED, while the
+    # directions the view does constrain keep theirs.
     lam, vec = np.linalg.eigh(0.5 * (hess + hess.T))
-    var = sigma2 / np.maximum(lam, sigma2 / UNCONSTRAINED)
-    cov = twist_covariance_to_ros((vec * var) @ vec.T, T_world_cam)
+    free = lam <= sigma2 / UNCONSTRAINED
+    inv = np.where(free, 0.0, 1.0 / np.where(free, 1.0, lam))
+    h_pinv = (vec * inv) @ vec.T
+    if cluster_size > 0:
+        cell = np.floor(q / cluster_size).astype(np.int64)
+        _, label = np.unique(cell, axis=0, return_inverse=True)
+        label = label.reshape(-1)
+        g = np.zeros((int(label.max()) + 1, 6))
+        np.add.at(g, label, jac * r[:, None])
+        n_c = len(g)
+        # Small-sample correction of the cluster-robust estimate (as in Liang-Zeger / CR1).
+        meat = (g.T @ g) * (n_c / max(n_c - 6, 1))
+        cov_xi = h_pinv @ meat @ h_pinv
+    else:
+        cov_xi = sigma2 * h_pinv
+    cov_xi = cov_xi + (vec[:, free] * UNCONSTRAINED) @ vec[:, free].T
+    cov = twist_covariance_to_ros(cov_xi, T_world_cam)
     w, v = np.linalg.eigh(cov)
-    return (v * np.minimum(w, UNCONSTRAINED)) @ v.T, float(np.sqrt(sigma2))
+    return (v * np.clip(w, 0.0, UNCONSTRAINED)) @ v.T, float(np.sqrt(sigma2))
+
+
+def alternatives_covariance(alternatives: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
+    """(6,6) ROS-order second moment of other acceptable poses about the chosen one.
+
+    Args:
+        alternatives: (K,4,4) refined poses that also passed the acceptance test (K may be 0).
+        T_world_cam: (4,4) the chosen pose.
+    Returns:
+        ``mean_k e_k e_k^T`` with ``e_k`` = (position difference m, rotation vector rad) of
+        alternative k against the chosen pose, world axes; zeros when there is none.
+    """
+    alts = np.asarray(alternatives, np.float64).reshape(-1, 4, 4)
+    if len(alts) == 0:
+        return np.zeros((6, 6))
+    e = np.array([np.concatenate(pose_error_vectors(a, T_world_cam)) for a in alts])
+    return e.T @ e / len(e)
 
 
 def sigmas(cov: np.ndarray) -> tuple[float, float]:

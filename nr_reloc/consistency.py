@@ -3,8 +3,8 @@
 Every ``frame_step``-th mapping frame is kept out of the TSDF (:func:`held_out_positions`). Each is
 refined from its recorded pose, exactly as a query would be (:class:`nr_reloc.refine.PoseRefiner`
 with the relocalizer's default settings), against a scene model that leaves out the stretch of the
-sequence around it: the sequence is cut into blocks of ``block_frames`` frames, dealt round-robin
-to ``folds`` folds, and the held-out frames of each fold are refined against a model fused from the
+sequence around it: the camera path is cut into blocks of ``block_path_m`` of motion, dealt
+round-robin to ``folds`` folds, and the held-out frames of each fold are refined against a model fused from the
 blocks of the other folds. A frame right next to fused frames agrees with the model almost by
 construction (on 7-Scenes 0.8 cm RMS per axis, while queries were off by twice that); a query comes
 back to the scene from elsewhere, and so does a frame checked against the rest of the sequence. The shifts of the camera centre and
@@ -41,11 +41,13 @@ class ConsistencyConfig:
         folds: held-out frames of one fold are refined against a model fused from the other
             folds' blocks (one extra fusion per fold). 1 = against the map's own scene model
             (optimistic: neighbouring frames are fused).
-        block_frames: length of the blocks dealt to the folds, in mapping frames (0 = one
-            contiguous block per fold). 60 (2 s at 30 Hz): long enough that a held-out frame's
-            nearest fused views are some way off (on 7-Scenes up to 0.2 m, where queries were a
-            median 0.27 m from the nearest mapping camera), short enough that the other folds
-            still see what it sees on a path that never comes back.
+        block_path_m: length of the blocks dealt to the folds, in metres of camera motion (camera
+            centre travel plus rotation in radians times 1 m, so turning on the spot counts too;
+            0 = one contiguous block per fold). 0.5 m: long enough that a held-out frame's nearest
+            fused views are some way off (on 7-Scenes up to 0.25 m, where queries were a median
+            0.27 m from the nearest mapping camera), short enough that the other folds still see
+            what it sees on a path that never comes back. Measured in motion, not frames, so the
+            frame rate does not matter.
         min_frames: with fewer accepted held-out frames the spread is not trusted: nothing is
             stored and the relocalizer uses the fixed floor (with a warning).
         warn_distance_m / warn_angle_deg: a held-out frame whose refinement moves it farther than
@@ -56,13 +58,13 @@ class ConsistencyConfig:
     frame_step: int = 10
     max_frames: int = 60
     folds: int = 4
-    block_frames: int = 60
+    block_path_m: float = 0.5
     min_frames: int = 5
     warn_distance_m: float = 0.05
     warn_angle_deg: float = 5.0
 
     def __post_init__(self) -> None:
-        if self.frame_step < 0 or self.max_frames < 1 or self.min_frames < 1 or self.folds < 1 or self.block_frames < 0:
+        if self.frame_step < 0 or self.max_frames < 1 or self.min_frames < 1 or self.folds < 1 or self.block_path_m < 0:
             raise ValueError(f"consistency.frame_step must be >= 0, max_frames, min_frames and folds >= 1, got {self.frame_step}, "
                              f"{self.max_frames}, {self.min_frames}, {self.folds}")
         if not (self.warn_distance_m > 0 and self.warn_angle_deg > 0):
@@ -156,6 +158,23 @@ def warn_disagreeing(c: MapConsistency, config: ConsistencyConfig, limit: int = 
 SECTION = "consistency"
 
 
+def path_blocks(frames: FrameSequence, block_path_m: float) -> np.ndarray:
+    """(N,) block index of every frame: the camera path cut every ``block_path_m`` of motion
+    (centre travel in metres plus rotation in radians times 1 m; frames without a pose add none)."""
+    from nr_reloc.geometry import rotation_error_deg
+
+    steps = np.zeros(len(frames))
+    prev = None
+    for i in range(len(frames)):
+        T = frames[i].T_world_cam
+        if T is None:
+            continue
+        if prev is not None:
+            steps[i] = np.linalg.norm(T[:3, 3] - prev[:3, 3]) + np.radians(rotation_error_deg(T, prev))
+        prev = np.asarray(T, np.float64)
+    return np.floor(np.cumsum(steps) / block_path_m).astype(np.int64)
+
+
 def fold_groups(frames: FrameSequence, positions: list[int], scene, scene_config, config: ConsistencyConfig,
                 progress: bool = False) -> list[tuple[list[int], object]]:
     """(held-out positions of a fold, model fused from the other folds' blocks) for each of
@@ -168,8 +187,10 @@ def fold_groups(frames: FrameSequence, positions: list[int], scene, scene_config
         return [(list(positions), scene)]
     n = len(frames)
     held = set(positions)
-    block = config.block_frames if config.block_frames > 0 else -(-n // config.folds)
-    fold_of = (np.arange(n) // block) % config.folds
+    if config.block_path_m > 0:
+        fold_of = (path_blocks(frames, config.block_path_m) % config.folds).astype(int)
+    else:
+        fold_of = (np.arange(n) // -(-n // config.folds)) % config.folds
     groups = []
     for k in range(config.folds):
         part = [p for p in positions if fold_of[p] == k]

@@ -161,7 +161,7 @@ def test_injected_pose_noise_is_recovered_by_the_consistency_estimate(tmp_path, 
 
     frames = NoisyPoses(open_sequence("synthetic:seed=0,path=map,n=64,size=160x120"), sigma_m, 0.2, seed=1)
     cfg = MapBuildConfig.from_dict({"scene": {"voxel_size_m": 0.02, "sdf_trunc_m": 0.08, "frame_stride": 2, "depth_max_m": 6.0},
-                                    "consistency": {"frame_step": 4, "folds": folds, "block_frames": 8}})
+                                    "consistency": {"frame_step": 4, "folds": folds}})
     rep = build_map(frames, tmp_path / "m", cfg, stages=("scene", "consistency"), progress=False)
     c = rep.consistency
     assert c is not None and c.n_frames >= 12, c

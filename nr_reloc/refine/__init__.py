@@ -22,7 +22,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from nr_reloc.camera import Intrinsics
-from nr_reloc.confidence import UNCONSTRAINED, point_to_plane_covariance
+from nr_reloc.confidence import UNCONSTRAINED, alternatives_covariance, point_to_plane_covariance
 from nr_reloc.geometry import transform_points
 from nr_reloc.refine import acceptance
 from nr_reloc.refine.acceptance import ColourCheck, RenderDepthFn, sample_depth
@@ -46,7 +46,9 @@ class RefineResult:
         see_through: fraction of overlapping pixels observed behind the rendered model surface.
         covariance: (6,6) ROS order (x y z roll pitch yaw), the frame term of the pose covariance
             (point-to-plane Hessian scaled by the inliers' residual variance,
-            :func:`nr_reloc.confidence.point_to_plane_covariance`); set on success only.
+            :func:`nr_reloc.confidence.point_to_plane_covariance`, plus the spread of the other
+            refined poses that pass the acceptance test, :func:`nr_reloc.confidence.alternatives_covariance`);
+            set on success only.
         residual_sigma: standard deviation of the inliers' point-to-plane residuals, metres.
         colour_agreement: grey-level correlation of frame and model at that pose (nan if not checked).
         candidate_index: index into ``refined`` of the chosen pose (-1 if none).
@@ -161,7 +163,8 @@ class PoseRefiner:
         ok = np.isfinite(d)
         if ok.sum() < 7:
             return np.eye(6) * UNCONSTRAINED, float("nan")
-        return point_to_plane_covariance(q[ok], self.map_points[idx[ok]], self.map_normals[idx[ok]], T_world_cam)
+        return point_to_plane_covariance(q[ok], self.map_points[idx[ok]], self.map_normals[idx[ok]], T_world_cam,
+                                         cfg.covariance_cell)
 
     # ------------------------------------------------------------------ main
     def _distinct(self, cands: np.ndarray) -> np.ndarray:
@@ -289,5 +292,7 @@ class PoseRefiner:
             timings["total"] = (time.perf_counter() - t0) * 1e3
             return RefineResult(False, why, timings_ms=timings, **common)
         cov, residual_sigma = self.covariance(pts, T)
+        if cfg.covariance_alternatives:
+            cov = cov + alternatives_covariance(refined[passes & (np.arange(n_done) != best)], T)
         timings["total"] = (time.perf_counter() - t0) * 1e3
         return RefineResult(True, "ok", covariance=cov, residual_sigma=residual_sigma, timings_ms=timings, **common)

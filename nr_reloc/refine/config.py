@@ -82,6 +82,15 @@ class PoseRefinerConfig:
         colour_distance: a frame point takes the colour of the nearest model point this close, metres.
         colour_stride: every this-many-th pixel (in both directions) enters the colour check.
         n_threads: threads of the kiss-icp registration (Open3D uses its OpenMP default).
+        covariance_cell: the frame term of the pose covariance treats the point-to-plane residuals
+            within a world cell of this size as correlated (cluster-robust sandwich estimate,
+            :func:`nr_reloc.confidence.point_to_plane_covariance`), metres; 0 = independent
+            residuals (claims millimetres on 7-Scenes where poses are off by centimetres).
+        covariance_alternatives: add the second moment of the other refined poses that pass the
+            acceptance test, about the chosen one, to the frame term: when the frame accepts
+            poses centimetres apart, the data do not pin the pose down better than that (on
+            7-Scenes queries with occluders, the poses more than 5 cm off the reference had
+            acceptable alternatives a median 2-3 cm away, the poses within 2 cm under 1 cm).
     """
 
     backend: str = "open3d"
@@ -118,6 +127,8 @@ class PoseRefinerConfig:
     colour_distance: float = 0.02
     colour_stride: int = 8
     n_threads: int = 2
+    covariance_cell: float = 0.2
+    covariance_alternatives: bool = True
 
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS:
@@ -130,6 +141,8 @@ class PoseRefinerConfig:
             raise ValueError("n_candidates, depth_stride and colour_stride must be >= 1")
         if self.fine_only_candidates < 0 or self.fallback_candidates < 0:
             raise ValueError("fine_only_candidates and fallback_candidates must be >= 0")
+        if self.covariance_cell < 0:
+            raise ValueError(f"covariance_cell must be >= 0 (0 = independent residuals), got {self.covariance_cell}")
         if self.colour_tie_depth_tolerance < 0 or self.colour_tie_margin < 0:
             raise ValueError("colour_tie_depth_tolerance and colour_tie_margin must be >= 0")
         if not -1.0 <= self.min_colour_agreement <= 1.0 or not self.colour_distance > 0:
