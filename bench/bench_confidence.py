@@ -53,6 +53,8 @@ def ensure_consistency(map_dir: Path, frames, config_path: Path, reuse: bool) ->
     if not (reuse and md.has_section("consistency")):
         build_map(frames, md, MapBuildConfig.from_yaml(config_path), stages=("consistency",), progress=False)
         md = MapDirectory(map_dir)
+    if not md.has_section("consistency"):  # too few held-out frames refined: the relocalizer uses the floor
+        return {"n_frames": 0, "n_tried": 0, "position_sigma_m": [], "rotation_sigma_deg": [], "disagreeing": []}
     return md.section("consistency")
 
 
@@ -263,7 +265,7 @@ def markdown(res: dict) -> str:
     lines += ["", "Map consistency (held-out mapping frames refined from their recorded pose; RMS per world axis x / y / z):", "",
               "| map | frames | position cm | rotation deg | disagreeing frames |", "|---|---|---|---|---|"]
     for k, c in res["map_consistency"].items():
-        lines.append(f"| {k} | {c['n_frames']} of {c['n_tried']} | {' / '.join(f'{100 * x:.2f}' for x in c['position_sigma_m'])} | "
+        lines.append(f"| {k} | {c['n_frames']} of {c['n_tried']} | {' / '.join(f'{100 * x:.2f}' for x in c['position_sigma_m']) or 'none (fixed floor)'} | "
                      f"{' / '.join(f'{x:.2f}' for x in c['rotation_sigma_deg'])} | {len(c['disagreeing'])} |")
     s = res["setup"]
     lines += ["", f"Reproduce: `{s['command']}` ({s['wall_seconds']:.0f} s). Plot: `bench/results/confidence_calibration.png`.", ""]

@@ -84,7 +84,7 @@ refine:                    # nr_reloc.refine.PoseRefinerConfig
   colour_stride: 8         # pixel step of the colour check
   n_threads: 2
   covariance_cell: 0.2     # frame term of the covariance: residuals in a cell this size (m) count as correlated (0 = independent)
-  covariance_alternatives: true  # add the spread of the other acceptable refined poses to the frame term
+  covariance_alternatives_within: 0.15  # add the spread of the other acceptable refined poses this close (m) to the frame term (0 = off)
 
 use_refinement: true       # false: accept the RANSAC pose as is (ablation)
 min_ransac_inliers: 10     # routed queries a pose must explain (RANSAC and after refinement)
@@ -93,5 +93,5 @@ covariance_floor_deg: 0.5  # same for orientation (deg); maps built now measure 
 confidence:                # nr_reloc.confidence.ConfidenceConfig
   max_position_sigma_m: 0.10   # poses with a larger 1-sigma position (worst direction) are too uncertain (0 = no limit)
   max_rotation_sigma_deg: 0.0  # same for rotation, degrees (0 = no limit)
-  on_uncertain: fail           # fail: report a failure with the reason | flag: success with `uncertain` set
+  on_uncertain: flag           # flag: success with `uncertain` set | fail: report a failure with the reason
 seed: 0                    # query sampling and RANSAC seed: same frame, same result

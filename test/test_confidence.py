@@ -120,7 +120,7 @@ def test_the_map_term_replaces_the_floor_and_uncertain_poses_fail_or_are_flagged
     assert res.position_sigma_m == pytest.approx(sigmas(res.covariance)[0]) and 0.03 <= res.position_sigma_m < 0.035
     assert 1.0 <= res.rotation_sigma_deg < 1.2 and not res.uncertain
 
-    strict = {**base, "confidence": {"max_position_sigma_m": 0.02}}
+    strict = {**base, "confidence": {"max_position_sigma_m": 0.02, "on_uncertain": "fail"}}
     failed = Relocalizer(room, GroundTruthOracleRouter(leaves), leaves, RelocalizerConfig.from_dict(strict),
                          consistency=cons).relocalize(frame)
     assert not failed.success and failed.reason.startswith("pose too uncertain") and failed.T_world_cam is not None

@@ -292,7 +292,8 @@ class PoseRefiner:
             timings["total"] = (time.perf_counter() - t0) * 1e3
             return RefineResult(False, why, timings_ms=timings, **common)
         cov, residual_sigma = self.covariance(pts, T)
-        if cfg.covariance_alternatives:
-            cov = cov + alternatives_covariance(refined[passes & (np.arange(n_done) != best)], T)
+        if cfg.covariance_alternatives_within > 0:
+            near = np.linalg.norm(refined[:, :3, 3] - T[:3, 3], axis=1) <= cfg.covariance_alternatives_within
+            cov = cov + alternatives_covariance(refined[passes & near & (np.arange(n_done) != best)], T)
         timings["total"] = (time.perf_counter() - t0) * 1e3
         return RefineResult(True, "ok", covariance=cov, residual_sigma=residual_sigma, timings_ms=timings, **common)

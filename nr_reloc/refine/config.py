@@ -86,11 +86,14 @@ class PoseRefinerConfig:
             within a world cell of this size as correlated (cluster-robust sandwich estimate,
             :func:`nr_reloc.confidence.point_to_plane_covariance`), metres; 0 = independent
             residuals (claims millimetres on 7-Scenes where poses are off by centimetres).
-        covariance_alternatives: add the second moment of the other refined poses that pass the
-            acceptance test, about the chosen one, to the frame term: when the frame accepts
-            poses centimetres apart, the data do not pin the pose down better than that (on
-            7-Scenes queries with occluders, the poses more than 5 cm off the reference had
-            acceptable alternatives a median 2-3 cm away, the poses within 2 cm under 1 cm).
+        covariance_alternatives_within: add the second moment of the other refined poses that pass
+            the acceptance test and lie within this distance of the chosen one (metres; 0 = off)
+            to the frame term: when the frame accepts poses centimetres apart, the data do not pin
+            the pose down better than that (on 7-Scenes queries with occluders, the poses more
+            than 5 cm off the reference had acceptable alternatives a median 2-3 cm away, the
+            poses within 2 cm under 1 cm). 0.15 m, the reach of the coarsest ICP stage: an
+            acceptable pose farther off is another solution, which the candidate choice settles,
+            not spread about this one (counting one 1.4 m away rejected a pose 1.7 cm off).
     """
 
     backend: str = "open3d"
@@ -128,7 +131,7 @@ class PoseRefinerConfig:
     colour_stride: int = 8
     n_threads: int = 2
     covariance_cell: float = 0.2
-    covariance_alternatives: bool = True
+    covariance_alternatives_within: float = 0.15
 
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS:
@@ -141,8 +144,9 @@ class PoseRefinerConfig:
             raise ValueError("n_candidates, depth_stride and colour_stride must be >= 1")
         if self.fine_only_candidates < 0 or self.fallback_candidates < 0:
             raise ValueError("fine_only_candidates and fallback_candidates must be >= 0")
-        if self.covariance_cell < 0:
-            raise ValueError(f"covariance_cell must be >= 0 (0 = independent residuals), got {self.covariance_cell}")
+        if self.covariance_cell < 0 or self.covariance_alternatives_within < 0:
+            raise ValueError(f"covariance_cell and covariance_alternatives_within must be >= 0 (0 = off), got {self.covariance_cell}, "
+                             f"{self.covariance_alternatives_within}")
         if self.colour_tie_depth_tolerance < 0 or self.colour_tie_margin < 0:
             raise ValueError("colour_tie_depth_tolerance and colour_tie_margin must be >= 0")
         if not -1.0 <= self.min_colour_agreement <= 1.0 or not self.colour_distance > 0:
