@@ -13,11 +13,10 @@ from nr_reloc.confidence import (
 from nr_reloc.configtools import ConfigError
 from nr_reloc.consistency import ConsistencyConfig, held_out_positions
 from nr_reloc.geometry import se3_exp
-from nr_reloc.leaves import LeafModes
 from nr_reloc.mapdir import MapDirectory
 from nr_reloc.pipeline import Relocalizer, RelocalizerConfig
 from nr_reloc.refine import PoseRefiner
-from test_pipeline import VIEWS, GroundTruthOracleRouter, grid_leaf
+from test_pipeline import VIEWS, GroundTruthOracleRouter, leaves, room  # noqa: F401 (fixtures)
 
 
 def test_a_corridor_view_is_uncertain_along_the_corridor():
@@ -96,16 +95,6 @@ def test_held_out_frames_avoid_the_fused_ones():
     assert held_out_positions(600, 2, ConsistencyConfig(frame_step=0)) == []
     with pytest.raises(ConfigError, match="frame_step"):
         ConsistencyConfig.from_dict({"frame_step": -1})
-
-
-@pytest.fixture(scope="module")
-def room():
-    return AnalyticRoom()
-
-
-@pytest.fixture(scope="module")
-def leaves(room):
-    return LeafModes.fit(room.points, grid_leaf(room.points))
 
 
 def test_the_map_term_replaces_the_floor_and_uncertain_poses_fail_or_are_flagged(room, leaves):
