@@ -142,6 +142,8 @@ class Relocalizer:
         from nr_reloc.scene import SceneModel
 
         md = map_dir if isinstance(map_dir, MapDirectory) else MapDirectory(map_dir)
+        # The sections it cannot do without first: a map missing one fails with that error alone.
+        scene, router, leaves = SceneModel.load(md), NeuralRouter.load(md, device=device), LeafModes.load(md)
         consistency = None
         if md.has_section("consistency"):
             consistency = MapConsistency.from_dict(md.section("consistency"))
@@ -150,7 +152,7 @@ class Relocalizer:
             log.warning("map %s has no consistency estimate (built before it existed): the covariance uses the fixed floor "
                         "%.1f cm / %.2f deg; rebuild with `nr-reloc map ... --stages consistency`", md.path, 100 * c.covariance_floor_m,
                         c.covariance_floor_deg)
-        return cls(SceneModel.load(md), NeuralRouter.load(md, device=device), LeafModes.load(md), config, consistency=consistency)
+        return cls(scene, router, leaves, config, consistency=consistency)
 
     def relocalize(self, frame: Frame, prior_T_world_cam: np.ndarray | None = None) -> RelocalizationResult:
         """Relocalize one frame.
