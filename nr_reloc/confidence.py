@@ -223,9 +223,9 @@ class ConfidenceConfig:
         max_rotation_sigma_deg: likewise for the 1-sigma rotation, degrees (0 = no limit).
         on_uncertain: ``"fail"`` reports such a pose as a failure with the reason (the pose kept
             for diagnostics), ``"flag"`` reports it as a success with ``uncertain`` set. Flag by
-            default: on the 7-Scenes queries with occluders, failing at 10 cm rejected 2-4 poses
-            per 100 that were within 2.5 cm of the reference and none that was wrong (their
-            sigma came from acceptable alternatives 10-15 cm away), a loss of Pose(5cm,5deg).
+            default: on the 7-Scenes queries with occluders, 0-2 poses per 100 exceed 10 cm, all
+            within 2 cm of the reference and none of the wrong ones (their sigma comes from
+            acceptable alternatives 10-15 cm away); failing them costs Pose(5cm,5deg).
     """
 
     max_position_sigma_m: float = 0.10
