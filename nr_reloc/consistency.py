@@ -1,11 +1,14 @@
-"""The map's consistency with its own recorded poses, measured on mapping frames held out of fusion.
+"""The map's consistency with its own recorded poses, measured on held-out mapping frames.
 
-Every ``frame_step``-th mapping frame is kept out of the TSDF (:func:`held_out_positions`). Each is
-refined from its recorded pose, exactly as a query would be (:class:`nr_reloc.refine.PoseRefiner`
+Every ``frame_step``-th mapping frame is held out (:func:`held_out_positions`) and refined from its
+recorded pose, exactly as a query would be (:class:`nr_reloc.refine.PoseRefiner`
 with the relocalizer's default settings), against a scene model that leaves out the stretch of the
 sequence around it: the camera path is cut into blocks of ``block_path_m`` of motion, dealt
 round-robin to ``folds`` folds, and the held-out frames of each fold are refined against a model fused from the
-blocks of the other folds. A frame right next to fused frames agrees with the model almost by
+blocks of the other folds (so the map itself keeps every frame it would fuse anyway: holding frames
+out of the map's own fusion changed the demo room's map enough to accept a pose 81 cm off that it
+rejected before). With one fold the frames are checked against the map's own model and are kept
+out of its fusion instead. A frame right next to fused frames agrees with the model almost by
 construction (on 7-Scenes 0.8 cm RMS per axis, while queries were off by twice that); a query comes
 back to the scene from elsewhere, and so does a frame checked against the rest of the sequence. The shifts of the camera centre and
 orientation show how far the map may be off the poses it was built from: tracking drift between
@@ -36,7 +39,7 @@ class ConsistencyConfig:
         frame_step: one held-out frame every this-many mapping frames (0 = no consistency
             estimate; the relocalizer then uses the fixed covariance floor). Where fusion skips
             frames (``scene.frame_stride`` > 1) the held-out frames are chosen among the skipped
-            ones, so the scene model is the same as without the estimate.
+            ones.
         max_frames: at most this many held-out frames (spread evenly over the sequence).
         folds: held-out frames of one fold are refined against a model fused from the other
             folds' blocks (one extra fusion per fold). 1 = against the map's own scene model
@@ -76,10 +79,11 @@ class ConsistencyConfig:
 
 
 def held_out_positions(n_frames: int, fuse_stride: int, config: ConsistencyConfig) -> list[int]:
-    """Positions (0..n_frames-1) of the held-out frames.
+    """Positions (0..n_frames-1) of the held-out frames: every ``frame_step``-th, starting half a
+    step in, at most ``max_frames`` (evenly thinned).
 
-    With ``fuse_stride`` > 1 they are odd multiples of half a step shifted onto frames fusion skips
-    (position ``p`` with ``p % fuse_stride != 0``); with 1 they must be removed from fusion.
+    With ``fuse_stride`` > 1 they are placed on frames fusion skips anyway (``p % fuse_stride != 0``),
+    so the scene model is unchanged; with 1 and one fold they are removed from fusion (:func:`fused_positions`).
     """
     step = config.frame_step
     if step <= 0 or n_frames < 2:
@@ -95,9 +99,10 @@ def held_out_positions(n_frames: int, fuse_stride: int, config: ConsistencyConfi
     return pos
 
 
-def fused_positions(n_frames: int, fuse_stride: int, held_out: list[int]) -> list[int] | None:
-    """Positions to hand to fusion, or None when fusion's own stride already skips every held-out frame."""
-    if not any(p % fuse_stride == 0 for p in held_out):
+def fused_positions(n_frames: int, fuse_stride: int, held_out: list[int], config: ConsistencyConfig) -> list[int] | None:
+    """Positions to hand to the map's fusion, or None for all: the held-out frames are removed only
+    when they are checked against the map's own model (one fold) and fusion would use them."""
+    if config.folds > 1 or not any(p % fuse_stride == 0 for p in held_out):
         return None
     skip = set(held_out)
     # Fusion keeps its stride over what remains; every position given is one it may fuse.
@@ -211,7 +216,8 @@ def run(frames: FrameSequence, positions: list[int], scene, map_dir, config: Con
     """The map-build stage: estimate on the held-out frames fusion did not use, warn, store in
     ``map_dir``'s manifest. Returns None (and stores nothing) when fewer than ``min_frames`` held-out
     frames could be refined."""
-    fused = set(scene.info.get("frame_ids") or [])
+    # Checked against the map's own model, a frame it fused would agree trivially.
+    fused = set(scene.info.get("frame_ids") or []) if config.folds <= 1 else set()
     log.info("consistency: refining %d held-out mapping frames from their recorded poses (%d folds)", len(positions), config.folds)
     groups = fold_groups(frames, positions, scene, scene_config if scene_config is not None else scene.config, config, progress)
     try:

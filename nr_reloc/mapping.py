@@ -3,8 +3,8 @@
 One function wires the stages that each module implements:
 
 1. scene model: TSDF fusion, mesh and point cloud (:mod:`nr_reloc.scene`), then the map's
-   consistency with its recorded poses on mapping frames held out of fusion
-   (:mod:`nr_reloc.consistency`, stage ``consistency``);
+   consistency with its recorded poses on held-out mapping frames, each checked against a model
+   fused without its stretch of the sequence (:mod:`nr_reloc.consistency`, stage ``consistency``);
 2. space partition over the scene points (:mod:`nr_reloc.partition`);
 3. routing networks, one per level (:mod:`nr_reloc.training`);
 4. leaf modes: mean shift + Gaussians over the mapping frames' world points in every leaf, as the
@@ -129,7 +129,7 @@ def build_map(frames: FrameSequence, map_dir: str | os.PathLike | MapDirectory, 
     held_out = consistency_stage.held_out_positions(len(frames), config.scene.frame_stride, config.consistency)
     if "scene" in stages:
         log.info("stage 1/4: fusing %d frames into the scene model", len(frames))
-        keep = consistency_stage.fused_positions(len(frames), config.scene.frame_stride, held_out)
+        keep = consistency_stage.fused_positions(len(frames), config.scene.frame_stride, held_out, config.consistency)
         fuse_frames = frames if keep is None else SubSequence(frames, keep, getattr(frames, "name", None))
         indices = None if keep is None else [list(getattr(frames, "indices", range(len(frames))))[k] for k in keep]
         scene = SceneModel.fuse(fuse_frames, config.scene, source=source if source is not None else _source_of(frames),

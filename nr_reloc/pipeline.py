@@ -149,8 +149,9 @@ class Relocalizer:
             consistency = MapConsistency.from_dict(md.section("consistency"))
         else:
             c = config or RelocalizerConfig()
-            log.warning("map %s has no consistency estimate (built before it existed): the covariance uses the fixed floor "
-                        "%.1f cm / %.2f deg; rebuild with `nr-reloc map ... --stages consistency`", md.path, 100 * c.covariance_floor_m,
+            log.warning("map %s has no consistency estimate (built before it existed, or too few held-out frames could be "
+                        "checked): the covariance uses the fixed floor %.1f cm / %.2f deg; add it with `nr-reloc map ... --stages "
+                        "consistency`", md.path, 100 * c.covariance_floor_m,
                         c.covariance_floor_deg)
         return cls(scene, router, leaves, config, consistency=consistency)
 

@@ -11,7 +11,7 @@ from nr_reloc.confidence import (
     CHI2_3DOF_95, ConfidenceConfig, MapConsistency, nees, point_to_plane_covariance, pose_error_vectors, sigmas,
 )
 from nr_reloc.configtools import ConfigError
-from nr_reloc.consistency import ConsistencyConfig, held_out_positions
+from nr_reloc.consistency import ConsistencyConfig, fused_positions, held_out_positions
 from nr_reloc.geometry import se3_exp
 from nr_reloc.mapdir import MapDirectory
 from nr_reloc.pipeline import Relocalizer, RelocalizerConfig
@@ -93,6 +93,12 @@ def test_held_out_frames_avoid_the_fused_ones():
     assert held_out_positions(600, 1, cfg)[:2] == [5, 15]
     assert len(held_out_positions(600, 2, ConsistencyConfig(frame_step=10, max_frames=7))) == 7
     assert held_out_positions(600, 2, ConsistencyConfig(frame_step=0)) == []
+    # Checked against other folds, the map itself fuses what it would without the estimate; checked
+    # against its own model (one fold), a frame it would fuse is removed from fusion.
+    held = held_out_positions(40, 1, cfg)
+    assert fused_positions(40, 1, held, cfg) is None
+    assert fused_positions(40, 1, held, ConsistencyConfig(folds=1)) == [p for p in range(40) if p not in held]
+    assert fused_positions(600, 2, held_out_positions(600, 2, cfg), ConsistencyConfig(folds=1)) is None
     with pytest.raises(ConfigError, match="frame_step"):
         ConsistencyConfig.from_dict({"frame_step": -1})
 
