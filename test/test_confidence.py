@@ -86,6 +86,17 @@ def test_consistency_round_trips_through_the_manifest(tmp_path):
     np.testing.assert_allclose(np.diag(back.covariance())[:3], np.square(c.position_sigma_m))
 
 
+def test_disagreeing_frames_are_named_in_a_warning(caplog):
+    from nr_reloc.consistency import warn_disagreeing
+
+    c = MapConsistency.from_shifts(["f1", "f2", "f3"], np.array([[0.01, 0, 0], [0.0, 0.07, 0], [0, 0, 0.002]]),
+                                   np.radians([[0, 0, 0], [0, 0, 0], [0, 6.0, 0]]), 3, [], 0.05, 5.0)
+    assert c.disagreeing == ["f2", "f3"]
+    with caplog.at_level(logging.WARNING, logger="nr_reloc.consistency"):
+        warn_disagreeing(c, ConsistencyConfig())
+    assert "2 of 3 held-out mapping frames disagree" in caplog.text and "f2, f3" in caplog.text
+
+
 def test_held_out_frames_avoid_the_fused_ones():
     cfg = ConsistencyConfig(frame_step=10, max_frames=60)
     pos = held_out_positions(600, 2, cfg)
