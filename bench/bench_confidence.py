@@ -241,10 +241,18 @@ def main() -> int:
         "datasets": datasets,
         "frames": rows,
     }
-    (RESULTS / "confidence.json").write_text(json.dumps(results, indent=1, default=float))
+    (RESULTS / "confidence.json").write_text(dump_json(results))
     (RESULTS / "confidence.md").write_text(markdown(results))
     print(markdown(results))
     return 0
+
+
+def dump_json(results: dict) -> str:
+    """Indented JSON with one line per frame row (the rows are many and alike)."""
+    head = {k: v for k, v in results.items() if k != "frames"}
+    body = json.dumps(head, indent=1, default=float)[:-2]
+    rows = ",\n  ".join(json.dumps(r, default=float) for r in results["frames"])
+    return body + ',\n "frames": [\n  ' + rows + "\n ]\n}\n"
 
 
 def _f(v, fmt="{:.3f}"):
