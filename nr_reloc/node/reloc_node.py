@@ -57,6 +57,7 @@ from rclpy.task import Future
 from rclpy.timer import Timer
 from std_srvs.srv import Trigger
 
+from nr_reloc.confidence import sigmas
 from nr_reloc.datasets.frame import Frame
 from nr_reloc.errors import NrRelocError
 from nr_reloc.mapdir import MapDirectory
@@ -490,6 +491,7 @@ class RelocNode(LifecycleNode):
             if self._last_pose_msg is not None:
                 msg.has_pose = True
                 msg.last_pose = self._last_pose_msg
+                msg.last_pose_position_sigma_m, msg.last_pose_rotation_sigma_deg = sigmas(np.reshape(self._last_pose_msg.pose.covariance, (6, 6)))
             r = self._last_result
             if r is not None:
                 msg.inlier_count = int(r.n_inliers)

@@ -210,6 +210,8 @@ def fill_relocalize_response(response, req: PendingRequest, plan: RequestPlan):
         response.total_ms = float(t.get("total", 0.0))
         response.inlier_count = int(res.n_inliers)
         response.inlier_ratio = float(res.inlier_ratio)
+        response.position_sigma_m, response.rotation_sigma_deg = float(res.position_sigma_m), float(res.rotation_sigma_deg)
+        response.uncertain = bool(res.uncertain)
     if req.aborted:
         response.success, response.message = False, req.aborted
     elif res is not None and res.success and req.pose_msg is not None:

@@ -1,0 +1,238 @@
+"""The map's consistency with its own recorded poses, measured on held-out mapping frames.
+
+Every ``frame_step``-th mapping frame is held out (:func:`held_out_positions`) and refined from its
+recorded pose, exactly as a query would be (:class:`nr_reloc.refine.PoseRefiner`
+with the relocalizer's default settings), against a scene model that leaves out the stretch of the
+sequence around it: the camera path is cut into blocks of ``block_path_m`` of motion, dealt
+round-robin to ``folds`` folds, and the held-out frames of each fold are refined against a model fused from the
+blocks of the other folds (so the map itself keeps every frame it would fuse anyway: holding frames
+out of the map's own fusion changed the demo room's map enough to accept a pose 81 cm off that it
+rejected before). With one fold the frames are checked against the map's own model and are kept
+out of its fusion instead. A frame right next to fused frames agrees with the model almost by
+construction (on 7-Scenes 0.8 cm RMS per axis, while queries were off by twice that); a query comes
+back to the scene from elsewhere, and so does a frame checked against the rest of the sequence. The shifts of the camera centre and
+orientation show how far the map may be off the poses it was built from: tracking drift between
+passes, a blurred model where they overlap, depth bias.
+Their spread (:class:`nr_reloc.confidence.MapConsistency`) is stored in the manifest's
+``consistency`` section and is the map term of every reported pose covariance.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from nr_reloc.confidence import MapConsistency, pose_error_vectors
+from nr_reloc.configtools import config_from_dict
+from nr_reloc.datasets.frame import FrameSequence
+
+log = logging.getLogger("nr_reloc.consistency")
+
+
+@dataclass
+class ConsistencyConfig:
+    """Which mapping frames are held out, and when one counts as disagreeing.
+
+    Attributes:
+        frame_step: one held-out frame every this-many mapping frames (0 = no consistency
+            estimate; the relocalizer then uses the fixed covariance floor). Where fusion skips
+            frames (``scene.frame_stride`` > 1) the held-out frames are chosen among the skipped
+            ones.
+        max_frames: at most this many held-out frames (spread evenly over the sequence).
+        folds: held-out frames of one fold are refined against a model fused from the other
+            folds' blocks (one extra fusion per fold). 1 = against the map's own scene model
+            (optimistic: neighbouring frames are fused).
+        block_path_m: length of the blocks dealt to the folds, in metres of camera motion (camera
+            centre travel plus rotation in radians times 1 m, so turning on the spot counts too;
+            0 = one contiguous block per fold). 0.5 m: long enough that a held-out frame's nearest
+            fused views are some way off (on 7-Scenes up to 0.25 m, where queries were a median
+            0.27 m from the nearest mapping camera), short enough that the other folds still see
+            what it sees on a path that never comes back. Measured in motion, not frames, so the
+            frame rate does not matter.
+        min_frames: with fewer accepted held-out frames the spread is not trusted: nothing is
+            stored and the relocalizer uses the fixed floor (with a warning).
+        warn_distance_m / warn_angle_deg: a held-out frame whose refinement moves it farther than
+            this from its recorded pose is named in a warning (and in ``disagreeing``): the map
+            and its recorded poses disagree there.
+    """
+
+    frame_step: int = 10
+    max_frames: int = 60
+    folds: int = 4
+    block_path_m: float = 0.5
+    min_frames: int = 5
+    warn_distance_m: float = 0.05
+    warn_angle_deg: float = 5.0
+
+    def __post_init__(self) -> None:
+        if self.frame_step < 0 or self.max_frames < 1 or self.min_frames < 1 or self.folds < 1 or self.block_path_m < 0:
+            raise ValueError(f"consistency.frame_step must be >= 0, max_frames, min_frames and folds >= 1, got {self.frame_step}, "
+                             f"{self.max_frames}, {self.min_frames}, {self.folds}")
+        if not (self.warn_distance_m > 0 and self.warn_angle_deg > 0):
+            raise ValueError("consistency.warn_distance_m and warn_angle_deg must be positive")
+
+    @classmethod
+    def from_dict(cls, data) -> "ConsistencyConfig":
+        return config_from_dict(cls, data, "consistency")
+
+
+def held_out_positions(n_frames: int, fuse_stride: int, config: ConsistencyConfig) -> list[int]:
+    """Positions (0..n_frames-1) of the held-out frames: every ``frame_step``-th, starting half a
+    step in, at most ``max_frames`` (evenly thinned).
+
+    With ``fuse_stride`` > 1 they are placed on frames fusion skips anyway (``p % fuse_stride != 0``),
+    so the scene model is unchanged; with 1 and one fold they are removed from fusion (:func:`fused_positions`).
+    """
+    step = config.frame_step
+    if step <= 0 or n_frames < 2:
+        return []
+    offset = step // 2
+    if fuse_stride > 1 and offset % fuse_stride == 0:
+        offset += 1
+    pos = list(range(offset, n_frames, step))
+    if fuse_stride > 1 and step % fuse_stride != 0:
+        pos = [p for p in pos if p % fuse_stride != 0]
+    if len(pos) > config.max_frames:
+        pos = [pos[int(i)] for i in np.linspace(0, len(pos) - 1, config.max_frames).round()]
+    return pos
+
+
+def fused_positions(n_frames: int, fuse_stride: int, held_out: list[int], config: ConsistencyConfig) -> list[int] | None:
+    """Positions to hand to the map's fusion, or None for all: the held-out frames are removed only
+    when they are checked against the map's own model (one fold) and fusion would use them."""
+    if config.folds > 1 or not any(p % fuse_stride == 0 for p in held_out):
+        return None
+    skip = set(held_out)
+    # Fusion keeps its stride over what remains; every position given is one it may fuse.
+    return [p for p in range(n_frames) if p not in skip]
+
+
+def estimate(frames: FrameSequence, groups: list[tuple[list[int], object]], config: ConsistencyConfig, refine_config=None,
+             progress: bool = False, skip_ids: set[str] | frozenset = frozenset()) -> MapConsistency:
+    """Refine each held-out frame from its recorded pose against its group's scene model and summarize the shifts.
+
+    Args:
+        frames: the mapping sequence.
+        groups: (positions into ``frames``, scene model to refine them against) pairs; a scene
+            model has ``points``, ``normals``, ``render_depth``, ``colors`` (SceneModel).
+        refine_config: :class:`nr_reloc.refine.PoseRefinerConfig` (default: the relocalizer's).
+        skip_ids: frame ids to leave out (frames the scene model fused: they would agree trivially).
+    Raises:
+        ValueError: no held-out frame could be refined successfully.
+    """
+    from tqdm import tqdm
+
+    from nr_reloc.refine import PoseRefiner
+
+    ids, shifts, rots, rejected = [], [], [], []
+    n_tried = 0
+    jobs = [(p, scene) for positions, scene in groups for p in positions]
+    refiner, refiner_of = None, None
+    for p, scene in tqdm(jobs, desc="consistency", unit="frame", disable=None if progress else True):
+        if refiner_of is not scene:
+            refiner, refiner_of = PoseRefiner.from_scene(scene, refine_config), scene
+        f = frames[p]
+        if f.T_world_cam is None or str(f.frame_id) in skip_ids:
+            continue
+        n_tried += 1
+        T0 = np.asarray(f.T_world_cam, np.float64)
+        res = refiner.refine(f.depth, f.intrinsics, T0, color=f.color)
+        if not res.success:
+            rejected.append(str(f.frame_id))
+            log.info("held-out frame %s: refinement from its recorded pose rejected: %s", f.frame_id, res.reason)
+            continue
+        dt, dw = pose_error_vectors(res.T_world_cam, T0)
+        ids.append(str(f.frame_id))
+        shifts.append(dt)
+        rots.append(dw)
+    return MapConsistency.from_shifts(ids, np.array(shifts).reshape(-1, 3), np.array(rots).reshape(-1, 3), n_tried, rejected,
+                                      config.warn_distance_m, config.warn_angle_deg)
+
+
+def warn_disagreeing(c: MapConsistency, config: ConsistencyConfig, limit: int = 20) -> None:
+    """Log one warning naming the held-out frames that disagree with the map."""
+    if not c.disagreeing:
+        return
+    names = ", ".join(c.disagreeing[:limit]) + (f" and {len(c.disagreeing) - limit} more" if len(c.disagreeing) > limit else "")
+    log.warning("%d of %d held-out mapping frames disagree with the map (refinement from the recorded pose moves them more than "
+                "%.0f cm or %.1f deg): %s", len(c.disagreeing), c.n_tried, 100 * config.warn_distance_m, config.warn_angle_deg, names)
+
+
+SECTION = "consistency"
+
+
+def path_blocks(frames: FrameSequence, block_path_m: float) -> np.ndarray:
+    """(N,) block index of every frame: the camera path cut every ``block_path_m`` of motion
+    (centre travel in metres plus rotation in radians times 1 m; frames without a pose add none)."""
+    from nr_reloc.geometry import rotation_error_deg
+
+    steps = np.zeros(len(frames))
+    prev = None
+    for i in range(len(frames)):
+        T = frames[i].T_world_cam
+        if T is None:
+            continue
+        if prev is not None:
+            steps[i] = np.linalg.norm(T[:3, 3] - prev[:3, 3]) + np.radians(rotation_error_deg(T, prev))
+        prev = np.asarray(T, np.float64)
+    return np.floor(np.cumsum(steps) / block_path_m).astype(np.int64)
+
+
+def fold_groups(frames: FrameSequence, positions: list[int], scene, scene_config, config: ConsistencyConfig,
+                progress: bool = False) -> list[tuple[list[int], object]]:
+    """(held-out positions of a fold, model fused from the other folds' blocks) for each of
+    ``config.folds`` folds; one fold: the map's own ``scene``. Folds whose complement cannot be
+    fused (no frame with pose and depth) are skipped."""
+    from nr_reloc.datasets.frame import SubSequence
+    from nr_reloc.scene import SceneModel, SceneModelError
+
+    if config.folds <= 1:
+        return [(list(positions), scene)]
+    n = len(frames)
+    held = set(positions)
+    if config.block_path_m > 0:
+        fold_of = (path_blocks(frames, config.block_path_m) % config.folds).astype(int)
+    else:
+        fold_of = (np.arange(n) // -(-n // config.folds)) % config.folds
+    groups = []
+    for k in range(config.folds):
+        part = [p for p in positions if fold_of[p] == k]
+        rest = [i for i in range(n) if fold_of[i] != k and i not in held]
+        if not part or not rest:
+            continue
+        try:
+            model = SceneModel.fuse(SubSequence(frames, rest), scene_config, progress=progress)
+        except SceneModelError as e:
+            log.warning("consistency: no model of the frames outside fold %d (%s); its held-out frames are skipped", k, e)
+            continue
+        groups.append((part, model))
+    return groups
+
+
+def run(frames: FrameSequence, positions: list[int], scene, map_dir, config: ConsistencyConfig, scene_config=None,
+        progress: bool = False) -> MapConsistency | None:
+    """The map-build stage: estimate on the held-out frames fusion did not use, warn, store in
+    ``map_dir``'s manifest. Returns None (and stores nothing) when fewer than ``min_frames`` held-out
+    frames could be refined."""
+    # Checked against the map's own model, a frame it fused would agree trivially.
+    fused = set(scene.info.get("frame_ids") or []) if config.folds <= 1 else set()
+    log.info("consistency: refining %d held-out mapping frames from their recorded poses (%d folds)", len(positions), config.folds)
+    groups = fold_groups(frames, positions, scene, scene_config if scene_config is not None else scene.config, config, progress)
+    try:
+        c = estimate(frames, groups, config, progress=progress, skip_ids=fused)
+    except ValueError:
+        c = None
+    if c is None or c.n_frames < config.min_frames:
+        log.warning("only %d held-out mapping frames could be refined against the scene model (< consistency.min_frames = %d): "
+                    "no consistency estimate stored, the relocalizer will use the fixed covariance floor",
+                    0 if c is None else c.n_frames, config.min_frames)
+        return None
+    if c.n_tried < len(positions):
+        log.warning("%d of %d held-out frames have no pose or were fused into this scene model (built with another frame "
+                    "selection); they are left out of the consistency estimate", len(positions) - c.n_tried, len(positions))
+    log.info("%s", c.summary_line())
+    warn_disagreeing(c, config)
+    map_dir.set_section(SECTION, c.to_dict())
+    return c
