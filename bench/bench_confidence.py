@@ -27,9 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -39,6 +37,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 from bench_relocalization import DATA, OccludedSequence, build_maps  # noqa: E402
+from common import BenchRun  # noqa: E402
 
 RESULTS = ROOT / "bench" / "results"
 WORK = ROOT / "bench" / "work"
@@ -59,20 +58,16 @@ def ensure_consistency(map_dir: Path, frames, config_path: Path, reuse: bool) ->
 
 
 def demo_map(work: Path) -> Path:
-    """The map of ``nr-reloc demo`` (same spec and config), built once."""
+    """The map of ``nr-reloc demo`` (same spec and config), rebuilt when the map code or config changed."""
     from nr_reloc.datasets import open_sequence
+    from nr_reloc.mapcache import cached_map, map_build_key
     from nr_reloc.mapping import MapBuildConfig, build_map
 
+    spec = "synthetic:seed=0,path=map,n=80,size=320x240"
+    cfg = MapBuildConfig.from_yaml(ROOT / "config" / "map_demo.yaml")
     d = work / "map"
-    if not (d / "build.json").exists():
-        import shutil
-
-        if d.exists():
-            shutil.rmtree(d)
-        t = time.perf_counter()
-        build_map(open_sequence("synthetic:seed=0,path=map,n=80,size=320x240"), d,
-                  MapBuildConfig.from_yaml(ROOT / "config" / "map_demo.yaml"), progress=False)
-        (d / "build.json").write_text(json.dumps({"seconds": time.perf_counter() - t}))
+    cached_map(d, map_build_key({"spec": spec, "config": cfg}),
+               lambda path: build_map(open_sequence(spec), path, cfg, progress=False))
     return d
 
 
@@ -183,10 +178,10 @@ def main() -> int:
 
     torch.manual_seed(0)
     torch.set_num_threads(1)
-    t0 = time.perf_counter()
+    run = BenchRun(__file__)
     work = WORK / "reloc_7scenes"
     map_frames = open_sequence(str(args.data), indices=range(600))
-    build_maps(work, map_frames, {"full": {}}, False)
+    build_maps(work, args.data, map_frames, {"full": {}}, False)
     map_dir = work / "map_full"
     cons = {"7scenes": ensure_consistency(map_dir, map_frames, ROOT / "config" / "map_cpu.yaml", args.reuse_consistency)}
     q_idx = list(range(600, 1000, args.query_step))
@@ -233,26 +228,15 @@ def main() -> int:
     plot(rows, RESULTS / "confidence_calibration.png")
     results = {
         "setup": {"map": "7-Scenes redkitchen frames 0-599 (config/map_cpu.yaml); demo: synthetic seed 0, 80 frames",
-                  "queries": f"600-999 every {args.query_step}", "config": "config/relocalizer.yaml defaults",
-                  "command": "scripts/env.sh python bench/bench_confidence.py", "machine": platform.machine(),
-                  "wall_seconds": round(time.perf_counter() - t0, 1)},
+                  "queries": f"600-999 every {args.query_step}", "config": "config/relocalizer.yaml defaults"},
         "map_consistency": {k: {x: v[x] for x in ("n_frames", "n_tried", "position_sigma_m", "rotation_sigma_deg", "disagreeing")}
                             for k, v in cons.items()},
         "datasets": datasets,
         "frames": rows,
     }
-    (RESULTS / "confidence.json").write_text(dump_json(results))
-    (RESULTS / "confidence.md").write_text(markdown(results))
+    run.write("confidence", results, markdown(results), json_default=float)
     print(markdown(results))
     return 0
-
-
-def dump_json(results: dict) -> str:
-    """Indented JSON with one line per frame row (the rows are many and alike)."""
-    head = {k: v for k, v in results.items() if k != "frames"}
-    body = json.dumps(head, indent=1, default=float)[:-2]
-    rows = ",\n  ".join(json.dumps(r, default=float) for r in results["frames"])
-    return body + ',\n "frames": [\n  ' + rows + "\n ]\n}\n"
 
 
 def _f(v, fmt="{:.3f}"):

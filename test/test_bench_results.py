@@ -25,6 +25,7 @@ PENDING_RERUN = {
     "relocalization_7scenes": "bench/bench_relocalization.py",
     "gt_consistency_7scenes": "bench/bench_gt_consistency.py",
     "node_latency_7scenes": "bench/bench_node.py",
+    "confidence": "bench/bench_confidence.py",
 }
 
 BENCHES = sorted(BENCH.glob("bench_*.py"))
