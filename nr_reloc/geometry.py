@@ -52,15 +52,77 @@ def project_to_so3(R: np.ndarray) -> np.ndarray:
 
 
 def quat_wxyz_to_matrix(q: np.ndarray) -> np.ndarray:
-    """Unit quaternion (w, x, y, z) to (3, 3) rotation matrix."""
-    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array(
+    """Quaternion(s) (..., 4) as (w, x, y, z), normalized here, to rotation matrices (..., 3, 3)."""
+    q = np.asarray(q, dtype=np.float64)
+    w, x, y, z = np.moveaxis(q / np.linalg.norm(q, axis=-1, keepdims=True), -1, 0)
+    R = np.stack(
         [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
+            1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+            2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+            2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
+        ],
+        axis=-1,
     )
+    return R.reshape(q.shape[:-1] + (3, 3))
+
+
+def slerp_wxyz(q0: np.ndarray, q1: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """Spherical linear interpolation of unit quaternions (N, 4) at fractions alpha (N,) in [0, 1]."""
+    q0 = np.asarray(q0, np.float64)
+    q1 = np.asarray(q1, np.float64)
+    alpha = np.asarray(alpha, np.float64)[..., None]
+    dot = np.sum(q0 * q1, axis=-1, keepdims=True)
+    q1 = np.where(dot < 0, -q1, q1)  # the shorter arc
+    dot = np.clip(np.abs(dot), 0.0, 1.0)
+    theta = np.arccos(dot)
+    sin = np.sin(theta)
+    small = sin < 1e-9
+    safe = np.where(small, 1.0, sin)
+    w0 = np.where(small, 1.0 - alpha, np.sin((1.0 - alpha) * theta) / safe)
+    w1 = np.where(small, alpha, np.sin(alpha * theta) / safe)
+    q = w0 * q0 + w1 * q1
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def interpolate_poses(stamps: np.ndarray, t_xyz: np.ndarray, q_wxyz: np.ndarray, query: np.ndarray,
+                      max_dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Poses of a stamped trajectory at other stamps: linear in position, slerp in rotation.
+
+    A query stamp gets a pose when the trajectory has an entry at most ``max_dt`` before it and one
+    at most ``max_dt`` after it (an entry at the stamp itself is enough), so gaps in the trajectory
+    are never bridged.
+
+    Args:
+        stamps: (M,) seconds of the trajectory entries (any order).
+        t_xyz: (M, 3) positions, metres.
+        q_wxyz: (M, 4) orientations (w, x, y, z).
+        query: (N,) seconds.
+        max_dt: largest distance to each bracketing entry, seconds.
+    Returns:
+        (N, 4, 4) float64 poses (NaN where none) and (N,) bool: which query stamps got one.
+    """
+    stamps = np.asarray(stamps, np.float64)
+    query = np.asarray(query, np.float64)
+    out = np.full((len(query), 4, 4), np.nan)
+    valid = np.zeros(len(query), bool)
+    if len(stamps) == 0 or len(query) == 0:
+        return out, valid
+    order = np.argsort(stamps, kind="stable")
+    ts, tx, qs = stamps[order], np.asarray(t_xyz, np.float64)[order], np.asarray(q_wxyz, np.float64)[order]
+    qs = qs / np.linalg.norm(qs, axis=-1, keepdims=True)
+    hi = np.clip(np.searchsorted(ts, query, side="left"), 0, len(ts) - 1)
+    exact = ts[hi] == query
+    lo = np.clip(np.where(exact, hi, hi - 1), 0, len(ts) - 1)
+    valid = exact | ((ts[lo] <= query) & (query <= ts[hi]) & (query - ts[lo] <= max_dt) & (ts[hi] - query <= max_dt))
+    span = ts[hi] - ts[lo]
+    alpha = np.where(span > 0, (query - ts[lo]) / np.where(span > 0, span, 1.0), 0.0)
+    alpha = np.clip(alpha, 0.0, 1.0)
+    q = slerp_wxyz(qs[lo], qs[hi], alpha)
+    out[:, :3, :3] = quat_wxyz_to_matrix(q)
+    out[:, :3, 3] = tx[lo] + alpha[:, None] * (tx[hi] - tx[lo])
+    out[:, 3] = (0.0, 0.0, 0.0, 1.0)
+    out[~valid] = np.nan
+    return out, valid
 
 
 def matrix_to_quat_wxyz(R: np.ndarray) -> np.ndarray:

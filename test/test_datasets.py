@@ -16,7 +16,7 @@ from nr_reloc.datasets.rio10 import Rio10Dataset, Rio10Sequence, parse_intrinsic
 from nr_reloc.datasets.rio10_fixture import box_room_frames, write_rio10_scene
 from nr_reloc.datasets.seven_scenes import SevenScenesSequence
 from nr_reloc.datasets.tum import TumSequence, associate
-from nr_reloc.geometry import invert, matrix_to_quat_wxyz, transform_points
+from nr_reloc.geometry import interpolate_poses, invert, matrix_to_quat_wxyz, rotation_error_deg, se3_exp, transform_points
 
 SMALL = Intrinsics(60.0, 60.0, 19.5, 14.5, 40, 30)
 
@@ -206,7 +206,8 @@ def write_tum(root, n=6):
     for i, f in enumerate(frames[:-1]):  # the last frame has no ground truth
         q = matrix_to_quat_wxyz(f.T_world_cam[:3, :3])
         t = f.T_world_cam[:3, 3]
-        gt.append(f"{t0 + i / 30.0 - 0.003:.6f} {t[0]:.9f} {t[1]:.9f} {t[2]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f} {q[0]:.9f}")
+        for dt in (-0.003, 0.004):  # the same pose just before and after the colour stamp
+            gt.append(f"{t0 + i / 30.0 + dt:.6f} {t[0]:.9f} {t[1]:.9f} {t[2]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f} {q[0]:.9f}")
     (root / "groundtruth.txt").write_text("\n".join(gt) + "\n")
     return frames, t0
 
@@ -248,6 +249,63 @@ def test_associate_nearest_unique():
     # 0.0 and 0.010 both nearest to 0.004: only the closer (0.0) keeps it; 0.100 has none within 0.02.
     np.testing.assert_array_equal(associate(q, t, 0.02), [0, -1, 1, -1])
     np.testing.assert_array_equal(associate(q, t, 0.02, unique=False), [0, 0, 1, -1])
+
+
+def _reference_associate(first, second, max_difference):
+    """The TUM benchmark's associate.py (offset 0), on plain lists: the reference semantics."""
+    first_keys, second_keys = list(first), list(second)
+    potential = sorted((abs(a - b), a, b) for a in first_keys for b in second_keys if abs(a - b) < max_difference)
+    matches = []
+    for _, a, b in potential:
+        if a in first_keys and b in second_keys:
+            first_keys.remove(a)
+            second_keys.remove(b)
+            matches.append((a, b))
+    return sorted(matches)
+
+
+def test_associate_takes_the_next_nearest_partner_like_the_tum_tool():
+    # 0.010's nearest depth (0.004) goes to 0.0; associate.py pairs 0.010 with 0.020 instead of dropping it.
+    q = np.array([0.0, 0.010, 0.050])
+    t = np.array([0.004, 0.020, 0.0695, 0.2])
+    np.testing.assert_array_equal(associate(q, t, 0.02), [0, 1, 2])
+    rng = np.random.default_rng(3)
+    for _ in range(20):  # jittered 30 Hz colour vs depth streams with drops: same pairs as the reference
+        qa = np.sort(np.round(np.arange(60) / 30.0 + rng.normal(0, 0.008, 60), 6))
+        ta = np.sort(np.round(np.delete(np.arange(60) / 30.0 + rng.normal(0, 0.008, 60), rng.choice(60, 6, replace=False)), 6))
+        idx = associate(qa, ta, 0.02)
+        ours = sorted((float(qa[i]), float(ta[j])) for i, j in enumerate(idx) if j >= 0)
+        assert ours == _reference_associate(qa.tolist(), ta.tolist(), 0.02)
+
+
+def test_interpolate_poses_linear_and_slerp_without_bridging_gaps():
+    T0 = np.eye(4)
+    T1 = se3_exp(np.array([0.2, -0.1, 0.4, 0.0, 0.0, np.radians(40.0)]))
+    stamps = np.array([1.0, 1.01, 2.0])
+    q = np.stack([matrix_to_quat_wxyz(T[:3, :3]) for T in (T0, T1, T1)])
+    t = np.stack([T0[:3, 3], T1[:3, 3], T1[:3, 3]])
+    poses, ok = interpolate_poses(stamps, t, q, np.array([1.0025, 1.01, 1.5, 0.99]), max_dt=0.02)
+    np.testing.assert_array_equal(ok, [True, True, False, False])  # 1.5 lies in a 0.99 s gap; 0.99 before the start
+    np.testing.assert_allclose(poses[0][:3, 3], 0.25 * T1[:3, 3], atol=1e-12)
+    assert rotation_error_deg(poses[0], T0) == pytest.approx(10.0, abs=1e-6)  # a quarter of the 40 deg turn
+    np.testing.assert_allclose(poses[1], T1, atol=1e-12)
+    assert np.isnan(poses[2]).all()
+
+
+def test_tum_pose_is_interpolated_at_the_colour_stamp(tmp_path):
+    write_tum(tmp_path / "tum", n=3)
+    T_a, T_b = np.eye(4), se3_exp(np.array([0.1, 0.0, 0.0, 0.0, np.radians(10.0), 0.0]))
+    t0 = 1305031102.0
+    lines = ["# timestamp tx ty tz qx qy qz qw"]
+    for ts, T in ((t0 - 0.005, T_a), (t0 + 0.005, T_b)):
+        qq, tt = matrix_to_quat_wxyz(T[:3, :3]), T[:3, 3]
+        lines.append(f"{ts:.6f} {tt[0]} {tt[1]} {tt[2]} {qq[1]} {qq[2]} {qq[3]} {qq[0]}")
+    (tmp_path / "tum" / "groundtruth.txt").write_text("\n".join(lines) + "\n")
+    seq = TumSequence(tmp_path / "tum")
+    T = seq[0].T_world_cam  # halfway between the two entries (the nearest entry would be 5 cm off)
+    np.testing.assert_allclose(T[:3, 3], [0.05, 0.0, 0.0], atol=1e-6)
+    assert rotation_error_deg(T, T_a) == pytest.approx(5.0, abs=1e-3)
+    assert not seq[1].has_pose  # no entries around it
 
 
 # ---------------------------------------------------------------- real data

@@ -6,10 +6,12 @@ Layout::
     <root>/depth.txt         ``timestamp filename``; 16-bit PNG, 5000 units per metre, 0 = invalid
     <root>/groundtruth.txt   ``timestamp tx ty tz qx qy qz qw`` (camera-to-world, metres); optional
 
-Colour and depth (and ground truth) are associated by nearest timestamp: every colour image is paired
-with the closest depth image within ``max_dt`` seconds (each depth image used at most once, by its
-closest colour image); colour images without a partner are dropped. The ground-truth pose is the
-closest ``groundtruth.txt`` entry within ``max_dt``, else ``T_world_cam = None``. ``Frame.timestamp``
+Colour and depth are associated as the benchmark's own ``associate.py`` does: every colour/depth pair
+closer than ``max_dt`` seconds (0.02 by default) is a candidate, candidates are taken greedily by
+smallest time difference, and each image is used once; colour images left without a partner are
+dropped. The ground-truth pose is interpolated at the colour stamp (linear in position, slerp in
+rotation) between the ``groundtruth.txt`` entries around it, when both lie within ``max_dt``;
+otherwise ``T_world_cam = None``. ``Frame.timestamp``
 is the colour timestamp (TUM provides real timestamps; nothing is synthesized).
 
 Intrinsics default to the TUM/ROS default calibration fx = fy = 525, cx = 319.5, cy = 239.5 (the
@@ -29,7 +31,7 @@ from nr_reloc.camera import Intrinsics
 from nr_reloc.datasets._indexed import IndexedFileSequence
 from nr_reloc.datasets.frame import DatasetError, Frame
 from nr_reloc.datasets.imageio import check_same_size, depth_to_metres, read_color, read_depth_raw
-from nr_reloc.geometry import pose_from_quat_trans
+from nr_reloc.geometry import interpolate_poses
 
 TUM_DEFAULT_INTRINSICS = (525.0, 525.0, 319.5, 239.5)
 DEPTH_UNITS_PER_METRE = 5000.0
@@ -60,28 +62,49 @@ def read_stamped_list(path: Path, n_values: int | None = None) -> tuple[np.ndarr
 
 
 def associate(query: np.ndarray, target: np.ndarray, max_dt: float, unique: bool = True) -> np.ndarray:
-    """For each query stamp, the index of the nearest target stamp within ``max_dt`` s, else -1.
+    """Match each query stamp to a target stamp closer than ``max_dt`` seconds; -1 where none.
 
-    With ``unique``, a target matched by several queries keeps only its closest one.
+    With ``unique`` (the TUM benchmark's ``associate.py``): every (query, target) pair closer than
+    ``max_dt`` is a candidate, candidates are taken greedily by smallest time difference, and each
+    stamp is used at most once. A query whose nearest target went to another query is then paired
+    with its next-nearest free one. Without ``unique``: the nearest target within ``max_dt``
+    (targets may be shared, e.g. one camera_info for many images).
+
+    Args:
+        query: (N,) seconds.
+        target: (M,) seconds.
+        max_dt: largest accepted difference, seconds (``np.inf``: any).
+    Returns:
+        (N,) int64 indices into ``target``.
     """
+    query = np.asarray(query, np.float64)
+    target = np.asarray(target, np.float64)
+    match = np.full(len(query), -1, dtype=np.int64)
     if len(target) == 0 or len(query) == 0:
-        return np.full(len(query), -1, dtype=np.int64)
-    order = np.argsort(target)
+        return match
+    order = np.argsort(target, kind="stable")
     ts = target[order]
-    pos = np.clip(np.searchsorted(ts, query), 1, len(ts) - 1) if len(ts) > 1 else np.zeros(len(query), np.int64)
-    left = np.clip(pos - 1, 0, len(ts) - 1)
-    pick = np.where(np.abs(ts[left] - query) <= np.abs(ts[pos] - query), left, pos)
-    dt = np.abs(ts[pick] - query)
-    match = np.where(dt <= max_dt, order[pick], -1)
-    if unique:
-        valid = np.flatnonzero(match >= 0)
-        # Sort matched queries by (target, dt) and keep the first query for each target.
-        srt = valid[np.lexsort((dt[valid], match[valid]))]
-        first = np.ones(len(srt), bool)
-        first[1:] = match[srt][1:] != match[srt][:-1]
-        keep = np.zeros(len(query), bool)
-        keep[srt[first]] = True
-        match = np.where(keep, match, -1)
+    if not unique:
+        pos = np.clip(np.searchsorted(ts, query), 1, len(ts) - 1) if len(ts) > 1 else np.zeros(len(query), np.int64)
+        left = np.clip(pos - 1, 0, len(ts) - 1)
+        pick = np.where(np.abs(ts[left] - query) <= np.abs(ts[pos] - query), left, pos)
+        return np.where(np.abs(ts[pick] - query) <= max_dt, order[pick], -1)
+    # Candidate pairs: for each query, the sorted targets strictly within max_dt.
+    lo = np.searchsorted(ts, query - max_dt, side="right")
+    hi = np.searchsorted(ts, query + max_dt, side="left")
+    counts = np.maximum(hi - lo, 0)
+    qi = np.repeat(np.arange(len(query)), counts)
+    ti = lo[qi] + np.arange(len(qi)) - np.repeat(np.cumsum(counts) - counts, counts)
+    diff = np.abs(query[qi] - ts[ti])
+    # Python's sort of (diff, a, b) tuples in associate.py: by difference, then stamps.
+    srt = np.lexsort((ts[ti], query[qi], diff))
+    q_used = np.zeros(len(query), bool)
+    t_used = np.zeros(len(ts), bool)
+    for k in srt:  # over candidate pairs (a few per image), not pixels
+        a, b = qi[k], ti[k]
+        if not q_used[a] and not t_used[b]:
+            q_used[a] = t_used[b] = True
+            match[a] = order[b]
     return match
 
 
@@ -136,28 +159,26 @@ class TumSequence(IndexedFileSequence):
         else:
             gt_t, gt = np.zeros(0), np.zeros((0, 7))
         self.has_poses = len(gt_t) > 0
+        if self.has_poses:
+            q = gt[:, [6, 3, 4, 5]]  # file order qx qy qz qw -> w x y z
+            norms = np.linalg.norm(q, axis=1)
+            bad = np.flatnonzero(~(np.all(np.isfinite(gt), axis=1) & (np.abs(norms - 1.0) < 1e-2)))
+            if len(bad):
+                raise DatasetError(f"{gt_file}: pose at t={gt_t[bad[0]]} is not rigid (quaternion norm {norms[bad[0]]:.4f}, expected 1)")
         d_idx = associate(rgb_t, dep_t, self.max_dt, unique=True)
-        g_idx = associate(rgb_t, gt_t, self.max_dt, unique=False)
-        self._records = []
-        for i in np.flatnonzero(d_idx >= 0):
-            pose = None
-            if g_idx[i] >= 0:
-                pose = self._pose(gt[g_idx[i]], gt_file, gt_t[g_idx[i]])
-            self._records.append(
-                _Record(rgb_rest[i][0], self.root / rgb_rest[i][0], self.root / dep_rest[d_idx[i]][0], pose, float(rgb_t[i]))
-            )
+        colour = np.flatnonzero(d_idx >= 0)
+        if self.has_poses:
+            poses, has_pose = interpolate_poses(gt_t, gt[:, :3], q, rgb_t[colour], self.max_dt)
+        else:
+            poses, has_pose = np.zeros((len(colour), 4, 4)), np.zeros(len(colour), bool)
+        self._records = [
+            _Record(rgb_rest[i][0], self.root / rgb_rest[i][0], self.root / dep_rest[d_idx[i]][0],
+                    poses[k] if has_pose[k] else None, float(rgb_t[i]))
+            for k, i in enumerate(colour)
+        ]
         if not self._records:
             raise DatasetError(f"{self.root}: no colour image of rgb.txt has a depth image within {self.max_dt} s in depth.txt")
         self._select(indices)
-
-    @staticmethod
-    def _pose(v: np.ndarray, path: Path, t: float) -> np.ndarray:
-        t_xyz, q_xyzw = v[:3], v[3:]
-        n = float(np.linalg.norm(q_xyzw))
-        if not (np.all(np.isfinite(v)) and abs(n - 1.0) < 1e-2):
-            raise DatasetError(f"{path}: pose at t={t} is not rigid (quaternion norm {n:.4f}, expected 1)")
-        q_wxyz = np.array([q_xyzw[3], q_xyzw[0], q_xyzw[1], q_xyzw[2]])
-        return pose_from_quat_trans(q_wxyz, t_xyz)
 
     def _load(self, r: _Record) -> Frame:
         color = read_color(r.color)
