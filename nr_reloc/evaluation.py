@@ -181,14 +181,14 @@ def evaluate(
             model (e.g. ``SceneModel.render_depth``); the DCRE depth is rendered at the ground-truth pose.
         out_dir: where to write the CSV, JSON, submission file, plots and Markdown (created); None
             writes nothing.
-        progress: show a tqdm progress bar (only on a terminal).
+        progress: report progress (:func:`nr_reloc.progress.progress`: a bar on a terminal, a few lines otherwise).
         sensor_depth_fallback: without ``render_depth``, compute DCRE from the frame's sensor depth
             instead (recorded as ``dcre_depth: "sensor"``). Without either, DCRE figures are None.
         method: name recorded in the summary (default: the relocalizer's class name).
         on_result: called with ``(frame, result)`` after each frame, outside the timed region
             (e.g. :meth:`nr_reloc.bags.record.ResultRecorder.add`); None calls nothing.
     """
-    from tqdm import tqdm
+    from nr_reloc.progress import progress as progress_bar
 
     if render_depth is not None:
         dcre_depth = "rendered"
@@ -200,10 +200,7 @@ def evaluate(
     name = method or type(relocalizer).__name__
     seq_name = getattr(frames, "name", type(frames).__name__)
     records: list[FrameRecord] = []
-    bar = tqdm(
-        total=len(frames), desc=f"eval {name}", unit="frame",
-        disable=not (progress and sys.stderr.isatty()),
-    )
+    bar = progress_bar(total=len(frames), desc=f"eval {name}", unit="frame", enabled=progress)
     for i in range(len(frames)):
         frame = frames[i]
         t0 = time.perf_counter()

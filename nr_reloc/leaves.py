@@ -265,7 +265,7 @@ class LeafModes:
             leaf_ids: (P,) int leaf index of each point; negative = routed nowhere (ignored).
             config: fitting options.
             n_leaves: number of leaves (default max(leaf_ids)+1); leaf ids must be < n_leaves.
-            progress: show a tqdm bar (default: when stderr is a terminal).
+            progress: report progress (default: when stderr is a terminal; see nr_reloc.progress).
         """
         cfg = config or LeafModesConfig()
         pts = np.asarray(points_world, np.float32).reshape(-1, 3)
@@ -286,11 +286,11 @@ class LeafModes:
 
         per_leaf: list[tuple] = []
         leaves = np.nonzero(counts >= cfg.min_points)[0]
-        from tqdm import tqdm
+        from nr_reloc.progress import progress as progress_bar
 
         show = sys.stderr.isatty() if progress is None else progress
         n_modes = np.zeros(n_leaves, np.int64)
-        for leaf in tqdm(leaves, desc="leaf modes", unit="leaf", disable=not show):
+        for leaf in progress_bar(leaves, desc="leaf modes", unit="leaf", enabled=show):
             out = _modes_of_leaf(pts[starts[leaf] : starts[leaf + 1]], cfg, rng)
             per_leaf.append(out)
             n_modes[leaf] = len(out[0])

@@ -29,7 +29,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 import open3d as o3d
 import open3d.core as o3c
-from tqdm import tqdm
+from nr_reloc.progress import progress as progress_bar
 
 from nr_reloc.camera import Intrinsics
 from nr_reloc.configtools import config_from_dict, config_to_dict
@@ -219,7 +219,7 @@ class SceneModel:
                 ``root``/``path``/``spec`` attribute of ``frames`` (or of its ``base``) if present.
             frame_indices: for each element of ``frames``, its index in ``source``; default:
                 ``frames.indices`` if present (SubSequence), else the positions in ``frames``.
-            progress: show a tqdm progress bar (only on a terminal).
+            progress: report progress (a bar on a terminal, a few lines otherwise).
         Raises:
             SceneModelError: no frame had a pose and valid depth, or the volume has no surface.
         """
@@ -249,13 +249,8 @@ class SceneModel:
         fused_ids: list[str] = []
         n_no_pose = n_no_depth = 0
         K_cache: dict[Intrinsics, o3c.Tensor] = {}
-        bar = tqdm(
-            _frames_with_indices(frames, cfg.frame_stride),
-            total=total,
-            desc="fusing TSDF",
-            unit="frame",
-            disable=None if progress else True,
-        )
+        bar = progress_bar(_frames_with_indices(frames, cfg.frame_stride), total=total, desc="fusing TSDF", unit="frame",
+                           enabled=progress)
         for pos, frame in bar:
             if frame.T_world_cam is None:
                 n_no_pose += 1

@@ -21,7 +21,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 import torch
-from tqdm import tqdm
+from nr_reloc.progress import progress as progress_bar
 
 from nr_reloc.datasets.frame import Frame
 from nr_reloc.features import context_pattern, prepare_image, sample_context
@@ -113,7 +113,7 @@ class TrainingData:
     def from_frames(cls, frames: Iterable[Frame], tree: SpacePartitionTree, stride: int = 4,
                     normal_window: int = 5, progress: bool = False) -> "TrainingData":
         cols, pts, nrms, vals, labs, fx = [], [], [], [], [], None
-        for f in tqdm(frames, desc="prepare frames", disable=not progress, leave=False):
+        for f in progress_bar(frames, desc="prepare frames", unit="frame", enabled=progress, leave=False):
             if f.T_world_cam is None:
                 continue
             im = prepare_image(f, stride, normal_window)
@@ -347,7 +347,7 @@ def _train(frames, tree, map_dir, net_config, config, preset_name, resume, progr
         t0 = time.perf_counter()
         loss_ema = acc_ema = None
         total = (n_epochs - start_epoch) * config.steps_per_epoch
-        bar = tqdm(total=total, desc=f"level {d + 1}/{tree.levels - 1}", disable=not show, dynamic_ncols=True)
+        bar = progress_bar(total=total, desc=f"level {d + 1}/{tree.levels - 1}", unit="step", enabled=show)
         for epoch in range(start_epoch, n_epochs):
             rng, tseed = _seed(config, d, epoch, ctx.rank)
             torch.manual_seed(tseed % (2 ** 31))
@@ -387,7 +387,7 @@ def _train(frames, tree, map_dir, net_config, config, preset_name, resume, progr
             ctx.barrier()
         bar.close()
         results.append(LevelResult(d, n_epochs, prev_seconds + time.perf_counter() - t0, loss_m, acc_m))
-        if show:
+        if ctx.is_main:  # kept without progress bars: the one summary a training run gives per level
             log.info("level %d: loss %.3f, training accuracy %.3f, %.0f s", d + 1, loss_m, acc_m, results[-1].seconds)
     if ctx.is_main:
         map_dir.set_section(SECTION, {

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
+from nr_reloc.progress import progress as progress_bar
 
 from nr_reloc.bags.topics import (
     CAMERA_FRAME, CAMERA_INFO_TYPE, CUSTOM_PREFIX, IMAGE_TYPE, MAP_FRAME, POSE_TYPE, BagError, BagLayout,
@@ -187,7 +187,7 @@ def write_bag(
                 "pose": writer.add_connection(layout.pose, POSE_TYPE, typestore=ts, offered_qos_profiles=qos),
             }
             last_ns = -1
-            for i in tqdm(range(n), total=n, desc=f"convert {out.name}", unit="frame", disable=None if progress else True):
+            for i in progress_bar(range(n), total=n, desc=f"convert {out.name}", unit="frame", enabled=progress):
                 f: Frame = frames[i]
                 stamp_ns = int(round((STAMP_BASE_S + i / rate) * 1e9)) if rate is not None else int(round(f.timestamp * 1e9))
                 if stamp_ns <= last_ns:
