@@ -259,6 +259,24 @@ class DistributedContext:
         dist.all_reduce(t)
         return (t / self.world_size).tolist()
 
+    def weight_spread(self, net: torch.nn.Module) -> float:
+        """Largest difference between any rank's copy of ``net``'s floating-point state and rank 0's.
+
+        DistributedDataParallel keeps the copies equal; only rank 0 writes checkpoints, so a spread
+        means the saved model is not the one every rank trained. 0.0 with one process.
+        """
+        if self.world_size == 1:
+            return 0.0
+        import torch.distributed as dist
+
+        flat = torch.cat([v.detach().reshape(-1).to(torch.float64) for v in net.state_dict().values() if v.is_floating_point()])
+        flat = flat.to(self.device)
+        ref = flat.clone()
+        dist.broadcast(ref, 0)
+        spread = (flat - ref).abs().max().reshape(1)
+        dist.all_reduce(spread, op=dist.ReduceOp.MAX)
+        return float(spread.item())
+
     def close(self) -> None:
         if self.owns_group:
             import torch.distributed as dist
@@ -386,6 +404,13 @@ def _train(frames, tree, map_dir, net_config, config, preset_name, resume, progr
                 })
             ctx.barrier()
         bar.close()
+        if ctx.world_size > 1:
+            spread = ctx.weight_spread(net)
+            if spread > 1e-6:
+                raise MapError(f"level {d + 1}: the {ctx.world_size} ranks ended with different weights (max difference "
+                               f"{spread:.3g}); the checkpoint of rank 0 is not what they trained together")
+            if ctx.is_main:
+                log.info("level %d: weights identical on %d ranks", d + 1, ctx.world_size)
         results.append(LevelResult(d, n_epochs, prev_seconds + time.perf_counter() - t0, loss_m, acc_m))
         if ctx.is_main:  # kept without progress bars: the one summary a training run gives per level
             log.info("level %d: loss %.3f, training accuracy %.3f, %.0f s", d + 1, loss_m, acc_m, results[-1].seconds)
