@@ -57,6 +57,13 @@ class Intrinsics:
         return float(np.hypot(self.width, self.height))
 
 
+def intrinsics_difference(a: Intrinsics, b: Intrinsics) -> float:
+    """Relative difference of two cameras: the largest of |dfx|/fx, |dfy|/fy, |dcx|/width, |dcy|/height
+    and the relative change of width and height (0.01 = 1 %)."""
+    return float(max(abs(a.fx - b.fx) / a.fx, abs(a.fy - b.fy) / a.fy, abs(a.cx - b.cx) / a.width,
+                     abs(a.cy - b.cy) / a.height, abs(a.width - b.width) / a.width, abs(a.height - b.height) / a.height))
+
+
 def backproject(depth: np.ndarray, intr: Intrinsics) -> np.ndarray:
     """Back-project a depth image to camera-frame points.
 

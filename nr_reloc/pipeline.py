@@ -9,6 +9,7 @@ RelocalizationResult with the reason; it never raises for bad luck or empty dept
 
 from __future__ import annotations
 
+import logging
 import os
 import time
 from dataclasses import dataclass, field
@@ -16,6 +17,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from nr_reloc.camera import Intrinsics, intrinsics_difference
 from nr_reloc.configtools import ConfigError, config_from_dict, config_from_yaml, config_to_dict
 from nr_reloc.datasets.frame import Frame
 from nr_reloc.errors import NrRelocError
@@ -24,6 +26,11 @@ from nr_reloc.leaves import LeafModes, LeafModesConfig
 from nr_reloc.ransac import PreemptiveRansac, PreemptiveRansacConfig
 from nr_reloc.refine import PoseRefiner, PoseRefinerConfig
 from nr_reloc.result import RelocalizationResult
+
+log = logging.getLogger("nr_reloc.pipeline")
+
+#: Frames whose camera differs from every mapping camera by more than this get a warning (once per camera).
+INTRINSICS_WARN_DIFFERENCE = 0.01
 
 
 @dataclass
@@ -117,6 +124,23 @@ class Relocalizer:
         self.leaves = leaves
         self.ransac = PreemptiveRansac(self.config.ransac)
         self.refiner = PoseRefiner.from_scene(scene, self.config.refine) if self.config.use_refinement else None
+        self._cameras_checked: set[Intrinsics] = set()
+
+    def check_intrinsics(self, intrinsics: Intrinsics) -> float | None:
+        """Relative difference of ``intrinsics`` from the nearest mapping camera (None if the map does
+        not record them); logs a warning the first time a camera differs by more than 1 %."""
+        mapped = list(getattr(self.scene, "mapping_intrinsics", []) or [])
+        if not mapped:
+            return None
+        diff = min(intrinsics_difference(m, intrinsics) for m in mapped)
+        if diff > INTRINSICS_WARN_DIFFERENCE and intrinsics not in self._cameras_checked:
+            m = mapped[0]
+            log.warning("query camera fx=%.1f fy=%.1f cx=%.1f cy=%.1f %dx%d differs by %.1f %% from the map's "
+                        "(fx=%.1f fy=%.1f cx=%.1f cy=%.1f %dx%d): check the intrinsics given for the query frames",
+                        intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy, intrinsics.width, intrinsics.height,
+                        100.0 * diff, m.fx, m.fy, m.cx, m.cy, m.width, m.height)
+        self._cameras_checked.add(intrinsics)
+        return diff
 
     @classmethod
     def from_map_dir(cls, map_dir: str | os.PathLike, config: RelocalizerConfig | None = None, device: str = "cpu") -> "Relocalizer":
@@ -163,6 +187,7 @@ class Relocalizer:
         depth = np.asarray(frame.depth)
         if depth.ndim != 2 or depth.shape != (frame.intrinsics.height, frame.intrinsics.width):
             return fail(f"depth image shape {depth.shape} does not match the intrinsics {frame.intrinsics.width}x{frame.intrinsics.height}")
+        self.check_intrinsics(frame.intrinsics)
         n_valid = int(np.count_nonzero(np.isfinite(depth) & (depth > 0)))
         if n_valid < 3:
             return fail("frame has no valid depth")

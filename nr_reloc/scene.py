@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import logging
 import os
+import dataclasses
 import time
 from dataclasses import dataclass
 from typing import Any, Iterable, Sequence
@@ -314,10 +315,24 @@ class SceneModel:
             "frames_without_pose": n_no_pose,
             "frames_without_depth": n_no_depth,
             "fuse_seconds": fuse_seconds,
+            # The camera of the mapping frames: relocalizing with another one is allowed (the method
+            # works in metric camera coordinates) but worth a warning, so the map remembers it.
+            "intrinsics": [dataclasses.asdict(k) for k in K_cache],
         }
         log.info("fused %d frames in %.1f s: %d points, %d mesh vertices", len(fused_indices), fuse_seconds,
                  len(points), len(mesh.vertices))
         return cls(points, normals, colors, mesh, cfg, info)
+
+    @property
+    def mapping_intrinsics(self) -> list[Intrinsics]:
+        """The distinct cameras of the fused mapping frames (empty for maps built before they were recorded)."""
+        out = []
+        for k in self.info.get("intrinsics") or []:
+            try:
+                out.append(Intrinsics(**k))
+            except (TypeError, ValueError):
+                continue  # a hand-edited manifest entry: nothing to compare against
+        return out
 
     # --------------------------------------------------------------- rendering
     @property
@@ -357,6 +372,7 @@ class SceneModel:
             "frame_indices": list(self.info.get("frame_indices", [])),
             "frame_ids": list(self.info.get("frame_ids", [])),
             "n_frames_fused": len(self.info.get("frame_indices", [])),
+            "intrinsics": list(self.info.get("intrinsics", [])),
             "fuse_seconds": self.info.get("fuse_seconds"),
             "n_points": int(len(self.points)),
             "n_mesh_vertices": int(len(self.mesh.vertices)),
@@ -410,7 +426,7 @@ class SceneModel:
             cfg = SceneModelConfig.from_dict(summary.get("config"), where=f"{map_dir.path}/manifest.json: scene.config")
         except NrRelocError as e:
             raise MapError(str(e)) from None
-        info = {k: summary.get(k) for k in ("source", "source_name", "frame_indices", "frame_ids", "fuse_seconds")}
+        info = {k: summary.get(k) for k in ("source", "source_name", "frame_indices", "frame_ids", "fuse_seconds", "intrinsics")}
         try:
             return cls(points, normals, colors, mesh, cfg, info)
         except SceneModelError as e:

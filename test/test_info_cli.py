@@ -1,0 +1,65 @@
+"""`nr-reloc info` and the mapping camera a map records (warned about when queries use another)."""
+
+import dataclasses
+import json
+import logging
+
+import pytest
+
+from nr_reloc.cli import main as cli_main
+from nr_reloc.datasets import open_sequence
+from nr_reloc.pipeline import Relocalizer
+
+SPEC = "synthetic:seed=1,path=map,n=8,size=96x72"
+TINY = {
+    "scene": {"voxel_size_m": 0.04, "sdf_trunc_m": 0.16, "frame_stride": 1, "depth_max_m": 8.0},
+    "tree": {"levels": 3, "branching": 4},
+    "network": {"n_context": 8, "query_widths": [8], "context_widths": [8, 8], "classifier_widths": [16],
+                "hyper_widths": [8], "min_context_points": 2},
+    "training": {"frame_step": 1, "stride": 4, "batch_size": 32, "epochs": 1, "steps_per_epoch": 3, "device": "cpu"},
+    "leaves": {"frame_stride": 2, "pixel_stride": 4},
+}
+
+
+@pytest.fixture(scope="module")
+def tiny_map(tmp_path_factory):
+    d = tmp_path_factory.mktemp("info")
+    cfg = d / "tiny.yaml"
+    cfg.write_text(json.dumps(TINY))
+    assert cli_main(["map", SPEC, str(d / "m"), "--config", str(cfg), "--no-progress"]) == 0
+    return d / "m"
+
+
+def test_info_describes_the_map(tiny_map, capsys):
+    assert cli_main(["info", str(tiny_map), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    k = open_sequence(SPEC)[0].intrinsics
+    assert info["intrinsics"] == [dataclasses.asdict(k)]
+    assert info["frames_fused"] == 8 and info["source"] == SPEC
+    assert info["tree"]["levels"] == 3 and info["tree"]["branching"] == 4 and info["tree"]["nodes"] > 1
+    assert info["routing"]["levels"] == 2 and len(info["routing"]["training_accuracy"]) == 2
+    assert info["leaves"]["modes"] > 0 and info["disk_bytes"] > 10_000
+    assert all(b > a for a, b in zip(info["scene_bounds_min"], info["scene_bounds_max"]))
+    assert cli_main(["info", str(tiny_map)]) == 0
+    text = capsys.readouterr().out
+    assert f"fx {k.fx:.2f}" in text and f"{k.width}x{k.height}" in text
+    assert "3 levels x 4-way" in text and "training accuracy" in text
+
+
+def test_info_on_a_folder_that_is_not_a_map(tmp_path, capsys):
+    assert cli_main(["info", str(tmp_path)]) == 1
+    assert "not an nr_reloc map directory" in capsys.readouterr().err
+
+
+def test_other_intrinsics_are_warned_about_once(tiny_map, caplog):
+    reloc = Relocalizer.from_map_dir(tiny_map)
+    frame = open_sequence("synthetic:seed=1,path=query,n=2,size=96x72")[0]
+    with caplog.at_level(logging.WARNING, logger="nr_reloc.pipeline"):
+        reloc.relocalize(frame)
+    assert not [r for r in caplog.records if "differs" in r.getMessage()]
+    other = dataclasses.replace(frame, intrinsics=dataclasses.replace(frame.intrinsics, fx=frame.intrinsics.fx * 1.05))
+    with caplog.at_level(logging.WARNING, logger="nr_reloc.pipeline"):
+        reloc.relocalize(other)
+        reloc.relocalize(other)
+    warned = [r.getMessage() for r in caplog.records if "differs" in r.getMessage()]
+    assert len(warned) == 1 and "5.0 %" in warned[0]
