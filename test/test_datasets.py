@@ -308,6 +308,28 @@ def test_tum_pose_is_interpolated_at_the_colour_stamp(tmp_path):
     assert not seq[1].has_pose  # no entries around it
 
 
+def test_own_intrinsics_and_depth_scale_for_any_layout(tmp_path):
+    frames, _ = write_tum(tmp_path / "tum", n=3)
+    write_seven_scenes(tmp_path / "7s", n=2)
+    tum = open_sequence(tmp_path / "tum:1:3", intrinsics=(61, 62, 20.5, 15.5), depth_units_per_metre=2500)
+    assert len(tum) == 2 and tum.indices == [1, 2]
+    f = tum[0]
+    assert f.intrinsics == Intrinsics(61.0, 62.0, 20.5, 15.5, 40, 30)
+    np.testing.assert_allclose(f.depth, frames[1].depth * 2.0, atol=2e-4)  # 5000 units stored, 2500 per metre given
+    np.testing.assert_allclose(f.T_world_cam, frames[1].T_world_cam, atol=1e-7)
+    seven = open_sequence(tmp_path / "7s", intrinsics=(50, 50, 19.5, 14.5))
+    assert seven[1].intrinsics == Intrinsics(50.0, 50.0, 19.5, 14.5, 40, 30) and seven.intrinsics.fx == 50.0
+    np.testing.assert_array_equal(seven[1].depth, open_sequence(tmp_path / "7s")[1].depth)
+    with pytest.raises(DatasetError, match="stores depth in metres"):
+        open_sequence("synthetic:seed=0,path=map,n=2,size=32x24", depth_units_per_metre=1000)
+    with pytest.raises(DatasetError, match="positive focal"):
+        open_sequence(tmp_path / "7s", intrinsics=(0, 50, 19.5, 14.5))
+    with pytest.raises(DatasetError, match="four numbers"):
+        open_sequence(tmp_path / "7s", intrinsics=(50, 50, 19.5))
+    with pytest.raises(DatasetError, match="units per metre"):
+        open_sequence(tmp_path / "7s", depth_units_per_metre=float("nan"))
+
+
 # ---------------------------------------------------------------- real data
 
 

@@ -68,16 +68,28 @@ def detect_layout(path: str | os.PathLike) -> str:
     )
 
 
-def open_sequence(path: str | os.PathLike, indices: Sequence[int] | None = None, **kw) -> FrameSequence:
+def open_sequence(path: str | os.PathLike, indices: Sequence[int] | None = None, *,
+                  intrinsics: Sequence[float] | None = None, depth_units_per_metre: float | None = None,
+                  **kw) -> FrameSequence:
     """Open a sequence directory of any supported layout.
 
     Args:
         path: the directory, optionally with a Python-style slice suffix ``"dir:start:stop:step"``
             (e.g. ``"seq:0:600"`` for the first 600 frames, ``"seq:::10"`` for every 10th).
         indices: explicit positions to keep (applied after the slice).
-        **kw: passed to the loader (e.g. ``intrinsics=`` or ``max_dt=`` for TUM, ``depth="rendered"``
-            for RIO-10).
+        intrinsics: (fx, fy, cx, cy) pixels replacing the layout's own calibration, any layout.
+        depth_units_per_metre: raw depth units per metre replacing the layout's own (1000 = mm).
+        **kw: passed to the loader (e.g. ``max_dt=`` for TUM, ``depth="rendered"`` for RIO-10).
     """
+    seq = _open(path, indices, **kw)
+    if intrinsics is None and depth_units_per_metre is None:
+        return seq
+    from nr_reloc.datasets.camera_override import CameraOverride
+
+    return CameraOverride(seq, intrinsics, depth_units_per_metre)
+
+
+def _open(path: str | os.PathLike, indices: Sequence[int] | None = None, **kw) -> FrameSequence:
     if str(path).startswith("synthetic:"):
         from nr_reloc.datasets.synthetic import open_synthetic
 

@@ -170,6 +170,8 @@ class Rio10Sequence(FixedPinholeSequence):
     ``"seqNN_MM/frame-XXXXXX"``.
     """
 
+    depth_units_per_metre = DEPTH_UNITS_PER_METRE  # what the files store; CameraOverride rescales from it
+
     def __init__(
         self,
         seq_dir: str | os.PathLike,

@@ -71,6 +71,8 @@ class SevenScenesSequence(FixedPinholeSequence):
     synthesized at 30 Hz from the frame number.
     """
 
+    depth_units_per_metre = DEPTH_UNITS_PER_METRE  # what the files store; CameraOverride rescales from it
+
     def __init__(self, root: str | os.PathLike, indices: Sequence[int] | None = None):
         self.root = Path(root)
         if not self.root.is_dir():

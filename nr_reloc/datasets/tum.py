@@ -129,6 +129,8 @@ class TumSequence(IndexedFileSequence):
     ``T_world_cam`` or None; ``frame_id`` the colour file name without suffix (its timestamp).
     """
 
+    depth_units_per_metre = DEPTH_UNITS_PER_METRE  # what the files store; CameraOverride rescales from it
+
     def __init__(
         self,
         root: str | os.PathLike,
