@@ -309,6 +309,7 @@ class SceneModel:
             mesh.compute_vertex_normals()
         info = {
             "source": None if source is None else os.fspath(source),
+            "source_camera_override": dict(getattr(frames, "camera_override", None) or {}),
             "source_name": getattr(frames, "name", None),
             "frame_indices": fused_indices,
             "frame_ids": fused_ids,
@@ -369,6 +370,7 @@ class SceneModel:
             "config": self.config.to_dict(),
             "source": self.info.get("source"),
             "source_name": self.info.get("source_name"),
+            "source_camera_override": dict(self.info.get("source_camera_override") or {}),
             "frame_indices": list(self.info.get("frame_indices", [])),
             "frame_ids": list(self.info.get("frame_ids", [])),
             "n_frames_fused": len(self.info.get("frame_indices", [])),
@@ -426,7 +428,8 @@ class SceneModel:
             cfg = SceneModelConfig.from_dict(summary.get("config"), where=f"{map_dir.path}/manifest.json: scene.config")
         except NrRelocError as e:
             raise MapError(str(e)) from None
-        info = {k: summary.get(k) for k in ("source", "source_name", "frame_indices", "frame_ids", "fuse_seconds", "intrinsics")}
+        info = {k: summary.get(k) for k in ("source", "source_name", "source_camera_override", "frame_indices", "frame_ids",
+                                           "fuse_seconds", "intrinsics")}
         try:
             return cls(points, normals, colors, mesh, cfg, info)
         except SceneModelError as e:

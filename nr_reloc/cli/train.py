@@ -57,7 +57,8 @@ def mapping_frames(md: MapDirectory, sequence: str | None):
     idx = [int(i) for i in sec.get("frame_indices") or []]
     if len(idx) >= 2 and len(set(np.diff(idx))) == 1 and idx[1] > idx[0]:
         idx = list(range(idx[0], idx[-1] + 1))
-    return open_sequence(src, indices=idx or None)
+    # The same camera the map was built with (--intrinsics / --depth-scale given to `nr-reloc map`).
+    return open_sequence(src, indices=idx or None, **(sec.get("source_camera_override") or {}))
 
 
 def scene_points(md: MapDirectory, frames, stride: int = 8, frame_step: int = 10) -> np.ndarray:

@@ -56,6 +56,17 @@ class CameraOverride:
             self.depth_units_per_metre = units
         self.name = getattr(base, "name", type(base).__name__)
 
+    @property
+    def camera_override(self) -> dict[str, Any]:
+        """The overrides as keyword arguments of :func:`nr_reloc.datasets.open_sequence` (recorded by maps,
+        so later stages reopen the frames the same way)."""
+        out: dict[str, Any] = {}
+        if self.pinhole is not None:
+            out["intrinsics"] = list(self.pinhole)
+        if self.depth_factor != 1.0:
+            out["depth_units_per_metre"] = self.depth_units_per_metre
+        return out
+
     def __getattr__(self, name: str) -> Any:  # indices, has_poses, root, ... of the wrapped sequence
         if name == "base":
             raise AttributeError(name)
