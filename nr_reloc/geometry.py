@@ -85,19 +85,19 @@ def slerp_wxyz(q0: np.ndarray, q1: np.ndarray, alpha: np.ndarray) -> np.ndarray:
 
 
 def interpolate_poses(stamps: np.ndarray, t_xyz: np.ndarray, q_wxyz: np.ndarray, query: np.ndarray,
-                      max_dt: float) -> tuple[np.ndarray, np.ndarray]:
+                      max_gap: float) -> tuple[np.ndarray, np.ndarray]:
     """Poses of a stamped trajectory at other stamps: linear in position, slerp in rotation.
 
-    A query stamp gets a pose when the trajectory has an entry at most ``max_dt`` before it and one
-    at most ``max_dt`` after it (an entry at the stamp itself is enough), so gaps in the trajectory
-    are never bridged.
+    A query stamp gets a pose when it lies between two trajectory entries at most ``max_gap``
+    seconds apart (or on an entry), so gaps in the trajectory (dropouts, frames without ground
+    truth) are never bridged and nothing is extrapolated.
 
     Args:
         stamps: (M,) seconds of the trajectory entries (any order).
         t_xyz: (M, 3) positions, metres.
         q_wxyz: (M, 4) orientations (w, x, y, z).
         query: (N,) seconds.
-        max_dt: largest distance to each bracketing entry, seconds.
+        max_gap: largest time between the two entries interpolated between, seconds.
     Returns:
         (N, 4, 4) float64 poses (NaN where none) and (N,) bool: which query stamps got one.
     """
@@ -113,7 +113,7 @@ def interpolate_poses(stamps: np.ndarray, t_xyz: np.ndarray, q_wxyz: np.ndarray,
     hi = np.clip(np.searchsorted(ts, query, side="left"), 0, len(ts) - 1)
     exact = ts[hi] == query
     lo = np.clip(np.where(exact, hi, hi - 1), 0, len(ts) - 1)
-    valid = exact | ((ts[lo] <= query) & (query <= ts[hi]) & (query - ts[lo] <= max_dt) & (ts[hi] - query <= max_dt))
+    valid = exact | ((ts[lo] <= query) & (query <= ts[hi]) & (ts[hi] - ts[lo] <= max_gap))
     span = ts[hi] - ts[lo]
     alpha = np.where(span > 0, (query - ts[lo]) / np.where(span > 0, span, 1.0), 0.0)
     alpha = np.clip(alpha, 0.0, 1.0)

@@ -309,7 +309,7 @@ class SceneModel:
             mesh.compute_vertex_normals()
         info = {
             "source": None if source is None else os.fspath(source),
-            "source_camera_override": dict(getattr(frames, "camera_override", None) or {}),
+            "source_options": dict(getattr(frames, "open_options", None) or {}),
             "source_name": getattr(frames, "name", None),
             "frame_indices": fused_indices,
             "frame_ids": fused_ids,
@@ -370,7 +370,7 @@ class SceneModel:
             "config": self.config.to_dict(),
             "source": self.info.get("source"),
             "source_name": self.info.get("source_name"),
-            "source_camera_override": dict(self.info.get("source_camera_override") or {}),
+            "source_options": dict(self.info.get("source_options") or {}),
             "frame_indices": list(self.info.get("frame_indices", [])),
             "frame_ids": list(self.info.get("frame_ids", [])),
             "n_frames_fused": len(self.info.get("frame_indices", [])),
@@ -428,7 +428,7 @@ class SceneModel:
             cfg = SceneModelConfig.from_dict(summary.get("config"), where=f"{map_dir.path}/manifest.json: scene.config")
         except NrRelocError as e:
             raise MapError(str(e)) from None
-        info = {k: summary.get(k) for k in ("source", "source_name", "source_camera_override", "frame_indices", "frame_ids",
+        info = {k: summary.get(k) for k in ("source", "source_name", "source_options", "frame_indices", "frame_ids",
                                            "fuse_seconds", "intrinsics")}
         try:
             return cls(points, normals, colors, mesh, cfg, info)

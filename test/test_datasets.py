@@ -284,7 +284,7 @@ def test_interpolate_poses_linear_and_slerp_without_bridging_gaps():
     stamps = np.array([1.0, 1.01, 2.0])
     q = np.stack([matrix_to_quat_wxyz(T[:3, :3]) for T in (T0, T1, T1)])
     t = np.stack([T0[:3, 3], T1[:3, 3], T1[:3, 3]])
-    poses, ok = interpolate_poses(stamps, t, q, np.array([1.0025, 1.01, 1.5, 0.99]), max_dt=0.02)
+    poses, ok = interpolate_poses(stamps, t, q, np.array([1.0025, 1.01, 1.5, 0.99]), max_gap=0.04)
     np.testing.assert_array_equal(ok, [True, True, False, False])  # 1.5 lies in a 0.99 s gap; 0.99 before the start
     np.testing.assert_allclose(poses[0][:3, 3], 0.25 * T1[:3, 3], atol=1e-12)
     assert rotation_error_deg(poses[0], T0) == pytest.approx(10.0, abs=1e-6)  # a quarter of the 40 deg turn

@@ -22,12 +22,13 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from nr_reloc.bags.topics import CAMERA_INFO_TYPE, CUSTOM_PREFIX, IMAGE_TYPE, POSE_TYPE, BagError, BagLayout
+from nr_reloc.bags.topics import (CAMERA_INFO_TYPE, CUSTOM_PREFIX, IMAGE_TYPE, ODOMETRY_TYPE, POSE_COV_TYPE, POSE_TYPES,
+                                  BagError, BagLayout)
 from nr_reloc.camera import Intrinsics
 from nr_reloc.datasets._indexed import IndexedFileSequence
 from nr_reloc.datasets.frame import Frame
 from nr_reloc.datasets.tum import associate
-from nr_reloc.geometry import pose_from_quat_trans, rigidity_error
+from nr_reloc.geometry import interpolate_poses, matrix_to_quat_wxyz, pose_from_quat_trans, rigidity_error
 
 
 def header_stamp_ns(raw: bytes | memoryview) -> int:
@@ -48,6 +49,20 @@ def bag_custom_data(bag_dir: Path) -> dict[str, str]:
         raise BagError(f"{bag_dir / 'metadata.yaml'} is not valid rosbag2 metadata: {e}") from None
 
 
+def _extrinsics(values) -> np.ndarray:
+    """(x, y, z, qx, qy, qz, qw) -> (4, 4) T_body_cam (the order of ROS static transforms)."""
+    try:
+        v = np.asarray([float(x) for x in values], np.float64)
+    except (TypeError, ValueError):
+        v = np.zeros(0)
+    if v.shape != (7,) or not np.all(np.isfinite(v)):
+        raise BagError(f"camera extrinsics must be seven numbers X Y Z QX QY QZ QW, got {values!r}")
+    n = float(np.linalg.norm(v[3:]))
+    if abs(n - 1.0) > 1e-3:
+        raise BagError(f"camera extrinsics: quaternion QX QY QZ QW has norm {n:.4f}, expected 1")
+    return pose_from_quat_trans(np.array([v[6], v[3], v[4], v[5]]), v[:3])
+
+
 @dataclass(frozen=True)
 class _Record:
     color_t: int  # log times (ns), to find the messages again
@@ -59,25 +74,47 @@ class _Record:
 
 
 class BagSequence(IndexedFileSequence):
-    """A converted (or any compatible) rosbag2 MCAP bag as a lazy FrameSequence.
+    """A rosbag2 bag (MCAP or sqlite3) of RGB-D topics as a lazy FrameSequence.
 
     Args:
         bag_dir: the bag directory (holding metadata.yaml).
-        layout: topic names of colour, depth, camera_info and ground truth.
-        max_dt: pairing tolerance between header stamps, seconds.
+        layout: topic names of colour, depth, camera_info and poses (defaults: what ``nr-reloc convert``
+            writes). Topics may also be given one by one (``color_topic`` ... ``pose_topic``).
+        max_dt: pairing tolerance between colour and depth header stamps, seconds.
         indices: positions (in colour stamp order) to keep.
+        pose_max_gap: poses are interpolated at each colour stamp (linear + slerp) between the two
+            pose messages around it when those are at most this far apart, seconds (default
+            ``2 max_dt``; a 10 Hz odometry topic needs at least 0.1). Frames without one have no pose.
+        camera_extrinsics: ``(x, y, z, qx, qy, qz, qw)``, the camera's optical frame in the frame the
+            pose topic describes (a robot base, an IMU), metres; the frame's pose is then
+            ``T_world_body @ T_body_cam``. None: the pose topic is the camera's.
+    The pose topic may be geometry_msgs/PoseStamped, PoseWithCovarianceStamped or nav_msgs/Odometry.
     Frames: colour (H, W, 3) uint8 RGB; depth (H, W) float32 metres (16UC1 mm / 1000, or 32FC1),
     0 = invalid; intrinsics from camera_info K; ``T_world_cam`` from the pose topic or None;
     ``frame_id`` from the converter's recorded ids (else ``"frame-XXXXXX"`` by position);
-    ``timestamp`` the colour header stamp in seconds.
+    ``timestamp`` the colour header stamp in seconds. ``n_without_pose`` counts frames that got no pose.
     """
 
-    def __init__(self, bag_dir: str | os.PathLike, layout: BagLayout = BagLayout(), max_dt: float = 0.02, indices=None):
+    def __init__(self, bag_dir: str | os.PathLike, layout: BagLayout | None = None, max_dt: float = 0.02, indices=None, *,
+                 color_topic: str | None = None, depth_topic: str | None = None, camera_info_topic: str | None = None,
+                 pose_topic: str | None = None, pose_max_gap: float | None = None, camera_extrinsics=None):
         from rosbags.typesys import Stores, get_typestore
 
+        layout = layout or BagLayout()
+        given = {"color": color_topic, "depth": depth_topic, "camera_info": camera_info_topic, "pose": pose_topic}
+        layout = BagLayout(**{k: v if v else getattr(layout, k) for k, v in given.items()})
         self.root = Path(bag_dir)
         self.name = self.root.name
         self.layout = layout
+        self.pose_max_gap = 2.0 * float(max_dt) if pose_max_gap is None else float(pose_max_gap)
+        if not (np.isfinite(self.pose_max_gap) and self.pose_max_gap >= 0):
+            raise BagError(f"pose_max_gap must be a non-negative number of seconds, got {pose_max_gap!r}")
+        self.T_body_cam = None if camera_extrinsics is None else _extrinsics(camera_extrinsics)
+        self._options = {k: v for k, v in (("color_topic", color_topic), ("depth_topic", depth_topic),
+                                           ("camera_info_topic", camera_info_topic), ("pose_topic", pose_topic),
+                                           ("pose_max_gap", pose_max_gap)) if v is not None}
+        if camera_extrinsics is not None:
+            self._options["camera_extrinsics"] = [float(v) for v in camera_extrinsics]
         if not self.root.is_dir():
             raise BagError(f"bag {self.root} is not a directory (a rosbag2 bag is a directory with metadata.yaml)")
         if not (self.root / "metadata.yaml").is_file():
@@ -88,12 +125,18 @@ class BagSequence(IndexedFileSequence):
             by_topic = {c.topic: c for c in reader.connections}
             want = {layout.color: IMAGE_TYPE, layout.depth: IMAGE_TYPE, layout.camera_info: CAMERA_INFO_TYPE}
             missing = [t for t in want if t not in by_topic]
+            if pose_topic and pose_topic not in by_topic:
+                missing.append(pose_topic)  # asked for by name: its absence is an error, not "no ground truth"
             if missing:
                 have = ", ".join(f"{c.topic} ({c.msgtype})" for c in reader.connections) or "none"
                 raise BagError(f"bag {self.root} lacks the topic(s) {', '.join(missing)}; it holds: {have}")
-            for topic, typ in [*want.items(), (layout.pose, POSE_TYPE)]:
-                if topic in by_topic and by_topic[topic].msgtype != typ:
+            for topic, typ in want.items():
+                if by_topic[topic].msgtype != typ:
                     raise BagError(f"bag {self.root}: topic {topic} has type {by_topic[topic].msgtype}, expected {typ}")
+            if layout.pose in by_topic and by_topic[layout.pose].msgtype not in POSE_TYPES:
+                raise BagError(f"bag {self.root}: topic {layout.pose} has type {by_topic[layout.pose].msgtype}, "
+                               f"expected one of {', '.join(POSE_TYPES)}")
+            pose_type = by_topic[layout.pose].msgtype if layout.pose in by_topic else None
             self._conns = {k: by_topic.get(t) for k, t in (("color", layout.color), ("depth", layout.depth))}
             wanted = [c for c in (by_topic[layout.color], by_topic[layout.depth], by_topic[layout.camera_info], by_topic.get(layout.pose)) if c]
             stamps: dict[str, list[tuple[int, int]]] = {"color": [], "depth": []}
@@ -108,8 +151,8 @@ class BagSequence(IndexedFileSequence):
                     msg = self._deserialize(raw, CAMERA_INFO_TYPE)
                     infos.append((header_stamp_ns(raw), self._intrinsics(msg)))
                 else:
-                    msg = self._deserialize(raw, POSE_TYPE)
-                    poses.append((header_stamp_ns(raw), self._pose(msg)))
+                    msg = self._deserialize(raw, pose_type)
+                    poses.append((header_stamp_ns(raw), self._pose(msg, pose_type)))
         if not stamps["color"]:
             raise BagError(f"bag {self.root} holds no messages on {layout.color}")
         if not infos:
@@ -124,7 +167,11 @@ class BagSequence(IndexedFileSequence):
         info_t = np.array([t for t, _ in infos], dtype=np.float64) * 1e-9
         i_idx = associate(c_s, info_t, np.inf, unique=False)
         pose_t = np.array([t for t, _ in poses], dtype=np.float64) * 1e-9
-        p_idx = associate(c_s, pose_t, tol, unique=False)
+        pose_T = np.array([T for _, T in poses], dtype=np.float64).reshape(-1, 4, 4)
+        quats = np.array([matrix_to_quat_wxyz(T[:3, :3]) for T in pose_T]).reshape(-1, 4)
+        at_frames, has_pose = interpolate_poses(pose_t, pose_T[:, :3, 3], quats, c_s, self.pose_max_gap)
+        if self.T_body_cam is not None:
+            at_frames = at_frames @ self.T_body_cam
         ids = json.loads(custom.get(CUSTOM_PREFIX + "frame_ids", "[]"))
         if len(ids) != len(color):
             ids = [f"frame-{i:06d}" for i in range(len(color))]
@@ -134,7 +181,7 @@ class BagSequence(IndexedFileSequence):
                 int(depth[d_idx[i], 1]),
                 int(color[i, 0]),
                 int(i_idx[i]),
-                poses[p_idx[i]][1] if p_idx[i] >= 0 else None,
+                at_frames[i] if has_pose[i] else None,
                 ids[i],
             )
             for i in range(len(color))
@@ -144,6 +191,16 @@ class BagSequence(IndexedFileSequence):
             raise BagError(f"bag {self.root}: no colour image on {layout.color} has a depth image on {layout.depth} within {tol} s")
         self.source = json.loads(custom.get(CUSTOM_PREFIX + "source", "{}"))
         self._select(indices)
+
+    @property
+    def n_without_pose(self) -> int:
+        """Frames (of the current selection) that got no pose from the pose topic."""
+        return sum(r.pose is None for r in self._records)
+
+    @property
+    def open_options(self) -> dict:
+        """Keyword arguments of :func:`nr_reloc.datasets.open_sequence` that reopen the bag the same way."""
+        return dict(self._options)
 
     # -- helpers -------------------------------------------------------------------------------
 
@@ -206,8 +263,9 @@ class BagSequence(IndexedFileSequence):
         except ValueError as e:
             raise BagError(f"bag {self.root}: camera_info on {self.layout.camera_info} is invalid: {e}") from None
 
-    def _pose(self, msg) -> np.ndarray:
-        p, q = msg.pose.position, msg.pose.orientation
+    def _pose(self, msg, typ: str) -> np.ndarray:
+        pose = msg.pose.pose if typ in (POSE_COV_TYPE, ODOMETRY_TYPE) else msg.pose
+        p, q = pose.position, pose.orientation
         n = float(np.linalg.norm([q.w, q.x, q.y, q.z]))
         if not (np.isfinite(n) and abs(n - 1.0) < 1e-3):
             raise BagError(f"bag {self.root}: a pose on {self.layout.pose} has quaternion norm {n:.6f}, expected 1")

@@ -38,6 +38,10 @@ MAP_FRAME = "map"
 IMAGE_TYPE = "sensor_msgs/msg/Image"
 CAMERA_INFO_TYPE = "sensor_msgs/msg/CameraInfo"
 POSE_TYPE = "geometry_msgs/msg/PoseStamped"
+POSE_COV_TYPE = "geometry_msgs/msg/PoseWithCovarianceStamped"
+ODOMETRY_TYPE = "nav_msgs/msg/Odometry"
+#: Pose topic types a bag may carry (the camera's pose, or a body's with fixed camera extrinsics).
+POSE_TYPES = (POSE_TYPE, POSE_COV_TYPE, ODOMETRY_TYPE)
 
 CUSTOM_PREFIX = "nr_reloc."
 

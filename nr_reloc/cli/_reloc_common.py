@@ -29,30 +29,28 @@ def parse_frames(spec: str | None) -> list[int] | slice | None:
         raise NrRelocError(f"--frames {spec!r}: expected START:STOP[:STEP] or a comma-separated list of frame positions") from None
 
 
-def open_query(sequence: str | None, bag: str | None, frames: str | None):
-    """The query FrameSequence: a dataset directory (any layout ``open_sequence`` reads) or a bag
-    converted by ``nr-reloc convert``, restricted to the ``--frames`` positions."""
+def open_query(sequence: str | None, bag: str | None, frames: str | None, options: dict | None = None):
+    """The query FrameSequence: a dataset directory (any layout ``open_sequence`` reads) or a bag,
+    restricted to the ``--frames`` positions; ``options`` are open_sequence keywords
+    (:func:`nr_reloc.cli._sequence_args.sequence_options`)."""
+    options = dict(options or {})
     if (sequence is None) == (bag is None):
         raise NrRelocError("give the query frames either as QUERY_SEQUENCE or with --bag BAG (exactly one)")
     sel = parse_frames(frames)
     if bag is not None:
-        from nr_reloc.bags.reader import BagSequence
-        from nr_reloc.datasets.frame import SubSequence
+        from nr_reloc.datasets import detect_layout
 
-        seq = BagSequence(bag)
-        if sel is None:
-            return seq
-        idx = list(range(len(seq)))[sel] if isinstance(sel, slice) else sel
-        _check_positions(idx, len(seq), bag)
-        return SubSequence(seq, idx, name=f"{seq.name}[{len(idx)}]")
+        if detect_layout(bag) != "bag":
+            raise NrRelocError(f"--bag {bag}: not a rosbag2 bag directory (metadata.yaml is missing)")
+        sequence = bag
     from nr_reloc.datasets import open_sequence
 
-    full = open_sequence(sequence)
+    full = open_sequence(sequence, **options)
     if sel is None:
         return full
     idx = list(range(len(full)))[sel] if isinstance(sel, slice) else sel
     _check_positions(idx, len(full), sequence)
-    return open_sequence(sequence, indices=idx)
+    return open_sequence(sequence, indices=idx, **options)
 
 
 def _check_positions(idx: list[int], n: int, where: str) -> None:

@@ -12,6 +12,8 @@ frame's stamp: ``/nr_reloc/pose`` (PoseWithCovarianceStamped in ``map``, accepte
 
 from __future__ import annotations
 
+from nr_reloc.cli._sequence_args import add_sequence_arguments, sequence_options
+
 import logging
 
 log = logging.getLogger("nr_reloc.eval")
@@ -45,6 +47,7 @@ def register(subparsers) -> None:
     )
     p.add_argument("--overwrite", action="store_true", help="replace an existing --record bag")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_sequence_arguments(p)
     p.set_defaults(func=run)
 
 
@@ -52,7 +55,7 @@ def run(args) -> int:
     from nr_reloc.cli._reloc_common import build_method, open_query, resolve_device
     from nr_reloc.evaluation import evaluate, print_summary
 
-    frames = open_query(args.query_sequence, args.bag, args.frames)
+    frames = open_query(args.query_sequence, args.bag, args.frames, sequence_options(args))
     out = args.out or f"reports/eval_{args.method}"
     recorder = None
     if args.record:

@@ -5,9 +5,11 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
+import sys
 import time
 from pathlib import Path
 
+from nr_reloc.cli._sequence_args import add_sequence_arguments, sequence_options
 from nr_reloc.errors import NrRelocError
 
 
@@ -31,6 +33,7 @@ def register(subparsers) -> None:
     p.add_argument("--no-outlier-labels", action="store_true", help="train without the outlier class (ablation)")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], help="training device (default: GPU if present)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_sequence_arguments(p)
     p.set_defaults(func=run)
 
 
@@ -53,7 +56,10 @@ def run(args: argparse.Namespace) -> int:
         config.training["outlier_labels"] = False
     if args.device:
         config.training["device"] = args.device
-    frames = open_sequence(args.sequence)
+    frames = open_sequence(args.sequence, **sequence_options(args))
+    n_no_pose = getattr(frames, "n_without_pose", None)
+    if n_no_pose:
+        print(f"nr-reloc map: {n_no_pose} of {len(frames)} frames have no pose and are skipped", file=sys.stderr)
     t = time.perf_counter()
     report = build_map(frames, out, config, stages=tuple(args.stages or STAGES),
                        resume=args.resume, progress=not args.no_progress)

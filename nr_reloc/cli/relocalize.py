@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from nr_reloc.cli._sequence_args import add_sequence_arguments, sequence_options
+
 import json
 
 import numpy as np
@@ -23,6 +25,7 @@ def register(subparsers) -> None:
     p.add_argument("--config", help="relocalizer YAML (config/relocalizer.yaml keys; an optional 'baseline:' section)")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="cpu", help="device of the routing networks (default cpu)")
     p.add_argument("--json", action="store_true", help="print one JSON object per frame instead of text")
+    add_sequence_arguments(p)
     p.set_defaults(func=run)
 
 
@@ -53,7 +56,7 @@ def result_dict(frame, result) -> dict:
 def run(args) -> int:
     from nr_reloc.cli._reloc_common import build_method, open_query, resolve_device
 
-    frames = open_query(args.sequence, args.bag, args.frames)
+    frames = open_query(args.sequence, args.bag, args.frames, sequence_options(args))
     reloc, _ = build_method(args.method, args.map_dir, args.config, resolve_device(args.device))
     n_ok = 0
     for i in range(len(frames)):

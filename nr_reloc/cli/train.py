@@ -12,6 +12,7 @@ import time
 
 import numpy as np
 
+from nr_reloc.cli._sequence_args import add_sequence_arguments, sequence_options
 from nr_reloc.mapdir import MapDirectory, MapError
 
 log = logging.getLogger("nr_reloc.train")
@@ -38,16 +39,17 @@ def register(subparsers) -> None:
     p.add_argument("--no-outlier-labels", action="store_true", help="train without the outlier class (ablation)")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto", help="default: GPU if present")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    add_sequence_arguments(p)
     p.set_defaults(func=run)
 
 
-def mapping_frames(md: MapDirectory, sequence: str | None):
+def mapping_frames(md: MapDirectory, sequence: str | None, options: dict | None = None):
     """The mapping sequence: ``sequence`` if given, else the scene section's ``source`` over the range of its
     recorded ``frame_indices`` (a strided fusion subset is expanded to every frame of its range)."""
     from nr_reloc.datasets import open_sequence
 
     if sequence:
-        return open_sequence(sequence)
+        return open_sequence(sequence, **(options or {}))
     if not md.has_section("scene"):
         raise MapError(f"map {md.path} has no scene section: give the mapping frames with --sequence")
     sec = md.section("scene")
@@ -57,8 +59,8 @@ def mapping_frames(md: MapDirectory, sequence: str | None):
     idx = [int(i) for i in sec.get("frame_indices") or []]
     if len(idx) >= 2 and len(set(np.diff(idx))) == 1 and idx[1] > idx[0]:
         idx = list(range(idx[0], idx[-1] + 1))
-    # The same camera the map was built with (--intrinsics / --depth-scale given to `nr-reloc map`).
-    return open_sequence(src, indices=idx or None, **(sec.get("source_camera_override") or {}))
+    # Reopened as the map was built (--intrinsics, --depth-scale, bag topics given to `nr-reloc map`).
+    return open_sequence(src, indices=idx or None, **(sec.get("source_options") or {}))
 
 
 def scene_points(md: MapDirectory, frames, stride: int = 8, frame_step: int = 10) -> np.ndarray:
@@ -91,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
     from nr_reloc.training import DEFAULT_TRAINING, TrainingConfig, train_tree
 
     md = MapDirectory(args.map_dir, create=True)
-    frames = mapping_frames(md, args.sequence)
+    frames = mapping_frames(md, args.sequence, sequence_options(args))
     if len(frames) == 0:
         raise MapError("the mapping sequence is empty")
     tcfg = dict(DEFAULT_TRAINING[args.preset])

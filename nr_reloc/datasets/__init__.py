@@ -21,6 +21,9 @@ from nr_reloc.datasets.frame import DatasetError, Frame, FrameSequence, SubSeque
 
 __all__ = ["DatasetError", "Frame", "FrameSequence", "SubSequence", "detect_layout", "open_sequence", "parse_sliced_path"]
 
+#: open_sequence keywords that only rosbag2 bags take (nr_reloc.bags.reader.BagSequence).
+BAG_OPTIONS = frozenset({"color_topic", "depth_topic", "camera_info_topic", "pose_topic", "pose_max_gap", "camera_extrinsics"})
+
 _SLICE_RE = re.compile(r"^(?P<path>.*?):(?P<start>-?\d*)(?::(?P<stop>-?\d*))?(?::(?P<step>-?\d*))?$")
 
 
@@ -93,6 +96,8 @@ def _open(path: str | os.PathLike, indices: Sequence[int] | None = None, **kw) -
     if str(path).startswith("synthetic:"):
         from nr_reloc.datasets.synthetic import open_synthetic
 
+        if kw:
+            raise DatasetError(f"{path} is a synthetic sequence: {', '.join(sorted(kw))} do not apply to it")
         seq = open_synthetic(str(path))
         return seq if indices is None else SubSequence(seq, indices, name=f"{seq.name}[{len(indices)}]")
     p, sl = parse_sliced_path(path)
@@ -105,6 +110,9 @@ def _open(path: str | os.PathLike, indices: Sequence[int] | None = None, **kw) -
         from nr_reloc.datasets.tum import TumSequence as cls
     else:
         from nr_reloc.bags.reader import BagSequence as cls
+    bag_only = sorted(set(kw) & BAG_OPTIONS)
+    if bag_only and layout != "bag":
+        raise DatasetError(f"{p} is a {layout} sequence: {', '.join(bag_only)} only apply to bags")
     if sl is None and indices is None:
         return cls(p, **kw)
     full = cls(p, **kw)

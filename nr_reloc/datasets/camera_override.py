@@ -57,10 +57,10 @@ class CameraOverride:
         self.name = getattr(base, "name", type(base).__name__)
 
     @property
-    def camera_override(self) -> dict[str, Any]:
-        """The overrides as keyword arguments of :func:`nr_reloc.datasets.open_sequence` (recorded by maps,
-        so later stages reopen the frames the same way)."""
-        out: dict[str, Any] = {}
+    def open_options(self) -> dict[str, Any]:
+        """Keyword arguments of :func:`nr_reloc.datasets.open_sequence` that reopen these frames the same
+        way (the base's own options plus the overrides); maps record them for later stages."""
+        out: dict[str, Any] = dict(getattr(self.base, "open_options", None) or {})
         if self.pinhole is not None:
             out["intrinsics"] = list(self.pinhole)
         if self.depth_factor != 1.0:

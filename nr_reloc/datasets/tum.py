@@ -10,8 +10,8 @@ Colour and depth are associated as the benchmark's own ``associate.py`` does: ev
 closer than ``max_dt`` seconds (0.02 by default) is a candidate, candidates are taken greedily by
 smallest time difference, and each image is used once; colour images left without a partner are
 dropped. The ground-truth pose is interpolated at the colour stamp (linear in position, slerp in
-rotation) between the ``groundtruth.txt`` entries around it, when both lie within ``max_dt``;
-otherwise ``T_world_cam = None``. ``Frame.timestamp``
+rotation) between the ``groundtruth.txt`` entries around it, when those are at most ``2 max_dt``
+apart (the benchmark's 100 Hz motion capture: 0.01 s); otherwise ``T_world_cam = None``. ``Frame.timestamp``
 is the colour timestamp (TUM provides real timestamps; nothing is synthesized).
 
 Intrinsics default to the TUM/ROS default calibration fx = fy = 525, cx = 319.5, cy = 239.5 (the
@@ -170,7 +170,7 @@ class TumSequence(IndexedFileSequence):
         d_idx = associate(rgb_t, dep_t, self.max_dt, unique=True)
         colour = np.flatnonzero(d_idx >= 0)
         if self.has_poses:
-            poses, has_pose = interpolate_poses(gt_t, gt[:, :3], q, rgb_t[colour], self.max_dt)
+            poses, has_pose = interpolate_poses(gt_t, gt[:, :3], q, rgb_t[colour], 2.0 * self.max_dt)
         else:
             poses, has_pose = np.zeros((len(colour), 4, 4)), np.zeros(len(colour), bool)
         self._records = [
