@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import logging
 import os
+import dataclasses
 import time
 from dataclasses import dataclass
 from typing import Any, Iterable, Sequence
@@ -29,7 +30,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 import open3d as o3d
 import open3d.core as o3c
-from tqdm import tqdm
+from nr_reloc.progress import progress as progress_bar
 
 from nr_reloc.camera import Intrinsics
 from nr_reloc.configtools import config_from_dict, config_to_dict
@@ -219,7 +220,7 @@ class SceneModel:
                 ``root``/``path``/``spec`` attribute of ``frames`` (or of its ``base``) if present.
             frame_indices: for each element of ``frames``, its index in ``source``; default:
                 ``frames.indices`` if present (SubSequence), else the positions in ``frames``.
-            progress: show a tqdm progress bar (only on a terminal).
+            progress: report progress (a bar on a terminal, a few lines otherwise).
         Raises:
             SceneModelError: no frame had a pose and valid depth, or the volume has no surface.
         """
@@ -249,13 +250,8 @@ class SceneModel:
         fused_ids: list[str] = []
         n_no_pose = n_no_depth = 0
         K_cache: dict[Intrinsics, o3c.Tensor] = {}
-        bar = tqdm(
-            _frames_with_indices(frames, cfg.frame_stride),
-            total=total,
-            desc="fusing TSDF",
-            unit="frame",
-            disable=None if progress else True,
-        )
+        bar = progress_bar(_frames_with_indices(frames, cfg.frame_stride), total=total, desc="fusing TSDF", unit="frame",
+                           enabled=progress)
         for pos, frame in bar:
             if frame.T_world_cam is None:
                 n_no_pose += 1
@@ -313,16 +309,31 @@ class SceneModel:
             mesh.compute_vertex_normals()
         info = {
             "source": None if source is None else os.fspath(source),
+            "source_options": dict(getattr(frames, "open_options", None) or {}),
             "source_name": getattr(frames, "name", None),
             "frame_indices": fused_indices,
             "frame_ids": fused_ids,
             "frames_without_pose": n_no_pose,
             "frames_without_depth": n_no_depth,
             "fuse_seconds": fuse_seconds,
+            # The camera of the mapping frames: relocalizing with another one is allowed (the method
+            # works in metric camera coordinates) but worth a warning, so the map remembers it.
+            "intrinsics": [dataclasses.asdict(k) for k in K_cache],
         }
         log.info("fused %d frames in %.1f s: %d points, %d mesh vertices", len(fused_indices), fuse_seconds,
                  len(points), len(mesh.vertices))
         return cls(points, normals, colors, mesh, cfg, info)
+
+    @property
+    def mapping_intrinsics(self) -> list[Intrinsics]:
+        """The distinct cameras of the fused mapping frames (empty for maps built before they were recorded)."""
+        out = []
+        for k in self.info.get("intrinsics") or []:
+            try:
+                out.append(Intrinsics(**k))
+            except (TypeError, ValueError):
+                continue  # a hand-edited manifest entry: nothing to compare against
+        return out
 
     # --------------------------------------------------------------- rendering
     @property
@@ -359,9 +370,11 @@ class SceneModel:
             "config": self.config.to_dict(),
             "source": self.info.get("source"),
             "source_name": self.info.get("source_name"),
+            "source_options": dict(self.info.get("source_options") or {}),
             "frame_indices": list(self.info.get("frame_indices", [])),
             "frame_ids": list(self.info.get("frame_ids", [])),
             "n_frames_fused": len(self.info.get("frame_indices", [])),
+            "intrinsics": list(self.info.get("intrinsics", [])),
             "fuse_seconds": self.info.get("fuse_seconds"),
             "n_points": int(len(self.points)),
             "n_mesh_vertices": int(len(self.mesh.vertices)),
@@ -415,7 +428,8 @@ class SceneModel:
             cfg = SceneModelConfig.from_dict(summary.get("config"), where=f"{map_dir.path}/manifest.json: scene.config")
         except NrRelocError as e:
             raise MapError(str(e)) from None
-        info = {k: summary.get(k) for k in ("source", "source_name", "frame_indices", "frame_ids", "fuse_seconds")}
+        info = {k: summary.get(k) for k in ("source", "source_name", "source_options", "frame_indices", "frame_ids",
+                                           "fuse_seconds", "intrinsics")}
         try:
             return cls(points, normals, colors, mesh, cfg, info)
         except SceneModelError as e:

@@ -21,7 +21,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 import torch
-from tqdm import tqdm
+from nr_reloc.progress import progress as progress_bar
 
 from nr_reloc.datasets.frame import Frame
 from nr_reloc.features import context_pattern, prepare_image, sample_context
@@ -113,7 +113,7 @@ class TrainingData:
     def from_frames(cls, frames: Iterable[Frame], tree: SpacePartitionTree, stride: int = 4,
                     normal_window: int = 5, progress: bool = False) -> "TrainingData":
         cols, pts, nrms, vals, labs, fx = [], [], [], [], [], None
-        for f in tqdm(frames, desc="prepare frames", disable=not progress, leave=False):
+        for f in progress_bar(frames, desc="prepare frames", unit="frame", enabled=progress, leave=False):
             if f.T_world_cam is None:
                 continue
             im = prepare_image(f, stride, normal_window)
@@ -259,6 +259,24 @@ class DistributedContext:
         dist.all_reduce(t)
         return (t / self.world_size).tolist()
 
+    def weight_spread(self, net: torch.nn.Module) -> float:
+        """Largest difference between any rank's copy of ``net``'s floating-point state and rank 0's.
+
+        DistributedDataParallel keeps the copies equal; only rank 0 writes checkpoints, so a spread
+        means the saved model is not the one every rank trained. 0.0 with one process.
+        """
+        if self.world_size == 1:
+            return 0.0
+        import torch.distributed as dist
+
+        flat = torch.cat([v.detach().reshape(-1).to(torch.float64) for v in net.state_dict().values() if v.is_floating_point()])
+        flat = flat.to(self.device)
+        ref = flat.clone()
+        dist.broadcast(ref, 0)
+        spread = (flat - ref).abs().max().reshape(1)
+        dist.all_reduce(spread, op=dist.ReduceOp.MAX)
+        return float(spread.item())
+
     def close(self) -> None:
         if self.owns_group:
             import torch.distributed as dist
@@ -347,7 +365,7 @@ def _train(frames, tree, map_dir, net_config, config, preset_name, resume, progr
         t0 = time.perf_counter()
         loss_ema = acc_ema = None
         total = (n_epochs - start_epoch) * config.steps_per_epoch
-        bar = tqdm(total=total, desc=f"level {d + 1}/{tree.levels - 1}", disable=not show, dynamic_ncols=True)
+        bar = progress_bar(total=total, desc=f"level {d + 1}/{tree.levels - 1}", unit="step", enabled=show)
         for epoch in range(start_epoch, n_epochs):
             rng, tseed = _seed(config, d, epoch, ctx.rank)
             torch.manual_seed(tseed % (2 ** 31))
@@ -386,8 +404,15 @@ def _train(frames, tree, map_dir, net_config, config, preset_name, resume, progr
                 })
             ctx.barrier()
         bar.close()
+        if ctx.world_size > 1:
+            spread = ctx.weight_spread(net)
+            if spread > 1e-6:
+                raise MapError(f"level {d + 1}: the {ctx.world_size} ranks ended with different weights (max difference "
+                               f"{spread:.3g}); the checkpoint of rank 0 is not what they trained together")
+            if ctx.is_main:
+                log.info("level %d: weights identical on %d ranks", d + 1, ctx.world_size)
         results.append(LevelResult(d, n_epochs, prev_seconds + time.perf_counter() - t0, loss_m, acc_m))
-        if show:
+        if ctx.is_main:  # kept without progress bars: the one summary a training run gives per level
             log.info("level %d: loss %.3f, training accuracy %.3f, %.0f s", d + 1, loss_m, acc_m, results[-1].seconds)
     if ctx.is_main:
         map_dir.set_section(SECTION, {

@@ -21,6 +21,9 @@ from nr_reloc.datasets.frame import DatasetError, Frame, FrameSequence, SubSeque
 
 __all__ = ["DatasetError", "Frame", "FrameSequence", "SubSequence", "detect_layout", "open_sequence", "parse_sliced_path"]
 
+#: open_sequence keywords that only rosbag2 bags take (nr_reloc.bags.reader.BagSequence).
+BAG_OPTIONS = frozenset({"color_topic", "depth_topic", "camera_info_topic", "pose_topic", "pose_max_gap", "camera_extrinsics"})
+
 _SLICE_RE = re.compile(r"^(?P<path>.*?):(?P<start>-?\d*)(?::(?P<stop>-?\d*))?(?::(?P<step>-?\d*))?$")
 
 
@@ -68,19 +71,33 @@ def detect_layout(path: str | os.PathLike) -> str:
     )
 
 
-def open_sequence(path: str | os.PathLike, indices: Sequence[int] | None = None, **kw) -> FrameSequence:
+def open_sequence(path: str | os.PathLike, indices: Sequence[int] | None = None, *,
+                  intrinsics: Sequence[float] | None = None, depth_units_per_metre: float | None = None,
+                  **kw) -> FrameSequence:
     """Open a sequence directory of any supported layout.
 
     Args:
         path: the directory, optionally with a Python-style slice suffix ``"dir:start:stop:step"``
             (e.g. ``"seq:0:600"`` for the first 600 frames, ``"seq:::10"`` for every 10th).
         indices: explicit positions to keep (applied after the slice).
-        **kw: passed to the loader (e.g. ``intrinsics=`` or ``max_dt=`` for TUM, ``depth="rendered"``
-            for RIO-10).
+        intrinsics: (fx, fy, cx, cy) pixels replacing the layout's own calibration, any layout.
+        depth_units_per_metre: raw depth units per metre replacing the layout's own (1000 = mm).
+        **kw: passed to the loader (e.g. ``max_dt=`` for TUM, ``depth="rendered"`` for RIO-10).
     """
+    seq = _open(path, indices, **kw)
+    if intrinsics is None and depth_units_per_metre is None:
+        return seq
+    from nr_reloc.datasets.camera_override import CameraOverride
+
+    return CameraOverride(seq, intrinsics, depth_units_per_metre)
+
+
+def _open(path: str | os.PathLike, indices: Sequence[int] | None = None, **kw) -> FrameSequence:
     if str(path).startswith("synthetic:"):
         from nr_reloc.datasets.synthetic import open_synthetic
 
+        if kw:
+            raise DatasetError(f"{path} is a synthetic sequence: {', '.join(sorted(kw))} do not apply to it")
         seq = open_synthetic(str(path))
         return seq if indices is None else SubSequence(seq, indices, name=f"{seq.name}[{len(indices)}]")
     p, sl = parse_sliced_path(path)
@@ -93,6 +110,9 @@ def open_sequence(path: str | os.PathLike, indices: Sequence[int] | None = None,
         from nr_reloc.datasets.tum import TumSequence as cls
     else:
         from nr_reloc.bags.reader import BagSequence as cls
+    bag_only = sorted(set(kw) & BAG_OPTIONS)
+    if bag_only and layout != "bag":
+        raise DatasetError(f"{p} is a {layout} sequence: {', '.join(bag_only)} only apply to bags")
     if sl is None and indices is None:
         return cls(p, **kw)
     full = cls(p, **kw)
