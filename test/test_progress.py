@@ -78,7 +78,9 @@ def test_redirected_map_build_writes_a_few_lines_per_stage(tmp_path):
     assert not any("\r" in line for line in lines)
     for desc in ("fusing TSDF", "prepare frames", "level 1/2", "level 2/2", "leaf modes"):
         mine = [line for line in lines if line.startswith(desc + ":")]
-        assert 2 <= len(mine) <= 12, (desc, mine)  # 80 training steps per level, 8 frames: never one per step
+        runs = sum(": started " in line for line in mine)  # e.g. the consistency stage fuses models of its own
+        assert runs >= 1 and sum(": done " in line for line in mine) == runs, (desc, mine)
+        assert 2 * runs <= len(mine) <= 12 * runs, (desc, mine)  # 80 training steps per level, 8 frames: never one per step
     assert sum(line.startswith("level 1/2:") for line in lines) < 80
     assert any("training accuracy" in line for line in lines)
 
