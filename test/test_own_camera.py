@@ -7,18 +7,18 @@ import numpy as np
 import pytest
 
 from nr_reloc.bags.reader import BagSequence
+from nr_reloc.bags.robot_bag import CAMERA_INFO_TOPIC as INFO
+from nr_reloc.bags.robot_bag import COLOR_TOPIC as COLOR
+from nr_reloc.bags.robot_bag import DEPTH_TOPIC as DEPTH
+from nr_reloc.bags.robot_bag import EXTRINSICS
+from nr_reloc.bags.robot_bag import ODOM_TOPIC as ODOM
+from nr_reloc.bags.robot_bag import write_robot_bag
 from nr_reloc.bags.topics import BagError
 from nr_reloc.cli import main as cli_main
 from nr_reloc.datasets import DatasetError, open_sequence
-from nr_reloc.datasets.synthetic import SyntheticRoom, synthetic_intrinsics
-from nr_reloc.geometry import invert, matrix_to_quat_wxyz, rotation_error_deg, se3_exp, translation_error_m
+from nr_reloc.geometry import rotation_error_deg, translation_error_m
 
-COLOR, DEPTH, INFO, ODOM = "/cam/color/image_raw", "/cam/aligned_depth_to_color/image_raw", "/cam/color/camera_info", "/odom"
-N_FRAMES, FPS = 24, 10.0
-N_ODOM = 247  # about 100 Hz over the 2.4 s loop, never on an image stamp (except the first)
-ODOM_NOISE_M, ODOM_NOISE_DEG = 0.002, 0.1
-# base_link -> camera optical frame: 10 cm forward, 30 cm up, the optical axis along the base's x.
-EXTRINSICS = (0.10, 0.0, 0.30, -0.5, 0.5, -0.5, 0.5)
+N_FRAMES = 24
 TINY = {
     "scene": {"voxel_size_m": 0.03, "sdf_trunc_m": 0.12, "frame_stride": 1, "depth_max_m": 8.0},
     "tree": {"levels": 3, "branching": 8},
@@ -29,67 +29,15 @@ TINY = {
 }
 
 
-def _T_body_cam():
-    from nr_reloc.geometry import pose_from_quat_trans
-
-    x, y, z, qx, qy, qz, qw = EXTRINSICS
-    return pose_from_quat_trans(np.array([qw, qx, qy, qz]), np.array([x, y, z]))
-
-
-def write_own_bag(path, seed=0):
-    """Images at 10 Hz and ~100 Hz odometry of the base along the room's mapping loop; returns the
-    cameras' true poses (N_FRAMES, 4, 4)."""
-    from rosbags.rosbag2 import StoragePlugin, Writer
-
-    from nr_reloc.bags.convert import _Messages, typestore
-
-    room = SyntheticRoom(seed)
-    intr = synthetic_intrinsics(160, 120)
-    cams = room.trajectory(N_FRAMES)
-    dense = room.trajectory(N_ODOM)  # the same smooth loop, sampled densely
-    loop_s = N_FRAMES / FPS
-    rng = np.random.default_rng(7)
-    ts = typestore()
-    m = _Messages(ts)
-    Odometry = ts.types["nav_msgs/msg/Odometry"]
-    PoseWithCovariance = ts.types["geometry_msgs/msg/PoseWithCovariance"]
-    TwistWithCovariance, Twist = ts.types["geometry_msgs/msg/TwistWithCovariance"], ts.types["geometry_msgs/msg/Twist"]
-    Vector3 = ts.types["geometry_msgs/msg/Vector3"]
-    T_cam_body = invert(_T_body_cam())
-    with Writer(path, version=9, storage_plugin=StoragePlugin.SQLITE3) as w:
-        c = {t: w.add_connection(t, typ, typestore=ts) for t, typ in (
-            (COLOR, "sensor_msgs/msg/Image"), (DEPTH, "sensor_msgs/msg/Image"), (INFO, "sensor_msgs/msg/CameraInfo"),
-            (ODOM, "nav_msgs/msg/Odometry"))}
-        msgs = []
-        for k, T in enumerate(dense):
-            noise = se3_exp(np.concatenate([rng.normal(0, ODOM_NOISE_M, 3), np.radians(rng.normal(0, ODOM_NOISE_DEG, 3))]))
-            T_body = noise @ T @ T_cam_body
-            q, t = matrix_to_quat_wxyz(T_body[:3, :3]), T_body[:3, 3]
-            stamp = int(round((100.0 + k * loop_s / N_ODOM) * 1e9))
-            pose = m.Pose(m.Point(x=float(t[0]), y=float(t[1]), z=float(t[2])),
-                          m.Quaternion(x=float(q[1]), y=float(q[2]), z=float(q[3]), w=float(q[0])))
-            zero = Vector3(x=0.0, y=0.0, z=0.0)
-            odom = Odometry(m.header(stamp, "odom"), "base_link", PoseWithCovariance(pose, np.zeros(36)),
-                            TwistWithCovariance(Twist(zero, zero), np.zeros(36)))
-            msgs.append((stamp, ODOM, ts.serialize_cdr(odom, "nav_msgs/msg/Odometry")))
-        for i, T in enumerate(cams):
-            color, depth = room.render(T, intr)
-            stamp = int(round((100.0 + i / FPS) * 1e9))
-            msgs += [(stamp, COLOR, m.color(color, stamp)), (stamp + 1_000_000, DEPTH, m.depth(depth, stamp + 1_000_000)),
-                     (stamp, INFO, m.camera_info(intr, stamp))]
-        for stamp, topic, raw in sorted(msgs, key=lambda x: x[0]):
-            w.write(c[topic], stamp, raw)
-    return cams
-
-
 TOPICS = ["--color-topic", COLOR, "--depth-topic", DEPTH, "--camera-info-topic", INFO, "--pose-topic", ODOM]
 
 
 @pytest.fixture(scope="module")
 def own_bag(tmp_path_factory):
     d = tmp_path_factory.mktemp("own")
-    cams = write_own_bag(d / "bag")
-    return d / "bag", cams
+    bag = write_robot_bag(d / "bag", n_frames=N_FRAMES)
+    assert bag.n_odometry % 2 == 1
+    return d / "bag", bag.T_world_cam
 
 
 def test_bag_poses_come_from_interpolated_odometry_and_extrinsics(own_bag):
