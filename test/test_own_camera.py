@@ -87,6 +87,11 @@ def test_map_and_relocalize_a_bag_of_ones_own_camera(own_bag, tmp_path, capsys):
     # The map remembers how its frames were read, so retraining needs no topic flags.
     sec = json.loads((tmp_path / "m" / "manifest.json").read_text())["sections"]["scene"]
     assert sec["source_options"]["pose_topic"] == ODOM and sec["n_frames_fused"] == N_FRAMES
+    from nr_reloc.cli.train import mapping_frames
+    from nr_reloc.mapdir import MapDirectory
+
+    again = mapping_frames(MapDirectory(tmp_path / "m"), None)
+    assert len(again) == N_FRAMES and translation_error_m(again[5].T_world_cam, cams[5]) < 0.015
     frames = ",".join(str(i) for i in range(1, N_FRAMES, 2))
     assert cli_main(["relocalize", str(tmp_path / "m"), "--bag", str(bag), "--frames", frames, "--json", *TOPICS, *ext]) == 0
     out = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("{")]
