@@ -401,9 +401,40 @@ class LeafModes:
         if not f.exists():
             raise MapError(f"{f} is missing (the map's leaves section is incomplete; rebuild the leaf modes)")
         try:
-            with np.load(f) as z:
+            with np.load(f, allow_pickle=False) as z:
                 arrays = {k: z[k] for k in ("leaf_offsets", "means", "covariances", "weights", "support", "leaf_point_counts", "uninformative")}
             cfg = LeafModesConfig.from_dict(summary.get("config"))
-            return cls(config=cfg, **arrays)
-        except (KeyError, ValueError, OSError) as e:
-            raise MapError(f"{f} is not a valid leaf modes file: {e}") from None
+            modes = cls(config=cfg, **arrays)
+        except Exception as e:  # numpy raises many kinds for a damaged archive (BadZipFile, EOFError, ...)
+            raise MapError(f"{f} is not a valid leaf modes file ({type(e).__name__}: {e})") from None
+        why = modes.inconsistency()
+        if why is None and map_dir.has_section("tree"):
+            n_nodes = map_dir.section("tree").get("n_nodes")
+            if n_nodes is not None and modes.n_leaves != int(n_nodes):
+                why = f"it holds modes for {modes.n_leaves} leaf ids but the map's tree has {n_nodes} nodes"
+        if why:
+            raise MapError(f"{f} is not a valid leaf modes file: {why}")
+        return modes
+
+    def inconsistency(self) -> str | None:
+        """Why the arrays are not usable leaf modes (offsets, finiteness, covariances), or None.
+
+        Checked at load: NaN means or covariances would make every frame fail without a word.
+        """
+        off = self.leaf_offsets
+        if off.ndim != 1 or len(off) < 1 or off[0] != 0 or np.any(np.diff(off) < 0):
+            return "leaf_offsets is not a non-decreasing list starting at 0"
+        if len(self.support) != len(self.means):
+            return "support disagrees with the number of modes"
+        for name in ("means", "covariances", "weights"):
+            if not np.all(np.isfinite(getattr(self, name))):
+                return f"{name} holds non-finite values"
+        c = self.covariances.astype(np.float64)
+        if len(c):
+            if not np.allclose(c, np.transpose(c, (0, 2, 1)), atol=1e-6):
+                return "a covariance is not symmetric"
+            if np.any(np.linalg.eigvalsh(c)[:, 0] <= 0):
+                return "a covariance is not positive definite"
+        if np.any((self.weights < 0) | (self.weights > 1 + 1e-6)):
+            return "weights lie outside [0, 1]"
+        return None

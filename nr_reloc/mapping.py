@@ -56,6 +56,23 @@ class MapBuildConfig:
     training: dict = field(default_factory=dict)
     leaves: LeafModesConfig = field(default_factory=LeafModesConfig)
 
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Check every section now (call again after changing fields).
+
+        The network and training overrides become their dataclasses only at the routing stage, after
+        minutes of fusion and partitioning: a typo there must fail before any work.
+        Raises:
+            ConfigError: naming the bad key.
+        """
+        for name in ("network", "training"):
+            if not isinstance(getattr(self, name), dict):
+                raise ConfigError(f"'{name}' must be a mapping of options, got {getattr(self, name)!r}")
+        self.network_config()
+        self.training_config()
+
     @classmethod
     def from_dict(cls, data: dict[str, Any] | None, where: str = "map config") -> "MapBuildConfig":
         return config_from_dict(cls, data, where)

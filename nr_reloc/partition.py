@@ -305,13 +305,57 @@ class SpacePartitionTree:
             raise MapError(f"{map_dir.path}: tree section has format_version {s.get('format_version')!r}, "
                            f"expected {TREE_FORMAT_VERSION}")
         f = map_dir.section_dir(SECTION) / s.get("file", _ARRAYS_FILE)
+        if not f.is_file():
+            raise MapError(f"{f} is missing (rebuild the space partition of {map_dir.path})")
         try:
             with np.load(f, allow_pickle=False) as z:
                 arrays = {k: z[k] for k in z.files}
             tree = cls(TreeConfig.from_dict(s["config"]), **arrays)
-        except (OSError, ValueError, KeyError, TypeError) as e:
-            raise MapError(f"{f}: cannot read the space partition ({e})") from None
+        except Exception as e:  # numpy raises many kinds for a damaged archive (BadZipFile, EOFError, ...)
+            raise MapError(f"{f}: cannot read the space partition ({type(e).__name__}: {e})") from None
+        why = tree.inconsistency()
+        if why:
+            raise MapError(f"{f}: not a valid space partition: {why}")
         return tree
+
+    def inconsistency(self) -> str | None:
+        """Why the arrays do not form a tree of ``config`` (shapes, finiteness, links), or None.
+
+        Checked at load: a damaged ``tree.npz`` must stop a map from loading rather than fail on a
+        frame with an IndexError or a tensor size mismatch.
+        """
+        n, m, L = self.n_nodes, self.branching, self.levels
+        shapes = {"origin": (3,), "R_box_world": (3, 3), "box_min": (n, 3), "box_max": (n, 3), "parent": (n,),
+                  "slot": (n,), "children": (n, m), "n_points": (n,), "divisions": (L - 1, 3)}
+        for name, shape in shapes.items():
+            if getattr(self, name).shape != shape:
+                return f"{name} has shape {getattr(self, name).shape}, expected {shape}"
+        if n == 0 or self.depth[0] != 0 or self.parent[0] != -1:
+            return "node 0 is not a root"
+        for name in ("origin", "R_box_world", "box_min", "box_max"):
+            if not np.all(np.isfinite(getattr(self, name))):
+                return f"{name} holds non-finite values"
+        if not np.allclose(self.R_box_world @ self.R_box_world.T, np.eye(3), atol=1e-5):
+            return "R_box_world is not a rotation"
+        if np.any(self.box_min > self.box_max):
+            return "a node box has min > max"
+        if np.any(np.diff(self.depth) < 0) or self.depth.max() != L - 1:
+            return f"node depths are not sorted 0..{L - 1}"
+        if np.any(np.prod(self.divisions, axis=1) != m):
+            return f"divisions {self.divisions.tolist()} do not give {m} children per node"
+        kids = self.children
+        if np.any((kids < -1) | (kids >= n)):
+            return "a child index lies outside the tree"
+        rows, slots = np.nonzero(kids >= 0)
+        c = kids[rows, slots]
+        if np.any(self.parent[c] != rows) or np.any(self.slot[c] != slots) or np.any(self.depth[c] != self.depth[rows] + 1):
+            return "children and parents disagree"
+        p = self.parent[1:]
+        if np.any((p < 0) | (p >= n)) or np.any(kids[p, np.clip(self.slot[1:], 0, m - 1)] != np.arange(1, n)):
+            return "a node is not its parent's child"
+        if np.any(kids[self.depth == L - 1] >= 0):
+            return "a leaf has children"
+        return None
 
     def summary(self) -> str:
         per = [int(np.sum(self.depth == k)) for k in range(self.levels)]

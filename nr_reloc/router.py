@@ -72,6 +72,9 @@ class NeuralRouter:
         md = map_dir if isinstance(map_dir, MapDirectory) else MapDirectory(map_dir)
         tree = SpacePartitionTree.load(md)
         sec = md.section(SECTION)
+        if len(sec.get("levels", [])) != tree.levels - 1:
+            raise MapError(f"{md.path}/manifest.json: the routing section lists {len(sec.get('levels', []))} networks "
+                           f"for a tree of {tree.levels - 1} routing levels")
         nets, specs = [], []
         for d, name in enumerate(sec.get("levels", [])):
             path = md.section_dir(SECTION) / name
@@ -80,8 +83,22 @@ class NeuralRouter:
                 raise MapError(f"{path}: level {d + 1} training did not finish (nr-reloc train --resume)")
             if ck.get("n_nodes") != tree.n_nodes or int(ck.get("depth", -1)) != d:
                 raise MapError(f"{path}: checkpoint does not belong to this map's tree")
-            nets.append(network_from_checkpoint(ck, path))
-            specs.append(LevelSpec(d, ck["pattern"].numpy(), float(ck["radius"]), float(ck["extent"])))
+            if ck.get("branching") != tree.branching:
+                raise MapError(f"{path}: the network routes to {ck.get('branching')} children but the tree has "
+                               f"{tree.branching} per node")
+            net = network_from_checkpoint(ck, path)
+            bad = [k for k, v in net.state_dict().items() if v.is_floating_point() and not torch.isfinite(v).all()]
+            if bad:
+                raise MapError(f"{path}: the network weights hold non-finite values ({bad[0]})")
+            try:
+                pattern, radius, extent = ck["pattern"].numpy(), float(ck["radius"]), float(ck["extent"])
+            except (KeyError, AttributeError, TypeError, ValueError) as e:
+                raise MapError(f"{path}: checkpoint lacks its context pattern or radii ({e})") from None
+            if (pattern.ndim != 2 or pattern.shape != (net.config.n_context, 2) or not np.all(np.isfinite(pattern))
+                    or not (np.isfinite(radius) and radius > 0 and np.isfinite(extent) and extent > 0)):
+                raise MapError(f"{path}: the context pattern or radii are invalid")
+            nets.append(net)
+            specs.append(LevelSpec(d, pattern, radius, extent))
         return cls(tree, nets, specs, sec.get("stride", 4), sec.get("normal_window", 5), device,
                    nets[0].config.min_context_points if nets else 8)
 

@@ -406,6 +406,8 @@ class SceneModel:
                 points, normals, colors = z["points"], z["normals"], z["colors"]
         except Exception as e:  # numpy raises many kinds for a corrupt archive
             raise MapError(f"scene file {points_path} is corrupt or not a scene point archive: {e}") from None
+        if not (np.all(np.isfinite(points)) and np.all(np.isfinite(normals))):
+            raise MapError(f"scene file {points_path}: points or normals hold non-finite values")
         mesh = o3d.io.read_triangle_mesh(str(mesh_path))
         if len(mesh.vertices) == 0 or len(mesh.triangles) == 0:
             raise MapError(f"scene mesh {mesh_path} is empty or unreadable")

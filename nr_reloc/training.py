@@ -72,6 +72,22 @@ class TrainingConfig:
     device: str = "auto"
 
     def __post_init__(self) -> None:
+        # Types first: a YAML typo ("x", 1e-3 as a string) must fail here, not hours into training.
+        for name in ("frame_step", "stride", "normal_window", "batch_size", "steps_per_epoch", "lr_step_epochs", "seed"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise ConfigError(f"TrainingConfig.{name} must be an integer, got {v!r}")
+        for name in ("lr", "lr_gamma", "outlier_fraction", "jitter_gain", "jitter_bias"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+                raise ConfigError(f"TrainingConfig.{name} must be a finite number, got {v!r}")
+        if not isinstance(self.outlier_labels, bool):
+            raise ConfigError(f"TrainingConfig.outlier_labels must be true or false, got {self.outlier_labels!r}")
+        epochs = list(self.epochs) if isinstance(self.epochs, (list, tuple)) else [self.epochs]
+        if not epochs or any(isinstance(e, bool) or not isinstance(e, int) or e < 1 for e in epochs):
+            raise ConfigError(f"TrainingConfig.epochs must be an integer >= 1 or a list of them, got {self.epochs!r}")
+        if self.lr <= 0 or self.lr_gamma <= 0 or self.lr_step_epochs < 1 or self.normal_window < 1 or self.seed < 0:
+            raise ConfigError("TrainingConfig: lr > 0, lr_gamma > 0, lr_step_epochs >= 1, normal_window >= 1, seed >= 0")
         if self.frame_step < 1 or self.stride < 1 or self.batch_size < 1 or self.steps_per_epoch < 1:
             raise ConfigError("TrainingConfig: frame_step, stride, batch_size, steps_per_epoch must be >= 1")
         if not 0.0 <= self.outlier_fraction < 1.0:
@@ -284,25 +300,76 @@ def _seed(config: TrainingConfig, depth: int, epoch: int, rank: int) -> tuple[np
 
 def train_tree(frames: Sequence[Frame] | Iterable[Frame], tree: SpacePartitionTree, map_dir: MapDirectory,
                net_config: RoutingNetworkConfig, config: TrainingConfig | None = None, preset_name: str = "custom",
-               resume: bool = False, progress: bool = True, data: TrainingData | None = None) -> list[LevelResult]:
+               resume: bool = False, progress: bool = True, data: TrainingData | None = None,
+               change_schedule: bool = False) -> list[LevelResult]:
     """Train the routing network of every level and write the checkpoints to ``map_dir`` section "routing".
+
+    Each level's epoch checkpoints go to ``level_<d>.partial.pt`` and replace ``level_<d>.pt`` only when
+    the level is complete, so an interrupted run never leaves a map whose finished level was overwritten
+    by an unfinished one.
 
     Args:
         frames: mapping frames with poses (every ``config.frame_step``-th is used), ignored if ``data`` given.
         tree: the space partition (its labels give the routes).
         resume: continue from the checkpoints found (complete levels are skipped, a partial level goes on
             from its last finished epoch); otherwise existing checkpoints are overwritten.
+        change_schedule: with ``resume``, accept a schedule (epochs, steps per epoch) other than the one
+            the checkpoints record (a complete level trained for fewer epochs then goes on training).
     Returns: one LevelResult per routing level.
+    Raises:
+        MapError: with ``resume``, a checkpoint of another tree, network or training settings, or of another
+            schedule without ``change_schedule``.
     """
     config = config or TrainingConfig()
     ctx = DistributedContext.from_env(config.device)
     try:
-        return _train(frames, tree, map_dir, net_config, config, preset_name, resume, progress, data, ctx)
+        return _train(frames, tree, map_dir, net_config, config, preset_name, resume, progress, data, ctx,
+                      change_schedule)
     finally:
         ctx.close()
 
 
-def _train(frames, tree, map_dir, net_config, config, preset_name, resume, progress, data, ctx):
+# Settings a resumed level must share with its checkpoint (the schedule is checked apart; the device may change).
+_RESUME_MUST_MATCH = ("frame_step", "stride", "normal_window", "batch_size", "lr", "lr_step_epochs", "lr_gamma",
+                      "outlier_labels", "outlier_fraction", "jitter_gain", "jitter_bias", "seed")
+
+
+def partial_checkpoint_path(path) -> "os.PathLike":
+    """Where the epoch checkpoints of an unfinished level go, beside ``level_<d>.pt``."""
+    return path.with_name(path.stem + ".partial" + path.suffix)
+
+
+def recorded_training(map_dir: MapDirectory) -> tuple[dict[str, Any], str, dict[str, Any]] | None:
+    """(training settings, preset name, network config) recorded in the map's first routing checkpoint
+    (an unfinished one first), or None when the map has none."""
+    d = map_dir.section_dir(SECTION)
+    for path in (partial_checkpoint_path(d / checkpoint_name(0)), d / checkpoint_name(0)):
+        if path.exists():
+            ck = load_checkpoint(path)
+            return (dict(ck.get("training_config") or {}), str(ck.get("preset", "custom")),
+                    dict(ck.get("network_config") or {}))
+    return None
+
+
+def _check_resumable(path, ck: dict, tree, net_config, config: TrainingConfig, depth: int, change_schedule: bool) -> None:
+    if ck.get("n_nodes") != tree.n_nodes or ck.get("network_config") != net_config.to_dict():
+        raise MapError(f"{path}: checkpoint was trained for another tree or network configuration; "
+                       "train without --resume")
+    rec = ck.get("training_config") or {}
+    now = _jsonable(asdict(config))
+    diff = [f"{k} {rec.get(k)!r} -> {now[k]!r}" for k in _RESUME_MUST_MATCH if k in rec and rec[k] != now[k]]
+    if diff:
+        raise MapError(f"{path}: --resume with other training settings than the checkpoint's ({', '.join(diff)}); "
+                       "resume with the recorded settings or train without --resume")
+    old = (int(ck.get("epochs", config.epochs_for(depth))), int(rec.get("steps_per_epoch", config.steps_per_epoch)))
+    new = (config.epochs_for(depth), config.steps_per_epoch)
+    if old != new and not change_schedule:
+        raise MapError(f"{path}: the checkpoint's schedule is {old[0]} epochs x {old[1]} steps, the requested one "
+                       f"{new[0]} x {new[1]}; pass --change-schedule to continue with the new one, or resume "
+                       "without schedule options")
+
+
+def _train(frames, tree, map_dir, net_config, config, preset_name, resume, progress, data, ctx, change_schedule=False):
     show = progress and ctx.is_main
     if data is None:
         frames = list(frames)[:: config.frame_step]
@@ -322,16 +389,18 @@ def _train(frames, tree, map_dir, net_config, config, preset_name, resume, progr
         opt = torch.optim.Adam(net.parameters(), lr=config.lr, betas=(0.9, 0.999))
         sched = torch.optim.lr_scheduler.StepLR(opt, step_size=config.lr_step_epochs, gamma=config.lr_gamma)
         start_epoch, prev_seconds = 0, 0.0
-        if resume and path.exists():
-            ck = load_checkpoint(path)
-            if ck.get("n_nodes") != tree.n_nodes or ck.get("network_config") != net_config.to_dict():
-                raise MapError(f"{path}: checkpoint was trained for another tree or network configuration; "
-                               "train without --resume")
+        partial = partial_checkpoint_path(path)
+        source = partial if resume and partial.exists() else path
+        if resume and source.exists():
+            ck = load_checkpoint(source)
+            _check_resumable(source, ck, tree, net_config, config, d, change_schedule)
             net.load_state_dict(ck["model"])
             opt.load_state_dict(ck["optimizer"])
             sched.load_state_dict(ck["scheduler"])
             start_epoch, prev_seconds = int(ck["epoch"]) + 1, float(ck.get("seconds", 0.0))
             if ck.get("complete") and start_epoch >= n_epochs:
+                if source == partial and ctx.is_main:
+                    os.replace(partial, path)  # finished, but stopped before taking the level's name
                 results.append(LevelResult(d, n_epochs, prev_seconds, float(ck.get("loss", np.nan)),
                                            float(ck.get("accuracy", np.nan)), skipped=True))
                 continue
@@ -375,7 +444,7 @@ def _train(frames, tree, map_dir, net_config, config, preset_name, resume, progr
             loss_m, acc_m = ctx.all_mean([loss_ema, acc_ema])
             seconds = prev_seconds + time.perf_counter() - t0
             if ctx.is_main:
-                save_checkpoint(path, {
+                save_checkpoint(partial, {
                     "depth": d, "branching": tree.branching, "n_nodes": int(tree.n_nodes), "epoch": epoch,
                     "epochs": n_epochs, "complete": epoch + 1 >= n_epochs, "seconds": seconds,
                     "loss": loss_m, "accuracy": acc_m, "preset": preset_name,
@@ -384,6 +453,8 @@ def _train(frames, tree, map_dir, net_config, config, preset_name, resume, progr
                     "model": {k: v.detach().cpu() for k, v in net.state_dict().items()},
                     "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
                 })
+                if epoch + 1 >= n_epochs:
+                    os.replace(partial, path)  # only a complete level replaces the level's checkpoint
             ctx.barrier()
         bar.close()
         results.append(LevelResult(d, n_epochs, prev_seconds + time.perf_counter() - t0, loss_m, acc_m))

@@ -333,7 +333,7 @@ def test_replay_errors(tmp_path):
     r = subprocess.run([sys.executable, "-c", CLI, "replay", str(tmp_path)], capture_output=True, text=True, env=env, timeout=60)
     assert r.returncode == 1 and "metadata.yaml is missing" in r.stderr and "Traceback" not in r.stderr
     r = subprocess.run([sys.executable, "-c", CLI, "replay", str(tmp_path), "--rate", "0"], capture_output=True, text=True, env=env, timeout=60)
-    assert r.returncode == 1 and "rate must be > 0" in r.stderr
+    assert r.returncode == 2 and "--rate: must be a finite number > 0" in r.stderr
 
 
 def test_convert_wrong_layouts(rio10_root, tmp_path, capsys):

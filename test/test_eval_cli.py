@@ -84,11 +84,11 @@ def test_eval_cli_user_errors_are_one_line(seq_and_map, tmp_path, capsys):
     assert main(["eval", str(empty), str(seq), "--method", "baseline", "--out", str(tmp_path / "o")]) == 1
     err = capsys.readouterr().err
     assert "no 'scene' section" in err and "Traceback" not in err
-    assert main(["eval", str(map_dir), str(seq), "--frames", "5:x", "--method", "baseline"]) == 1
+    assert main(["eval", str(map_dir), str(seq), "--frames", "5:x", "--method", "baseline"]) == 2
     assert "--frames" in capsys.readouterr().err
-    assert main(["eval", str(map_dir), "--method", "baseline"]) == 1
+    assert main(["eval", str(map_dir), "--method", "baseline"]) == 2
     assert "exactly one" in capsys.readouterr().err
-    assert main(["eval", str(map_dir), str(seq), "--frames", "99", "--method", "baseline"]) == 1
+    assert main(["eval", str(map_dir), str(seq), "--frames", "99", "--method", "baseline"]) == 2
     assert "outside" in capsys.readouterr().err
     bad = tmp_path / "bad.yaml"
     bad.write_text("baseline:\n  voxel: 0.1\n")

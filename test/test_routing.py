@@ -312,7 +312,7 @@ def test_resume_continues_a_partial_level(tmp_path):
     train_tree(frames, tree, resumed, TINY_NET, TrainingConfig.from_dict(dict(cfg, epochs=1)), progress=False, data=data)
     assert load_checkpoint(resumed.section_dir("routing") / "level_0.pt")["epoch"] == 0
     res = train_tree(frames, tree, resumed, TINY_NET, TrainingConfig.from_dict(cfg), progress=False, data=data,
-                     resume=True)
+                     resume=True, change_schedule=True)
     a = load_checkpoint(straight.section_dir("routing") / "level_0.pt")
     b = load_checkpoint(resumed.section_dir("routing") / "level_0.pt")
     assert b["epoch"] == 1 and b["complete"]

@@ -16,16 +16,17 @@ stamps are non-zero). Each message's log time equals its header stamp.
 Depth is stored as rounded millimetres: lossless for 7-Scenes and RIO-10 (millimetre PNGs), 0.2 mm
 quantisation lost for TUM (5000 units per metre).
 
-A conversion writes to a hidden temporary directory beside the output and renames it at the end,
-so an interrupted or failed run never leaves a bag that looks complete; an existing output is
-refused unless ``overwrite=True``.
+A conversion writes to a hidden temporary directory beside the output and renames it at the end
+(:mod:`nr_reloc.fsutil`), so an interrupted or failed run never leaves a bag that looks complete;
+leftovers of a killed run are removed by the next conversion to the same output; an existing output
+is refused unless ``overwrite=True``. Chunks carry CRC-32 checksums (:mod:`nr_reloc.bags.mcap_storage`).
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
-import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,12 +34,14 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from nr_reloc.bags.mcap_storage import bag_writer
 from nr_reloc.bags.topics import (
     CAMERA_FRAME, CAMERA_INFO_TYPE, CUSTOM_PREFIX, IMAGE_TYPE, MAP_FRAME, POSE_TYPE, BagError, BagLayout,
 )
 from nr_reloc.camera import Intrinsics
 from nr_reloc.datasets.frame import Frame, FrameSequence
 from nr_reloc.datasets.imageio import metres_to_depth_raw
+from nr_reloc.fsutil import staged_directory
 from nr_reloc.geometry import matrix_to_quat_wxyz
 
 STAMP_BASE_S = 1_000_000_000
@@ -124,6 +127,20 @@ class _Messages:
         return self.ts.serialize_cdr(msg, POSE_TYPE)
 
 
+def rate_problem(rate: float | None, n: int) -> str | None:
+    """Why ``n`` frames cannot be stamped at ``rate`` Hz (None when they can): the rate must be finite and
+    positive, and the last stamp ``STAMP_BASE_S + (n - 1) / rate`` must fit a ROS Time (int32 seconds)."""
+    if rate is None:
+        return None
+    if not (math.isfinite(rate) and rate > 0):
+        return f"rate must be a finite number of Hz above 0, got {rate}"
+    last = STAMP_BASE_S + (n - 1) / rate
+    if last >= 2**31 - 1:
+        return (f"rate {rate} Hz is too low for {n} frames: the last stamp ({last:.3g} s) would not fit a ROS time "
+                f"(at least {(n - 1) / (2**31 - 2 - STAMP_BASE_S):.3g} Hz)")
+    return None
+
+
 def _prepare_output(out: Path, overwrite: bool) -> None:
     if out.exists() or out.is_symlink():
         if not overwrite:
@@ -159,26 +176,22 @@ def write_bag(
         BagError: the output exists (without ``overwrite``) or cannot be written;
         DatasetError: a source frame is unreadable (the partial output is removed).
     """
-    from rosbags.rosbag2 import StoragePlugin, Writer
-
     out = Path(out)
     _prepare_output(out, overwrite)
-    if rate is not None and not rate > 0:
-        raise BagError(f"rate must be positive, got {rate}")
     n = len(frames)
     if n == 0:
         raise BagError(f"{getattr(frames, 'name', 'sequence')} holds no frames: nothing to convert")
+    why = rate_problem(rate, n)
+    if why:
+        raise BagError(why)
     t0 = time.perf_counter()
-    tmp_root = out.parent / f".{out.name}.partial-{os.getpid()}"
-    shutil.rmtree(tmp_root, ignore_errors=True)
-    tmp_root.mkdir()
-    try:
+    with staged_directory(out) as bag_path:
         ts = typestore()
         msgs = _Messages(ts)
         qos = [recorded_qos()]
         n_poses = 0
         frame_ids = []
-        writer = Writer(tmp_root / out.name, version=9, storage_plugin=StoragePlugin.MCAP)
+        writer = bag_writer(bag_path)
         with writer:
             conn = {
                 "color": writer.add_connection(layout.color, IMAGE_TYPE, typestore=ts, offered_qos_profiles=qos),
@@ -205,11 +218,6 @@ def write_bag(
             writer.set_custom_data(CUSTOM_PREFIX + "frame_ids", json.dumps(frame_ids))
             writer.set_custom_data(CUSTOM_PREFIX + "rate_hz", "recorded" if rate is None else repr(float(rate)))
             writer.set_custom_data(CUSTOM_PREFIX + "source", json.dumps(source or {"name": getattr(frames, "name", "")}))
-        if out.exists():
-            shutil.rmtree(out)
-        os.rename(tmp_root / out.name, out)
-    finally:
-        shutil.rmtree(tmp_root, ignore_errors=True)
     size = sum(p.stat().st_size for p in out.iterdir() if p.is_file())
     return ConvertStats(out, n, n_poses, time.perf_counter() - t0, size)
 

@@ -48,6 +48,27 @@ def bag_custom_data(bag_dir: Path) -> dict[str, str]:
         raise BagError(f"{bag_dir / 'metadata.yaml'} is not valid rosbag2 metadata: {e}") from None
 
 
+def checked_messages(bag: Path, make_iter, what: str = "reading its messages"):
+    """Yield from ``make_iter()`` (rosbags ``(connection, log_time, raw)`` tuples); a read failure
+    (truncated file, chunk CRC mismatch, broken record) becomes a BagError that names the bag and
+    where in its message stream it happened."""
+    n, last_t = 0, None
+    try:
+        for item in make_iter():
+            yield item
+            n, last_t = n + 1, item[1]
+    except BagError:
+        raise
+    except Exception as e:
+        from nr_reloc.bags.mcap_storage import locate_damage
+
+        damage = locate_damage(bag)
+        if damage:
+            raise BagError(f"bag {bag} is corrupt ({what}): {damage}") from None
+        where = f"after message {n} (log time {last_t} ns)" if n else "before its first message"
+        raise BagError(f"bag {bag} is truncated or corrupt ({what}, {where}): {e}") from None
+
+
 @dataclass(frozen=True)
 class _Record:
     color_t: int  # log times (ns), to find the messages again
@@ -185,13 +206,8 @@ class BagSequence(IndexedFileSequence):
             raise BagError(f"bag {self.root} cannot be opened (truncated or corrupt?): {e}") from None
         return _Closing(reader)
 
-    def _guard(self, make_iter):
-        try:
-            yield from make_iter()
-        except BagError:
-            raise
-        except Exception as e:
-            raise BagError(f"bag {self.root} is truncated or corrupt: reading its messages failed: {e}") from None
+    def _guard(self, make_iter, what: str = "scanning its messages"):
+        return checked_messages(self.root, make_iter, what)
 
     def _deserialize(self, raw, typ: str):
         try:
@@ -244,7 +260,8 @@ class BagSequence(IndexedFileSequence):
         color_msg = depth_msg = None
         reader = self._shared_reader()
         conns = [self._conns["color"], self._conns["depth"]]
-        for conn, log_t, raw in self._guard(lambda: reader.messages(connections=conns, start=lo, stop=hi)):
+        for conn, log_t, raw in self._guard(lambda: reader.messages(connections=conns, start=lo, stop=hi),
+                                            f"reading {r.frame_id} at log time {r.color_t} ns"):
             is_color = conn.topic == self.layout.color
             if log_t != (r.color_t if is_color else r.depth_t) or len(raw) < 12:
                 continue

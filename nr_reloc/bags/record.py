@@ -104,7 +104,7 @@ class ResultRecorder:
     """
 
     def __init__(self, out: str | os.PathLike, *, overwrite: bool = False, image: bool = True, info: dict | None = None):
-        from rosbags.rosbag2 import StoragePlugin, Writer
+        from nr_reloc.bags.mcap_storage import bag_writer
 
         try:
             import rclpy.serialization  # noqa: F401  (messages are serialized with rclpy)
@@ -122,7 +122,7 @@ class ResultRecorder:
         try:
             ts = typestore()
             qos = [recorded_qos()]
-            self._writer = Writer(self._tmp_root / self.path.name, version=9, storage_plugin=StoragePlugin.MCAP)
+            self._writer = bag_writer(self._tmp_root / self.path.name)
             self._writer.open()
             self._conn = {
                 topic: self._writer.add_connection(topic, typ, typestore=ts, offered_qos_profiles=qos)

@@ -13,6 +13,7 @@ Library use::
 from __future__ import annotations
 
 import importlib
+import math
 import os
 import time
 from dataclasses import dataclass, field
@@ -52,10 +53,17 @@ class ReplayConfig:
     node_name: str = "nr_reloc_replay"
 
     def __post_init__(self) -> None:
-        if not self.rate > 0:
-            raise ValueError(f"rate must be > 0, got {self.rate}")
-        if self.start_offset_s < 0:
-            raise ValueError(f"start_offset_s must be >= 0, got {self.start_offset_s}")
+        if not (math.isfinite(self.rate) and self.rate > 0):
+            raise ValueError(f"rate must be > 0 and finite, got {self.rate}")
+        if not (math.isfinite(self.start_offset_s) and self.start_offset_s >= 0):
+            raise ValueError(f"start_offset_s must be >= 0 and finite, got {self.start_offset_s}")
+        if not (math.isfinite(self.wait_for_subscribers_s) and self.wait_for_subscribers_s >= 0):
+            raise ValueError(f"wait_for_subscribers_s must be >= 0 and finite, got {self.wait_for_subscribers_s}")
+        for src, dst in self.remap.items():
+            for name in (src, dst):
+                why = topic_name_problem(name)
+                if why:
+                    raise ValueError(f"remap {src} -> {dst}: {name!r} is not a valid topic name ({why})")
 
     @classmethod
     def from_dict(cls, data: dict[str, Any] | None) -> "ReplayConfig":
@@ -70,6 +78,19 @@ class ReplayStats:
     seconds: float
     max_late_s: float
     loops: int
+
+
+def topic_name_problem(name: str) -> str | None:
+    """Why ``name`` is not a valid ROS 2 topic name (rclpy's own check), or None."""
+    from rclpy.exceptions import InvalidTopicNameException
+    from rclpy.validate_full_topic_name import validate_full_topic_name
+    from rclpy.validate_topic_name import validate_topic_name
+
+    try:
+        (validate_full_topic_name if name.startswith("/") else validate_topic_name)(name)
+    except InvalidTopicNameException as e:
+        return str(e).splitlines()[0].replace("Invalid topic name: ", "")
+    return None
 
 
 def _message_class(msgtype: str):
@@ -172,10 +193,9 @@ class BagPlayer:
 
     def _guarded(self, stream):
         # Only errors raised while reading the bag become BagError; publishing errors propagate.
-        try:
-            yield from stream
-        except Exception as e:
-            raise BagError(f"bag {self.bag_dir} is truncated or corrupt: reading its messages failed: {e}") from None
+        from nr_reloc.bags.reader import checked_messages
+
+        return checked_messages(self.bag_dir, lambda: stream, "replaying")
 
     def _publish(self, reader, conns, pubs, node) -> ReplayStats:
         cfg = self.config

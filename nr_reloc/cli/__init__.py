@@ -11,9 +11,10 @@ import argparse
 import importlib
 import logging
 import pkgutil
+import signal
 import sys
 
-from nr_reloc.errors import NrRelocError
+from nr_reloc.errors import NrRelocError, UsageError
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -46,14 +47,32 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(args.threads)
+    # SIGTERM (a service manager, `timeout`, a container stop) unwinds like an exception, so every
+    # command's cleanup runs: partial outputs are removed, existing maps and bags stay as they were.
+    signal.signal(signal.SIGTERM, _terminate)
     try:
         return int(args.func(args) or 0)
+    except UsageError as e:
+        print(f"nr-reloc {args.command}: error: {e}", file=sys.stderr)
+        return 2
     except NrRelocError as e:
         print(f"nr-reloc {args.command}: error: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except Terminated:
+        print("terminated", file=sys.stderr)
+        return 143
+
+
+class Terminated(BaseException):
+    """Raised in the main thread by SIGTERM (a BaseException, so ``except Exception`` does not swallow it)."""
+
+
+def _terminate(signum, frame) -> None:
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # a second SIGTERM ends the process at once
+    raise Terminated()
 
 
 if __name__ == "__main__":

@@ -7,13 +7,17 @@ from pathlib import Path
 from typing import Any
 
 from nr_reloc.configtools import ConfigError
-from nr_reloc.errors import NrRelocError
+from nr_reloc.errors import NrRelocError, UsageError
 
 METHODS = ("nr", "baseline")
 
 
-def parse_frames(spec: str | None) -> list[int] | slice | None:
-    """``--frames``: ``"600:1000:10"`` (a slice of positions), ``"600,610,625"`` (a list) or ``"42"``."""
+def parse_frames(spec: str | None, option: str = "--frames") -> list[int] | slice | None:
+    """``--frames``: ``"600:1000:10"`` (a slice of positions), ``"600,610,625"`` (a list) or ``"42"``.
+
+    Raises:
+        UsageError: not of that form, or a zero step.
+    """
     if spec is None or spec == "":
         return None
     s = spec.strip()
@@ -23,17 +27,25 @@ def parse_frames(spec: str | None) -> list[int] | slice | None:
             if len(parts) > 3:
                 raise ValueError
             nums = [int(p) if p.strip() else None for p in parts] + [None] * (3 - len(parts))
-            return slice(*nums)
-        return [int(x) for x in s.split(",") if x.strip()]
+            sel = slice(*nums)
+        else:
+            sel = [int(x) for x in s.split(",") if x.strip()]
     except ValueError:
-        raise NrRelocError(f"--frames {spec!r}: expected START:STOP[:STEP] or a comma-separated list of frame positions") from None
+        raise UsageError(f"{option} {spec!r}: expected START:STOP[:STEP] or a comma-separated list of frame positions") from None
+    if isinstance(sel, slice) and sel.step == 0:
+        raise UsageError(f"{option} {spec!r}: the step must not be 0")
+    if isinstance(sel, list) and not sel:
+        raise UsageError(f"{option} {spec!r} names no frame position")
+    return sel
 
 
 def open_query(sequence: str | None, bag: str | None, frames: str | None):
     """The query FrameSequence: a dataset directory (any layout ``open_sequence`` reads) or a bag
     converted by ``nr-reloc convert``, restricted to the ``--frames`` positions."""
+    from nr_reloc.datasets import select_positions
+
     if (sequence is None) == (bag is None):
-        raise NrRelocError("give the query frames either as QUERY_SEQUENCE or with --bag BAG (exactly one)")
+        raise UsageError("give the query frames either as QUERY_SEQUENCE or with --bag BAG (exactly one)")
     sel = parse_frames(frames)
     if bag is not None:
         from nr_reloc.bags.reader import BagSequence
@@ -42,25 +54,15 @@ def open_query(sequence: str | None, bag: str | None, frames: str | None):
         seq = BagSequence(bag)
         if sel is None:
             return seq
-        idx = list(range(len(seq)))[sel] if isinstance(sel, slice) else sel
-        _check_positions(idx, len(seq), bag)
+        idx = select_positions(len(seq), sel, f"--frames {frames} of {bag}")
         return SubSequence(seq, idx, name=f"{seq.name}[{len(idx)}]")
     from nr_reloc.datasets import open_sequence
 
     full = open_sequence(sequence)
     if sel is None:
         return full
-    idx = list(range(len(full)))[sel] if isinstance(sel, slice) else sel
-    _check_positions(idx, len(full), sequence)
+    idx = select_positions(len(full), sel, f"--frames {frames} of {sequence}")
     return open_sequence(sequence, indices=idx)
-
-
-def _check_positions(idx: list[int], n: int, where: str) -> None:
-    bad = [i for i in idx if not 0 <= i < n]
-    if bad:
-        raise NrRelocError(f"--frames: position(s) {bad[:5]} outside {where} ({n} frames)")
-    if not idx:
-        raise NrRelocError(f"--frames selects no frame of {where}")
 
 
 def load_config(path: str | os.PathLike | None) -> tuple[Any, dict | None]:

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import math
 
 
 def _add_common(p: argparse.ArgumentParser, default_rate: str) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace an existing bag at OUT")
     p.add_argument("--frames", metavar="START:STOP[:STEP]", help="convert only this slice of the sequence (Python slice syntax)")
-    p.add_argument("--rate", type=float, default=None, help=f"stamp frames at this rate in Hz ({default_rate})")
+    p.add_argument("--rate", type=_rate, default=None, help=f"stamp frames at this rate in Hz ({default_rate})")
 
 
 def register(subparsers) -> None:
@@ -42,43 +43,52 @@ def register(subparsers) -> None:
     parser.set_defaults(func=run)
 
 
-def _indices(spec: str | None, n: int):
-    if not spec:
-        return None
-    from nr_reloc.errors import NrRelocError
+def _indices(spec: str | None, n: int, where: str):
+    from nr_reloc.cli._reloc_common import parse_frames
+    from nr_reloc.datasets import select_positions
 
+    sel = parse_frames(spec)
+    return None if sel is None else select_positions(n, sel, f"--frames {spec} of {where}")
+
+
+def _rate(text: str) -> float:
+    """argparse type of --rate: a finite rate above 0 Hz."""
     try:
-        parts = [int(x) if x else None for x in spec.split(":")]
-        if not 1 <= len(parts) <= 3:
-            raise ValueError
+        v = float(text)
     except ValueError:
-        raise NrRelocError(f"--frames must look like START:STOP[:STEP], got {spec!r}") from None
-    return list(range(n))[slice(*parts)] if len(parts) > 1 else [parts[0]]
+        raise argparse.ArgumentTypeError(f"expected a number of Hz, got {text!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"must be a finite rate above 0 Hz, got {text}")
+    return v
 
 
 def run(args) -> int:
     from nr_reloc.bags import convert as conv
+    from nr_reloc.errors import UsageError
     from nr_reloc.datasets.rio10 import Rio10Dataset
     from nr_reloc.datasets.seven_scenes import SevenScenesSequence
     from nr_reloc.datasets.tum import TumSequence
 
     if args.layout == "rio10":
         seq = Rio10Dataset(args.root).sequence(args.sequence, depth=args.depth)
-        seq._select(_indices(args.frames, len(seq)))
-        rate = args.rate or conv.DEFAULT_RATE_HZ
+        seq._select(_indices(args.frames, len(seq), args.root))
+        rate = args.rate if args.rate is not None else conv.DEFAULT_RATE_HZ
         source = {"layout": "rio10", "root": args.root, "sequence": args.sequence, "depth": seq.depth_kind}
     elif args.layout == "7scenes":
         seq = SevenScenesSequence(args.root)
-        seq._select(_indices(args.frames, len(seq)))
-        rate = args.rate or conv.DEFAULT_RATE_HZ
+        seq._select(_indices(args.frames, len(seq), args.root))
+        rate = args.rate if args.rate is not None else conv.DEFAULT_RATE_HZ
         source = {"layout": "7scenes", "root": args.root}
     else:
         seq = TumSequence(args.root, intrinsics=args.intrinsics, max_dt=args.max_dt)
-        seq._select(_indices(args.frames, len(seq)))
+        seq._select(_indices(args.frames, len(seq), args.root))
         rate = args.rate
         source = {"layout": "tum", "root": args.root}
     if args.frames:
         source["frames"] = args.frames
+    why = conv.rate_problem(rate, len(seq))
+    if why:
+        raise UsageError(f"--rate: {why}")
     stats = conv.write_bag(seq, args.out, rate=rate, overwrite=args.overwrite, source=source)
     print(
         f"wrote {stats.path}: {stats.frames} frames ({stats.poses} with ground truth), "

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import time
 from pathlib import Path
 
 from nr_reloc.errors import NrRelocError
+from nr_reloc.fsutil import staged_directory
 
 
 def register(subparsers) -> None:
@@ -40,12 +40,13 @@ def run(args: argparse.Namespace) -> int:
 
     out = Path(args.map_dir)
     partial = bool(args.stages) or args.resume
-    if out.exists() and any(out.iterdir()) and not partial:
+    replace = out.exists() and (not out.is_dir() or any(out.iterdir())) and not partial
+    if replace:
         if not args.overwrite:
             raise NrRelocError(f"{out} exists and is not empty: pass --overwrite to replace it, or --stages/--resume to update it")
         if not (out / "manifest.json").exists():
             raise NrRelocError(f"{out} is not an nr_reloc map directory; refusing to delete it")
-        shutil.rmtree(out)
+    # Everything that can be checked is checked before any work: the config and the sequence.
     config = MapBuildConfig.from_yaml(args.config) if args.config else MapBuildConfig()
     if args.preset:
         config.preset = args.preset
@@ -53,10 +54,19 @@ def run(args: argparse.Namespace) -> int:
         config.training["outlier_labels"] = False
     if args.device:
         config.training["device"] = args.device
+    config.validate()
     frames = open_sequence(args.sequence)
+    if len(frames) == 0:
+        raise NrRelocError(f"the mapping sequence {args.sequence} selects no frame")
     t = time.perf_counter()
-    report = build_map(frames, out, config, stages=tuple(args.stages or STAGES),
-                       resume=args.resume, progress=not args.no_progress)
+    stages = tuple(args.stages or STAGES)
+    if partial:
+        report = build_map(frames, out, config, stages=stages, resume=args.resume, progress=not args.no_progress)
+    else:
+        # A full build goes to a hidden sibling and replaces the output only once complete, so a
+        # failure (or a signal) midway leaves an existing map as it was.
+        with staged_directory(out) as tmp:
+            report = build_map(frames, tmp, config, stages=stages, progress=not args.no_progress)
     summary = {"map_dir": str(out), "seconds_total": round(time.perf_counter() - t, 1),
                "seconds": {k: round(v, 1) for k, v in report.seconds.items()}, "scene_points": report.scene_points,
                "tree_nodes": report.tree_nodes, "leaves_with_modes": report.leaves_with_modes, "modes": report.modes}

@@ -12,6 +12,7 @@ import time
 
 import numpy as np
 
+from nr_reloc.errors import UsageError
 from nr_reloc.mapdir import MapDirectory, MapError
 
 log = logging.getLogger("nr_reloc.train")
@@ -26,8 +27,13 @@ def register(subparsers) -> None:
     )
     p.add_argument("map_dir", help="map directory (with a scene section, or give --sequence)")
     p.add_argument("--sequence", help="mapping sequence PATH[:start:stop:step] (default: the one the scene section records)")
-    p.add_argument("--preset", choices=["cpu", "paper"], default="cpu", help="network sizes (default: cpu)")
-    p.add_argument("--resume", action="store_true", help="continue from the checkpoints in the map")
+    p.add_argument("--preset", choices=["cpu", "paper"], default=None,
+                   help="network sizes (default: cpu; with --resume the one the checkpoints record)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from the checkpoints in the map, with the training settings and schedule they record")
+    p.add_argument("--change-schedule", action="store_true",
+                   help="with --resume: continue with the schedule given by --epochs / --steps-per-epoch although "
+                   "the checkpoints record another one")
     p.add_argument("--epochs", type=int, nargs="+", help="epochs per level (one value, or one per level)")
     p.add_argument("--steps-per-epoch", type=int, help="optimisation steps per epoch")
     p.add_argument("--frame-step", type=int, help="use every N-th mapping frame")
@@ -37,7 +43,7 @@ def register(subparsers) -> None:
     p.add_argument("--rebuild-tree", action="store_true", help="rebuild the partition even if the map has one")
     p.add_argument("--no-outlier-labels", action="store_true", help="train without the outlier class (ablation)")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto", help="default: GPU if present")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--seed", type=int, default=None, help="random seed (default 0; with --resume the recorded one)")
     p.set_defaults(func=run)
 
 
@@ -82,27 +88,77 @@ def scene_points(md: MapDirectory, frames, stride: int = 8, frame_step: int = 10
     return np.concatenate(pts)
 
 
-def run(args: argparse.Namespace) -> int:
-    import torch
+def open_map(path: str, sequence: str | None) -> MapDirectory:
+    """The map to train: an existing map directory, or (only with ``--sequence``) a new one at a path
+    that does not exist yet. A folder that is not a map is never written into.
 
-    from nr_reloc.partition import SpacePartitionTree, TreeConfig
-    from nr_reloc.routing import preset
-    from nr_reloc.training import DEFAULT_TRAINING, TrainingConfig, train_tree
+    Raises:
+        MapError: otherwise, before anything is created.
+    """
+    from pathlib import Path
 
-    md = MapDirectory(args.map_dir, create=True)
-    frames = mapping_frames(md, args.sequence)
-    if len(frames) == 0:
-        raise MapError("the mapping sequence is empty")
-    tcfg = dict(DEFAULT_TRAINING[args.preset])
-    tcfg.update(seed=args.seed, device=args.device, outlier_labels=not args.no_outlier_labels)
+    p = Path(path)
+    if p.exists():
+        if not p.is_dir() or not (p / "manifest.json").is_file():
+            raise MapError(f"{p} is not an nr_reloc map directory (no manifest.json); refusing to write into it")
+        return MapDirectory(p)
+    if not sequence:
+        raise MapError(f"map directory {p} does not exist: build it with 'nr-reloc map', or give the mapping "
+                       "frames with --sequence to start a new map there")
+    if not p.parent.is_dir():
+        raise MapError(f"cannot create the map {p}: {p.parent} does not exist")
+    return MapDirectory(p, create=True)
+
+
+def training_settings(args: argparse.Namespace, md: MapDirectory):
+    """(TrainingConfig dict, preset name, RoutingNetworkConfig): the recorded ones on ``--resume`` (with the
+    options given on the command line on top), else the preset's defaults with the options."""
+    from nr_reloc.routing import RoutingNetworkConfig, preset
+    from nr_reloc.training import DEFAULT_TRAINING, recorded_training
+
+    recorded = recorded_training(md) if args.resume and md.has_section("tree") else None
+    if recorded is not None:
+        tcfg, preset_name, net = recorded
+        net_config = RoutingNetworkConfig.from_dict(net) if not args.preset else preset(args.preset)
+        preset_name = args.preset or preset_name
+    else:
+        preset_name = args.preset or "cpu"
+        net_config = preset(preset_name)
+        tcfg = dict(DEFAULT_TRAINING[preset_name])
+        tcfg["seed"] = 0
+    tcfg["device"] = args.device
+    if args.seed is not None:
+        tcfg["seed"] = args.seed
+    if args.no_outlier_labels:
+        tcfg["outlier_labels"] = False
     if args.epochs:
         tcfg["epochs"] = args.epochs[0] if len(args.epochs) == 1 else list(args.epochs)
     if args.steps_per_epoch:
         tcfg["steps_per_epoch"] = args.steps_per_epoch
     if args.frame_step:
         tcfg["frame_step"] = args.frame_step
+    return tcfg, preset_name, net_config
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from nr_reloc.partition import SpacePartitionTree, TreeConfig
+    from nr_reloc.training import TrainingConfig, train_tree
+
+    if args.change_schedule and not args.resume:
+        raise UsageError("--change-schedule only applies with --resume")
+    if args.sequence:
+        from nr_reloc.datasets import open_sequence
+
+        open_sequence(args.sequence)  # a bad sequence is refused before the map is created
+    md = open_map(args.map_dir, args.sequence)
+    frames = mapping_frames(md, args.sequence)
+    if len(frames) == 0:
+        raise MapError("the mapping sequence is empty")
+    tcfg, preset_name, net_config = training_settings(args, md)
     config = TrainingConfig.from_dict(tcfg)
-    torch.manual_seed(args.seed)
+    torch.manual_seed(config.seed)
 
     import os
 
@@ -112,7 +168,7 @@ def run(args: argparse.Namespace) -> int:
     if md.has_section("tree") and not args.rebuild_tree and not tree_opts:
         tree = SpacePartitionTree.load(md)
     else:
-        if args.preset == "paper":
+        if preset_name == "paper":
             tree_opts.setdefault("levels", 5)  # the paper's 5-level 16-way tree
         if args.resume and md.has_section("routing"):
             raise MapError("--resume with a new partition would mix trees: drop --resume or --rebuild-tree")
@@ -121,8 +177,8 @@ def run(args: argparse.Namespace) -> int:
             tree.save(md)
     log.info("partition: %s", tree.summary())
     t0 = time.perf_counter()
-    results = train_tree(frames, tree, md, preset(args.preset), config, preset_name=args.preset,
-                         resume=args.resume, progress=rank == 0)
+    results = train_tree(frames, tree, md, net_config, config, preset_name=preset_name,
+                         resume=args.resume, progress=rank == 0, change_schedule=args.change_schedule)
     if rank == 0:
         for r in results:
             state = "already trained" if r.skipped else f"loss {r.final_loss:.3f}, training accuracy {r.final_accuracy:.3f}"

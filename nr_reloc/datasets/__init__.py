@@ -17,9 +17,10 @@ import re
 from pathlib import Path
 from typing import Sequence
 
-from nr_reloc.datasets.frame import DatasetError, Frame, FrameSequence, SubSequence
+from nr_reloc.datasets.frame import DatasetError, Frame, FrameSelectionError, FrameSequence, SubSequence
 
-__all__ = ["DatasetError", "Frame", "FrameSequence", "SubSequence", "detect_layout", "open_sequence", "parse_sliced_path"]
+__all__ = ["DatasetError", "Frame", "FrameSelectionError", "FrameSequence", "SubSequence", "detect_layout", "open_sequence",
+           "parse_sliced_path", "select_positions"]
 
 _SLICE_RE = re.compile(r"^(?P<path>.*?):(?P<start>-?\d*)(?::(?P<stop>-?\d*))?(?::(?P<step>-?\d*))?$")
 
@@ -40,6 +41,32 @@ def parse_sliced_path(spec: str | os.PathLike) -> tuple[Path, slice | None]:
         return int(x) if x not in (None, "") else None
 
     return Path(m.group("path")), slice(num(m.group("start")), num(m.group("stop")), num(m.group("step")))
+
+
+def select_positions(n: int, selection: slice | Sequence[int] | None, where: str) -> list[int]:
+    """Positions ``0 <= i < n`` picked by a slice (Python semantics: a stop past the end is clipped) or a
+    list of positions (negative ones count from the end).
+
+    Raises:
+        FrameSelectionError: a zero step, a position outside the sequence, or a selection of no frame
+            (e.g. ``5000:6000`` of 1000 frames), naming ``where`` and the sequence length.
+    """
+    if selection is None:
+        return list(range(n))
+    if isinstance(selection, slice):
+        if selection.step == 0:
+            raise FrameSelectionError(f"{where}: the frame step must not be 0")
+        picked = list(range(n))[selection]
+        if not picked:
+            raise FrameSelectionError(f"{where} selects no frame: the sequence has {n} frames (positions 0-{n - 1})")
+        return picked
+    bad = [int(i) for i in selection if not -n <= int(i) < n]
+    if bad:
+        raise FrameSelectionError(f"{where}: position(s) {bad[:5]} outside the sequence ({n} frames, positions 0-{n - 1})")
+    picked = [int(i) % n for i in selection]
+    if not picked:
+        raise FrameSelectionError(f"{where} selects no frame")
+    return picked
 
 
 def detect_layout(path: str | os.PathLike) -> str:
@@ -96,11 +123,9 @@ def open_sequence(path: str | os.PathLike, indices: Sequence[int] | None = None,
     if sl is None and indices is None:
         return cls(p, **kw)
     full = cls(p, **kw)
-    picked = list(range(len(full)))
-    if sl is not None:
-        picked = picked[sl]
+    picked = select_positions(len(full), sl, os.fspath(path)) if sl is not None else list(range(len(full)))
     if indices is not None:
-        picked = [picked[int(i)] for i in indices]
+        picked = [picked[i] for i in select_positions(len(picked), list(indices), f"{os.fspath(path)} (positions)")]
     if hasattr(full, "_select"):
         full._select(picked)
         return full

@@ -8,11 +8,15 @@ from typing import Iterator, Protocol, Sequence as _Seq
 import numpy as np
 
 from nr_reloc.camera import Intrinsics
-from nr_reloc.errors import NrRelocError
+from nr_reloc.errors import NrRelocError, UsageError
 
 
 class DatasetError(NrRelocError, ValueError):
     """Bad input data; the message names the file and what is wrong with it."""
+
+
+class FrameSelectionError(DatasetError, UsageError):
+    """A frame selection (``PATH:start:stop:step``, ``--frames``) that selects nothing or lies outside the sequence."""
 
 
 @dataclass
