@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import pkgutil
 import signal
 import sys
@@ -62,8 +63,14 @@ def main(argv: list[str] | None = None) -> int:
         print("interrupted", file=sys.stderr)
         return 130
     except Terminated:
+        # The command's own cleanup has run while the exception unwound. Leave now: tearing down the
+        # interpreter with DDS participants and torch loaded takes over a second, and whoever sent
+        # SIGTERM (a service manager, a launch file) expects the process gone at once.
         print("terminated", file=sys.stderr)
-        return 143
+        logging.shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(143)
 
 
 class Terminated(BaseException):

@@ -13,6 +13,9 @@ frame's stamp: ``/nr_reloc/pose`` (PoseWithCovarianceStamped in ``map``, accepte
 from __future__ import annotations
 
 import logging
+from pathlib import Path
+
+from nr_reloc.errors import NrRelocError
 
 log = logging.getLogger("nr_reloc.eval")
 
@@ -43,17 +46,28 @@ def register(subparsers) -> None:
         "only), /nr_reloc/ground_truth (PoseStamped, where known), /nr_reloc/inliers and /nr_reloc/outliers "
         "(PointCloud2 xyz + rgb moved into map with the accepted pose) and /camera/color/image_raw (rgb8)",
     )
-    p.add_argument("--overwrite", action="store_true", help="replace an existing --record bag")
+    p.add_argument("--overwrite", action="store_true",
+                   help="write the report into a non-empty --out folder and replace an existing --record bag")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
+
+
+def check_report_dir(out: Path, overwrite: bool) -> None:
+    """Refuse an ``--out`` that cannot take the report, before any frame is relocalized: a file, or a
+    non-empty folder without ``--overwrite``."""
+    if out.exists() and not out.is_dir():
+        raise NrRelocError(f"--out {out} exists already and is not a directory")
+    if out.is_dir() and any(out.iterdir()) and not overwrite:
+        raise NrRelocError(f"--out {out} exists already and is not empty: pass --overwrite to write the report into it")
 
 
 def run(args) -> int:
     from nr_reloc.cli._reloc_common import build_method, open_query, resolve_device
     from nr_reloc.evaluation import evaluate, print_summary
 
-    frames = open_query(args.query_sequence, args.bag, args.frames)
     out = args.out or f"reports/eval_{args.method}"
+    check_report_dir(Path(out), args.overwrite)
+    frames = open_query(args.query_sequence, args.bag, args.frames)
     recorder = None
     if args.record:
         from nr_reloc.bags.record import ResultRecorder

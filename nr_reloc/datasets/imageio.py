@@ -22,11 +22,27 @@ def _require_file(path: Path, what: str) -> None:
         raise DatasetError(f"{what} file {path} is missing")
 
 
+_JPEG_SOI, _JPEG_EOI = b"\xff\xd8", b"\xff\xd9"
+
+
+def _read_image(path: Path, flags: int, what: str) -> np.ndarray | None:
+    """Decode ``path`` with OpenCV; a JPEG that does not end in its end-of-image marker is refused.
+
+    libjpeg decodes a truncated JPEG as far as it goes, fills the rest with grey and only prints
+    "Premature end of JPEG file": the frame would be relocalized with made-up pixels. (Truncated PNGs
+    already fail to decode.) Zero padding after the marker, which some cameras write, is accepted.
+    """
+    data = path.read_bytes()
+    if data[:2] == _JPEG_SOI and not data.rstrip(b"\x00").endswith(_JPEG_EOI):
+        raise DatasetError(f"{what} {path} is truncated: the JPEG data ends before its end-of-image marker")
+    return cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+
+
 def read_color(path: str | os.PathLike) -> np.ndarray:
     """Read a colour image file as (H, W, 3) uint8 RGB (grey images are expanded to 3 channels)."""
     path = Path(path)
     _require_file(path, "colour image")
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    img = _read_image(path, cv2.IMREAD_COLOR, "colour image")
     if img is None:
         raise DatasetError(f"colour image {path} could not be decoded (corrupt or not an image)")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
@@ -36,7 +52,7 @@ def read_depth_raw(path: str | os.PathLike) -> np.ndarray:
     """Read a single-channel 16-bit depth PNG as (H, W) uint16 raw sensor units."""
     path = Path(path)
     _require_file(path, "depth image")
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    img = _read_image(path, cv2.IMREAD_UNCHANGED, "depth image")
     if img is None:
         raise DatasetError(f"depth image {path} could not be decoded (corrupt or not an image)")
     if img.ndim != 2:
