@@ -72,6 +72,14 @@ def config_to_dict(config: Any) -> dict[str, Any]:
     return conv(dataclasses.asdict(config))
 
 
+def yaml_error_line(e: Exception) -> str:
+    """A YAML parser error as one line ("line 3, column 7: expected ',' or ']'"), not PyYAML's multi-line text."""
+    mark = getattr(e, "problem_mark", None)
+    problem = getattr(e, "problem", None) or str(e).splitlines()[0]
+    where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
+    return f"{where}{problem}"
+
+
 def config_from_yaml(cls: type[T], path, what: str = "config") -> T:
     """Build dataclass ``cls`` from a YAML file (see :func:`config_from_dict`).
 
@@ -88,5 +96,5 @@ def config_from_yaml(cls: type[T], path, what: str = "config") -> T:
     try:
         data = yaml.safe_load(p.read_text())
     except yaml.YAMLError as e:
-        raise ConfigError(f"{what} {p} is not valid YAML: {e}") from None
+        raise ConfigError(f"{what} {p} is not valid YAML: {yaml_error_line(e)}") from None
     return config_from_dict(cls, data or {}, str(p))

@@ -84,7 +84,9 @@ def load_config(path: str | os.PathLike | None) -> tuple[Any, dict | None]:
     try:
         data = yaml.safe_load(p.read_text()) or {}
     except yaml.YAMLError as e:
-        raise ConfigError(f"{p} is not valid YAML: {e}") from None
+        from nr_reloc.configtools import yaml_error_line
+
+        raise ConfigError(f"{p} is not valid YAML: {yaml_error_line(e)}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{p}: expected a mapping of configuration keys at the top level")
     baseline = data.pop("baseline", None)

@@ -1,0 +1,309 @@
+"""Node faults and the soak for bench/bench_faults.py: the installed ``reloc_node`` is started on the
+benchmark's tiny map and probed like a DDS peer would (service requests, frames of every wrong kind).
+
+Each case returns ``(observed, verdict)``; verdicts are those of bench_faults.py.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from node_helpers.ros_procs import HELPERS, RosProbe, Spawned, new_domain_id, node_command, ros_env
+
+ROOT = Path(__file__).resolve().parents[1]
+PARAMS = ROOT / "config" / "reloc_node.yaml"
+
+
+def start_node(work: Path, map_dir: Path, mode: str = "on_demand", extra: list[str] = (), tag: str = "node"):
+    """(node process, probe) with the node up and subscribed, or raises with the node's log."""
+    domain = new_domain_id()
+    env = ros_env(domain)
+    node = Spawned(node_command(PARAMS, ["-p", f"map_dir:={map_dir}", "-p", f"mode:={mode}", *extra]), env,
+                   work / f"{tag}.log")
+    probe = RosProbe(domain)
+    if not probe.wait_for_node(120):
+        out = node.output()
+        probe.close()
+        node.stop(timeout=10)
+        raise RuntimeError(f"node did not come up:\n{out[-2000:]}")
+    return node, probe, env
+
+
+def stream(env, work: Path, spec: str, rate: float, duration: float, tag: str) -> Spawned:
+    cmd = ["python", str(HELPERS / "stream_frames.py"), "--scene", "sequence", "--sequence", spec,
+           "--rate", str(rate), "--duration", str(duration), "--best-effort"]
+    import sys
+
+    cmd[0] = sys.executable
+    return Spawned(cmd, env, work / f"{tag}.log")
+
+
+def request(probe, timeout_s: float, attempts: int = 1):
+    req = probe.Relocalize.Request()
+    req.timeout_s, req.max_attempts = float(timeout_s), int(attempts)
+    return req
+
+
+def publish_frame(probe, color: np.ndarray, depth: np.ndarray, fx: float = 100.0, color_encoding: str = "rgb8"):
+    from nr_reloc.camera import Intrinsics
+    from nr_reloc.node import conversions as conv
+
+    h, w = depth.shape
+    stamp = probe.node.get_clock().now().to_msg()
+    k = Intrinsics(fx, fx, (w - 1) / 2, (h - 1) / 2, w, h)
+    info = conv.camera_info_from_intrinsics(k, stamp, "cam")
+    if color_encoding == "rgb8":
+        c = conv.color_to_image(color, "rgb8", frame_id="cam")
+    else:  # an encoding the node does not take, with a plausible payload
+        c = conv.color_to_image(color, "rgb8", frame_id="cam")
+        c.encoding = color_encoding
+    d = conv.depth_to_image(depth, "32FC1", frame_id="cam")
+    c.header.stamp = d.header.stamp = stamp
+    probe.info_pub.publish(info)
+    probe.color_pub.publish(c)
+    probe.depth_pub.publish(d)
+
+
+def rejected(probe) -> dict[str, int]:
+    st = probe.latest_status()
+    return {} if st is None else dict(zip(st.reject_reasons, (int(c) for c in st.reject_counts)))
+
+
+def alive_and_answering(node, probe) -> bool:
+    if not node.running():
+        return False
+    return probe.call(probe.relocalize, request(probe, 1.0), 15) is not None
+
+
+# ---------------------------------------------------------------------- cases on one running node
+def node_cases(work: Path, map_dir: Path, spec: str) -> list[tuple[str, str, str, str, str]]:
+    """(name, category, expected, observed, verdict) of the cases run against one on-demand node."""
+    out = []
+    try:
+        node, probe, env = start_node(work, map_dir, tag="node_faults")
+    except RuntimeError as e:
+        return [("node_start_tiny_map", "node", "the node starts on a good map", str(e).splitlines()[0], "crash")]
+
+    def add(name, expected, fn):
+        t0 = time.monotonic()
+        try:
+            observed, verdict = fn()
+        except Exception as e:  # a case that breaks the harness is reported, not fatal
+            observed, verdict = f"harness error {type(e).__name__}: {e}", "crash"
+        if not node.running():
+            verdict = "crash"
+            observed += f"; the node exited ({node.proc.returncode}): {node.output().strip().splitlines()[-1:]}"
+        out.append((name, "node", expected, f"{observed} ({time.monotonic() - t0:.1f} s)", verdict))
+
+    def huge_timeout():
+        resp = probe.call(probe.relocalize, request(probe, 1e12), 30)
+        if resp is None:
+            return "no answer within 30 s", "hang"
+        answered = alive_and_answering(node, probe)
+        ok = (not resp.success) and answered
+        return f"success={resp.success} message={resp.message!r}; node answers after: {answered}", "ok" if ok else "crash"
+
+    add("node_relocalize_timeout_1e12", "answered success=false with the reason; the node keeps running", huge_timeout)
+
+    def bad_attempts():
+        req = request(probe, 1.0, 0)
+        req.max_attempts = 2**32 - 1
+        resp = probe.call(probe.relocalize, req, 30)
+        if resp is None:
+            return "no answer within 30 s", "hang"
+        return f"success={resp.success} message={resp.message!r}", "ok" if alive_and_answering(node, probe) else "crash"
+
+    add("node_relocalize_attempts_max_uint32", "answered within its timeout; the node keeps running", bad_attempts)
+
+    def bad_prior():
+        req = request(probe, 2.0)
+        req.use_prior = True
+        req.prior.pose.pose.orientation.w = float("nan")
+        resp = probe.call(probe.relocalize, req, 30)
+        if resp is None:
+            return "no answer within 30 s", "hang"
+        ok = not resp.success and alive_and_answering(node, probe)
+        return f"success={resp.success} message={resp.message!r}", "ok" if ok else "silent_wrong"
+
+    add("node_relocalize_nan_prior", "answered success=false naming the prior", bad_prior)
+
+    def no_frames():
+        t = time.monotonic()
+        resp = probe.call(probe.relocalize, request(probe, 1.0), 20)
+        if resp is None:
+            return "no answer", "hang"
+        dt = time.monotonic() - t
+        return f"success={resp.success} message={resp.message!r} after {dt:.1f} s", "ok" if not resp.success and dt < 10 else "silent_wrong"
+
+    add("node_relocalize_without_frames", "answered success=false within about its timeout", no_frames)
+
+    def frame_case(color, depth, needles, **kw):
+        def run():
+            before = sum(rejected(probe).values())
+            for _ in range(3):
+                publish_frame(probe, color, depth, **kw)
+                time.sleep(0.3)
+            probe.wait_until(lambda: probe.statuses and sum(dict(zip(probe.statuses[-1].reject_reasons,
+                                                                  probe.statuses[-1].reject_counts)).values()) > before, 10)
+            resp = probe.call(probe.relocalize, request(probe, 3.0), 30)
+            rej = rejected(probe)
+            msg = "" if resp is None else resp.message
+            text = (msg + " " + " ".join(rej)).lower()
+            named = any(n in text for n in needles)
+            observed = f"answer={None if resp is None else (resp.success, msg)!r}; rejected={rej}"
+            if resp is None:
+                return observed, "hang"
+            if "solver error" in text or not named:
+                return observed, "silent_wrong"
+            return observed, "ok"
+        return run
+
+    rng = np.random.default_rng(0)
+    add("node_frame_nan_depth", "rejected with its own reason; node keeps running",
+        frame_case(rng.integers(0, 255, (72, 96, 3), dtype=np.uint8), np.full((72, 96), np.nan, np.float32),
+                   ("depth", "nan", "invalid")))
+    add("node_frame_unsupported_encoding", "rejected with its own reason",
+        frame_case(rng.integers(0, 255, (72, 96, 3), dtype=np.uint8), np.ones((72, 96), np.float32),
+                   ("encoding",), color_encoding="yuv422"))
+    add("node_frame_2x2", "rejected as too small (not a solver error)",
+        frame_case(np.zeros((2, 2, 3), np.uint8), np.ones((2, 2), np.float32), ("small", "tiny", "pixels", "size")))
+
+    def huge_frame():
+        import psutil
+
+        rss0 = psutil.Process(node.pid).memory_info().rss / 2**20
+        obs, verdict = frame_case(np.zeros((3000, 4000, 3), np.uint8), np.ones((3000, 4000), np.float32),
+                                  ("large", "pixels", "size", "max_pixels"))()
+        rss1 = psutil.Process(node.pid).memory_info().rss / 2**20
+        obs += f"; RSS {rss0:.0f} -> {rss1:.0f} MB"
+        if verdict == "ok" and rss1 - rss0 > 300:
+            verdict = "silent_wrong"
+        return obs, verdict
+
+    add("node_frame_4000x3000", "rejected by max_pixels with its own reason; RSS stays bounded", huge_frame)
+
+    def concurrent_calls():
+        st = stream(env, work, spec, 10.0, 60.0, "stream_concurrent")
+        try:
+            probe.wait_until(lambda: probe.statuses and probe.statuses[-1].frames_received > 5, 30)
+            answers = [None] * 10
+
+            def call(i):
+                answers[i] = probe.call(probe.relocalize, request(probe, 8.0, 1), 25)
+
+            threads = [threading.Thread(target=call, args=(i,)) for i in range(10)]
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join(40)
+            got = [a for a in answers if a is not None]
+            starved = [a for a in got if "no usable frame" in a.message]
+            obs = f"{len(got)}/10 answered, {len(starved)} 'no usable frame arrived'"
+            if len(got) < 10:
+                return obs, "hang"
+            return obs, "ok" if not starved else "silent_wrong"
+        finally:
+            st.stop(timeout=5)
+
+    add("node_ten_concurrent_calls_while_streaming", "all 10 answered from the stream, none starved of frames",
+        concurrent_calls)
+
+    probe.close()
+    rc = node.stop(timeout=20)
+    out.append(("node_sigint_shutdown", "node", "SIGINT: clean exit 0", f"exit {rc}", "ok" if rc == 0 else "crash"))
+    return out
+
+
+def node_start_case(work: Path, map_dir: Path, extra: list[str], needle: str, tag: str, timeout: float = 90):
+    """(observed, verdict) of a node that must refuse to start: exit 1 with one line naming ``needle``."""
+    env = ros_env(new_domain_id())
+    node = Spawned(node_command(PARAMS, ["-p", f"map_dir:={map_dir}", *extra]), env, work / f"{tag}.log")
+    rc = node.wait(timeout)
+    if rc is None:
+        node.stop(timeout=10)
+        return f"still running after {timeout:.0f} s", "silent_wrong"
+    out = node.output()
+    node.stop(timeout=5)
+    lines = [ln for ln in out.strip().splitlines() if ln.strip()]
+    last = lines[-1] if lines else ""
+    obs = f"exit {rc}: {last[:240]}"
+    if "Traceback" in out:
+        return obs, "crash"
+    if rc == 1 and needle in out:
+        return obs, "ok"
+    return obs, "silent_wrong" if rc == 0 else "crash"
+
+
+# ---------------------------------------------------------------------- soak
+def soak(work: Path, map_dir: Path, spec: str, seconds: float, callers: int = 10, every_s: float = 30.0,
+         call_timeout_s: float = 5.0) -> dict:
+    """Continuous mode at 30 Hz for ``seconds`` with ``callers`` concurrent ~/relocalize calls every ``every_s``.
+
+    Returns the figures: calls answered within their timeout, RSS at the start and end of the run
+    (after a warm-up of a tenth of the run, at least 10 s) and its growth, per-frame latency (status
+    ``latency_ms``) per minute and its trend.
+    """
+    import psutil
+
+    node, probe, env = start_node(work, map_dir, mode="continuous", tag="soak_node")
+    st = stream(env, work, spec, 30.0, seconds + 30, "soak_stream")
+    proc = psutil.Process(node.pid)
+    rss, lat, calls = [], [], []
+    t0 = time.monotonic()
+    next_calls = t0 + min(every_s, seconds / 2)
+    try:
+        while time.monotonic() - t0 < seconds and node.running():
+            now = time.monotonic() - t0
+            rss.append((now, proc.memory_info().rss / 2**20))
+            s = probe.latest_status()
+            if s is not None and s.latency_ms > 0:
+                lat.append((now, float(s.latency_ms)))
+            if time.monotonic() >= next_calls:
+                answers = [None] * callers
+
+                def call(i):
+                    t = time.monotonic()
+                    r = probe.call(probe.relocalize, request(probe, call_timeout_s, 1), call_timeout_s + 2.0)
+                    answers[i] = (r, time.monotonic() - t)
+
+                threads = [threading.Thread(target=call, args=(i,)) for i in range(callers)]
+                for t in threads:
+                    t.start()
+                for t in threads:
+                    t.join(call_timeout_s + 10)
+                calls += [{"t_s": round(now, 1), "answered": a is not None and a[0] is not None,
+                           "seconds": None if a is None else round(a[1], 2),
+                           "success": None if a is None or a[0] is None else bool(a[0].success)} for a in answers]
+                next_calls += every_s
+            time.sleep(1.0)
+        died = not node.running()
+    finally:
+        st.stop(timeout=5)
+        probe.close()
+        node.stop(timeout=20)
+    warm = max(10.0, 0.1 * seconds)
+    r = np.array([v for t, v in rss if t >= warm]) if rss else np.zeros(0)
+    rss_start = float(np.median(r[: max(1, len(r) // 10)])) if len(r) else float("nan")
+    rss_end = float(np.median(r[-max(1, len(r) // 10):])) if len(r) else float("nan")
+    la = np.array(lat) if lat else np.zeros((0, 2))
+    per_min = [round(float(np.median(la[(la[:, 0] >= m * 60) & (la[:, 0] < (m + 1) * 60), 1])), 1)
+               for m in range(int(np.ceil(seconds / 60))) if np.any((la[:, 0] >= m * 60) & (la[:, 0] < (m + 1) * 60))]
+    slope = float(np.polyfit(la[:, 0] / 60.0, la[:, 1], 1)[0]) if len(la) > 10 else float("nan")
+    answered = sum(c["answered"] for c in calls)
+    first_q = float(np.median(la[la[:, 0] < max(warm, seconds / 4), 1])) if len(la) else float("nan")
+    last_q = float(np.median(la[la[:, 0] >= 3 * seconds / 4, 1])) if len(la) else float("nan")
+    growth = (rss_end - rss_start) / rss_start * 100 if rss_start == rss_start and rss_start > 0 else float("nan")
+    ok = (not died and answered == len(calls) and len(calls) > 0 and growth <= 5.0
+          and (last_q != last_q or first_q != first_q or last_q <= 1.2 * first_q + 5.0))
+    return {
+        "seconds": seconds, "rate_hz": 30.0, "callers": callers, "calls_every_s": every_s,
+        "call_timeout_s": call_timeout_s, "calls": len(calls), "calls_answered_within_timeout": answered,
+        "node_died": died, "rss_mb_start": round(rss_start, 1), "rss_mb_end": round(rss_end, 1),
+        "rss_growth_percent": round(growth, 2), "latency_ms_median_per_minute": per_min,
+        "latency_ms_first_quarter": round(first_q, 1), "latency_ms_last_quarter": round(last_q, 1),
+        "latency_trend_ms_per_minute": round(slope, 2), "ok": bool(ok), "call_log": calls,
+    }
