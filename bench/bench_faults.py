@@ -399,7 +399,7 @@ def run_matrix(mx: Matrix, p: dict[str, Path], work: Path) -> None:
     signal_cases(mx, p, work)
 
     # node
-    if any(mx.wanted(n) for n in ("node_",)):
+    if mx.only is None or "node" in mx.only:
         for row in fault_node.node_cases(work, good, SPEC):
             if mx.wanted(row[0]):
                 mx.add(*row)

@@ -83,12 +83,25 @@ def alive_and_answering(node, probe) -> bool:
 def node_cases(work: Path, map_dir: Path, spec: str) -> list[tuple[str, str, str, str, str]]:
     """(name, category, expected, observed, verdict) of the cases run against one on-demand node."""
     out = []
+    # One node serves the cases; one that kills it is recorded as a crash and the next case gets a new node.
+    state = {"n": 0}
+
+    def fresh():
+        state["n"] += 1
+        state["node"], state["probe"], state["env"] = start_node(work, map_dir, tag=f"node_faults_{state['n']}")
+
     try:
-        node, probe, env = start_node(work, map_dir, tag="node_faults")
+        fresh()
     except RuntimeError as e:
         return [("node_start_tiny_map", "node", "the node starts on a good map", str(e).splitlines()[0], "crash")]
 
     def add(name, expected, fn):
+        nonlocal node, probe, env
+        if not state["node"].running():
+            state["probe"].close()
+            state["node"].stop(timeout=5)
+            fresh()
+        node, probe, env = state["node"], state["probe"], state["env"]
         t0 = time.monotonic()
         try:
             observed, verdict = fn()
@@ -98,6 +111,8 @@ def node_cases(work: Path, map_dir: Path, spec: str) -> list[tuple[str, str, str
             verdict = "crash"
             observed += f"; the node exited ({node.proc.returncode}): {node.output().strip().splitlines()[-1:]}"
         out.append((name, "node", expected, f"{observed} ({time.monotonic() - t0:.1f} s)", verdict))
+
+    node, probe, env = state["node"], state["probe"], state["env"]
 
     def huge_timeout():
         resp = probe.call(probe.relocalize, request(probe, 1e12), 30)
@@ -141,23 +156,28 @@ def node_cases(work: Path, map_dir: Path, spec: str) -> list[tuple[str, str, str
 
     add("node_relocalize_without_frames", "answered success=false within about its timeout", no_frames)
 
-    def frame_case(color, depth, needles, **kw):
+    def frame_case(color, depth, needles, timeout_s: float = 4.0, **kw):
         def run():
-            before = sum(rejected(probe).values())
-            for _ in range(3):
+            before = rejected(probe)
+            answer = {}
+            caller = threading.Thread(target=lambda: answer.setdefault("r", probe.call(probe.relocalize,
+                                                                                        request(probe, timeout_s), timeout_s + 30)))
+            caller.start()
+            time.sleep(0.3)
+            for _ in range(4):  # frames arrive while the request waits for one
                 publish_frame(probe, color, depth, **kw)
-                time.sleep(0.3)
-            probe.wait_until(lambda: probe.statuses and sum(dict(zip(probe.statuses[-1].reject_reasons,
-                                                                  probe.statuses[-1].reject_counts)).values()) > before, 10)
-            resp = probe.call(probe.relocalize, request(probe, 3.0), 30)
-            rej = rejected(probe)
+                time.sleep(0.4)
+            caller.join(timeout_s + 40)
+            time.sleep(1.5)  # the status timer publishes the counters
+            after = rejected(probe)
+            new = {k: v - before.get(k, 0) for k, v in after.items() if v > before.get(k, 0)}
+            resp = answer.get("r")
             msg = "" if resp is None else resp.message
-            text = (msg + " " + " ".join(rej)).lower()
-            named = any(n in text for n in needles)
-            observed = f"answer={None if resp is None else (resp.success, msg)!r}; rejected={rej}"
+            text = (msg + " " + " ".join(new)).lower()
+            observed = f"answer={None if resp is None else (resp.success, msg)!r}; newly rejected={new}"
             if resp is None:
                 return observed, "hang"
-            if "solver error" in text or not named:
+            if "solver error" in text or not any(n in text for n in needles):
                 return observed, "silent_wrong"
             return observed, "ok"
         return run
@@ -177,7 +197,7 @@ def node_cases(work: Path, map_dir: Path, spec: str) -> list[tuple[str, str, str
 
         rss0 = psutil.Process(node.pid).memory_info().rss / 2**20
         obs, verdict = frame_case(np.zeros((3000, 4000, 3), np.uint8), np.ones((3000, 4000), np.float32),
-                                  ("large", "pixels", "size", "max_pixels"))()
+                                  ("large", "pixels", "size", "max_pixels"), timeout_s=15.0)()
         rss1 = psutil.Process(node.pid).memory_info().rss / 2**20
         obs += f"; RSS {rss0:.0f} -> {rss1:.0f} MB"
         if verdict == "ok" and rss1 - rss0 > 300:
@@ -212,13 +232,19 @@ def node_cases(work: Path, map_dir: Path, spec: str) -> list[tuple[str, str, str
     add("node_ten_concurrent_calls_while_streaming", "all 10 answered from the stream, none starved of frames",
         concurrent_calls)
 
+    node, probe = state["node"], state["probe"]
+    if not node.running():
+        probe.close()
+        node.stop(timeout=5)
+        fresh()
+        node, probe = state["node"], state["probe"]
     probe.close()
     rc = node.stop(timeout=20)
     out.append(("node_sigint_shutdown", "node", "SIGINT: clean exit 0", f"exit {rc}", "ok" if rc == 0 else "crash"))
     return out
 
 
-def node_start_case(work: Path, map_dir: Path, extra: list[str], needle: str, tag: str, timeout: float = 90):
+def node_start_case(work: Path, map_dir: Path, extra: list[str], needle: str, tag: str, timeout: float = 40):
     """(observed, verdict) of a node that must refuse to start: exit 1 with one line naming ``needle``."""
     env = ros_env(new_domain_id())
     node = Spawned(node_command(PARAMS, ["-p", f"map_dir:={map_dir}", *extra]), env, work / f"{tag}.log")
@@ -275,7 +301,9 @@ def soak(work: Path, map_dir: Path, spec: str, seconds: float, callers: int = 10
                     t.start()
                 for t in threads:
                     t.join(call_timeout_s + 10)
-                calls += [{"t_s": round(now, 1), "answered": a is not None and a[0] is not None,
+                # Answered within its timeout: the node's own timeout plus 1 s for transport.
+                calls += [{"t_s": round(now, 1),
+                           "answered": a is not None and a[0] is not None and a[1] <= call_timeout_s + 1.0,
                            "seconds": None if a is None else round(a[1], 2),
                            "success": None if a is None or a[0] is None else bool(a[0].success)} for a in answers]
                 next_calls += every_s
