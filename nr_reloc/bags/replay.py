@@ -41,6 +41,9 @@ class ReplayConfig:
             subscriber, then 0.5 s more so that the subscriber's other topics match too (0 = start at
             once); without it, messages published before discovery completes are lost.
         node_name: name of the replay node.
+        clock_hz: publish the bag time on ``/clock`` (``rosgraph_msgs/Clock``) this often while playing,
+            and at every message with its log time, as ``ros2 bag play --clock`` does; nodes with
+            ``use_sim_time`` then follow the bag's clock (0 = off).
     """
 
     rate: float = 1.0
@@ -51,8 +54,11 @@ class ReplayConfig:
     topics: tuple[str, ...] = ()
     wait_for_subscribers_s: float = 0.0
     node_name: str = "nr_reloc_replay"
+    clock_hz: float = 0.0
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.clock_hz) and self.clock_hz >= 0):
+            raise ValueError(f"clock_hz must be >= 0 and finite, got {self.clock_hz}")
         if not (math.isfinite(self.rate) and self.rate > 0):
             raise ValueError(f"rate must be > 0 and finite, got {self.rate}")
         if not (math.isfinite(self.start_offset_s) and self.start_offset_s >= 0):
@@ -175,6 +181,12 @@ class BagPlayer:
                 if c.topic in pubs:
                     continue
                 pubs[c.topic] = node.create_publisher(_message_class(c.msgtype), cfg.remap.get(c.topic, c.topic), qos_from_bag(c.ext.offered_qos_profiles))
+            self._clock_pub = None
+            if cfg.clock_hz > 0:
+                from rclpy.qos import QoSProfile
+                from rosgraph_msgs.msg import Clock
+
+                self._clock_pub = node.create_publisher(Clock, "/clock", QoSProfile(depth=10))
             try:
                 stats = self._publish(reader, conns, pubs, node)
                 # Reliable subscribers may not have received the last messages yet: destroying the
@@ -219,11 +231,12 @@ class BagPlayer:
                 target = loop_wall0 + (t - first) * 1e-9 / cfg.rate
                 now = time.perf_counter()
                 if target > now:
-                    time.sleep(target - now)
+                    self._wait(target, loop_wall0, first, t)
                 else:
                     self._stats.max_late_s = max(self._stats.max_late_s, now - target)
                 if not node.context.ok():  # rclpy's SIGINT handler shut the context down: stop cleanly
                     return self._stats
+                self._publish_clock(t)
                 try:
                     pubs[conn.topic].publish(bytes(raw))
                 except Exception:
@@ -237,3 +250,24 @@ class BagPlayer:
             self._stats.seconds = time.perf_counter() - wall0
             if first is None or not cfg.loop or (cfg.max_loops and loops >= cfg.max_loops):
                 return self._stats
+
+    def _wait(self, target: float, loop_wall0: float, first_ns: int, next_ns: int) -> None:
+        """Sleep until ``target`` (perf_counter seconds), ticking ``/clock`` with the bag time meanwhile."""
+        cfg = self.config
+        while True:
+            now = time.perf_counter()
+            if now >= target:
+                return
+            time.sleep(min(target - now, 1.0 / cfg.clock_hz) if self._clock_pub is not None else target - now)
+            if self._clock_pub is not None:
+                bag_ns = first_ns + int((time.perf_counter() - loop_wall0) * cfg.rate * 1e9)
+                self._publish_clock(min(bag_ns, next_ns))
+
+    def _publish_clock(self, t_ns: int) -> None:
+        if self._clock_pub is None:
+            return
+        from rosgraph_msgs.msg import Clock
+
+        msg = Clock()
+        msg.clock.sec, msg.clock.nanosec = int(t_ns // 1_000_000_000), int(t_ns % 1_000_000_000)
+        self._clock_pub.publish(msg)

@@ -37,6 +37,9 @@ def register(subparsers) -> None:
     p.add_argument("--start", type=_finite(0.0, True), default=0.0, metavar="SECONDS", help="skip the first SECONDS of the bag")
     p.add_argument("--remap", action="append", default=[], metavar="FROM:=TO", help="publish recorded topic FROM on TO (repeatable)")
     p.add_argument("--topics", nargs="+", default=[], metavar="TOPIC", help="publish only these recorded topics")
+    p.add_argument("--clock", type=_finite(0.0, False), nargs="?", const=40.0, default=0.0, metavar="HZ",
+                   help="publish the bag time on /clock (rosgraph_msgs/Clock) at HZ (default 40) and at every message, "
+                   "for nodes run with use_sim_time")
     p.add_argument("--wait-for-subscribers", type=_finite(0.0, True), default=0.0, metavar="SECONDS",
                    help="wait up to SECONDS for a subscriber before publishing (default 0: start at once)")
     p.set_defaults(func=run)
@@ -58,7 +61,8 @@ def run(args) -> int:
         remap[src] = dst
     try:
         config = ReplayConfig(rate=args.rate, loop=args.loop, start_offset_s=args.start, remap=remap,
-                              topics=tuple(args.topics), wait_for_subscribers_s=args.wait_for_subscribers)
+                              topics=tuple(args.topics), wait_for_subscribers_s=args.wait_for_subscribers,
+                              clock_hz=args.clock)
     except ValueError as e:
         raise UsageError(f"replay: {e}") from None
     stats = BagPlayer(args.bag, config).play()
