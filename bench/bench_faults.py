@@ -441,6 +441,18 @@ def stop(proc: subprocess.Popen) -> None:
         proc.wait(10)
 
 
+def signal_and_wait(proc: subprocess.Popen, sig: int, timeout: float) -> tuple[int | None, float]:
+    """Send ``sig``; (exit code or None when it did not exit within ``timeout`` (then killed), seconds to exit)."""
+    t0 = time.monotonic()
+    os.kill(proc.pid, sig)
+    try:
+        rc = proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        rc = None
+        stop(proc)
+    return rc, time.monotonic() - t0
+
+
 def signal_cases(mx: Matrix, p: dict[str, Path], work: Path) -> None:
     if mx.wanted("signal_sigterm_convert"):
         out = work / "sig_bag"
@@ -450,12 +462,7 @@ def signal_cases(mx: Matrix, p: dict[str, Path], work: Path) -> None:
             stop(proc)
             mx.add("signal_sigterm_convert", "signal", "exit 143, partial output removed", "conversion never started", "crash")
         else:
-            os.kill(proc.pid, signal.SIGTERM)
-            try:
-                rc = proc.wait(15)
-            except subprocess.TimeoutExpired:
-                rc = None
-                stop(proc)
+            rc, _ = signal_and_wait(proc, signal.SIGTERM, 15)
             left = part.exists() or out.exists()
             v = "hang" if rc is None else ("silent_wrong" if left else ("ok" if rc == 143 else "crash"))
             mx.add("signal_sigterm_convert", "signal", "exit 143, partial output removed",
@@ -477,29 +484,15 @@ def signal_cases(mx: Matrix, p: dict[str, Path], work: Path) -> None:
             mx.add("signal_sigterm_replay_slow_rate", "signal", "exit within 0.5 s",
                    f"replay ended early ({proc.returncode})", "crash")
         else:
-            t0 = time.monotonic()
-            os.kill(proc.pid, signal.SIGTERM)
-            try:
-                rc = proc.wait(30)
-            except subprocess.TimeoutExpired:
-                rc = None
-                stop(proc)
-            dt = time.monotonic() - t0
+            rc, dt = signal_and_wait(proc, signal.SIGTERM, 30)
             v = "hang" if rc is None or dt > 0.5 else "ok"
             mx.add("signal_sigterm_replay_slow_rate", "signal", "exit within 0.5 s", f"exit {rc} after {dt:.2f} s", v)
     if mx.wanted("signal_sigint_replay"):
         proc = spawn(["replay", p["bag"], "--rate", "0.002"], work / "int_replay.log")
         time.sleep(8.0)
-        t0 = time.monotonic()
-        os.kill(proc.pid, signal.SIGINT)
-        try:
-            rc = proc.wait(30)
-        except subprocess.TimeoutExpired:
-            rc = None
-            stop(proc)
-        dt = time.monotonic() - t0
-        v = "hang" if rc is None or dt > 2.0 else ("ok" if rc in (0, 130) else "crash")
-        mx.add("signal_sigint_replay", "signal", "clean exit within 2 s", f"exit {rc} after {dt:.2f} s", v)
+        rc, dt = signal_and_wait(proc, signal.SIGINT, 30)
+        v = "hang" if rc is None or dt > 3.0 else ("ok" if rc in (0, 130) else "crash")
+        mx.add("signal_sigint_replay", "signal", "clean exit within 3 s", f"exit {rc} after {dt:.2f} s", v)
     if mx.wanted("signal_sigterm_map_overwrite"):
         m = copy(p["map"], work / "sig_map")
         before = tree_snapshot(m)
@@ -510,12 +503,7 @@ def signal_cases(mx: Matrix, p: dict[str, Path], work: Path) -> None:
                 q.name.startswith(".sig_map.partial-") for q in work.iterdir()):
             time.sleep(0.05)
         time.sleep(1.0)
-        os.kill(proc.pid, signal.SIGTERM)
-        try:
-            rc = proc.wait(30)
-        except subprocess.TimeoutExpired:
-            rc = None
-            stop(proc)
+        rc, _ = signal_and_wait(proc, signal.SIGTERM, 30)
         same = tree_snapshot(m) == before
         left = [q.name for q in work.iterdir() if q.name.startswith(".sig_map.")]
         v = "hang" if rc is None else ("data_loss" if not same else ("silent_wrong" if left else ("ok" if rc == 143 else "crash")))

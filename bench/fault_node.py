@@ -6,6 +6,7 @@ Each case returns ``(observed, verdict)``; verdicts are those of bench_faults.py
 
 from __future__ import annotations
 
+import sys
 import threading
 import time
 from pathlib import Path
@@ -34,11 +35,9 @@ def start_node(work: Path, map_dir: Path, mode: str = "on_demand", extra: list[s
 
 
 def stream(env, work: Path, spec: str, rate: float, duration: float, tag: str) -> Spawned:
-    cmd = ["python", str(HELPERS / "stream_frames.py"), "--scene", "sequence", "--sequence", spec,
+    """The test streamer publishing the frames of ``spec`` at ``rate`` Hz for ``duration`` s (best effort)."""
+    cmd = [sys.executable, str(HELPERS / "stream_frames.py"), "--scene", "sequence", "--sequence", spec,
            "--rate", str(rate), "--duration", str(duration), "--best-effort"]
-    import sys
-
-    cmd[0] = sys.executable
     return Spawned(cmd, env, work / f"{tag}.log")
 
 

@@ -82,7 +82,9 @@ def test_fault_15_a_running_conversion_is_not_disturbed(tmp_path):
         sleeper.wait(10)
 
 
-def test_fault_16_sigterm_stops_a_slow_replay_at_once(tmp_path):
+@pytest.mark.parametrize("sig,limit_s,codes", [(signal.SIGTERM, 0.5, (143,)), (signal.SIGINT, 3.0, (0, 130))],
+                         ids=["sigterm", "sigint"])
+def test_fault_16_signals_stop_a_slow_replay_at_once(tmp_path, sig, limit_s, codes):
     bag = tmp_path / "bag"
     write_bag(open_sequence("synthetic:seed=1,path=map,n=4,size=96x72"), bag, progress=False)
     log = tmp_path / "replay.log"
@@ -92,12 +94,12 @@ def test_fault_16_sigterm_stops_a_slow_replay_at_once(tmp_path):
         time.sleep(8.0)  # past start-up (imports, rclpy, publishers): now waiting for the next message
         assert proc.poll() is None, log.read_text()
         t0 = time.monotonic()
-        os.kill(proc.pid, signal.SIGTERM)
+        os.kill(proc.pid, sig)
         rc = proc.wait(30)
         elapsed = time.monotonic() - t0
     finally:
         if proc.poll() is None:
             os.kill(proc.pid, signal.SIGKILL)
             proc.wait(10)
-    assert elapsed < 0.5, f"replay took {elapsed:.2f} s to stop"
-    assert rc == 143
+    assert elapsed < limit_s, f"replay took {elapsed:.2f} s to stop"
+    assert rc in codes

@@ -24,6 +24,7 @@ from nr_reloc.bags.topics import BagError
 from nr_reloc.configtools import config_from_dict
 
 _INFINITE_SEC = 9223372036
+_WAKE_S = 0.05  # longest sleep between two checks for shutdown while waiting for the next message
 
 
 @dataclass
@@ -190,8 +191,9 @@ class BagPlayer:
             try:
                 stats = self._publish(reader, conns, pubs, node)
                 # Reliable subscribers may not have received the last messages yet: destroying the
-                # publishers at once would lose them.
-                time.sleep(0.5)
+                # publishers at once would lose them (not on shutdown: then leave at once).
+                if node.context.ok():
+                    time.sleep(0.5)
                 return stats
             except (KeyboardInterrupt, ExternalShutdownException):
                 return self._stats
@@ -231,7 +233,7 @@ class BagPlayer:
                 target = loop_wall0 + (t - first) * 1e-9 / cfg.rate
                 now = time.perf_counter()
                 if target > now:
-                    self._wait(target, loop_wall0, first, t)
+                    self._wait(target, loop_wall0, first, t, node.context)
                 else:
                     self._stats.max_late_s = max(self._stats.max_late_s, now - target)
                 if not node.context.ok():  # rclpy's SIGINT handler shut the context down: stop cleanly
@@ -251,17 +253,24 @@ class BagPlayer:
             if first is None or not cfg.loop or (cfg.max_loops and loops >= cfg.max_loops):
                 return self._stats
 
-    def _wait(self, target: float, loop_wall0: float, first_ns: int, next_ns: int) -> None:
-        """Sleep until ``target`` (perf_counter seconds), ticking ``/clock`` with the bag time meanwhile."""
+    def _wait(self, target: float, loop_wall0: float, first_ns: int, next_ns: int, context) -> None:
+        """Sleep until ``target`` (perf_counter seconds), ticking ``/clock`` with the bag time meanwhile.
+
+        Sleeps in slices of at most ``_WAKE_S`` so that a shutdown (rclpy's SIGINT handler) ends even a
+        16 s wait between two frames of a slow replay at once.
+        """
         cfg = self.config
-        while True:
+        clock = self._clock_pub is not None
+        next_tick = time.perf_counter() + (1.0 / cfg.clock_hz if clock else float("inf"))
+        while context.ok():
             now = time.perf_counter()
             if now >= target:
                 return
-            time.sleep(min(target - now, 1.0 / cfg.clock_hz) if self._clock_pub is not None else target - now)
-            if self._clock_pub is not None:
+            time.sleep(max(0.0, min(target - now, next_tick - now, _WAKE_S)))
+            if clock and time.perf_counter() >= next_tick:
                 bag_ns = first_ns + int((time.perf_counter() - loop_wall0) * cfg.rate * 1e9)
                 self._publish_clock(min(bag_ns, next_ns))
+                next_tick += 1.0 / cfg.clock_hz
 
     def _publish_clock(self, t_ns: int) -> None:
         if self._clock_pub is None:
