@@ -65,6 +65,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         # A full build goes to a hidden sibling and replaces the output only once complete, so a
         # failure (or a signal) midway leaves an existing map as it was.
+        out.parent.mkdir(parents=True, exist_ok=True)  # e.g. maps/ on a fresh checkout
         with staged_directory(out) as tmp:
             report = build_map(frames, tmp, config, stages=stages, progress=not args.no_progress)
     summary = {"map_dir": str(out), "seconds_total": round(time.perf_counter() - t, 1),
