@@ -93,6 +93,7 @@ class Matrix:
 
     def add(self, name: str, category: str, expected: str, observed: str, verdict: str) -> None:
         assert verdict in VERDICTS, verdict
+        observed = observed.replace(str(ROOT) + "/", "")  # results name files relative to the repository
         self.rows.append({"name": name, "category": category, "expected": expected, "observed": observed,
                           "verdict": verdict})
         print(f"[{verdict:>12}] {category:6} {name}: {observed[:160]}", flush=True)
