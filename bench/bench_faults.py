@@ -20,12 +20,7 @@ concurrent service callers every 30 s; 600 s unless ``--soak-seconds``) under ``
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
-import shutil
 import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -38,199 +33,10 @@ sys.path.insert(0, str(ROOT / "bench"))
 sys.path.insert(0, str(ROOT))
 
 import fault_node  # noqa: E402
-from fault_helpers import SPEC, TINY, build_tiny_map, tree_snapshot, write_seven_scenes  # noqa: E402
-from node_helpers.ros_procs import new_domain_id, ros_env  # noqa: E402
-
-NR_RELOC = ROOT / "install" / "nr_reloc" / "lib" / "nr_reloc" / "nr-reloc"
-RESULTS = ROOT / "bench" / "results"
-WORK = ROOT / "bench" / "work" / "faults"
-VERDICTS = ("ok", "crash", "hang", "silent_wrong", "data_loss")
-
-
-class Run:
-    """Outcome of one command: exit code (None on timeout), output, seconds."""
-
-    def __init__(self, args: list, timeout: float = 180.0, proc: subprocess.Popen | None = None):
-        self.args = [str(a) for a in args]
-        t0 = time.monotonic()
-        self.timed_out = False
-        try:
-            r = subprocess.run([str(NR_RELOC), *self.args], capture_output=True, text=True, timeout=timeout,
-                               env=ros_env(new_domain_id()), cwd=str(WORK))
-            self.rc, self.stdout, self.stderr = r.returncode, r.stdout, r.stderr
-        except subprocess.TimeoutExpired as e:
-            self.rc, self.stdout, self.stderr, self.timed_out = None, str(e.stdout or ""), str(e.stderr or ""), True
-        self.seconds = time.monotonic() - t0
-
-    @property
-    def last_line(self) -> str:
-        lines = [ln for ln in self.stderr.strip().splitlines() if ln.strip() and not ln.startswith(("INFO ", "WARNING "))]
-        return lines[-1] if lines else ""
-
-    def describe(self) -> str:
-        if self.timed_out:
-            return f"no exit within the timeout ({self.seconds:.0f} s)"
-        return f"exit {self.rc} in {self.seconds:.1f} s: {self.last_line[:240]}"
-
-
-def error_verdict(r: Run, rc: int, needles: tuple[str, ...]) -> str:
-    """Verdict of a command that must fail with exit ``rc`` and one line holding every needle."""
-    if r.timed_out:
-        return "hang"
-    if "Traceback" in r.stderr or r.rc is None or r.rc < 0:
-        return "crash"
-    if r.rc == 0:
-        return "silent_wrong"
-    if r.rc != rc:
-        return "crash"
-    return "ok" if all(n in r.last_line for n in needles) else "silent_wrong"
-
-
-class Matrix:
-    def __init__(self, only: str | None):
-        self.only = only
-        self.rows: list[dict] = []
-
-    def add(self, name: str, category: str, expected: str, observed: str, verdict: str) -> None:
-        assert verdict in VERDICTS, verdict
-        observed = observed.replace(str(ROOT) + "/", "")  # results name files relative to the repository
-        self.rows.append({"name": name, "category": category, "expected": expected, "observed": observed,
-                          "verdict": verdict})
-        print(f"[{verdict:>12}] {category:6} {name}: {observed[:160]}", flush=True)
-
-    def wanted(self, name: str) -> bool:
-        return self.only is None or any(s in name for s in self.only.split(","))
-
-    def error_case(self, name: str, category: str, expected: str, args: list, rc: int, needles: tuple[str, ...],
-                   untouched: Path | None = None, timeout: float = 180.0) -> None:
-        """A command that must fail (exit ``rc``, one line with ``needles``), leaving ``untouched`` as it was."""
-        if not self.wanted(name):
-            return
-        before = tree_snapshot(untouched) if untouched is not None else None
-        r = Run(args, timeout)
-        verdict = error_verdict(r, rc, needles)
-        obs = r.describe()
-        if before is not None:
-            after = tree_snapshot(untouched) if untouched.exists() else {}
-            if after != before:
-                verdict, obs = "data_loss", obs + f"; {untouched.name} changed ({len(before)} -> {len(after)} files)"
-        self.add(name, category, expected, obs, verdict)
-
-
-# ---------------------------------------------------------------------- inputs
-def write_yaml(path: Path, data: dict) -> Path:
-    path.write_text(json.dumps(data))
-    return path
-
-
-def prepare(work: Path) -> dict[str, Path]:
-    shutil.rmtree(work, ignore_errors=True)
-    work.mkdir(parents=True)
-    p = {"map": build_tiny_map(work / "map", epochs=2), "seq": write_seven_scenes(work / "seq", n=8)}
-    p["tiny_yaml"] = write_yaml(work / "tiny.yaml", TINY)
-    p["long_seq"] = write_seven_scenes(work / "long_seq", n=300, size="320x240", distinct=4)
-    from nr_reloc.bags.convert import write_bag
-    from nr_reloc.datasets import open_sequence
-
-    p["bag"] = work / "bag"
-    write_bag(open_sequence("synthetic:seed=1,path=map,n=40,size=160x120"), p["bag"], progress=False)
-    return p
-
-
-def copy(src: Path, dst: Path) -> Path:
-    shutil.rmtree(dst, ignore_errors=True)
-    shutil.copytree(src, dst)
-    return dst
-
-
-def rewrite_npz(f: Path, **changes) -> None:
-    with np.load(f) as z:
-        arrays = {k: z[k] for k in z.files}
-    arrays.update({k: (v(arrays[k]) if callable(v) else v) for k, v in changes.items()})
-    np.savez(f, **arrays)
-
-
-def damaged_maps(work: Path, good: Path) -> list[tuple[str, Path, str]]:
-    """(case name, damaged map, file the error must name)."""
-    import torch
-
-    out = []
-
-    def make(name, fn, needle):
-        m = copy(good, work / f"dmg_{name}")
-        fn(m)
-        out.append((name, m, needle))
-
-    make("leaves_zero_bytes", lambda m: (m / "leaves/leaf_modes.npz").write_bytes(b""), "leaf_modes.npz")
-    make("tree_truncated", lambda m: (m / "tree/tree.npz").write_bytes((m / "tree/tree.npz").read_bytes()[:700]),
-         "tree.npz")
-    make("tree_wrong_shapes", lambda m: rewrite_npz(m / "tree/tree.npz", children=lambda c: c[:, :-1]), "tree.npz")
-    make("leaves_nan_means", lambda m: rewrite_npz(m / "leaves/leaf_modes.npz", means=lambda a: np.full_like(a, np.nan)),
-         "leaf_modes.npz")
-    make("leaves_nan_covariances", lambda m: rewrite_npz(m / "leaves/leaf_modes.npz",
-                                                         covariances=lambda a: np.full_like(a, np.nan)), "leaf_modes.npz")
-
-    def fewer_leaves(m):
-        f = m / "leaves/leaf_modes.npz"
-        with np.load(f) as z:
-            n = int(z["leaf_offsets"][-4])
-        rewrite_npz(f, leaf_offsets=lambda a: a[:-3], leaf_point_counts=lambda a: a[:-3], uninformative=lambda a: a[:-3],
-                    means=lambda a: a[:n], covariances=lambda a: a[:n], weights=lambda a: a[:n], support=lambda a: a[:n])
-
-    make("leaf_ids_vs_tree", fewer_leaves, "leaf_modes.npz")
-
-    def branching(m):
-        f = m / "routing/level_1.pt"
-        ck = torch.load(f, weights_only=True)
-        ck["branching"] *= 2
-        torch.save(ck, f)
-
-    make("branching_vs_networks", branching, "level_1.pt")
-
-    def nan_weights(m):
-        f = m / "routing/level_0.pt"
-        ck = torch.load(f, weights_only=True)
-        k = next(k for k, v in ck["model"].items() if v.is_floating_point())
-        ck["model"][k] = torch.full_like(ck["model"][k], float("nan"))
-        torch.save(ck, f)
-
-    make("network_nan_weights", nan_weights, "level_0.pt")
-
-    def pickle_checkpoint(m):
-        import pickle
-
-        class Evil:
-            def __reduce__(self):
-                return (os.system, ("touch pwned",))
-
-        (m / "routing/level_0.pt").write_bytes(pickle.dumps({"x": Evil()}))
-
-    make("checkpoint_executing_pickle", pickle_checkpoint, "level_0.pt")
-    make("manifest_missing", lambda m: (m / "manifest.json").unlink(), "manifest.json")
-
-    def version(m):
-        d = json.loads((m / "manifest.json").read_text())
-        d["format_version"] = 99
-        (m / "manifest.json").write_text(json.dumps(d))
-
-    make("manifest_format_version", version, "manifest.json")
-    make("scene_points_missing", lambda m: (m / "scene/points.npz").unlink(), "points.npz")
-    return out
-
-
-def damage_bag(src: Path, dst: Path, how: str) -> Path:
-    copy(src, dst)
-    m = next(dst.glob("*.mcap"))
-    data = bytearray(m.read_bytes())
-    if how == "garbage":
-        mid = len(data) // 2
-        data[mid:mid + 65536] = np.random.default_rng(0).integers(0, 256, 65536, dtype=np.uint8).tobytes()
-    elif how == "flip":
-        data[len(data) // 3] ^= 0x04
-    elif how == "truncate":
-        data = data[: len(data) // 2]
-    m.write_bytes(bytes(data))
-    return dst
+from fault_helpers import SPEC, TINY, tree_snapshot  # noqa: E402
+from fault_inputs import copy, damage_bag, damaged_maps, prepare, write_yaml  # noqa: E402
+from fault_matrix import (NR_RELOC, RESULTS, WORK, Matrix, Run, error_verdict, signal_and_wait, spawn, stop,  # noqa: E402
+                          wait_for_partial, write_results)
 
 
 # ---------------------------------------------------------------------- the matrix
@@ -421,39 +227,6 @@ def run_matrix(mx: Matrix, p: dict[str, Path], work: Path) -> None:
                 mx.add(name, "node", f"exit 1 at start-up naming {needle}", obs, v)
 
 
-def wait_for_partial(parent: Path, name: str, proc: subprocess.Popen, timeout: float = 90.0) -> Path | None:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end and proc.poll() is None:
-        parts = [q for q in parent.iterdir() if q.name.startswith(f".{name}.partial-")]
-        if parts and any(f.stat().st_size > 1_000_000 for f in parts[0].rglob("*.mcap")):
-            return parts[0]
-        time.sleep(0.02)
-    return None
-
-
-def spawn(args: list, log: Path) -> subprocess.Popen:
-    return subprocess.Popen([str(NR_RELOC), *map(str, args)], stdout=open(log, "wb"), stderr=subprocess.STDOUT,
-                            env=ros_env(new_domain_id()), cwd=str(WORK))
-
-
-def stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(10)
-
-
-def signal_and_wait(proc: subprocess.Popen, sig: int, timeout: float) -> tuple[int | None, float]:
-    """Send ``sig``; (exit code or None when it did not exit within ``timeout`` (then killed), seconds to exit)."""
-    t0 = time.monotonic()
-    os.kill(proc.pid, sig)
-    try:
-        rc = proc.wait(timeout)
-    except subprocess.TimeoutExpired:
-        rc = None
-        stop(proc)
-    return rc, time.monotonic() - t0
-
-
 def signal_cases(mx: Matrix, p: dict[str, Path], work: Path) -> None:
     if mx.wanted("signal_sigterm_convert"):
         out = work / "sig_bag"
@@ -512,30 +285,6 @@ def signal_cases(mx: Matrix, p: dict[str, Path], work: Path) -> None:
                f"exit {rc}; map unchanged: {same}; leftovers: {left}", v)
 
 
-def write_results(rows: list[dict], soak: dict | None, command: str, seconds: float) -> None:
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    ok = sum(r["verdict"] == "ok" for r in rows)
-    doc = {"command": command, "machine": f"{platform.machine()}, {os.cpu_count()} cores", "seconds": round(seconds, 1),
-           "cases": len(rows), "ok": ok,
-           "by_verdict": {v: sum(r["verdict"] == v for r in rows) for v in VERDICTS},
-           "by_category": {c: f"{sum(r['verdict'] == 'ok' for r in rows if r['category'] == c)}/"
-                              f"{sum(r['category'] == c for r in rows)}" for c in dict.fromkeys(r["category"] for r in rows)},
-           "results": rows}
-    if soak is not None:
-        doc["soak"] = soak
-    (RESULTS / "faults.json").write_text(json.dumps(doc, indent=2) + "\n")
-    lines = ["# Fault matrix", "", f"`{command}` ({doc['machine']}, {seconds:.0f} s): **{ok}/{len(rows)} ok**; "
-             + ", ".join(f"{v} {n}" for v, n in doc["by_verdict"].items() if n), "",
-             "| case | category | expected | verdict | observed |", "|---|---|---|---|---|"]
-    for r in rows:
-        obs = r["observed"].replace("|", "\\|")[:180]
-        lines.append(f"| {r['name']} | {r['category']} | {r['expected']} | {r['verdict']} | {obs} |")
-    if soak is not None:
-        lines += ["", "## Soak", "", "| figure | value |", "|---|---|"]
-        lines += [f"| {k} | {v} |" for k, v in soak.items() if k != "call_log"]
-    (RESULTS / "faults.md").write_text("\n".join(lines) + "\n")
-
-
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--soak", action="store_true", help="also run the soak (continuous 30 Hz node, 10 callers every 30 s)")
@@ -554,9 +303,11 @@ def main() -> int:
     if not args.soak_only:
         run_matrix(mx, p, WORK)
     soak = fault_node.soak(WORK, p["map"], SPEC, args.soak_seconds) if args.soak or args.soak_only else None
-    write_results(mx.rows, soak, command, time.monotonic() - t0)
+    # A partial run (--only, --soak-only) leaves the committed results alone.
+    out_dir = RESULTS if args.only is None and not args.soak_only else WORK / "results"
+    write_results(mx.rows, soak, command, time.monotonic() - t0, out_dir)
     ok = sum(r["verdict"] == "ok" for r in mx.rows)
-    print(f"{ok}/{len(mx.rows)} ok; wrote {RESULTS / 'faults.json'} and faults.md")
+    print(f"{ok}/{len(mx.rows)} ok; wrote {out_dir / 'faults.json'} and faults.md")
     return 0
 
 
