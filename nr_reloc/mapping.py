@@ -109,7 +109,7 @@ class MapBuildReport:
 
 def build_map(frames: FrameSequence, map_dir: str | os.PathLike | MapDirectory, config: MapBuildConfig | None = None,
               *, source: str | None = None, stages: tuple[str, ...] = STAGES, resume: bool = False,
-              progress: bool = True) -> MapBuildReport:
+              progress: bool = True, change_schedule: bool = False) -> MapBuildReport:
     """Build (or rebuild ``stages`` of) a map from posed mapping frames.
 
     Args:
@@ -120,6 +120,7 @@ def build_map(frames: FrameSequence, map_dir: str | os.PathLike | MapDirectory, 
             map so ``nr-reloc train`` can retrain without being told the sequence again.
         stages: which stages to run; a later stage loads what earlier ones left in the map.
         resume: continue training from the checkpoints in the map instead of starting over.
+        change_schedule: with ``resume``, accept another training schedule than the checkpoints record.
     Raises:
         MapError / ConfigError / DatasetError: for unusable input, with the reason.
     """
@@ -161,7 +162,7 @@ def build_map(frames: FrameSequence, map_dir: str | os.PathLike | MapDirectory, 
         t = time.perf_counter()
         log.info("stage 3/4: training the routing networks (preset %s)", config.preset)
         train_tree(frames, tree, md, config.network_config(), config.training_config(), preset_name=config.preset,
-                   resume=resume, progress=progress)
+                   resume=resume, progress=progress, change_schedule=change_schedule)
         report.seconds["routing"] = time.perf_counter() - t
 
     if "leaves" in stages:

@@ -84,6 +84,20 @@ def test_fault_6_resume_continues_the_recorded_schedule(tiny_map, tmp_path, caps
     assert ck["epoch"] == 2 and ck["complete"] and ck["epochs"] == 3
 
 
+def test_fault_6_map_resume_checks_the_schedule_too(tiny_map, tmp_path, capsys):
+    m = copy_map(tiny_map, tmp_path / "m")
+    before = checkpoints(m)
+    longer = write_config(tmp_path / "longer.yaml", {**TINY, "training": {**TINY["training"], "epochs": 3}})
+    args = ["map", SPEC, str(m), "--config", str(longer), "--stages", "routing", "--resume", "--no-progress"]
+    assert main(args) == 1
+    assert "--change-schedule" in capsys.readouterr().err
+    assert checkpoints(m) == before
+    assert main(args + ["--change-schedule"]) == 0
+    from nr_reloc.routing import load_checkpoint
+
+    assert load_checkpoint(m / "routing" / "level_1.pt")["epoch"] == 2
+
+
 def test_fault_6_an_interrupted_level_never_replaces_a_complete_one(tiny_map, tmp_path, monkeypatch):
     import nr_reloc.training as training
     from nr_reloc.datasets import open_sequence

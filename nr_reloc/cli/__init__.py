@@ -14,6 +14,7 @@ import os
 import pkgutil
 import signal
 import sys
+import threading
 
 from nr_reloc.errors import NrRelocError, UsageError
 
@@ -50,7 +51,9 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     # SIGTERM (a service manager, `timeout`, a container stop) unwinds like an exception, so every
     # command's cleanup runs: partial outputs are removed, existing maps and bags stay as they were.
-    signal.signal(signal.SIGTERM, _terminate)
+    # (Only the main thread may set handlers; the previous one comes back afterwards, for callers that
+    # run commands in-process.)
+    previous = signal.signal(signal.SIGTERM, _terminate) if threading.current_thread() is threading.main_thread() else None
     try:
         return int(args.func(args) or 0)
     except UsageError as e:
@@ -71,6 +74,9 @@ def main(argv: list[str] | None = None) -> int:
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(143)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
 class Terminated(BaseException):

@@ -27,6 +27,8 @@ def register(subparsers) -> None:
     p.add_argument("--stages", nargs="+", choices=["scene", "tree", "routing", "leaves"],
                    help="run only these stages on an existing map (later stages load what earlier ones left)")
     p.add_argument("--resume", action="store_true", help="continue training from the map's checkpoints")
+    p.add_argument("--change-schedule", action="store_true",
+                   help="with --resume: train with the config's schedule although the checkpoints record another one")
     p.add_argument("--overwrite", action="store_true", help="replace an existing map directory")
     p.add_argument("--no-outlier-labels", action="store_true", help="train without the outlier class (ablation)")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], help="training device (default: GPU if present)")
@@ -61,7 +63,8 @@ def run(args: argparse.Namespace) -> int:
     t = time.perf_counter()
     stages = tuple(args.stages or STAGES)
     if partial:
-        report = build_map(frames, out, config, stages=stages, resume=args.resume, progress=not args.no_progress)
+        report = build_map(frames, out, config, stages=stages, resume=args.resume, progress=not args.no_progress,
+                           change_schedule=args.change_schedule)
     else:
         # A full build goes to a hidden sibling and replaces the output only once complete, so a
         # failure (or a signal) midway leaves an existing map as it was.
