@@ -223,6 +223,16 @@ def _damage_branching(m):
     return "level_1.pt"
 
 
+def _damage_networks_vs_levels(m):
+    import json
+
+    f = m / "manifest.json"
+    d = json.loads(f.read_text())
+    d["sections"]["routing"]["levels"] = d["sections"]["routing"]["levels"][:-1]
+    f.write_text(json.dumps(d))
+    return "manifest.json"
+
+
 def _damage_nan_weights(m):
     import torch
 
@@ -244,7 +254,7 @@ def _damage_scene_points(m):
 
 
 DAMAGES = [_damage_zero_leaves, _damage_truncated_tree, _damage_tree_shapes, _damage_tree_links, _damage_nan_means,
-           _damage_nan_covariances, _damage_leaf_ids, _damage_branching, _damage_nan_weights, _damage_scene_points]
+           _damage_nan_covariances, _damage_leaf_ids, _damage_branching, _damage_networks_vs_levels, _damage_nan_weights, _damage_scene_points]
 
 
 @pytest.mark.parametrize("damage", DAMAGES, ids=[d.__name__[len("_damage_"):] for d in DAMAGES])
