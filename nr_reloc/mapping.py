@@ -63,6 +63,23 @@ class MapBuildConfig:
     leaves: LeafModesConfig = field(default_factory=LeafModesConfig)
     consistency: ConsistencyConfig = field(default_factory=ConsistencyConfig)
 
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Check every section now (call again after changing fields).
+
+        The network and training overrides become their dataclasses only at the routing stage, after
+        minutes of fusion and partitioning: a typo there must fail before any work.
+        Raises:
+            ConfigError: naming the bad key.
+        """
+        for name in ("network", "training"):
+            if not isinstance(getattr(self, name), dict):
+                raise ConfigError(f"'{name}' must be a mapping of options, got {getattr(self, name)!r}")
+        self.network_config()
+        self.training_config()
+
     @classmethod
     def from_dict(cls, data: dict[str, Any] | None, where: str = "map config") -> "MapBuildConfig":
         return config_from_dict(cls, data, where)
@@ -100,7 +117,7 @@ class MapBuildReport:
 
 def build_map(frames: FrameSequence, map_dir: str | os.PathLike | MapDirectory, config: MapBuildConfig | None = None,
               *, source: str | None = None, stages: tuple[str, ...] = STAGES, resume: bool = False,
-              progress: bool = True) -> MapBuildReport:
+              progress: bool = True, change_schedule: bool = False) -> MapBuildReport:
     """Build (or rebuild ``stages`` of) a map from posed mapping frames.
 
     Args:
@@ -111,6 +128,7 @@ def build_map(frames: FrameSequence, map_dir: str | os.PathLike | MapDirectory, 
             map so ``nr-reloc train`` can retrain without being told the sequence again.
         stages: which stages to run; a later stage loads what earlier ones left in the map.
         resume: continue training from the checkpoints in the map instead of starting over.
+        change_schedule: with ``resume``, accept another training schedule than the checkpoints record.
     Raises:
         MapError / ConfigError / DatasetError: for unusable input, with the reason.
     """
@@ -161,7 +179,7 @@ def build_map(frames: FrameSequence, map_dir: str | os.PathLike | MapDirectory, 
         t = time.perf_counter()
         log.info("stage 3/4: training the routing networks (preset %s)", config.preset)
         train_tree(frames, tree, md, config.network_config(), config.training_config(), preset_name=config.preset,
-                   resume=resume, progress=progress)
+                   resume=resume, progress=progress, change_schedule=change_schedule)
         report.seconds["routing"] = time.perf_counter() - t
 
     if "leaves" in stages:

@@ -13,6 +13,7 @@ Library use::
 from __future__ import annotations
 
 import importlib
+import math
 import os
 import time
 from dataclasses import dataclass, field
@@ -23,6 +24,7 @@ from nr_reloc.bags.topics import BagError
 from nr_reloc.configtools import config_from_dict
 
 _INFINITE_SEC = 9223372036
+_WAKE_S = 0.05  # longest sleep between two checks for shutdown while waiting for the next message
 
 
 @dataclass
@@ -40,6 +42,9 @@ class ReplayConfig:
             subscriber, then 0.5 s more so that the subscriber's other topics match too (0 = start at
             once); without it, messages published before discovery completes are lost.
         node_name: name of the replay node.
+        clock_hz: publish the bag time on ``/clock`` (``rosgraph_msgs/Clock``) this often while playing,
+            and at every message with its log time, as ``ros2 bag play --clock`` does; nodes with
+            ``use_sim_time`` then follow the bag's clock (0 = off).
     """
 
     rate: float = 1.0
@@ -50,12 +55,22 @@ class ReplayConfig:
     topics: tuple[str, ...] = ()
     wait_for_subscribers_s: float = 0.0
     node_name: str = "nr_reloc_replay"
+    clock_hz: float = 0.0
 
     def __post_init__(self) -> None:
-        if not self.rate > 0:
-            raise ValueError(f"rate must be > 0, got {self.rate}")
-        if self.start_offset_s < 0:
-            raise ValueError(f"start_offset_s must be >= 0, got {self.start_offset_s}")
+        if not (math.isfinite(self.clock_hz) and self.clock_hz >= 0):
+            raise ValueError(f"clock_hz must be >= 0 and finite, got {self.clock_hz}")
+        if not (math.isfinite(self.rate) and self.rate > 0):
+            raise ValueError(f"rate must be > 0 and finite, got {self.rate}")
+        if not (math.isfinite(self.start_offset_s) and self.start_offset_s >= 0):
+            raise ValueError(f"start_offset_s must be >= 0 and finite, got {self.start_offset_s}")
+        if not (math.isfinite(self.wait_for_subscribers_s) and self.wait_for_subscribers_s >= 0):
+            raise ValueError(f"wait_for_subscribers_s must be >= 0 and finite, got {self.wait_for_subscribers_s}")
+        for src, dst in self.remap.items():
+            for name in (src, dst):
+                why = topic_name_problem(name)
+                if why:
+                    raise ValueError(f"remap {src} -> {dst}: {name!r} is not a valid topic name ({why})")
 
     @classmethod
     def from_dict(cls, data: dict[str, Any] | None) -> "ReplayConfig":
@@ -70,6 +85,19 @@ class ReplayStats:
     seconds: float
     max_late_s: float
     loops: int
+
+
+def topic_name_problem(name: str) -> str | None:
+    """Why ``name`` is not a valid ROS 2 topic name (rclpy's own check), or None."""
+    from rclpy.exceptions import InvalidTopicNameException
+    from rclpy.validate_full_topic_name import validate_full_topic_name
+    from rclpy.validate_topic_name import validate_topic_name
+
+    try:
+        (validate_full_topic_name if name.startswith("/") else validate_topic_name)(name)
+    except InvalidTopicNameException as e:
+        return str(e).splitlines()[0].replace("Invalid topic name: ", "")
+    return None
 
 
 def _message_class(msgtype: str):
@@ -154,11 +182,18 @@ class BagPlayer:
                 if c.topic in pubs:
                     continue
                 pubs[c.topic] = node.create_publisher(_message_class(c.msgtype), cfg.remap.get(c.topic, c.topic), qos_from_bag(c.ext.offered_qos_profiles))
+            self._clock_pub = None
+            if cfg.clock_hz > 0:
+                from rclpy.qos import QoSProfile
+                from rosgraph_msgs.msg import Clock
+
+                self._clock_pub = node.create_publisher(Clock, "/clock", QoSProfile(depth=10))
             try:
                 stats = self._publish(reader, conns, pubs, node)
                 # Reliable subscribers may not have received the last messages yet: destroying the
-                # publishers at once would lose them.
-                time.sleep(0.5)
+                # publishers at once would lose them (not on shutdown: then leave at once).
+                if node.context.ok():
+                    time.sleep(0.5)
                 return stats
             except (KeyboardInterrupt, ExternalShutdownException):
                 return self._stats
@@ -172,10 +207,9 @@ class BagPlayer:
 
     def _guarded(self, stream):
         # Only errors raised while reading the bag become BagError; publishing errors propagate.
-        try:
-            yield from stream
-        except Exception as e:
-            raise BagError(f"bag {self.bag_dir} is truncated or corrupt: reading its messages failed: {e}") from None
+        from nr_reloc.bags.reader import checked_messages
+
+        return checked_messages(self.bag_dir, lambda: stream, "replaying")
 
     def _publish(self, reader, conns, pubs, node) -> ReplayStats:
         cfg = self.config
@@ -199,11 +233,12 @@ class BagPlayer:
                 target = loop_wall0 + (t - first) * 1e-9 / cfg.rate
                 now = time.perf_counter()
                 if target > now:
-                    time.sleep(target - now)
+                    self._wait(target, loop_wall0, first, t, node.context)
                 else:
                     self._stats.max_late_s = max(self._stats.max_late_s, now - target)
                 if not node.context.ok():  # rclpy's SIGINT handler shut the context down: stop cleanly
                     return self._stats
+                self._publish_clock(t)
                 try:
                     pubs[conn.topic].publish(bytes(raw))
                 except Exception:
@@ -217,3 +252,31 @@ class BagPlayer:
             self._stats.seconds = time.perf_counter() - wall0
             if first is None or not cfg.loop or (cfg.max_loops and loops >= cfg.max_loops):
                 return self._stats
+
+    def _wait(self, target: float, loop_wall0: float, first_ns: int, next_ns: int, context) -> None:
+        """Sleep until ``target`` (perf_counter seconds), ticking ``/clock`` with the bag time meanwhile.
+
+        Sleeps in slices of at most ``_WAKE_S`` so that a shutdown (rclpy's SIGINT handler) ends even a
+        16 s wait between two frames of a slow replay at once.
+        """
+        cfg = self.config
+        clock = self._clock_pub is not None
+        next_tick = time.perf_counter() + (1.0 / cfg.clock_hz if clock else float("inf"))
+        while context.ok():
+            now = time.perf_counter()
+            if now >= target:
+                return
+            time.sleep(max(0.0, min(target - now, next_tick - now, _WAKE_S)))
+            if clock and time.perf_counter() >= next_tick:
+                bag_ns = first_ns + int((time.perf_counter() - loop_wall0) * cfg.rate * 1e9)
+                self._publish_clock(min(bag_ns, next_ns))
+                next_tick += 1.0 / cfg.clock_hz
+
+    def _publish_clock(self, t_ns: int) -> None:
+        if self._clock_pub is None:
+            return
+        from rosgraph_msgs.msg import Clock
+
+        msg = Clock()
+        msg.clock.sec, msg.clock.nanosec = int(t_ns // 1_000_000_000), int(t_ns % 1_000_000_000)
+        self._clock_pub.publish(msg)

@@ -10,10 +10,13 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import pkgutil
+import signal
 import sys
+import threading
 
-from nr_reloc.errors import NrRelocError
+from nr_reloc.errors import NrRelocError, UsageError
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -46,14 +49,43 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(args.threads)
+    # SIGTERM (a service manager, `timeout`, a container stop) unwinds like an exception, so every
+    # command's cleanup runs: partial outputs are removed, existing maps and bags stay as they were.
+    # (Only the main thread may set handlers; the previous one comes back afterwards, for callers that
+    # run commands in-process.)
+    previous = signal.signal(signal.SIGTERM, _terminate) if threading.current_thread() is threading.main_thread() else None
     try:
         return int(args.func(args) or 0)
+    except UsageError as e:
+        print(f"nr-reloc {args.command}: error: {e}", file=sys.stderr)
+        return 2
     except NrRelocError as e:
         print(f"nr-reloc {args.command}: error: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except Terminated:
+        # The command's own cleanup has run while the exception unwound. Leave now: tearing down the
+        # interpreter with DDS participants and torch loaded takes over a second, and whoever sent
+        # SIGTERM (a service manager, a launch file) expects the process gone at once.
+        print("terminated", file=sys.stderr)
+        logging.shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(143)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+class Terminated(BaseException):
+    """Raised in the main thread by SIGTERM (a BaseException, so ``except Exception`` does not swallow it)."""
+
+
+def _terminate(signum, frame) -> None:
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # a second SIGTERM ends the process at once
+    raise Terminated()
 
 
 if __name__ == "__main__":

@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import sys
 import time
 from pathlib import Path
 
 from nr_reloc.cli._sequence_args import add_sequence_arguments, sequence_options
 from nr_reloc.errors import NrRelocError
+from nr_reloc.fsutil import staged_directory
 
 
 def register(subparsers) -> None:
@@ -29,6 +29,8 @@ def register(subparsers) -> None:
     p.add_argument("--stages", nargs="+", choices=["scene", "consistency", "tree", "routing", "leaves"],
                    help="run only these stages on an existing map (later stages load what earlier ones left)")
     p.add_argument("--resume", action="store_true", help="continue training from the map's checkpoints")
+    p.add_argument("--change-schedule", action="store_true",
+                   help="with --resume: train with the config's schedule although the checkpoints record another one")
     p.add_argument("--overwrite", action="store_true", help="replace an existing map directory")
     p.add_argument("--no-outlier-labels", action="store_true", help="train without the outlier class (ablation)")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], help="training device (default: GPU if present)")
@@ -43,12 +45,13 @@ def run(args: argparse.Namespace) -> int:
 
     out = Path(args.map_dir)
     partial = bool(args.stages) or args.resume
-    if out.exists() and any(out.iterdir()) and not partial:
+    replace = out.exists() and (not out.is_dir() or any(out.iterdir())) and not partial
+    if replace:
         if not args.overwrite:
             raise NrRelocError(f"{out} exists and is not empty: pass --overwrite to replace it, or --stages/--resume to update it")
         if not (out / "manifest.json").exists():
             raise NrRelocError(f"{out} is not an nr_reloc map directory; refusing to delete it")
-        shutil.rmtree(out)
+    # Everything that can be checked is checked before any work: the config and the sequence.
     config = MapBuildConfig.from_yaml(args.config) if args.config else MapBuildConfig()
     if args.preset:
         config.preset = args.preset
@@ -56,13 +59,24 @@ def run(args: argparse.Namespace) -> int:
         config.training["outlier_labels"] = False
     if args.device:
         config.training["device"] = args.device
+    config.validate()
     frames = open_sequence(args.sequence, **sequence_options(args))
+    if len(frames) == 0:
+        raise NrRelocError(f"the mapping sequence {args.sequence} selects no frame")
     n_no_pose = getattr(frames, "n_without_pose", None)
     if n_no_pose:
         print(f"nr-reloc map: {n_no_pose} of {len(frames)} frames have no pose and are skipped", file=sys.stderr)
     t = time.perf_counter()
-    report = build_map(frames, out, config, stages=tuple(args.stages or STAGES),
-                       resume=args.resume, progress=not args.no_progress)
+    stages = tuple(args.stages or STAGES)
+    if partial:
+        report = build_map(frames, out, config, stages=stages, resume=args.resume, progress=not args.no_progress,
+                           change_schedule=args.change_schedule)
+    else:
+        # A full build goes to a hidden sibling and replaces the output only once complete, so a
+        # failure (or a signal) midway leaves an existing map as it was.
+        out.parent.mkdir(parents=True, exist_ok=True)  # e.g. maps/ on a fresh checkout
+        with staged_directory(out) as tmp:
+            report = build_map(frames, tmp, config, stages=stages, progress=not args.no_progress)
     summary = {"map_dir": str(out), "seconds_total": round(time.perf_counter() - t, 1),
                "seconds": {k: round(v, 1) for k, v in report.seconds.items()}, "scene_points": report.scene_points,
                "tree_nodes": report.tree_nodes, "leaves_with_modes": report.leaves_with_modes, "modes": report.modes}

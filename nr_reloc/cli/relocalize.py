@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-from nr_reloc.cli._sequence_args import add_sequence_arguments, sequence_options
-
 import json
 
 import numpy as np
+
+from nr_reloc.cli._sequence_args import add_sequence_arguments, sequence_options
 
 
 def register(subparsers) -> None:
