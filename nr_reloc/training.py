@@ -6,6 +6,11 @@ depth-``d`` node, which child holds it. From depth 1 on, a fraction of the sampl
 outlier = 3 : 1) is shown with the identity of another node of the same depth and the outlier label, so
 the network learns to reject pixels that do not belong to the node it is asked about.
 
+Beyond the paper, training can also show the networks objects the map never saw (``occluder_copies``):
+synthetic occluders (:func:`nr_reloc.datasets.synthetic.paste_occluders`) are pasted into copies of the
+mapping frames, and their pixels are labelled outlier at every level, so that moved furniture or a person
+in a query is rejected on its own appearance rather than only when it happens to fall outside a node.
+
 Runs unchanged under ``torchrun --nproc_per_node=K``: with ``WORLD_SIZE > 1`` in the environment it joins a
 process group (gloo on CPU, nccl on GPU), wraps each network in DistributedDataParallel, splits the batch
 between ranks and lets rank 0 alone write checkpoints.
@@ -53,6 +58,14 @@ class TrainingConfig:
         jitter_gain, jitter_bias: colour jitter, per sample ``c * U(1 - g, 1 + g) + U(-b, b)`` per channel.
         seed: base of every random stream (per level, epoch and rank, so a resumed run repeats itself).
         device: "auto" (GPU if present), "cpu" or "cuda".
+        occluder_copies: occluded copies of each used mapping frame added to the training data (0: off,
+            as in the paper). Needs ``outlier_labels``.
+        occluder_coverage: (low, high) fraction of a copy's valid pixels the pasted occluders cover.
+        occluder_seed: the k-th occluded copy is pasted with ``numpy.random.default_rng(occluder_seed + k)``.
+            The default (10,000,000) keeps training occluders apart from the ones the benches evaluate on
+            (seeds below 1,000,000: frame index + 100003 x occluder set).
+        occluder_sample_fraction: fraction of each batch drawn from occluder pixels (when there are any);
+            each is shown with a random node of the level and the outlier label.
     """
 
     frame_step: int = 2
@@ -70,6 +83,10 @@ class TrainingConfig:
     jitter_bias: float = 0.08
     seed: int = 0
     device: str = "auto"
+    occluder_copies: int = 0
+    occluder_coverage: Any = (0.1, 0.3)
+    occluder_seed: int = 10_000_000
+    occluder_sample_fraction: float = 0.15
 
     def __post_init__(self) -> None:
         if self.frame_step < 1 or self.stride < 1 or self.batch_size < 1 or self.steps_per_epoch < 1:
@@ -80,6 +97,18 @@ class TrainingConfig:
             raise ConfigError(f"TrainingConfig.device must be auto, cpu or cuda, got {self.device!r}")
         if isinstance(self.epochs, tuple):
             self.epochs = list(self.epochs)
+        self.occluder_coverage = [float(x) for x in self.occluder_coverage]
+        cov = self.occluder_coverage
+        if len(cov) != 2 or not 0.0 < cov[0] <= cov[1] < 1.0:
+            raise ConfigError(f"TrainingConfig.occluder_coverage must be (low, high) with 0 < low <= high < 1, "
+                              f"got {self.occluder_coverage}")
+        if self.occluder_copies < 0:
+            raise ConfigError(f"TrainingConfig.occluder_copies must be >= 0, got {self.occluder_copies}")
+        if not 0.0 <= self.occluder_sample_fraction < 1.0:
+            raise ConfigError("TrainingConfig.occluder_sample_fraction must be in [0, 1), "
+                              f"got {self.occluder_sample_fraction}")
+        if self.occluder_copies > 0 and not self.outlier_labels:
+            raise ConfigError("TrainingConfig.occluder_copies needs outlier_labels (occluders train the outlier class)")
 
     @classmethod
     def from_dict(cls, d: dict[str, Any] | None) -> "TrainingConfig":
@@ -100,6 +129,8 @@ class TrainingData:
         color (F, h, w, 3) uint8; points (F, h, w, 3) float32 camera frame; normals (F, h, w, 3) float32;
         valid (F, h, w) bool; labels (F, h, w, levels) int32 node per depth of the pixel's world point (-1 none);
         fx: sub-image focal length (pixels), the same for every frame.
+        occluder: (F, h, w) bool, valid pixels of a pasted occluder (outlier at every level; their labels
+            are -1), or None when the data has no occluded copies.
     """
 
     color: np.ndarray
@@ -108,14 +139,24 @@ class TrainingData:
     valid: np.ndarray
     labels: np.ndarray
     fx: float
+    occluder: np.ndarray | None = None
 
     @classmethod
     def from_frames(cls, frames: Iterable[Frame], tree: SpacePartitionTree, stride: int = 4,
-                    normal_window: int = 5, progress: bool = False) -> "TrainingData":
-        cols, pts, nrms, vals, labs, fx = [], [], [], [], [], None
-        for f in tqdm(frames, desc="prepare frames", disable=not progress, leave=False):
-            if f.T_world_cam is None:
-                continue
+                    normal_window: int = 5, progress: bool = False, occluder_copies: int = 0,
+                    occluder_coverage: Sequence[float] = (0.1, 0.3),
+                    occluder_seed: int = 10_000_000) -> "TrainingData":
+        """Prepare every frame with a pose; with ``occluder_copies`` > 0 each is followed by that many
+        copies with pasted occluders (the k-th copy overall seeded ``occluder_seed + k``; a frame on which
+        the generator cannot reach the coverage gets no copy)."""
+        from nr_reloc.datasets.frame import DatasetError
+        from nr_reloc.datasets.synthetic import paste_occluders
+
+        cols, pts, nrms, vals, labs, occs, fx = [], [], [], [], [], [], None
+        n_copies = 0
+
+        def add(f: Frame, pasted: np.ndarray | None) -> None:
+            nonlocal fx
             im = prepare_image(f, stride, normal_window)
             if fx is None:
                 fx = im.intrinsics.fx
@@ -123,12 +164,33 @@ class TrainingData:
                 raise MapError(f"mapping frame {f.frame_id}: intrinsics or size differ from the first frame")
             pw = transform_points(f.T_world_cam.astype(np.float32), im.points_cam.reshape(-1, 3))
             lab = tree.labels(pw).astype(np.int32).reshape(*im.valid.shape, tree.levels)
+            occ = np.zeros(im.valid.shape, bool)
+            if pasted is not None:
+                # The occluder's pixels show nothing of the mapped scene: no node at any depth.
+                occ = pasted[im.offset::stride, im.offset::stride][: im.valid.shape[0], : im.valid.shape[1]] & im.valid
+                lab[occ] = -1
             lab[~im.valid] = -1
             cols.append(im.color), pts.append(im.points_cam), nrms.append(im.normals), vals.append(im.valid)
-            labs.append(lab)
+            labs.append(lab), occs.append(occ)
+
+        for f in tqdm(frames, desc="prepare frames", disable=not progress, leave=False):
+            if f.T_world_cam is None:
+                continue
+            add(f, None)
+            for _ in range(occluder_copies):
+                rng = np.random.default_rng(occluder_seed + n_copies)
+                n_copies += 1
+                try:
+                    occ_frame = paste_occluders(f, rng, tuple(occluder_coverage))
+                except DatasetError as e:
+                    log.info("no occluded copy of mapping frame %s: %s", f.frame_id, e)
+                    continue
+                before = getattr(f, "changed_mask", None)
+                add(occ_frame, occ_frame.changed_mask if before is None else occ_frame.changed_mask & ~before)
         if not cols:
             raise MapError("no mapping frame with a pose to train on")
-        return cls(np.stack(cols), np.stack(pts), np.stack(nrms), np.stack(vals), np.stack(labs), float(fx))
+        return cls(np.stack(cols), np.stack(pts), np.stack(nrms), np.stack(vals), np.stack(labs), float(fx),
+                   np.stack(occs) if occluder_copies > 0 else None)
 
     @property
     def n_frames(self) -> int:
@@ -138,6 +200,10 @@ class TrainingData:
         """Flat pixel indices whose world point has a node at depths ``depth`` and ``depth + 1``."""
         lab = self.labels.reshape(-1, self.labels.shape[-1])
         return np.flatnonzero((lab[:, depth] >= 0) & (lab[:, depth + 1] >= 0))
+
+    def occluder_pixels(self) -> np.ndarray:
+        """Flat pixel indices of occluder pixels (empty without occluded copies)."""
+        return np.zeros(0, np.int64) if self.occluder is None else np.flatnonzero(self.occluder.reshape(-1))
 
     def unflatten(self, flat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Flat pixel indices -> (frame index (Q,), (row, col) (Q, 2))."""
@@ -177,19 +243,29 @@ class Batch:
 
 def sample_batch(data: TrainingData, tree: SpacePartitionTree, spec: LevelSpec, eligible: np.ndarray,
                  routes_all: np.ndarray, child_mask_all: np.ndarray, net_config: RoutingNetworkConfig,
-                 config: TrainingConfig, n: int, rng: np.random.Generator, jitter: bool = True) -> Batch:
-    """Draw ``n`` training samples of level ``spec.depth`` (vectorized)."""
+                 config: TrainingConfig, n: int, rng: np.random.Generator, jitter: bool = True,
+                 occluder_flat: np.ndarray | None = None) -> Batch:
+    """Draw ``n`` training samples of level ``spec.depth`` (vectorized).
+
+    ``occluder_flat`` (flat pixel indices of occluder pixels, :meth:`TrainingData.occluder_pixels`): when
+    given and not empty, the last ``round(n * config.occluder_sample_fraction)`` samples are drawn from them,
+    each with a random node of depth ``spec.depth`` and the outlier label (the router may bring an object
+    the map never saw to any node).
+    """
     d = spec.depth
-    flat = eligible[rng.integers(0, len(eligible), n)]
-    fi, rc = data.unflatten(flat)
+    n_occ = 0
+    if occluder_flat is not None and len(occluder_flat) and config.occluder_sample_fraction > 0:
+        n_occ = min(n - 1, int(round(n * config.occluder_sample_fraction)))
+    n_in = n - n_occ
+    flat = eligible[rng.integers(0, len(eligible), n_in)]
     lab = data.labels.reshape(-1, data.labels.shape[-1])[flat]
     node = lab[:, d].astype(np.int64)
     target = tree.slot[lab[:, d + 1]].astype(np.int64)
-    outlier = np.zeros(n, bool)
+    outlier = np.zeros(n_in, bool)
     if config.outlier_labels and d >= 1 and config.outlier_fraction > 0:
         nodes_d = tree.nodes_at_depth(d)
         if len(nodes_d) > 1:
-            outlier = rng.random(n) < config.outlier_fraction
+            outlier = rng.random(n_in) < config.outlier_fraction
             k = int(outlier.sum())
             pick = nodes_d[rng.integers(0, len(nodes_d), k)]
             same = pick == node[outlier]
@@ -198,6 +274,13 @@ def sample_batch(data: TrainingData, tree: SpacePartitionTree, spec: LevelSpec, 
             pick[same] = alt
             node[outlier] = pick
             target[outlier] = tree.branching
+    if n_occ:
+        nodes_d = tree.nodes_at_depth(d)
+        flat = np.concatenate([flat, occluder_flat[rng.integers(0, len(occluder_flat), n_occ)]])
+        node = np.concatenate([node, nodes_d[rng.integers(0, len(nodes_d), n_occ)]])
+        target = np.concatenate([target, np.full(n_occ, tree.branching, np.int64)])
+        outlier = np.concatenate([outlier, np.ones(n_occ, bool)])
+    fi, rc = data.unflatten(flat)
     cs = sample_context(data.color, data.points, data.normals, data.valid, data.fx, fi, rc, spec.pattern,
                         spec.radius, spec.extent, net_config.min_context_points)
     if jitter:
@@ -306,13 +389,16 @@ def _train(frames, tree, map_dir, net_config, config, preset_name, resume, progr
     show = progress and ctx.is_main
     if data is None:
         frames = list(frames)[:: config.frame_step]
-        data = TrainingData.from_frames(frames, tree, config.stride, config.normal_window, progress=show)
+        data = TrainingData.from_frames(frames, tree, config.stride, config.normal_window, progress=show,
+                                        occluder_copies=config.occluder_copies,
+                                        occluder_coverage=config.occluder_coverage, occluder_seed=config.occluder_seed)
     routes_all = tree.routes(np.arange(tree.n_nodes))
     child_mask_all = tree.child_mask()
     out_dir = map_dir.section_dir(SECTION, create=ctx.is_main)
     ctx.barrier()
     results = []
     per_rank = max(1, config.batch_size // ctx.world_size)
+    occluder_flat = data.occluder_pixels()
     for d in range(tree.levels - 1):
         spec = LevelSpec.for_level(tree, d, net_config, config.seed)
         path = out_dir / checkpoint_name(d)
@@ -354,7 +440,7 @@ def _train(frames, tree, map_dir, net_config, config, preset_name, resume, progr
             model.train()
             for _ in range(config.steps_per_epoch):
                 b = sample_batch(data, tree, spec, eligible, routes_all, child_mask_all, net_config, config,
-                                 per_rank, rng)
+                                 per_rank, rng, occluder_flat=occluder_flat)
                 dev = ctx.device
                 logits = model(b.query.to(dev), b.context.to(dev), b.mask.to(dev), b.routes.to(dev),
                                b.child_mask.to(dev))
@@ -397,6 +483,7 @@ def _train(frames, tree, map_dir, net_config, config, preset_name, resume, progr
             "stride": config.stride,
             "normal_window": config.normal_window,
             "outlier_labels": config.outlier_labels,
+            "occluder_copies": config.occluder_copies,
             "network_config": net_config.to_dict(),
             "train_seconds": float(sum(r.seconds for r in results)),
             "training_accuracy": [float(r.final_accuracy) for r in results],
