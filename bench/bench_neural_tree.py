@@ -6,9 +6,11 @@ Parts (run all by default; each merges its keys into bench/results/neural_tree.j
   networks trained with the chosen preset), query frames 600-999: per-level routing accuracy (the network
   of each level asked about the true node of the pixel, as in the paper's appendix D), end-to-end top-1
   accuracy per depth, top-4 leaf accuracy of multi-leaf routing, and routing latency for 1024 queries.
-- ``outliers``: the synthetic room mapped static and queried changed (moved/removed/added objects and a
-  person): fraction of changed pixels rejected and of static pixels wrongly rejected, for trees trained
-  with and without outlier labels.
+- ``outliers``: the demo room (``config/map_demo.yaml``) mapped static and queried changed
+  (moved/removed/added objects and a person): fraction of changed pixels rejected and of static pixels
+  wrongly rejected, and Pose(5cm,5deg) of the relocalizer with and without refinement, for trees trained
+  without outlier labels, with them, and with occluder-augmented outlier training
+  (``TrainingConfig.occluder_copies``).
 
 Usage:  nice -n 10 scripts/env.sh python bench/bench_neural_tree.py [--part seven|outliers|all]
 """
@@ -193,34 +195,72 @@ def part_seven(args, run: BenchRun) -> dict:
     return out
 
 
-def part_outliers(args) -> dict:
-    from nr_reloc.datasets.synthetic import make_synthetic_scene
-    from nr_reloc.camera import backproject
+def outlier_variants(args) -> list[tuple[str, dict]]:
+    """(name, training overrides) of the trees compared on the changed room."""
+    out = [("without_outlier_labels", {"outlier_labels": False}), ("with_outlier_labels", {})]
+    for frac in args.occluder_fractions:
+        name = "with_occluder_training" + ("" if len(args.occluder_fractions) == 1 else f"_{frac:g}")
+        out.append((name, {"occluder_copies": args.occluder_copies, "occluder_sample_fraction": frac}))
+    return out
 
-    mapping, query, _room = make_synthetic_scene(seed=0, n_map=args.syn_map, n_query=args.syn_query, width=640, height=480)
-    map_frames = list(mapping)
-    query_frames = list(query)
-    pts = []
-    for f in map_frames[::2]:
-        p = backproject(f.depth[::4, ::4], f.intrinsics.scaled(0.25))
-        pts.append(transform_points(f.T_world_cam, p[p[..., 2] > 0].astype(np.float64)))
-    tree = SpacePartitionTree.build(np.concatenate(pts), TreeConfig(levels=args.levels, branching=args.branching))
-    # The preset's schedule, on every synthetic mapping frame (there are few).
-    tcfg = dict(DEFAULT_TRAINING[args.preset], frame_step=1)
+
+def changed_room_poses(md_path: Path, query_frames, refine: bool) -> dict:
+    """Pose(5cm,5deg), success rate and median RANSAC inlier ratio of the relocalizer on the changed room."""
+    from nr_reloc.geometry import rotation_error_deg, translation_error_m
+    from nr_reloc.pipeline import Relocalizer, RelocalizerConfig
+
+    reloc = Relocalizer.from_map_dir(md_path, RelocalizerConfig(use_refinement=refine))
+    good, ok, ratios, ms = 0, 0, [], []
+    for f in query_frames:
+        r = reloc.relocalize(f)
+        ms.append(r.timings_ms.get("total", np.nan))
+        if r.inlier_ratio > 0:
+            ratios.append(r.inlier_ratio)
+        if r.success:
+            ok += 1
+            good += int(translation_error_m(r.T_world_cam, f.T_world_cam) < 0.05
+                        and rotation_error_deg(r.T_world_cam, f.T_world_cam) < 5.0)
+    n = max(len(query_frames), 1)
+    return {"pose_5cm5deg": round(good / n, 4), "success": round(ok / n, 4),
+            "ransac_inlier_ratio_median": round(float(np.median(ratios)), 4) if ratios else None,
+            "total_ms_median": round(float(np.median(ms)), 1)}
+
+
+def part_outliers(args) -> dict:
+    """The demo room (``config/map_demo.yaml``, synthetic seed 0) mapped static and queried changed: for
+    each tree variant, the share of changed / static query pixels the routing rejects, and the
+    relocalizer's Pose(5cm,5deg) on the changed room with and without refinement. The scene model, tree
+    and leaf modes are built once; only the routing networks differ between variants."""
+    from nr_reloc.datasets import open_sequence
+    from nr_reloc.mapping import MapBuildConfig, build_map
+    from nr_reloc.scene import SceneModel  # noqa: F401  (scene section loaded by Relocalizer)
+
+    cfg = MapBuildConfig.from_yaml(ROOT / "config" / "map_demo.yaml")
     if args.epochs:
-        tcfg.update(epochs=args.epochs, steps_per_epoch=args.steps_per_epoch or tcfg["steps_per_epoch"])
-    data = TrainingData.from_frames(map_frames, tree, tcfg.get("stride", 4))
+        cfg.training.update(epochs=args.epochs, steps_per_epoch=args.steps_per_epoch or cfg.training["steps_per_epoch"])
+    map_spec = f"synthetic:seed=0,path=map,n={args.syn_map},size={args.syn_size}"
+    query_spec = f"synthetic:seed=0,path=query,n={args.syn_query},size={args.syn_size}"
+    mapping = open_sequence(map_spec)
+    map_frames = list(mapping)
+    query_frames = list(open_sequence(query_spec))
+    base = WORK / "neural_tree_synthetic_base"
+    if base.exists():
+        shutil.rmtree(base)
+    t0 = time.perf_counter()
+    build_map(mapping, base, cfg, source=map_spec, stages=("scene", "tree", "leaves"), progress=False)
+    base_seconds = time.perf_counter() - t0
+    tree = SpacePartitionTree.load(MapDirectory(base))
+    net_cfg = cfg.network_config()
     res = {}
-    for with_labels in (True, False):
-        key = "with_outlier_labels" if with_labels else "without_outlier_labels"
+    for key, overrides in outlier_variants(args):
+        tcfg = TrainingConfig.from_dict(dict(asdict_training(cfg), **overrides))
         md_path = WORK / f"neural_tree_synthetic_{key}"
         if md_path.exists():
             shutil.rmtree(md_path)
-        md = MapDirectory(md_path, create=True)
-        tree.save(md)
+        shutil.copytree(base, md_path)
+        md = MapDirectory(md_path)
         t0 = time.perf_counter()
-        train_tree(map_frames, tree, md, preset(args.preset), TrainingConfig.from_dict(dict(tcfg, outlier_labels=with_labels)),
-                   preset_name=args.preset, progress=True, data=data)
+        train_tree(map_frames, tree, md, net_cfg, tcfg, preset_name=cfg.preset, progress=True)
         secs = time.perf_counter() - t0
         router = NeuralRouter.load(md)
         ch_rej = ch_n = st_rej = st_n = 0
@@ -233,15 +273,29 @@ def part_outliers(args) -> dict:
             st_rej += int(np.sum(rej & ~changed))
             st_n += int((~changed).sum())
         ev = evaluate_routing(router, [SyntheticStatic(f) for f in query_frames[:: max(1, len(query_frames) // 10)]])
-        res[key] = {"changed_rejected": round(ch_rej / max(ch_n, 1), 4),
+        res[key] = {"training_overrides": overrides,
+                    "changed_rejected": round(ch_rej / max(ch_n, 1), 4),
                     "static_rejected": round(st_rej / max(st_n, 1), 4),
                     "changed_pixels": ch_n, "static_pixels": st_n, "train_seconds": round(secs, 1),
-                    "top4_leaf_accuracy_static_pixels": ev["top4_leaf_accuracy"]}
+                    "level_accuracy_static_pixels": ev["level_accuracy"],
+                    "top4_leaf_accuracy_static_pixels": ev["top4_leaf_accuracy"],
+                    "changed_room": {("refined" if r else "ransac_only"): changed_room_poses(md_path, query_frames, r)
+                                     for r in (False, True)}}
         print(key, res[key], flush=True)
     return {"outlier_rejection": res, "outlier_rejection_setup": {
-        "scene": "make_synthetic_scene(seed=0) 640x480, mapped static, queried changed",
-        "n_map_frames": args.syn_map, "n_query_frames": args.syn_query, "training_config": tcfg,
-        "tree_nodes_per_depth": [int(np.sum(tree.depth == d)) for d in range(tree.levels)], "preset": args.preset}}
+        "scene": f"demo room: {map_spec} mapped static, {query_spec} (changed room) queried, config/map_demo.yaml",
+        "n_map_frames": args.syn_map, "n_query_frames": args.syn_query, "size": args.syn_size,
+        "training_config": asdict_training(cfg), "scene_tree_leaves_seconds": round(base_seconds, 1),
+        "occluder_seeds": "training occluders: default_rng(10,000,000 + k) for the k-th occluded copy "
+                          "(TrainingConfig.occluder_seed); the changed room has no pasted occluders",
+        "tree_nodes_per_depth": [int(np.sum(tree.depth == d)) for d in range(tree.levels)], "preset": cfg.preset}}
+
+
+def asdict_training(cfg) -> dict:
+    """The map config's full training settings as a plain dict."""
+    from dataclasses import asdict
+
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(cfg.training_config()).items()}
 
 
 class SyntheticStatic:
@@ -273,10 +327,18 @@ def markdown(res: dict) -> list[str]:
             lines += [f"Paper preset: not trained here; one 256-query step takes {p['step_seconds_256']} s on this "
                       f"machine, and its schedule has {p['steps_in_paper_schedule']} steps.", ""]
     if "outlier_rejection" in res:
-        lines += ["Outlier rejection, synthetic changed room:", "",
-                  "| tree | changed pixels rejected | static pixels rejected |", "| --- | --- | --- |"]
+        lines += ["Outlier rejection and pose on the changed demo room "
+                  f"({res['outlier_rejection_setup']['scene']}):", "",
+                  "| tree | changed pixels rejected | static pixels rejected | top-4 leaf acc. (static) | "
+                  "Pose(5cm,5deg) RANSAC only | refined | median RANSAC inlier ratio (RANSAC only / refined) | "
+                  "training s |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
         for k, v in res["outlier_rejection"].items():
-            lines.append(f"| {k.replace('_', ' ')} | {v['changed_rejected']} | {v['static_rejected']} |")
+            cr = v.get("changed_room", {})
+            ro, rf = cr.get("ransac_only", {}), cr.get("refined", {})
+            lines.append(f"| {k.replace('_', ' ')} | {v['changed_rejected']} | {v['static_rejected']} | "
+                         f"{v.get('top4_leaf_accuracy_static_pixels')} | {ro.get('pose_5cm5deg')} | {rf.get('pose_5cm5deg')} | "
+                         f"{ro.get('ransac_inlier_ratio_median')} / {rf.get('ransac_inlier_ratio_median')} | "
+                         f"{v.get('train_seconds')} |")
         lines.append("")
     if res.get("map_reused_from_earlier_run"):
         lines += [f"The 7-Scenes map and its training figures are from an earlier run (`--reuse`, same code and "
@@ -298,8 +360,12 @@ def main() -> None:
     ap.add_argument("--reuse", action="store_true", help="reuse the 7-Scenes map in bench/work when the code of the map "
                     "stages and the settings are the ones it was built with (else it is built again)")
     ap.add_argument("--no-paper-step", dest="paper_step", action="store_false")
-    ap.add_argument("--syn-map", type=int, default=100)
-    ap.add_argument("--syn-query", type=int, default=30)
+    ap.add_argument("--syn-map", type=int, default=80, help="outliers part: mapping frames of the demo room")
+    ap.add_argument("--syn-query", type=int, default=20, help="outliers part: query frames of the changed room")
+    ap.add_argument("--syn-size", default="320x240", help="outliers part: image size WxH (the demo's)")
+    ap.add_argument("--occluder-copies", type=int, default=1, help="outliers part: occluded copies per mapping frame")
+    ap.add_argument("--occluder-fractions", type=float, nargs="+", default=[0.15],
+                    help="outliers part: occluder_sample_fraction of each occluder-trained variant")
     ap.add_argument("--threads", type=int, default=1,
                     help="torch threads for training (2 threads ran 10-70x slower than 1 on the loaded shared machine)")
     ap.add_argument("--route-threads", type=int, default=1,
