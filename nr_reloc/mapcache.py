@@ -20,7 +20,8 @@ PACKAGE = Path(__file__).resolve().parent
 
 #: the modules (files or packages, relative to ``nr_reloc/``) whose code decides what a map holds
 MAP_STAGE_CODE = ("camera.py", "geometry.py", "configtools.py", "datasets", "scene.py", "partition.py", "features.py",
-                  "routing.py", "training.py", "router.py", "leaves.py", "mapdir.py", "mapping.py")
+                  "routing.py", "training.py", "router.py", "leaves.py", "mapdir.py", "mapping.py",
+                  "forest.py")
 KEY_FILE = "build_key.txt"
 
 

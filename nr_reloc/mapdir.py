@@ -1,6 +1,7 @@
 """The map directory: everything the relocalizer needs about one scene, on disk.
 
-Layout (``format_version`` 1)::
+Layout (``format_version`` 2; version 1, written before neural forests, has no ``forest`` section and
+still loads as a one-tree map)::
 
     <map_dir>/
       manifest.json          {"format_version": 1, "nr_reloc_version": ..., "sections": {...}}
@@ -8,6 +9,8 @@ Layout (``format_version`` 1)::
       tree/                  space partition: nr_reloc.partition
       routing/               routing network checkpoints, one per level: nr_reloc.routing
       leaves/                leaf modes (Gaussians): nr_reloc.leaves
+      forest/tree_<t>/       trees 1.. of a neural forest, each a sub-map with tree/, routing/, leaves/:
+                             nr_reloc.forest (tree 0 is the map's own tree, routing and leaves)
 
 Each component writes its own files under its section and records a small JSON-able summary
 in the manifest with :meth:`MapDirectory.set_section`.
@@ -23,7 +26,9 @@ from typing import Any
 import nr_reloc
 from nr_reloc.errors import NrRelocError
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+#: manifest versions this code reads (a map written by an older nr_reloc is upgraded on its next write)
+READABLE_VERSIONS = (1, 2)
 MANIFEST = "manifest.json"
 
 
@@ -51,8 +56,9 @@ class MapDirectory:
         except (json.JSONDecodeError, UnicodeDecodeError) as e:
             raise MapError(f"{f} is not valid JSON: {e}") from None
         v = m.get("format_version")
-        if v != FORMAT_VERSION:
-            raise MapError(f"{f} has format_version {v!r}; this nr_reloc reads version {FORMAT_VERSION}")
+        if v not in READABLE_VERSIONS:
+            raise MapError(f"{f} has format_version {v!r}; this nr_reloc reads versions "
+                           f"{', '.join(map(str, READABLE_VERSIONS))}")
         m.setdefault("sections", {})
         return m
 
@@ -78,4 +84,5 @@ class MapDirectory:
     def set_section(self, name: str, summary: dict[str, Any]) -> None:
         self.manifest = self._read()
         self.manifest["sections"][name] = summary
+        self.manifest["format_version"] = FORMAT_VERSION
         self._write(self.manifest)

@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
+import shutil
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -47,6 +48,10 @@ class MapBuildConfig:
         network: overrides of the preset's :class:`nr_reloc.routing.RoutingNetworkConfig` fields.
         training: overrides of the preset's default :class:`nr_reloc.training.TrainingConfig` fields.
         leaves: mean shift and Gaussian fitting per leaf, and which mapping pixels feed it.
+        forest_trees: trees of the neural forest (paper appendix A): tree ``t`` of ``n`` partitions the
+            scene in a root box turned by ``90 * t / n`` degrees (:mod:`nr_reloc.forest`), with routing
+            networks and leaf modes of its own. 1 (default): one tree, as the paper's main results; more
+            trees multiply training and routing time (``bench/bench_neural_tree.py --part forest``).
     """
 
     scene: SceneModelConfig = field(default_factory=SceneModelConfig)
@@ -55,6 +60,11 @@ class MapBuildConfig:
     network: dict = field(default_factory=dict)
     training: dict = field(default_factory=dict)
     leaves: LeafModesConfig = field(default_factory=LeafModesConfig)
+    forest_trees: int = 1
+
+    def __post_init__(self) -> None:
+        if int(self.forest_trees) < 1:
+            raise ConfigError(f"forest_trees must be >= 1, got {self.forest_trees}")
 
     @classmethod
     def from_dict(cls, data: dict[str, Any] | None, where: str = "map config") -> "MapBuildConfig":
@@ -106,8 +116,6 @@ def build_map(frames: FrameSequence, map_dir: str | os.PathLike | MapDirectory, 
     Raises:
         MapError / ConfigError / DatasetError: for unusable input, with the reason.
     """
-    from nr_reloc.training import train_tree
-
     config = config or MapBuildConfig()
     unknown = set(stages) - set(STAGES)
     if unknown:
@@ -129,34 +137,62 @@ def build_map(frames: FrameSequence, map_dir: str | os.PathLike | MapDirectory, 
 
     if not set(stages) & {"tree", "routing", "leaves"}:
         return report
+    from nr_reloc.forest import SECTION as FOREST, forest_yaws_deg, tree_subdir
+
+    n_trees = int(config.forest_trees)
+    yaws = forest_yaws_deg(n_trees)
+    leaf_points = collect_leaf_points(frames, config.leaves) if "leaves" in stages else None
+    for t in range(n_trees):
+        tmd = md if t == 0 else MapDirectory(md.path / tree_subdir(t), create=True)
+        tree_config = dataclasses.replace(config.tree, root_yaw_deg=config.tree.root_yaw_deg + yaws[t])
+        _tree_stages(frames, tmd, scene, tree_config, config, stages, resume, progress, report,
+                     f" (tree {t + 1}/{n_trees})" if n_trees > 1 else "", leaf_points)
+    if "tree" in stages:
+        stale = md.path / "forest"
+        for old in sorted(stale.glob("tree_*")) if stale.is_dir() else []:
+            if int(old.name.split("_")[1]) >= n_trees:
+                shutil.rmtree(old)
+        md.set_section(FOREST, {"n_trees": n_trees, "trees": [tree_subdir(t) for t in range(1, n_trees)],
+                                "root_yaw_deg": [config.tree.root_yaw_deg + y for y in yaws]})
+    return report
+
+
+def _tree_stages(frames: FrameSequence, md: MapDirectory, scene: SceneModel, tree_config: TreeConfig,
+                 config: MapBuildConfig, stages: tuple[str, ...], resume: bool, progress: bool,
+                 report: MapBuildReport, which: str, leaf_points: np.ndarray | None) -> None:
+    """Stages 2-4 (partition, routing networks, leaf modes) of one tree into ``md``; seconds and sizes
+    add up over the trees of a forest."""
+    from nr_reloc.training import train_tree
+
+    def add(stage: str, seconds: float) -> None:
+        report.seconds[stage] = report.seconds.get(stage, 0.0) + seconds
+
     t = time.perf_counter()
     if "tree" in stages:
-        log.info("stage 2/4: space partition over %d scene points", len(scene.points))
-        tree = SpacePartitionTree.build(scene.points, config.tree)
+        log.info("stage 2/4%s: space partition over %d scene points", which, len(scene.points))
+        tree = SpacePartitionTree.build(scene.points, tree_config)
         tree.save(md)
-        report.seconds["tree"] = time.perf_counter() - t
+        add("tree", time.perf_counter() - t)
     else:
         tree = SpacePartitionTree.load(md)
-    report.tree_nodes = tree.n_nodes
-    log.info("partition: %s", tree.summary())
+    report.tree_nodes += tree.n_nodes
+    log.info("partition%s: %s", which, tree.summary())
 
     if "routing" in stages:
         t = time.perf_counter()
-        log.info("stage 3/4: training the routing networks (preset %s)", config.preset)
+        log.info("stage 3/4%s: training the routing networks (preset %s)", which, config.preset)
         train_tree(frames, tree, md, config.network_config(), config.training_config(), preset_name=config.preset,
                    resume=resume, progress=progress)
-        report.seconds["routing"] = time.perf_counter() - t
+        add("routing", time.perf_counter() - t)
 
     if "leaves" in stages:
         t = time.perf_counter()
-        pts = collect_leaf_points(frames, config.leaves)
-        log.info("stage 4/4: leaf modes from %d mapping points", len(pts))
-        leaves = LeafModes.fit_tree(pts, tree, config.leaves, progress=progress)
+        log.info("stage 4/4%s: leaf modes from %d mapping points", which, len(leaf_points))
+        leaves = LeafModes.fit_tree(leaf_points, tree, config.leaves, progress=progress)
         leaves.save(md)
-        report.seconds["leaves"] = time.perf_counter() - t
-        report.modes = leaves.n_modes
-        report.leaves_with_modes = int(np.count_nonzero(leaves.modes_per_leaf_count > 0))
-    return report
+        add("leaves", time.perf_counter() - t)
+        report.modes += leaves.n_modes
+        report.leaves_with_modes += int(np.count_nonzero(leaves.modes_per_leaf_count > 0))
 
 
 def config_to_dict(config: MapBuildConfig) -> dict[str, Any]:

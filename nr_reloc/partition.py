@@ -46,6 +46,9 @@ class TreeConfig:
         padding: metres added on every side of the root box, so that query points slightly outside
             the mapped surface still fall in the tree.
         min_points: a node holding fewer scene points than this is pruned as empty.
+        root_yaw_deg: turn the root box (AABB or PCA) by this angle (degrees) about its shortest axis
+            (the vertical in a room) before fitting it to the points: the trees of a neural forest
+            (paper appendix A) differ by this angle. 0 keeps the box as it is.
     """
 
     levels: int = 4
@@ -53,6 +56,7 @@ class TreeConfig:
     root_box: str = "aabb"
     padding: float = 0.05
     min_points: int = 1
+    root_yaw_deg: float = 0.0
 
     def __post_init__(self) -> None:
         if self.levels < 2:
@@ -87,6 +91,16 @@ def cut_grid(size: np.ndarray, z: int) -> tuple[np.ndarray, list[int]]:
         div[a] *= 2
         axes.append(a)
     return div, axes
+
+
+def _turn_about_shortest_axis(extent: np.ndarray, angle_deg: float) -> np.ndarray:
+    """(3, 3) rotation of box-frame coordinates by ``angle_deg`` about the axis of the smallest ``extent``."""
+    a = int(np.argmin(extent))
+    i, j = [k for k in range(3) if k != a]
+    c, s = np.cos(np.radians(angle_deg)), np.sin(np.radians(angle_deg))
+    Rz = np.eye(3)
+    Rz[i, i], Rz[i, j], Rz[j, i], Rz[j, j] = c, -s, s, c
+    return Rz
 
 
 class SpacePartitionTree:
@@ -138,6 +152,9 @@ class SpacePartitionTree:
             R = np.eye(3)
         origin = np.zeros(3) if config.root_box == "aabb" else pts.mean(axis=0)
         pb = (pts - origin) @ R.T
+        if config.root_yaw_deg:
+            R = _turn_about_shortest_axis(np.ptp(pb, axis=0), config.root_yaw_deg) @ R
+            pb = (pts - origin) @ R.T
         lo = pb.min(axis=0) - config.padding
         hi = pb.max(axis=0) + config.padding
         hi = np.maximum(hi, lo + 1e-6)

@@ -107,7 +107,7 @@ class Relocalizer:
         Args:
             scene: the scene model (``points``, ``normals``, ``render_depth``), e.g. SceneModel.
             router: object with ``route(frame, n_queries, top_k, rng) -> RoutingOutput``
-                (nr_reloc.router.NeuralRouter).
+                (nr_reloc.router.NeuralRouter or nr_reloc.forest.NeuralForest).
             leaves: the map's LeafModes.
             config: settings (defaults if None).
         """
@@ -125,12 +125,13 @@ class Relocalizer:
         Raises:
             MapError: a section is missing or corrupt.
         """
+        from nr_reloc.forest import load_routing
         from nr_reloc.mapdir import MapDirectory
-        from nr_reloc.router import NeuralRouter
         from nr_reloc.scene import SceneModel
 
         md = map_dir if isinstance(map_dir, MapDirectory) else MapDirectory(map_dir)
-        return cls(SceneModel.load(md), NeuralRouter.load(md, device=device), LeafModes.load(md), config)
+        router, leaves = load_routing(md, device=device)  # one tree, or a neural forest (nr_reloc.forest)
+        return cls(SceneModel.load(md), router, leaves, config)
 
     def relocalize(self, frame: Frame, prior_T_world_cam: np.ndarray | None = None) -> RelocalizationResult:
         """Relocalize one frame.

@@ -46,6 +46,15 @@ class RoutingOutput:
     timings_ms: dict = field(default_factory=dict)
 
 
+def sample_queries(im: PreparedImage, n_queries: int, rng: np.random.Generator) -> np.ndarray:
+    """(Q, 2) int64 (row, col) of ``min(n_queries, valid)`` valid sub-image pixels of ``im``, drawn
+    uniformly without replacement, sorted."""
+    valid = np.flatnonzero(im.valid.reshape(-1))
+    n = min(int(n_queries), len(valid))
+    flat = np.sort(rng.choice(valid, n, replace=False)) if n else np.zeros(0, np.int64)
+    return np.stack(np.divmod(flat, im.valid.shape[1]), axis=1).astype(np.int64)
+
+
 class NeuralRouter:
     """The trained tree: space partition + one routing network per level."""
 
@@ -168,10 +177,7 @@ class NeuralRouter:
         t_start = time.perf_counter()
         rng = rng if rng is not None else np.random.default_rng(0)
         im = self.prepare(frame)
-        valid = np.flatnonzero(im.valid.reshape(-1))
-        n = min(int(n_queries), len(valid))
-        flat = np.sort(rng.choice(valid, n, replace=False)) if n else np.zeros(0, np.int64)
-        rc = np.stack(np.divmod(flat, im.valid.shape[1]), axis=1).astype(np.int64)
+        rc = sample_queries(im, n_queries, rng)
         timings = {"prepare": (time.perf_counter() - t_start) * 1e3}
         ids, probs, inlier = self.route_pixels(im, rc, top_k, timings)
         timings["total"] = (time.perf_counter() - t_start) * 1e3
