@@ -11,8 +11,13 @@ Parts (run all by default; each merges its keys into bench/results/neural_tree.j
   wrongly rejected, and Pose(5cm,5deg) of the relocalizer with and without refinement, for trees trained
   without outlier labels, with them, and with occluder-augmented outlier training
   (``TrainingConfig.occluder_copies``).
+- ``seven_occluders``: 7-Scenes with the occluded queries of ``bench_relocalization.py``: occluder pixels
+  rejected and Pose(5cm,5deg) clean / occluded with and without refinement, with vs without
+  occluder-augmented training.
+- ``forest``: a neural forest (``MapBuildConfig.forest_trees``, paper appendix A) on the same demo room
+  against its first tree alone: training time, routing time, Pose(5cm,5deg) with and without refinement.
 
-Usage:  nice -n 10 scripts/env.sh python bench/bench_neural_tree.py [--part seven|outliers|all]
+Usage:  nice -n 10 scripts/env.sh python bench/bench_neural_tree.py [--part seven|outliers|forest|all]
 """
 
 from __future__ import annotations
@@ -204,16 +209,23 @@ def outlier_variants(args) -> list[tuple[str, dict]]:
     return out
 
 
-def changed_room_poses(md_path: Path, query_frames, refine: bool) -> dict:
-    """Pose(5cm,5deg), success rate and median RANSAC inlier ratio of the relocalizer on the changed room."""
+def changed_room_poses(md_path: Path, query_frames, refine: bool, router=None, leaves=None) -> dict:
+    """Pose(5cm,5deg), success rate, median RANSAC inlier ratio and median routing / total time of the
+    relocalizer on the changed room (the map's own router and leaves unless ``router`` / ``leaves``)."""
     from nr_reloc.geometry import rotation_error_deg, translation_error_m
     from nr_reloc.pipeline import Relocalizer, RelocalizerConfig
+    from nr_reloc.scene import SceneModel
 
-    reloc = Relocalizer.from_map_dir(md_path, RelocalizerConfig(use_refinement=refine))
-    good, ok, ratios, ms = 0, 0, [], []
+    cfg = RelocalizerConfig(use_refinement=refine)
+    if router is None:
+        reloc = Relocalizer.from_map_dir(md_path, cfg)
+    else:
+        reloc = Relocalizer(SceneModel.load(MapDirectory(md_path)), router, leaves, cfg)
+    good, ok, ratios, ms, route_ms = 0, 0, [], [], []
     for f in query_frames:
         r = reloc.relocalize(f)
         ms.append(r.timings_ms.get("total", np.nan))
+        route_ms.append(r.timings_ms.get("routing", np.nan))
         if r.inlier_ratio > 0:
             ratios.append(r.inlier_ratio)
         if r.success:
@@ -223,7 +235,118 @@ def changed_room_poses(md_path: Path, query_frames, refine: bool) -> dict:
     n = max(len(query_frames), 1)
     return {"pose_5cm5deg": round(good / n, 4), "success": round(ok / n, 4),
             "ransac_inlier_ratio_median": round(float(np.median(ratios)), 4) if ratios else None,
+            "routing_ms_median": round(float(np.median(route_ms)), 1),
             "total_ms_median": round(float(np.median(ms)), 1)}
+
+
+def part_seven_occluders(args) -> dict:
+    """7-Scenes redkitchen (map frames 0-599, ``config/map_cpu.yaml``) queried at 600-999 (every
+    ``--occ-query-step``-th) with pasted occluders (the query occluders of ``bench_relocalization.py``:
+    seed = frame index, 20-40 % of the valid pixels): occluder / static pixels rejected by the routing and
+    Pose(5cm,5deg) on clean and occluded queries, with and without refinement, for the tree trained with
+    outlier labels and the one with occluder-augmented training as well. Scene model, tree and leaf modes
+    are built once."""
+    import dataclasses
+
+    from bench.bench_relocalization import OccludedSequence
+    from nr_reloc.datasets import open_sequence
+    from nr_reloc.mapping import MapBuildConfig, build_map
+
+    if not SEVEN.exists():
+        raise SystemExit(f"7-Scenes data not found at {SEVEN}")
+    cfg = MapBuildConfig.from_yaml(ROOT / "config" / "map_cpu.yaml")
+    if args.epochs:
+        cfg.training.update(epochs=args.epochs, steps_per_epoch=args.steps_per_epoch or 500)
+    mapping = open_sequence(str(SEVEN), indices=range(600))
+    q_idx = list(range(600, 1000, args.occ_query_step))
+    clean = list(open_sequence(str(SEVEN), indices=q_idx))
+    occluded_seq = OccludedSequence(open_sequence(str(SEVEN), indices=q_idx))
+    occluded = list(occluded_seq)
+    base = WORK / "neural_tree_7scenes_occ_base"
+    if base.exists():
+        shutil.rmtree(base)
+    t0 = time.perf_counter()
+    build_map(mapping, base, cfg, source=str(SEVEN), stages=("scene", "tree", "leaves"), progress=False)
+    base_seconds = time.perf_counter() - t0
+    tree = SpacePartitionTree.load(MapDirectory(base))
+    out = {"setup": {"map": "7-Scenes redkitchen seq-01 frames 0-599, config/map_cpu.yaml",
+                     "queries": f"600-999 every {args.occ_query_step} ({len(q_idx)} frames)",
+                     "query_occluders": "paste_occluders seed = frame index, coverage 20-40 % (bench_relocalization.py)",
+                     "training_occluders": "default_rng(10,000,000 + k) for the k-th occluded copy",
+                     "training_overrides": dict(cfg.training), "scene_tree_leaves_seconds": round(base_seconds, 1)}}
+    for key, overrides in outlier_variants(args)[1:]:
+        md_path = WORK / f"neural_tree_7scenes_occ_{key}"
+        if md_path.exists():
+            shutil.rmtree(md_path)
+        shutil.copytree(base, md_path)
+        md = MapDirectory(md_path)
+        vcfg = dataclasses.replace(cfg, training=dict(cfg.training, **overrides))
+        t0 = time.perf_counter()
+        build_map(mapping, md, vcfg, source=str(SEVEN), stages=("routing",), progress=True)
+        secs = time.perf_counter() - t0
+        router = NeuralRouter.load(md)
+        occ_rej = occ_n = st_rej = st_n = 0
+        for i, f in enumerate(occluded):
+            o = router.route(f, 1024, 4, rng=np.random.default_rng([1, i]))
+            occ = f.changed_mask[o.pixels[:, 1], o.pixels[:, 0]]
+            rej = ~o.inlier_mask
+            occ_rej += int(np.sum(rej & occ))
+            occ_n += int(occ.sum())
+            st_rej += int(np.sum(rej & ~occ))
+            st_n += int((~occ).sum())
+        out[key] = {"training_overrides": overrides, "train_seconds_with_preparation": round(secs, 1),
+                    "occluder_rejected": round(occ_rej / max(occ_n, 1), 4),
+                    "static_rejected": round(st_rej / max(st_n, 1), 4),
+                    "clean": {("refined" if r else "ransac_only"): changed_room_poses(md_path, clean, r) for r in (False, True)},
+                    "occluded": {("refined" if r else "ransac_only"): changed_room_poses(md_path, occluded, r)
+                                 for r in (False, True)}}
+        print(key, out[key], flush=True)
+    return {"seven_occluders": out}
+
+
+def demo_room(args):
+    """(map config, map spec, mapping sequence, query frames) of the demo room at ``--syn-size``."""
+    from nr_reloc.datasets import open_sequence
+    from nr_reloc.mapping import MapBuildConfig
+
+    cfg = MapBuildConfig.from_yaml(ROOT / "config" / "map_demo.yaml")
+    if args.epochs:
+        cfg.training.update(epochs=args.epochs, steps_per_epoch=args.steps_per_epoch or cfg.training["steps_per_epoch"])
+    map_spec = f"synthetic:seed=0,path=map,n={args.syn_map},size={args.syn_size}"
+    query_spec = f"synthetic:seed=0,path=query,n={args.syn_query},size={args.syn_size}"
+    return cfg, map_spec, query_spec, open_sequence(map_spec), list(open_sequence(query_spec))
+
+
+def part_forest(args) -> dict:
+    """A neural forest of ``--forest-trees`` trees on the demo room against its first tree alone (the
+    same tree a one-tree map builds: root box unturned, same training seed): training time, routing time
+    and Pose(5cm,5deg) on the changed room with and without refinement."""
+    import dataclasses
+
+    from nr_reloc.forest import load_routing
+    from nr_reloc.leaves import LeafModes
+    from nr_reloc.mapping import build_map
+
+    cfg, map_spec, query_spec, mapping, query_frames = demo_room(args)
+    cfg = dataclasses.replace(cfg, forest_trees=args.forest_trees)
+    md_path = WORK / "neural_tree_synthetic_forest"
+    if md_path.exists():
+        shutil.rmtree(md_path)
+    report = build_map(mapping, md_path, cfg, source=map_spec, progress=False)
+    md = MapDirectory(md_path)
+    forest, pooled = load_routing(md)
+    single, single_leaves = NeuralRouter.load(md), LeafModes.load(md)
+    from nr_reloc.forest import tree_dirs
+
+    train_s = [round(float(d.section("routing")["train_seconds"]), 1) for d in tree_dirs(md)]
+    out = {"n_trees": args.forest_trees, "root_yaw_deg": md.section("forest")["root_yaw_deg"],
+           "train_seconds_per_tree": train_s, "map_stage_seconds": {k: round(v, 1) for k, v in report.seconds.items()},
+           "setup": f"demo room: {map_spec} mapped static, {query_spec} (changed room) queried, config/map_demo.yaml"}
+    for name, router, leaves in (("single_tree", single, single_leaves), ("forest", forest, pooled)):
+        out[name] = {("refined" if r else "ransac_only"): changed_room_poses(md_path, query_frames, r, router, leaves)
+                     for r in (False, True)}
+        print(name, out[name], flush=True)
+    return {"forest": out}
 
 
 def part_outliers(args) -> dict:
@@ -231,18 +354,10 @@ def part_outliers(args) -> dict:
     each tree variant, the share of changed / static query pixels the routing rejects, and the
     relocalizer's Pose(5cm,5deg) on the changed room with and without refinement. The scene model, tree
     and leaf modes are built once; only the routing networks differ between variants."""
-    from nr_reloc.datasets import open_sequence
-    from nr_reloc.mapping import MapBuildConfig, build_map
-    from nr_reloc.scene import SceneModel  # noqa: F401  (scene section loaded by Relocalizer)
+    from nr_reloc.mapping import build_map
 
-    cfg = MapBuildConfig.from_yaml(ROOT / "config" / "map_demo.yaml")
-    if args.epochs:
-        cfg.training.update(epochs=args.epochs, steps_per_epoch=args.steps_per_epoch or cfg.training["steps_per_epoch"])
-    map_spec = f"synthetic:seed=0,path=map,n={args.syn_map},size={args.syn_size}"
-    query_spec = f"synthetic:seed=0,path=query,n={args.syn_query},size={args.syn_size}"
-    mapping = open_sequence(map_spec)
+    cfg, map_spec, query_spec, mapping, query_frames = demo_room(args)
     map_frames = list(mapping)
-    query_frames = list(open_sequence(query_spec))
     base = WORK / "neural_tree_synthetic_base"
     if base.exists():
         shutil.rmtree(base)
@@ -340,6 +455,34 @@ def markdown(res: dict) -> list[str]:
                          f"{ro.get('ransac_inlier_ratio_median')} / {rf.get('ransac_inlier_ratio_median')} | "
                          f"{v.get('train_seconds')} |")
         lines.append("")
+    if "seven_occluders" in res:
+        so = res["seven_occluders"]
+        lines += [f"Occluder-augmented training on 7-Scenes ({so['setup']['map']}; queries {so['setup']['queries']}, "
+                  f"{so['setup']['query_occluders']}):", "",
+                  "| tree | occluder pixels rejected | static pixels rejected | Pose(5cm,5deg) clean RANSAC only / refined | "
+                  "occluded RANSAC only / refined | median RANSAC inlier ratio occluded (RANSAC only) |",
+                  "| --- | --- | --- | --- | --- | --- |"]
+        for k, v in so.items():
+            if k == "setup":
+                continue
+            c, o = v["clean"], v["occluded"]
+            lines.append(f"| {k.replace('_', ' ')} | {v['occluder_rejected']} | {v['static_rejected']} | "
+                         f"{c['ransac_only']['pose_5cm5deg']} / {c['refined']['pose_5cm5deg']} | "
+                         f"{o['ransac_only']['pose_5cm5deg']} / {o['refined']['pose_5cm5deg']} | "
+                         f"{o['ransac_only']['ransac_inlier_ratio_median']} |")
+        lines.append("")
+    if "forest" in res:
+        fo = res["forest"]
+        lines += [f"Neural forest of {fo['n_trees']} trees (root boxes turned by {fo['root_yaw_deg']} degrees) against "
+                  f"its first tree alone ({fo['setup']}); training seconds per tree {fo['train_seconds_per_tree']}:", "",
+                  "| router | refinement | Pose(5cm,5deg) | success | median RANSAC inlier ratio | routing ms | total ms |",
+                  "| --- | --- | --- | --- | --- | --- | --- |"]
+        for name in ("single_tree", "forest"):
+            for r in ("ransac_only", "refined"):
+                v = fo[name][r]
+                lines.append(f"| {name.replace('_', ' ')} | {r == 'refined'} | {v['pose_5cm5deg']} | {v['success']} | "
+                             f"{v['ransac_inlier_ratio_median']} | {v['routing_ms_median']} | {v['total_ms_median']} |")
+        lines.append("")
     if res.get("map_reused_from_earlier_run"):
         lines += [f"The 7-Scenes map and its training figures are from an earlier run (`--reuse`, same code and "
                   f"settings): {res['built_by']['written_utc']}, command `{res['built_by']['command']}`.", ""]
@@ -351,7 +494,7 @@ def markdown(res: dict) -> list[str]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--part", choices=["all", "seven", "outliers"], default="all")
+    ap.add_argument("--part", choices=["all", "seven", "outliers", "forest", "seven_occluders"], default="all")
     ap.add_argument("--preset", default="cpu", choices=["cpu", "paper"])
     ap.add_argument("--levels", type=int, default=4)
     ap.add_argument("--branching", type=int, default=16)
@@ -366,6 +509,9 @@ def main() -> None:
     ap.add_argument("--occluder-copies", type=int, default=1, help="outliers part: occluded copies per mapping frame")
     ap.add_argument("--occluder-fractions", type=float, nargs="+", default=[0.15],
                     help="outliers part: occluder_sample_fraction of each occluder-trained variant")
+    ap.add_argument("--occ-query-step", type=int, default=8,
+                    help="seven_occluders part: every N-th query frame of 600-999")
+    ap.add_argument("--forest-trees", type=int, default=4, help="forest part: trees of the forest (the paper: 4)")
     ap.add_argument("--threads", type=int, default=1,
                     help="torch threads for training (2 threads ran 10-70x slower than 1 on the loaded shared machine)")
     ap.add_argument("--route-threads", type=int, default=1,
@@ -392,6 +538,12 @@ def main() -> None:
     if args.part in ("all", "outliers"):
         res.update(part_outliers(args))
         res["part_provenance"]["outliers"] = run.provenance()
+    if args.part in ("all", "seven_occluders"):
+        res.update(part_seven_occluders(args))
+        res["part_provenance"]["seven_occluders"] = run.provenance()
+    if args.part in ("all", "forest"):
+        res.update(part_forest(args))
+        res["part_provenance"]["forest"] = run.provenance()
     res["torch_threads"] = {"training": args.threads, "routing": args.route_threads}
     run.write("neural_tree", res, markdown(res))
     print(json.dumps(res, indent=2))
