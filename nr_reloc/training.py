@@ -65,7 +65,8 @@ class TrainingConfig:
             The default (10,000,000) keeps training occluders apart from the ones the benches evaluate on
             (seeds below 1,000,000: frame index + 100003 x occluder set).
         occluder_sample_fraction: fraction of each batch drawn from occluder pixels (when there are any);
-            each is shown with a random node of the level and the outlier label.
+            each is shown with a random node of the level and the outlier label. 0.3 rejected more changed
+            pixels of the demo room than 0.15 at a static rate under 10 % (bench_neural_tree --part outliers).
     """
 
     frame_step: int = 2
@@ -86,7 +87,7 @@ class TrainingConfig:
     occluder_copies: int = 0
     occluder_coverage: Any = (0.1, 0.3)
     occluder_seed: int = 10_000_000
-    occluder_sample_fraction: float = 0.15
+    occluder_sample_fraction: float = 0.3
 
     def __post_init__(self) -> None:
         if self.frame_step < 1 or self.stride < 1 or self.batch_size < 1 or self.steps_per_epoch < 1:
