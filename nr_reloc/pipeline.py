@@ -171,7 +171,7 @@ class Relocalizer:
         Args:
             scene: the scene model (``points``, ``normals``, ``render_depth``), e.g. SceneModel.
             router: object with ``route(frame, n_queries, top_k, rng) -> RoutingOutput``
-                (nr_reloc.router.NeuralRouter).
+                (nr_reloc.router.NeuralRouter or nr_reloc.forest.NeuralForest).
             leaves: the map's LeafModes.
             config: settings (defaults if None).
             consistency: the map's measured consistency (the map term of the covariance); None
@@ -210,13 +210,14 @@ class Relocalizer:
         Raises:
             MapError: a section is missing or corrupt.
         """
+        from nr_reloc.forest import load_routing
         from nr_reloc.mapdir import MapDirectory
-        from nr_reloc.router import NeuralRouter
         from nr_reloc.scene import SceneModel
 
         md = map_dir if isinstance(map_dir, MapDirectory) else MapDirectory(map_dir)
         # The sections it cannot do without first: a map missing one fails with that error alone.
-        scene, router, leaves = SceneModel.load(md), NeuralRouter.load(md, device=device), LeafModes.load(md)
+        scene = SceneModel.load(md)
+        router, leaves = load_routing(md, device=device)  # one tree, or a neural forest (nr_reloc.forest)
         consistency = None
         if md.has_section("consistency"):
             consistency = MapConsistency.from_dict(md.section("consistency"))
