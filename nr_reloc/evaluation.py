@@ -23,6 +23,7 @@ is kept in the CSV (``candidate_*`` columns) for diagnosis but never scored.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import logging
 import math
@@ -100,6 +101,8 @@ class EvaluationReport:
         metrics: RIO-10 summary over the frames with ground truth (None if there is none).
         median_ms: median per-stage time over all frames, milliseconds.
         dcre_depth: where the DCRE depth came from: ``"rendered"``, ``"sensor"`` or ``"none"``.
+        query_intrinsics / map_intrinsics: the distinct cameras of the query frames and of the map's
+            mapping frames (fx, fy, cx, cy, width, height; the map's empty when it does not record them).
         files: written output files by kind (``csv``, ``summary``, ``submission``, ``trajectory_plot``,
             ``error_plot``, ``markdown``); empty when no ``out_dir`` was given.
     """
@@ -111,6 +114,8 @@ class EvaluationReport:
     median_ms: dict[str, float]
     dcre_depth: str
     files: dict[str, Path] = field(default_factory=dict)
+    query_intrinsics: list[dict] = field(default_factory=list)
+    map_intrinsics: list[dict] = field(default_factory=list)
 
     def summary_dict(self) -> dict[str, Any]:
         """The JSON summary: metric keys at top level (``pose_5cm5deg``, ``dcre_005``, ``dcre_015``,
@@ -121,6 +126,8 @@ class EvaluationReport:
             "n_frames": len(self.records),
             "n_with_ground_truth": sum(r.T_gt is not None for r in self.records),
             "n_success": sum(r.success for r in self.records),
+            "query_intrinsics": list(self.query_intrinsics),
+            "map_intrinsics": list(self.map_intrinsics),
         }
         m = self.metrics.to_dict() if self.metrics is not None else {}
         for k in (
@@ -224,6 +231,7 @@ def evaluate(
     name = method or type(relocalizer).__name__
     seq_name = getattr(frames, "name", type(frames).__name__)
     records: list[FrameRecord] = []
+    cameras: list = []
     bar = progress_bar(total=len(frames), desc=f"eval {name}", unit="frame", enabled=progress)
     for i in range(len(frames)):
         frame = frames[i]
@@ -231,6 +239,8 @@ def evaluate(
         result = relocalizer.relocalize(frame)
         wall_ms = (time.perf_counter() - t0) * 1e3
         records.append(_record(frame, result, wall_ms, render_depth, sensor_depth_fallback))
+        if frame.intrinsics not in cameras:
+            cameras.append(frame.intrinsics)
         if on_result is not None:
             on_result(frame, result)
         bar.update(1)
@@ -243,6 +253,8 @@ def evaluate(
     report = EvaluationReport(
         method=name, sequence=seq_name, records=records, metrics=metrics,
         median_ms=_median_timings(records), dcre_depth=dcre_depth,
+        query_intrinsics=[dataclasses.asdict(k) for k in cameras],
+        map_intrinsics=[dataclasses.asdict(k) for k in getattr(getattr(relocalizer, "scene", None), "mapping_intrinsics", None) or []],
     )
     if out_dir is not None:
         write_report(report, out_dir)

@@ -63,3 +63,23 @@ def test_other_intrinsics_are_warned_about_once(tiny_map, caplog):
         reloc.relocalize(other)
     warned = [r.getMessage() for r in caplog.records if "differs" in r.getMessage()]
     assert len(warned) == 1 and "5.0 %" in warned[0]
+
+
+def test_eval_records_the_query_and_map_cameras(tiny_map, tmp_path):
+    out = tmp_path / "report"
+    assert cli_main(["eval", str(tiny_map), "synthetic:seed=1,path=query,n=2,size=96x72", "--out", str(out),
+                     "--no-progress", "--intrinsics", "90", "90", "47.5", "35.5"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    k = open_sequence(SPEC)[0].intrinsics
+    assert summary["map_intrinsics"] == [dataclasses.asdict(k)]
+    assert summary["query_intrinsics"] == [dict(dataclasses.asdict(k), fx=90.0, fy=90.0)]
+
+
+def test_convert_a_synthetic_sequence_with_other_intrinsics(tmp_path, capsys):
+    bag = tmp_path / "bag"
+    assert cli_main(["convert", "synthetic", "seed=1,path=map,n=3,size=96x72", str(bag), "--intrinsics", "80", "81", "47", "35"]) == 0
+    seq = open_sequence(bag)
+    assert len(seq) == 3 and all(f.has_pose for f in seq)
+    assert (seq[1].intrinsics.fx, seq[1].intrinsics.fy, seq[1].intrinsics.cx) == (80.0, 81.0, 47.0)
+    assert cli_main(["convert", "synthetic", "seed=1,path=map,n=3,size=96x72", str(tmp_path / "b2"), "--depth-scale", "1000"]) == 1
+    assert "stores depth in metres" in capsys.readouterr().err

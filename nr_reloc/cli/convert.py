@@ -1,21 +1,24 @@
-"""``nr-reloc convert {rio10,7scenes,tum} ...``: dataset sequence -> rosbag2 MCAP bag directory."""
+"""``nr-reloc convert {rio10,7scenes,tum,synthetic} ...``: dataset sequence -> rosbag2 MCAP bag directory."""
 
 from __future__ import annotations
 
 import argparse
 import math
 
+from nr_reloc.cli._sequence_args import add_sequence_arguments, sequence_options
+
 
 def _add_common(p: argparse.ArgumentParser, default_rate: str) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace an existing bag at OUT")
     p.add_argument("--frames", metavar="START:STOP[:STEP]", help="convert only this slice of the sequence (Python slice syntax)")
     p.add_argument("--rate", type=_rate, default=None, help=f"stamp frames at this rate in Hz ({default_rate})")
+    add_sequence_arguments(p, bag_topics=False)
 
 
 def register(subparsers) -> None:
     parser = subparsers.add_parser(
         "convert",
-        help="convert a RIO-10, 7-Scenes or TUM RGB-D sequence into a rosbag2 MCAP bag",
+        help="convert a RIO-10, 7-Scenes, TUM RGB-D or synthetic sequence into a rosbag2 MCAP bag",
         description=(
             "Write a rosbag2 MCAP bag (directory with metadata.yaml, playable with `ros2 bag play` or "
             "`nr-reloc replay`): /camera/color/image_raw (rgb8), /camera/depth/image_raw (16UC1 mm), "
@@ -37,9 +40,12 @@ def register(subparsers) -> None:
     p = sub.add_parser("tum", help="TUM RGB-D sequence directory: <dir> <out>")
     p.add_argument("root", help="directory with rgb.txt, depth.txt, groundtruth.txt")
     p.add_argument("out", help="output bag directory")
-    p.add_argument("--intrinsics", nargs=4, type=float, metavar=("FX", "FY", "CX", "CY"), help="default 525 525 319.5 239.5")
     p.add_argument("--max-dt", type=float, default=0.02, help="rgb/depth/ground-truth association tolerance in s (default 0.02)")
-    _add_common(p, "default: keep the recorded timestamps")
+    _add_common(p, "default: keep the recorded timestamps")  # --intrinsics: default 525 525 319.5 239.5
+    p = sub.add_parser("synthetic", help="the built-in synthetic room: <spec> <out>, e.g. seed=0,path=map,n=60,size=320x240")
+    p.add_argument("spec", help="synthetic sequence spec, with or without the 'synthetic:' prefix")
+    p.add_argument("out", help="output bag directory")
+    _add_common(p, "default 30, the synthetic room's frame rate")
     parser.set_defaults(func=run)
 
 
@@ -79,13 +85,30 @@ def run(args) -> int:
         seq._select(_indices(args.frames, len(seq), args.root))
         rate = args.rate if args.rate is not None else conv.DEFAULT_RATE_HZ
         source = {"layout": "7scenes", "root": args.root}
-    else:
-        seq = TumSequence(args.root, intrinsics=args.intrinsics, max_dt=args.max_dt)
+    elif args.layout == "tum":
+        seq = TumSequence(args.root, max_dt=args.max_dt)
         seq._select(_indices(args.frames, len(seq), args.root))
         rate = args.rate
         source = {"layout": "tum", "root": args.root}
+    else:
+        from nr_reloc.datasets import SubSequence
+        from nr_reloc.datasets.synthetic import SPEC_PREFIX, open_synthetic
+
+        spec = args.spec if args.spec.startswith(SPEC_PREFIX) else SPEC_PREFIX + args.spec
+        seq = open_synthetic(spec)
+        idx = _indices(args.frames, len(seq), spec)
+        if idx is not None:
+            seq = SubSequence(seq, idx, name=seq.name)
+        rate = args.rate if args.rate is not None else conv.DEFAULT_RATE_HZ
+        source = {"layout": "synthetic", "spec": spec}
     if args.frames:
         source["frames"] = args.frames
+    camera = sequence_options(args)
+    if camera:
+        from nr_reloc.datasets.camera_override import CameraOverride
+
+        seq = CameraOverride(seq, camera.get("intrinsics"), camera.get("depth_units_per_metre"))
+        source.update(camera)
     why = conv.rate_problem(rate, len(seq))
     if why:
         raise UsageError(f"--rate: {why}")
