@@ -33,6 +33,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 sys.path.insert(0, str(ROOT))
 
 import fault_node  # noqa: E402
+from common import BenchRun  # noqa: E402
 from fault_helpers import SPEC, TINY, tree_snapshot  # noqa: E402
 from fault_inputs import copy, damage_bag, damaged_maps, prepare, write_yaml  # noqa: E402
 from fault_matrix import (NR_RELOC, RESULTS, WORK, Matrix, Run, error_verdict, signal_and_wait, spawn, stop,  # noqa: E402
@@ -295,8 +296,7 @@ def main() -> int:
     if not NR_RELOC.exists():
         print(f"{NR_RELOC} is missing: build the workspace first (scripts/bootstrap.sh)", file=sys.stderr)
         return 1
-    command = "scripts/env.sh python bench/bench_faults.py" + "".join(
-        f" {a}" for a in sys.argv[1:])
+    run = BenchRun(__file__)
     t0 = time.monotonic()
     p = prepare(WORK)
     mx = Matrix(args.only)
@@ -305,7 +305,7 @@ def main() -> int:
     soak = fault_node.soak(WORK, p["map"], SPEC, args.soak_seconds) if args.soak or args.soak_only else None
     # A partial run (--only, --soak-only) leaves the committed results alone.
     out_dir = RESULTS if args.only is None and not args.soak_only else WORK / "results"
-    write_results(mx.rows, soak, command, time.monotonic() - t0, out_dir)
+    write_results(run, mx.rows, soak, time.monotonic() - t0, out_dir)
     ok = sum(r["verdict"] == "ok" for r in mx.rows)
     print(f"{ok}/{len(mx.rows)} ok; wrote {out_dir / 'faults.json'} and faults.md")
     return 0

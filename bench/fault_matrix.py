@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import os
-import platform
 import signal
 import subprocess
 import time
@@ -125,20 +124,17 @@ def signal_and_wait(proc: subprocess.Popen, sig: int, timeout: float) -> tuple[i
     return rc, time.monotonic() - t0
 
 
-def write_results(rows: list[dict], soak: dict | None, command: str, seconds: float, out_dir: Path = RESULTS) -> None:
-    """faults.json and faults.md in ``out_dir``."""
-    out_dir.mkdir(parents=True, exist_ok=True)
+def write_results(run, rows: list[dict], soak: dict | None, seconds: float, out_dir: Path = RESULTS) -> None:
+    """faults.json and faults.md in ``out_dir``, with provenance (``run``: a bench.common.BenchRun)."""
     ok = sum(r["verdict"] == "ok" for r in rows)
-    doc = {"command": command, "machine": f"{platform.machine()}, {os.cpu_count()} cores", "seconds": round(seconds, 1),
-           "cases": len(rows), "ok": ok,
+    doc = {"seconds": round(seconds, 1), "cases": len(rows), "ok": ok,
            "by_verdict": {v: sum(r["verdict"] == v for r in rows) for v in VERDICTS},
            "by_category": {c: f"{sum(r['verdict'] == 'ok' for r in rows if r['category'] == c)}/"
                               f"{sum(r['category'] == c for r in rows)}" for c in dict.fromkeys(r["category"] for r in rows)},
            "results": rows}
     if soak is not None:
         doc["soak"] = soak
-    (out_dir / "faults.json").write_text(json.dumps(doc, indent=2) + "\n")
-    lines = ["# Fault matrix", "", f"`{command}` ({doc['machine']}, {seconds:.0f} s): **{ok}/{len(rows)} ok**; "
+    lines = ["# Fault matrix", "", f"{seconds:.0f} s: **{ok}/{len(rows)} ok**; "
              + ", ".join(f"{v} {n}" for v, n in doc["by_verdict"].items() if n), "",
              "| case | category | expected | verdict | observed |", "|---|---|---|---|---|"]
     for r in rows:
@@ -147,4 +143,4 @@ def write_results(rows: list[dict], soak: dict | None, command: str, seconds: fl
     if soak is not None:
         lines += ["", "## Soak", "", "| figure | value |", "|---|---|"]
         lines += [f"| {k} | {v} |" for k, v in soak.items() if k != "call_log"]
-    (out_dir / "faults.md").write_text("\n".join(lines) + "\n")
+    run.write("faults", doc, lines, results_dir=out_dir)
