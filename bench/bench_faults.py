@@ -305,7 +305,7 @@ def main() -> int:
     soak = fault_node.soak(WORK, p["map"], SPEC, args.soak_seconds) if args.soak or args.soak_only else None
     # A partial run (--only, --soak-only) leaves the committed results alone.
     out_dir = RESULTS if args.only is None and not args.soak_only else WORK / "results"
-    write_results(run, mx.rows, soak, time.monotonic() - t0, out_dir)
+    write_results(run, "faults", mx.rows, soak, time.monotonic() - t0, out_dir)
     ok = sum(r["verdict"] == "ok" for r in mx.rows)
     print(f"{ok}/{len(mx.rows)} ok; wrote {out_dir / 'faults.json'} and faults.md")
     return 0
