@@ -37,7 +37,7 @@ from common import BenchRun  # noqa: E402
 from fault_helpers import SPEC, TINY, tree_snapshot  # noqa: E402
 from fault_inputs import copy, damage_bag, damaged_maps, prepare, write_yaml  # noqa: E402
 from fault_matrix import (NR_RELOC, RESULTS, WORK, Matrix, Run, error_verdict, signal_and_wait, spawn, stop,  # noqa: E402
-                          wait_for_partial, write_results)
+                          results_document, wait_for_partial)
 
 
 # ---------------------------------------------------------------------- the matrix
@@ -305,7 +305,8 @@ def main() -> int:
     soak = fault_node.soak(WORK, p["map"], SPEC, args.soak_seconds) if args.soak or args.soak_only else None
     # A partial run (--only, --soak-only) leaves the committed results alone.
     out_dir = RESULTS if args.only is None and not args.soak_only else WORK / "results"
-    write_results(run, "faults", mx.rows, soak, time.monotonic() - t0, out_dir)
+    doc, lines = results_document(mx.rows, soak, time.monotonic() - t0)
+    run.write("faults", doc, lines, results_dir=out_dir)
     ok = sum(r["verdict"] == "ok" for r in mx.rows)
     print(f"{ok}/{len(mx.rows)} ok; wrote {out_dir / 'faults.json'} and faults.md")
     return 0

@@ -124,8 +124,8 @@ def signal_and_wait(proc: subprocess.Popen, sig: int, timeout: float) -> tuple[i
     return rc, time.monotonic() - t0
 
 
-def write_results(run, name: str, rows: list[dict], soak: dict | None, seconds: float, out_dir: Path = RESULTS) -> None:
-    """``<name>.json`` and ``.md`` in ``out_dir``, with provenance (``run``: a bench.common.BenchRun)."""
+def results_document(rows: list[dict], soak: dict | None, seconds: float) -> tuple[dict, list[str]]:
+    """(the results JSON, the Markdown lines) of a matrix run."""
     ok = sum(r["verdict"] == "ok" for r in rows)
     doc = {"seconds": round(seconds, 1), "cases": len(rows), "ok": ok,
            "by_verdict": {v: sum(r["verdict"] == v for r in rows) for v in VERDICTS},
@@ -143,4 +143,4 @@ def write_results(run, name: str, rows: list[dict], soak: dict | None, seconds: 
     if soak is not None:
         lines += ["", "## Soak", "", "| figure | value |", "|---|---|"]
         lines += [f"| {k} | {v} |" for k, v in soak.items() if k != "call_log"]
-    run.write(name, doc, lines, results_dir=out_dir)
+    return doc, lines

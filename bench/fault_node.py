@@ -87,7 +87,9 @@ def node_cases(work: Path, map_dir: Path, spec: str) -> list[tuple[str, str, str
 
     def fresh():
         state["n"] += 1
-        state["node"], state["probe"], state["env"] = start_node(work, map_dir, tag=f"node_faults_{state['n']}")
+        # A short request ceiling, so that a clamped request is answered within the case's wait.
+        state["node"], state["probe"], state["env"] = start_node(work, map_dir, extra=["-p", "max_request_timeout_s:=20.0"],
+                                                                 tag=f"node_faults_{state['n']}")
 
     try:
         fresh()
@@ -118,10 +120,11 @@ def node_cases(work: Path, map_dir: Path, spec: str) -> list[tuple[str, str, str
         if resp is None:
             return "no answer within 30 s", "hang"
         answered = alive_and_answering(node, probe)
-        ok = (not resp.success) and answered
+        ok = (not resp.success) and "clamped to max_request_timeout_s" in resp.message and answered
         return f"success={resp.success} message={resp.message!r}; node answers after: {answered}", "ok" if ok else "crash"
 
-    add("node_relocalize_timeout_1e12", "answered success=false with the reason; the node keeps running", huge_timeout)
+    add("node_relocalize_timeout_1e12", "clamped to max_request_timeout_s (20 s here), answered saying so; the node keeps running",
+        huge_timeout)
 
     def bad_attempts():
         req = request(probe, 1.0, 0)
