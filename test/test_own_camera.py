@@ -106,3 +106,14 @@ def test_map_and_relocalize_a_bag_of_ones_own_camera(own_bag, tmp_path, capsys):
 
         T[:3, :3], T[:3, 3] = quat_wxyz_to_matrix(d["q_wxyz"]), d["t"]
         assert translation_error_m(T, cams[i]) < 0.05
+
+
+def test_a_depth_scale_applies_to_the_bags_16bit_depth(own_bag):
+    bag, _ = own_bag
+    kw = dict(color_topic=COLOR, depth_topic=DEPTH, camera_info_topic=INFO, pose_topic=ODOM, camera_extrinsics=EXTRINSICS)
+    mm = open_sequence(bag, **kw)[4].depth
+    half = open_sequence(bag, depth_units_per_metre=2000.0, **kw)
+    np.testing.assert_allclose(half[4].depth, mm / 2, rtol=1e-6)
+    assert half.open_options["depth_units_per_metre"] == 2000.0
+    with pytest.raises(BagError, match="positive number"):
+        open_sequence(bag, depth_units_per_metre=-1.0, **kw)

@@ -109,6 +109,7 @@ class BagSequence(IndexedFileSequence):
         camera_extrinsics: ``(x, y, z, qx, qy, qz, qw)``, the camera's optical frame in the frame the
             pose topic describes (a robot base, an IMU), metres; the frame's pose is then
             ``T_world_body @ T_body_cam``. None: the pose topic is the camera's.
+        depth_units_per_metre: units per metre of 16UC1 depth (default 1000: millimetres, REP 118).
     The pose topic may be geometry_msgs/PoseStamped, PoseWithCovarianceStamped or nav_msgs/Odometry.
     Frames: colour (H, W, 3) uint8 RGB; depth (H, W) float32 metres (16UC1 mm / 1000, or 32FC1),
     0 = invalid; intrinsics from camera_info K; ``T_world_cam`` from the pose topic or None;
@@ -118,7 +119,8 @@ class BagSequence(IndexedFileSequence):
 
     def __init__(self, bag_dir: str | os.PathLike, layout: BagLayout | None = None, max_dt: float = 0.02, indices=None, *,
                  color_topic: str | None = None, depth_topic: str | None = None, camera_info_topic: str | None = None,
-                 pose_topic: str | None = None, pose_max_gap: float | None = None, camera_extrinsics=None):
+                 pose_topic: str | None = None, pose_max_gap: float | None = None, camera_extrinsics=None,
+                 depth_units_per_metre: float | None = None):
         from rosbags.typesys import Stores, get_typestore
 
         layout = layout or BagLayout()
@@ -131,11 +133,16 @@ class BagSequence(IndexedFileSequence):
         if not (np.isfinite(self.pose_max_gap) and self.pose_max_gap >= 0):
             raise BagError(f"pose_max_gap must be a non-negative number of seconds, got {pose_max_gap!r}")
         self.T_body_cam = None if camera_extrinsics is None else _extrinsics(camera_extrinsics)
+        self.depth_units = None if depth_units_per_metre is None else float(depth_units_per_metre)
+        if self.depth_units is not None and not (np.isfinite(self.depth_units) and self.depth_units > 0):
+            raise BagError(f"depth scale must be a positive number of units per metre, got {depth_units_per_metre!r}")
         self._options = {k: v for k, v in (("color_topic", color_topic), ("depth_topic", depth_topic),
                                            ("camera_info_topic", camera_info_topic), ("pose_topic", pose_topic),
                                            ("pose_max_gap", pose_max_gap)) if v is not None}
         if camera_extrinsics is not None:
             self._options["camera_extrinsics"] = [float(v) for v in camera_extrinsics]
+        if self.depth_units is not None:
+            self._options["depth_units_per_metre"] = self.depth_units
         if not self.root.is_dir():
             raise BagError(f"bag {self.root} is not a directory (a rosbag2 bag is a directory with metadata.yaml)")
         if not (self.root / "metadata.yaml").is_file():
@@ -310,7 +317,10 @@ class BagSequence(IndexedFileSequence):
             raise BagError(f"bag {self.root}: depth image on {self.layout.depth}: {e.detail}") from None
         if msg.encoding == "16UC1":
             # Same arithmetic as the file loaders (uint16 mm / 1000 in float32): values round-trip exactly.
-            return raw.astype(np.float32) / np.float32(1000.0)
+            return raw.astype(np.float32) / np.float32(1000.0 if self.depth_units is None else self.depth_units)
+        if self.depth_units is not None:
+            raise BagError(f"bag {self.root}: depth on {self.layout.depth} is 32FC1 (metres): a depth scale applies "
+                           "to 16UC1 depth only")
         return np.where(np.isfinite(raw) & (raw > 0), raw, np.float32(0)).astype(np.float32)
 
     def _load(self, r: _Record) -> Frame:

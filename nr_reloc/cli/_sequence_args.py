@@ -18,7 +18,7 @@ def add_sequence_arguments(p: argparse.ArgumentParser, bag_topics: bool = True) 
     g.add_argument("--intrinsics", nargs=4, type=float, metavar=("FX", "FY", "CX", "CY"),
                    help="pinhole of the colour camera in pixels, replacing the layout's own calibration")
     g.add_argument("--depth-scale", type=float, metavar="UNITS_PER_METRE",
-                   help="raw depth units per metre of the recording (1000 = millimetres, 5000 = TUM)")
+                   help="raw depth units per metre of the recording (1000 = millimetres, 5000 = TUM; in a bag: of its 16UC1 depth)")
     if not bag_topics:
         return
     g = p.add_argument_group("bag topics (rosbag2 bags of one's own camera)")

@@ -23,7 +23,8 @@ __all__ = ["DatasetError", "Frame", "FrameSelectionError", "FrameSequence", "Sub
            "parse_sliced_path", "select_positions"]
 
 #: open_sequence keywords that only rosbag2 bags take (nr_reloc.bags.reader.BagSequence).
-BAG_OPTIONS = frozenset({"color_topic", "depth_topic", "camera_info_topic", "pose_topic", "pose_max_gap", "camera_extrinsics"})
+BAG_OPTIONS = frozenset({"color_topic", "depth_topic", "camera_info_topic", "pose_topic", "pose_max_gap", "camera_extrinsics",
+                         "depth_units_per_metre"})
 
 _SLICE_RE = re.compile(r"^(?P<path>.*?):(?P<start>-?\d*)(?::(?P<stop>-?\d*))?(?::(?P<step>-?\d*))?$")
 
@@ -111,6 +112,10 @@ def open_sequence(path: str | os.PathLike, indices: Sequence[int] | None = None,
         depth_units_per_metre: raw depth units per metre replacing the layout's own (1000 = mm).
         **kw: passed to the loader (e.g. ``max_dt=`` for TUM, ``depth="rendered"`` for RIO-10).
     """
+    if depth_units_per_metre is not None and not str(path).startswith("synthetic:") \
+            and detect_layout(parse_sliced_path(path)[0]) == "bag":
+        kw["depth_units_per_metre"] = depth_units_per_metre  # the bag decodes 16UC1 with it
+        depth_units_per_metre = None
     seq = _open(path, indices, **kw)
     if intrinsics is None and depth_units_per_metre is None:
         return seq
