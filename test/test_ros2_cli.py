@@ -172,3 +172,47 @@ def test_ros2_run_starts_an_active_node_with_autostart(cli, tiny_map, tmp_path):
         rc = node.stop(timeout=15)
         cli.stop_daemon(env)
     assert rc == 0, node.output()
+
+
+def test_replay_with_clock_and_use_sim_time_gives_poses_and_status(cli, tiny_map, good_frame_indices, tmp_path):
+    """A bag replayed with ``nr-reloc replay --clock`` into a node launched with ``use_sim_time:=true``:
+    poses stamped in the bag's time, at the right place, and a status whose latency is processing time."""
+    from node_helpers.tiny_map import HEIGHT, N_MAP, SCENE_SEED, WIDTH
+
+    from nr_reloc.bags.convert import STAMP_BASE_S, write_bag
+    from nr_reloc.bags.reader import BagSequence
+    from nr_reloc.datasets import open_sequence
+
+    spec = f"synthetic:seed={SCENE_SEED},path=map,n={N_MAP},size={WIDTH}x{HEIGHT}"
+    bag = tmp_path / "bag"
+    write_bag(open_sequence(spec, indices=good_frame_indices), bag, rate=5.0, progress=False)
+    truth = {int(round(f.timestamp * 1e9)): f.T_world_cam for f in BagSequence(bag)}
+    env = cli.cli_env(ros_env(new_domain_id(), ROS_LOG_DIR=str(tmp_path / "ros_log")))
+    launch = Spawned([str(cli.ROS2), "launch", "nr_reloc", "reloc.launch.py", f"map_dir:={tiny_map}", "use_sim_time:=true"],
+                     env, tmp_path / "launch.log", group=True)
+    replay = None
+    try:
+        run = lambda *a, timeout=60: cli.ros2(list(a), env, timeout)  # noqa: E731
+        assert _until(lambda: run("lifecycle", "get", "/reloc_node").stdout.startswith("active"), 120), launch.output()
+        assert "Set parameter successful" in run("param", "set", "/reloc_node", "mode", "continuous").stdout
+        assert "True" in run("param", "get", "/reloc_node", "use_sim_time").stdout
+        replay = Spawned([str(ROOT / "install" / "nr_reloc" / "lib" / "nr_reloc" / "nr-reloc"), "replay", str(bag), "--clock",
+                          "--loop"], env, tmp_path / "replay.log")
+        out = run("topic", "echo", "--once", "--no-arr", "/reloc_node/pose", timeout=120).stdout
+        m = re.search(r"stamp:\s+sec: (\d+)\s+nanosec: (\d+).*?position:\s+x: ([-\d.e+]+)\s+y: ([-\d.e+]+)\s+z: ([-\d.e+]+)",
+                      out, re.S)
+        assert m, out + launch.output() + replay.output()
+        stamp = int(m.group(1)) * 10**9 + int(m.group(2))
+        assert abs(stamp / 1e9 - STAMP_BASE_S) < 3600, stamp  # the bag's time, not the wall clock
+        assert stamp in truth, (stamp, sorted(truth))
+        position = np.array([float(m.group(i)) for i in (3, 4, 5)])
+        assert np.linalg.norm(position - truth[stamp][:3, 3]) < 0.05
+        out = run("topic", "echo", "--once", "--no-arr", "/reloc_node/status", timeout=60).stdout
+        lat = re.search(r"latency_ms: ([-\d.e+]+)", out)
+        assert lat and 0.0 < float(lat.group(1)) < 60_000.0, out  # processing time, not years of stamp age
+        assert re.search(r"frames_processed: [1-9]", out), out
+    finally:
+        if replay is not None:
+            replay.stop(timeout=10)
+        launch.stop(timeout=15)
+        cli.stop_daemon(env)
