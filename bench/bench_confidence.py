@@ -259,7 +259,6 @@ def markdown(res: dict) -> str:
     for k, c in res["map_consistency"].items():
         lines.append(f"| {k} | {c['n_frames']} of {c['n_tried']} | {' / '.join(f'{100 * x:.2f}' for x in c['position_sigma_m']) or 'none (fixed floor)'} | "
                      f"{' / '.join(f'{x:.2f}' for x in c['rotation_sigma_deg'])} | {len(c['disagreeing'])} |")
-    s = res["setup"]
     lines += ["", "Plot: `bench/results/confidence_calibration.png`.", ""]
     return "\n".join(lines)
 
