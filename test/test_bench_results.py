@@ -22,8 +22,6 @@ from bench.common import MARKDOWN_MARKER, PROVENANCE_KEYS, BenchRun  # noqa: E40
 # 2-core machine then; each leaves this list when its bench is run again (the test below fails
 # once a listed file has provenance, and for any other file without it).
 PENDING_RERUN = {
-    "relocalization_7scenes": "bench/bench_relocalization.py",
-    "gt_consistency_7scenes": "bench/bench_gt_consistency.py",
     "node_latency_7scenes": "bench/bench_node.py",
     "confidence": "bench/bench_confidence.py",
 }
