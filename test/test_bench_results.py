@@ -23,7 +23,6 @@ from bench.common import MARKDOWN_MARKER, PROVENANCE_KEYS, BenchRun  # noqa: E40
 # once a listed file has provenance, and for any other file without it).
 PENDING_RERUN = {
     "node_latency_7scenes": "bench/bench_node.py",
-    "confidence": "bench/bench_confidence.py",
 }
 
 BENCHES = sorted(BENCH.glob("bench_*.py"))
