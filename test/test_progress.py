@@ -10,15 +10,10 @@ from pathlib import Path
 from nr_reloc.progress import LineProgress, progress
 
 ROOT = Path(__file__).resolve().parents[1]
-SPEC = "synthetic:seed=1,path=map,n=8,size=96x72"
-TINY = {
-    "scene": {"voxel_size_m": 0.04, "sdf_trunc_m": 0.16, "frame_stride": 1, "depth_max_m": 8.0},
-    "tree": {"levels": 3, "branching": 4},
-    "network": {"n_context": 8, "query_widths": [8], "context_widths": [8, 8], "classifier_widths": [16],
-                "hyper_widths": [8], "min_context_points": 2},
-    "training": {"frame_step": 1, "stride": 4, "batch_size": 32, "epochs": 2, "steps_per_epoch": 40, "device": "cpu"},
-    "leaves": {"frame_stride": 2, "pixel_stride": 4},
-}
+from test_mapping import SPEC, TINY as _TINY  # noqa: E402
+
+# The mapping tests' tiny map with enough training steps (80 per level) that a line per step would show.
+TINY = {**_TINY, "training": {**_TINY["training"], "epochs": 2, "steps_per_epoch": 40}}
 
 
 class FakeClock:
