@@ -21,9 +21,7 @@ from bench.common import MARKDOWN_MARKER, PROVENANCE_KEYS, BenchRun  # noqa: E40
 # Results written before bench/common.py existed, by benches too long to re-run on the shared
 # 2-core machine then; each leaves this list when its bench is run again (the test below fails
 # once a listed file has provenance, and for any other file without it).
-PENDING_RERUN = {
-    "node_latency_7scenes": "bench/bench_node.py",
-}
+PENDING_RERUN: dict[str, str] = {}
 
 BENCHES = sorted(BENCH.glob("bench_*.py"))
 
