@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from nr_reloc import ransac_kernels as kernels
 from nr_reloc.configtools import config_from_dict
 
 
@@ -190,48 +191,30 @@ class RansacResult:
 
 
 class _Modes:
-    """Per-query mode arrays prepared once per solve (float64)."""
+    """Per-query mode arrays prepared once per solve (float64, the layout of nr_reloc.ransac_kernels)."""
 
     def __init__(self, means: np.ndarray, covs: np.ndarray, valid: np.ndarray):
-        self.mu = np.asarray(means, np.float64)
-        cov = np.asarray(covs, np.float64)
         self.valid = np.asarray(valid, bool)
-        # Invalid slots get identity covariance so the inverse exists; they are masked anyway.
+        # The kernels read the first count[q] slots of each query: valid slots go to the front.
+        order = np.argsort(~self.valid, axis=1, kind="stable")
+        self.order = order
+        self.valid = np.take_along_axis(self.valid, order, axis=1)
+        self.count = self.valid.sum(axis=1).astype(np.int64)
+        self.mu = np.ascontiguousarray(np.take_along_axis(np.asarray(means, np.float64), order[..., None], axis=1))
+        cov = np.take_along_axis(np.asarray(covs, np.float64), order[..., None, None], axis=1)
+        # Invalid slots get identity covariance so the inverse exists; the kernels never read them.
         cov = np.where(self.valid[..., None, None], cov, np.eye(3))
-        self.info = np.linalg.inv(cov)  # (Q,K,3,3)
-        self.info = 0.5 * (self.info + np.swapaxes(self.info, -1, -2))
-        # Whitening W with W^T W = info (LM residuals W (q - mu)).
-        self.white = np.swapaxes(np.linalg.cholesky(self.info), -1, -2)
-        self.info_mu = np.einsum("qkij,qkj->qki", self.info, self.mu)
-        self.mu_info_mu = np.einsum("qki,qki->qk", self.mu, self.info_mu)
-        self.mu_sq = np.einsum("qki,qki->qk", self.mu, self.mu)
+        info = np.linalg.inv(cov)  # (Q,K,3,3)
+        info = 0.5 * (info + np.swapaxes(info, -1, -2))
+        # Whitening W with W^T W = info (LM residuals W (q - mu)); W is upper triangular.
+        white = np.swapaxes(np.linalg.cholesky(info), -1, -2)
         iu = np.triu_indices(3)
-        # Quadratic form q^T A q = sum over the 6 unique products with doubled off-diagonals.
-        self.info_upper = (self.info * (2.0 - np.eye(3)))[..., iu[0], iu[1]]  # (Q,K,6)
-        self._iu = iu
-        # Scoring runs in float32 (half the memory traffic of the (H,S,K) products). With room
-        # coordinates of a few metres and 5 cm modes the expanded quadratic form keeps its error
-        # near 1e-3, far below the energy cap and the inlier threshold it is compared with.
-        self._info_upper32 = self.info_upper.astype(np.float32)
-        self._info_mu32 = self.info_mu.astype(np.float32)
-        # Invalid slots get an infinite constant term, so their distance is inf without a mask pass.
-        self._mu_info_mu32 = np.where(self.valid, self.mu_info_mu, np.inf).astype(np.float32)
-
-    def mahalanobis2(self, q: np.ndarray, idx: np.ndarray) -> np.ndarray:
-        """q (H,S,3) world points of sampled queries ``idx`` (S,) -> (H,S,K) squared Mahalanobis
-        (float32; inf for invalid slots)."""
-        q = q.astype(np.float32)
-        qq = (q[..., self._iu[0]] * q[..., self._iu[1]]).transpose(1, 0, 2)  # (S,H,6)
-        quad = qq @ np.swapaxes(self._info_upper32[idx], 1, 2)  # (S,H,K)
-        lin = q.transpose(1, 0, 2) @ np.swapaxes(self._info_mu32[idx], 1, 2)  # (S,H,K)
-        d2 = quad - 2.0 * lin + self._mu_info_mu32[idx][:, None, :]
-        return np.maximum(d2, 0.0).transpose(1, 0, 2)
+        self.info6 = np.ascontiguousarray(info[..., iu[0], iu[1]])  # (Q,K,6)
+        self.white6 = np.ascontiguousarray(white[..., iu[0], iu[1]])  # (Q,K,6)
 
     def euclidean2(self, q: np.ndarray, idx: np.ndarray) -> np.ndarray:
         """q (H,S,3) -> (H,S,K) squared distances to the modes (invalid slots = inf)."""
-        qs = q.transpose(1, 0, 2)
-        d2 = np.einsum("shi,shi->sh", qs, qs)[:, :, None] - 2.0 * (qs @ np.swapaxes(self.mu[idx], 1, 2)) + self.mu_sq[idx][:, None, :]
-        d2 = np.maximum(d2, 0.0).transpose(1, 0, 2)
+        d2 = np.sum((q[:, :, None, :] - self.mu[idx][None]) ** 2, axis=-1)
         return np.where(self.valid[idx][None], d2, np.inf)
 
 
@@ -249,78 +232,22 @@ class PreemptiveRansac:
     # ------------------------------------------------------------------ pieces
     def _energies(self, T: np.ndarray, p: np.ndarray, modes: _Modes, idx: np.ndarray) -> np.ndarray:
         """(H,) mean truncated Mahalanobis energy of poses T on sampled queries idx."""
-        cap = self.config.energy_cap
-        out = np.zeros(len(T))
-        # Chunks over hypotheses bound the (H,S,K) temporaries to a few tens of MB.
-        k = modes.mu.shape[1]
-        chunk = max(1, int(4e6 // max(1, len(idx) * k)))
-        for a in range(0, len(T), chunk):
-            q = _transform(T[a : a + chunk], p[idx])
-            out[a : a + chunk] = np.minimum(modes.mahalanobis2(q, idx).min(axis=2), cap).mean(axis=1)
-        return out
+        return kernels.truncated_energies(np.ascontiguousarray(T, np.float64), p, np.asarray(idx, np.int64), modes.mu,
+                                          modes.info6, modes.count, float(self.config.energy_cap))
 
     def _refine(self, T: np.ndarray, p: np.ndarray, modes: _Modes, idx: np.ndarray, iterations: int):
-        """LM on the Mahalanobis distance of each pose's inliers among queries idx.
+        """LM on the Mahalanobis distance of each pose's inliers among queries idx (each query
+        paired with its nearest mode under the starting pose).
 
         Returns refined poses (H,4,4), Hessians (H,6,6), final costs (H,), inlier counts (H,).
         """
         cfg = self.config
-        ps = p[idx]
-        q = _transform(T, ps)
-        d2 = modes.euclidean2(q, idx)
-        best = np.argmin(d2, axis=2)  # (H,S)
-        inl = np.take_along_axis(d2, best[..., None], axis=2)[..., 0] <= cfg.inlier_threshold**2
-        n_inl = inl.sum(axis=1).astype(np.float64)
-        # Only inliers enter LM: move them to the front of each row and cut to the widest row.
-        order = np.argsort(~inl, axis=1, kind="stable")[:, : max(int(n_inl.max()), 1)]
-        w = np.take_along_axis(inl, order, axis=1).astype(np.float64)
-        best = np.take_along_axis(best, order, axis=1)
-        s_idx = idx[order]  # (H,S') query index of each kept sample
-        # The normal equations are accumulated in float32 (half the memory traffic; ample for
-        # pose increments), the increments solved and applied in float64.
-        ps_h = p[s_idx].astype(np.float32)  # (H,S',3)
-        mu = modes.mu[s_idx, best].astype(np.float32)  # (H,S',3)
-        white = modes.white[s_idx, best].astype(np.float32)  # (H,S',3,3)
-        w = w.astype(np.float32)
-        active = n_inl >= max(cfg.min_refine_inliers, 3)
-
-        def cost_and_terms(Tc: np.ndarray, sel: np.ndarray, need_terms: bool):
-            qc = np.matmul(ps_h[sel], np.swapaxes(Tc[:, :3, :3], 1, 2).astype(np.float32)) + Tc[:, None, :3, 3].astype(np.float32)
-            wh, ws = white[sel], w[sel]
-            # r = W (q - mu); einsum beats both stacked tiny matmuls and broadcast-and-sum here.
-            r = np.einsum("hsij,hsj->hsi", wh, qc - mu[sel])
-            cost = 0.5 * np.einsum("hs,hsi,hsi->h", ws, r, r).astype(np.float64)
-            if not need_terms:
-                return cost, None, None
-            # Whitened Jacobian [W, -W [q]x]; row i of -W [q]x is q x w_i.
-            q0, q1, q2 = (qc[..., None, i] for i in range(3))
-            w0, w1, w2 = wh[..., 0], wh[..., 1], wh[..., 2]
-            jw = np.stack([w0, w1, w2, q1 * w2 - q2 * w1, q2 * w0 - q0 * w2, q0 * w1 - q1 * w0], axis=-1)  # (H,S,3,6)
-            h, n = jw.shape[0], jw.shape[1] * 3
-            jw = jw.reshape(h, n, 6)
-            jww = jw * np.repeat(ws, 3, axis=1)[..., None]
-            hess = np.matmul(np.swapaxes(jww, 1, 2), jw).astype(np.float64)
-            grad = np.matmul(np.swapaxes(jww, 1, 2), r.reshape(h, n, 1))[..., 0].astype(np.float64)
-            return cost, hess, grad
-
-        lam = np.full(len(T), cfg.lm_lambda)
-        T = T.copy()
-        every = np.ones(len(T), bool)
-        cost, hess, grad = cost_and_terms(T, every, True)
-        for _ in range(iterations):
-            damp = hess + lam[:, None, None] * (np.eye(6) * np.diagonal(hess, axis1=1, axis2=2)[:, None, :]) + np.eye(6) * 1e-9
-            delta = -np.linalg.solve(damp, grad[..., None])[..., 0]
-            delta[~active] = 0.0
-            T_try = _se3_exp_batch(delta) @ T
-            cost_try, _, _ = cost_and_terms(T_try, every, False)
-            better = (cost_try < cost) & active
-            T[better] = T_try[better]
-            lam = np.where(better, lam * 0.1, lam * 10.0)
-            if not np.any(better):
-                break
-            c_new, h_new, g_new = cost_and_terms(T[better], better, True)
-            cost[better], hess[better], grad[better] = c_new, h_new, g_new
-        return T, hess, cost, n_inl
+        T = np.ascontiguousarray(T, np.float64)
+        idx = np.asarray(idx, np.int64)
+        mode, n_inl = kernels.assign_nearest(T, p, idx, modes.mu, modes.count, float(cfg.inlier_threshold) ** 2)
+        T, hess, cost = kernels.levenberg_marquardt(T, p, idx, modes.mu, modes.white6, mode, n_inl, int(iterations),
+                                                    float(cfg.lm_lambda), int(max(cfg.min_refine_inliers, 3)))
+        return T, hess, cost, n_inl.astype(np.float64)
 
     def _generate(self, p: np.ndarray, modes: _Modes, weights: np.ndarray, eligible: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Rigid 3-point hypotheses: (H,4,4), H <= n_hypotheses."""
@@ -333,45 +260,32 @@ class PreemptiveRansac:
         # Queries whose weights are all zero fall back to uniform over their modes.
         w = np.where(tot > 0, w, modes.valid.astype(np.float64))
         cdf = np.cumsum(w, axis=1) / np.maximum(w.sum(axis=1, keepdims=True), 1e-300)
+        cdf = np.ascontiguousarray(cdf)
+        count = modes.count
         found_src, found_dst = [], []
         n_found = 0
         n_batch = cfg.oversampling * cfg.n_hypotheses
         n_third = cfg.third_point_tries
-
-        def pick_modes(qi: np.ndarray) -> np.ndarray:
-            u = rng.random(qi.shape)
-            return np.minimum((cdf[qi] < u[..., None]).sum(axis=-1), count[qi] - 1)
-
-        def rigid(sa, sb, da, db) -> np.ndarray:
-            dc = np.linalg.norm(sa - sb, axis=-1)
-            dw = np.linalg.norm(da - db, axis=-1)
-            return (dc >= cfg.min_camera_distance) & (dw >= cfg.min_world_distance) & (np.abs(dc - dw) <= cfg.rigidity_tolerance)
+        limits = (float(cfg.min_camera_distance), float(cfg.min_world_distance), float(cfg.rigidity_tolerance))
 
         # Two stages: pairs first, then a few third points for each rigid pair. Only a few per
         # cent of random pairs pass the rigidity test; drawing whole triples at once wasted
         # almost every draw (about 55 of 1024 hypotheses from 65k triples on 7-Scenes queries).
         for _ in range(cfg.max_generation_batches):
             qi = eligible[rng.integers(0, len(eligible), (n_batch, 2))]
-            ki = pick_modes(qi)
-            src, dst = p[qi], modes.mu[qi, ki]
-            ok = (qi[:, 0] != qi[:, 1]) & rigid(src[:, 0], src[:, 1], dst[:, 0], dst[:, 1])
-            qi, src, dst = qi[ok], src[ok], dst[ok]
+            ki, ok = kernels.rigid_pairs(p, modes.mu, cdf, count, qi, rng.random(qi.shape), *limits)
+            qi, ki = qi[ok], ki[ok]
             if len(qi) == 0:
                 continue
             q3 = eligible[rng.integers(0, len(eligible), (len(qi), n_third))]
-            k3 = pick_modes(q3)
-            s3, d3 = p[q3], modes.mu[q3, k3]  # (M,n_third,3)
-            ok3 = (
-                (q3 != qi[:, :1]) & (q3 != qi[:, 1:2])
-                & rigid(s3, src[:, None, 0], d3, dst[:, None, 0])
-                & rigid(s3, src[:, None, 1], d3, dst[:, None, 1])
-            )
+            first, k3 = kernels.first_rigid_third(p, modes.mu, cdf, count, qi, ki, q3, rng.random(q3.shape), *limits)
             # The first rigid third of each pair: one hypothesis per pair keeps them diverse.
-            has = ok3.any(axis=1)
-            first = np.argmax(ok3, axis=1)[has]
+            has = first >= 0
             rows = np.nonzero(has)[0]
-            found_src.append(np.concatenate([src[has], s3[rows, first][:, None]], axis=1))
-            found_dst.append(np.concatenate([dst[has], d3[rows, first][:, None]], axis=1))
+            q = np.concatenate([qi[has], q3[rows, first[has]][:, None]], axis=1)  # (M',3)
+            k = np.concatenate([ki[has], k3[has][:, None]], axis=1)
+            found_src.append(p[q])
+            found_dst.append(modes.mu[q, k])
             n_found += int(has.sum())
             if n_found >= cfg.n_hypotheses:
                 break
@@ -407,7 +321,7 @@ class PreemptiveRansac:
         """
         cfg = self.config
         rng = np.random.default_rng(cfg.seed) if rng is None else rng
-        p = np.asarray(points_cam, np.float64).reshape(-1, 3)
+        p = np.ascontiguousarray(np.asarray(points_cam, np.float64).reshape(-1, 3))
         nq = len(p)
         valid = np.asarray(mode_valid, bool).reshape(nq, -1)
         k = valid.shape[1]
@@ -421,6 +335,7 @@ class PreemptiveRansac:
         if len(eligible) < 3:
             return RansacResult(False, f"too few queries with candidate modes ({len(eligible)} < 3)", inlier_mask=empty_mask)
         modes = _Modes(means, covs, valid)
+        weights = np.take_along_axis(weights, modes.order, axis=1)
 
         hyps = self._generate(p, modes, weights, eligible, rng)
         n_hyp = len(hyps)
