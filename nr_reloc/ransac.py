@@ -6,7 +6,8 @@ queries onto one mode each, accepted only if the triangle is large and rigid (pa
 and world distances agree). The best ``n_keep`` hypotheses by Mahalanobis energy on a sample of
 queries then go through rounds of: draw fresh samples, refine every survivor by Levenberg-Marquardt
 on the Mahalanobis distance of its inliers to their modes, re-score on all samples so far, keep the
-better half; until one is left. Everything is vectorized over hypotheses (numpy, float64).
+better half; until one is left. Scoring, assignment, LM and the rigidity tests run in compiled
+kernels (nr_reloc.ransac_kernels, float64); the random draws stay here, in numpy.
 
 Poses are ``T_world_cam`` (camera-to-world, metres). Pose increments are left-multiplied twists
 ``xi = (tx, ty, tz, rx, ry, rz)`` in the world frame, as nr_reloc.geometry.se3_exp.
