@@ -16,6 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import cv2
+from numba import njit
 import numpy as np
 
 from nr_reloc.camera import Intrinsics, backproject
@@ -155,6 +156,53 @@ def point_pair_features(p1: np.ndarray, n1: np.ndarray, p2: np.ndarray, n2: np.n
     return np.stack([dist, ang(n1, dn), ang(n2, dn), ang(n1, n2)], axis=-1).astype(np.float32)
 
 
+@njit(cache=True, error_model="numpy")
+def _context_kernel(C, P, Nn, V, h, w, fi, rc, pattern, fx_extent, radius):
+    """sample_context on flattened (M, ...) sub-image stacks, one pass over queries x pattern points.
+
+    float32 throughout, in the order of the array expressions it replaces: pixel offsets
+    ``rint(c + o * fx * extent / z)``, point-pair features (distance / radius, angles / pi), colours / 255.
+    """
+    n_q, n_p = rc.shape[0], pattern.shape[0]
+    q_color = np.empty((n_q, 3), np.float32)
+    ctx_color = np.zeros((n_q, n_p, 3), np.float32)
+    ppf = np.zeros((n_q, n_p, 4), np.float32)
+    mask = np.zeros((n_q, n_p), np.bool_)
+    pi = np.float32(np.pi)
+    one, eps = np.float32(1.0), np.float32(1e-9)
+    for i in range(n_q):
+        r0, c0 = rc[i, 0], rc[i, 1]
+        qf = (fi[i] * h + r0) * w + c0
+        px, py, pz = P[qf, 0], P[qf, 1], P[qf, 2]
+        nx, ny, nz = Nn[qf, 0], Nn[qf, 1], Nn[qf, 2]
+        for c in range(3):
+            q_color[i, c] = np.float32(C[qf, c]) / np.float32(255.0)
+        scale = fx_extent / max(pz, np.float32(1e-3))
+        for j in range(n_p):
+            cc = int(np.rint(np.float64(c0) + np.float64(pattern[j, 0] * scale)))
+            rr = int(np.rint(np.float64(r0) + np.float64(pattern[j, 1] * scale)))
+            if rr < 0 or rr >= h or cc < 0 or cc >= w:
+                continue
+            f = (fi[i] * h + rr) * w + cc
+            if not V[f]:
+                continue
+            dx, dy, dz = P[f, 0] - px, P[f, 1] - py, P[f, 2] - pz
+            dist = np.sqrt(dx * dx + dy * dy + dz * dz)
+            if not dist <= radius:
+                continue
+            inv = max(dist, eps)
+            ux, uy, uz = dx / inv, dy / inv, dz / inv
+            mx, my, mz = Nn[f, 0], Nn[f, 1], Nn[f, 2]
+            mask[i, j] = True
+            ppf[i, j, 0] = dist / radius
+            ppf[i, j, 1] = np.arccos(min(max(nx * ux + ny * uy + nz * uz, -one), one)) / pi
+            ppf[i, j, 2] = np.arccos(min(max(mx * ux + my * uy + mz * uz, -one), one)) / pi
+            ppf[i, j, 3] = np.arccos(min(max(nx * mx + ny * my + nz * mz, -one), one)) / pi
+            for c in range(3):
+                ctx_color[i, j, c] = np.float32(C[f, c]) / np.float32(255.0)
+    return q_color, ctx_color, ppf, mask
+
+
 def color_to_input(color: np.ndarray) -> np.ndarray:
     """uint8 or [0, 1] float RGB -> network input in [-0.5, 0.5] (the authors' scaling)."""
     c = np.asarray(color)
@@ -208,27 +256,9 @@ def sample_context(color: np.ndarray, points: np.ndarray, normals: np.ndarray, v
         min_points: fewer usable context points than this marks a query as not ``enough``.
     """
     F, h, w = valid.shape
-    fi = np.asarray(image_index, dtype=np.int64)
-    r0, c0 = rc[:, 0].astype(np.int64), rc[:, 1].astype(np.int64)
-    q_flat = (fi * h + r0) * w + c0
-    P = points.reshape(-1, 3)
-    Nn = normals.reshape(-1, 3)
-    C = color.reshape(-1, 3)
-    V = valid.reshape(-1)
-    pq, nq = P[q_flat], Nn[q_flat]
-    z = np.maximum(pq[:, 2], 1e-3)
-    scale = (fx * extent / z)[:, None]
-    cc = np.rint(c0[:, None] + pattern[None, :, 0] * scale).astype(np.int64)
-    rr = np.rint(r0[:, None] + pattern[None, :, 1] * scale).astype(np.int64)
-    inside = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
-    flat = (fi[:, None] * h + np.clip(rr, 0, h - 1)) * w + np.clip(cc, 0, w - 1)
-    mask = inside & V[flat]
-    pc, nc = P[flat], Nn[flat]
-    ppf = point_pair_features(pq[:, None], nq[:, None], pc, nc)
-    mask &= ppf[..., 0] <= radius
-    ppf[..., 0] /= radius
-    ppf[..., 1:] /= np.pi
-    ppf *= mask[..., None]
-    ctx_color = C[flat].astype(np.float32) / 255.0 * mask[..., None]
-    q_color = C[q_flat].astype(np.float32) / 255.0
+    q_color, ctx_color, ppf, mask = _context_kernel(
+        np.ascontiguousarray(color.reshape(-1, 3), np.uint8), np.ascontiguousarray(points.reshape(-1, 3), np.float32),
+        np.ascontiguousarray(normals.reshape(-1, 3), np.float32), np.ascontiguousarray(valid.reshape(-1), np.bool_), h, w,
+        np.asarray(image_index, np.int64), np.ascontiguousarray(rc, np.int64), np.ascontiguousarray(pattern, np.float32),
+        np.float32(fx * extent), np.float32(radius))
     return ContextSample(q_color, ctx_color, ppf, mask, mask.sum(axis=1) >= min_points)

@@ -160,7 +160,13 @@ class NeuralRouter:
             beam_prob = torch.ones((n, 1), dtype=torch.float32, device=dev)
             for d in range(self.tree.levels - 1):
                 t0 = time.perf_counter()
-                emb, enough = self._encode(im, rc[sl], d)
+                # Queries whose every route ended (outlier class, empty child) need no encoding.
+                live = torch.nonzero((beam_prob > 0).any(dim=1), as_tuple=True)[0]
+                emb_live, enough_live = self._encode(im, rc[sl][live.cpu().numpy()], d)
+                emb = emb_live.new_zeros((n, emb_live.shape[1]))
+                emb[live] = emb_live
+                enough = torch.zeros(n, dtype=torch.bool, device=dev)
+                enough[live] = enough_live
                 alive = (beam_prob > 0) & enough[:, None]
                 qi, bi = torch.nonzero(alive, as_tuple=True)
                 B = beam_node.shape[1]

@@ -154,9 +154,13 @@ class RoutingNetwork(nn.Module):
         Returns: (Q, query_width + context_width) float32.
         """
         q = self.query_mlp(query)
-        c = self.context_mlp(context) * mask.unsqueeze(-1).to(context.dtype)
-        # Post-ReLU features are >= 0, so zeroing masked points before the max-pool ignores them.
-        return torch.cat([q, c.amax(dim=1)], dim=1)
+        # Only usable context points go through the MLP (about half of them on real frames); the
+        # others stay 0, and as post-ReLU features are >= 0 the max-pool then ignores them.
+        rows, cols = torch.nonzero(mask, as_tuple=True)
+        feats = self.context_mlp(context[rows, cols])
+        pooled = feats.new_zeros((mask.shape[0], feats.shape[-1]))
+        pooled = pooled.scatter_reduce(0, rows[:, None].expand_as(feats), feats, "amax", include_self=True)
+        return torch.cat([q, pooled], dim=1)
 
     def identity(self, routes: torch.Tensor) -> torch.Tensor:
         """(U, levels - 1) int64 routes (slots, -1 beyond the node's depth) -> (U, identity_dim) one-hot."""
