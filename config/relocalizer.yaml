@@ -95,3 +95,4 @@ confidence:                # nr_reloc.confidence.ConfidenceConfig
   max_rotation_sigma_deg: 0.0  # same for rotation, degrees (0 = no limit)
   on_uncertain: flag           # flag: success with `uncertain` set | fail: report a failure with the reason
 seed: 0                    # query sampling and RANSAC seed: same frame, same result
+torch_threads: 1           # torch CPU threads while routing a frame (restored after); 0 = leave the process setting

@@ -9,6 +9,7 @@ RelocalizationResult with the reason; it never raises for bad luck or empty dept
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import math
@@ -80,6 +81,12 @@ class RelocalizerConfig:
             on held-out mapping frames (:class:`nr_reloc.confidence.MapConsistency`) instead.
         confidence: limits on the 1-sigma position / rotation and what to do beyond them.
         seed: seeds query sampling and RANSAC; the same frame gives the same result.
+        torch_threads: torch CPU threads while a frame is routed (set for the call, then restored).
+            The routing networks are small: one thread is as fast as several on an idle machine
+            and many times faster on a busy one (torch's own default, one thread per core, made
+            routing 9x slower on a loaded 2-core machine). 0 leaves the process's setting
+            (``torch.set_num_threads``) alone, as the CLI's ``--threads`` and the node's
+            ``torch_threads`` parameter do.
     """
 
     routing: RoutingStageConfig = field(default_factory=RoutingStageConfig)
@@ -92,12 +99,13 @@ class RelocalizerConfig:
     covariance_floor_deg: float = 0.5
     confidence: ConfidenceConfig = field(default_factory=ConfidenceConfig)
     seed: int = 0
+    torch_threads: int = 1
 
     def __post_init__(self) -> None:
         # Checked here, not where the values are used: a NaN floor or a negative seed otherwise
         # passes every frame through the solver and fails (or prints NaN) only there.
         _check_config_values(self)
-        for name in ("min_ransac_inliers", "covariance_floor_m", "covariance_floor_deg"):
+        for name in ("min_ransac_inliers", "covariance_floor_m", "covariance_floor_deg", "torch_threads"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
@@ -156,6 +164,24 @@ def _check_scalar(name: str, value: Any, kind: Any) -> None:
 
 class RouterLike(Protocol):
     def route(self, frame: Frame, n_queries: int = ..., top_k: int = ..., rng: np.random.Generator | None = ...) -> Any: ...
+
+
+@contextlib.contextmanager
+def torch_threads(n: int):
+    """Run the block with ``n`` torch CPU threads (0: as they are), then restore the previous count."""
+    if n <= 0:
+        yield
+        return
+    import torch
+
+    before = torch.get_num_threads()
+    if before != n:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        if before != n:
+            torch.set_num_threads(before)
 
 
 def _stage_ms(t: float) -> float:
@@ -275,7 +301,8 @@ class Relocalizer:
 
         rng = np.random.default_rng(cfg.seed)
         t = time.perf_counter()
-        routed = self.router.route(frame, n_queries=cfg.routing.n_queries, top_k=cfg.routing.top_k, rng=rng)
+        with torch_threads(cfg.torch_threads):
+            routed = self.router.route(frame, n_queries=cfg.routing.n_queries, top_k=cfg.routing.top_k, rng=rng)
         timings["routing"] = _stage_ms(t)
         pts = np.asarray(routed.points_cam, np.float32).reshape(-1, 3)
         cols = np.asarray(routed.colors, np.uint8).reshape(-1, 3)

@@ -168,3 +168,30 @@ def test_a_prior_pose_is_refined_as_a_candidate_and_checked(room, leaves):
     assert res.success and translation_error_m(res.T_world_cam, T) < 0.02
     with pytest.raises(NrRelocError, match="prior_T_world_cam"):
         reloc.relocalize(frame, prior_T_world_cam=np.ones((4, 4)))
+
+
+def test_routing_runs_on_the_configured_torch_threads_and_restores_them(room, leaves):
+    """A library user who never calls torch.set_num_threads still routes on one thread (the
+    default); 0 keeps the caller's setting; the caller's setting is back afterwards."""
+    import torch
+
+    seen = []
+
+    class RecordingRouter(GroundTruthOracleRouter):
+        def route(self, frame, n_queries=1024, top_k=4, rng=None):
+            seen.append(torch.get_num_threads())
+            return super().route(frame, n_queries, top_k, rng)
+
+    frame = room.frame(look_at(*VIEWS[0]), small_intrinsics())
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        for threads in (1, 0):
+            cfg = RelocalizerConfig.from_dict({"routing": {"n_queries": 256}, "use_refinement": False, "torch_threads": threads})
+            Relocalizer(room, RecordingRouter(leaves), leaves, cfg).relocalize(frame)
+            assert torch.get_num_threads() == 2
+        assert seen == [1, 2]
+        with pytest.raises(ValueError, match="torch_threads"):
+            RelocalizerConfig.from_dict({"torch_threads": -1})
+    finally:
+        torch.set_num_threads(before)

@@ -74,7 +74,8 @@ def load_config(path: str | os.PathLike | None) -> tuple[Any, dict | None]:
     from nr_reloc.pipeline import RelocalizerConfig
 
     if path is None:
-        return RelocalizerConfig(), None
+        # The CLI sets torch's threads itself (--threads); routing uses that setting.
+        return RelocalizerConfig(torch_threads=0), None
     import yaml
 
     p = Path(path)
@@ -89,6 +90,7 @@ def load_config(path: str | os.PathLike | None) -> tuple[Any, dict | None]:
     if not isinstance(data, dict):
         raise ConfigError(f"{p}: expected a mapping of configuration keys at the top level")
     baseline = data.pop("baseline", None)
+    data.setdefault("torch_threads", 0)  # --threads decides unless the file says otherwise
     return RelocalizerConfig.from_dict(data, str(p)), baseline
 
 
