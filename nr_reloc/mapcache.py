@@ -22,6 +22,9 @@ PACKAGE = Path(__file__).resolve().parent
 MAP_STAGE_CODE = ("camera.py", "geometry.py", "configtools.py", "datasets", "scene.py", "partition.py", "features.py",
                   "routing.py", "training.py", "router.py", "leaves.py", "mapdir.py", "mapping.py", "consistency.py",
                   "refine", "forest.py")
+#: the same without the consistency stage's code, for maps built without that stage (their content
+#: does not depend on refinement)
+MAP_STAGE_CODE_WITHOUT_CONSISTENCY = tuple(c for c in MAP_STAGE_CODE if c not in ("consistency.py", "refine"))
 KEY_FILE = "build_key.txt"
 
 
