@@ -202,16 +202,9 @@ class _Modes:
         self.valid = np.take_along_axis(self.valid, order, axis=1)
         self.count = self.valid.sum(axis=1).astype(np.int64)
         self.mu = np.ascontiguousarray(np.take_along_axis(np.asarray(means, np.float64), order[..., None], axis=1))
-        cov = np.take_along_axis(np.asarray(covs, np.float64), order[..., None, None], axis=1)
-        # Invalid slots get identity covariance so the inverse exists; the kernels never read them.
-        cov = np.where(self.valid[..., None, None], cov, np.eye(3))
-        info = np.linalg.inv(cov)  # (Q,K,3,3)
-        info = 0.5 * (info + np.swapaxes(info, -1, -2))
-        # Whitening W with W^T W = info (LM residuals W (q - mu)); W is upper triangular.
-        white = np.swapaxes(np.linalg.cholesky(info), -1, -2)
-        iu = np.triu_indices(3)
-        self.info6 = np.ascontiguousarray(info[..., iu[0], iu[1]])  # (Q,K,6)
-        self.white6 = np.ascontiguousarray(white[..., iu[0], iu[1]])  # (Q,K,6)
+        cov = np.ascontiguousarray(np.take_along_axis(np.asarray(covs, np.float64), order[..., None, None], axis=1))
+        # inv(cov) and its whitening W (W^T W = info, upper triangular: LM residuals W (q - mu)).
+        self.info6, self.white6 = kernels.information_and_whitening(cov, self.count)
 
     def euclidean2(self, q: np.ndarray, idx: np.ndarray) -> np.ndarray:
         """q (H,S,3) -> (H,S,K) squared distances to the modes (invalid slots = inf)."""

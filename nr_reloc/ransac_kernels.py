@@ -278,3 +278,49 @@ def first_rigid_third(points, mu, cdf, count, qi, ki, q3, u3, min_camera, min_wo
                 first[i], k3[i] = j, kc
                 break
     return first, k3
+
+
+@njit(cache=True, error_model="numpy")
+def information_and_whitening(covs, count):
+    """Information matrices and their whitening of the valid modes (closed-form 3x3 inverse and Cholesky).
+
+    Args:
+        covs: (Q,K,3,3) float64 mode covariances (positive definite in the first count[q] slots).
+    Returns:
+        info6 (Q,K,6) (a00, a01, a02, a11, a12, a22) of inv(cov), symmetrized; white6 (Q,K,6) the upper
+        triangular W = L^T (w00, w01, w02, w11, w12, w22) with L L^T = info. Slots past count[q] hold
+        the identity.
+    """
+    n_q, n_k = covs.shape[0], covs.shape[1]
+    info6 = np.zeros((n_q, n_k, 6))
+    white6 = np.zeros((n_q, n_k, 6))
+    for q in range(n_q):
+        for k in range(n_k):
+            if k >= count[q]:
+                info6[q, k, 0] = info6[q, k, 3] = info6[q, k, 5] = 1.0
+                white6[q, k, 0] = white6[q, k, 3] = white6[q, k, 5] = 1.0
+                continue
+            c = covs[q, k]
+            s00, s11, s22 = c[0, 0], c[1, 1], c[2, 2]
+            s01, s02, s12 = 0.5 * (c[0, 1] + c[1, 0]), 0.5 * (c[0, 2] + c[2, 0]), 0.5 * (c[1, 2] + c[2, 1])
+            # Adjugate / determinant.
+            b00 = s11 * s22 - s12 * s12
+            b01 = s02 * s12 - s01 * s22
+            b02 = s01 * s12 - s02 * s11
+            b11 = s00 * s22 - s02 * s02
+            b12 = s01 * s02 - s00 * s12
+            b22 = s00 * s11 - s01 * s01
+            inv_det = 1.0 / (s00 * b00 + s01 * b01 + s02 * b02)
+            a00, a01, a02, a11, a12, a22 = b00 * inv_det, b01 * inv_det, b02 * inv_det, b11 * inv_det, b12 * inv_det, b22 * inv_det
+            info6[q, k, 0], info6[q, k, 1], info6[q, k, 2] = a00, a01, a02
+            info6[q, k, 3], info6[q, k, 4], info6[q, k, 5] = a11, a12, a22
+            # Cholesky info = L L^T (lower L); W = L^T.
+            l00 = np.sqrt(a00)
+            l10 = a01 / l00
+            l20 = a02 / l00
+            l11 = np.sqrt(a11 - l10 * l10)
+            l21 = (a12 - l20 * l10) / l11
+            l22 = np.sqrt(a22 - l20 * l20 - l21 * l21)
+            white6[q, k, 0], white6[q, k, 1], white6[q, k, 2] = l00, l10, l20
+            white6[q, k, 3], white6[q, k, 4], white6[q, k, 5] = l11, l21, l22
+    return info6, white6
