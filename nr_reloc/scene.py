@@ -113,20 +113,30 @@ class SceneModelConfig:
         return config_to_dict(self)
 
 
-def pinhole_rays(T_world_cam: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
-    """Rays through every pixel centre of a pinhole camera, in the world frame.
+def pinhole_rays(T_world_cam: np.ndarray, intrinsics: Intrinsics, pixels: np.ndarray | None = None) -> np.ndarray:
+    """Rays through every pixel centre of a pinhole camera (or through the given ones), in the world frame.
 
     Args:
         T_world_cam: (4, 4) camera-to-world pose, metres.
         intrinsics: the camera; the result has ``intrinsics.height * intrinsics.width`` rays.
+        pixels: (N, 2) integer pixel coordinates (u, v) to cast through instead of the whole image.
     Returns:
-        (H, W, 6) float32: origin (3) and direction (3) per pixel, row-major (v, u). Directions are
-        *not* normalized: each has camera-frame z component 1, so the ray parameter ``t`` of a hit
-        equals the z-depth of the hit in the camera frame.
+        (H, W, 6) float32 (or (N, 6) with ``pixels``): origin (3) and direction (3) per pixel,
+        row-major (v, u). Directions are *not* normalized: each has camera-frame z component 1, so
+        the ray parameter ``t`` of a hit equals the z-depth of the hit in the camera frame. A pixel's
+        ray is the same, bit for bit, whether cast alone or with the whole image.
     """
     T = np.asarray(T_world_cam, dtype=np.float64)
-    h, w = intrinsics.height, intrinsics.width
     R = T[:3, :3].astype(np.float32)
+    if pixels is not None:
+        pix = np.asarray(pixels).reshape(-1, 2)
+        u = ((pix[:, 0] - intrinsics.cx) / intrinsics.fx).astype(np.float32)
+        v = ((pix[:, 1] - intrinsics.cy) / intrinsics.fy).astype(np.float32)
+        rays = np.empty((len(pix), 6), dtype=np.float32)
+        rays[:, :3] = T[:3, 3]
+        rays[:, 3:] = (u[:, None] * R[:, 0]) + (v[:, None] * R[:, 1]) + R[:, 2]
+        return rays
+    h, w = intrinsics.height, intrinsics.width
     u = ((np.arange(w) - intrinsics.cx) / intrinsics.fx).astype(np.float32)
     v = ((np.arange(h) - intrinsics.cy) / intrinsics.fy).astype(np.float32)
     rays = np.empty((h, w, 6), dtype=np.float32)
@@ -345,19 +355,22 @@ class SceneModel:
             self._raycaster = scene
         return self._raycaster
 
-    def render_depth(self, T_world_cam: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
-        """Depth image of the mesh seen from a camera.
+    def render_depth(self, T_world_cam: np.ndarray, intrinsics: Intrinsics, pixels: np.ndarray | None = None) -> np.ndarray:
+        """Depth image of the mesh seen from a camera (or its depth at some pixels).
 
         Args:
             T_world_cam: (4, 4) camera-to-world pose, metres.
             intrinsics: pinhole camera; sets the output size.
+            pixels: (N, 2) integer pixel coordinates (u, v): cast only these rays (the values are
+                those of the whole image at these pixels).
         Returns:
-            (H, W) float32 z-depth in metres along the optical axis, 0 where no surface is hit.
+            (H, W) float32 z-depth in metres along the optical axis, 0 where no surface is hit;
+            (N,) with ``pixels``.
         """
         T = np.asarray(T_world_cam, dtype=np.float64)
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
             raise ValueError(f"T_world_cam must be a finite (4, 4) matrix, got shape {T.shape}")
-        rays = pinhole_rays(T, intrinsics)
+        rays = pinhole_rays(T, intrinsics, pixels)
         t_hit = self.raycasting_scene.cast_rays(o3c.Tensor(rays))["t_hit"].numpy()
         return np.where(np.isfinite(t_hit), t_hit, 0.0).astype(np.float32)
 

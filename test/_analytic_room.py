@@ -75,9 +75,14 @@ class AnalyticRoom:
                 out.append((p, n))
         return out
 
-    def render_depth(self, T_world_cam: np.ndarray, intr: Intrinsics) -> np.ndarray:
-        """(H,W) float32 exact z-depth of the scene from ``T_world_cam``, 0 = no hit."""
-        return self._cast(T_world_cam, intr)[0]
+    def render_depth(self, T_world_cam: np.ndarray, intr: Intrinsics, pixels: np.ndarray | None = None) -> np.ndarray:
+        """(H,W) float32 exact z-depth of the scene from ``T_world_cam``, 0 = no hit ((N,) at the
+        (N,2) integer pixels (u, v) given)."""
+        depth = self._cast(T_world_cam, intr)[0]
+        if pixels is None:
+            return depth
+        pix = np.asarray(pixels).reshape(-1, 2)
+        return depth[pix[:, 1], pix[:, 0]]
 
     def _cast(self, T_world_cam, intr):
         u, v = np.meshgrid(np.arange(intr.width), np.arange(intr.height))

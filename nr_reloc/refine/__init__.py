@@ -19,7 +19,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from nr_reloc.camera import Intrinsics
 from nr_reloc.confidence import UNCONSTRAINED, alternatives_covariance, point_to_plane_covariance
@@ -27,6 +26,7 @@ from nr_reloc.geometry import transform_points
 from nr_reloc.refine import acceptance
 from nr_reloc.refine.acceptance import ColourCheck, RenderDepthFn, sample_depth
 from nr_reloc.refine.config import BACKENDS, PoseRefinerConfig
+from nr_reloc.refine.grid import PointGrid
 from nr_reloc.refine.icp import IcpAligner, frame_points, voxel_downsample
 
 __all__ = ["BACKENDS", "PoseRefiner", "PoseRefinerConfig", "RefineResult", "frame_points", "sample_depth", "voxel_downsample"]
@@ -106,7 +106,8 @@ class PoseRefiner:
         nrm = None if scene_normals is None else np.asarray(scene_normals, np.float64).reshape(-1, 3)
         self.map_points, map_normals = voxel_downsample(pts, self.config.map_voxel_size, nrm)
         self.render_depth_fn = render_depth_fn
-        self._tree = cKDTree(self.map_points)
+        # One neighbour search of the map points for the fitness and the covariance's correspondences.
+        self._grid = PointGrid(self.map_points, max(self.config.fitness_distance, self._reach()))
         self._icp = IcpAligner(self.map_points, map_normals, self.config,
                                self.without_foreground if render_depth_fn is not None else None)
 
@@ -129,7 +130,7 @@ class PoseRefiner:
     # ------------------------------------------------------------------ checks
     def fitness(self, pts_cam: np.ndarray, T_world_cam: np.ndarray) -> float:
         """Fraction of camera points (N,3) within ``fitness_distance`` of the model under the pose."""
-        return acceptance.fitness(self._tree, pts_cam, T_world_cam, self.config.fitness_distance, self.config.n_threads)
+        return acceptance.fitness(self._grid, pts_cam, T_world_cam, self.config.fitness_distance)
 
     def depth_agreement(self, depth: np.ndarray, intr: Intrinsics, T_world_cam: np.ndarray) -> tuple[float, float, float]:
         """(mean abs depth difference m, overlap, see-through) at a pose (:func:`acceptance.depth_agreement`);
@@ -157,14 +158,18 @@ class PoseRefiner:
         The correspondences are those of the last ICP step: each frame point with its nearest
         model point within the finest correspondence distance of the backend."""
         cfg = self.config
-        reach = float(cfg.o3d_max_distances[-1] if cfg.backend == "open3d" else cfg.kiss_max_distances[-1])
         q = transform_points(T_world_cam, pts_cam)
-        d, idx = self._tree.query(q, k=1, distance_upper_bound=reach, workers=cfg.n_threads)
+        d, idx = self._grid.nearest(q, self._reach())
         ok = np.isfinite(d)
         if ok.sum() < 7:
             return np.eye(6) * UNCONSTRAINED, float("nan")
         return point_to_plane_covariance(q[ok], self.map_points[idx[ok]], self.map_normals[idx[ok]], T_world_cam,
                                          cfg.covariance_cell)
+
+    def _reach(self) -> float:
+        """The finest correspondence distance of the configured backend, metres."""
+        cfg = self.config
+        return float(cfg.o3d_max_distances[-1] if cfg.backend == "open3d" else cfg.kiss_max_distances[-1])
 
     # ------------------------------------------------------------------ main
     def _distinct(self, cands: np.ndarray) -> np.ndarray:

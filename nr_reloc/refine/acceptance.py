@@ -15,14 +15,16 @@ from __future__ import annotations
 from typing import Callable
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from nr_reloc.camera import Intrinsics, project
 from nr_reloc.geometry import transform_points
 from nr_reloc.refine.config import PoseRefinerConfig
+from nr_reloc.refine.grid import PointGrid
 from nr_reloc.refine.icp import frame_points
 
-RenderDepthFn = Callable[[np.ndarray, Intrinsics], np.ndarray]
+#: ``(T_world_cam, intrinsics, pixels=None) -> (H,W) float32 depth, 0 = no hit``; with ``pixels``
+#: ((N,2) integer u, v) the (N,) depths of the image at those pixels (e.g. SceneModel.render_depth).
+RenderDepthFn = Callable[..., np.ndarray]
 
 
 def sample_depth(depth: np.ndarray, intr_small: Intrinsics, scale: float) -> np.ndarray:
@@ -38,11 +40,11 @@ def _render_small(render_fn: RenderDepthFn, intr: Intrinsics, T_world_cam: np.nd
     return small, np.asarray(render_fn(T_world_cam, small), np.float32)
 
 
-def fitness(tree: cKDTree, pts_cam: np.ndarray, T_world_cam: np.ndarray, distance: float, workers: int = 1) -> float:
-    """Fraction of camera points (N,3) within ``distance`` metres of the model points in ``tree`` under the pose."""
+def fitness(grid: PointGrid, pts_cam: np.ndarray, T_world_cam: np.ndarray, distance: float) -> float:
+    """Fraction of camera points (N,3) within ``distance`` metres of the model points in ``grid`` under the pose."""
     if len(pts_cam) == 0:
         return 0.0
-    d, _ = tree.query(transform_points(T_world_cam, pts_cam), k=1, distance_upper_bound=distance, workers=workers)
+    d, _ = grid.nearest(transform_points(T_world_cam, pts_cam), distance)
     return float(np.mean(np.isfinite(d)))
 
 
@@ -79,24 +81,27 @@ def points_not_in_front(render_fn: RenderDepthFn, pts_cam: np.ndarray, intr: Int
     """The camera-frame points (N,3) that do not lie more than ``margin`` metres in front of the
     model rendered at ``T_world_cam`` (at ``scale`` of the frame's resolution; points where the
     model renders nothing are kept)."""
-    small, ren = _render_small(render_fn, intr, T_world_cam, scale)
+    small = intr.scaled(scale) if scale != 1.0 else intr
     uv, z = project(pts_cam, small)
-    u = np.round(uv[:, 0]).astype(np.int64)
-    v = np.round(uv[:, 1]).astype(np.int64)
+    with np.errstate(invalid="ignore"):
+        u = np.round(uv[:, 0]).astype(np.int64)
+        v = np.round(uv[:, 1]).astype(np.int64)
     inside = (z > 0) & (u >= 0) & (u < small.width) & (v >= 0) & (v < small.height)
     r = np.zeros(len(pts_cam), np.float32)
-    r[inside] = ren[v[inside], u[inside]]
+    if inside.any():
+        # Only the pixels the points land on are rendered.
+        r[inside] = np.asarray(render_fn(T_world_cam, small, np.stack([u[inside], v[inside]], axis=1)), np.float32)
     return pts_cam[~((r > 0) & (z < r - margin))]
 
 
 class ColourCheck:
-    """Grey-level agreement of a frame with the scene model's point colours (KD-tree built on first use)."""
+    """Grey-level agreement of a frame with the scene model's point colours (point grid built on first use)."""
 
     def __init__(self, points: np.ndarray, colors: np.ndarray):
         """points (P,3) world metres, colors (P,3) uint8 RGB beside them."""
         self.points = points
         self.grey = np.asarray(colors).astype(np.float32).mean(axis=1)
-        self._tree: cKDTree | None = None
+        self._grid: PointGrid | None = None
 
     def samples(self, depth: np.ndarray, color: np.ndarray | None, intr: Intrinsics,
                 cfg: PoseRefinerConfig) -> tuple[np.ndarray, np.ndarray] | None:
@@ -116,11 +121,10 @@ class ColourCheck:
         no samples."""
         if samples is None:
             return float("nan")
-        if self._tree is None:
-            self._tree = cKDTree(self.points)
+        if self._grid is None or self._grid.cell < cfg.colour_distance:
+            self._grid = PointGrid(self.points, cfg.colour_distance)
         pts, grey = samples
-        d, idx = self._tree.query(transform_points(T_world_cam, pts), k=1, distance_upper_bound=cfg.colour_distance,
-                                  workers=cfg.n_threads)
+        d, idx = self._grid.nearest(transform_points(T_world_cam, pts), cfg.colour_distance)
         ok = np.isfinite(d)
         if ok.sum() < 50:
             return float("nan")

@@ -15,8 +15,10 @@ class PoseRefinerConfig:
     """ICP refinement and acceptance settings (indoor RGB-D scale).
 
     Attributes:
-        backend: ``"open3d"`` (point-to-plane, default: as accurate as kiss-icp from RANSAC
-            candidates and several times faster, see bench/bench_refine_backends.py) or ``"kiss"``.
+        backend: ``"open3d"`` (point-to-plane, the algorithm of Open3D's ``registration_icp``
+            on targets cached per map, :mod:`nr_reloc.refine.grid`; default: as accurate as kiss-icp
+            from RANSAC candidates and several times faster, see bench/bench_refine_backends.py) or
+            ``"kiss"``.
         n_candidates: RANSAC candidates refined (best first; Grove v2 refines 16).
         fallback_candidates: when none of those passes the acceptance test, up to this many
             further distinct candidates are refined, one at a time, until one passes (costs
@@ -40,7 +42,7 @@ class PoseRefinerConfig:
         o3d_max_distances: Open3D correspondence distances, coarse to fine, metres.
         o3d_iterations: Open3D ICP iterations per stage (same length as o3d_max_distances).
         o3d_target_voxels: voxel size of the map used as the target of each Open3D stage, metres
-            (coarse stages need no fine map; the target's KD-tree is rebuilt on every call).
+            (coarse stages need no fine map; each stage's target is built once per map).
         o3d_foreground_factor: before each Open3D stage, frame points nearer to the camera than
             the model rendered at the current pose by more than this factor times the stage's
             correspondence distance are left out of that stage (0 = off). Objects that were not
@@ -81,7 +83,7 @@ class PoseRefinerConfig:
         colour_tie_margin: see ``colour_tie_depth_tolerance``.
         colour_distance: a frame point takes the colour of the nearest model point this close, metres.
         colour_stride: every this-many-th pixel (in both directions) enters the colour check.
-        n_threads: threads of the kiss-icp registration (Open3D uses its OpenMP default).
+        n_threads: threads of the kiss-icp registration (the Open3D backend and the checks run on one).
         covariance_cell: the frame term of the pose covariance treats the point-to-plane residuals
             within a world cell of this size as correlated (cluster-robust sandwich estimate,
             :func:`nr_reloc.confidence.point_to_plane_covariance`), metres; 0 = independent

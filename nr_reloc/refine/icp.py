@@ -2,8 +2,10 @@
 
 Two backends:
 
-- ``"open3d"``: Open3D point-to-plane ICP (legacy ``registration_icp``), coarse to fine over
-  decreasing correspondence distances, against the scene points voxel-downsampled with normals.
+- ``"open3d"``: point-to-plane ICP as Open3D's legacy ``registration_icp`` computes it, coarse to
+  fine over decreasing correspondence distances, against the scene points voxel-downsampled with
+  normals; each stage's target is bucketed once per map (:class:`nr_reloc.refine.grid.PointGrid`),
+  where ``registration_icp`` built a k-d tree of its target on every call.
 - ``"kiss"``: kiss-icp point-to-point ICP with a robust kernel (``VoxelHashMap`` +
   ``Registration.align_points_to_map``), one voxel map per stage, coarse to fine with indoor
   voxel sizes (kiss-icp's neighbour search covers the 27 voxels around a point, so the
@@ -21,6 +23,7 @@ import numpy as np
 from nr_reloc.camera import Intrinsics, backproject_pixels
 from nr_reloc.geometry import project_to_so3, transform_points
 from nr_reloc.refine.config import BACKENDS, PoseRefinerConfig
+from nr_reloc.refine.grid import PointGrid
 
 #: ``(pts_cam (N,3), intrinsics, T_world_cam, margin m) -> the points not in front of the model``
 ForegroundFilter = Callable[[np.ndarray, Intrinsics, np.ndarray, float], np.ndarray]
@@ -74,7 +77,7 @@ class IcpAligner:
         self.map_normals = map_normals
         self.config = config
         self.foreground_filter = foreground_filter
-        self._o3d_targets: list[tuple[np.ndarray, np.ndarray]] | None = None
+        self._o3d_targets: list[PointGrid] | None = None
         self._kiss_maps = None
 
     def normals(self) -> np.ndarray:
@@ -87,51 +90,44 @@ class IcpAligner:
             self.map_normals = np.asarray(pc.normals).astype(np.float32)
         return self.map_normals
 
-    def open3d_targets(self) -> list[tuple[np.ndarray, np.ndarray]]:
-        """(points, normals) of the map at each Open3D stage's voxel size (built once)."""
+    def open3d_targets(self) -> list[PointGrid]:
+        """The map at each Open3D stage's voxel size, with normals, bucketed in cells of the
+        stage's correspondence distance (built once)."""
         if self._o3d_targets is None:
             normals = self.normals()
             self._o3d_targets = []
-            for voxel in self.config.o3d_target_voxels:
+            for voxel, dist in zip(self.config.o3d_target_voxels, self.config.o3d_max_distances):
                 if voxel > self.config.map_voxel_size:
                     p, n = voxel_downsample(self.map_points, float(voxel), normals)
                 else:
                     p, n = self.map_points, normals
-                self._o3d_targets.append((np.ascontiguousarray(p, np.float64), np.ascontiguousarray(n, np.float64)))
+                self._o3d_targets.append(PointGrid(p, float(dist), n))
         return self._o3d_targets
 
     def _align_open3d(self, pts_cam: np.ndarray, T0: np.ndarray, intr: Intrinsics | None = None, first_stage: int = 0) -> np.ndarray:
-        import open3d as o3d
-
-        reg = o3d.pipelines.registration
         cfg = self.config
         targets = self.open3d_targets()
-        source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts_cam))
         T = np.asarray(T0, np.float64).copy()
         margin = cfg.o3d_crop_margin
         if first_stage > 0 and margin > 0:
             # The margin the whole schedule would give this stage: the start is meant to be close.
             margin = min(margin, 2.0 * float(cfg.o3d_max_distances[first_stage - 1]))
         stages = list(zip(targets, cfg.o3d_max_distances, cfg.o3d_iterations))[first_stage:]
-        for (tp, tn), dist, iters in stages:
+        for grid, dist, iters in stages:
+            box = None
             if margin > 0:
-                # Open3D rebuilds the target's KD-tree on every call: hand it only the part of
-                # the map near the frame (its box under the current pose, plus a margin).
+                # Only the part of the map near the frame (its box under the current pose, plus
+                # a margin) is a correspondence.
                 q = transform_points(T, pts_cam)
-                keep = np.all((tp >= q.min(axis=0) - margin) & (tp <= q.max(axis=0) + margin), axis=1)
-                if keep.sum() >= 3:
-                    tp, tn = tp[keep], tn[keep]
-            src = source
+                lo, hi = q.min(axis=0) - margin, q.max(axis=0) + margin
+                if grid.count_in_box(lo, hi) >= 3:
+                    box = np.stack([lo, hi])
+            src = pts_cam
             if cfg.o3d_foreground_factor > 0 and self.foreground_filter is not None and intr is not None:
                 static = self.foreground_filter(pts_cam, intr, T, cfg.o3d_foreground_factor * float(dist))
                 if len(static) >= cfg.min_frame_points:
-                    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(static))
-            target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(tp))
-            target.normals = o3d.utility.Vector3dVector(tn)
-            res = reg.registration_icp(
-                src, target, float(dist), T, reg.TransformationEstimationPointToPlane(), reg.ICPConvergenceCriteria(max_iteration=int(iters))
-            )
-            T = np.asarray(res.transformation).copy()
+                    src = static
+            T = grid.icp(src, T, float(dist), int(iters), box)
             # Later stages start close to the result: a margin of twice this stage's reach suffices.
             margin = 2.0 * float(dist) if margin > 0 else 0.0
         return T
