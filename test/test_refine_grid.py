@@ -149,6 +149,35 @@ def test_foreground_filter_renders_only_the_pixels_it_needs(room, view):
         assert np.array_equal(got, want)
 
 
+def _depth_agreement_reference(render_fn, depth, intr, T, cfg):
+    s = cfg.render_scale
+    small = intr.scaled(s)
+    ren = render_fn(T, small)
+    obs = acceptance.sample_depth(depth, small, s)
+    obs_ok = np.isfinite(obs) & (obs > 0) & (obs < cfg.max_depth)
+    both = obs_ok & np.isfinite(ren) & (ren > 0)
+    overlap = float(both.sum()) / int(obs_ok.sum())
+    if overlap < cfg.min_overlap:
+        return float("nan"), overlap, 1.0
+    signed = obs[both] - ren[both]
+    diff = np.minimum(np.abs(signed), cfg.depth_error_cap)
+    return float(diff.mean()), overlap, float(np.mean(signed > cfg.see_through_margin))
+
+
+def test_depth_agreement_renders_only_the_observed_pixels(room, view):
+    T, frame = view
+    depth = frame.depth.copy()
+    depth[:, :40] = 0.0  # holes
+    depth[30:60, 50:90] = 0.8  # something in front
+    cfg = PoseRefinerConfig(render_scale=0.5)
+    for T_eval in (T, perturb(T, 0.1, 5.0, np.random.default_rng(6))):
+        got = acceptance.depth_agreement(room.render_depth, depth, frame.intrinsics, T_eval, cfg)
+        assert got == _depth_agreement_reference(room.render_depth, depth, frame.intrinsics, T_eval, cfg)
+    away = np.eye(4)
+    away[:3, 3] = (50.0, 50.0, 50.0)  # outside the room: nothing rendered
+    assert np.isnan(acceptance.depth_agreement(room.render_depth, depth, frame.intrinsics, away, cfg)[0])
+
+
 def test_scene_renders_single_pixels_as_the_whole_image():
     mesh = o3d.geometry.TriangleMesh.create_box(2.0, 2.0, 2.0).translate((-1.0, -1.0, 1.0))
     mesh.compute_vertex_normals()

@@ -88,7 +88,8 @@ class PoseRefiner:
         Args:
             scene_points: (P,3) world points of the scene model, metres.
             scene_normals: (P,3) unit normals beside them, or None (estimated for point-to-plane).
-            render_depth_fn: ``(T_world_cam, intrinsics) -> (H,W) float32 depth, 0 = no hit``,
+            render_depth_fn: ``(T_world_cam, intrinsics, pixels=None) -> (H,W) float32 depth, 0 =
+                no hit`` (with ``pixels``, (N,2) integer u, v: the (N,) depths there),
                 e.g. SceneModel.render_depth; None selects candidates by fitness instead.
             config: refinement settings.
             scene_colors: (P,3) uint8 RGB of the scene points, or None (no colour check).

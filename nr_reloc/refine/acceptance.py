@@ -35,11 +35,6 @@ def sample_depth(depth: np.ndarray, intr_small: Intrinsics, scale: float) -> np.
     return np.asarray(depth, np.float32)[np.ix_(v, u)]
 
 
-def _render_small(render_fn: RenderDepthFn, intr: Intrinsics, T_world_cam: np.ndarray, scale: float) -> tuple[Intrinsics, np.ndarray]:
-    small = intr.scaled(scale) if scale != 1.0 else intr
-    return small, np.asarray(render_fn(T_world_cam, small), np.float32)
-
-
 def fitness(grid: PointGrid, pts_cam: np.ndarray, T_world_cam: np.ndarray, distance: float) -> float:
     """Fraction of camera points (N,3) within ``distance`` metres of the model points in ``grid`` under the pose."""
     if len(pts_cam) == 0:
@@ -60,16 +55,21 @@ def depth_agreement(render_fn: RenderDepthFn, depth: np.ndarray, intr: Intrinsic
         ever appear in front of the model, so many see-through pixels mean a wrong pose.
     """
     s = cfg.render_scale
-    small, ren = _render_small(render_fn, intr, T_world_cam, s)
+    small = intr.scaled(s) if s != 1.0 else intr
     obs = sample_depth(depth, small, s) if s != 1.0 else np.asarray(depth, np.float32)
-    obs_ok = np.isfinite(obs) & (obs > 0) & (obs < cfg.max_depth)
-    both = obs_ok & np.isfinite(ren) & (ren > 0)
-    n_obs = int(obs_ok.sum())
-    overlap = float(both.sum()) / n_obs if n_obs else 0.0
+    # Only the pixels with an observed depth are rendered (row-major, as a whole-image mask would
+    # take them).
+    v, u = np.nonzero(np.isfinite(obs) & (obs > 0) & (obs < cfg.max_depth))
+    n_obs = len(v)
+    if n_obs == 0:
+        return float("nan"), 0.0, 1.0
+    ren = np.asarray(render_fn(T_world_cam, small, np.stack([u, v], axis=1)), np.float32)
+    hit = np.isfinite(ren) & (ren > 0)
+    overlap = float(hit.sum()) / n_obs
     if overlap < cfg.min_overlap:
         return float("nan"), overlap, 1.0
-    signed = obs[both] - ren[both]
-    see_through = float(np.mean(signed > cfg.see_through_margin)) if both.any() else 1.0
+    signed = obs[v[hit], u[hit]] - ren[hit]
+    see_through = float(np.mean(signed > cfg.see_through_margin)) if hit.any() else 1.0
     diff = np.abs(signed)
     if cfg.depth_error_cap > 0:
         diff = np.minimum(diff, cfg.depth_error_cap)
