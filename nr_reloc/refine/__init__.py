@@ -2,7 +2,8 @@
 
 The frame's depth becomes a (subsampled, voxel-downsampled) camera-frame point cloud. Each of the
 best few RANSAC candidates is refined by ICP against the scene model's points
-(:mod:`nr_reloc.refine.icp`: Open3D point-to-plane or kiss-icp behind one ``align``).
+(:mod:`nr_reloc.refine.icp`: point-to-plane as Open3D computes it, on targets cached per map, or
+kiss-icp, behind one ``align``).
 
 Of the refined candidates that pass the acceptance test (:mod:`nr_reloc.refine.acceptance`:
 overlap, see-through, fitness, colour), the one whose depth, rendered from the scene model, agrees

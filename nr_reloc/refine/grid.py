@@ -28,7 +28,8 @@ class PointGrid:
         """
         Args:
             points: (P,3) world points, metres.
-            cell: cell edge, metres: the largest search radius the grid answers exactly.
+            cell: cell edge, metres: the largest search radius the grid answers (exactly). The
+                table of column starts holds one entry per (x, y) cell of the points' box.
             normals: (P,3) beside them, or None (no ICP).
         """
         pts = np.asarray(points, np.float64).reshape(-1, 3)
@@ -53,7 +54,7 @@ class PointGrid:
         return len(self.points)
 
     def _check(self, radius: float) -> float:
-        if not 0 < radius <= self.cell * (1 + 1e-12):
+        if not 0 < radius <= self.cell:
             raise ValueError(f"search radius {radius} must be positive and at most the cell size {self.cell}")
         return float(radius)
 
