@@ -2,7 +2,8 @@
 
 The frame's depth becomes a (subsampled, voxel-downsampled) camera-frame point cloud. Each of the
 best few RANSAC candidates is refined by ICP against the scene model's points
-(:mod:`nr_reloc.refine.icp`: Open3D point-to-plane or kiss-icp behind one ``align``).
+(:mod:`nr_reloc.refine.icp`: point-to-plane as Open3D computes it, on targets cached per map, or
+kiss-icp, behind one ``align``).
 
 Of the refined candidates that pass the acceptance test (:mod:`nr_reloc.refine.acceptance`:
 overlap, see-through, fitness, colour), the one whose depth, rendered from the scene model, agrees
@@ -19,7 +20,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from nr_reloc.camera import Intrinsics
 from nr_reloc.confidence import UNCONSTRAINED, alternatives_covariance, point_to_plane_covariance
@@ -27,6 +27,7 @@ from nr_reloc.geometry import transform_points
 from nr_reloc.refine import acceptance
 from nr_reloc.refine.acceptance import ColourCheck, RenderDepthFn, sample_depth
 from nr_reloc.refine.config import BACKENDS, PoseRefinerConfig
+from nr_reloc.refine.grid import PointGrid
 from nr_reloc.refine.icp import IcpAligner, frame_points, voxel_downsample
 
 __all__ = ["BACKENDS", "PoseRefiner", "PoseRefinerConfig", "RefineResult", "frame_points", "sample_depth", "voxel_downsample"]
@@ -88,7 +89,8 @@ class PoseRefiner:
         Args:
             scene_points: (P,3) world points of the scene model, metres.
             scene_normals: (P,3) unit normals beside them, or None (estimated for point-to-plane).
-            render_depth_fn: ``(T_world_cam, intrinsics) -> (H,W) float32 depth, 0 = no hit``,
+            render_depth_fn: ``(T_world_cam, intrinsics, pixels=None) -> (H,W) float32 depth, 0 =
+                no hit`` (with ``pixels``, (N,2) integer u, v: the (N,) depths there),
                 e.g. SceneModel.render_depth; None selects candidates by fitness instead.
             config: refinement settings.
             scene_colors: (P,3) uint8 RGB of the scene points, or None (no colour check).
@@ -106,7 +108,8 @@ class PoseRefiner:
         nrm = None if scene_normals is None else np.asarray(scene_normals, np.float64).reshape(-1, 3)
         self.map_points, map_normals = voxel_downsample(pts, self.config.map_voxel_size, nrm)
         self.render_depth_fn = render_depth_fn
-        self._tree = cKDTree(self.map_points)
+        # One neighbour search of the map points for the fitness and the covariance's correspondences.
+        self._grid = PointGrid(self.map_points, max(self.config.fitness_distance, self._reach()))
         self._icp = IcpAligner(self.map_points, map_normals, self.config,
                                self.without_foreground if render_depth_fn is not None else None)
 
@@ -129,7 +132,7 @@ class PoseRefiner:
     # ------------------------------------------------------------------ checks
     def fitness(self, pts_cam: np.ndarray, T_world_cam: np.ndarray) -> float:
         """Fraction of camera points (N,3) within ``fitness_distance`` of the model under the pose."""
-        return acceptance.fitness(self._tree, pts_cam, T_world_cam, self.config.fitness_distance, self.config.n_threads)
+        return acceptance.fitness(self._grid, pts_cam, T_world_cam, self.config.fitness_distance)
 
     def depth_agreement(self, depth: np.ndarray, intr: Intrinsics, T_world_cam: np.ndarray) -> tuple[float, float, float]:
         """(mean abs depth difference m, overlap, see-through) at a pose (:func:`acceptance.depth_agreement`);
@@ -157,14 +160,18 @@ class PoseRefiner:
         The correspondences are those of the last ICP step: each frame point with its nearest
         model point within the finest correspondence distance of the backend."""
         cfg = self.config
-        reach = float(cfg.o3d_max_distances[-1] if cfg.backend == "open3d" else cfg.kiss_max_distances[-1])
         q = transform_points(T_world_cam, pts_cam)
-        d, idx = self._tree.query(q, k=1, distance_upper_bound=reach, workers=cfg.n_threads)
+        d, idx = self._grid.nearest(q, self._reach())
         ok = np.isfinite(d)
         if ok.sum() < 7:
             return np.eye(6) * UNCONSTRAINED, float("nan")
         return point_to_plane_covariance(q[ok], self.map_points[idx[ok]], self.map_normals[idx[ok]], T_world_cam,
                                          cfg.covariance_cell)
+
+    def _reach(self) -> float:
+        """The finest correspondence distance of the configured backend, metres."""
+        cfg = self.config
+        return float(cfg.o3d_max_distances[-1] if cfg.backend == "open3d" else cfg.kiss_max_distances[-1])
 
     # ------------------------------------------------------------------ main
     def _distinct(self, cands: np.ndarray) -> np.ndarray:
