@@ -57,7 +57,9 @@ class PreparedImage:
 def normals_from_points(points_cam: np.ndarray, valid: np.ndarray, window: int = 5, min_neighbours: int = 6):
     """Per-pixel normals by a least-squares plane fit over a ``window x window`` neighbourhood.
 
-    Vectorized with box filters of the point moments, then one batched 3x3 eigen-decomposition.
+    Box filters of the point moments, then per pixel the closed-form smallest eigenvector of the
+    window's 3x3 covariance (trigonometric eigenvalues, then the largest cross product of two rows of
+    C - lambda I; compiled), several times faster than a batched ``eigh``.
 
     Args:
         points_cam: (H, W, 3) float camera-frame points (metres).
@@ -74,49 +76,70 @@ def normals_from_points(points_cam: np.ndarray, valid: np.ndarray, window: int =
     s1 = np.stack([box(p[..., i]) for i in range(3)], axis=-1)
     idx = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
     s2 = np.stack([box(p[..., i] * points_cam[..., j]) for i, j in idx], axis=-1)
-    ok = valid & (s0 >= min_neighbours)
-    n = np.maximum(s0[ok], 1.0)[:, None]
-    mean = s1[ok] / n
-    m2 = s2[ok] / n
-    cov = np.empty((len(n), 3, 3))
-    for c, (i, j) in enumerate(idx):
-        cov[:, i, j] = cov[:, j, i] = m2[:, c] - mean[:, i] * mean[:, j]
-    nrm = smallest_eigenvector_sym3(cov)
-    flip = np.einsum("ij,ij->i", nrm, points_cam[ok]) > 0
-    nrm[flip] *= -1
-    out = np.zeros(points_cam.shape, np.float32)
-    out[ok] = nrm
+    return _normals_from_moments(s0, s1, s2, np.ascontiguousarray(points_cam, np.float64), valid.astype(np.bool_),
+                                 float(min_neighbours))
+
+
+@njit(cache=True, error_model="numpy")
+def _normals_from_moments(s0, s1, s2, points, valid, min_neighbours):
+    """Per-pixel plane normals from window sums of weights s0 (H,W), points s1 (H,W,3) and their
+    products s2 (H,W,6: xx, xy, xz, yy, yz, zz): the smallest eigenvector of the window's covariance,
+    turned towards the camera."""
+    h, w = s0.shape
+    out = np.zeros((h, w, 3), np.float32)
+    ok = np.zeros((h, w), np.bool_)
+    c = np.empty((3, 3))
+    for r in range(h):
+        for col in range(w):
+            if not valid[r, col] or s0[r, col] < min_neighbours:
+                continue
+            ok[r, col] = True
+            n = max(s0[r, col], 1.0)
+            m0, m1, m2 = s1[r, col, 0] / n, s1[r, col, 1] / n, s1[r, col, 2] / n
+            c[0, 0] = s2[r, col, 0] / n - m0 * m0
+            c[0, 1] = c[1, 0] = s2[r, col, 1] / n - m0 * m1
+            c[0, 2] = c[2, 0] = s2[r, col, 2] / n - m0 * m2
+            c[1, 1] = s2[r, col, 3] / n - m1 * m1
+            c[1, 2] = c[2, 1] = s2[r, col, 4] / n - m1 * m2
+            c[2, 2] = s2[r, col, 5] / n - m2 * m2
+            vx, vy, vz = _smallest_eigenvector(c)
+            if vx * points[r, col, 0] + vy * points[r, col, 1] + vz * points[r, col, 2] > 0:
+                vx, vy, vz = -vx, -vy, -vz
+            out[r, col, 0], out[r, col, 1], out[r, col, 2] = vx, vy, vz
     return out, ok
 
 
-def smallest_eigenvector_sym3(C: np.ndarray) -> np.ndarray:
-    """Unit eigenvector of the smallest eigenvalue of each symmetric 3x3 matrix in ``C`` (M, 3, 3).
-
-    Closed form (trigonometric eigenvalues, then the largest cross product of two rows of C - lambda I),
-    several times faster than a batched ``eigh`` for the ~20k normals of a sub-image.
-    """
-    C = np.asarray(C, dtype=np.float64)
-    a00, a11, a22 = C[:, 0, 0], C[:, 1, 1], C[:, 2, 2]
-    a01, a02, a12 = C[:, 0, 1], C[:, 0, 2], C[:, 1, 2]
+@njit(cache=True, error_model="numpy")
+def _smallest_eigenvector(C):
+    """Unit eigenvector (x, y, z) of the smallest eigenvalue of a symmetric 3x3 matrix C."""
+    a00, a11, a22, a01, a02, a12 = C[0, 0], C[1, 1], C[2, 2], C[0, 1], C[0, 2], C[1, 2]
     q = (a00 + a11 + a22) / 3.0
     p1 = a01 ** 2 + a02 ** 2 + a12 ** 2
     p2 = (a00 - q) ** 2 + (a11 - q) ** 2 + (a22 - q) ** 2 + 2.0 * p1
     p = np.sqrt(p2 / 6.0)
-    ps = np.where(p > 0, p, 1.0)
+    ps = p if p > 0 else 1.0
     b00, b11, b22 = (a00 - q) / ps, (a11 - q) / ps, (a22 - q) / ps
     b01, b02, b12 = a01 / ps, a02 / ps, a12 / ps
     det = b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02) + b02 * (b01 * b12 - b11 * b02)
-    phi = np.arccos(np.clip(det / 2.0, -1.0, 1.0)) / 3.0
+    phi = np.arccos(min(max(det / 2.0, -1.0), 1.0)) / 3.0
     lam = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
-    M = C - lam[:, None, None] * np.eye(3)
-    crosses = np.stack([np.cross(M[:, 0], M[:, 1]), np.cross(M[:, 0], M[:, 2]), np.cross(M[:, 1], M[:, 2])], axis=1)
-    norms = np.linalg.norm(crosses, axis=2)
-    best = np.argmax(norms, axis=1)
-    v = crosses[np.arange(len(C)), best]
-    n = norms[np.arange(len(C)), best]
+    m00, m11, m22 = a00 - lam, a11 - lam, a22 - lam
+    # Rows of C - lambda I and the largest cross product of two of them.
+    r0 = (m00, a01, a02)
+    r1 = (a01, m11, a12)
+    r2 = (a02, a12, m22)
+    best_n, bx, by, bz = -1.0, 0.0, 0.0, 1.0
+    for u, v in ((r0, r1), (r0, r2), (r1, r2)):
+        cx = u[1] * v[2] - u[2] * v[1]
+        cy = u[2] * v[0] - u[0] * v[2]
+        cz = u[0] * v[1] - u[1] * v[0]
+        nn = np.sqrt(cx * cx + cy * cy + cz * cz)
+        if nn > best_n:
+            best_n, bx, by, bz = nn, cx, cy, cz
+    if best_n > 1e-30:
+        return bx / best_n, by / best_n, bz / best_n
     # Isotropic neighbourhoods have no preferred normal; fall back to the optical axis.
-    v = np.where(n[:, None] > 1e-30, v / np.maximum(n, 1e-300)[:, None], np.array([0.0, 0.0, 1.0]))
-    return v
+    return 0.0, 0.0, 1.0
 
 
 def prepare_image(frame: Frame, stride: int = 4, normal_window: int = 5) -> PreparedImage:

@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from _analytic_room import AnalyticRoom, look_at, small_intrinsics
-from nr_reloc.features import context_pattern, point_pair_features, prepare_image, sample_context
+from nr_reloc.features import context_pattern, normals_from_points, point_pair_features, prepare_image, sample_context
 from nr_reloc.routing import RoutingNetwork, RoutingNetworkConfig
 
 
@@ -35,6 +35,59 @@ def reference_sample_context(color, points, normals, valid, fx, image_index, rc,
     ppf *= mask[..., None]
     ctx_color = C[flat].astype(np.float32) / 255.0 * mask[..., None]
     return C[q_flat].astype(np.float32) / 255.0, ctx_color, ppf, mask
+
+
+def reference_smallest_eigenvector(C: np.ndarray) -> np.ndarray:
+    """Unit eigenvector of the smallest eigenvalue of each symmetric 3x3 matrix in ``C`` (M, 3, 3).
+
+    Closed form (trigonometric eigenvalues, then the largest cross product of two rows of C - lambda I),
+    several times faster than a batched ``eigh`` for the ~20k normals of a sub-image.
+    """
+    C = np.asarray(C, dtype=np.float64)
+    a00, a11, a22 = C[:, 0, 0], C[:, 1, 1], C[:, 2, 2]
+    a01, a02, a12 = C[:, 0, 1], C[:, 0, 2], C[:, 1, 2]
+    q = (a00 + a11 + a22) / 3.0
+    p1 = a01 ** 2 + a02 ** 2 + a12 ** 2
+    p2 = (a00 - q) ** 2 + (a11 - q) ** 2 + (a22 - q) ** 2 + 2.0 * p1
+    p = np.sqrt(p2 / 6.0)
+    ps = np.where(p > 0, p, 1.0)
+    b00, b11, b22 = (a00 - q) / ps, (a11 - q) / ps, (a22 - q) / ps
+    b01, b02, b12 = a01 / ps, a02 / ps, a12 / ps
+    det = b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02) + b02 * (b01 * b12 - b11 * b02)
+    phi = np.arccos(np.clip(det / 2.0, -1.0, 1.0)) / 3.0
+    lam = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
+    M = C - lam[:, None, None] * np.eye(3)
+    crosses = np.stack([np.cross(M[:, 0], M[:, 1]), np.cross(M[:, 0], M[:, 2]), np.cross(M[:, 1], M[:, 2])], axis=1)
+    norms = np.linalg.norm(crosses, axis=2)
+    best = np.argmax(norms, axis=1)
+    v = crosses[np.arange(len(C)), best]
+    n = norms[np.arange(len(C)), best]
+    # Isotropic neighbourhoods have no preferred normal; fall back to the optical axis.
+    v = np.where(n[:, None] > 1e-30, v / np.maximum(n, 1e-300)[:, None], np.array([0.0, 0.0, 1.0]))
+    return v
+
+
+def reference_normals(points_cam, valid, window=5, min_neighbours=6):
+    import cv2
+
+    w = valid.astype(np.float64)
+    p = points_cam.astype(np.float64) * w[..., None]
+    box = lambda a: cv2.boxFilter(a, -1, (window, window), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    s0 = box(w)
+    s1 = np.stack([box(p[..., i]) for i in range(3)], axis=-1)
+    idx = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
+    s2 = np.stack([box(p[..., i] * points_cam[..., j]) for i, j in idx], axis=-1)
+    ok = valid & (s0 >= min_neighbours)
+    n = np.maximum(s0[ok], 1.0)[:, None]
+    mean, m2 = s1[ok] / n, s2[ok] / n
+    cov = np.empty((len(n), 3, 3))
+    for c, (i, j) in enumerate(idx):
+        cov[:, i, j] = cov[:, j, i] = m2[:, c] - mean[:, i] * mean[:, j]
+    nrm = reference_smallest_eigenvector(cov)
+    nrm[np.einsum("ij,ij->i", nrm, points_cam[ok]) > 0] *= -1
+    out = np.zeros(points_cam.shape, np.float32)
+    out[ok] = nrm
+    return out, ok
 
 
 def _stack(n=3):
@@ -92,3 +145,16 @@ def test_packed_context_branch_gives_the_dense_embeddings_and_gradients():
     assert torch.all(a[3, 16:] == 0)
     for ga, gb in zip(grads_a, grads_b):
         torch.testing.assert_close(ga, gb, atol=1e-5, rtol=1e-4)
+
+
+def test_normals_equal_the_array_form():
+    room = AnalyticRoom()
+    for view in (([3.0, 2.8, 1.5], [1.2, 0.8, 0.6]), ([0.6, 0.5, 1.6], [3.0, 2.5, 0.8])):
+        im = prepare_image(room.frame(look_at(*view), small_intrinsics(), noise_std=0.003), stride=1)
+        valid = im.valid.copy()
+        valid[::3, ::5] = False  # holes: windows with few neighbours
+        got, ok = normals_from_points(im.points_cam, valid)
+        ref, ok_ref = reference_normals(im.points_cam, valid)
+        np.testing.assert_array_equal(ok, ok_ref)
+        assert 0.3 < ok.mean() < 1.0
+        np.testing.assert_allclose(got, ref, atol=1e-5)
