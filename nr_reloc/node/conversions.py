@@ -20,6 +20,8 @@ Point clouds: camera-frame points (N, 3) float32 + colours (N, 3) uint8 RGB <->
 
 from __future__ import annotations
 
+import array
+
 import numpy as np
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import Pose, PoseWithCovarianceStamped
@@ -91,12 +93,14 @@ def seconds_to_stamp(t: float) -> Time:
 # ---------------------------------------------------------------------------------------------
 # images
 
-def image_to_array(msg: Image) -> np.ndarray:
-    """Decode an Image of a supported encoding without changing its values.
+def image_view(msg: Image) -> np.ndarray:
+    """The values of an Image of a supported encoding, without copying them where possible.
 
     Returns:
         (H, W, C) uint8 for colour encodings (C = 3, 4 or 1 for mono8), (H, W) uint16 for
-        16UC1, (H, W) float32 for 32FC1; native byte order, C-contiguous, a copy of the data.
+        16UC1, (H, W) float32 for 32FC1, in the message's byte order: a view on ``msg.data``
+        (strided when rows are padded); only a buffer that numpy cannot view (a Python list)
+        is copied. The view shares (and keeps alive) the message's buffer.
     Raises:
         FrameRejected: unsupported encoding, or a size / step / buffer length that does not fit.
     """
@@ -110,25 +114,90 @@ def image_to_array(msg: Image) -> np.ndarray:
         raise FrameRejected(SIZE_MISMATCH, f"{enc} image has size {w}x{h}")
     if step < row_bytes:
         raise FrameRejected(SIZE_MISMATCH, f"{enc} image of width {w} needs step >= {row_bytes}, got {step}")
-    buf = np.frombuffer(msg.data, dtype=np.uint8)
+    data = msg.data
+    try:
+        buf = np.frombuffer(data, dtype=np.uint8)
+    except TypeError:  # a list of ints (messages built by hand)
+        buf = np.asarray(data, dtype=np.uint8)
     if buf.size != step * h:
         raise FrameRejected(SIZE_MISMATCH, f"{enc} image {w}x{h} with step {step} needs {step * h} bytes, got {buf.size}")
-    rows = buf.reshape(h, step)[:, :row_bytes]
     if dtype.itemsize > 1:
         dtype = dtype.newbyteorder(">" if msg.is_bigendian else "<")
-    arr = np.ascontiguousarray(rows).view(dtype).reshape(h, w, channels)
-    arr = arr.astype(arr.dtype.newbyteorder("="), copy=False) if dtype.itemsize > 1 else arr
+    # Rows of `step` bytes, the first row_bytes of each holding w * channels values: a strided
+    # view (padding skipped), no copy.
+    arr = buf.reshape(h, step)[:, :row_bytes].view(dtype).reshape(h, w, channels)
     if channels == 1 and enc in DEPTH_ENCODINGS:
         arr = arr[:, :, 0]
-    return np.ascontiguousarray(arr)
+    return arr
+
+
+def image_to_array(msg: Image) -> np.ndarray:
+    """Decode an Image of a supported encoding without changing its values.
+
+    Returns:
+        (H, W, C) uint8 for colour encodings (C = 3, 4 or 1 for mono8), (H, W) uint16 for
+        16UC1, (H, W) float32 for 32FC1; native byte order, C-contiguous, a copy of the data.
+    Raises:
+        FrameRejected: unsupported encoding, or a size / step / buffer length that does not fit.
+    """
+    arr = image_view(msg)
+    return np.array(arr, dtype=arr.dtype.newbyteorder("="), order="C")
 
 
 def color_from_image(msg: Image) -> np.ndarray:
-    """(H, W, 3) uint8 RGB from an rgb8 / bgr8 / rgba8 / bgra8 / mono8 Image (alpha dropped)."""
+    """(H, W, 3) uint8 RGB from an rgb8 / bgr8 / rgba8 / bgra8 / mono8 Image (alpha dropped).
+
+    C-contiguous; one pass over the pixels, none for an unpadded rgb8 image (whose array then
+    shares the message's buffer).
+    """
     if msg.encoding not in COLOR_ENCODINGS:
         raise FrameRejected(UNSUPPORTED_ENCODING, f"colour encoding {msg.encoding!r} is not one of {', '.join(COLOR_ENCODINGS)}")
-    arr = image_to_array(msg)
-    return np.ascontiguousarray(arr[:, :, _TO_RGB[msg.encoding]])
+    return _rgb_of_view(image_view(msg), msg.encoding)
+
+
+def _rgb_of_view(arr: np.ndarray, encoding: str) -> np.ndarray:
+    if encoding == "mono8":
+        out = np.empty(arr.shape[:2] + (3,), np.uint8)
+        out[...] = arr  # broadcast the one channel
+        return out
+    # Basic slices (no fancy indexing): a view, copied once into C order where it is not one already.
+    rgb = arr[:, :, 2::-1] if encoding in ("bgr8", "bgra8") else arr[:, :, :3]
+    return np.ascontiguousarray(rgb)
+
+
+def _depth_valid_count(raw: np.ndarray, encoding: str) -> int:
+    """Pixels holding a valid depth (finite and > 0) of a 16UC1 / 32FC1 view; raises ``depth_nan``."""
+    if encoding == "16UC1":
+        return int(np.count_nonzero(raw))
+    valid = raw > 0  # False for NaN; +Inf is > 0 and is left out below
+    n_inf = int(np.count_nonzero(np.isposinf(raw)))
+    n_valid = int(np.count_nonzero(valid)) - n_inf
+    if n_valid == 0 and not np.isfinite(raw).any():
+        raise FrameRejected(DEPTH_NAN, f"32FC1 depth {raw.shape[1]}x{raw.shape[0]} holds no finite value (all NaN/Inf)")
+    return n_valid
+
+
+def _check_depth_valid(n_valid: int, size: int, min_valid_fraction: float) -> None:
+    if n_valid == 0 or n_valid < min_valid_fraction * size:
+        raise FrameRejected(
+            DEPTH_ALL_INVALID,
+            f"depth has {n_valid} valid pixels of {size} ({100.0 * n_valid / size:.2f}%, "
+            f"minimum {100.0 * min_valid_fraction:.2f}%)",
+        )
+
+
+def _metres_of_view(raw: np.ndarray, encoding: str) -> np.ndarray:
+    """(H, W) float32 metres, 0 = invalid, C-contiguous, of a 16UC1 / 32FC1 view."""
+    if encoding == "16UC1":
+        # Divide, as nr_reloc.datasets.imageio.depth_to_metres and the bag reader do: multiplying by
+        # float32(0.001) differs in the last bit for most values, and the seeded solver then gives
+        # another pose for a frame received here than for the same frame read from a file or bag.
+        # One pass: the uint16 values are cast to float32 and divided in float32 (bit-identical to
+        # raw.astype(np.float32) / np.float32(1000.0)).
+        return np.divide(raw, np.float32(1000.0), dtype=np.float32)
+    depth = np.array(raw, dtype=np.float32, order="C")  # native order, one copy
+    depth[~(depth > 0) | np.isposinf(depth)] = 0.0  # NaN, -Inf, <= 0 and +Inf are invalid (REP 118)
+    return depth
 
 
 def depth_from_image(msg: Image, min_valid_fraction: float = 0.0) -> np.ndarray:
@@ -143,25 +212,9 @@ def depth_from_image(msg: Image, min_valid_fraction: float = 0.0) -> np.ndarray:
     """
     if msg.encoding not in DEPTH_ENCODINGS:
         raise FrameRejected(UNSUPPORTED_ENCODING, f"depth encoding {msg.encoding!r} is not one of {', '.join(DEPTH_ENCODINGS)}")
-    raw = image_to_array(msg)
-    if msg.encoding == "16UC1":
-        # Divide, as nr_reloc.datasets.imageio.depth_to_metres and the bag reader do: multiplying by
-        # float32(0.001) differs in the last bit for most values, and the seeded solver then gives
-        # another pose for a frame received here than for the same frame read from a file or bag.
-        depth = raw.astype(np.float32) / np.float32(1000.0)
-    else:
-        finite = np.isfinite(raw)
-        if not finite.any():
-            raise FrameRejected(DEPTH_NAN, f"32FC1 depth {raw.shape[1]}x{raw.shape[0]} holds no finite value (all NaN/Inf)")
-        depth = np.where(finite & (raw > 0), raw, np.float32(0)).astype(np.float32, copy=False)
-    n_valid = int(np.count_nonzero(depth > 0))
-    if n_valid == 0 or n_valid < min_valid_fraction * depth.size:
-        raise FrameRejected(
-            DEPTH_ALL_INVALID,
-            f"depth has {n_valid} valid pixels of {depth.size} ({100.0 * n_valid / depth.size:.2f}%, "
-            f"minimum {100.0 * min_valid_fraction:.2f}%)",
-        )
-    return depth
+    raw = image_view(msg)
+    _check_depth_valid(_depth_valid_count(raw, msg.encoding), raw.size, min_valid_fraction)
+    return _metres_of_view(raw, msg.encoding)
 
 
 def array_to_image(
@@ -275,6 +328,46 @@ def check_image_size(msg: Image, max_pixels: int | None = None, min_side: int = 
         raise FrameRejected(TOO_SMALL, f"image is {w}x{h}, smaller than min_image_side {min_side} pixels")
 
 
+def check_messages(
+    color: Image, depth: Image, info: CameraInfo | None, min_valid_depth_fraction: float = 0.0,
+    max_pixels: int | None = None, min_side: int = 1,
+) -> Intrinsics:
+    """Every check of :func:`frame_from_messages`, on views of the buffers (nothing is copied).
+
+    The node runs this when a synchronized set arrives, so that every bad frame is counted,
+    and builds the Frame (:func:`frame_from_checked`) only for the frames it solves.
+    Returns the camera intrinsics; raises :class:`FrameRejected` for anything that does not fit.
+    """
+    check_image_size(color, max_pixels, min_side)
+    check_image_size(depth, max_pixels, min_side)
+    intr = intrinsics_from_camera_info(info)
+    if color.encoding not in COLOR_ENCODINGS:
+        raise FrameRejected(UNSUPPORTED_ENCODING, f"colour encoding {color.encoding!r} is not one of {', '.join(COLOR_ENCODINGS)}")
+    c = image_view(color)
+    if depth.encoding not in DEPTH_ENCODINGS:
+        raise FrameRejected(UNSUPPORTED_ENCODING, f"depth encoding {depth.encoding!r} is not one of {', '.join(DEPTH_ENCODINGS)}")
+    d = image_view(depth)
+    _check_depth_valid(_depth_valid_count(d, depth.encoding), d.size, min_valid_depth_fraction)
+    if c.shape[:2] != d.shape:
+        raise FrameRejected(SIZE_MISMATCH, f"colour is {c.shape[1]}x{c.shape[0]} but depth is {d.shape[1]}x{d.shape[0]} (depth must be registered to colour)")
+    if (intr.height, intr.width) != d.shape:
+        raise FrameRejected(SIZE_MISMATCH, f"camera_info says {intr.width}x{intr.height} but the images are {d.shape[1]}x{d.shape[0]}")
+    return intr
+
+
+def frame_from_checked(color: Image, depth: Image, intr: Intrinsics) -> Frame:
+    """The Frame of a set that passed :func:`check_messages`: one pass over each image."""
+    st = color.header.stamp
+    return Frame(
+        color=_rgb_of_view(image_view(color), color.encoding),
+        depth=_metres_of_view(image_view(depth), depth.encoding),
+        intrinsics=intr,
+        T_world_cam=None,
+        frame_id=f"{color.header.frame_id}@{st.sec}.{st.nanosec:09d}",
+        timestamp=stamp_to_seconds(st),
+    )
+
+
 def frame_from_messages(
     color: Image, depth: Image, info: CameraInfo | None, min_valid_depth_fraction: float = 0.0,
     max_pixels: int | None = None, min_side: int = 1,
@@ -283,26 +376,11 @@ def frame_from_messages(
 
     ``frame_id`` is ``"<header.frame_id>@<sec>.<nanosec>"`` of the colour image and ``timestamp``
     its stamp in seconds. Both images are first checked against ``max_pixels`` / ``min_side``
-    (see :func:`check_image_size`). Raises :class:`FrameRejected` for anything that does not fit.
+    (see :func:`check_image_size`). Raises :class:`FrameRejected` for anything that does not fit
+    (:func:`check_messages`).
     """
-    check_image_size(color, max_pixels, min_side)
-    check_image_size(depth, max_pixels, min_side)
-    intr = intrinsics_from_camera_info(info)
-    rgb = color_from_image(color)
-    d = depth_from_image(depth, min_valid_depth_fraction)
-    if rgb.shape[:2] != d.shape:
-        raise FrameRejected(SIZE_MISMATCH, f"colour is {rgb.shape[1]}x{rgb.shape[0]} but depth is {d.shape[1]}x{d.shape[0]} (depth must be registered to colour)")
-    if (intr.height, intr.width) != d.shape:
-        raise FrameRejected(SIZE_MISMATCH, f"camera_info says {intr.width}x{intr.height} but the images are {d.shape[1]}x{d.shape[0]}")
-    st = color.header.stamp
-    return Frame(
-        color=rgb,
-        depth=d,
-        intrinsics=intr,
-        T_world_cam=None,
-        frame_id=f"{color.header.frame_id}@{st.sec}.{st.nanosec:09d}",
-        timestamp=stamp_to_seconds(st),
-    )
+    intr = check_messages(color, depth, info, min_valid_depth_fraction, max_pixels, min_side)
+    return frame_from_checked(color, depth, intr)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -374,10 +452,13 @@ def points_to_cloud(points: np.ndarray, colors: np.ndarray, stamp: Time, frame_i
     col = np.asarray(colors, dtype=np.uint8).reshape(-1, 3)
     if len(pts) != len(col):
         raise ValueError(f"{len(pts)} points but {len(col)} colours")
+    # One structured array of 16-byte records filled column-wise, then copied once into the message.
     rec = np.empty(len(pts), _CLOUD_DTYPE)
     rec["x"], rec["y"], rec["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
-    c = col.astype(np.uint32)
-    rec["rgb"] = (c[:, 0] << 16) | (c[:, 1] << 8) | c[:, 2]
+    rgb = rec["rgb"]
+    np.left_shift(col[:, 0], 16, out=rgb, dtype=np.uint32)
+    rgb |= np.left_shift(col[:, 1], 8, dtype=np.uint32)
+    rgb |= col[:, 2]
     msg = PointCloud2()
     msg.header = Header(stamp=stamp, frame_id=frame_id)
     msg.height, msg.width = 1, len(pts)
@@ -392,7 +473,9 @@ def points_to_cloud(points: np.ndarray, colors: np.ndarray, stamp: Time, frame_i
     msg.point_step = _CLOUD_DTYPE.itemsize
     msg.row_step = msg.point_step * len(pts)
     msg.is_dense = bool(np.isfinite(pts).all())
-    msg.data = rec.tobytes()
+    data = array.array("B")
+    data.frombytes(memoryview(rec).cast("B"))  # one copy; an array.array is taken as is by the message
+    msg.data = data
     return msg
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import threading
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable
 
 from nr_reloc.datasets.frame import Frame
 
@@ -43,12 +43,24 @@ class LatestFrameMailbox:
 
 @dataclass
 class Job:
-    """One accepted frame waiting for the solver."""
+    """One accepted frame waiting for the solver.
 
-    frame: Frame
+    ``frame`` is either the Frame itself or a callable that builds it: the node checks every
+    synchronized set when it arrives but converts the images only of the frames the solver
+    takes (:meth:`build`), so frames replaced in the mailbox cost no copies.
+    """
+
+    frame: Frame | Callable[[], Frame]
     stamp: Any  # builtin_interfaces/Time of the colour image
     camera_frame: str
     received_at: float = 0.0  # time.monotonic() when the synchronized frame reached the node, seconds
+    queued_at: float = 0.0  # time.monotonic() when it was put in the mailbox, seconds
+
+    def build(self) -> Frame:
+        """The Frame (built from the messages on the first call)."""
+        if callable(self.frame):
+            self.frame = self.frame()
+        return self.frame
 
     def stamp_ns(self) -> int:
         return int(self.stamp.sec) * 1_000_000_000 + int(self.stamp.nanosec)

@@ -79,8 +79,13 @@ class Outputs:
                 self.initialpose.publish(self.tf.initial_pose(pose_msg, job.camera_frame))
             self.tf.publish(result.T_world_cam, job.stamp, job.camera_frame)
         if s.publish_clouds:
-            self.inliers.publish(conv.points_to_cloud(result.inlier_points_cam, result.inlier_colors, job.stamp, job.camera_frame))
-            self.outliers.publish(conv.points_to_cloud(result.outlier_points_cam, result.outlier_colors, job.stamp, job.camera_frame))
+            # Built only for a topic somebody subscribes to (as image_transport's lazy publishers do).
+            if self.inliers.get_subscription_count() > 0:
+                self.inliers.publish(conv.points_to_cloud(result.inlier_points_cam, result.inlier_colors, job.stamp,
+                                                          job.camera_frame))
+            if self.outliers.get_subscription_count() > 0:
+                self.outliers.publish(conv.points_to_cloud(result.outlier_points_cam, result.outlier_colors, job.stamp,
+                                                           job.camera_frame))
         return result, pose_msg
 
     def destroy(self) -> None:

@@ -71,11 +71,14 @@ from nr_reloc.node.parameters import (NODE_PARAMETERS, READ_ONLY_BECAUSE, WHILE_
 from nr_reloc.node.requests import (PendingRequest, PendingRequests, RequestLimits, RequestPlan, RequestRefused,
                                     busy_message, fill_relocalize_response, fill_trigger_response, plan_request)
 from nr_reloc.node.sync import ApproximateTimeSynchronizer
+from nr_reloc.node.timing import FrameTiming, TimingWindow
 from nr_reloc.result import RelocalizationResult
 from nr_reloc_msgs.msg import RelocalizationStatus
 from nr_reloc_msgs.srv import Relocalize
 
 NODE_NAME = "reloc_node"
+TIMING_WINDOW = 1000
+"""Processed frames whose stage times make the medians reported on /diagnostics."""
 STAMP_AGE_LIMIT_S = 60.0
 """An image stamp older than this (or in the future) is taken to be in another clock than the node's."""
 
@@ -118,6 +121,7 @@ class RelocNode(LifecycleNode):
         self._last_pose_msg: PoseWithCovarianceStamped | None = None
         self._last_latency_ms = 0.0
         self._last_stamp_age_ms: float | None = None
+        self.timings = TimingWindow(TIMING_WINDOW)  # per-frame stage times of the last frames
 
         self._input_group = MutuallyExclusiveCallbackGroup()
         self.service_group = ReentrantCallbackGroup()
@@ -333,9 +337,10 @@ class RelocNode(LifecycleNode):
         with self._lock:
             self.counters["received"] += 1
         try:
-            frame = conv.frame_from_messages(color, depth, info if s.sync_camera_info else self._latest_info,
-                                             s.min_valid_depth_fraction, max_pixels=s.max_pixels,
-                                             min_side=s.min_image_side)
+            # Every check now, on views of the buffers; the images are converted only if the
+            # solver takes this frame (a frame replaced in the mailbox costs no copies).
+            intr = conv.check_messages(color, depth, info if s.sync_camera_info else self._latest_info,
+                                       s.min_valid_depth_fraction, max_pixels=s.max_pixels, min_side=s.min_image_side)
         except conv.FrameRejected as e:
             self._reject(e)
             return
@@ -345,7 +350,9 @@ class RelocNode(LifecycleNode):
                 self.counters["ignored"] += 1
                 return
         cam_frame = s.camera_frame or color.header.frame_id or "camera"
-        if self._mailbox.put(Job(frame, color.header.stamp, cam_frame, received_at)):
+        job = Job(lambda: conv.frame_from_checked(color, depth, intr), color.header.stamp, cam_frame, received_at)
+        job.queued_at = time.monotonic()
+        if self._mailbox.put(job):
             with self._lock:
                 self.counters["dropped"] += 1
 
@@ -419,6 +426,7 @@ class RelocNode(LifecycleNode):
             job = self._mailbox.take(timeout=0.1)
             if job is None:
                 continue
+            taken_at = time.monotonic()
             with self._lock:
                 # Requests answered by the previous frame are finished even if their service
                 # thread has not yet woken up to remove them: never solve a frame for nobody.
@@ -431,13 +439,22 @@ class RelocNode(LifecycleNode):
             if self._config_changes:
                 self._apply_config_changes()
             prior = next((r.prior for r in active if r.prior is not None), None)
-            result = self._solve(job.frame, prior)
+            frame = job.build()
+            solve_start = time.monotonic()
+            result = self._solve(frame, prior)
+            solve_end = time.monotonic()
+            del frame  # the job holds it until the next frame replaces the job
             try:
-                self._handle_result(job, result, active)
+                published_at = self._handle_result(job, result, active)
             except Exception:
                 if stop.is_set():  # shutting down: publishers may already be gone
                     return
                 raise
+            self.timings.add(FrameTiming(
+                stamp_ns=job.stamp_ns(), input_ms=(job.queued_at - job.received_at) * 1e3,
+                wait_ms=(taken_at - job.queued_at) * 1e3, convert_ms=(solve_start - taken_at) * 1e3,
+                solver_ms=(solve_end - solve_start) * 1e3, output_ms=(published_at - solve_end) * 1e3))
+            job = None
 
     def _solve(self, frame: Frame, prior: np.ndarray | None) -> RelocalizationResult:
         try:
@@ -451,7 +468,8 @@ class RelocNode(LifecycleNode):
                 self.get_logger().error(f"solver raised {type(e).__name__}: {e}\n{traceback.format_exc()}")
             return RelocalizationResult(success=False, reason=f"solver error {type(e).__name__}: {e}")
 
-    def _handle_result(self, job: Job, result: RelocalizationResult, active: list[PendingRequest]) -> None:
+    def _handle_result(self, job: Job, result: RelocalizationResult, active: list[PendingRequest]) -> float:
+        """Publish the result and record it; returns time.monotonic() after the status went out."""
         s = self.settings
         result, pose_msg = self._outputs.publish_result(job, result, s)
         # Processing latency on the steady clock (frame receipt to publication): image stamps may
@@ -478,6 +496,7 @@ class RelocNode(LifecycleNode):
                 else:
                     self._mailbox.discard()  # frames that came in during the solve are for nobody
         self.publish_status()
+        return time.monotonic()
 
     # -- status --------------------------------------------------------------------------
 
@@ -517,7 +536,9 @@ class RelocNode(LifecycleNode):
                 last_pose_age_s=None if self._last_pose_at is None else time.monotonic() - self._last_pose_at,
                 latency_ms=self._last_latency_ms, last_reason="" if r is None else r.reason,
                 extra={"image_stamp_age_ms": "n/a (stamps not in the node's clock)" if self._last_stamp_age_ms is None
-                       else f"{self._last_stamp_age_ms:.1f}"})
+                       else f"{self._last_stamp_age_ms:.1f}",
+                       "timed_frames": str(len(self.timings)),
+                       **{f"median_{k}": f"{v:.2f}" for k, v in self.timings.medians().items()}})
         self._diag_pub.publish(diagnostic_array(self._diag.status(snap, time.monotonic()), self.get_clock().now().to_msg()))
 
     def publish_status(self) -> None:
