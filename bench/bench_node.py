@@ -7,9 +7,20 @@ localhost (shared-memory profile), and measures from a third process:
 - continuous mode, >= 60 s: latency from image stamp to reception of the pose by a subscriber
   (p50, p95), frames published / received / processed / dropped / rejected (from ~/status),
   CPU (% of one core) and resident memory of the node over the first and the last 10 s;
-- on-demand mode: round-trip time of ~/relocalize calls while the stream runs.
+- on-demand mode: round-trip time of ~/relocalize calls while the stream runs;
+- node overhead in the same continuous run: ``p50_latency_ms`` (above) minus ``solver_median_ms``,
+  the median time inside ``Relocalizer.relocalize`` that the node reports for the same frames on
+  /diagnostics (``median_solver_ms`` over its last 1000 frames), as ``node_overhead_p50_ms``;
+  the node's own stage medians (checks, mailbox wait, conversion, publishing) come with it.
 
 Writes bench/results/node_latency.json and .md and prints the command that reproduces them.
+
+``--frames N`` is the long-run check instead: the node runs inside this process
+(test/node_helpers/in_process.py: the real RelocNode and its solver thread, fed the CDR bytes of
+the frames one at a time without DDS), processes N consecutive frames (the frames looped), and
+writes bench/results/node_long_run.json (or ``--name``): per-frame node time, the slope of a
+line fitted to the per-frame totals (``drift_ms_per_1000_frames``; also for the node's overhead
+alone) and RSS at start / end.
 """
 
 from __future__ import annotations
@@ -111,6 +122,18 @@ def continuous_run(args, map_dir: Path, node_params: list[str]) -> dict:
 
         probe.node.create_subscription(PoseWithCovarianceStamped, "/reloc_node/pose", on_pose,
                                        QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+        diag: dict[str, str] = {}
+
+        def on_diag(msg):
+            for st in msg.status:
+                if st.name.startswith("reloc_node"):
+                    with lock:
+                        diag.clear()
+                        diag.update({kv.key: kv.value for kv in st.values})
+
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        probe.node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, QoSProfile(depth=10))
         gt_file = WORK / "gt_continuous.jsonl"
         t_start = time.monotonic()
         total = args.warmup + args.duration
@@ -118,9 +141,12 @@ def continuous_run(args, map_dir: Path, node_params: list[str]) -> dict:
         if stream.wait(total + 60) is None:
             raise RuntimeError("publisher did not finish")
         t_end_stream = time.monotonic()
-        time.sleep(5.0)  # let the solver finish the frame it holds
+        time.sleep(5.0)  # let the solver finish the frame it holds (and /diagnostics report it, 1 Hz)
         sampler.stop()
         st = probe.latest_status()
+        with lock:
+            node_medians = {k[len("median_"):]: float(v) for k, v in diag.items() if k.startswith("median_")}
+            timed_frames = int(diag.get("timed_frames", 0))
         gt = read_ground_truth(gt_file)
         with lock:
             pairs = list(recv)
@@ -167,6 +193,9 @@ def continuous_run(args, map_dir: Path, node_params: list[str]) -> dict:
             "rss_mb_end": rss_end,
             "rss_mb_every_10s": rss_curve,
             "stream_seconds": t_end_stream - t_start,
+            # The node's own per-frame medians over (up to) its last 1000 processed frames of this run.
+            "node_stage_medians_ms": node_medians,
+            "node_timed_frames": timed_frames,
         }
     finally:
         if stream is not None:
@@ -213,6 +242,123 @@ def on_demand_run(args, map_dir: Path, node_params: list[str]) -> dict:
         node.stop(timeout=20)
 
 
+def load_frames(args) -> list:
+    """The frames the stream would publish (the sequence, else the synthetic room's split)."""
+    if args.sequence:
+        from nr_reloc.datasets import open_sequence
+
+        seq = open_sequence(args.sequence)
+        return [seq[i] for i in range(len(seq))]
+    from nr_reloc.datasets.synthetic import make_synthetic_scene
+
+    map_seq, query_seq, _ = make_synthetic_scene(seed=SCENE_SEED, n_map=N_MAP, n_query=args.n_frames,
+                                                 width=args.width, height=args.height)
+    seq = query_seq if args.split == "query" else map_seq
+    return [seq[i] for i in range(min(args.n_frames, len(seq)))]
+
+
+def long_run(args, run: BenchRun, map_dir: Path, node_params: list[str]) -> int:
+    """``--frames N``: N consecutive frames through the in-process node; drift and RSS."""
+    import psutil
+
+    from node_helpers.in_process import InProcessNode, serialized_frames
+
+    params = {}
+    for i in range(0, len(node_params), 2):  # ["-p", "name:=value", ...]
+        name, value = node_params[i + 1].split(":=", 1)
+        params[name] = float(value) if "." in value else int(value)
+    frames = load_frames(args)
+    raw = serialized_frames(frames)
+    del frames
+    proc = psutil.Process()
+    rows, rss = [], []
+    t0 = time.monotonic()
+    with InProcessNode(map_dir, new_domain_id(), params) as ip:
+        rss_before = proc.memory_info().rss / 2**20
+        for i in range(args.frames):
+            fed = ip.feed(raw[i % len(raw)], time.time_ns())
+            rows.append({"deserialize_ms": fed.deserialize_ms, "success": fed.success, **fed.timing.as_dict()})
+            if i % 50 == 0 or i == args.frames - 1:
+                rss.append((i, proc.memory_info().rss / 2**20))
+    wall = time.monotonic() - t0
+    idx = np.arange(len(rows), dtype=np.float64)
+
+    def col(k):
+        return np.array([r[k] for r in rows], np.float64)
+
+    total = col("total_ms") + col("deserialize_ms")
+    overhead = col("overhead_ms") + col("deserialize_ms")
+    warm = min(50, len(rows) // 10)  # the first solves allocate the solver's buffers
+
+    def slope(y):
+        return float(np.polyfit(idx[warm:], y[warm:], 1)[0] * 1000.0)
+
+    rss_arr = np.array(rss)
+    after_warm = rss_arr[rss_arr[:, 0] >= warm]
+    rss_slope = float(np.polyfit(after_warm[:, 0], after_warm[:, 1], 1)[0] * 1000.0) if len(after_warm) > 1 else None
+    half = len(rows) // 2
+    out = {
+        "frames": len(rows),
+        "successes": int(sum(r["success"] for r in rows)),
+        "drift_ms_per_1000_frames": slope(total),
+        "overhead_drift_ms_per_1000_frames": slope(overhead),
+        "solver_drift_ms_per_1000_frames": slope(col("solver_ms")),
+        "node_total_ms_median": float(np.median(total[warm:])),
+        "node_total_ms_median_first_half": float(np.median(total[warm:half])),
+        "node_total_ms_median_second_half": float(np.median(total[half:])),
+        "solver_median_ms": float(np.median(col("solver_ms")[warm:])),
+        "node_overhead_median_ms": float(np.median(overhead[warm:])),
+        "node_overhead_p95_ms": float(np.percentile(overhead[warm:], 95)),
+        "stage_medians_ms": {k: float(np.median(col(k)[warm:])) for k in ("deserialize_ms", "input_ms", "wait_ms",
+                                                                          "convert_ms", "output_ms")},
+        "rss_mb_before_first_frame": rss_before,
+        "rss_mb_start": float(rss_arr[rss_arr[:, 0] >= warm][0, 1]) if len(after_warm) else None,
+        "rss_mb_end": float(rss_arr[-1, 1]),
+        "rss_mb_slope_per_1000_frames": rss_slope,
+        "rss_mb_every_50_frames": [round(float(r), 1) for r in rss_arr[:, 1]],
+        "node_total_ms_median_per_100_frames": [round(float(np.median(total[i:i + 100])), 1) for i in range(0, len(rows), 100)],
+        "wall_seconds": wall,
+        "setup": {
+            "frames": (f"{args.sequence} looped" if args.sequence else
+                       f"synthetic room seed {SCENE_SEED}, {args.split} trajectory, {args.n_frames} frames looped, "
+                       f"{args.width}x{args.height}"),
+            "map": "tiny synthetic map" if args.map_dir is None else str(args.map_dir),
+            "n_queries": args.n_queries, "warm_up_frames_left_out_of_fits": warm,
+            "feeding": "in process, one frame at a time (CDR deserialized per frame, no DDS), bgr8 + 16UC1",
+        },
+    }
+
+    def f(v, nd=1):
+        return "n/a" if v is None else f"{v:.{nd}f}"
+
+    md = [
+        "# reloc_node long run",
+        "",
+        f"{out['frames']} consecutive frames ({out['setup']['frames']}) through the node in this process, "
+        f"{out['setup']['map']}, n_queries {args.n_queries}; fits leave out the first {warm} frames.",
+        "",
+        "| metric | value |",
+        "|---|---|",
+        f"| frames / successes | {out['frames']} / {out['successes']} |",
+        f"| per-frame node total (deserialize + receipt to publication), median / first half / second half (ms) | "
+        f"{f(out['node_total_ms_median'])} / {f(out['node_total_ms_median_first_half'])} / "
+        f"{f(out['node_total_ms_median_second_half'])} |",
+        f"| drift of the per-frame total, slope of a fitted line (ms per 1000 frames) | {f(out['drift_ms_per_1000_frames'], 2)} |",
+        f"| drift of the node overhead alone / of the solver (ms per 1000 frames) | "
+        f"{f(out['overhead_drift_ms_per_1000_frames'], 3)} / {f(out['solver_drift_ms_per_1000_frames'], 2)} |",
+        f"| solver median / node overhead median / p95 (ms) | {f(out['solver_median_ms'])} / "
+        f"{f(out['node_overhead_median_ms'], 2)} / {f(out['node_overhead_p95_ms'], 2)} |",
+        f"| stage medians: deserialize / checks / wait / conversion / publishing (ms) | "
+        + " / ".join(f(v, 2) for v in out["stage_medians_ms"].values()) + " |",
+        f"| RSS before the first frame / start / end (MB); slope (MB per 1000 frames) | {f(rss_before)} / "
+        f"{f(out['rss_mb_start'])} / {f(out['rss_mb_end'])}; {f(rss_slope, 2)} |",
+        f"| RSS every 50 frames (MB) | {', '.join(f(v) for v in out['rss_mb_every_50_frames'])} |",
+    ]
+    run.write(args.name, out, md)
+    print("\n".join(md))
+    return 0
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--duration", type=float, default=60.0, help="continuous-mode stream length, s (>= 60 for the report)")
@@ -227,8 +373,13 @@ def main() -> int:
     p.add_argument("--map-dir", type=Path, help="existing map (default: build the tiny synthetic map)")
     p.add_argument("--sequence", default="", help="stream this open_sequence spec (e.g. a 7-Scenes directory with "
                    ":600:1000:4) at its own resolution instead of the synthetic room; needs --map-dir")
-    p.add_argument("--name", default="node_latency", help="results file name under bench/results (default node_latency)")
+    p.add_argument("--name", default=None, help="results file name under bench/results (default node_latency, "
+                   "node_long_run with --frames)")
+    p.add_argument("--frames", type=int, default=0, help="long-run check: process this many consecutive frames in "
+                   "this process (frames looped) instead of the DDS runs; >= 1000 for the report")
     args = p.parse_args()
+    if args.name is None:
+        args.name = "node_long_run" if args.frames else "node_latency"
     run = BenchRun(__file__)
     if args.sequence and args.map_dir is None:
         p.error("--sequence needs --map-dir (a map of that scene)")
@@ -248,11 +399,22 @@ def main() -> int:
         key = map_build_key({"epochs": MAP_EPOCHS, "steps_per_epoch": MAP_STEPS}, extra_files=[HELPERS / "tiny_map.py"])
         cached_map(map_dir, key, lambda d: build_tiny_map(d, epochs=MAP_EPOCHS, steps_per_epoch=MAP_STEPS))
     node_params = ["-p", f"relocalizer.routing.n_queries:={args.n_queries}", "-p", "status_rate_hz:=2.0"]
+    if args.frames:
+        return long_run(args, run, map_dir, node_params)
     cont = continuous_run(args, map_dir, node_params)
     ond = on_demand_run(args, map_dir, node_params)
+    med = cont["node_stage_medians_ms"]
+    solver_median = med.get("solver_ms")
+    p50 = cont["latency_ms_p50"]
     out = {
         **{k: cont[k] for k in ("latency_ms_p50", "latency_ms_p95", "frames_processed", "frames_dropped",
                                 "rss_mb_start", "rss_mb_end")},
+        # Same continuous run: latency stamp -> pose received, and the solver's own time per frame.
+        "p50_latency_ms": p50,
+        "solver_median_ms": solver_median,
+        "node_overhead_p50_ms": None if p50 is None or solver_median is None else p50 - solver_median,
+        # What of that the node itself spends between receipt and publication (no transport).
+        "node_internal_overhead_median_ms": med.get("overhead_ms"),
         "service_rtt_ms": ond["service_rtt_ms"],
         "continuous": cont,
         "on_demand": ond,
@@ -294,7 +456,12 @@ def main() -> int:
         f"| node RSS median per 10 s window (MB) | {', '.join(f(v) for v in cont['rss_mb_every_10s'])} |",
         f"| ~/relocalize round trip, median / p95 (ms), on demand | {f(ond['service_rtt_ms'])} / "
         f"{f(ond['service_rtt_ms_p95'])} ({ond['service_successes']}/{ond['service_calls']} succeeded) |",
-        f"| solver total per frame, median (ms) | {f(ond['solver_total_ms_median'])} |",
+        f"| solver total per frame, median (ms), on demand | {f(ond['solver_total_ms_median'])} |",
+        f"| continuous: solver per frame, median (ms) / node overhead = p50 latency - solver median (ms) | "
+        f"{f(out['solver_median_ms'])} / {f(out['node_overhead_p50_ms'])} |",
+        f"| continuous: node's own medians (ms): checks / mailbox wait / conversion / publishing / receipt-to-publication "
+        f"minus solver | {f(med.get('input_ms'), 2)} / {f(med.get('wait_ms'), 2)} / {f(med.get('convert_ms'), 2)} / "
+        f"{f(med.get('output_ms'), 2)} / {f(med.get('overhead_ms'), 2)} ({cont['node_timed_frames']} frames) |",
     ]
     run.write(args.name, out, md)
     print("\n".join(md))
