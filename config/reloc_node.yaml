@@ -63,7 +63,8 @@
     # The scene model is published once per loaded map on ~/map_cloud (transient local, map_frame,
     # xyz + rgb), one point per cube of this edge in metres (0-10); 0 = no ~/map_cloud.
     map_cloud_voxel_m: 0.05
-    # Publish ~/inliers and ~/outliers (PointCloud2, camera frame, xyz + rgb) for every processed frame.
+    # Publish ~/inliers and ~/outliers (PointCloud2, camera frame, xyz + rgb) for every processed frame;
+    # a cloud is built only while its topic has a subscriber.
     publish_clouds: true  # [live]
     # Also publish accepted poses on /initialpose (nav2 / AMCL): the pose of base_frame where the
     # camera -> base_frame transform is in TF (needs tf2_ros), else the camera's pose.
