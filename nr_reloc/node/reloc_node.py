@@ -30,7 +30,10 @@ for a result never hold a thread that delivers frames. At most ``max_pending_req
 once (all answered from the same frames); one more is answered "busy" at once. The solver runs
 on its own worker thread fed through a one-slot mailbox that always holds the newest accepted
 frame; a frame replaced before the worker took it is counted as dropped, so latency stays
-bounded when frames arrive faster than they are solved.
+bounded when frames arrive faster than they are solved. When the waiting frame of a steady
+stream is already more than half a frame period old, the worker waits for the next one
+(:meth:`LatestFrameMailbox.take`, ``fresh``): half a period of idle solver at most, for results
+that are on average half a period younger.
 """
 
 from __future__ import annotations
@@ -423,7 +426,7 @@ class RelocNode(LifecycleNode):
 
     def _worker_loop(self, stop: threading.Event) -> None:
         while not stop.is_set():
-            job = self._mailbox.take(timeout=0.1)
+            job = self._mailbox.take(timeout=0.1, fresh=True)
             if job is None:
                 continue
             taken_at = time.monotonic()
