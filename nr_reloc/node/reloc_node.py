@@ -442,7 +442,11 @@ class RelocNode(LifecycleNode):
             if self._config_changes:
                 self._apply_config_changes()
             prior = next((r.prior for r in active if r.prior is not None), None)
-            frame = job.build()
+            try:
+                frame = job.build()
+            except conv.FrameRejected as e:  # the checks on arrival passed, so this is not expected
+                self._reject(e)
+                continue
             solve_start = time.monotonic()
             result = self._solve(frame, prior)
             solve_end = time.monotonic()
