@@ -229,18 +229,23 @@ def build_relocalizer_config(config_file: str, overrides: dict):
     return config_from_dict(RelocalizerConfig, merged, "reloc_node relocalizer.* parameters")
 
 
-def load_relocalizer(map_dir: str, config_file: str, overrides: dict, device: str) -> FrameRelocalizer:
-    """The real solver: ``Relocalizer.from_map_dir`` with the configured settings."""
+def load_relocalizer(map_dir: str, config_file: str, overrides: dict, device: str, torch_threads: int | None = None) -> FrameRelocalizer:
+    """The real solver: ``Relocalizer.from_map_dir`` with the configured settings (``torch_threads``:
+    the node's parameter, which decides the routing threads over the config file's value)."""
     from nr_reloc.pipeline import Relocalizer
 
-    return Relocalizer.from_map_dir(map_dir, config=build_relocalizer_config(config_file, overrides), device=device)
+    config = build_relocalizer_config(config_file, overrides)
+    if torch_threads is not None:
+        config.torch_threads = int(torch_threads)
+    return Relocalizer.from_map_dir(map_dir, config=config, device=device)
 
 
 def default_factory(settings: NodeSettings) -> FrameRelocalizer:
     import torch
 
     torch.set_num_threads(settings.torch_threads)
-    return load_relocalizer(settings.map_dir, settings.relocalizer_config, settings.relocalizer_overrides, settings.device)
+    return load_relocalizer(settings.map_dir, settings.relocalizer_config, settings.relocalizer_overrides, settings.device,
+                            settings.torch_threads)
 
 
 
