@@ -63,7 +63,8 @@ class OccludedSequence:
 
 
 def build_maps(work: Path, data: Path, map_frames, variants: dict[str, dict], progress: bool) -> dict[str, dict]:
-    """Build the scene once, then one tree + routing + leaves per variant. A map of an earlier run is
+    """Build the scene once, then one tree + routing + leaves per variant (overrides: ``levels``,
+    ``root_box`` of the tree, ``training`` options). A map of an earlier run is
     reused only when the code of the map stages and its settings are the ones it was built with
     (:func:`nr_reloc.mapcache.map_build_key`); otherwise it is built again."""
     from nr_reloc.configtools import config_to_dict
@@ -83,6 +84,8 @@ def build_maps(work: Path, data: Path, map_frames, variants: dict[str, dict], pr
         cfg = MapBuildConfig.from_yaml(ROOT / "config" / "map_cpu.yaml")
         if "levels" in overrides:
             cfg.tree.levels = overrides["levels"]
+        if "root_box" in overrides:
+            cfg.tree.root_box = overrides["root_box"]
         cfg.training.update(overrides.get("training", {}))
         d = work / f"map_{name}"
 
