@@ -209,6 +209,22 @@ def outlier_variants(args) -> list[tuple[str, dict]]:
     return out
 
 
+def rejection_fractions(router, frames, n_queries: int = 1024, top_k: int = 4) -> dict:
+    """Fractions of changed / static query pixels (``frame.changed_mask``) that the routing rejects
+    (every route chose the outlier class), over ``frames`` (query rng ``default_rng([1, i])`` for frame i)."""
+    ch_rej = ch_n = st_rej = st_n = 0
+    for i, f in enumerate(frames):
+        out = router.route(f, n_queries, top_k, rng=np.random.default_rng([1, i]))
+        changed = f.changed_mask[out.pixels[:, 1], out.pixels[:, 0]]
+        rej = ~out.inlier_mask
+        ch_rej += int(np.sum(rej & changed))
+        ch_n += int(changed.sum())
+        st_rej += int(np.sum(rej & ~changed))
+        st_n += int((~changed).sum())
+    return {"changed_rejected": round(ch_rej / max(ch_n, 1), 4), "static_rejected": round(st_rej / max(st_n, 1), 4),
+            "changed_pixels": ch_n, "static_pixels": st_n}
+
+
 def changed_room_poses(md_path: Path, query_frames, refine: bool, router=None, leaves=None) -> dict:
     """Pose(5cm,5deg), success rate, median RANSAC inlier ratio and median routing / total time of the
     relocalizer on the changed room (the map's own router and leaves unless ``router`` / ``leaves``)."""
@@ -285,18 +301,9 @@ def part_seven_occluders(args) -> dict:
         build_map(mapping, md, vcfg, source=str(SEVEN), stages=("routing",), progress=True)
         secs = time.perf_counter() - t0
         router = NeuralRouter.load(md)
-        occ_rej = occ_n = st_rej = st_n = 0
-        for i, f in enumerate(occluded):
-            o = router.route(f, 1024, 4, rng=np.random.default_rng([1, i]))
-            occ = f.changed_mask[o.pixels[:, 1], o.pixels[:, 0]]
-            rej = ~o.inlier_mask
-            occ_rej += int(np.sum(rej & occ))
-            occ_n += int(occ.sum())
-            st_rej += int(np.sum(rej & ~occ))
-            st_n += int((~occ).sum())
+        rejection = rejection_fractions(router, occluded)
         out[key] = {"training_overrides": overrides, "train_seconds_with_preparation": round(secs, 1),
-                    "occluder_rejected": round(occ_rej / max(occ_n, 1), 4),
-                    "static_rejected": round(st_rej / max(st_n, 1), 4),
+                    "occluder_rejected": rejection["changed_rejected"], "static_rejected": rejection["static_rejected"],
                     "clean": {("refined" if r else "ransac_only"): changed_room_poses(md_path, clean, r) for r in (False, True)},
                     "occluded": {("refined" if r else "ransac_only"): changed_room_poses(md_path, occluded, r)
                                  for r in (False, True)}}
@@ -378,20 +385,12 @@ def part_outliers(args) -> dict:
         train_tree(map_frames, tree, md, net_cfg, tcfg, preset_name=cfg.preset, progress=True)
         secs = time.perf_counter() - t0
         router = NeuralRouter.load(md)
-        ch_rej = ch_n = st_rej = st_n = 0
-        for i, f in enumerate(query_frames):
-            out = router.route(f, 1024, 4, rng=np.random.default_rng([1, i]))
-            changed = f.changed_mask[out.pixels[:, 1], out.pixels[:, 0]]
-            rej = ~out.inlier_mask
-            ch_rej += int(np.sum(rej & changed))
-            ch_n += int(changed.sum())
-            st_rej += int(np.sum(rej & ~changed))
-            st_n += int((~changed).sum())
+        rejection = rejection_fractions(router, query_frames)
         ev = evaluate_routing(router, [SyntheticStatic(f) for f in query_frames[:: max(1, len(query_frames) // 10)]])
         res[key] = {"training_overrides": overrides,
-                    "changed_rejected": round(ch_rej / max(ch_n, 1), 4),
-                    "static_rejected": round(st_rej / max(st_n, 1), 4),
-                    "changed_pixels": ch_n, "static_pixels": st_n, "train_seconds": round(secs, 1),
+                    "changed_rejected": rejection["changed_rejected"], "static_rejected": rejection["static_rejected"],
+                    "changed_pixels": rejection["changed_pixels"], "static_pixels": rejection["static_pixels"],
+                    "train_seconds": round(secs, 1),
                     "level_accuracy_static_pixels": ev["level_accuracy"],
                     "top4_leaf_accuracy_static_pixels": ev["top4_leaf_accuracy"],
                     "changed_room": {("refined" if r else "ransac_only"): changed_room_poses(md_path, query_frames, r)
