@@ -235,6 +235,12 @@ def markdown(res: dict) -> list[str]:
               f"(two cores used by other processes too): compare them within this table only, as upper bounds.", ""]
     if res.get("findings"):
         lines += ["What each variant shows:", ""] + [f"- **{k}**: {v}" for k, v in res["findings"].items()] + [""]
+    if res.get("measured_by"):
+        m = res["measured_by"]
+        lines += [f"Measured at {m['written_utc']} ({m['wall_seconds']:.0f} s) by `scripts/env.sh {m['command']}`, commit "
+                  f"{m['git_commit'][:12]}, load average (1/5/15 min) {'/'.join(map(str, m['load_average_before']))} before and "
+                  f"{'/'.join(map(str, m['load_average_at_write']))} at the end; the sentences above were added afterwards "
+                  "from these numbers (`--annotate`).", ""]
     if res.get("consistency_check"):
         lines += [f"Check: the staged run reproduces `Relocalizer.relocalize` on the first frame of each data set for the "
                   f"full map ({res['consistency_check']}).", ""]
@@ -250,9 +256,21 @@ def main() -> int:
     ap.add_argument("--syn-query", type=int, default=20, help="demo room: changed-room query frames")
     ap.add_argument("--syn-size", default="320x240", help="demo room: image size WxH (the demo's)")
     ap.add_argument("--maps-only", choices=("seven", "demo"), help="only build (or find cached) the maps of one data set")
+    ap.add_argument("--wait-for-maps", action="store_true",
+                    help="wait for each variant's maps to be built by a concurrent --maps-only run instead of building them")
     ap.add_argument("--findings", type=Path, help="JSON {variant name: sentence} written under the table")
+    ap.add_argument("--annotate", action="store_true", help="measure nothing: rewrite bench/results/ablation.json and .md "
+                    "with --findings under the table, keeping the measuring run's provenance as measured_by")
     args = ap.parse_args()
     run = BenchRun(__file__)
+    if args.annotate:
+        res = json.loads((ROOT / "bench" / "results" / "ablation.json").read_text())
+        if "measured_by" not in res:
+            res["measured_by"] = res.pop("provenance")
+        names = [r["name"] for r in res["rows"]]
+        res["findings"] = {k: v for k, v in json.loads(args.findings.read_text()).items() if k in names}
+        run.write("ablation", res, markdown(res), json_default=float)
+        return 0
     if not (args.data / "camera-intrinsics.txt").exists():
         raise SystemExit(f"7-Scenes data not found at {args.data}")
 
@@ -269,18 +287,29 @@ def main() -> int:
     seven_work, demo_work = WORK / "reloc_7scenes", WORK / "ablation_demo"
     seven_work.mkdir(parents=True, exist_ok=True)
     demo_work.mkdir(parents=True, exist_ok=True)
+    map_frames = open_sequence(str(args.data), indices=range(600))
     maps: dict = {"seven_scenes": {}, "demo_room": {}}
-    if args.maps_only != "demo":
-        map_frames = open_sequence(str(args.data), indices=range(600))
-        for key, ov in map_variants.items():
-            maps["seven_scenes"].update(build_maps(seven_work, args.data, map_frames, {key: ov}, False))
-    if args.maps_only != "seven":
-        info, query_spec, changed = build_demo_maps(demo_work, args, map_variants)
-        maps["demo_room"] = info
+
+    def get_maps(key: str, which=("seven", "demo")):
+        """Build (or find cached) the 7-Scenes and demo-room maps of one variant; with ``--wait-for-maps``
+        first wait until another run has finished building them (that run and this one then agree on
+        the key, and this one only reads them)."""
+        while args.wait_for_maps and not all((w / f"map_{key}" / "build_key.txt").exists()
+                                            for w, n in ((seven_work, "seven"), (demo_work, "demo")) if n in which):
+            time.sleep(20)
+        if "seven" in which:
+            maps["seven_scenes"].update(build_maps(seven_work, args.data, map_frames, {key: map_variants[key]}, False))
+        if "demo" in which:
+            info, query_spec, changed = build_demo_maps(demo_work, args, {key: map_variants[key]})
+            maps["demo_room"].update(info)
+            return query_spec, changed
+
     if args.maps_only:
+        for key in map_variants:
+            get_maps(key, (args.maps_only,))
         print(json.dumps(maps, indent=1, default=str))
         return 0
-
+    query_spec, changed = get_maps("full")
     q_idx = list(range(600, 1000, args.query_step))
     clean = list(open_sequence(str(args.data), indices=q_idx))
     occluded = list(OccludedSequence(open_sequence(str(args.data), indices=q_idx)))
@@ -302,6 +331,7 @@ def main() -> int:
         c = RelocalizerConfig().to_dict()
         c["routing"].update(rcfg)
         cfg = RelocalizerConfig.from_dict(c)
+        get_maps(key)
         per_set = {}
         for set_name, work, frames in (("clean", seven_work, clean), ("occluded", seven_work, occluded),
                                        ("changed", demo_work, changed)):
