@@ -216,19 +216,21 @@ def markdown(res: dict) -> list[str]:
              f"7-Scenes redkitchen seq-01, map frames {s['map_frames']}, queries {s['query_frames']}, clean and with "
              f"occluder set 0 of `bench_relocalization.py`; the demo's changed room ({s['changed_room']}). One RANSAC run "
              "per frame gives both rows of a variant: without refinement the RANSAC pose is taken as it is. "
-             "Inlier ratio, hypotheses, candidate rank and routing time: medians over the 7-Scenes clean frames. "
+             "Inlier ratio, hypotheses, candidate rank and routing time: medians over the 7-Scenes clean frames "
+             "(rank, occluded: the same median over the occluded frames). "
              "Candidate rank: 0-based rank of the first RANSAC candidate within 5 cm / 5 deg of the recorded pose; "
              "a frame with no such candidate counts as the number of candidates "
              f"({s['n_candidates']}; such frames per row in the column after it). Changed / static rejected: "
              "fractions of the changed room's changed / static query pixels that the outlier class rejects.", "",
              "| variant | refinement | Pose(5cm,5deg) % clean | occluded | changed room | RANSAC inlier ratio | "
-             "rigid hypotheses | first good candidate rank | frames without one | routing ms | changed rejected | "
-             "static rejected |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "rigid hypotheses | first good candidate rank | frames without one | rank, occluded | routing ms | "
+             "changed rejected | static rejected |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
         lines.append(f"| {r['name']} | {'yes' if r['refinement'] else 'no'} | {_pct(r['pose_5cm5deg'])} | "
                      f"{_pct(r['pose_5cm5deg_occluded'])} | {_pct(r['changed_room_pose_5cm5deg'])} | "
                      f"{_num(r['ransac_inlier_ratio'], '{:.3f}')} | {_num(r['n_rigid_hypotheses'], '{:.0f}')} | "
                      f"{_num(r['first_good_candidate_rank'], '{:g}')} | {r['frames_without_good_candidate']} | "
+                     f"{_num(r.get('occluded_first_good_candidate_rank'), '{:g}')} | "
                      f"{_num(r['routing_ms'], '{:.0f}')} | {_num(r.get('changed_rejected'), '{:.3f}')} | "
                      f"{_num(r.get('static_rejected'), '{:.3f}')} |")
     lines += ["", f"Routing times are as measured, at the load averages of the provenance below "
