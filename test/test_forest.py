@@ -119,3 +119,13 @@ def test_a_map_written_before_forests_still_loads(forest_map, tmp_path):
 def test_forest_trees_is_checked():
     with pytest.raises(ConfigError, match="forest_trees"):
         MapBuildConfig.from_dict({"forest_trees": 0})
+
+
+def test_train_refuses_a_forest_map_instead_of_retraining_its_first_tree(forest_map, capsys):
+    from nr_reloc.cli import main
+
+    before = {p: p.stat().st_mtime_ns for p in forest_map.rglob("*.pt")}
+    assert main(["train", str(forest_map), "--epochs", "1", "--steps-per-epoch", "1"]) != 0
+    err = capsys.readouterr().err
+    assert "neural forest of 2 trees" in err and "--stages tree routing leaves" in err
+    assert {p: p.stat().st_mtime_ns for p in forest_map.rglob("*.pt")} == before

@@ -156,6 +156,13 @@ def run(args: argparse.Namespace) -> int:
 
         open_sequence(args.sequence, **sequence_options(args))  # a bad sequence is refused before the map is created
     md = open_map(args.map_dir, args.sequence)
+    from nr_reloc.forest import SECTION as FOREST, tree_dirs
+
+    if md.has_section(FOREST) and len(tree_dirs(md)) > 1:
+        # Training the first tree alone would leave a forest whose trees were trained differently
+        # (and whose leaves no longer match a rebuilt first tree).
+        raise MapError(f"{md.path} is a neural forest of {len(tree_dirs(md))} trees; 'nr-reloc train' trains one tree. "
+                       f"Rebuild the forest with 'nr-reloc map <sequence> {md.path} --stages tree routing leaves'")
     frames = mapping_frames(md, args.sequence, sequence_options(args))
     if len(frames) == 0:
         raise MapError("the mapping sequence is empty")
