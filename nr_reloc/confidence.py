@@ -187,9 +187,26 @@ class MapConsistency:
         off = [f for f, a, b in zip(frame_ids, tn, wn) if a > warn_distance_m or b > warn_angle_deg]
         return cls(len(t), int(n_tried), pos, rot, rows, off, list(rejected))
 
+    def variance_factor(self) -> float:
+        """The factor from the measured mean square shift to the map term's variance.
+
+        ``n_frames`` held-out frames give the mean square shift only up to its sampling error;
+        the map term uses the one-sided 95 % upper confidence bound of the variance,
+        ``n / chi2_{0.05}(n)`` times the measured one (1.39 for 60 frames, 2.9 for 8), so that a
+        map checked on few frames does not claim the precision of one checked on many. A fixed
+        floor (no frames) is used as given.
+        """
+        if self.source != "held_out_frames" or self.n_frames < 1:
+            return 1.0
+        from scipy.stats import chi2
+
+        return float(self.n_frames / chi2.ppf(0.05, self.n_frames))
+
     def covariance(self) -> np.ndarray:
-        """(6,6) diagonal ROS-order covariance of the map term, metres and radians."""
-        return np.diag([s**2 for s in self.position_sigma_m] + [np.radians(s) ** 2 for s in self.rotation_sigma_deg])
+        """(6,6) diagonal ROS-order covariance of the map term, metres and radians (the measured
+        mean square shifts times :meth:`variance_factor`)."""
+        k = self.variance_factor()
+        return k * np.diag([s**2 for s in self.position_sigma_m] + [np.radians(s) ** 2 for s in self.rotation_sigma_deg])
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
