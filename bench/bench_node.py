@@ -48,6 +48,14 @@ PARAMS = ROOT / "config" / "reloc_node.yaml"
 MAP_EPOCHS, MAP_STEPS = 3, 60  # routing training of the benchmark's tiny map, per level
 
 
+def shown_path(p: Path) -> str:
+    """A path as the results show it: relative to the checkout where it lies inside it."""
+    try:
+        return str(Path(p).resolve().relative_to(ROOT))
+    except ValueError:
+        return str(p)
+
+
 def stamp_ns(stamp) -> int:
     return stamp.sec * 1_000_000_000 + stamp.nanosec
 
@@ -322,7 +330,7 @@ def long_run(args, run: BenchRun, map_dir: Path, node_params: list[str]) -> int:
             "frames": (f"{args.sequence} looped" if args.sequence else
                        f"synthetic room seed {SCENE_SEED}, {args.split} trajectory, {args.n_frames} frames looped, "
                        f"{args.width}x{args.height}"),
-            "map": "tiny synthetic map" if args.map_dir is None else str(args.map_dir),
+            "map": "tiny synthetic map" if args.map_dir is None else shown_path(args.map_dir),
             "n_queries": args.n_queries, "warm_up_frames_left_out_of_fits": warm,
             "feeding": "in process, one frame at a time (CDR deserialized per frame, no DDS), bgr8 + 16UC1",
         },
@@ -424,7 +432,7 @@ def main() -> int:
             "frames": (f"{args.sequence} cycled" if args.sequence else
                        f"synthetic room seed {SCENE_SEED}, {args.split} trajectory, {args.n_frames} frames cycled"),
             "map": (f"tiny synthetic map (3-level 8-way tree, tiny routing network, {MAP_EPOCHS} epochs x {MAP_STEPS} "
-                    "steps per level)") if args.map_dir is None else str(args.map_dir),
+                    "steps per level)") if args.map_dir is None else shown_path(args.map_dir),
             "n_queries": args.n_queries, "transport": "Fast DDS, localhost, shared-memory profile",
         },
     }
