@@ -54,8 +54,13 @@ def relocalizable_frames(map_dir: Path, candidates=range(1, N_MAP, 2), max_error
 
     A tiny map is not an accurate one: tests that check the node's plumbing against ground truth
     stream only frames the library itself gets right (the pipeline is seeded, so a frame's result
-    is reproducible).
+    is reproducible). Each frame is checked as the node receives it from stream_frames.py: depth
+    rounded to millimetres (16UC1) and decoded as the node decodes it.
     """
+    import dataclasses
+
+    import numpy as np
+
     from nr_reloc.datasets.synthetic import make_synthetic_scene
     from nr_reloc.geometry import rotation_error_deg, translation_error_m
     from nr_reloc.pipeline import Relocalizer, RelocalizerConfig
@@ -66,6 +71,8 @@ def relocalizable_frames(map_dir: Path, candidates=range(1, N_MAP, 2), max_error
     good = []
     for i in candidates:
         f = map_seq[i]
+        mm = np.clip(np.round(np.nan_to_num(np.asarray(f.depth, np.float32), nan=0.0, posinf=0.0) * 1000.0), 0, 65535)
+        f = dataclasses.replace(f, depth=np.divide(mm.astype(np.uint16), np.float32(1000.0), dtype=np.float32))
         res = reloc.relocalize(f)
         if (res.success and translation_error_m(res.T_world_cam, f.T_world_cam) < max_error_m
                 and rotation_error_deg(res.T_world_cam, f.T_world_cam) < max_error_deg):
