@@ -74,20 +74,6 @@ def _skew(v: np.ndarray) -> np.ndarray:
     )
 
 
-def _se3_exp_batch(xi: np.ndarray) -> np.ndarray:
-    """(B,6) twists (t, axis-angle) -> (B,4,4), the batched form of nr_reloc.geometry.se3_exp."""
-    w = xi[:, 3:]
-    th = np.linalg.norm(w, axis=1)
-    k = w / np.maximum(th, 1e-12)[:, None]
-    kx = _skew(k)
-    s = np.sin(th)[:, None, None]
-    c = (1.0 - np.cos(th))[:, None, None]
-    out = np.tile(np.eye(4), (len(xi), 1, 1))
-    out[:, :3, :3] = np.eye(3) + s * kx + c * (kx @ kx)
-    out[:, :3, 3] = xi[:, :3]
-    return out
-
-
 def twist_covariance_to_ros(cov_xi: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
     """Covariance of a left world-frame twist -> ROS (x, y, z, roll, pitch, yaw) pose covariance.
 

@@ -11,9 +11,23 @@ import numpy as np
 import pytest
 
 from nr_reloc.geometry import se3_exp
-from nr_reloc.ransac import PreemptiveRansac, PreemptiveRansacConfig, _Modes, _se3_exp_batch, _transform, kabsch
+from nr_reloc.ransac import PreemptiveRansac, PreemptiveRansacConfig, _Modes, _skew, _transform, kabsch
 
 T_TRUE = se3_exp([1.2, -0.4, 0.9, 0.4, -0.7, 1.1])
+
+
+def _se3_exp_batch(xi: np.ndarray) -> np.ndarray:
+    """(B,6) twists (t, axis-angle) -> (B,4,4), the batched form of nr_reloc.geometry.se3_exp."""
+    w = xi[:, 3:]
+    th = np.linalg.norm(w, axis=1)
+    k = w / np.maximum(th, 1e-12)[:, None]
+    kx = _skew(k)
+    s = np.sin(th)[:, None, None]
+    c = (1.0 - np.cos(th))[:, None, None]
+    out = np.tile(np.eye(4), (len(xi), 1, 1))
+    out[:, :3, :3] = np.eye(3) + s * kx + c * (kx @ kx)
+    out[:, :3, 3] = xi[:, :3]
+    return out
 
 
 def _reference_modes(means, covs, valid):
