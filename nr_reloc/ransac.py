@@ -181,11 +181,11 @@ class _Modes:
     """Per-query mode arrays prepared once per solve (float64, the layout of nr_reloc.ransac_kernels)."""
 
     def __init__(self, means: np.ndarray, covs: np.ndarray, valid: np.ndarray):
-        self.valid = np.asarray(valid, bool)
+        valid = np.asarray(valid, bool)
         # The kernels read the first count[q] slots of each query: valid slots go to the front.
-        order = np.argsort(~self.valid, axis=1, kind="stable")
+        order = np.argsort(~valid, axis=1, kind="stable")
         self.order = order
-        self.valid = np.take_along_axis(self.valid, order, axis=1)
+        self.valid = np.take_along_axis(valid, order, axis=1)
         self.count = self.valid.sum(axis=1).astype(np.int64)
         self.mu = np.ascontiguousarray(np.take_along_axis(np.asarray(means, np.float64), order[..., None], axis=1))
         cov = np.ascontiguousarray(np.take_along_axis(np.asarray(covs, np.float64), order[..., None, None], axis=1))
@@ -232,15 +232,13 @@ class PreemptiveRansac:
     def _generate(self, p: np.ndarray, modes: _Modes, weights: np.ndarray, eligible: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Rigid 3-point hypotheses: (H,4,4), H <= n_hypotheses."""
         cfg = self.config
-        count = modes.valid.sum(axis=1)
         w = np.where(modes.valid, np.maximum(weights, 0.0), 0.0)
         if not cfg.select_mode_by_weight:
             w = modes.valid.astype(np.float64)
         tot = w.sum(axis=1, keepdims=True)
         # Queries whose weights are all zero fall back to uniform over their modes.
         w = np.where(tot > 0, w, modes.valid.astype(np.float64))
-        cdf = np.cumsum(w, axis=1) / np.maximum(w.sum(axis=1, keepdims=True), 1e-300)
-        cdf = np.ascontiguousarray(cdf)
+        cdf = np.ascontiguousarray(np.cumsum(w, axis=1) / np.maximum(w.sum(axis=1, keepdims=True), 1e-300))
         count = modes.count
         found_src, found_dst = [], []
         n_found = 0
