@@ -6,7 +6,8 @@ Datasets (every accepted pose is compared with the recorded pose):
 - ``7scenes_occluded_set{0,1,2}``: the same queries with the pasted occluders of
   bench_relocalization.py (seed = frame index + 100003 x set);
 - ``demo_changed_room``: the map and queries of ``nr-reloc demo`` (synthetic room, 80 mapping
-  frames, 20 queries of its changed version, 320x240);
+  frames, 320x240) with 80 queries of its changed version along the demo's query loop (the demo's
+  20 and the 60 between them: 20 accepted poses can only show a coverage of 1.00 or <= 0.95);
 - ``7scenes_recorded_poses_agree`` / ``_disagree``: the consistency subsets of
   bench_gt_consistency.py (query frames whose recorded pose agrees with the nearest mapping views'
   within 5 cm, or not), pooled over the clean and occluded sets.
@@ -71,8 +72,9 @@ def demo_map(work: Path) -> Path:
     return d
 
 
-def frame_rows(report, name: str) -> list[dict]:
-    """Per accepted frame with ground truth: errors, predicted sigmas, NEES and coverage flags."""
+def frame_rows(report, name: str, consistency=None) -> list[dict]:
+    """Per accepted frame with ground truth: errors, predicted sigmas, NEES and coverage flags (and
+    the pose's distance from the nearest mapping camera, given the map's ``consistency``)."""
     from nr_reloc.confidence import CHI2_3DOF_95, nees, pose_error_vectors
 
     rows = []
@@ -87,6 +89,9 @@ def frame_rows(report, name: str) -> list[dict]:
                        position_sigma_m=r.position_sigma_m, rotation_sigma_deg=r.rotation_sigma_deg,
                        nees_position=n_p, nees_rotation=n_r, inside95_position=bool(n_p <= CHI2_3DOF_95),
                        inside95_rotation=bool(n_r <= CHI2_3DOF_95))
+            d = None if consistency is None else consistency.nearest_map_camera_m(r.T_world_cam[:3, 3])
+            if d is not None:
+                row["nearest_map_camera_m"] = d
         rows.append(row)
     return rows
 
@@ -164,6 +169,7 @@ def main() -> int:
     ap.add_argument("--query-step", type=int, default=4)
     ap.add_argument("--occluder-sets", type=int, default=3)
     ap.add_argument("--skip-demo", action="store_true")
+    ap.add_argument("--demo-queries", type=int, default=80, help="changed-room queries along the demo's query loop (default 80)")
     ap.add_argument("--reuse-consistency", action="store_true", help="keep a consistency section the maps already have")
     args = ap.parse_args()
     if not (args.data / "camera-intrinsics.txt").exists():
@@ -195,7 +201,7 @@ def main() -> int:
     out_dir = WORK / "confidence"
     for name, seq in sets.items():
         rep = evaluate(reloc, seq, render_depth=scene.render_depth, out_dir=out_dir / name, progress=False, method=name)
-        r = frame_rows(rep, name)
+        r = frame_rows(rep, name, reloc.consistency)
         rows += r
         datasets[name] = stats(r, rep.summary_dict())
         print(name, json.dumps(datasets[name]), flush=True)
@@ -205,9 +211,10 @@ def main() -> int:
         cons["demo"] = ensure_consistency(dmap, open_sequence("synthetic:seed=0,path=map,n=80,size=320x240"),
                                           ROOT / "config" / "map_demo.yaml", args.reuse_consistency)
         dscene = SceneModel.load(dmap)
-        rep = evaluate(Relocalizer.from_map_dir(dmap), open_sequence("synthetic:seed=0,path=query,n=20,size=320x240"),
+        dreloc = Relocalizer.from_map_dir(dmap)
+        rep = evaluate(dreloc, open_sequence(f"synthetic:seed=0,path=query,n={args.demo_queries},size=320x240"),
                        render_depth=dscene.render_depth, out_dir=out_dir / "demo_changed_room", progress=False, method="demo")
-        r = frame_rows(rep, "demo_changed_room")
+        r = frame_rows(rep, "demo_changed_room", dreloc.consistency)
         rows += r
         datasets["demo_changed_room"] = stats(r, rep.summary_dict())
         print("demo_changed_room", json.dumps(datasets["demo_changed_room"]), flush=True)
@@ -227,7 +234,8 @@ def main() -> int:
 
     plot(rows, RESULTS / "confidence_calibration.png")
     results = {
-        "setup": {"map": "7-Scenes redkitchen frames 0-599 (config/map_cpu.yaml); demo: synthetic seed 0, 80 frames",
+        "setup": {"map": "7-Scenes redkitchen frames 0-599 (config/map_cpu.yaml); demo: synthetic seed 0, 80 frames, "
+                  f"{args.demo_queries} changed-room queries",
                   "queries": f"600-999 every {args.query_step}", "config": "config/relocalizer.yaml defaults"},
         "map_consistency": {k: {x: v[x] for x in ("n_frames", "n_tried", "position_sigma_m", "rotation_sigma_deg", "disagreeing")}
                             for k, v in cons.items()},

@@ -143,15 +143,24 @@ class MapConsistency:
     """How far a map's own held-out mapping frames move when refined against it from their recorded pose.
 
     Attributes:
-        n_frames: held-out frames whose refinement was accepted (the spread is over these).
+        n_frames: distinct held-out frames whose refinement was accepted (the spread is over these).
         n_tried: held-out frames refined (accepted or not).
-        position_sigma_m: (3,) root mean square shift of the camera centre per world axis, metres.
+        position_sigma_m: (3,) root mean square shift of the camera centre per world axis, metres
+            (over every accepted refinement: a frame is refined once per design).
         rotation_sigma_deg: (3,) root mean square rotation about each world axis, degrees.
-        shifts: per accepted frame ``{"frame_id", "shift_m", "rotation_deg"}`` (norms).
+        shifts: per accepted refinement ``{"frame_id", "shift_m", "rotation_deg"}`` (norms) and,
+            where measured, ``"nearest_map_camera_m"``: the distance of the frame's recorded camera
+            centre from the nearest camera its model was fused from.
         disagreeing: ids of frames whose shift exceeds the build's warning limits.
         rejected: ids of held-out frames whose refinement from the recorded pose failed the
             acceptance test (their part of the scene is not seen well enough by the other frames).
         source: ``"held_out_frames"`` (measured at map build) or ``"fixed_floor"`` (a stand-in).
+        distance_model: how the mean square shift grows with the distance ``d`` (m) from the
+            nearest fused camera, ``a + b d^2``: ``{"position": [a m^2, b m^2/m^2], "rotation":
+            [a deg^2, b deg^2/m^2], "mean_d2": mean d^2 of the shifts, "max_distance_m"}``; None
+            when the distances were not measured (maps built before) or fewer than 5 shifts.
+        map_camera_centres_m: (M,3) camera centres of the frames the map was fused from, world
+            metres, thinned to one per centimetre cell (empty when not recorded).
     """
 
     n_frames: int
@@ -162,6 +171,11 @@ class MapConsistency:
     disagreeing: list[str] = field(default_factory=list)
     rejected: list[str] = field(default_factory=list)
     source: str = "held_out_frames"
+    distance_model: dict[str, Any] | None = None
+    map_camera_centres_m: list[list[float]] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self._centres = np.asarray(self.map_camera_centres_m, np.float64).reshape(-1, 3)
 
     @classmethod
     def fixed_floor(cls, position_sigma_m: float, rotation_sigma_deg: float) -> "MapConsistency":
@@ -170,9 +184,14 @@ class MapConsistency:
 
     @classmethod
     def from_shifts(cls, frame_ids: list[str], shifts_m: np.ndarray, rotvecs_rad: np.ndarray, n_tried: int,
-                    rejected: list[str], warn_distance_m: float, warn_angle_deg: float) -> "MapConsistency":
+                    rejected: list[str], warn_distance_m: float, warn_angle_deg: float, distances_m: np.ndarray | None = None,
+                    map_camera_centres: np.ndarray | None = None) -> "MapConsistency":
         """Spread of accepted shifts: (K,3) camera-centre shifts (m) and (K,3) rotation vectors
-        (rad), world axes; the frames beyond the warning limits are listed as disagreeing."""
+        (rad), world axes, of K refinements of the frames ``frame_ids`` (an id may repeat: one
+        frame refined in several designs); the frames beyond the warning limits are listed as
+        disagreeing. With ``distances_m`` ((K,) m from the nearest fused camera) the growth of
+        the spread with distance is fitted (:func:`fit_distance_model`); ``map_camera_centres``
+        (M,3) are stored for the query's distance."""
         t = np.asarray(shifts_m, np.float64).reshape(-1, 3)
         w = np.degrees(np.asarray(rotvecs_rad, np.float64).reshape(-1, 3))
         if len(t) == 0:
@@ -183,9 +202,18 @@ class MapConsistency:
         rot = tuple(float(x) for x in np.sqrt(np.mean(w**2, axis=0)))
         tn = np.linalg.norm(t, axis=1)
         wn = np.linalg.norm(w, axis=1)
-        rows = [{"frame_id": f, "shift_m": round(float(a), 5), "rotation_deg": round(float(b), 4)} for f, a, b in zip(frame_ids, tn, wn)]
-        off = [f for f, a, b in zip(frame_ids, tn, wn) if a > warn_distance_m or b > warn_angle_deg]
-        return cls(len(t), int(n_tried), pos, rot, rows, off, list(rejected))
+        d = None if distances_m is None else np.asarray(distances_m, np.float64).reshape(-1)
+        rows = []
+        for i, (f, a, b) in enumerate(zip(frame_ids, tn, wn)):
+            row = {"frame_id": f, "shift_m": round(float(a), 5), "rotation_deg": round(float(b), 4)}
+            if d is not None:
+                row["nearest_map_camera_m"] = round(float(d[i]), 4)
+            rows.append(row)
+        off = list(dict.fromkeys(f for f, a, b in zip(frame_ids, tn, wn) if a > warn_distance_m or b > warn_angle_deg))
+        model = fit_distance_model(d, tn, wn) if d is not None else None
+        centres = [] if map_camera_centres is None else thin_centres(map_camera_centres).round(4).tolist()
+        return cls(len(set(frame_ids)), int(n_tried), pos, rot, rows, off, list(rejected), distance_model=model,
+                   map_camera_centres_m=centres)
 
     def variance_factor(self) -> float:
         """The factor from the measured mean square shift to the map term's variance.
@@ -202,11 +230,32 @@ class MapConsistency:
 
         return float(self.n_frames / chi2.ppf(0.05, self.n_frames))
 
-    def covariance(self) -> np.ndarray:
-        """(6,6) diagonal ROS-order covariance of the map term, metres and radians (the measured
-        mean square shifts times :meth:`variance_factor`)."""
+    def nearest_map_camera_m(self, position: np.ndarray | None) -> float | None:
+        """Distance (m) of a (3,) world camera centre from the nearest camera the map was fused
+        from, or None when the map does not record them."""
+        if position is None or len(self._centres) == 0:
+            return None
+        return float(np.sqrt(np.min(np.sum((self._centres - np.asarray(position, np.float64)) ** 2, axis=1))))
+
+    def distance_factors(self, position: np.ndarray | None) -> tuple[float, float]:
+        """(position, rotation) variance factors at a (3,) world camera centre: the fitted mean
+        square shift at its distance from the map's cameras over the one at the held-out frames'
+        mean (1 at that mean, more farther out, down to the model's intercept close to a mapping
+        camera); (1, 1) without a distance model or position."""
+        d = self.nearest_map_camera_m(position)
+        m = self.distance_model
+        if d is None or not m:
+            return 1.0, 1.0
+        m2 = float(m["mean_d2"])
+        return tuple(float((a + b * d * d) / (a + b * m2)) for a, b in (m["position"], m["rotation"]))  # type: ignore[return-value]
+
+    def covariance(self, position: np.ndarray | None = None) -> np.ndarray:
+        """(6,6) diagonal ROS-order covariance of the map term, metres and radians: the measured
+        mean square shifts times :meth:`variance_factor`, at ``position`` ((3,) world camera
+        centre of the pose) also times :meth:`distance_factors`."""
         k = self.variance_factor()
-        return k * np.diag([s**2 for s in self.position_sigma_m] + [np.radians(s) ** 2 for s in self.rotation_sigma_deg])
+        fp, fr = self.distance_factors(position)
+        return k * np.diag([fp * s**2 for s in self.position_sigma_m] + [fr * np.radians(s) ** 2 for s in self.rotation_sigma_deg])
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -216,13 +265,57 @@ class MapConsistency:
         """From the manifest's ``consistency`` section (:meth:`to_dict`)."""
         return cls(int(d["n_frames"]), int(d.get("n_tried", d["n_frames"])), tuple(float(x) for x in d["position_sigma_m"]),
                    tuple(float(x) for x in d["rotation_sigma_deg"]), list(d.get("shifts", [])), list(d.get("disagreeing", [])),
-                   list(d.get("rejected", [])), str(d.get("source", "held_out_frames")))
+                   list(d.get("rejected", [])), str(d.get("source", "held_out_frames")), d.get("distance_model"),
+                   [list(map(float, c)) for c in d.get("map_camera_centres_m", [])])
 
     def summary_line(self) -> str:
         """One line for logs and the CLI."""
         p = " / ".join(f"{100 * s:.1f}" for s in self.position_sigma_m)
         r = " / ".join(f"{s:.2f}" for s in self.rotation_sigma_deg)
-        return f"map consistency over {self.n_frames} held-out frames: position {p} cm, rotation {r} deg (x / y / z)"
+        line = f"map consistency over {self.n_frames} held-out frames: position {p} cm, rotation {r} deg (x / y / z)"
+        m = self.distance_model
+        if m and len(self._centres):
+            (ap, bp), (ar, br), m2 = m["position"], m["rotation"], float(m["mean_d2"])
+            g = [np.sqrt((a + b * 0.25) / (a + b * m2)) for a, b in ((ap, bp), (ar, br))]
+            line += (f"; at 0.5 m from the nearest mapping camera x{g[0]:.2f} / x{g[1]:.2f} (held-out frames up to "
+                     f"{float(m['max_distance_m']):.2f} m)")
+        return line
+
+
+def fit_distance_model(distances_m: np.ndarray, shift_m: np.ndarray, rotation_deg: np.ndarray) -> dict[str, Any] | None:
+    """Least-squares fit of the squared shift norms against the squared distance from the nearest
+    fused camera, ``|shift|^2 = a + b d^2`` with ``a, b >= 0``, for position (m) and rotation (deg).
+
+    The intercept is kept at no less than a tenth of the mean square, so that a pose right at a
+    mapping camera keeps a map term. Returns None with fewer than 5 finite shifts.
+    """
+    from scipy.optimize import nnls
+
+    d = np.asarray(distances_m, np.float64)
+    ok = np.isfinite(d)
+    if ok.sum() < 5:
+        return None
+    d2 = d[ok] ** 2
+    out: dict[str, Any] = {"mean_d2": float(np.mean(d2)), "max_distance_m": float(np.sqrt(d2.max()))}
+    a_mat = np.stack([np.ones_like(d2), d2], axis=1)
+    for name, y in (("position", np.asarray(shift_m, np.float64)[ok] ** 2), ("rotation", np.asarray(rotation_deg, np.float64)[ok] ** 2)):
+        (a, b), _ = nnls(a_mat, y)
+        floor = 0.1 * float(np.mean(y))
+        if a < floor:  # refit the slope with the intercept held at the floor
+            b = max(0.0, float(np.dot(d2, y - floor) / max(np.dot(d2, d2), 1e-300)))
+            a = floor
+        out[name] = [float(a), float(b)]
+    return out
+
+
+def thin_centres(centres: np.ndarray, cell_m: float = 0.01) -> np.ndarray:
+    """(M,3) camera centres, one kept per ``cell_m`` cell (first in order); non-finite rows dropped."""
+    c = np.asarray(centres, np.float64).reshape(-1, 3)
+    c = c[np.all(np.isfinite(c), axis=1)]
+    if len(c) == 0:
+        return c
+    _, first = np.unique(np.floor(c / cell_m).astype(np.int64), axis=0, return_index=True)
+    return c[np.sort(first)]
 
 
 UNCERTAIN_ACTIONS = ("fail", "flag")

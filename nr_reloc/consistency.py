@@ -13,8 +13,16 @@ construction (on 7-Scenes 0.8 cm RMS per axis, while queries were off by twice t
 back to the scene from elsewhere, and so does a frame checked against the rest of the sequence. The shifts of the camera centre and
 orientation show how far the map may be off the poses it was built from: tracking drift between
 passes, a blurred model where they overlap, depth bias.
-Their spread (:class:`nr_reloc.confidence.MapConsistency`) is stored in the manifest's
-``consistency`` section and is the map term of every reported pose covariance.
+
+The shifts grow with how far a frame is from the cameras its model was fused from (on 7-Scenes
+1.4 cm / 0.5 deg RMS within 10 cm of a fused camera, 2.6 cm / 1.0 deg at 30-45 cm), and so do a
+query's errors (its reference poses drift the farther it strays from where the map was
+recorded). A second design with longer blocks (``far_block_path_m``) puts held-out frames farther
+from the fused cameras; every shift is stored with that distance, and the spread is modelled as a
+function of it (:class:`nr_reloc.confidence.MapConsistency`). The map's own camera centres are
+stored beside it, so a query's map term is taken at its distance from them.
+Their spread is stored in the manifest's ``consistency`` section and is the map term of every
+reported pose covariance.
 """
 
 from __future__ import annotations
@@ -51,6 +59,11 @@ class ConsistencyConfig:
             0.27 m from the nearest mapping camera), short enough that the other folds still see
             what it sees on a path that never comes back. Measured in motion, not frames, so the
             frame rate does not matter.
+        far_block_path_m: a second design with blocks this long (0 = none): the same held-out
+            frames refined against models without a longer stretch around them, so that the
+            shifts are measured up to the distances queries come from (on 7-Scenes 2 m blocks
+            put held-out frames up to 0.45 m from the nearest fused camera; queries were at most
+            0.53 m away). Its shifts are pooled with the first design's.
         min_frames: with fewer accepted held-out frames the spread is not trusted: nothing is
             stored and the relocalizer uses the fixed floor (with a warning).
         warn_distance_m / warn_angle_deg: a held-out frame whose refinement moves it farther than
@@ -62,14 +75,17 @@ class ConsistencyConfig:
     max_frames: int = 60
     folds: int = 4
     block_path_m: float = 0.5
+    far_block_path_m: float = 2.0
     min_frames: int = 5
     warn_distance_m: float = 0.05
     warn_angle_deg: float = 5.0
 
     def __post_init__(self) -> None:
-        if self.frame_step < 0 or self.max_frames < 1 or self.min_frames < 1 or self.folds < 1 or self.block_path_m < 0:
-            raise ValueError(f"consistency.frame_step must be >= 0, max_frames, min_frames and folds >= 1, got {self.frame_step}, "
-                             f"{self.max_frames}, {self.min_frames}, {self.folds}")
+        if self.frame_step < 0 or self.max_frames < 1 or self.min_frames < 1 or self.folds < 1 or self.block_path_m < 0 \
+                or self.far_block_path_m < 0:
+            raise ValueError(f"consistency.frame_step, block_path_m and far_block_path_m must be >= 0, max_frames, min_frames and "
+                             f"folds >= 1, got {self.frame_step}, {self.block_path_m}, {self.far_block_path_m}, {self.max_frames}, "
+                             f"{self.min_frames}, {self.folds}")
         if not (self.warn_distance_m > 0 and self.warn_angle_deg > 0):
             raise ValueError("consistency.warn_distance_m and warn_angle_deg must be positive")
 
@@ -109,16 +125,21 @@ def fused_positions(n_frames: int, fuse_stride: int, held_out: list[int], config
     return [p for p in range(n_frames) if p not in skip]
 
 
-def estimate(frames: FrameSequence, groups: list[tuple[list[int], object]], config: ConsistencyConfig, refine_config=None,
-             progress: bool = False, skip_ids: set[str] | frozenset = frozenset()) -> MapConsistency:
+def estimate(frames: FrameSequence, groups: list[tuple[list[int], object, np.ndarray]], config: ConsistencyConfig,
+             refine_config=None, progress: bool = False, skip_ids: set[str] | frozenset = frozenset(),
+             map_camera_centres: np.ndarray | None = None) -> MapConsistency:
     """Refine each held-out frame from its recorded pose against its group's scene model and summarize the shifts.
 
     Args:
         frames: the mapping sequence.
-        groups: (positions into ``frames``, scene model to refine them against) pairs; a scene
-            model has ``points``, ``normals``, ``render_depth``, ``colors`` (SceneModel).
+        groups: (positions into ``frames``, scene model to refine them against, (K,3) world camera
+            centres of the frames that model was fused from) triples; a scene model has
+            ``points``, ``normals``, ``render_depth``, ``colors`` (SceneModel). A position may
+            appear in several groups (designs); each refinement is one shift.
         refine_config: :class:`nr_reloc.refine.PoseRefinerConfig` (default: the relocalizer's).
         skip_ids: frame ids to leave out (frames the scene model fused: they would agree trivially).
+        map_camera_centres: (M,3) camera centres of the map's own fused frames, stored with the
+            estimate so that a query's map term is taken at its distance from them.
     Raises:
         ValueError: no held-out frame could be refined successfully.
     """
@@ -126,17 +147,17 @@ def estimate(frames: FrameSequence, groups: list[tuple[list[int], object]], conf
 
     from nr_reloc.refine import PoseRefiner
 
-    ids, shifts, rots, rejected = [], [], [], []
-    n_tried = 0
-    jobs = [(p, scene) for positions, scene in groups for p in positions]
+    ids, shifts, rots, dists, rejected = [], [], [], [], []
+    tried: set[str] = set()
+    jobs = [(p, scene, centres) for positions, scene, centres in groups for p in positions]
     refiner, refiner_of = None, None
-    for p, scene in tqdm(jobs, desc="consistency", unit="frame", disable=None if progress else True):
+    for p, scene, centres in tqdm(jobs, desc="consistency", unit="frame", disable=None if progress else True):
         if refiner_of is not scene:
             refiner, refiner_of = PoseRefiner.from_scene(scene, refine_config), scene
         f = frames[p]
         if f.T_world_cam is None or str(f.frame_id) in skip_ids:
             continue
-        n_tried += 1
+        tried.add(str(f.frame_id))
         T0 = np.asarray(f.T_world_cam, np.float64)
         res = refiner.refine(f.depth, f.intrinsics, T0, color=f.color)
         if not res.success:
@@ -147,8 +168,16 @@ def estimate(frames: FrameSequence, groups: list[tuple[list[int], object]], conf
         ids.append(str(f.frame_id))
         shifts.append(dt)
         rots.append(dw)
-    return MapConsistency.from_shifts(ids, np.array(shifts).reshape(-1, 3), np.array(rots).reshape(-1, 3), n_tried, rejected,
-                                      config.warn_distance_m, config.warn_angle_deg)
+        dists.append(nearest_distance(T0[:3, 3], centres))
+    return MapConsistency.from_shifts(ids, np.array(shifts).reshape(-1, 3), np.array(rots).reshape(-1, 3), len(tried),
+                                      sorted(set(rejected) - set(ids)), config.warn_distance_m, config.warn_angle_deg,
+                                      distances_m=np.array(dists), map_camera_centres=map_camera_centres)
+
+
+def nearest_distance(point: np.ndarray, centres: np.ndarray) -> float:
+    """Distance (m) from a (3,) point to the nearest of (K,3) centres (inf when there is none)."""
+    c = np.asarray(centres, np.float64).reshape(-1, 3)
+    return float(np.sqrt(np.min(np.sum((c - np.asarray(point, np.float64)) ** 2, axis=1)))) if len(c) else float("inf")
 
 
 def warn_disagreeing(c: MapConsistency, config: ConsistencyConfig, limit: int = 20) -> None:
@@ -163,51 +192,78 @@ def warn_disagreeing(c: MapConsistency, config: ConsistencyConfig, limit: int = 
 SECTION = "consistency"
 
 
-def path_blocks(frames: FrameSequence, block_path_m: float) -> np.ndarray:
-    """(N,) block index of every frame: the camera path cut every ``block_path_m`` of motion
-    (centre travel in metres plus rotation in radians times 1 m; frames without a pose add none)."""
+def recorded_poses(frames: FrameSequence) -> tuple[np.ndarray, list[str]]:
+    """(N,4,4) recorded camera-to-world poses of a sequence (NaN where a frame has none) and its frame ids."""
+    poses = np.full((len(frames), 4, 4), np.nan)
+    ids = []
+    for i in range(len(frames)):
+        f = frames[i]
+        ids.append(str(f.frame_id))
+        if f.T_world_cam is not None:
+            poses[i] = np.asarray(f.T_world_cam, np.float64)
+    return poses, ids
+
+
+def path_blocks(poses: np.ndarray, block_path_m: float) -> np.ndarray:
+    """(N,) block index of every frame of (N,4,4) poses: the camera path cut every ``block_path_m``
+    of motion (centre travel in metres plus rotation in radians times 1 m; frames without a pose
+    (NaN) add none)."""
     from nr_reloc.geometry import rotation_error_deg
 
-    steps = np.zeros(len(frames))
+    steps = np.zeros(len(poses))
     prev = None
-    for i in range(len(frames)):
-        T = frames[i].T_world_cam
-        if T is None:
+    for i, T in enumerate(poses):
+        if not np.all(np.isfinite(T)):
             continue
         if prev is not None:
             steps[i] = np.linalg.norm(T[:3, 3] - prev[:3, 3]) + np.radians(rotation_error_deg(T, prev))
-        prev = np.asarray(T, np.float64)
+        prev = T
     return np.floor(np.cumsum(steps) / block_path_m).astype(np.int64)
 
 
+def _centres(poses: np.ndarray, positions) -> np.ndarray:
+    c = poses[list(positions), :3, 3].reshape(-1, 3)
+    return c[np.all(np.isfinite(c), axis=1)]
+
+
 def fold_groups(frames: FrameSequence, positions: list[int], scene, scene_config, config: ConsistencyConfig,
-                progress: bool = False) -> list[tuple[list[int], object]]:
-    """(held-out positions of a fold, model fused from the other folds' blocks) for each of
-    ``config.folds`` folds; one fold: the map's own ``scene``. Folds whose complement cannot be
-    fused (no frame with pose and depth) are skipped."""
+                poses: np.ndarray, ids: list[str], progress: bool = False) -> list[tuple[list[int], object, np.ndarray]]:
+    """(held-out positions of a fold, model fused from the other folds' blocks, camera centres of
+    the frames fusion used) for each of ``config.folds`` folds, for the blocks of
+    ``block_path_m`` and, when set, of ``far_block_path_m``; one fold: the map's own ``scene``.
+    Folds whose complement cannot be fused (no frame with pose and depth) are skipped.
+
+    Args:
+        poses, ids: :func:`recorded_poses` of ``frames``.
+    """
     from nr_reloc.datasets.frame import SubSequence
     from nr_reloc.scene import SceneModel, SceneModelError
 
     if config.folds <= 1:
-        return [(list(positions), scene)]
+        fused = set(scene.info.get("frame_ids") or [])
+        return [(list(positions), scene, _centres(poses, [i for i, f in enumerate(ids) if f in fused]))]
     n = len(frames)
     held = set(positions)
-    if config.block_path_m > 0:
-        fold_of = (path_blocks(frames, config.block_path_m) % config.folds).astype(int)
-    else:
-        fold_of = (np.arange(n) // -(-n // config.folds)) % config.folds
+    stride = max(1, int(getattr(scene_config, "frame_stride", 1)))
+    designs = [config.block_path_m] + ([config.far_block_path_m] if config.far_block_path_m > 0 else [])
     groups = []
-    for k in range(config.folds):
-        part = [p for p in positions if fold_of[p] == k]
-        rest = [i for i in range(n) if fold_of[i] != k and i not in held]
-        if not part or not rest:
-            continue
-        try:
-            model = SceneModel.fuse(SubSequence(frames, rest), scene_config, progress=progress)
-        except SceneModelError as e:
-            log.warning("consistency: no model of the frames outside fold %d (%s); its held-out frames are skipped", k, e)
-            continue
-        groups.append((part, model))
+    for block in designs:
+        if block > 0:
+            fold_of = (path_blocks(poses, block) % config.folds).astype(int)
+        else:
+            fold_of = (np.arange(n) // -(-n // config.folds)) % config.folds
+        for k in range(config.folds):
+            part = [p for p in positions if fold_of[p] == k]
+            rest = [i for i in range(n) if fold_of[i] != k and i not in held]
+            if not part or not rest:
+                continue
+            try:
+                model = SceneModel.fuse(SubSequence(frames, rest), scene_config, progress=progress)
+            except SceneModelError as e:
+                log.warning("consistency: no model of the frames outside fold %d (%s); its held-out frames are skipped", k, e)
+                continue
+            # Fusion takes every stride-th frame of what it is given.
+            groups.append((part, model, _centres(poses, rest[::stride])))
     return groups
 
 
@@ -217,11 +273,15 @@ def run(frames: FrameSequence, positions: list[int], scene, map_dir, config: Con
     ``map_dir``'s manifest. Returns None (and stores nothing) when fewer than ``min_frames`` held-out
     frames could be refined."""
     # Checked against the map's own model, a frame it fused would agree trivially.
-    fused = set(scene.info.get("frame_ids") or []) if config.folds <= 1 else set()
+    fused_ids = set(scene.info.get("frame_ids") or [])
+    skip = fused_ids if config.folds <= 1 else set()
     log.info("consistency: refining %d held-out mapping frames from their recorded poses (%d folds)", len(positions), config.folds)
-    groups = fold_groups(frames, positions, scene, scene_config if scene_config is not None else scene.config, config, progress)
+    poses, ids = recorded_poses(frames)
+    map_centres = _centres(poses, [i for i, f in enumerate(ids) if f in fused_ids])
+    groups = fold_groups(frames, positions, scene, scene_config if scene_config is not None else scene.config, config, poses, ids,
+                         progress)
     try:
-        c = estimate(frames, groups, config, progress=progress, skip_ids=fused)
+        c = estimate(frames, groups, config, progress=progress, skip_ids=skip, map_camera_centres=map_centres)
     except ValueError:
         c = None
     if c is None or c.n_frames < config.min_frames:

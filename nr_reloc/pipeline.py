@@ -205,7 +205,6 @@ class Relocalizer:
         """
         self.config = config or RelocalizerConfig()
         self.consistency = consistency or MapConsistency.fixed_floor(self.config.covariance_floor_m, self.config.covariance_floor_deg)
-        self._map_cov = self.consistency.covariance()
         self.scene = scene
         self.router = router
         self.leaves = leaves
@@ -278,7 +277,9 @@ class Relocalizer:
         def accepted(T: np.ndarray, frame_cov: np.ndarray, **kw) -> RelocalizationResult:
             # The frame term (what this view constrains) plus the map term (how far the map may be
             # off its recorded poses): independent, so their covariances add.
-            cov = np.asarray(frame_cov, np.float64) + self._map_cov
+            # The map term is taken where the pose is: farther from the mapping cameras the map
+            # agrees less with poses recorded there (MapConsistency.distance_factors).
+            cov = np.asarray(frame_cov, np.float64) + self.consistency.covariance(np.asarray(T)[:3, 3])
             ps, rs = sigmas(cov)
             why = cfg.confidence.too_uncertain(ps, rs)
             if why is not None and cfg.confidence.on_uncertain == "fail":

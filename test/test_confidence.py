@@ -173,6 +173,11 @@ def test_injected_pose_noise_is_recovered_by_the_consistency_estimate(tmp_path, 
     assert c is not None and c.n_frames >= 12, c
     est = float(np.sqrt(np.mean(np.square(c.position_sigma_m))))
     assert est == pytest.approx(sigma_m, rel=0.3), (est, c.position_sigma_m)
+    # Each shift is stored with its distance from the cameras its model was fused from, and the
+    # map's own cameras are stored for the query's distance.
+    assert c.distance_model is not None and len(c.map_camera_centres_m) >= 16
+    assert all(np.isfinite(r["nearest_map_camera_m"]) for r in c.shifts)
+    assert len(c.shifts) > c.n_frames if folds > 1 else len(c.shifts) == c.n_frames  # two designs with folds
     assert MapConsistency.from_dict(MapDirectory(tmp_path / "m").section("consistency")) == c
 
 
@@ -192,7 +197,7 @@ def test_a_map_without_consistency_loads_with_the_floor_and_a_warning(tmp_path, 
     np.testing.assert_allclose(np.sqrt(np.diag(reloc.consistency.covariance()))[:3], 0.01)
     # With the section present it is used instead, and no warning is given.
     MapDirectory(tmp_path / "m").set_section("consistency", MapConsistency.from_shifts(
-        ["x"] * 5, np.full((5, 3), 0.004), np.zeros((5, 3)), 5, [], 0.05, 5.0).to_dict())
+        [f"x{i}" for i in range(5)], np.full((5, 3), 0.004), np.zeros((5, 3)), 5, [], 0.05, 5.0).to_dict())
     caplog.clear()
     with caplog.at_level(logging.WARNING, logger="nr_reloc.pipeline"):
         reloc = Relocalizer.from_map_dir(tmp_path / "m")
@@ -214,3 +219,53 @@ def test_the_map_term_is_the_upper_confidence_bound_of_the_measured_spread():
         np.testing.assert_allclose(np.diag(c.covariance())[3:], k * np.radians([0.5, 0.4, 0.3]) ** 2)
     assert MapConsistency(60, 60, tuple(rms), (0.5,) * 3).variance_factor() < MapConsistency(8, 8, tuple(rms), (0.5,) * 3).variance_factor()
     np.testing.assert_allclose(np.diag(MapConsistency.fixed_floor(0.01, 0.5).covariance())[:3], 1e-4)
+
+
+def test_the_map_term_grows_with_the_distance_from_the_mapping_cameras(tmp_path):
+    """Shifts whose spread grows with the distance from the nearest fused camera (variance
+    a + b d^2, known) give back that law; the map term at a pose is taken at its distance from
+    the map's cameras: the measured mean square at the held-out frames' mean distance, more
+    farther out, less (down to the intercept) right at a camera."""
+    from nr_reloc.confidence import fit_distance_model
+
+    rng = np.random.default_rng(3)
+    n = 400
+    d = rng.uniform(0.0, 0.6, n)
+    a, b = 0.01**2, 0.04**2  # per-axis variance (m^2) at d = 0, growth per m^2
+    t = rng.normal(0.0, 1.0, (n, 3)) * np.sqrt(a + b * d**2)[:, None]
+    w = np.radians(rng.normal(0.0, 1.0, (n, 3)) * np.sqrt(0.2**2 + 1.0 * d**2)[:, None])
+    model = fit_distance_model(d, np.linalg.norm(t, axis=1), np.degrees(np.linalg.norm(w, axis=1)))
+    assert model["position"][0] == pytest.approx(3 * a, rel=0.3) and model["position"][1] == pytest.approx(3 * b, rel=0.3)
+    assert model["rotation"][1] == pytest.approx(3.0, rel=0.3)
+
+    centres = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 1.0]])
+    c = MapConsistency.from_shifts([f"f{i}" for i in range(n)], t, w, n, [], 0.5, 20.0, distances_m=d, map_camera_centres=centres)
+    assert c.nearest_map_camera_m([0.5, 0.3, 1.0]) == pytest.approx(np.hypot(0.5, 0.3))
+    mean_d = np.sqrt(np.mean(d**2))
+    at_mean = c.covariance(np.array([0.0, mean_d, 1.0]))
+    np.testing.assert_allclose(np.diag(at_mean), np.diag(c.covariance()), rtol=1e-9)
+    near, far = c.covariance(np.array([0.0, 0.0, 1.0])), c.covariance(np.array([0.0, 0.6, 1.0]))
+    expected_far = (a + b * 0.36) / (a + b * mean_d**2)
+    assert np.diag(far)[0] / np.diag(at_mean)[0] == pytest.approx(expected_far, rel=0.25)
+    assert np.diag(near)[0] < np.diag(at_mean)[0] < np.diag(far)[0]
+    assert np.diag(near)[3] < np.diag(at_mean)[3] < np.diag(far)[3]
+    assert all(r["nearest_map_camera_m"] == pytest.approx(x, abs=1e-4) for r, x in zip(c.shifts, d))
+    # Round trip, and a section without distances (maps built before) keeps a constant map term.
+    md = MapDirectory(tmp_path / "m", create=True)
+    md.set_section("consistency", c.to_dict())
+    back = MapConsistency.from_dict(MapDirectory(tmp_path / "m").section("consistency"))
+    assert back == c
+    np.testing.assert_allclose(back.covariance(np.array([0.0, 0.6, 1.0])), far)
+    old = {k: v for k, v in c.to_dict().items() if k not in ("distance_model", "map_camera_centres_m")}
+    np.testing.assert_allclose(MapConsistency.from_dict(old).covariance(np.array([0.0, 0.6, 1.0])), c.covariance())
+
+
+def test_a_map_term_close_to_a_mapping_camera_keeps_a_tenth_of_the_mean_square():
+    from nr_reloc.confidence import fit_distance_model
+
+    d = np.linspace(0.0, 0.5, 50)
+    shift = 0.1 * d  # no error at all at a camera, by construction
+    m = fit_distance_model(d, shift, np.zeros_like(d) + 0.3)
+    assert m["position"][0] == pytest.approx(0.1 * np.mean(shift**2))
+    assert m["rotation"][1] == pytest.approx(0.0, abs=1e-12)
+    assert fit_distance_model(d[:4], shift[:4], shift[:4]) is None
