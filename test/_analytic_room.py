@@ -9,6 +9,7 @@ exact depth rendering from any pose. Shapes follow nr_reloc.scene.SceneModel (``
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from nr_reloc.camera import Intrinsics
 from nr_reloc.datasets.frame import Frame
@@ -118,3 +119,16 @@ def small_intrinsics() -> Intrinsics:
 
 
 from nr_reloc.geometry import perturb_pose as perturb  # noqa: E402,F401
+
+
+@pytest.fixture(scope="module")
+def room() -> AnalyticRoom:
+    """The analytic room (import this fixture into a test module to use it)."""
+    return AnalyticRoom()
+
+
+@pytest.fixture(scope="module")
+def view(room: AnalyticRoom) -> tuple[np.ndarray, Frame]:
+    """(T_world_cam, frame) of one view across the room, 2 mm depth noise."""
+    T = look_at([3.0, 2.8, 1.5], [1.2, 0.8, 0.6])
+    return T, room.frame(T, small_intrinsics(), noise_std=0.002)

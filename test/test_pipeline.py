@@ -12,7 +12,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from _analytic_room import AnalyticRoom, look_at, small_intrinsics
+from _analytic_room import look_at, room, small_intrinsics  # noqa: F401 (fixtures)
 from nr_reloc.camera import backproject_pixels
 from nr_reloc.configtools import ConfigError
 from nr_reloc.datasets.frame import Frame
@@ -62,11 +62,6 @@ class NothingRouter:
         return SimpleNamespace(pixels=np.zeros((5, 2), int), points_cam=z, colors=z.astype(np.uint8),
                                leaf_ids=np.full((5, top_k), -1), leaf_probs=np.zeros((5, top_k), np.float32),
                                inlier_mask=np.zeros(5, bool), timings_ms={})
-
-
-@pytest.fixture(scope="module")
-def room():
-    return AnalyticRoom()
 
 
 @pytest.fixture(scope="module")

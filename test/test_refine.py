@@ -3,21 +3,10 @@
 import numpy as np
 import pytest
 
-from _analytic_room import AnalyticRoom, look_at, perturb, small_intrinsics
+from _analytic_room import look_at, perturb, room, small_intrinsics, view  # noqa: F401 (fixtures)
 from nr_reloc.configtools import ConfigError
 from nr_reloc.geometry import rotation_error_deg, translation_error_m
 from nr_reloc.refine import PoseRefiner, PoseRefinerConfig
-
-
-@pytest.fixture(scope="module")
-def room():
-    return AnalyticRoom()
-
-
-@pytest.fixture(scope="module")
-def view(room):
-    T = look_at([3.0, 2.8, 1.5], [1.2, 0.8, 0.6])
-    return T, room.frame(T, small_intrinsics(), noise_std=0.002)
 
 
 @pytest.mark.parametrize("backend", ["open3d", "kiss"])

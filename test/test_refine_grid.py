@@ -10,24 +10,13 @@ import open3d as o3d
 import pytest
 from scipy.spatial import cKDTree
 
-from _analytic_room import AnalyticRoom, look_at, perturb, small_intrinsics
+from _analytic_room import look_at, perturb, room, small_intrinsics, view  # noqa: F401 (fixtures)
 from nr_reloc.camera import project
 from nr_reloc.geometry import transform_points
 from nr_reloc.refine import PoseRefiner, PoseRefinerConfig, acceptance, frame_points
 from nr_reloc.refine.grid import PointGrid
 from nr_reloc.refine.icp import voxel_downsample
 from nr_reloc.scene import SceneModel
-
-
-@pytest.fixture(scope="module")
-def room():
-    return AnalyticRoom()
-
-
-@pytest.fixture(scope="module")
-def view(room):
-    T = look_at([3.0, 2.8, 1.5], [1.2, 0.8, 0.6])
-    return T, room.frame(T, small_intrinsics(), noise_std=0.002)
 
 
 def test_nearest_within_radius_matches_a_kd_tree():
