@@ -281,6 +281,38 @@ def test_colour_breaks_depth_ties(room, view, script, tolerance, winner):
     assert res.success and res.candidate_index == winner, res.reason
 
 
+class _ScriptedConflict(_ScriptedAgreement):
+    """Scripted verdicts, candidates kept where they start and every one fitting the geometry."""
+
+    def align(self, pts_cam, T0, backend=None, intr=None, fine_only=False):
+        return np.asarray(T0, np.float64)
+
+    def fitness(self, pts_cam, T_world_cam):
+        return 0.9
+
+
+@pytest.mark.parametrize("far_depth_error, conflicts, far_counts", [
+    (0.050, True, True),    # the geometry clearly prefers the far pose; only colour rejected it
+    (0.115, True, False),   # within the 1 cm tie band: geometry cannot tell, colour decides
+    (0.050, False, False),  # switched off
+])
+def test_a_pose_won_on_colour_against_the_geometry_reports_the_other_place(room, view, far_depth_error, conflicts, far_counts):
+    T, frame = view
+    far = T.copy()
+    far[:3, 3] += [1.0, 0.0, 0.0]
+    # Candidate 0 (1 m away): better depth agreement, colours do not match; candidate 1 (the
+    # true pose): passes everything and is chosen.
+    refiner = _ScriptedConflict(room, [(far_depth_error, 0.1), (0.120, 0.9)], n_candidates=2,
+                                covariance_geometry_conflicts=conflicts)
+    res = refiner.refine(frame.depth, frame.intrinsics, np.stack([far, T]), color=frame.color)
+    assert res.success and res.candidate_index == 1, res.reason
+    sigma = np.sqrt(np.linalg.eigvalsh(res.covariance[:3, :3]).max())
+    if far_counts:
+        assert 0.9 <= sigma <= 1.1  # the spread about the chosen pose is the 1 m to the other one
+    else:
+        assert sigma < 0.05
+
+
 @pytest.fixture(scope="module")
 def changed_room_scene(tmp_path_factory):
     """Scene model of the synthetic room (the demo's, smaller) and query frames of its changed state."""

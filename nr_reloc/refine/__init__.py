@@ -48,7 +48,8 @@ class RefineResult:
         covariance: (6,6) ROS order (x y z roll pitch yaw), the frame term of the pose covariance
             (point-to-plane Hessian scaled by the inliers' residual variance,
             :func:`nr_reloc.confidence.point_to_plane_covariance`, plus the spread of the other
-            refined poses that pass the acceptance test, :func:`nr_reloc.confidence.alternatives_covariance`);
+            refined poses that pass the acceptance test nearby and of those the geometry prefers
+            but the colour check rejected, :func:`nr_reloc.confidence.alternatives_covariance`);
             set on success only.
         residual_sigma: standard deviation of the inliers' point-to-plane residuals, metres.
         colour_agreement: grey-level correlation of frame and model at that pose (nan if not checked).
@@ -299,8 +300,14 @@ class PoseRefiner:
             timings["total"] = (time.perf_counter() - t0) * 1e3
             return RefineResult(False, why, timings_ms=timings, **common)
         cov, residual_sigma = self.covariance(pts, T)
+        alts = np.zeros(n_done, bool)
         if cfg.covariance_alternatives_within > 0:
-            near = np.linalg.norm(refined[:, :3, 3] - T[:3, 3], axis=1) <= cfg.covariance_alternatives_within
-            cov = cov + alternatives_covariance(refined[passes & near & (np.arange(n_done) != best)], T)
+            alts |= passes & (np.linalg.norm(refined[:, :3, 3] - T[:3, 3], axis=1) <= cfg.covariance_alternatives_within)
+        if cfg.covariance_geometry_conflicts and np.isfinite(derr[best]):
+            geometric = (fit >= cfg.min_fitness) & (see <= cfg.max_see_through) & np.isfinite(derr)
+            alts |= geometric & ~passes & (derr < derr[best] - cfg.colour_tie_depth_tolerance)
+        alts[best] = False
+        if alts.any():
+            cov = cov + alternatives_covariance(refined[alts], T)
         timings["total"] = (time.perf_counter() - t0) * 1e3
         return RefineResult(True, "ok", covariance=cov, residual_sigma=residual_sigma, timings_ms=timings, **common)

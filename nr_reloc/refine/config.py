@@ -96,6 +96,15 @@ class PoseRefinerConfig:
             poses within 2 cm under 1 cm). 0.15 m, the reach of the coarsest ICP stage: an
             acceptable pose farther off is another solution, which the candidate choice settles,
             not spread about this one (counting one 1.4 m away rejected a pose 1.7 cm off).
+        covariance_geometry_conflicts: also add, at any distance, the refined poses that pass
+            every geometric check (fitness, see-through, overlap) with a mean depth error lower
+            than the chosen pose's by more than ``colour_tie_depth_tolerance`` but fail the
+            colour check: the chosen pose won on colour against geometry that clearly prefers
+            another place, and the covariance says so (such a pose gets a sigma of the order of
+            that distance and is flagged or failed by ``confidence.max_position_sigma_m``). On
+            80 queries of the demo's changed room it covers 2 of the 3 accepted poses more than
+            5 cm off (6 cm and 1.86 m, claiming 0.7 and 0.3 cm) and one pose 1 mm off; on the
+            7-Scenes queries, clean and with occluders, no frame has such a pose.
     """
 
     backend: str = "open3d"
@@ -134,6 +143,7 @@ class PoseRefinerConfig:
     n_threads: int = 2
     covariance_cell: float = 0.2
     covariance_alternatives_within: float = 0.15
+    covariance_geometry_conflicts: bool = True
 
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS:
