@@ -274,4 +274,9 @@ class GlobalRegistrationBaseline:
         result.n_inliers, result.n_outliers = int(inl.sum()), int((~inl).sum())
         result.inlier_ratio = result.n_inliers / max(1, len(pts_cam))
         if covariance is not None:
+            from nr_reloc.confidence import sigmas
+
             result.covariance = np.asarray(covariance, dtype=np.float64)
+            # Its 1-sigma summaries, as the relocalizer reports them (frame term only: the
+            # baseline has no map term).
+            result.position_sigma_m, result.rotation_sigma_deg = sigmas(result.covariance)

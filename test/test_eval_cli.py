@@ -79,6 +79,7 @@ def test_relocalize_cli_json(seq_and_map, capsys):
     from nr_reloc.geometry import pose_from_quat_trans, rotation_error_deg, translation_error_m
 
     assert len(d["q_wxyz"]) == 4 and len(d["t"]) == 3 and len(d["position_std_m"]) == 3
+    assert d["position_sigma_m"] >= max(d["position_std_m"]) - 1e-9 and d["rotation_sigma_deg"] > 0 and d["uncertain"] in (True, False)
     assert abs(np.linalg.norm(d["q_wxyz"]) - 1.0) < 1e-6
     T = pose_from_quat_trans(np.array(d["q_wxyz"]), np.array(d["t"]))
     gt = read_pose_matrix(seq / "frame-000009.pose.txt")

@@ -47,6 +47,10 @@ def result_dict(frame, result) -> dict:
         d["q_wxyz"] = [float(x) for x in matrix_to_quat_wxyz(T[:3, :3])]
         d["t"] = [float(x) for x in T[:3, 3]]
         d["position_std_m"] = [float(x) for x in np.sqrt(np.clip(np.diag(result.covariance)[:3], 0, None))]
+        # 1-sigma along the worst direction, as in the ~/relocalize response and ~/status
+        d["position_sigma_m"] = float(result.position_sigma_m)
+        d["rotation_sigma_deg"] = float(result.rotation_sigma_deg)
+        d["uncertain"] = bool(result.uncertain)
         if frame.T_world_cam is not None:
             d["translation_error_m"] = translation_error_m(T, frame.T_world_cam)
             d["rotation_error_deg"] = rotation_error_deg(T, frame.T_world_cam)
