@@ -23,6 +23,7 @@ RESULTS = ROOT / "bench" / "results"
 WORK = ROOT / "bench" / "work"
 
 from bench.common import BenchRun  # noqa: E402
+from nr_reloc.metrics import pose_correct  # noqa: E402
 
 
 def load_or_fuse_scene(map_dir: Path, data: Path, n_map: int):
@@ -132,7 +133,7 @@ def main() -> int:
             {"frame_id": r.frame_id, "translation_m": round(r.errors.translation_m, 4), "rotation_deg": round(r.errors.rotation_deg, 3),
              "dcre": round(r.errors.dcre, 4), "fitness": round(r.fitness, 3)}
             for r in report.records
-            if r.success and r.errors is not None and not (r.errors.translation_m < 0.05 and r.errors.rotation_deg < 5)
+            if r.success and r.errors is not None and not pose_correct(r.errors.translation_m, r.errors.rotation_deg)
         ],
         "versions": {"open3d": o3d.__version__, "numpy": np.__version__},
     }

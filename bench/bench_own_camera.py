@@ -30,6 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.common import BenchRun  # noqa: E402
+from nr_reloc.metrics import pose_correct  # noqa: E402
 
 #: map settings: the size of the node tests' tiny map (a 3-level 8-way tree, a small network)
 TINY = {
@@ -90,7 +91,7 @@ def main() -> int:
             rows.append(row)
 
     def within(r, key):
-        return r["success"] and r.get(f"t_err_{key}_m", 1e9) < 0.05 and r.get(f"r_err_{key}_deg", 1e9) < 5.0
+        return r["success"] and pose_correct(r.get(f"t_err_{key}_m", 1e9), r.get(f"r_err_{key}_deg", 1e9))
 
     ok_bag = [r for r in rows if within(r, "bag")]
     result = {

@@ -31,6 +31,7 @@ DEFAULT_DATA = ROOT.parent / "shared" / "data" / "7scenes_redkitchen_seq01"
 WORK = ROOT / "bench" / "work"
 
 from bench.common import BenchRun  # noqa: E402
+from nr_reloc.metrics import pose_correct  # noqa: E402
 
 
 class GroundTruthOracleRouter:
@@ -78,7 +79,7 @@ def evaluate(reloc, frames) -> dict:
         if r.T_world_cam is None or not r.success:
             continue
         t_err, r_err = translation_error_m(r.T_world_cam, f.T_world_cam), rotation_error_deg(r.T_world_cam, f.T_world_cam)
-        if t_err < 0.05 and r_err < 5.0:
+        if pose_correct(t_err, r_err):
             ok += 1
         else:
             wrong.append({"frame": f.frame_id, "trans_cm": round(100 * t_err, 2), "rot_deg": round(r_err, 2)})

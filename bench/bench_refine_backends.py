@@ -38,6 +38,7 @@ VARIANTS = {
 
 
 from bench.common import BenchRun  # noqa: E402
+from nr_reloc.metrics import pose_correct  # noqa: E402
 from nr_reloc.geometry import perturb_pose as perturb  # noqa: E402,F401
 
 
@@ -84,7 +85,7 @@ def main() -> int:
                     T = refiner.align(pts, cands[fi, c])
                     ms.append((time.perf_counter() - a) * 1e3)
                     t_err, r_err = translation_error_m(T, f.T_world_cam), rotation_error_deg(T, f.T_world_cam)
-                    ok.append(t_err < 0.05 and r_err < 5.0)
+                    ok.append(pose_correct(t_err, r_err))
                     te.append(t_err)
                     re.append(r_err)
             ok = np.array(ok)
@@ -100,7 +101,7 @@ def main() -> int:
             a = time.perf_counter()
             res = refiner.refine(f.depth, f.intrinsics, cands[fi], n_candidates=cands.shape[1])
             fms.append((time.perf_counter() - a) * 1e3)
-            correct = translation_error_m(res.T_world_cam, f.T_world_cam) < 0.05 and rotation_error_deg(res.T_world_cam, f.T_world_cam) < 5.0
+            correct = pose_correct(translation_error_m(res.T_world_cam, f.T_world_cam), rotation_error_deg(res.T_world_cam, f.T_world_cam))
             good += int(res.success and correct)
             wrong += int(res.success and not correct)
             if res.success and not correct:

@@ -78,7 +78,9 @@ def before_tree(work: Path) -> Path:
 def pose_ok(T, gt) -> bool:
     from nr_reloc.geometry import rotation_error_deg, translation_error_m
 
-    return T is not None and translation_error_m(np.asarray(T), gt) <= 0.05 and rotation_error_deg(np.asarray(T), gt) <= 5.0
+    from nr_reloc.metrics import pose_correct
+
+    return T is not None and pose_correct(translation_error_m(np.asarray(T), gt), rotation_error_deg(np.asarray(T), gt))
 
 
 def summarize(rows: list[dict], gts: dict[int, np.ndarray]) -> dict:

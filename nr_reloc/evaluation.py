@@ -39,7 +39,7 @@ import numpy as np
 from nr_reloc.datasets.frame import Frame, FrameSequence
 from nr_reloc.geometry import matrix_to_quat_wxyz, rigidity_error, rotation_error_deg, translation_error_m
 from nr_reloc.metrics import (
-    DCRE_THRESHOLDS, GROSS_THRESHOLD_DEG, GROSS_THRESHOLD_M, OUTLIER_THRESHOLD, POSE_THRESHOLD_DEG, POSE_THRESHOLD_M, FrameErrors, MetricsSummary,
+    DCRE_THRESHOLDS, GROSS_THRESHOLD_DEG, GROSS_THRESHOLD_M, OUTLIER_THRESHOLD, POSE_THRESHOLD_DEG, POSE_THRESHOLD_M, FrameErrors, MetricsSummary, pose_correct,
     RenderDepth, frame_errors, summarize_errors,
 )
 from nr_reloc.result import RelocalizationResult
@@ -385,7 +385,7 @@ def plot_trajectory(report: EvaluationReport, path: str | os.PathLike) -> Path:
         good_label = bad_label = nogt_label = True
         for r in pred:
             p = r.T_world_cam[:3, 3] @ P.T
-            ok = r.errors is not None and r.errors.translation_m < POSE_THRESHOLD_M and r.errors.rotation_deg < POSE_THRESHOLD_DEG
+            ok = r.errors is not None and pose_correct(r.errors.translation_m, r.errors.rotation_deg)
             if r.T_gt is not None:
                 g = r.T_gt[:3, 3] @ P.T
                 ax.plot([g[0], p[0]], [g[1], p[1]], "-", color="tab:green" if ok else "tab:red", lw=0.6, alpha=0.7)

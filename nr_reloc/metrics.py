@@ -57,6 +57,12 @@ GROSS_THRESHOLD_DEG = 10.0
 RenderDepth = Callable[[np.ndarray, Intrinsics], np.ndarray]
 
 
+def pose_correct(translation_m: float, rotation_deg: float) -> bool:
+    """Whether a pose error counts for Pose(5cm,5deg): both strictly under the thresholds, as
+    :func:`summarize` counts them (metres, degrees; nan counts as wrong)."""
+    return bool(translation_m < POSE_THRESHOLD_M and rotation_deg < POSE_THRESHOLD_DEG)
+
+
 def _check_pose(T: np.ndarray, name: str) -> np.ndarray:
     T = np.asarray(T, dtype=np.float64)
     if T.shape != (4, 4):

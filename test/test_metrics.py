@@ -130,3 +130,10 @@ def test_summary_counts_correct_wrong_gross_and_failures():
     assert s.median_translation_m_all == pytest.approx(0.20)  # failures count as infinitely wrong
     s2 = summarize([True, False, False], [0.01, np.nan, np.nan], [1.0, np.nan, np.nan], [0.0, np.nan, np.nan])
     assert s2.median_translation_m_all == float("inf") and s2.median_translation_m == pytest.approx(0.01)
+
+
+def test_pose_correct_is_the_summary_threshold():
+    from nr_reloc.metrics import POSE_THRESHOLD_DEG, POSE_THRESHOLD_M, pose_correct
+
+    assert pose_correct(0.049, 4.9) and not pose_correct(POSE_THRESHOLD_M, 1.0) and not pose_correct(0.01, POSE_THRESHOLD_DEG)
+    assert not pose_correct(float("nan"), 1.0)
