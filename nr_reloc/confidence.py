@@ -243,11 +243,17 @@ class MapConsistency:
         mean (1 at that mean, more farther out, down to the model's intercept close to a mapping
         camera); (1, 1) without a distance model or position."""
         d = self.nearest_map_camera_m(position)
+        g = None if d is None else self.sigma_growth(d)
+        return (1.0, 1.0) if g is None else (g[0] ** 2, g[1] ** 2)
+
+    def sigma_growth(self, distance_m: float) -> tuple[float, float] | None:
+        """(position, rotation) factor of the map term's sigma at ``distance_m`` from the nearest
+        mapping camera over the one at the held-out frames' mean distance; None without a model."""
         m = self.distance_model
-        if d is None or not m:
-            return 1.0, 1.0
+        if not m:
+            return None
         m2 = float(m["mean_d2"])
-        return tuple(float((a + b * d * d) / (a + b * m2)) for a, b in (m["position"], m["rotation"]))  # type: ignore[return-value]
+        return tuple(float(np.sqrt((a + b * distance_m**2) / (a + b * m2))) for a, b in (m["position"], m["rotation"]))  # type: ignore[return-value]
 
     def covariance(self, position: np.ndarray | None = None) -> np.ndarray:
         """(6,6) diagonal ROS-order covariance of the map term, metres and radians: the measured
@@ -273,12 +279,10 @@ class MapConsistency:
         p = " / ".join(f"{100 * s:.1f}" for s in self.position_sigma_m)
         r = " / ".join(f"{s:.2f}" for s in self.rotation_sigma_deg)
         line = f"map consistency over {self.n_frames} held-out frames: position {p} cm, rotation {r} deg (x / y / z)"
-        m = self.distance_model
-        if m and len(self._centres):
-            (ap, bp), (ar, br), m2 = m["position"], m["rotation"], float(m["mean_d2"])
-            g = [np.sqrt((a + b * 0.25) / (a + b * m2)) for a, b in ((ap, bp), (ar, br))]
+        g = self.sigma_growth(0.5)
+        if g is not None:
             line += (f"; at 0.5 m from the nearest mapping camera x{g[0]:.2f} / x{g[1]:.2f} (held-out frames up to "
-                     f"{float(m['max_distance_m']):.2f} m)")
+                     f"{float(self.distance_model['max_distance_m']):.2f} m)")
         return line
 
 

@@ -106,7 +106,11 @@ def format_map_info(info: dict[str, Any]) -> str:
         pos = " / ".join(f"{100 * float(v):.1f}" for v in c.get("position_sigma_m") or [])
         rot = " / ".join(f"{float(v):.2f}" for v in c.get("rotation_sigma_deg") or [])
         bad = c.get("disagreeing") or []
+        from nr_reloc.confidence import MapConsistency
+
+        g = MapConsistency.from_dict(c).sigma_growth(0.5) if c.get("distance_model") else None
         lines.append(f"  consistency   {c.get('n_frames')} held-out frames: {pos} cm, {rot} deg RMS per axis"
+                     + (f"; x{g[0]:.2f} / x{g[1]:.2f} at 0.5 m from the mapping cameras" if g else "")
                      + (f"; {len(bad)} disagree" if bad else ""))
     else:
         lines.append("  consistency   not recorded")
