@@ -215,21 +215,6 @@ class MapConsistency:
         return cls(len(set(frame_ids)), int(n_tried), pos, rot, rows, off, list(rejected), distance_model=model,
                    map_camera_centres_m=centres)
 
-    def variance_factor(self) -> float:
-        """The factor from the measured mean square shift to the map term's variance.
-
-        ``n_frames`` held-out frames give the mean square shift only up to its sampling error;
-        the map term uses the one-sided 95 % upper confidence bound of the variance,
-        ``n / chi2_{0.05}(n)`` times the measured one (1.39 for 60 frames, 2.9 for 8), so that a
-        map checked on few frames does not claim the precision of one checked on many. A fixed
-        floor (no frames) is used as given.
-        """
-        if self.source != "held_out_frames" or self.n_frames < 1:
-            return 1.0
-        from scipy.stats import chi2
-
-        return float(self.n_frames / chi2.ppf(0.05, self.n_frames))
-
     def nearest_map_camera_m(self, position: np.ndarray | None) -> float | None:
         """Distance (m) of a (3,) world camera centre from the nearest camera the map was fused
         from, or None when the map does not record them."""
@@ -257,11 +242,16 @@ class MapConsistency:
 
     def covariance(self, position: np.ndarray | None = None) -> np.ndarray:
         """(6,6) diagonal ROS-order covariance of the map term, metres and radians: the measured
-        mean square shifts times :meth:`variance_factor`, at ``position`` ((3,) world camera
-        centre of the pose) also times :meth:`distance_factors`."""
-        k = self.variance_factor()
+        mean square shifts, at ``position`` ((3,) world camera centre of the pose) times
+        :meth:`distance_factors`.
+
+        The estimate itself, not an upper bound of it: a ROS covariance is the expected second
+        moment of the error. (Taking the 95 % upper bound for the number of frames made up for
+        the growth with distance before it was modelled; with it, every 7-Scenes set but one
+        was covered at 0.98-1.00 and NEES fell to 1.1-2.8.)
+        """
         fp, fr = self.distance_factors(position)
-        return k * np.diag([fp * s**2 for s in self.position_sigma_m] + [fr * np.radians(s) ** 2 for s in self.rotation_sigma_deg])
+        return np.diag([fp * s**2 for s in self.position_sigma_m] + [fr * np.radians(s) ** 2 for s in self.rotation_sigma_deg])
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

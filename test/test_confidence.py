@@ -83,7 +83,7 @@ def test_consistency_round_trips_through_the_manifest(tmp_path):
     md.set_section("consistency", c.to_dict())
     back = MapConsistency.from_dict(MapDirectory(tmp_path / "m").section("consistency"))
     assert back == c
-    np.testing.assert_allclose(np.diag(back.covariance())[:3], c.variance_factor() * np.square(c.position_sigma_m))
+    np.testing.assert_allclose(np.diag(back.covariance())[:3], np.square(c.position_sigma_m))
 
 
 def test_disagreeing_frames_are_named_in_a_warning(caplog):
@@ -205,19 +205,15 @@ def test_a_map_without_consistency_loads_with_the_floor_and_a_warning(tmp_path, 
     np.testing.assert_allclose(reloc.consistency.position_sigma_m, 0.004)
 
 
-def test_the_map_term_is_the_upper_confidence_bound_of_the_measured_spread():
-    """Few held-out frames measure the spread loosely: the map term takes the one-sided 95 % upper
-    bound of the variance (n / chi2_0.05(n) times the measured mean square), more for fewer frames;
-    a fixed floor is used as given."""
-    from scipy.stats import chi2
-
+def test_the_map_term_is_the_measured_spread():
+    """Without a position (or a distance model) the map term is the measured mean square shift per
+    axis, whatever the number of frames; a fixed floor is used as given."""
     rms = np.array([0.01, 0.02, 0.005])
     for n in (8, 60):
         c = MapConsistency(n, n, tuple(rms), (0.5, 0.4, 0.3))
-        k = n / chi2.ppf(0.05, n)
-        np.testing.assert_allclose(np.diag(c.covariance())[:3], k * rms**2)
-        np.testing.assert_allclose(np.diag(c.covariance())[3:], k * np.radians([0.5, 0.4, 0.3]) ** 2)
-    assert MapConsistency(60, 60, tuple(rms), (0.5,) * 3).variance_factor() < MapConsistency(8, 8, tuple(rms), (0.5,) * 3).variance_factor()
+        np.testing.assert_allclose(np.diag(c.covariance())[:3], rms**2)
+        np.testing.assert_allclose(np.diag(c.covariance())[3:], np.radians([0.5, 0.4, 0.3]) ** 2)
+        np.testing.assert_allclose(c.covariance(np.array([1.0, 2.0, 3.0])), c.covariance())  # no cameras recorded
     np.testing.assert_allclose(np.diag(MapConsistency.fixed_floor(0.01, 0.5).covariance())[:3], 1e-4)
 
 
