@@ -9,8 +9,13 @@ Parts (run all by default; each merges its keys into bench/results/neural_tree.j
 - ``outliers``: the demo room (``config/map_demo.yaml``) mapped static and queried changed
   (moved/removed/added objects and a person): fraction of changed pixels rejected and of static pixels
   wrongly rejected, and Pose(5cm,5deg) of the relocalizer with and without refinement, for trees trained
-  without outlier labels, with them, and with occluder-augmented outlier training
-  (``TrainingConfig.occluder_copies``).
+  without outlier labels, with them, with occluder-augmented outlier training
+  (``TrainingConfig.occluder_copies``), with moved-structure training (``TrainingConfig.moved_copies``)
+  and with both; for each, the rejection over a grid of outlier-probability thresholds
+  (``NeuralRouter.outlier_threshold``), and the threshold calibrated on held-out frames of the changed
+  room (the odd frames of the query loop at twice the density; the evaluated frames are the even ones)
+  as the lowest of the grid rejecting at most 10 % of their static pixels, with the evaluation frames'
+  figures and poses at it.
 - ``seven_occluders``: 7-Scenes with the occluded queries of ``bench_relocalization.py``: occluder pixels
   rejected and Pose(5cm,5deg) clean / occluded with and without refinement, with vs without
   occluder-augmented training.
@@ -206,7 +211,39 @@ def outlier_variants(args) -> list[tuple[str, dict]]:
     for frac in args.occluder_fractions:
         name = "with_occluder_training" + ("" if len(args.occluder_fractions) == 1 else f"_{frac:g}")
         out.append((name, {"occluder_copies": args.occluder_copies, "occluder_sample_fraction": frac}))
+    if args.moved_copies:
+        out.append(("with_moved_structure_training", {"moved_copies": args.moved_copies,
+                                                      "occluder_sample_fraction": args.moved_fraction}))
+        out.append(("with_occluder_and_moved_structure_training",
+                    {"occluder_copies": args.occluder_copies, "moved_copies": args.moved_copies,
+                     "occluder_sample_fraction": args.moved_fraction}))
+    if args.variants:
+        unknown = sorted(set(args.variants) - {k for k, _ in out})
+        if unknown:
+            raise SystemExit(f"unknown variant(s) {unknown}; known: {[k for k, _ in out]}")
+        out = [(k, v) for k, v in out if k in args.variants]
     return out
+
+
+def threshold_operating_point(router, calib_frames, eval_frames, thresholds, static_max: float = 0.10) -> dict:
+    """Rejection on ``eval_frames`` at each outlier threshold of ``thresholds`` (and the argmax rule), and the
+    lowest threshold whose static rejection on ``calib_frames`` (frames apart from the evaluated ones) is at
+    most ``static_max`` (None when none of the grid is)."""
+    saved = router.outlier_threshold
+    sweep, chosen = [], None
+    try:
+        for t in sorted(thresholds):
+            router.outlier_threshold = t
+            ev = rejection_fractions(router, eval_frames)
+            cal = rejection_fractions(router, calib_frames)
+            sweep.append({"threshold": t, "changed_rejected": ev["changed_rejected"], "static_rejected": ev["static_rejected"],
+                          "calibration_static_rejected": cal["static_rejected"],
+                          "calibration_changed_rejected": cal["changed_rejected"]})
+            if chosen is None and cal["static_rejected"] <= static_max:
+                chosen = sweep[-1]
+    finally:
+        router.outlier_threshold = saved
+    return {"sweep": sweep, "calibrated": chosen, "static_max": static_max}
 
 
 def rejection_fractions(router, frames, n_queries: int = 1024, top_k: int = 4) -> dict:
@@ -290,7 +327,7 @@ def part_seven_occluders(args) -> dict:
                      "query_occluders": "paste_occluders seed = frame index, coverage 20-40 % (bench_relocalization.py)",
                      "training_occluders": "default_rng(10,000,000 + k) for the k-th occluded copy",
                      "training_overrides": dict(cfg.training), "scene_tree_leaves_seconds": round(base_seconds, 1)}}
-    for key, overrides in outlier_variants(args)[1:]:
+    for key, overrides in [(k, o) for k, o in outlier_variants(args) if k != "without_outlier_labels"]:
         md_path = WORK / f"neural_tree_7scenes_occ_{key}"
         if md_path.exists():
             shutil.rmtree(md_path)
@@ -363,8 +400,14 @@ def part_outliers(args) -> dict:
     and leaf modes are built once; only the routing networks differ between variants."""
     from nr_reloc.mapping import build_map
 
+    from nr_reloc.datasets import open_sequence
+    from nr_reloc.leaves import LeafModes
+
     cfg, map_spec, query_spec, mapping, query_frames = demo_room(args)
     map_frames = list(mapping)
+    calib_spec = query_spec.replace(f"n={args.syn_query}", f"n={2 * args.syn_query}")
+    calib_seq = open_sequence(calib_spec)
+    calib_frames = [calib_seq[i] for i in range(1, 2 * args.syn_query, 2)]  # between the evaluated frames
     base = WORK / "neural_tree_synthetic_base"
     if base.exists():
         shutil.rmtree(base)
@@ -395,6 +438,16 @@ def part_outliers(args) -> dict:
                     "top4_leaf_accuracy_static_pixels": ev["top4_leaf_accuracy"],
                     "changed_room": {("refined" if r else "ransac_only"): changed_room_poses(md_path, query_frames, r)
                                      for r in (False, True)}}
+        if args.thresholds and tcfg.outlier_labels:
+            op = threshold_operating_point(router, calib_frames, query_frames, args.thresholds)
+            if op["calibrated"] is not None:
+                router.outlier_threshold = op["calibrated"]["threshold"]
+                leaves = LeafModes.load(md)
+                op["calibrated"]["changed_room"] = {
+                    ("refined" if r else "ransac_only"): changed_room_poses(md_path, query_frames, r, router, leaves)
+                    for r in (False, True)}
+                router.outlier_threshold = None
+            res[key]["outlier_threshold"] = op
         print(key, res[key], flush=True)
     return {"outlier_rejection": res, "outlier_rejection_setup": {
         "scene": f"demo room: {map_spec} mapped static, {query_spec} (changed room) queried, config/map_demo.yaml",
@@ -402,6 +455,9 @@ def part_outliers(args) -> dict:
         "training_config": asdict_training(cfg), "scene_tree_leaves_seconds": round(base_seconds, 1),
         "occluder_seeds": "training occluders: default_rng(10,000,000 + k) for the k-th occluded copy "
                           "(TrainingConfig.occluder_seed); the changed room has no pasted occluders",
+        "moved_structure_seeds": "default_rng(20,000,000 + k) for the k-th moved-structure copy "
+                                 "(TrainingConfig.moved_seed), patches cut from the mapping frames only",
+        "threshold_calibration": f"{calib_spec}, odd frames ({args.syn_query}); the evaluated frames are its even ones",
         "tree_nodes_per_depth": [int(np.sum(tree.depth == d)) for d in range(tree.levels)], "preset": cfg.preset}}
 
 
@@ -454,6 +510,22 @@ def markdown(res: dict) -> list[str]:
                          f"{ro.get('ransac_inlier_ratio_median')} / {rf.get('ransac_inlier_ratio_median')} | "
                          f"{v.get('train_seconds')} |")
         lines.append("")
+        ops = {k: v["outlier_threshold"] for k, v in res["outlier_rejection"].items() if "outlier_threshold" in v}
+        if ops:
+            lines += ["At an outlier-probability threshold (`NeuralRouter.outlier_threshold`; the table above: the "
+                      "argmax rule), calibrated as the lowest of the grid that rejects at most 10 % of the static "
+                      "pixels of held-out frames of the changed room "
+                      f"({res['outlier_rejection_setup'].get('threshold_calibration')}); figures on the evaluated frames:", "",
+                      "| tree | threshold | changed pixels rejected | static pixels rejected | Pose(5cm,5deg) RANSAC only | "
+                      "refined | sweep (threshold: changed / static) |", "| --- | --- | --- | --- | --- | --- | --- |"]
+            for k, op in ops.items():
+                c = op.get("calibrated") or {}
+                cr = c.get("changed_room", {})
+                sweep = ", ".join(f"{s['threshold']:g}: {s['changed_rejected']} / {s['static_rejected']}" for s in op["sweep"])
+                lines.append(f"| {k.replace('_', ' ')} | {c.get('threshold')} | {c.get('changed_rejected')} | "
+                             f"{c.get('static_rejected')} | {cr.get('ransac_only', {}).get('pose_5cm5deg')} | "
+                             f"{cr.get('refined', {}).get('pose_5cm5deg')} | {sweep} |")
+            lines.append("")
     if "seven_occluders" in res:
         so = res["seven_occluders"]
         lines += [f"Occluder-augmented training on 7-Scenes ({so['setup']['map']}; queries {so['setup']['queries']}, "
@@ -508,6 +580,13 @@ def main() -> None:
     ap.add_argument("--occluder-copies", type=int, default=1, help="outliers part: occluded copies per mapping frame")
     ap.add_argument("--occluder-fractions", type=float, nargs="+", default=[0.15],
                     help="outliers part: occluder_sample_fraction of each occluder-trained variant")
+    ap.add_argument("--moved-copies", type=int, default=1,
+                    help="outliers part: moved-structure copies per mapping frame of the moved-structure variants (0: none)")
+    ap.add_argument("--moved-fraction", type=float, default=0.3,
+                    help="outliers part: occluder_sample_fraction of the moved-structure variants")
+    ap.add_argument("--variants", nargs="+", help="train only these variants (names as in the results)")
+    ap.add_argument("--thresholds", type=float, nargs="*", default=[0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8],
+                    help="outliers part: outlier-probability thresholds swept (none: no sweep)")
     ap.add_argument("--occ-query-step", type=int, default=8,
                     help="seven_occluders part: every N-th query frame of 600-999")
     ap.add_argument("--forest-trees", type=int, default=4, help="forest part: trees of the forest (the paper: 4)")

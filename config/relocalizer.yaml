@@ -6,6 +6,7 @@ routing:
   top_k: 4                 # leaves kept per query (multi-leaf routing; 1 disables it)
   use_inlier_mask: true    # drop queries whose every route chose the outlier class
   min_inliers: 20          # fewer usable routed queries fails the frame before RANSAC
+  outlier_threshold: null  # null: drop a route where the outlier class wins (paper); t in (0,1]: where P(outlier) >= t
 
 leaves:                    # nr_reloc.leaves.LeafModesConfig
   # fitting (used when the map is built)

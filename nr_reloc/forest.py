@@ -109,16 +109,17 @@ def tree_dirs(md: MapDirectory) -> list[MapDirectory]:
     return [md] + [MapDirectory(md.path / p) for p in subs]
 
 
-def load_routing(map_dir: str | os.PathLike | MapDirectory, device: str = "cpu"):
+def load_routing(map_dir: str | os.PathLike | MapDirectory, device: str = "cpu", outlier_threshold: float | None = None):
     """The router and leaf modes of a map: (NeuralRouter, LeafModes) for a one-tree map (including maps
-    written before forests), (NeuralForest, pooled LeafModes) for a forest.
+    written before forests), (NeuralForest, pooled LeafModes) for a forest. ``outlier_threshold``: see
+    :class:`nr_reloc.router.NeuralRouter`.
 
     Raises:
         MapError: a tree's section is missing or its leaf modes do not belong to its tree.
     """
     md = map_dir if isinstance(map_dir, MapDirectory) else MapDirectory(map_dir)
     dirs = tree_dirs(md)
-    routers = [NeuralRouter.load(d, device=device) for d in dirs]
+    routers = [NeuralRouter.load(d, device=device, outlier_threshold=outlier_threshold) for d in dirs]
     leaves = [LeafModes.load(d) for d in dirs]
     for d, r, lv in zip(dirs, routers, leaves):
         if lv.n_leaves != r.tree.n_nodes:

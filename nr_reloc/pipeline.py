@@ -48,16 +48,23 @@ class RoutingStageConfig:
         top_k: leaves kept per query (multi-leaf routing; 1 disables it).
         use_inlier_mask: drop queries whose every route chose the outlier class.
         min_inliers: fewer usable routed queries than this fails the frame before RANSAC.
+        outlier_threshold: None (default, the paper's rule: a route is dropped where the outlier class has
+            the highest probability) or t in (0, 1]: dropped where the outlier probability is >= t. Applied
+            to the router of a map loaded by :meth:`Relocalizer.from_map_dir`.
     """
 
     n_queries: int = 1024
     top_k: int = 4
     use_inlier_mask: bool = True
     min_inliers: int = 20
+    outlier_threshold: float | None = None
 
     def __post_init__(self) -> None:
         if self.n_queries < 3 or self.top_k < 1:
             raise ValueError(f"n_queries must be >= 3 and top_k >= 1, got {self.n_queries}, {self.top_k}")
+        from nr_reloc.router import check_outlier_threshold
+
+        self.outlier_threshold = check_outlier_threshold(self.outlier_threshold)
 
 
 @dataclass
@@ -243,7 +250,8 @@ class Relocalizer:
         md = map_dir if isinstance(map_dir, MapDirectory) else MapDirectory(map_dir)
         # The sections it cannot do without first: a map missing one fails with that error alone.
         scene = SceneModel.load(md)
-        router, leaves = load_routing(md, device=device)  # one tree, or a neural forest (nr_reloc.forest)
+        router, leaves = load_routing(md, device=device, outlier_threshold=(config or RelocalizerConfig()).routing.outlier_threshold)
+        # (one tree, or a neural forest: nr_reloc.forest)
         consistency = None
         if md.has_section("consistency"):
             consistency = MapConsistency.from_dict(md.section("consistency"))

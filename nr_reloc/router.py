@@ -2,8 +2,9 @@
 
 Multi-leaf routing (Dong et al., CVPR 2021, sec. 3.4): each pixel keeps the ``top_k`` routes of highest
 accumulated probability (the product of the routing probabilities along the route). A route whose node
-says "outlier" (the outlier class has the highest probability) is dropped; a pixel with no route left, or
-with too few usable context points, is an outlier (``inlier_mask`` False).
+says "outlier" (the outlier class has the highest probability, or with ``outlier_threshold`` set, an
+outlier probability of at least that) is dropped; a pixel with no route left, or with too few usable
+context points, is an outlier (``inlier_mask`` False).
 """
 
 from __future__ import annotations
@@ -55,12 +56,26 @@ def sample_queries(im: PreparedImage, n_queries: int, rng: np.random.Generator) 
     return np.stack(np.divmod(flat, im.valid.shape[1]), axis=1).astype(np.int64)
 
 
+def check_outlier_threshold(value) -> float | None:
+    """``value`` as a routing outlier threshold: None (the argmax rule) or a number in (0, 1]."""
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 < float(value) <= 1.0:
+        raise ValueError(f"outlier_threshold must be null or a number in (0, 1], got {value!r}")
+    return float(value)
+
+
 class NeuralRouter:
-    """The trained tree: space partition + one routing network per level."""
+    """The trained tree: space partition + one routing network per level.
+
+    ``outlier_threshold``: None (the default, the paper's rule) drops a route whose node gives the outlier
+    class the highest probability; a number t in (0, 1] drops it when the outlier probability is >= t
+    (a lower t rejects more pixels, changed and static alike: an operating point of the outlier class).
+    """
 
     def __init__(self, tree: SpacePartitionTree, networks: list[RoutingNetwork], specs: list[LevelSpec],
                  stride: int = 4, normal_window: int = 5, device: str | torch.device = "cpu",
-                 min_context_points: int = 8, batch_queries: int = 4096):
+                 min_context_points: int = 8, batch_queries: int = 4096, outlier_threshold: float | None = None):
         if len(networks) != tree.levels - 1:
             raise MapError(f"{len(networks)} routing networks for a tree of {tree.levels - 1} routing levels")
         self.tree = tree
@@ -71,12 +86,14 @@ class NeuralRouter:
         self.normal_window = int(normal_window)
         self.min_context_points = int(min_context_points)
         self.batch_queries = int(batch_queries)
+        self.outlier_threshold = check_outlier_threshold(outlier_threshold)
         self._routes = torch.from_numpy(tree.routes(np.arange(tree.n_nodes))).to(self.device)
         self._child_mask = torch.from_numpy(tree.child_mask()).to(self.device)
         self._children = torch.from_numpy(tree.children).to(self.device)
 
     @classmethod
-    def load(cls, map_dir: str | os.PathLike | MapDirectory, device: str = "cpu") -> "NeuralRouter":
+    def load(cls, map_dir: str | os.PathLike | MapDirectory, device: str = "cpu",
+             outlier_threshold: float | None = None) -> "NeuralRouter":
         """Load the tree (section "tree") and the routing checkpoints (section "routing") of a map."""
         md = map_dir if isinstance(map_dir, MapDirectory) else MapDirectory(map_dir)
         tree = SpacePartitionTree.load(md)
@@ -109,7 +126,7 @@ class NeuralRouter:
             nets.append(net)
             specs.append(LevelSpec(d, pattern, radius, extent))
         return cls(tree, nets, specs, sec.get("stride", 4), sec.get("normal_window", 5), device,
-                   nets[0].config.min_context_points if nets else 8)
+                   nets[0].config.min_context_points if nets else 8, outlier_threshold=outlier_threshold)
 
     # ------------------------------------------------------------------ helpers
     def prepare(self, frame: Frame) -> PreparedImage:
@@ -174,7 +191,10 @@ class NeuralRouter:
                 if len(qi):
                     nodes = beam_node[qi, bi]
                     p = self._node_probs(d, emb, qi, nodes)
-                    keep = p.argmax(dim=1) != m  # a route that picks the outlier class is dropped
+                    if self.outlier_threshold is None:
+                        keep = p.argmax(dim=1) != m  # a route that picks the outlier class is dropped
+                    else:
+                        keep = p[:, m] < self.outlier_threshold
                     score = beam_prob[qi, bi, None] * p[:, :m] * keep[:, None]
                     cand[qi, bi] = score * self._child_mask[nodes]
                 flat = cand.reshape(n, B * m)

@@ -10,6 +10,9 @@ Beyond the paper, training can also show the networks objects the map never saw 
 synthetic occluders (:func:`nr_reloc.datasets.synthetic.paste_occluders`) are pasted into copies of the
 mapping frames, and their pixels are labelled outlier at every level, so that moved furniture or a person
 in a query is rejected on its own appearance rather than only when it happens to fall outside a node.
+Moved furniture, though, looks like mapped structure at another place; ``moved_copies`` shows the networks
+exactly that: a patch cut from another mapping frame (:func:`nr_reloc.datasets.synthetic.paste_moved_structure`)
+is pasted where that structure is not, and its pixels are labelled outlier at every level too.
 
 Runs unchanged under ``torchrun --nproc_per_node=K``: with ``WORLD_SIZE > 1`` in the environment it joins a
 process group (gloo on CPU, nccl on GPU), wraps each network in DistributedDataParallel, splits the batch
@@ -64,9 +67,18 @@ class TrainingConfig:
         occluder_seed: the k-th occluded copy is pasted with ``numpy.random.default_rng(occluder_seed + k)``.
             The default (10,000,000) keeps training occluders apart from the ones the benches evaluate on
             (seeds below 1,000,000: frame index + 100003 x occluder set).
-        occluder_sample_fraction: fraction of each batch drawn from occluder pixels (when there are any);
-            each is shown with a random node of the level and the outlier label. 0.3 rejected more changed
-            pixels of the demo room than 0.15 at a static rate under 10 % (bench_neural_tree --part outliers).
+        occluder_sample_fraction: fraction of each batch drawn from pasted pixels (occluders and moved
+            structure, when there are any); each is shown with a random node of the level and the outlier
+            label. 0.3 rejected more changed pixels of the demo room than 0.15 at a static rate under 10 %
+            (bench_neural_tree --part outliers).
+        moved_copies: copies of each used mapping frame with moved structure pasted in (a patch of another
+            used mapping frame at a place at least ``moved_min_shift_m`` from where it is, covering
+            ``occluder_coverage`` of the valid pixels), added to the training data (0: off, as in the
+            paper). Needs ``outlier_labels``. A frame's occluded copies come first, then its moved ones.
+        moved_seed: the k-th moved copy is pasted with ``numpy.random.default_rng(moved_seed + k)``. The
+            default (20,000,000) keeps these apart from the training occluders (``occluder_seed`` + k) and
+            from every seed the benches evaluate on (below 1,000,000).
+        moved_min_shift_m: least distance (metres) between a pasted point and where that structure is.
     """
 
     frame_step: int = 2
@@ -88,6 +100,9 @@ class TrainingConfig:
     occluder_coverage: Any = (0.1, 0.3)
     occluder_seed: int = 10_000_000
     occluder_sample_fraction: float = 0.3
+    moved_copies: int = 0
+    moved_seed: int = 20_000_000
+    moved_min_shift_m: float = 0.5
 
     def __post_init__(self) -> None:
         # Types first: a YAML typo ("x", 1e-3 as a string) must fail here, not hours into training.
@@ -95,7 +110,12 @@ class TrainingConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int):
                 raise ConfigError(f"TrainingConfig.{name} must be an integer, got {v!r}")
-        for name in ("lr", "lr_gamma", "outlier_fraction", "jitter_gain", "jitter_bias"):
+        for name in ("occluder_copies", "occluder_seed", "moved_copies", "moved_seed"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ConfigError(f"TrainingConfig.{name} must be an integer >= 0, got {v!r}")
+        for name in ("lr", "lr_gamma", "outlier_fraction", "jitter_gain", "jitter_bias", "occluder_sample_fraction",
+                     "moved_min_shift_m"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
                 raise ConfigError(f"TrainingConfig.{name} must be a finite number, got {v!r}")
@@ -126,6 +146,10 @@ class TrainingConfig:
                               f"got {self.occluder_sample_fraction}")
         if self.occluder_copies > 0 and not self.outlier_labels:
             raise ConfigError("TrainingConfig.occluder_copies needs outlier_labels (occluders train the outlier class)")
+        if self.moved_min_shift_m <= 0:
+            raise ConfigError(f"TrainingConfig.moved_min_shift_m must be > 0, got {self.moved_min_shift_m}")
+        if self.moved_copies > 0 and not self.outlier_labels:
+            raise ConfigError("TrainingConfig.moved_copies needs outlier_labels (moved structure trains the outlier class)")
 
     @classmethod
     def from_dict(cls, d: dict[str, Any] | None) -> "TrainingConfig":
@@ -146,8 +170,8 @@ class TrainingData:
         color (F, h, w, 3) uint8; points (F, h, w, 3) float32 camera frame; normals (F, h, w, 3) float32;
         valid (F, h, w) bool; labels (F, h, w, levels) int32 node per depth of the pixel's world point (-1 none);
         fx: sub-image focal length (pixels), the same for every frame.
-        occluder: (F, h, w) bool, valid pixels of a pasted occluder (outlier at every level; their labels
-            are -1), or None when the data has no occluded copies.
+        occluder: (F, h, w) bool, valid pixels pasted in (an occluder or moved structure: outlier at every
+            level; their labels are -1), or None when the data has no pasted copies.
     """
 
     color: np.ndarray
@@ -162,15 +186,21 @@ class TrainingData:
     def from_frames(cls, frames: Iterable[Frame], tree: SpacePartitionTree, stride: int = 4,
                     normal_window: int = 5, progress: bool = False, occluder_copies: int = 0,
                     occluder_coverage: Sequence[float] = (0.1, 0.3),
-                    occluder_seed: int = 10_000_000) -> "TrainingData":
+                    occluder_seed: int = 10_000_000, moved_copies: int = 0, moved_seed: int = 20_000_000,
+                    moved_min_shift_m: float = 0.5) -> "TrainingData":
         """Prepare every frame with a pose; with ``occluder_copies`` > 0 each is followed by that many
-        copies with pasted occluders (the k-th copy overall seeded ``occluder_seed + k``; a frame on which
-        the generator cannot reach the coverage gets no copy)."""
+        copies with pasted occluders (the k-th copy overall seeded ``occluder_seed + k``), then with
+        ``moved_copies`` > 0 by that many copies with moved structure from another of ``frames`` (the k-th
+        seeded ``moved_seed + k``; see :func:`nr_reloc.datasets.synthetic.paste_moved_structure`). A frame
+        on which a generator cannot reach the coverage gets no such copy."""
         from nr_reloc.datasets.frame import DatasetError
-        from nr_reloc.datasets.synthetic import paste_occluders
+        from nr_reloc.datasets.synthetic import paste_moved_structure, paste_occluders
 
         cols, pts, nrms, vals, labs, occs, fx = [], [], [], [], [], [], None
-        n_copies = 0
+        n_copies = n_moved = 0
+        if moved_copies > 0:
+            frames = list(frames)  # the patches are cut from other frames
+            sources = [f for f in frames if f.T_world_cam is not None]
 
         def add(f: Frame, pasted: np.ndarray | None) -> None:
             nonlocal fx
@@ -190,6 +220,15 @@ class TrainingData:
             cols.append(im.color), pts.append(im.points_cam), nrms.append(im.normals), vals.append(im.valid)
             labs.append(lab), occs.append(occ)
 
+        def add_pasted(f: Frame, what: str, paste) -> None:
+            try:
+                pasted_frame = paste()
+            except DatasetError as e:
+                log.info("no %s copy of mapping frame %s: %s", what, f.frame_id, e)
+                return
+            before = getattr(f, "changed_mask", None)
+            add(pasted_frame, pasted_frame.changed_mask if before is None else pasted_frame.changed_mask & ~before)
+
         for f in progress_bar(frames, desc="prepare frames", unit="frame", enabled=progress, leave=False):
             if f.T_world_cam is None:
                 continue
@@ -197,17 +236,16 @@ class TrainingData:
             for _ in range(occluder_copies):
                 rng = np.random.default_rng(occluder_seed + n_copies)
                 n_copies += 1
-                try:
-                    occ_frame = paste_occluders(f, rng, tuple(occluder_coverage))
-                except DatasetError as e:
-                    log.info("no occluded copy of mapping frame %s: %s", f.frame_id, e)
-                    continue
-                before = getattr(f, "changed_mask", None)
-                add(occ_frame, occ_frame.changed_mask if before is None else occ_frame.changed_mask & ~before)
+                add_pasted(f, "occluded", lambda: paste_occluders(f, rng, tuple(occluder_coverage)))
+            for _ in range(moved_copies):
+                rng = np.random.default_rng(moved_seed + n_moved)
+                n_moved += 1
+                add_pasted(f, "moved-structure", lambda: paste_moved_structure(f, sources, rng, tuple(occluder_coverage),
+                                                                               moved_min_shift_m))
         if not cols:
             raise MapError("no mapping frame with a pose to train on")
         return cls(np.stack(cols), np.stack(pts), np.stack(nrms), np.stack(vals), np.stack(labs), float(fx),
-                   np.stack(occs) if occluder_copies > 0 else None)
+                   np.stack(occs) if occluder_copies > 0 or moved_copies > 0 else None)
 
     @property
     def n_frames(self) -> int:
@@ -477,7 +515,9 @@ def _train(frames, tree, map_dir, net_config, config, preset_name, resume, progr
         frames = list(frames)[:: config.frame_step]
         data = TrainingData.from_frames(frames, tree, config.stride, config.normal_window, progress=show,
                                         occluder_copies=config.occluder_copies,
-                                        occluder_coverage=config.occluder_coverage, occluder_seed=config.occluder_seed)
+                                        occluder_coverage=config.occluder_coverage, occluder_seed=config.occluder_seed,
+                                        moved_copies=config.moved_copies, moved_seed=config.moved_seed,
+                                        moved_min_shift_m=config.moved_min_shift_m)
     routes_all = tree.routes(np.arange(tree.n_nodes))
     child_mask_all = tree.child_mask()
     out_dir = map_dir.section_dir(SECTION, create=ctx.is_main)
@@ -581,6 +621,7 @@ def _train(frames, tree, map_dir, net_config, config, preset_name, resume, progr
             "normal_window": config.normal_window,
             "outlier_labels": config.outlier_labels,
             "occluder_copies": config.occluder_copies,
+            "moved_copies": config.moved_copies,
             "network_config": net_config.to_dict(),
             "train_seconds": float(sum(r.seconds for r in results)),
             "training_accuracy": [float(r.final_accuracy) for r in results],

@@ -726,7 +726,99 @@ def paste_occluders(frame: Frame, rng: np.random.Generator | int, coverage: tupl
     )
 
 
+def paste_moved_structure(frame: Frame, sources: Sequence[Frame], rng: np.random.Generator | int,
+                          coverage: tuple[float, float] = (0.1, 0.3), min_shift_m: float = 0.5,
+                          max_tries: int = 20) -> MaskedFrame:
+    """Paste into ``frame`` a patch of mapped structure cut from another frame, at a place where it is not.
+
+    Where :func:`paste_occluders` adds objects the map never saw, this shows the map's own structure at a
+    wrong place, as moved furniture does: a rectangle of one of ``sources`` (colour and depth) is cut
+    around a random pixel, keeping the pixels at or in front of that pixel's surface (the object it hits,
+    with its silhouette), and pasted at another position of ``frame``. The patch keeps its own geometry:
+    each pixel keeps its distance from the camera along the shifted ray (the patch turned about the camera
+    centre). A pasted pixel is kept only where its world point (under ``frame``'s pose) lies at least
+    ``min_shift_m`` from where that structure really is (under the source's pose) and its depth differs
+    from ``frame``'s own by more than 10 cm, so that the patch never shows mapped structure at its place.
+
+    Args:
+        frame: an RGB-D frame with a pose; not modified.
+        sources: frames with poses to cut from (entries that are ``frame`` itself are skipped); the same
+            size and intrinsics as ``frame``.
+        rng: a numpy Generator (or an int seed) choosing the source, the patch and where it goes.
+        coverage: (low, high) fraction of ``frame``'s valid pixels the patch covers, 0 < low <= high < 1.
+        min_shift_m: least distance (metres) between a pasted point and its true place.
+        max_tries: patches to try before giving up.
+    Returns:
+        MaskedFrame with the new colour and depth; ``changed_mask`` marks the pasted pixels (ORed with the
+        input's mask if it already is a MaskedFrame).
+    Raises:
+        DatasetError: ``frame`` has no pose or no valid depth, no source fits, or no patch reached the coverage.
+    """
+    lo, hi = float(coverage[0]), float(coverage[1])
+    if not 0.0 < lo <= hi < 1.0:
+        raise ValueError(f"coverage must satisfy 0 < low <= high < 1, got {coverage}")
+    if not isinstance(rng, np.random.Generator):
+        rng = np.random.default_rng(rng)
+    if frame.T_world_cam is None:
+        raise DatasetError(f"frame {frame.frame_id}: no pose, cannot tell where pasted structure would be")
+    depth = np.asarray(frame.depth, dtype=np.float32)
+    valid = depth > 0
+    n_valid = int(valid.sum())
+    if n_valid == 0:
+        raise DatasetError(f"frame {frame.frame_id}: no valid depth, cannot measure the pasted coverage")
+    H, W = depth.shape
+    srcs = [s for s in sources if s is not frame and s.T_world_cam is not None and s.depth.shape == depth.shape
+            and s.frame_id != frame.frame_id]
+    if not srcs:
+        raise DatasetError(f"frame {frame.frame_id}: no other frame with a pose and the same size to cut from")
+    intr = frame.intrinsics
+    uu, vv = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    ray = np.stack([(uu - intr.cx) / intr.fx, (vv - intr.cy) / intr.fy, np.ones_like(uu)], axis=-1)  # z = 1
+    ray_len = np.linalg.norm(ray, axis=-1)
+    T_t = np.asarray(frame.T_world_cam, np.float64)
+    target = rng.uniform(lo, hi)
+    scale = 1.0  # grows or shrinks the patch towards the target coverage
+    for _ in range(max_tries):
+        src = srcs[int(rng.integers(0, len(srcs)))]
+        sd = np.asarray(src.depth, dtype=np.float32)
+        aspect = float(np.exp(rng.uniform(np.log(0.5), np.log(2.0))))
+        area = min(0.9 * H * W, scale * target * n_valid)
+        ph = int(np.clip(round(np.sqrt(area / aspect)), 4, H - 1))
+        pw = int(np.clip(round(np.sqrt(area * aspect)), 4, W - 1))
+        r0, c0 = int(rng.integers(0, H - ph + 1)), int(rng.integers(0, W - pw + 1))  # cut here
+        r1, c1 = int(rng.integers(0, H - ph + 1)), int(rng.integers(0, W - pw + 1))  # paste here
+        patch_d = sd[r0:r0 + ph, c0:c0 + pw]
+        seed_d = float(patch_d[ph // 2, pw // 2])
+        if seed_d <= 0:
+            continue
+        keep = (patch_d > 0) & (patch_d <= 1.15 * seed_d)  # the seed's surface and what is in front of it
+        dist = patch_d.astype(np.float64) * ray_len[r0:r0 + ph, c0:c0 + pw]
+        new_d = dist / ray_len[r1:r1 + ph, c1:c1 + pw]
+        new_pts = ray[r1:r1 + ph, c1:c1 + pw] * new_d[..., None]
+        true_pts = ray[r0:r0 + ph, c0:c0 + pw] * patch_d[..., None].astype(np.float64)
+        T_s = np.asarray(src.T_world_cam, np.float64)
+        w_new = new_pts @ T_t[:3, :3].T + T_t[:3, 3]
+        w_true = true_pts @ T_s[:3, :3].T + T_s[:3, 3]
+        tgt_d = depth[r1:r1 + ph, c1:c1 + pw]
+        keep &= np.linalg.norm(w_new - w_true, axis=-1) >= min_shift_m
+        keep &= (tgt_d <= 0) | (np.abs(new_d - tgt_d) > 0.1)
+        mask = np.zeros((H, W), bool)
+        mask[r1:r1 + ph, c1:c1 + pw] = keep
+        frac = float((mask & valid).sum()) / n_valid
+        if not lo <= frac <= hi:
+            scale *= float(np.clip(target / max(frac, 1e-3), 0.5, 2.0))
+            continue
+        new_depth = depth.copy()
+        new_depth[r1:r1 + ph, c1:c1 + pw][keep] = new_d[keep].astype(np.float32)
+        new_color = np.array(frame.color, dtype=np.uint8, copy=True)
+        new_color[r1:r1 + ph, c1:c1 + pw][keep] = np.asarray(src.color)[r0:r0 + ph, c0:c0 + pw][keep]
+        changed = mask | (frame.changed_mask if isinstance(frame, MaskedFrame) else False)
+        return MaskedFrame(new_color, new_depth, intr, T_t.copy(), frame.frame_id, frame.timestamp, changed_mask=changed)
+    raise DatasetError(f"frame {frame.frame_id}: could not paste moved structure covering {lo:.0%}-{hi:.0%} of its "
+                       f"valid pixels in {max_tries} tries")
+
+
 __all__ = [
     "MaskedFrame", "Texture", "Part", "RoomObject", "SyntheticRoom", "SyntheticSequence", "make_synthetic_scene",
-    "synthetic_sequence", "open_synthetic", "paste_occluders", "synthetic_intrinsics", "look_at", "person_parts", "random_texture",
+    "synthetic_sequence", "open_synthetic", "paste_occluders", "paste_moved_structure", "synthetic_intrinsics", "look_at", "person_parts", "random_texture",
 ]
