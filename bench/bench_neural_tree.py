@@ -240,7 +240,7 @@ def threshold_operating_point(router, calib_frames, eval_frames, thresholds, sta
                           "calibration_static_rejected": cal["static_rejected"],
                           "calibration_changed_rejected": cal["changed_rejected"]})
             if chosen is None and cal["static_rejected"] <= static_max:
-                chosen = sweep[-1]
+                chosen = dict(sweep[-1])
     finally:
         router.outlier_threshold = saved
     return {"sweep": sweep, "calibrated": chosen, "static_max": static_max}
@@ -260,6 +260,42 @@ def rejection_fractions(router, frames, n_queries: int = 1024, top_k: int = 4) -
         st_n += int((~changed).sum())
     return {"changed_rejected": round(ch_rej / max(ch_n, 1), 4), "static_rejected": round(st_rej / max(st_n, 1), 4),
             "changed_pixels": ch_n, "static_pixels": st_n}
+
+
+def change_kinds(seq, frames) -> list[np.ndarray]:
+    """Per frame of the changed room ``seq`` (a SyntheticSequence) at ``frames``' poses, (H, W) str arrays:
+    "static", "revealed" (the mapped room's own surfaces, seen where a removed or moved object stood),
+    "moved" (moved furniture, the shifted vase), "added" (new furniture) or "person"."""
+    room = seq.room
+    kind_of = {}
+    for o, k in zip(room.changed_objects, room.changed_keys):
+        kind_of[k] = ("moved" if o.name.endswith("_moved") else "added" if o.name.startswith("added")
+                      else "person" if o.name == "person" else "revealed")
+    out = []
+    for f in frames:
+        _, _, k0 = room.render_full(f.T_world_cam, f.intrinsics, False)
+        _, _, k1 = room.render_full(f.T_world_cam, f.intrinsics, True)
+        kinds = np.full(k1.shape, "revealed", dtype=object)  # includes surfaces hit in the changed room only
+        for k, name in kind_of.items():
+            kinds[k1 == k] = name
+        kinds[k0 == k1] = "static"
+        out.append(kinds)
+    return out
+
+
+def rejection_by_kind(router, frames, kinds, n_queries: int = 1024, top_k: int = 4) -> dict:
+    """Fraction of the query pixels of each kind (:func:`change_kinds`) the routing rejects, with the same
+    queries as :func:`rejection_fractions`; {kind: [rejected fraction, pixels]}."""
+    tot: dict[str, list[int]] = {}
+    for i, f in enumerate(frames):
+        out = router.route(f, n_queries, top_k, rng=np.random.default_rng([1, i]))
+        k = kinds[i][out.pixels[:, 1], out.pixels[:, 0]]
+        for name in np.unique(k):
+            sel = k == name
+            t = tot.setdefault(str(name), [0, 0])
+            t[0] += int(np.sum(~out.inlier_mask[sel]))
+            t[1] += int(sel.sum())
+    return {name: [round(r / max(n, 1), 4), n] for name, (r, n) in sorted(tot.items())}
 
 
 def changed_room_poses(md_path: Path, query_frames, refine: bool, router=None, leaves=None) -> dict:
@@ -408,6 +444,7 @@ def part_outliers(args) -> dict:
     calib_spec = query_spec.replace(f"n={args.syn_query}", f"n={2 * args.syn_query}")
     calib_seq = open_sequence(calib_spec)
     calib_frames = [calib_seq[i] for i in range(1, 2 * args.syn_query, 2)]  # between the evaluated frames
+    kinds = change_kinds(open_sequence(query_spec), query_frames)
     base = WORK / "neural_tree_synthetic_base"
     if base.exists():
         shutil.rmtree(base)
@@ -434,6 +471,7 @@ def part_outliers(args) -> dict:
                     "changed_rejected": rejection["changed_rejected"], "static_rejected": rejection["static_rejected"],
                     "changed_pixels": rejection["changed_pixels"], "static_pixels": rejection["static_pixels"],
                     "train_seconds": round(secs, 1),
+                    "rejected_by_kind": rejection_by_kind(router, query_frames, kinds),
                     "level_accuracy_static_pixels": ev["level_accuracy"],
                     "top4_leaf_accuracy_static_pixels": ev["top4_leaf_accuracy"],
                     "changed_room": {("refined" if r else "ransac_only"): changed_room_poses(md_path, query_frames, r)
@@ -442,6 +480,7 @@ def part_outliers(args) -> dict:
             op = threshold_operating_point(router, calib_frames, query_frames, args.thresholds)
             if op["calibrated"] is not None:
                 router.outlier_threshold = op["calibrated"]["threshold"]
+                op["calibrated"]["rejected_by_kind"] = rejection_by_kind(router, query_frames, kinds)
                 leaves = LeafModes.load(md)
                 op["calibrated"]["changed_room"] = {
                     ("refined" if r else "ransac_only"): changed_room_poses(md_path, query_frames, r, router, leaves)
@@ -526,6 +565,19 @@ def markdown(res: dict) -> list[str]:
                              f"{c.get('static_rejected')} | {cr.get('ransac_only', {}).get('pose_5cm5deg')} | "
                              f"{cr.get('refined', {}).get('pose_5cm5deg')} | {sweep} |")
             lines.append("")
+        kinds = ("static", "revealed", "moved", "added", "person")
+        rows = []
+        for k, v in res["outlier_rejection"].items():
+            c = (v.get("outlier_threshold") or {}).get("calibrated") or {}
+            for rule, byk in (("argmax", v.get("rejected_by_kind")), (f"threshold {c.get('threshold')}", c.get("rejected_by_kind"))):
+                if byk:
+                    rows.append(f"| {k.replace('_', ' ')} | {rule} | " + " | ".join(
+                        f"{byk[n][0]} ({byk[n][1]})" if n in byk else "-" for n in kinds) + " |")
+        if rows:
+            lines += ["Rejected query pixels by kind (pixels in brackets): static; revealed = the mapped room's own "
+                      "surfaces seen where a removed or moved object stood; moved furniture and vase; added furniture; "
+                      "the person:", "", "| tree | rule | " + " | ".join(kinds) + " |",
+                      "| --- | --- | " + " | ".join("---" for _ in kinds) + " |"] + rows + [""]
     if "seven_occluders" in res:
         so = res["seven_occluders"]
         lines += [f"Occluder-augmented training on 7-Scenes ({so['setup']['map']}; queries {so['setup']['queries']}, "
@@ -585,7 +637,7 @@ def main() -> None:
     ap.add_argument("--moved-fraction", type=float, default=0.3,
                     help="outliers part: occluder_sample_fraction of the moved-structure variants")
     ap.add_argument("--variants", nargs="+", help="train only these variants (names as in the results)")
-    ap.add_argument("--thresholds", type=float, nargs="*", default=[0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8],
+    ap.add_argument("--thresholds", type=float, nargs="*", default=[0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8],
                     help="outliers part: outlier-probability thresholds swept (none: no sweep)")
     ap.add_argument("--occ-query-step", type=int, default=8,
                     help="seven_occluders part: every N-th query frame of 600-999")
