@@ -217,6 +217,8 @@ def outlier_variants(args) -> list[tuple[str, dict]]:
         out.append(("with_occluder_and_moved_structure_training",
                     {"occluder_copies": args.occluder_copies, "moved_copies": args.moved_copies,
                      "occluder_sample_fraction": args.moved_fraction}))
+    for name, overrides in args.extra_variant or []:
+        out.append((name, json.loads(overrides)))
     if args.variants:
         unknown = sorted(set(args.variants) - {k for k, _ in out})
         if unknown:
@@ -636,6 +638,8 @@ def main() -> None:
                     help="outliers part: moved-structure copies per mapping frame of the moved-structure variants (0: none)")
     ap.add_argument("--moved-fraction", type=float, default=0.3,
                     help="outliers part: occluder_sample_fraction of the moved-structure variants")
+    ap.add_argument("--extra-variant", nargs=2, action="append", metavar=("NAME", "JSON"),
+                    help='another variant: its name and training overrides, e.g. x \'{"outlier_fraction": 0.5}\'')
     ap.add_argument("--variants", nargs="+", help="train only these variants (names as in the results)")
     ap.add_argument("--thresholds", type=float, nargs="*", default=[0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8],
                     help="outliers part: outlier-probability thresholds swept (none: no sweep)")
