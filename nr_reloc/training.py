@@ -75,6 +75,9 @@ class TrainingConfig:
             used mapping frame at a place at least ``moved_min_shift_m`` from where it is, covering
             ``occluder_coverage`` of the valid pixels), added to the training data (0: off, as in the
             paper). Needs ``outlier_labels``. A frame's occluded copies come first, then its moved ones.
+            Off by default: on the demo room it rejected more static pixels for every changed one it
+            added, alone or with occluders, whether the patch was cut as a rectangle or as one surface
+            segment (the rectangle did less harm; bench_neural_tree --part outliers, bench/README.md).
         moved_seed: the k-th moved copy is pasted with ``numpy.random.default_rng(moved_seed + k)``. The
             default (20,000,000) keeps these apart from the training occluders (``occluder_seed`` + k) and
             from every seed the benches evaluate on (below 1,000,000).

@@ -30,7 +30,6 @@ from typing import Iterator, Sequence
 import numpy as np
 import open3d as o3d
 import open3d.core as o3c
-from scipy import ndimage
 
 from nr_reloc.camera import Intrinsics
 from nr_reloc.datasets.frame import DatasetError, Frame
@@ -727,48 +726,15 @@ def paste_occluders(frame: Frame, rng: np.random.Generator | int, coverage: tupl
     )
 
 
-def _surface_segment(pts: np.ndarray, valid: np.ndarray) -> np.ndarray | None:
-    """The pixels of a patch of camera points (h, w, 3) connected to its centre pixel without crossing a depth
-    jump (5 %) or a crease (normals 30 degrees apart): one face of an object, or of a wall. None when the
-    centre is invalid or the segment reaches the patch's border (a wall or floor running on: not a face
-    with its own outline)."""
-    h, w = valid.shape
-    gu = np.zeros_like(pts)
-    gv = np.zeros_like(pts)
-    gu[:, 1:-1] = pts[:, 2:] - pts[:, :-2]
-    gv[1:-1] = pts[2:] - pts[:-2]
-    n = np.cross(gu, gv)
-    n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
-    z = pts[..., 2]
-    cut = ~valid.copy()
-    for ax in (0, 1):
-        a = [slice(None)] * 2
-        b = [slice(None)] * 2
-        a[ax], b[ax] = slice(1, None), slice(None, -1)
-        a, b = tuple(a), tuple(b)
-        bad = (np.abs(z[a] - z[b]) > 0.05 * np.minimum(z[a], z[b])) | (np.sum(n[a] * n[b], axis=-1) < np.cos(np.radians(30)))
-        cut[a] |= bad
-        cut[b] |= bad
-    seg, _ = ndimage.label(~cut)
-    c = seg[h // 2, w // 2]
-    if c == 0:
-        return None
-    keep = seg == c
-    if keep[0].any() or keep[-1].any() or keep[:, 0].any() or keep[:, -1].any():
-        return None
-    return ndimage.binary_dilation(keep, iterations=1) & valid  # the outline pixels the cut took
-
-
 def paste_moved_structure(frame: Frame, sources: Sequence[Frame], rng: np.random.Generator | int,
                           coverage: tuple[float, float] = (0.1, 0.3), min_shift_m: float = 0.5,
-                          max_tries: int = 40) -> MaskedFrame:
+                          max_tries: int = 20) -> MaskedFrame:
     """Paste into ``frame`` a patch of mapped structure cut from another frame, at a place where it is not.
 
     Where :func:`paste_occluders` adds objects the map never saw, this shows the map's own structure at a
-    wrong place, as moved furniture does: the surface segment around a random pixel of one of ``sources``
-    (colour and depth; the pixels of a rectangle around it connected to it without a depth jump of more
-    than 5 %, so an object comes with its silhouette and without what lies behind it) is pasted at
-    another position of ``frame``, over what the frame shows there. The patch keeps its own geometry:
+    wrong place, as moved furniture does: a rectangle of one of ``sources`` (colour and depth) is cut
+    around a random pixel, keeping the pixels at or in front of that pixel's surface (the object it hits,
+    with its silhouette), and pasted at another position of ``frame``. The patch keeps its own geometry:
     each pixel keeps its distance from the camera along the shifted ray (the patch turned about the camera
     centre). A pasted pixel is kept only where its world point (under ``frame``'s pose) lies at least
     ``min_shift_m`` from where that structure really is (under the source's pose) and its depth differs
@@ -825,9 +791,7 @@ def paste_moved_structure(frame: Frame, sources: Sequence[Frame], rng: np.random
         seed_d = float(patch_d[ph // 2, pw // 2])
         if seed_d <= 0:
             continue
-        keep = _surface_segment(ray[r0:r0 + ph, c0:c0 + pw] * patch_d[..., None].astype(np.float64), patch_d > 0)
-        if keep is None:
-            continue
+        keep = (patch_d > 0) & (patch_d <= 1.15 * seed_d)  # the seed's surface and what is in front of it
         dist = patch_d.astype(np.float64) * ray_len[r0:r0 + ph, c0:c0 + pw]
         new_d = dist / ray_len[r1:r1 + ph, c1:c1 + pw]
         new_pts = ray[r1:r1 + ph, c1:c1 + pw] * new_d[..., None]
