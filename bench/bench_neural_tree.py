@@ -382,6 +382,27 @@ def part_seven_occluders(args) -> dict:
                     "clean": {("refined" if r else "ransac_only"): changed_room_poses(md_path, clean, r) for r in (False, True)},
                     "occluded": {("refined" if r else "ransac_only"): changed_room_poses(md_path, occluded, r)
                                  for r in (False, True)}}
+        sweep = []
+        for t in sorted(args.thresholds or []):
+            router.outlier_threshold = t
+            rj = rejection_fractions(router, occluded)
+            sweep.append({"threshold": t, "occluder_rejected": rj["changed_rejected"], "static_rejected": rj["static_rejected"]})
+        if sweep:
+            out[key]["outlier_threshold_sweep"] = sweep
+        if args.seven_threshold is not None:
+            from nr_reloc.leaves import LeafModes
+
+            router.outlier_threshold = args.seven_threshold
+            rj = rejection_fractions(router, occluded)
+            leaves = LeafModes.load(md)
+            out[key]["at_threshold"] = {
+                "threshold": args.seven_threshold, "occluder_rejected": rj["changed_rejected"],
+                "static_rejected": rj["static_rejected"],
+                "clean": {("refined" if r else "ransac_only"): changed_room_poses(md_path, clean, r, router, leaves)
+                          for r in (False, True)},
+                "occluded": {("refined" if r else "ransac_only"): changed_room_poses(md_path, occluded, r, router, leaves)
+                             for r in (False, True)}}
+        router.outlier_threshold = None
         print(key, out[key], flush=True)
     return {"seven_occluders": out}
 
@@ -596,6 +617,21 @@ def markdown(res: dict) -> list[str]:
                          f"{o['ransac_only']['pose_5cm5deg']} / {o['refined']['pose_5cm5deg']} | "
                          f"{o['ransac_only']['ransac_inlier_ratio_median']} |")
         lines.append("")
+        rows = []
+        for k, v in so.items():
+            a = v.get("at_threshold") if isinstance(v, dict) else None
+            if a:
+                c, o = a["clean"], a["occluded"]
+                rows.append(f"| {k.replace('_', ' ')} | {a['threshold']} | {a['occluder_rejected']} | {a['static_rejected']} | "
+                            f"{c['ransac_only']['pose_5cm5deg']} / {c['refined']['pose_5cm5deg']} | "
+                            f"{o['ransac_only']['pose_5cm5deg']} / {o['refined']['pose_5cm5deg']} | "
+                            + ", ".join(f"{s['threshold']:g}: {s['occluder_rejected']} / {s['static_rejected']}"
+                                        for s in v.get("outlier_threshold_sweep", [])) + " |")
+        if rows:
+            lines += ["The same trees at an outlier-probability threshold (`--seven-threshold`):", "",
+                      "| tree | threshold | occluder pixels rejected | static pixels rejected | Pose(5cm,5deg) clean RANSAC only / "
+                      "refined | occluded RANSAC only / refined | sweep (threshold: occluder / static) |",
+                      "| --- | --- | --- | --- | --- | --- | --- |"] + rows + [""]
     if "forest" in res:
         fo = res["forest"]
         lines += [f"Neural forest of {fo['n_trees']} trees (root boxes turned by {fo['root_yaw_deg']} degrees) against "
@@ -643,6 +679,8 @@ def main() -> None:
     ap.add_argument("--variants", nargs="+", help="train only these variants (names as in the results)")
     ap.add_argument("--thresholds", type=float, nargs="*", default=[0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8],
                     help="outliers part: outlier-probability thresholds swept (none: no sweep)")
+    ap.add_argument("--seven-threshold", type=float,
+                    help="seven_occluders part: also measure rejection and poses at this outlier threshold")
     ap.add_argument("--occ-query-step", type=int, default=8,
                     help="seven_occluders part: every N-th query frame of 600-999")
     ap.add_argument("--forest-trees", type=int, default=4, help="forest part: trees of the forest (the paper: 4)")
