@@ -5,14 +5,12 @@ import numpy as np
 import pytest
 import torch
 
+from test_occluder_training import small_room_and_tree
 from nr_reloc.configtools import ConfigError
 from nr_reloc.datasets.frame import DatasetError
-from nr_reloc.datasets.synthetic import make_synthetic_scene, paste_moved_structure
-from nr_reloc.features import prepare_image
-from nr_reloc.geometry import transform_points
+from nr_reloc.datasets.synthetic import paste_moved_structure
 from nr_reloc.mapdir import MapDirectory
 from nr_reloc.mapping import MapBuildConfig
-from nr_reloc.partition import SpacePartitionTree, TreeConfig
 from nr_reloc.pipeline import RelocalizerConfig
 from nr_reloc.router import NeuralRouter
 from nr_reloc.routing import RoutingNetworkConfig
@@ -27,11 +25,7 @@ COV = (0.1, 0.3)
 
 @pytest.fixture(scope="module")
 def room():
-    map_seq, _, _ = make_synthetic_scene(seed=0, n_map=6, n_query=1, width=160, height=120)
-    frames = list(map_seq)
-    pts = np.concatenate([transform_points(f.T_world_cam, prepare_image(f, STRIDE).points_cam[prepare_image(f, STRIDE).valid])
-                          for f in frames])
-    tree = SpacePartitionTree.build(pts, TreeConfig(levels=3, branching=8))
+    frames, tree = small_room_and_tree()
     clean = TrainingData.from_frames(frames, tree, STRIDE)
     moved = TrainingData.from_frames(frames, tree, STRIDE, occluder_coverage=COV, moved_copies=1, moved_seed=SEED)
     return frames, tree, clean, moved

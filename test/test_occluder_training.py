@@ -19,13 +19,18 @@ STRIDE = 2
 SEED = 123
 
 
-@pytest.fixture(scope="module")
-def room():
+def small_room_and_tree():
+    """(6 mapping frames of the synthetic room at 160x120, a 3-level 8-way tree over their points)."""
     map_seq, _, _ = make_synthetic_scene(seed=0, n_map=6, n_query=1, width=160, height=120)
     frames = list(map_seq)
     pts = np.concatenate([transform_points(f.T_world_cam, prepare_image(f, STRIDE).points_cam[prepare_image(f, STRIDE).valid])
                           for f in frames])
-    tree = SpacePartitionTree.build(pts, TreeConfig(levels=3, branching=8))
+    return frames, SpacePartitionTree.build(pts, TreeConfig(levels=3, branching=8))
+
+
+@pytest.fixture(scope="module")
+def room():
+    frames, tree = small_room_and_tree()
     clean = TrainingData.from_frames(frames, tree, STRIDE)
     occ = TrainingData.from_frames(frames, tree, STRIDE, occluder_copies=1, occluder_coverage=(0.15, 0.3),
                                    occluder_seed=SEED)
