@@ -82,7 +82,8 @@ def run(args: argparse.Namespace) -> int:
                "tree_nodes": report.tree_nodes, "leaves_with_modes": report.leaves_with_modes, "modes": report.modes}
     c = report.consistency
     if c is not None:
-        summary["consistency"] = {k: v for k, v in c.to_dict().items() if k != "shifts"}
+        # Per-frame shifts and the camera centres stay in the manifest (`nr-reloc info --json`).
+        summary["consistency"] = {k: v for k, v in c.to_dict().items() if k not in ("shifts", "map_camera_centres_m")}
         print(c.summary_line())
     print(json.dumps(summary, indent=2))
     return 0
