@@ -37,7 +37,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from bench_relocalization import DATA, OccludedSequence, build_maps  # noqa: E402
+from bench_relocalization import DATA, OccludedSequence, build_maps, seven_scenes_map_frames  # noqa: E402
 from common import BenchRun  # noqa: E402
 
 RESULTS = ROOT / "bench" / "results"
@@ -172,21 +172,15 @@ def main() -> int:
     ap.add_argument("--demo-queries", type=int, default=80, help="changed-room queries along the demo's query loop (default 80)")
     ap.add_argument("--reuse-consistency", action="store_true", help="keep a consistency section the maps already have")
     args = ap.parse_args()
-    if not (args.data / "camera-intrinsics.txt").exists():
-        raise SystemExit(f"7-Scenes data not found at {args.data}")
-
-    import torch
+    map_frames = seven_scenes_map_frames(args.data)
 
     from nr_reloc.datasets import open_sequence
     from nr_reloc.evaluation import evaluate
     from nr_reloc.pipeline import Relocalizer
     from nr_reloc.scene import SceneModel
 
-    torch.manual_seed(0)
-    torch.set_num_threads(1)
     run = BenchRun(__file__)
     work = WORK / "reloc_7scenes"
-    map_frames = open_sequence(str(args.data), indices=range(600))
     build_maps(work, args.data, map_frames, {"full": {}}, False)
     map_dir = work / "map_full"
     cons = {"7scenes": ensure_consistency(map_dir, map_frames, ROOT / "config" / "map_cpu.yaml", args.reuse_consistency)}

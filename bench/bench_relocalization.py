@@ -62,9 +62,23 @@ class OccludedSequence:
             yield self[i]
 
 
+def seven_scenes_map_frames(data: Path):
+    """The mapping frames 0-599 of the 7-Scenes sequence at ``data`` (exits with a message when it is
+    absent), with torch seeded and on one thread as every accuracy bench runs it."""
+    import torch
+
+    from nr_reloc.datasets import open_sequence
+
+    if not (data / "camera-intrinsics.txt").exists():
+        raise SystemExit(f"7-Scenes data not found at {data}")
+    torch.manual_seed(0)
+    torch.set_num_threads(1)
+    return open_sequence(str(data), indices=range(600))
+
+
 def build_maps(work: Path, data: Path, map_frames, variants: dict[str, dict], progress: bool) -> dict[str, dict]:
     """Build the scene once, then one tree + routing + leaves per variant (overrides: ``levels``,
-    ``root_box`` of the tree, ``training`` options). A map of an earlier run is
+    ``root_box`` of the tree, ``training`` options, ``network`` sizes over the preset's). A map of an earlier run is
     reused only when the code of the map stages and its settings are the ones it was built with
     (:func:`nr_reloc.mapcache.map_build_key`); otherwise it is built again."""
     from nr_reloc.configtools import config_to_dict
@@ -87,6 +101,7 @@ def build_maps(work: Path, data: Path, map_frames, variants: dict[str, dict], pr
         if "root_box" in overrides:
             cfg.tree.root_box = overrides["root_box"]
         cfg.training.update(overrides.get("training", {}))
+        cfg.network.update(overrides.get("network", {}))
         d = work / f"map_{name}"
 
         def build(path: Path, cfg=cfg, name=name) -> None:
