@@ -220,7 +220,7 @@ class MapConsistency:
         from, or None when the map does not record them."""
         if position is None or len(self._centres) == 0:
             return None
-        return float(np.sqrt(np.min(np.sum((self._centres - np.asarray(position, np.float64)) ** 2, axis=1))))
+        return nearest_distance(position, self._centres)
 
     def distance_factors(self, position: np.ndarray | None) -> tuple[float, float]:
         """(position, rotation) variance factors at a (3,) world camera centre: the fitted mean
@@ -228,17 +228,20 @@ class MapConsistency:
         mean (1 at that mean, more farther out, down to the model's intercept close to a mapping
         camera); (1, 1) without a distance model or position."""
         d = self.nearest_map_camera_m(position)
-        g = None if d is None else self.sigma_growth(d)
-        return (1.0, 1.0) if g is None else (g[0] ** 2, g[1] ** 2)
+        return (1.0, 1.0) if d is None or not self.distance_model else self._variance_ratios(d)
 
     def sigma_growth(self, distance_m: float) -> tuple[float, float] | None:
         """(position, rotation) factor of the map term's sigma at ``distance_m`` from the nearest
         mapping camera over the one at the held-out frames' mean distance; None without a model."""
-        m = self.distance_model
-        if not m:
+        if not self.distance_model:
             return None
+        fp, fr = self._variance_ratios(distance_m)
+        return float(np.sqrt(fp)), float(np.sqrt(fr))
+
+    def _variance_ratios(self, distance_m: float) -> tuple[float, float]:
+        m = self.distance_model
         m2 = float(m["mean_d2"])
-        return tuple(float(np.sqrt((a + b * distance_m**2) / (a + b * m2))) for a, b in (m["position"], m["rotation"]))  # type: ignore[return-value]
+        return tuple(float((a + b * distance_m**2) / (a + b * m2)) for a, b in (m["position"], m["rotation"]))  # type: ignore[return-value]
 
     def covariance(self, position: np.ndarray | None = None) -> np.ndarray:
         """(6,6) diagonal ROS-order covariance of the map term, metres and radians: the measured
@@ -274,6 +277,12 @@ class MapConsistency:
             line += (f"; at 0.5 m from the nearest mapping camera x{g[0]:.2f} / x{g[1]:.2f} (held-out frames up to "
                      f"{float(self.distance_model['max_distance_m']):.2f} m)")
         return line
+
+
+def nearest_distance(point: np.ndarray, centres: np.ndarray) -> float:
+    """Distance (m) from a (3,) point to the nearest of (K,3) centres (inf when there is none)."""
+    c = np.asarray(centres, np.float64).reshape(-1, 3)
+    return float(np.sqrt(np.min(np.sum((c - np.asarray(point, np.float64)) ** 2, axis=1)))) if len(c) else float("inf")
 
 
 def fit_distance_model(distances_m: np.ndarray, shift_m: np.ndarray, rotation_deg: np.ndarray) -> dict[str, Any] | None:

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from nr_reloc.confidence import MapConsistency, pose_error_vectors
+from nr_reloc.confidence import MapConsistency, nearest_distance, pose_error_vectors
 from nr_reloc.configtools import config_from_dict
 from nr_reloc.datasets.frame import FrameSequence
 
@@ -172,12 +172,6 @@ def estimate(frames: FrameSequence, groups: list[tuple[list[int], object, np.nda
     return MapConsistency.from_shifts(ids, np.array(shifts).reshape(-1, 3), np.array(rots).reshape(-1, 3), len(tried),
                                       sorted(set(rejected) - set(ids)), config.warn_distance_m, config.warn_angle_deg,
                                       distances_m=np.array(dists), map_camera_centres=map_camera_centres)
-
-
-def nearest_distance(point: np.ndarray, centres: np.ndarray) -> float:
-    """Distance (m) from a (3,) point to the nearest of (K,3) centres (inf when there is none)."""
-    c = np.asarray(centres, np.float64).reshape(-1, 3)
-    return float(np.sqrt(np.min(np.sum((c - np.asarray(point, np.float64)) ** 2, axis=1)))) if len(c) else float("inf")
 
 
 def warn_disagreeing(c: MapConsistency, config: ConsistencyConfig, limit: int = 20) -> None:
