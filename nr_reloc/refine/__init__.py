@@ -238,9 +238,12 @@ class PoseRefiner:
         ncc = np.full(n_jobs, np.nan)
         samples = self.colour_samples(depth, color, intr)
 
-        def passing(n: int) -> np.ndarray:
-            ok = (fit[:n] >= cfg.min_fitness) & (see[:n] <= cfg.max_see_through) & acceptance.colour_passes(ncc[:n], cfg)
+        def geometric(n: int) -> np.ndarray:
+            ok = (fit[:n] >= cfg.min_fitness) & (see[:n] <= cfg.max_see_through)
             return ok & np.isfinite(derr[:n]) if self.render_depth_fn is not None else ok
+
+        def passing(n: int) -> np.ndarray:
+            return geometric(n) & acceptance.colour_passes(ncc[:n], cfg)
 
         n_done = 0
         for j, (i, fine) in enumerate(jobs):  # a handful of candidates; each ICP is internally vectorized
@@ -304,8 +307,7 @@ class PoseRefiner:
         if cfg.covariance_alternatives_within > 0:
             alts |= passes & (np.linalg.norm(refined[:, :3, 3] - T[:3, 3], axis=1) <= cfg.covariance_alternatives_within)
         if cfg.covariance_geometry_conflicts and np.isfinite(derr[best]):
-            geometric = (fit >= cfg.min_fitness) & (see <= cfg.max_see_through) & np.isfinite(derr)
-            alts |= geometric & ~passes & (derr < derr[best] - cfg.colour_tie_depth_tolerance)
+            alts |= geometric(n_done) & ~passes & (derr < derr[best] - cfg.colour_tie_depth_tolerance)
         alts[best] = False
         if alts.any():
             cov = cov + alternatives_covariance(refined[alts], T)
