@@ -88,6 +88,15 @@ class RelocalizerConfig:
             on held-out mapping frames (:class:`nr_reloc.confidence.MapConsistency`) instead.
         confidence: limits on the 1-sigma position / rotation and what to do beyond them.
         seed: seeds query sampling and RANSAC; the same frame gives the same result.
+        retries: a frame that fails after routing (too few routed queries, RANSAC, refinement or
+            acceptance) is tried again this many times with fresh draws (draw k seeds with
+            ``seed + k``): which pixels are routed and which hypotheses RANSAC grows are random, and
+            a frame whose first draw left no acceptable candidate is sometimes found with another
+            (the demo's changed room: 1 of its 4 failed queries of 80, none accepted wrong;
+            7-Scenes with 40-60 % of each query occluded: 8 of 17 failed frames found within 5 cm,
+            3 accepted off, about the first draw's precision there; 7-Scenes at 20-40 %: no frame fails).
+            A retry re-runs routing, RANSAC and refinement, so a failing frame costs up to
+            (1 + retries) times a successful one; frames that succeed are unaffected. 0 = one draw.
         torch_threads: torch CPU threads while a frame is routed (set for the call, then restored).
             The routing networks are small: one thread is as fast as several on an idle machine
             and many times faster on a busy one (torch's own default, one thread per core, made
@@ -106,13 +115,14 @@ class RelocalizerConfig:
     covariance_floor_deg: float = 0.5
     confidence: ConfidenceConfig = field(default_factory=ConfidenceConfig)
     seed: int = 0
+    retries: int = 1
     torch_threads: int = 1
 
     def __post_init__(self) -> None:
         # Checked here, not where the values are used: a NaN floor or a negative seed otherwise
         # passes every frame through the solver and fails (or prints NaN) only there.
         _check_config_values(self)
-        for name in ("min_ransac_inliers", "covariance_floor_m", "covariance_floor_deg", "torch_threads"):
+        for name in ("min_ransac_inliers", "covariance_floor_m", "covariance_floor_deg", "retries", "torch_threads"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
@@ -308,11 +318,28 @@ class Relocalizer:
         if n_valid < 3:
             return fail("frame has no valid depth")
 
-        rng = np.random.default_rng(cfg.seed)
+        first = None
+        for k in range(1 + cfg.retries):
+            # A prior is refined the same way every time: only the first draw takes it.
+            res = self._draw(frame, depth, np.random.default_rng(cfg.seed + k), prior_T_world_cam if k == 0 else None,
+                             timings, accepted, fail)
+            res.draws = k + 1
+            if res.success:
+                return res
+            if first is None:
+                first = res
+        # The first draw's failure (its reason and diagnostics), with the time of every draw.
+        first.draws, first.timings_ms = res.draws, dict(timings, total=_stage_ms(t_total))
+        return first
+
+    def _draw(self, frame: Frame, depth: np.ndarray, rng: np.random.Generator, prior_T_world_cam: np.ndarray | None,
+                 timings: dict[str, float], accepted, fail) -> RelocalizationResult:
+        """Routing, RANSAC and refinement of one draw; stage times are added to ``timings``."""
+        cfg = self.config
         t = time.perf_counter()
         with torch_threads(cfg.torch_threads):
             routed = self.router.route(frame, n_queries=cfg.routing.n_queries, top_k=cfg.routing.top_k, rng=rng)
-        timings["routing"] = _stage_ms(t)
+        timings["routing"] += _stage_ms(t)
         pts = np.asarray(routed.points_cam, np.float32).reshape(-1, 3)
         cols = np.asarray(routed.colors, np.uint8).reshape(-1, 3)
         cand = self.leaves.modes_of(routed.leaf_ids, routed.leaf_probs, modes_per_leaf=cfg.leaves.modes_per_leaf, skip_uninformative=cfg.leaves.skip_uninformative)
@@ -333,7 +360,7 @@ class Relocalizer:
         t = time.perf_counter()
         sub = cand.subset(usable)
         rres = self.ransac.solve(pts[usable], sub.means, sub.covariances, sub.valid, rng=rng, mode_weights=sub.weights)
-        timings["ransac"] = _stage_ms(t)
+        timings["ransac"] += _stage_ms(t)
         if not rres.success:
             return fail(f"RANSAC: {rres.reason}", **split(np.zeros(len(pts), bool)))
         inliers = np.zeros(len(pts), bool)
@@ -353,7 +380,7 @@ class Relocalizer:
             cands = np.concatenate([np.asarray(prior_T_world_cam, np.float64)[None], cands])
             n_first += 1
         fres = self.refiner.refine(depth, frame.intrinsics, cands, n_candidates=n_first, color=frame.color)
-        timings["refine"] = _stage_ms(t)
+        timings["refine"] += _stage_ms(t)
         if fres.T_world_cam is not None:
             # Inliers / outliers of the point clouds follow the final pose.
             inliers = np.zeros(len(pts), bool)

@@ -35,7 +35,10 @@ class RelocalizationResult:
             kept / rejected by routing and pose verification; colours (N, 3) uint8 RGB beside them.
         n_inliers, n_outliers: counts of the above; inlier_ratio = n_inliers / (n_inliers + n_outliers).
         fitness: fraction of the frame's valid points within the refinement's inlier distance of the map.
-        timings_ms: per-stage wall time, keys ``routing``, ``ransac``, ``refine``, ``total``.
+        timings_ms: per-stage wall time, keys ``routing``, ``ransac``, ``refine``, ``total`` (summed
+            over the attempts).
+        draws: routing + RANSAC + refinement runs made on this frame (1 + the retries used,
+            ``RelocalizerConfig.retries``); a failure reports the first draw's reason and candidate.
     """
 
     success: bool
@@ -54,3 +57,4 @@ class RelocalizationResult:
     rotation_sigma_deg: float = float("nan")
     uncertain: bool = False
     timings_ms: dict[str, float] = field(default_factory=dict)
+    draws: int = 1

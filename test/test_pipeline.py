@@ -123,6 +123,56 @@ def test_too_few_routed_inliers_fails_with_a_reason(room, leaves):
     assert res.n_outliers == 5 and res.n_inliers == 0
 
 
+class FirstDrawsFailRouter:
+    """Routes nothing on the first ``n_failing`` calls, then like the oracle; records each call's seed stream."""
+
+    def __init__(self, leaves: LeafModes, n_failing: int):
+        self.oracle, self.n_failing, self.first_draws = GroundTruthOracleRouter(leaves), n_failing, []
+
+    def route(self, frame, n_queries=1024, top_k=4, rng=None):
+        self.first_draws.append(rng.bit_generator.state["state"]["state"])
+        if len(self.first_draws) <= self.n_failing:
+            return NothingRouter().route(frame, n_queries, top_k, rng)
+        return self.oracle.route(frame, n_queries, top_k, rng)
+
+
+def seed_state(seed: int) -> int:
+    return np.random.default_rng(seed).bit_generator.state["state"]["state"]
+
+
+def test_a_failed_draw_is_retried_with_the_next_seed(room, leaves):
+    frame = room.frame(look_at(*VIEWS[0]), small_intrinsics(), noise_std=0.003)
+    cfg = {"routing": {"n_queries": 512}, "seed": 7}
+    router = FirstDrawsFailRouter(leaves, n_failing=1)
+    res = Relocalizer(room, router, leaves, RelocalizerConfig.from_dict(cfg)).relocalize(frame)
+    assert res.success and res.draws == 2, res.reason
+    assert translation_error_m(res.T_world_cam, frame.T_world_cam) < 0.02
+    assert router.first_draws == [seed_state(7), seed_state(8)]
+    # Without retries the first draw's failure is the answer.
+    router = FirstDrawsFailRouter(leaves, n_failing=1)
+    res = Relocalizer(room, router, leaves, RelocalizerConfig.from_dict({**cfg, "retries": 0})).relocalize(frame)
+    assert not res.success and "too few routed inlier queries" in res.reason and res.draws == 1
+    assert len(router.first_draws) == 1
+    # Every draw failing: the first draw's reason, the time of all of them.
+    router = FirstDrawsFailRouter(leaves, n_failing=10)
+    res = Relocalizer(room, router, leaves, RelocalizerConfig.from_dict({**cfg, "retries": 3})).relocalize(frame)
+    assert not res.success and "too few routed inlier queries" in res.reason and res.draws == 4
+    assert router.first_draws == [seed_state(s) for s in (7, 8, 9, 10)]
+    assert res.timings_ms["total"] >= res.timings_ms["routing"] > 0
+
+
+def test_frames_found_on_the_first_draw_are_not_retried(room, leaves):
+    frame = room.frame(look_at(*VIEWS[1]), small_intrinsics(), noise_std=0.003)
+    router = FirstDrawsFailRouter(leaves, n_failing=0)
+    res = Relocalizer(room, router, leaves, RelocalizerConfig.from_dict({"routing": {"n_queries": 512}, "retries": 3})).relocalize(frame)
+    assert res.success and res.draws == 1 and len(router.first_draws) == 1
+
+
+def test_negative_retries_are_refused():
+    with pytest.raises(ValueError, match="retries"):
+        RelocalizerConfig.from_dict({"retries": -1})
+
+
 def test_config_yaml_holds_the_defaults_and_unknown_keys_are_rejected(tmp_path):
     assert RelocalizerConfig.from_yaml(ROOT / "config" / "relocalizer.yaml") == RelocalizerConfig()
     with pytest.raises(ConfigError, match="n_querys"):

@@ -135,6 +135,7 @@ RELOCALIZER_PARAMETERS: dict[str, tuple[_P, str, tuple | None]] = {
     "refine.min_fitness": (_P.DOUBLE, "Fraction of frame points the model must explain to accept a pose.", (0.0, 1.0)),
     "refine.fitness_distance": (_P.DOUBLE, "A frame point is explained by the model within this distance, metres.", (1e-4, 10.0)),
     "seed": (_P.INTEGER, "Seed of query sampling and RANSAC (the same frame gives the same result).", (0, 2**31 - 1)),
+    "retries": (_P.INTEGER, "Fresh draws (routing, RANSAC, refinement) for a frame whose first draw failed; 0 = one draw.", (0, 16)),
 }
 
 
