@@ -97,5 +97,6 @@ confidence:                # nr_reloc.confidence.ConfidenceConfig
   max_rotation_sigma_deg: 0.0  # same for rotation, degrees (0 = no limit)
   on_uncertain: flag           # flag: success with `uncertain` set | fail: report a failure with the reason
 seed: 0                    # query sampling and RANSAC seed: same frame, same result
-retries: 1                 # a frame that fails after routing is tried again with fresh draws (seed + k); 0 = one draw
+retries: 0                 # a failed frame tried again this many times with fresh draws (seed + k); off: retried frames
+                           # are accepted wrongly more often than first draws (bench/results/retries.md)
 torch_threads: 1           # torch CPU threads while routing a frame (restored after); 0 = leave the process setting

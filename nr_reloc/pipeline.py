@@ -90,13 +90,14 @@ class RelocalizerConfig:
         seed: seeds query sampling and RANSAC; the same frame gives the same result.
         retries: a frame that fails after routing (too few routed queries, RANSAC, refinement or
             acceptance) is tried again this many times with fresh draws (draw k seeds with
-            ``seed + k``): which pixels are routed and which hypotheses RANSAC grows are random, and
-            a frame whose first draw left no acceptable candidate is sometimes found with another
-            (the demo's changed room: 1 of its 4 failed queries of 80, none accepted wrong;
-            7-Scenes with 40-60 % of each query occluded: 8 of 17 failed frames found within 5 cm,
-            3 accepted off, about the first draw's precision there; 7-Scenes at 20-40 %: no frame fails).
-            A retry re-runs routing, RANSAC and refinement, so a failing frame costs up to
-            (1 + retries) times a successful one; frames that succeed are unaffected. 0 = one draw.
+            ``seed + k``, without the prior): which pixels are routed and which hypotheses RANSAC
+            grows are random, and a frame whose first draw left no acceptable candidate is sometimes
+            found with another. Off by default: on the frames that fail, a second draw is judged by
+            the same acceptance test at a lower precision than first draws (bench_retries: of 14
+            failed frames it accepted in the demo room and the 7-Scenes sets with 40-60 % occluded,
+            9 were within 5 cm / 5 deg and 5 were not, one by more than 25 cm; first draws there were
+            73-99 % right). A failing frame costs up to (1 + retries) times a successful one; frames
+            found on the first draw are unaffected.
         torch_threads: torch CPU threads while a frame is routed (set for the call, then restored).
             The routing networks are small: one thread is as fast as several on an idle machine
             and many times faster on a busy one (torch's own default, one thread per core, made
@@ -115,7 +116,7 @@ class RelocalizerConfig:
     covariance_floor_deg: float = 0.5
     confidence: ConfidenceConfig = field(default_factory=ConfidenceConfig)
     seed: int = 0
-    retries: int = 1
+    retries: int = 0
     torch_threads: int = 1
 
     def __post_init__(self) -> None:

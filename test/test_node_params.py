@@ -86,7 +86,8 @@ def test_read_only_parameters_say_why_and_live_ones_say_so(tmp_path, map_stub):
             assert not d["map_dir"].read_only and "only while the node is unconfigured" in d["map_dir"].description
             assert d["qos"].read_only and "Read-only:" in d["qos"].description
             for live in ("mode", "publish_clouds", "publish_initialpose", "warn_throttle_s", "relocalizer.routing.n_queries",
-                         "relocalizer.routing.top_k", "relocalizer.ransac.inlier_threshold", "relocalizer.refine.min_fitness"):
+                         "relocalizer.routing.top_k", "relocalizer.ransac.inlier_threshold", "relocalizer.refine.min_fitness",
+                         "relocalizer.retries"):
                 assert not d[live].read_only and "Changes live" in d[live].description, live
         finally:
             node.shutdown()
@@ -190,11 +191,13 @@ def test_live_relocalizer_changes_reach_the_solver_config_between_frames(map_stu
             node.trigger_configure()
             assert node.relocalizer is solver
             results = node.set_parameters([Parameter("relocalizer.routing.top_k", value=2),
-                                           Parameter("relocalizer.ransac.inlier_threshold", value=0.1)])
+                                           Parameter("relocalizer.ransac.inlier_threshold", value=0.1),
+                                           Parameter("relocalizer.retries", value=0)])
             assert all(r.successful for r in results), results
             assert solver.config.routing.top_k == 4  # not in the middle of a frame: the solver thread sets it
             node._apply_config_changes()
             assert solver.config.routing.top_k == 2 and solver.config.ransac.inlier_threshold == 0.1
+            assert solver.config.retries == 0
             bad = node.set_parameters([Parameter("relocalizer.routing.top_k", value=0)])
             assert not bad[0].successful  # out of range
         finally:

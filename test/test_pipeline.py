@@ -144,13 +144,13 @@ def test_a_failed_draw_is_retried_with_the_next_seed(room, leaves):
     frame = room.frame(look_at(*VIEWS[0]), small_intrinsics(), noise_std=0.003)
     cfg = {"routing": {"n_queries": 512}, "seed": 7}
     router = FirstDrawsFailRouter(leaves, n_failing=1)
-    res = Relocalizer(room, router, leaves, RelocalizerConfig.from_dict(cfg)).relocalize(frame)
+    res = Relocalizer(room, router, leaves, RelocalizerConfig.from_dict({**cfg, "retries": 1})).relocalize(frame)
     assert res.success and res.draws == 2, res.reason
     assert translation_error_m(res.T_world_cam, frame.T_world_cam) < 0.02
     assert router.first_draws == [seed_state(7), seed_state(8)]
-    # Without retries the first draw's failure is the answer.
+    # Without retries (the default) the first draw's failure is the answer.
     router = FirstDrawsFailRouter(leaves, n_failing=1)
-    res = Relocalizer(room, router, leaves, RelocalizerConfig.from_dict({**cfg, "retries": 0})).relocalize(frame)
+    res = Relocalizer(room, router, leaves, RelocalizerConfig.from_dict(cfg)).relocalize(frame)
     assert not res.success and "too few routed inlier queries" in res.reason and res.draws == 1
     assert len(router.first_draws) == 1
     # Every draw failing: the first draw's reason, the time of all of them.
