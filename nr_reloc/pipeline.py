@@ -334,8 +334,9 @@ class Relocalizer:
         return first
 
     def _draw(self, frame: Frame, depth: np.ndarray, rng: np.random.Generator, prior_T_world_cam: np.ndarray | None,
-                 timings: dict[str, float], accepted, fail) -> RelocalizationResult:
-        """Routing, RANSAC and refinement of one draw; stage times are added to ``timings``."""
+              timings: dict[str, float], accepted, fail) -> RelocalizationResult:
+        """Routing, RANSAC and refinement of one draw; stage times are added to ``timings``;
+        ``accepted`` / ``fail`` build the result (covariance and the too-uncertain limit, or the reason)."""
         cfg = self.config
         t = time.perf_counter()
         with torch_threads(cfg.torch_threads):

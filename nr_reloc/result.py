@@ -36,7 +36,7 @@ class RelocalizationResult:
         n_inliers, n_outliers: counts of the above; inlier_ratio = n_inliers / (n_inliers + n_outliers).
         fitness: fraction of the frame's valid points within the refinement's inlier distance of the map.
         timings_ms: per-stage wall time, keys ``routing``, ``ransac``, ``refine``, ``total`` (summed
-            over the attempts).
+            over the draws).
         draws: routing + RANSAC + refinement runs made on this frame (1 + the retries used,
             ``RelocalizerConfig.retries``); a failure reports the first draw's reason and candidate.
     """
