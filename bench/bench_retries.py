@@ -80,7 +80,7 @@ def summarize(rows: list[list[tuple[str, float]]], r: int) -> dict:
             "p95_ms": float(np.percentile(ms, 95))}
 
 
-def check_equivalence(relocs, frames, rows, map_dir, base_cfg) -> dict | None:
+def check_equivalence(frames, rows, map_dir, base_cfg) -> dict | None:
     """Run the relocalizer itself with ``retries = MAX_RETRIES`` on the first frame whose first
     draw failed; its answer must be the assembled one."""
     from nr_reloc.pipeline import Relocalizer
@@ -155,7 +155,7 @@ def main() -> int:
         result["sets"][name] = {
             "by_retries": [summarize(rows, r) for r in range(MAX_RETRIES + 1)],
             "retried": [{"frame_id": str(f.frame_id), "draws": [o for o, _ in d]} for f, d in zip(frames, rows) if len(d) > 1],
-            "equivalence_check": check_equivalence(relocs, frames, rows, map_dir, base),
+            "equivalence_check": check_equivalence(frames, rows, map_dir, base),
         }
         run.write("retries", result, markdown(result))
     print(markdown(result))
