@@ -185,21 +185,34 @@ class MapConsistency:
     @classmethod
     def from_shifts(cls, frame_ids: list[str], shifts_m: np.ndarray, rotvecs_rad: np.ndarray, n_tried: int,
                     rejected: list[str], warn_distance_m: float, warn_angle_deg: float, distances_m: np.ndarray | None = None,
-                    map_camera_centres: np.ndarray | None = None) -> "MapConsistency":
+                    map_camera_centres: np.ndarray | None = None, frame_covariances: np.ndarray | None = None) -> "MapConsistency":
         """Spread of accepted shifts: (K,3) camera-centre shifts (m) and (K,3) rotation vectors
         (rad), world axes, of K refinements of the frames ``frame_ids`` (an id may repeat: one
         frame refined in several designs); the frames beyond the warning limits are listed as
         disagreeing. With ``distances_m`` ((K,) m from the nearest fused camera) the growth of
         the spread with distance is fitted (:func:`fit_distance_model`); ``map_camera_centres``
-        (M,3) are stored for the query's distance."""
+        (M,3) are stored for the query's distance.
+
+        With ``frame_covariances`` ((K,6,6) ROS order: the frame term each refinement reported)
+        the part of the spread those refinements' own noise explains is taken out: a query's
+        covariance adds its own frame term to the map term, and a map term that still held the
+        held-out frames' noise would count it twice. Per axis (and in the distance model) the
+        mean square shift minus the mean frame variance is kept, at no less than a tenth of the
+        mean square shift."""
         t = np.asarray(shifts_m, np.float64).reshape(-1, 3)
         w = np.degrees(np.asarray(rotvecs_rad, np.float64).reshape(-1, 3))
         if len(t) == 0:
             raise ValueError("no held-out frame was refined successfully: the map's consistency cannot be estimated")
+        vt = np.zeros_like(t)
+        vw = np.zeros_like(w)
+        if frame_covariances is not None:
+            fc = np.asarray(frame_covariances, np.float64).reshape(-1, 6, 6)
+            vt = np.clip(np.diagonal(fc[:, :3, :3], axis1=1, axis2=2), 0.0, None)
+            vw = np.degrees(np.sqrt(np.clip(np.diagonal(fc[:, 3:, 3:], axis1=1, axis2=2), 0.0, None))) ** 2
         # RMS about zero, not the standard deviation: a common offset is as much an error of the
         # map against its recorded poses as scatter is.
-        pos = tuple(float(x) for x in np.sqrt(np.mean(t**2, axis=0)))
-        rot = tuple(float(x) for x in np.sqrt(np.mean(w**2, axis=0)))
+        pos = tuple(float(x) for x in np.sqrt(_less_noise(np.mean(t**2, axis=0), np.mean(vt, axis=0))))
+        rot = tuple(float(x) for x in np.sqrt(_less_noise(np.mean(w**2, axis=0), np.mean(vw, axis=0))))
         tn = np.linalg.norm(t, axis=1)
         wn = np.linalg.norm(w, axis=1)
         d = None if distances_m is None else np.asarray(distances_m, np.float64).reshape(-1)
@@ -208,9 +221,12 @@ class MapConsistency:
             row = {"frame_id": f, "shift_m": round(float(a), 5), "rotation_deg": round(float(b), 4)}
             if d is not None:
                 row["nearest_map_camera_m"] = round(float(d[i]), 4)
+            if frame_covariances is not None:
+                row["frame_sigma_m"] = round(float(np.sqrt(vt[i].sum())), 5)
+                row["frame_sigma_deg"] = round(float(np.sqrt(vw[i].sum())), 4)
             rows.append(row)
         off = list(dict.fromkeys(f for f, a, b in zip(frame_ids, tn, wn) if a > warn_distance_m or b > warn_angle_deg))
-        model = fit_distance_model(d, tn, wn) if d is not None else None
+        model = fit_distance_model(d, tn, wn, vt.sum(axis=1), vw.sum(axis=1)) if d is not None else None
         centres = [] if map_camera_centres is None else thin_centres(map_camera_centres).round(4).tolist()
         return cls(len(set(frame_ids)), int(n_tried), pos, rot, rows, off, list(rejected), distance_model=model,
                    map_camera_centres_m=centres)
@@ -285,12 +301,16 @@ def nearest_distance(point: np.ndarray, centres: np.ndarray) -> float:
     return float(np.sqrt(np.min(np.sum((c - np.asarray(point, np.float64)) ** 2, axis=1)))) if len(c) else float("inf")
 
 
-def fit_distance_model(distances_m: np.ndarray, shift_m: np.ndarray, rotation_deg: np.ndarray) -> dict[str, Any] | None:
+def fit_distance_model(distances_m: np.ndarray, shift_m: np.ndarray, rotation_deg: np.ndarray,
+                       frame_var_m2: np.ndarray | None = None, frame_var_deg2: np.ndarray | None = None) -> dict[str, Any] | None:
     """Least-squares fit of the squared shift norms against the squared distance from the nearest
     fused camera, ``|shift|^2 = a + b d^2`` with ``a, b >= 0``, for position (m) and rotation (deg).
 
-    The intercept is kept at no less than a tenth of the mean square, so that a pose right at a
-    mapping camera keeps a map term. Returns None with fewer than 5 finite shifts.
+    ``frame_var_m2`` / ``frame_var_deg2`` ((K,) traces of each refinement's own frame-term
+    variance, m^2 / deg^2) are subtracted from the squared norms first (see
+    :meth:`MapConsistency.from_shifts`). The intercept is kept at no less than a tenth of the
+    mean square shift, so that a pose right at a mapping camera keeps a map term. Returns None
+    with fewer than 5 finite shifts.
     """
     from scipy.optimize import nnls
 
@@ -301,14 +321,22 @@ def fit_distance_model(distances_m: np.ndarray, shift_m: np.ndarray, rotation_de
     d2 = d[ok] ** 2
     out: dict[str, Any] = {"mean_d2": float(np.mean(d2)), "max_distance_m": float(np.sqrt(d2.max()))}
     a_mat = np.stack([np.ones_like(d2), d2], axis=1)
-    for name, y in (("position", np.asarray(shift_m, np.float64)[ok] ** 2), ("rotation", np.asarray(rotation_deg, np.float64)[ok] ** 2)):
+    noise = [np.zeros(len(d)) if v is None else np.asarray(v, np.float64).reshape(-1) for v in (frame_var_m2, frame_var_deg2)]
+    for name, y_all, v in (("position", np.asarray(shift_m, np.float64) ** 2, noise[0]),
+                           ("rotation", np.asarray(rotation_deg, np.float64) ** 2, noise[1])):
+        floor = 0.1 * float(np.mean(y_all[ok]))
+        y = y_all[ok] - v[ok]
         (a, b), _ = nnls(a_mat, y)
-        floor = 0.1 * float(np.mean(y))
         if a < floor:  # refit the slope with the intercept held at the floor
             b = max(0.0, float(np.dot(d2, y - floor) / max(np.dot(d2, d2), 1e-300)))
             a = floor
         out[name] = [float(a), float(b)]
     return out
+
+
+def _less_noise(mean_square: np.ndarray, mean_noise: np.ndarray) -> np.ndarray:
+    """Mean square shift less the refinements' mean own variance, kept at a tenth of the mean square or more."""
+    return np.maximum(mean_square - mean_noise, 0.1 * mean_square)
 
 
 def thin_centres(centres: np.ndarray, cell_m: float = 0.01) -> np.ndarray:

@@ -147,7 +147,7 @@ def estimate(frames: FrameSequence, groups: list[tuple[list[int], object, np.nda
 
     from nr_reloc.refine import PoseRefiner
 
-    ids, shifts, rots, dists, rejected = [], [], [], [], []
+    ids, shifts, rots, dists, covs, rejected = [], [], [], [], [], []
     tried: set[str] = set()
     jobs = [(p, scene, centres) for positions, scene, centres in groups for p in positions]
     refiner, refiner_of = None, None
@@ -169,9 +169,11 @@ def estimate(frames: FrameSequence, groups: list[tuple[list[int], object, np.nda
         shifts.append(dt)
         rots.append(dw)
         dists.append(nearest_distance(T0[:3, 3], centres))
+        covs.append(res.covariance)
     return MapConsistency.from_shifts(ids, np.array(shifts).reshape(-1, 3), np.array(rots).reshape(-1, 3), len(tried),
                                       sorted(set(rejected) - set(ids)), config.warn_distance_m, config.warn_angle_deg,
-                                      distances_m=np.array(dists), map_camera_centres=map_camera_centres)
+                                      distances_m=np.array(dists), map_camera_centres=map_camera_centres,
+                                      frame_covariances=np.array(covs).reshape(-1, 6, 6))
 
 
 def warn_disagreeing(c: MapConsistency, config: ConsistencyConfig, limit: int = 20) -> None:

@@ -265,3 +265,32 @@ def test_a_map_term_close_to_a_mapping_camera_keeps_a_tenth_of_the_mean_square()
     assert m["position"][0] == pytest.approx(0.1 * np.mean(shift**2))
     assert m["rotation"][1] == pytest.approx(0.0, abs=1e-12)
     assert fit_distance_model(d[:4], shift[:4], shift[:4]) is None
+
+
+def test_the_map_term_leaves_out_the_held_out_refinements_own_noise():
+    """Shifts = map disagreement (known) + refinement noise whose size each refinement reported:
+    the map term keeps the disagreement only (a query adds its own frame term on top), per axis
+    and in the distance model, and never drops below a tenth of the mean square shift."""
+    from nr_reloc.confidence import fit_distance_model
+
+    rng = np.random.default_rng(5)
+    n = 2000
+    d = rng.uniform(0.0, 0.5, n)
+    map_var, noise_var = 0.01**2, 0.015**2  # per axis, m^2
+    t = rng.normal(0.0, 1.0, (n, 3)) * np.sqrt(map_var + noise_var)
+    w = np.radians(rng.normal(0.0, 0.3, (n, 3)))
+    covs = np.zeros((n, 6, 6))
+    covs[:, [0, 1, 2], [0, 1, 2]] = noise_var
+    covs[:, [3, 4, 5], [3, 4, 5]] = np.radians(0.2) ** 2
+    c = MapConsistency.from_shifts([f"f{i}" for i in range(n)], t, w, n, [], 0.5, 20.0, distances_m=d, frame_covariances=covs)
+    np.testing.assert_allclose(c.position_sigma_m, np.sqrt(map_var), rtol=0.1)
+    np.testing.assert_allclose(c.rotation_sigma_deg, np.sqrt(0.3**2 - 0.2**2), rtol=0.1)
+    assert c.distance_model["position"][0] == pytest.approx(3 * map_var, rel=0.2)
+    assert c.shifts[0]["frame_sigma_m"] == pytest.approx(np.sqrt(3 * noise_var), rel=1e-3)
+    plain = MapConsistency.from_shifts([f"f{i}" for i in range(n)], t, w, n, [], 0.5, 20.0, distances_m=d)
+    np.testing.assert_allclose(plain.position_sigma_m, np.sqrt(map_var + noise_var), rtol=0.1)
+    # Noise larger than the shifts themselves: a tenth of the mean square stays.
+    loud = MapConsistency.from_shifts([f"f{i}" for i in range(n)], t, w, n, [], 0.5, 20.0, frame_covariances=covs * 10)
+    np.testing.assert_allclose(np.square(loud.position_sigma_m), 0.1 * np.mean(t**2, axis=0), rtol=1e-9)
+    m = fit_distance_model(d, np.linalg.norm(t, axis=1), np.zeros(n), np.full(n, 30 * noise_var), np.zeros(n))
+    assert m["position"] == [pytest.approx(0.1 * np.mean(np.sum(t**2, axis=1))), 0.0]
