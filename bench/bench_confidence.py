@@ -89,7 +89,7 @@ def frame_rows(report, name: str, consistency=None) -> list[dict]:
                        position_sigma_m=r.position_sigma_m, rotation_sigma_deg=r.rotation_sigma_deg,
                        nees_position=n_p, nees_rotation=n_r, inside95_position=bool(n_p <= CHI2_3DOF_95),
                        inside95_rotation=bool(n_r <= CHI2_3DOF_95))
-            d = None if consistency is None else consistency.nearest_map_camera_m(r.T_world_cam[:3, 3])
+            d = None if consistency is None else consistency.nearest_map_camera_m(r.T_world_cam)
             if d is not None:
                 row["nearest_map_camera_m"] = d
         rows.append(row)

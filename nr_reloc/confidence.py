@@ -149,18 +149,22 @@ class MapConsistency:
             (over every accepted refinement: a frame is refined once per design).
         rotation_sigma_deg: (3,) root mean square rotation about each world axis, degrees.
         shifts: per accepted refinement ``{"frame_id", "shift_m", "rotation_deg"}`` (norms) and,
-            where measured, ``"nearest_map_camera_m"``: the distance of the frame's recorded camera
-            centre from the nearest camera its model was fused from.
+            where measured, ``"nearest_map_camera_m"``: the view distance (:func:`view_distance`)
+            of the frame's recorded pose from the nearest camera its model was fused from.
         disagreeing: ids of frames whose shift exceeds the build's warning limits.
         rejected: ids of held-out frames whose refinement from the recorded pose failed the
             acceptance test (their part of the scene is not seen well enough by the other frames).
         source: ``"held_out_frames"`` (measured at map build) or ``"fixed_floor"`` (a stand-in).
-        distance_model: how the mean square shift grows with the distance ``d`` (m) from the
-            nearest fused camera, ``a + b d^2``: ``{"position": [a m^2, b m^2/m^2], "rotation":
+        distance_model: how the mean square shift grows with the view distance ``d`` (m) from
+            the nearest fused camera, ``a + b d^2``: ``{"position": [a m^2, b m^2/m^2], "rotation":
             [a deg^2, b deg^2/m^2], "mean_d2": mean d^2 of the shifts, "max_distance_m"}``; None
             when the distances were not measured (maps built before) or fewer than 5 shifts.
         map_camera_centres_m: (M,3) camera centres of the frames the map was fused from, world
-            metres, thinned to one per centimetre cell (empty when not recorded).
+            metres, thinned (:func:`thin_cameras`; empty when not recorded).
+        map_camera_axes: (M,3) their unit optical axes (world; empty in maps built before them:
+            distances are then between centres alone).
+        view_depth_m: metres a turn of one radian counts for in the view distance: the median
+            depth the held-out frames observe (0 = centre distance alone).
     """
 
     n_frames: int
@@ -173,9 +177,13 @@ class MapConsistency:
     source: str = "held_out_frames"
     distance_model: dict[str, Any] | None = None
     map_camera_centres_m: list[list[float]] = field(default_factory=list)
+    map_camera_axes: list[list[float]] = field(default_factory=list)
+    view_depth_m: float = 0.0
 
     def __post_init__(self) -> None:
         self._centres = np.asarray(self.map_camera_centres_m, np.float64).reshape(-1, 3)
+        axes = np.asarray(self.map_camera_axes, np.float64).reshape(-1, 3)
+        self._axes = axes if len(axes) == len(self._centres) else None
 
     @classmethod
     def fixed_floor(cls, position_sigma_m: float, rotation_sigma_deg: float) -> "MapConsistency":
@@ -185,13 +193,15 @@ class MapConsistency:
     @classmethod
     def from_shifts(cls, frame_ids: list[str], shifts_m: np.ndarray, rotvecs_rad: np.ndarray, n_tried: int,
                     rejected: list[str], warn_distance_m: float, warn_angle_deg: float, distances_m: np.ndarray | None = None,
-                    map_camera_centres: np.ndarray | None = None, frame_covariances: np.ndarray | None = None) -> "MapConsistency":
+                    map_cameras: np.ndarray | None = None, frame_covariances: np.ndarray | None = None,
+                    view_depth_m: float = 0.0) -> "MapConsistency":
         """Spread of accepted shifts: (K,3) camera-centre shifts (m) and (K,3) rotation vectors
         (rad), world axes, of K refinements of the frames ``frame_ids`` (an id may repeat: one
         frame refined in several designs); the frames beyond the warning limits are listed as
-        disagreeing. With ``distances_m`` ((K,) m from the nearest fused camera) the growth of
-        the spread with distance is fitted (:func:`fit_distance_model`); ``map_camera_centres``
-        (M,3) are stored for the query's distance.
+        disagreeing. With ``distances_m`` ((K,) view distances, m, from the nearest fused camera
+        at ``view_depth_m``) the growth of the spread with distance is fitted
+        (:func:`fit_distance_model`); ``map_cameras`` ((M,4,4) T_world_cam of the fused frames)
+        are stored for the query's distance.
 
         With ``frame_covariances`` ((K,6,6) ROS order: the frame term each refinement reported)
         the part of the spread those refinements' own noise explains is taken out: a query's
@@ -227,23 +237,28 @@ class MapConsistency:
             rows.append(row)
         off = list(dict.fromkeys(f for f, a, b in zip(frame_ids, tn, wn) if a > warn_distance_m or b > warn_angle_deg))
         model = fit_distance_model(d, tn, wn, vt.sum(axis=1), vw.sum(axis=1)) if d is not None else None
-        centres = [] if map_camera_centres is None else thin_centres(map_camera_centres).round(4).tolist()
+        centres, axes = (np.zeros((0, 3)), np.zeros((0, 3))) if map_cameras is None else thin_cameras(map_cameras)
         return cls(len(set(frame_ids)), int(n_tried), pos, rot, rows, off, list(rejected), distance_model=model,
-                   map_camera_centres_m=centres)
+                   map_camera_centres_m=centres.round(4).tolist(), map_camera_axes=axes.round(4).tolist(),
+                   view_depth_m=float(view_depth_m) if axes.size else 0.0)
 
-    def nearest_map_camera_m(self, position: np.ndarray | None) -> float | None:
-        """Distance (m) of a (3,) world camera centre from the nearest camera the map was fused
-        from, or None when the map does not record them."""
-        if position is None or len(self._centres) == 0:
+    def nearest_map_camera_m(self, pose: np.ndarray | None) -> float | None:
+        """View distance (m, :func:`view_distance`) of a (4,4) T_world_cam from the nearest camera
+        the map was fused from (a (3,) camera centre: centre distance alone), or None when the map
+        does not record them."""
+        if pose is None or len(self._centres) == 0:
             return None
-        return nearest_distance(position, self._centres)
+        pose = np.asarray(pose, np.float64)
+        if pose.shape != (4, 4) or self._axes is None:
+            return view_distance(pose.reshape(-1)[:3] if pose.shape != (4, 4) else pose[:3, 3], None, self._centres, None, 0.0)
+        return view_distance(pose[:3, 3], pose[:3, 2], self._centres, self._axes, self.view_depth_m)
 
-    def distance_factors(self, position: np.ndarray | None) -> tuple[float, float]:
-        """(position, rotation) variance factors at a (3,) world camera centre: the fitted mean
-        square shift at its distance from the map's cameras over the one at the held-out frames'
-        mean (1 at that mean, more farther out, down to the model's intercept close to a mapping
-        camera); (1, 1) without a distance model or position."""
-        d = self.nearest_map_camera_m(position)
+    def distance_factors(self, pose: np.ndarray | None) -> tuple[float, float]:
+        """(position, rotation) variance factors at a (4,4) T_world_cam (or a (3,) camera centre):
+        the fitted mean square shift at its distance from the map's cameras over the one at the
+        held-out frames' mean (1 at that mean, more farther out, down to the model's intercept
+        close to a mapping camera); (1, 1) without a distance model or pose."""
+        d = self.nearest_map_camera_m(pose)
         return (1.0, 1.0) if d is None or not self.distance_model else self._variance_ratios(d)
 
     def sigma_growth(self, distance_m: float) -> tuple[float, float] | None:
@@ -257,11 +272,13 @@ class MapConsistency:
     def _variance_ratios(self, distance_m: float) -> tuple[float, float]:
         m = self.distance_model
         m2 = float(m["mean_d2"])
-        return tuple(float((a + b * distance_m**2) / (a + b * m2)) for a, b in (m["position"], m["rotation"]))  # type: ignore[return-value]
+        # A spread of exactly zero (no shift at all) stays zero at every distance.
+        return tuple(float((a + b * distance_m**2) / (a + b * m2)) if a + b * m2 > 0 else 1.0  # type: ignore[return-value]
+                     for a, b in (m["position"], m["rotation"]))
 
-    def covariance(self, position: np.ndarray | None = None) -> np.ndarray:
+    def covariance(self, pose: np.ndarray | None = None) -> np.ndarray:
         """(6,6) diagonal ROS-order covariance of the map term, metres and radians: the measured
-        mean square shifts, at ``position`` ((3,) world camera centre of the pose) times
+        mean square shifts, at ``pose`` ((4,4) T_world_cam, or its (3,) camera centre) times
         :meth:`distance_factors`.
 
         The estimate itself, not an upper bound of it: a ROS covariance is the expected second
@@ -269,7 +286,7 @@ class MapConsistency:
         the growth with distance before it was modelled; with it, every 7-Scenes set but one
         was covered at 0.98-1.00 and NEES fell to 1.1-2.8.)
         """
-        fp, fr = self.distance_factors(position)
+        fp, fr = self.distance_factors(pose)
         return np.diag([fp * s**2 for s in self.position_sigma_m] + [fr * np.radians(s) ** 2 for s in self.rotation_sigma_deg])
 
     def to_dict(self) -> dict[str, Any]:
@@ -281,7 +298,8 @@ class MapConsistency:
         return cls(int(d["n_frames"]), int(d.get("n_tried", d["n_frames"])), tuple(float(x) for x in d["position_sigma_m"]),
                    tuple(float(x) for x in d["rotation_sigma_deg"]), list(d.get("shifts", [])), list(d.get("disagreeing", [])),
                    list(d.get("rejected", [])), str(d.get("source", "held_out_frames")), d.get("distance_model"),
-                   [list(map(float, c)) for c in d.get("map_camera_centres_m", [])])
+                   [list(map(float, c)) for c in d.get("map_camera_centres_m", [])],
+                   [list(map(float, c)) for c in d.get("map_camera_axes", [])], float(d.get("view_depth_m", 0.0)))
 
     def summary_line(self) -> str:
         """One line for logs and the CLI."""
@@ -290,15 +308,35 @@ class MapConsistency:
         line = f"map consistency over {self.n_frames} held-out frames: position {p} cm, rotation {r} deg (x / y / z)"
         g = self.sigma_growth(0.5)
         if g is not None:
-            line += (f"; at 0.5 m from the nearest mapping camera x{g[0]:.2f} / x{g[1]:.2f} (held-out frames up to "
-                     f"{float(self.distance_model['max_distance_m']):.2f} m)")
+            line += (f"; at 0.5 m (view distance, 1 rad = {self.view_depth_m:.2f} m) from the nearest mapping camera "
+                     f"x{g[0]:.2f} / x{g[1]:.2f} (held-out frames up to {float(self.distance_model['max_distance_m']):.2f} m)")
         return line
 
 
-def nearest_distance(point: np.ndarray, centres: np.ndarray) -> float:
-    """Distance (m) from a (3,) point to the nearest of (K,3) centres (inf when there is none)."""
+def view_distance(centre: np.ndarray, axis: np.ndarray | None, centres: np.ndarray, axes: np.ndarray | None,
+                  view_depth_m: float) -> float:
+    """How far a camera's view is from the nearest of K others, metres: centre distance plus
+    ``view_depth_m`` times the angle between the optical axes (radians), minimized over the K.
+
+    A camera turned by an angle at the same place sees surfaces at depth ``z`` displaced by about
+    ``z`` times that angle, as far as a camera moved by that much would: the map is checked
+    (held-out frames) and trusted (queries) by what is seen, not where from. With ``axis`` or
+    ``axes`` None, or ``view_depth_m`` 0, the centre distance alone.
+
+    Args:
+        centre: (3,) world camera centre; axis: (3,) its unit optical axis (world).
+        centres: (K,3) world camera centres; axes: (K,3) their unit optical axes.
+    Returns:
+        The distance (inf when K is 0).
+    """
     c = np.asarray(centres, np.float64).reshape(-1, 3)
-    return float(np.sqrt(np.min(np.sum((c - np.asarray(point, np.float64)) ** 2, axis=1)))) if len(c) else float("inf")
+    if len(c) == 0:
+        return float("inf")
+    d = np.sqrt(np.sum((c - np.asarray(centre, np.float64)) ** 2, axis=1))
+    if axis is not None and axes is not None and view_depth_m > 0:
+        cos = np.clip(np.asarray(axes, np.float64).reshape(-1, 3) @ np.asarray(axis, np.float64), -1.0, 1.0)
+        d = d + view_depth_m * np.arccos(cos)
+    return float(d.min())
 
 
 def fit_distance_model(distances_m: np.ndarray, shift_m: np.ndarray, rotation_deg: np.ndarray,
@@ -339,14 +377,19 @@ def _less_noise(mean_square: np.ndarray, mean_noise: np.ndarray) -> np.ndarray:
     return np.maximum(mean_square - mean_noise, 0.1 * mean_square)
 
 
-def thin_centres(centres: np.ndarray, cell_m: float = 0.01) -> np.ndarray:
-    """(M,3) camera centres, one kept per ``cell_m`` cell (first in order); non-finite rows dropped."""
-    c = np.asarray(centres, np.float64).reshape(-1, 3)
-    c = c[np.all(np.isfinite(c), axis=1)]
-    if len(c) == 0:
-        return c
-    _, first = np.unique(np.floor(c / cell_m).astype(np.int64), axis=0, return_index=True)
-    return c[np.sort(first)]
+def thin_cameras(poses: np.ndarray, cell_m: float = 0.01, cell_axis: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
+    """((M,3) camera centres, (M,3) unit optical axes) of (N,4,4) T_world_cam, one kept (first in
+    order) per ``cell_m`` cell of the centre and ``cell_axis`` cell of the axis (about a degree);
+    poses with non-finite entries dropped."""
+    p = np.asarray(poses, np.float64).reshape(-1, 4, 4)
+    p = p[np.all(np.isfinite(p), axis=(1, 2))]
+    if len(p) == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    c, z = p[:, :3, 3], p[:, :3, 2]
+    key = np.concatenate([np.floor(c / cell_m), np.floor(z / cell_axis)], axis=1).astype(np.int64)
+    _, first = np.unique(key, axis=0, return_index=True)
+    keep = np.sort(first)
+    return c[keep], z[keep]
 
 
 UNCERTAIN_ACTIONS = ("fail", "flag")

@@ -19,8 +19,11 @@ The shifts grow with how far a frame is from the cameras its model was fused fro
 query's errors (its reference poses drift the farther it strays from where the map was
 recorded). A second design with longer blocks (``far_block_path_m``) puts held-out frames farther
 from the fused cameras; every shift is stored with that distance, and the spread is modelled as a
-function of it (:class:`nr_reloc.confidence.MapConsistency`). The map's own camera centres are
-stored beside it, so a query's map term is taken at its distance from them.
+function of it (:class:`nr_reloc.confidence.MapConsistency`). The distance is a view distance
+(:func:`nr_reloc.confidence.view_distance`): centre distance plus the median observed depth times
+the angle between the optical axes, since a camera turned on the spot sees other surfaces as
+surely as one that moved. The map's own cameras (centres and axes) are stored beside it, so a
+query's map term is taken at its view distance from them.
 Their spread is stored in the manifest's ``consistency`` section and is the map term of every
 reported pose covariance.
 """
@@ -32,7 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from nr_reloc.confidence import MapConsistency, nearest_distance, pose_error_vectors
+from nr_reloc.confidence import MapConsistency, pose_error_vectors, view_distance
 from nr_reloc.configtools import config_from_dict
 from nr_reloc.datasets.frame import FrameSequence
 
@@ -127,19 +130,19 @@ def fused_positions(n_frames: int, fuse_stride: int, held_out: list[int], config
 
 def estimate(frames: FrameSequence, groups: list[tuple[list[int], object, np.ndarray]], config: ConsistencyConfig,
              refine_config=None, progress: bool = False, skip_ids: set[str] | frozenset = frozenset(),
-             map_camera_centres: np.ndarray | None = None) -> MapConsistency:
+             map_cameras: np.ndarray | None = None) -> MapConsistency:
     """Refine each held-out frame from its recorded pose against its group's scene model and summarize the shifts.
 
     Args:
         frames: the mapping sequence.
-        groups: (positions into ``frames``, scene model to refine them against, (K,3) world camera
-            centres of the frames that model was fused from) triples; a scene model has
+        groups: (positions into ``frames``, scene model to refine them against, (K,4,4)
+            T_world_cam of the frames that model was fused from) triples; a scene model has
             ``points``, ``normals``, ``render_depth``, ``colors`` (SceneModel). A position may
             appear in several groups (designs); each refinement is one shift.
         refine_config: :class:`nr_reloc.refine.PoseRefinerConfig` (default: the relocalizer's).
         skip_ids: frame ids to leave out (frames the scene model fused: they would agree trivially).
-        map_camera_centres: (M,3) camera centres of the map's own fused frames, stored with the
-            estimate so that a query's map term is taken at its distance from them.
+        map_cameras: (M,4,4) T_world_cam of the map's own fused frames, stored with the estimate
+            so that a query's map term is taken at its view distance from them.
     Raises:
         ValueError: no held-out frame could be refined successfully.
     """
@@ -147,11 +150,11 @@ def estimate(frames: FrameSequence, groups: list[tuple[list[int], object, np.nda
 
     from nr_reloc.refine import PoseRefiner
 
-    ids, shifts, rots, dists, covs, rejected = [], [], [], [], [], []
+    ids, shifts, rots, starts, cams, depths, covs, rejected = [], [], [], [], [], [], [], []
     tried: set[str] = set()
-    jobs = [(p, scene, centres) for positions, scene, centres in groups for p in positions]
+    jobs = [(p, scene, cameras) for positions, scene, cameras in groups for p in positions]
     refiner, refiner_of = None, None
-    for p, scene, centres in tqdm(jobs, desc="consistency", unit="frame", disable=None if progress else True):
+    for p, scene, cameras in tqdm(jobs, desc="consistency", unit="frame", disable=None if progress else True):
         if refiner_of is not scene:
             refiner, refiner_of = PoseRefiner.from_scene(scene, refine_config), scene
         f = frames[p]
@@ -168,12 +171,19 @@ def estimate(frames: FrameSequence, groups: list[tuple[list[int], object, np.nda
         ids.append(str(f.frame_id))
         shifts.append(dt)
         rots.append(dw)
-        dists.append(nearest_distance(T0[:3, 3], centres))
+        starts.append(T0)
+        cams.append(cameras)
+        valid = f.depth[np.isfinite(f.depth) & (f.depth > 0)]
+        if valid.size:
+            depths.append(float(np.median(valid)))
         covs.append(res.covariance)
+    # A turn of one radian counts for as much as a move by the depth the frames typically see.
+    view_depth = float(np.median(depths)) if depths else 0.0
+    dists = [view_distance(T0[:3, 3], T0[:3, 2], c[:, :3, 3], c[:, :3, 2], view_depth) for T0, c in zip(starts, cams)]
     return MapConsistency.from_shifts(ids, np.array(shifts).reshape(-1, 3), np.array(rots).reshape(-1, 3), len(tried),
                                       sorted(set(rejected) - set(ids)), config.warn_distance_m, config.warn_angle_deg,
-                                      distances_m=np.array(dists), map_camera_centres=map_camera_centres,
-                                      frame_covariances=np.array(covs).reshape(-1, 6, 6))
+                                      distances_m=np.array(dists), map_cameras=map_cameras,
+                                      frame_covariances=np.array(covs).reshape(-1, 6, 6), view_depth_m=view_depth)
 
 
 def warn_disagreeing(c: MapConsistency, config: ConsistencyConfig, limit: int = 20) -> None:
@@ -217,14 +227,15 @@ def path_blocks(poses: np.ndarray, block_path_m: float) -> np.ndarray:
     return np.floor(np.cumsum(steps) / block_path_m).astype(np.int64)
 
 
-def _centres(poses: np.ndarray, positions) -> np.ndarray:
-    c = poses[list(positions), :3, 3].reshape(-1, 3)
-    return c[np.all(np.isfinite(c), axis=1)]
+def _cameras(poses: np.ndarray, positions) -> np.ndarray:
+    """(K,4,4) the finite poses among ``poses[positions]``."""
+    c = poses[list(positions)].reshape(-1, 4, 4)
+    return c[np.all(np.isfinite(c), axis=(1, 2))]
 
 
 def fold_groups(frames: FrameSequence, positions: list[int], scene, scene_config, config: ConsistencyConfig,
                 poses: np.ndarray, ids: list[str], progress: bool = False) -> list[tuple[list[int], object, np.ndarray]]:
-    """(held-out positions of a fold, model fused from the other folds' blocks, camera centres of
+    """(held-out positions of a fold, model fused from the other folds' blocks, poses (K,4,4) of
     the frames fusion used) for each of ``config.folds`` folds, for the blocks of
     ``block_path_m`` and, when set, of ``far_block_path_m``; one fold: the map's own ``scene``.
     Folds whose complement cannot be fused (no frame with pose and depth) are skipped.
@@ -237,7 +248,7 @@ def fold_groups(frames: FrameSequence, positions: list[int], scene, scene_config
 
     if config.folds <= 1:
         fused = set(scene.info.get("frame_ids") or [])
-        return [(list(positions), scene, _centres(poses, [i for i, f in enumerate(ids) if f in fused]))]
+        return [(list(positions), scene, _cameras(poses, [i for i, f in enumerate(ids) if f in fused]))]
     n = len(frames)
     held = set(positions)
     stride = max(1, int(getattr(scene_config, "frame_stride", 1)))
@@ -259,7 +270,7 @@ def fold_groups(frames: FrameSequence, positions: list[int], scene, scene_config
                 log.warning("consistency: no model of the frames outside fold %d (%s); its held-out frames are skipped", k, e)
                 continue
             # Fusion takes every stride-th frame of what it is given.
-            groups.append((part, model, _centres(poses, rest[::stride])))
+            groups.append((part, model, _cameras(poses, rest[::stride])))
     return groups
 
 
@@ -273,11 +284,11 @@ def run(frames: FrameSequence, positions: list[int], scene, map_dir, config: Con
     skip = fused_ids if config.folds <= 1 else set()
     log.info("consistency: refining %d held-out mapping frames from their recorded poses (%d folds)", len(positions), config.folds)
     poses, ids = recorded_poses(frames)
-    map_centres = _centres(poses, [i for i, f in enumerate(ids) if f in fused_ids])
+    map_cameras = _cameras(poses, [i for i, f in enumerate(ids) if f in fused_ids])
     groups = fold_groups(frames, positions, scene, scene_config if scene_config is not None else scene.config, config, poses, ids,
                          progress)
     try:
-        c = estimate(frames, groups, config, progress=progress, skip_ids=skip, map_camera_centres=map_centres)
+        c = estimate(frames, groups, config, progress=progress, skip_ids=skip, map_cameras=map_cameras)
     except ValueError:
         c = None
     if c is None or c.n_frames < config.min_frames:

@@ -296,9 +296,10 @@ class Relocalizer:
         def accepted(T: np.ndarray, frame_cov: np.ndarray, **kw) -> RelocalizationResult:
             # The frame term (what this view constrains) plus the map term (how far the map may be
             # off its recorded poses): independent, so their covariances add.
-            # The map term is taken where the pose is: farther from the mapping cameras the map
-            # agrees less with poses recorded there (MapConsistency.distance_factors).
-            cov = np.asarray(frame_cov, np.float64) + self.consistency.covariance(np.asarray(T)[:3, 3])
+            # The map term is taken where the pose is: the farther its view from the mapping
+            # cameras', the less the map agrees with poses recorded there
+            # (MapConsistency.distance_factors).
+            cov = np.asarray(frame_cov, np.float64) + self.consistency.covariance(np.asarray(T, np.float64))
             ps, rs = sigmas(cov)
             why = cfg.confidence.too_uncertain(ps, rs)
             if why is not None and cfg.confidence.on_uncertain == "fail":

@@ -176,6 +176,7 @@ def test_injected_pose_noise_is_recovered_by_the_consistency_estimate(tmp_path, 
     # Each shift is stored with its distance from the cameras its model was fused from, and the
     # map's own cameras are stored for the query's distance.
     assert c.distance_model is not None and len(c.map_camera_centres_m) >= 16
+    assert len(c.map_camera_axes) == len(c.map_camera_centres_m) and 1.0 < c.view_depth_m < 6.0
     assert all(np.isfinite(r["nearest_map_camera_m"]) for r in c.shifts)
     assert len(c.shifts) > c.n_frames if folds > 1 else len(c.shifts) == c.n_frames  # two designs with folds
     assert MapConsistency.from_dict(MapDirectory(tmp_path / "m").section("consistency")) == c
@@ -235,8 +236,12 @@ def test_the_map_term_grows_with_the_distance_from_the_mapping_cameras(tmp_path)
     assert model["rotation"][1] == pytest.approx(3.0, rel=0.3)
 
     centres = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 1.0]])
-    c = MapConsistency.from_shifts([f"f{i}" for i in range(n)], t, w, n, [], 0.5, 20.0, distances_m=d, map_camera_centres=centres)
+    cams = np.tile(np.eye(4), (2, 1, 1))
+    cams[:, :3, 3] = centres
+    c = MapConsistency.from_shifts([f"f{i}" for i in range(n)], t, w, n, [], 0.5, 20.0, distances_m=d, map_cameras=cams)
     assert c.nearest_map_camera_m([0.5, 0.3, 1.0]) == pytest.approx(np.hypot(0.5, 0.3))
+    assert c.nearest_map_camera_m(np.array([[1.0, 0, 0, 0.5], [0, 1, 0, 0.3], [0, 0, 1, 1.0], [0, 0, 0, 1]])) == pytest.approx(
+        np.hypot(0.5, 0.3))  # view_depth_m 0: centre distance alone
     mean_d = np.sqrt(np.mean(d**2))
     at_mean = c.covariance(np.array([0.0, mean_d, 1.0]))
     np.testing.assert_allclose(np.diag(at_mean), np.diag(c.covariance()), rtol=1e-9)
@@ -252,7 +257,8 @@ def test_the_map_term_grows_with_the_distance_from_the_mapping_cameras(tmp_path)
     back = MapConsistency.from_dict(MapDirectory(tmp_path / "m").section("consistency"))
     assert back == c
     np.testing.assert_allclose(back.covariance(np.array([0.0, 0.6, 1.0])), far)
-    old = {k: v for k, v in c.to_dict().items() if k not in ("distance_model", "map_camera_centres_m")}
+    old = {k: v for k, v in c.to_dict().items() if k not in ("distance_model", "map_camera_centres_m", "map_camera_axes",
+                                                              "view_depth_m")}
     np.testing.assert_allclose(MapConsistency.from_dict(old).covariance(np.array([0.0, 0.6, 1.0])), c.covariance())
 
 
@@ -294,3 +300,38 @@ def test_the_map_term_leaves_out_the_held_out_refinements_own_noise():
     np.testing.assert_allclose(np.square(loud.position_sigma_m), 0.1 * np.mean(t**2, axis=0), rtol=1e-9)
     m = fit_distance_model(d, np.linalg.norm(t, axis=1), np.zeros(n), np.full(n, 30 * noise_var), np.zeros(n))
     assert m["position"] == [pytest.approx(0.1 * np.mean(np.sum(t**2, axis=1))), 0.0]
+
+
+def test_a_camera_turned_on_the_spot_is_as_far_in_view_as_one_moved_by_depth_times_angle():
+    """The view distance counts a turn of one radian as ``view_depth_m`` metres; the map term
+    grows with it, and a map without stored axes measures centre distance alone."""
+    from scipy.spatial.transform import Rotation
+
+    from nr_reloc.confidence import view_distance
+
+    centres = np.array([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0]])
+    axes = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]])
+    turned = Rotation.from_euler("y", 30, degrees=True).apply([0.0, 0.0, 1.0])
+    assert view_distance([0.1, 0.0, 0.0], turned, centres, axes, 2.0) == pytest.approx(0.1 + 2.0 * np.radians(30))
+    assert view_distance([0.1, 0.0, 0.0], turned, centres, axes, 0.0) == pytest.approx(0.1)
+    assert view_distance([0.1, 0.0, 0.0], None, centres, None, 2.0) == pytest.approx(0.1)
+    assert view_distance([0.0, 0.0, 0.0], axes[0], np.zeros((0, 3)), np.zeros((0, 3)), 2.0) == float("inf")
+
+    rng = np.random.default_rng(0)
+    n = 50
+    d = rng.uniform(0.0, 0.5, n)
+    t = rng.normal(0.0, 1.0, (n, 3)) * np.sqrt(0.005**2 + 0.03**2 * d**2)[:, None]
+    cams = np.tile(np.eye(4), (3, 1, 1))
+    cams[:, 0, 3] = [0.0, 0.005, 1.0]  # the first two share a centimetre cell and an axis: thinned to one
+    c = MapConsistency.from_shifts([f"f{i}" for i in range(n)], t, np.zeros((n, 3)), n, [], 0.5, 20.0, distances_m=d,
+                                   map_cameras=cams, view_depth_m=2.0)
+    assert len(c.map_camera_centres_m) == 2 and c.view_depth_m == 2.0
+    here = np.eye(4)
+    away = np.eye(4)
+    away[:3, :3] = Rotation.from_euler("y", 10, degrees=True).as_matrix()
+    assert c.nearest_map_camera_m(away) == pytest.approx(2.0 * np.radians(10))
+    assert c.covariance(away)[0, 0] > c.covariance(here)[0, 0]
+    back = MapConsistency.from_dict(c.to_dict())
+    assert back == c and back.nearest_map_camera_m(away) == pytest.approx(c.nearest_map_camera_m(away))
+    legacy = MapConsistency.from_dict({k: v for k, v in c.to_dict().items() if k not in ("map_camera_axes", "view_depth_m")})
+    assert legacy.nearest_map_camera_m(away) == pytest.approx(0.0)

@@ -83,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
     c = report.consistency
     if c is not None:
         # Per-frame shifts and the camera centres stay in the manifest (`nr-reloc info --json`).
-        summary["consistency"] = {k: v for k, v in c.to_dict().items() if k not in ("shifts", "map_camera_centres_m")}
+        summary["consistency"] = {k: v for k, v in c.to_dict().items() if k not in ("shifts", "map_camera_centres_m", "map_camera_axes")}
         print(c.summary_line())
     print(json.dumps(summary, indent=2))
     return 0
