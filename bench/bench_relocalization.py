@@ -4,7 +4,7 @@ Map: frames 0-599; queries: frames 600-999 (every ``--query-step``-th). For each
 (``nr_reloc.pipeline.Relocalizer``) and the baseline (Open3D FPFH + RANSAC global registration with the
 same refinement) are scored with the RIO-10 metrics (DCRE from depth rendered from the scene model at
 the ground-truth pose). Occluded queries: objects absent at mapping time pasted into colour and depth
-(``nr_reloc.datasets.synthetic.paste_occluders``, 20-40 % of valid pixels, seed = frame index).
+(``nr_reloc.datasets.occluders.paste_occluders``, 20-40 % of valid pixels, seed = frame index).
 
 Ablations (paper table form): full; without the outlier class (trained without outlier labels);
 without multi-leaf (top-1 routing); without refinement; tree depth 3 / 4 / 5 (levels incl. the root).
@@ -49,7 +49,7 @@ class OccludedSequence:
         return len(self.base)
 
     def __getitem__(self, i):
-        from nr_reloc.datasets.synthetic import paste_occluders
+        from nr_reloc.datasets.occluders import paste_occluders
 
         f = self.base[i]
         occ = paste_occluders(f, np.random.default_rng(self.indices[i] + 100003 * self.seed_offset), self.coverage)

@@ -7,11 +7,11 @@ outlier = 3 : 1) is shown with the identity of another node of the same depth an
 the network learns to reject pixels that do not belong to the node it is asked about.
 
 Beyond the paper, training can also show the networks objects the map never saw (``occluder_copies``):
-synthetic occluders (:func:`nr_reloc.datasets.synthetic.paste_occluders`) are pasted into copies of the
+synthetic occluders (:func:`nr_reloc.datasets.occluders.paste_occluders`) are pasted into copies of the
 mapping frames, and their pixels are labelled outlier at every level, so that moved furniture or a person
 in a query is rejected on its own appearance rather than only when it happens to fall outside a node.
 Moved furniture, though, looks like mapped structure at another place; ``moved_copies`` shows the networks
-exactly that: a patch cut from another mapping frame (:func:`nr_reloc.datasets.synthetic.paste_moved_structure`)
+exactly that: a patch cut from another mapping frame (:func:`nr_reloc.datasets.occluders.paste_moved_structure`)
 is pasted where that structure is not, and its pixels are labelled outlier at every level too.
 
 Runs unchanged under ``torchrun --nproc_per_node=K``: with ``WORLD_SIZE > 1`` in the environment it joins a
@@ -194,10 +194,10 @@ class TrainingData:
         """Prepare every frame with a pose; with ``occluder_copies`` > 0 each is followed by that many
         copies with pasted occluders (the k-th copy overall seeded ``occluder_seed + k``), then with
         ``moved_copies`` > 0 by that many copies with moved structure from another of ``frames`` (the k-th
-        seeded ``moved_seed + k``; see :func:`nr_reloc.datasets.synthetic.paste_moved_structure`). A frame
+        seeded ``moved_seed + k``; see :func:`nr_reloc.datasets.occluders.paste_moved_structure`). A frame
         on which a generator cannot reach the coverage gets no such copy."""
         from nr_reloc.datasets.frame import DatasetError
-        from nr_reloc.datasets.synthetic import paste_moved_structure, paste_occluders
+        from nr_reloc.datasets.occluders import paste_moved_structure, paste_occluders
 
         cols, pts, nrms, vals, labs, occs, fx = [], [], [], [], [], [], None
         n_copies = n_moved = 0

@@ -5,7 +5,8 @@ import pytest
 import torch
 
 from nr_reloc.configtools import ConfigError
-from nr_reloc.datasets.synthetic import make_synthetic_scene, paste_occluders
+from nr_reloc.datasets.occluders import paste_occluders
+from nr_reloc.datasets.synthetic import make_synthetic_scene
 from nr_reloc.features import prepare_image
 from nr_reloc.geometry import transform_points
 from nr_reloc.mapdir import MapDirectory

@@ -1,4 +1,5 @@
-"""The one frame type every loader yields, and the lazy sequence interface."""
+"""The one frame type every loader yields, its variant with a mask of what changed since mapping
+(:class:`MaskedFrame`: the synthetic changed room, pasted occluders), and the lazy sequence interface."""
 
 from __future__ import annotations
 
@@ -43,6 +44,23 @@ class Frame:
     @property
     def has_pose(self) -> bool:
         return self.T_world_cam is not None
+
+
+@dataclass
+class MaskedFrame(Frame):
+    """A Frame with a per-pixel mask of what changed since mapping.
+
+    Attributes:
+        changed_mask: (H, W) bool, True where the visible surface differs from the mapped scene
+            (moved, removed or added objects, occluders).
+    """
+
+    changed_mask: np.ndarray
+
+    def __post_init__(self) -> None:
+        self.changed_mask = np.asarray(self.changed_mask, dtype=bool)
+        if self.changed_mask.shape != self.depth.shape:
+            raise ValueError(f"changed_mask {self.changed_mask.shape} does not match depth {self.depth.shape}")
 
 
 class FrameSequence(Protocol):

@@ -1,0 +1,259 @@
+"""Changes pasted into any RGB-D frame, for the dynamic-robustness benchmark on real query frames
+and for training the outlier class.
+
+:func:`paste_occluders` adds textured 3-D shapes (boxes, ellipsoids, person-like figures) in front
+of the camera of any RGB-D frame, with correct depth ordering, covering a requested fraction of the
+frame's valid pixels: objects the map never saw. :func:`paste_moved_structure` pastes a patch of
+mapped structure cut from another frame at a place where it is not, as moved furniture looks.
+
+Both return a :class:`~nr_reloc.datasets.frame.MaskedFrame` whose ``changed_mask`` marks the pasted
+pixels. Occluders are built in the camera frame (x right, y down, z forward, metres).
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from nr_reloc.camera import Intrinsics
+from nr_reloc.datasets.frame import DatasetError, Frame, MaskedFrame
+from nr_reloc.datasets.shapes import Part, RayScene, RoomObject, person_parts, random_texture
+from nr_reloc.scene import pinhole_rays
+
+_CAM_LIGHT = np.array([0.3, -0.6, -0.74]) / np.linalg.norm([0.3, -0.6, -0.74])
+
+
+def _random_occluder(rng: np.random.Generator, intr: Intrinsics, z: float, name: str) -> RoomObject:
+    """A textured shape centred on a random ray at depth ``z``, in camera coordinates (y down), sized
+    to roughly a fifth of the image height before scaling."""
+    kind = str(rng.choice(["box", "ellipsoid", "person"]))
+    u = rng.uniform(0.15, 0.85) * intr.width
+    v = rng.uniform(0.2, 0.8) * intr.height
+    center = np.array([(u - intr.cx) / intr.fx * z, (v - intr.cy) / intr.fy * z, z])
+    extent = 0.2 * intr.height / intr.fy * z  # metres spanning ~20 % of the image height at depth z
+    if kind == "person":
+        h = 1.7
+        # Figure frame: z up -> camera -y; scale so its height spans ~2 extents; centre at mid-height.
+        parts = tuple(Part(p.shape, p.size, (p.center[0], p.center[1], p.center[2] - h / 2)).scaled(2 * extent / h)
+                      for p in person_parts(h))
+        R_up = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])  # figure z -> camera -y, figure y -> camera z
+    else:
+        dims = tuple(float(x) for x in extent * rng.uniform(0.6, 1.6, 3))
+        parts = (Part(kind, dims),)
+        R_up = np.eye(3)
+    yaw = rng.uniform(-np.pi, np.pi)
+    c, s = np.cos(yaw), np.sin(yaw)
+    R_yaw = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])  # about the camera y axis (upright)
+    tilt = rng.uniform(-0.3, 0.3)
+    ct, st = np.cos(tilt), np.sin(tilt)
+    R_tilt = np.array([[ct, -st, 0], [st, ct, 0], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, :3] = R_tilt @ R_yaw @ R_up
+    T[:3, 3] = center
+    return RoomObject(name, parts, T, random_texture(rng, scale=(0.02 * z, 0.08 * z)))
+
+
+def _scaled_about_center(obj: RoomObject, s: float) -> RoomObject:
+    return RoomObject(obj.name, tuple(p.scaled(s) for p in obj.parts), obj.T_world_obj, obj.texture)
+
+
+def _max_scale(obj: RoomObject, min_depth: float = 0.15) -> float:
+    """Largest scale about the object's origin keeping every part in front of the camera by ``min_depth``."""
+    z0 = obj.T_world_obj[2, 3]
+    reach = max(np.linalg.norm(np.asarray(p.center)) + np.linalg.norm(p.size) / 2 for p in obj.parts)
+    return max((z0 - min_depth) / reach, 1e-3)
+
+
+def paste_occluders(frame: Frame, rng: np.random.Generator | int, coverage: tuple[float, float] = (0.2, 0.4),
+                    max_tries: int = 20) -> MaskedFrame:
+    """Paste textured 3-D objects absent at mapping time in front of the camera of ``frame``.
+
+    Shapes (boxes, ellipsoids, person-like figures; 1 to 3 of them) are ray-cast in the camera frame;
+    a pixel takes the occluder's colour and depth where the occluder is nearer than the sensor's
+    depth or the sensor had none. Their common scale is searched so that the occluded fraction of
+    the frame's valid-depth pixels falls in ``coverage``.
+
+    Args:
+        frame: any RGB-D frame (e.g. a real 7-Scenes query frame); not modified.
+        rng: a numpy Generator (or an int seed) choosing shapes, positions and textures.
+        coverage: (low, high) fraction of valid pixels to cover, 0 < low <= high < 1.
+        max_tries: fresh shape sets to try before giving up.
+    Returns:
+        MaskedFrame with the new colour and depth; ``changed_mask`` marks every pixel an occluder
+        shows (ORed with the input's mask if it already is a MaskedFrame).
+    Raises:
+        DatasetError: the frame has no valid depth, or no shape set reached the coverage.
+    """
+    lo, hi = float(coverage[0]), float(coverage[1])
+    if not 0.0 < lo <= hi < 1.0:
+        raise ValueError(f"coverage must satisfy 0 < low <= high < 1, got {coverage}")
+    if not isinstance(rng, np.random.Generator):
+        rng = np.random.default_rng(rng)
+    depth = np.asarray(frame.depth, dtype=np.float32)
+    valid = depth > 0
+    n_valid = int(valid.sum())
+    if n_valid == 0:
+        raise DatasetError(f"frame {frame.frame_id}: no valid depth, cannot measure occluder coverage")
+    intr = frame.intrinsics
+    rays = pinhole_rays(np.eye(4), intr).reshape(-1, 6)
+    # A coarse grid of every 4th pixel for the scale search; the final check is at full resolution.
+    step = 4 if min(intr.width, intr.height) >= 64 and (depth[::4, ::4] > 0).sum() >= 100 else 1
+    coarse = pinhole_rays(np.eye(4), intr)[::step, ::step].reshape(-1, 6)
+    d_coarse = depth[::step, ::step].reshape(-1)
+    v_coarse = d_coarse > 0
+    target = rng.uniform(lo, hi)
+    median_z = float(np.median(depth[valid]))
+
+    def covered(objs: list[RoomObject], r: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        t, col, key = RayScene(objs, range(len(objs))).cast(r, _CAM_LIGHT)
+        vis = (key >= 0) & ((d <= 0) | (t < d))
+        return vis, t, col
+
+    for _ in range(max_tries):
+        n = int(rng.integers(1, 4))
+        z_hi = max(0.6, 0.85 * median_z)
+        base = [_random_occluder(rng, intr, float(rng.uniform(min(0.5, z_hi * 0.7), z_hi)), f"occluder{i}")
+                for i in range(n)]
+        s_max = min(_max_scale(o) for o in base)
+        s_lo, s_hi = 0.0, s_max
+
+        last_full: list = []
+
+        def frac(s: float, full: bool) -> float:
+            objs = [_scaled_about_center(o, s) for o in base]
+            if full:
+                vis, t, col = covered(objs, rays, depth.reshape(-1))
+                last_full[:] = [vis, t, col]
+                return float((vis & valid.reshape(-1)).sum()) / n_valid
+            vis, _, _ = covered(objs, coarse, d_coarse)
+            return float((vis & v_coarse).sum()) / max(int(v_coarse.sum()), 1)
+
+        if frac(s_max, False) < lo:
+            continue
+        for _ in range(14):
+            mid = 0.5 * (s_lo + s_hi)
+            if frac(mid, False) < target:
+                s_lo = mid
+            else:
+                s_hi = mid
+        s = 0.5 * (s_lo + s_hi)
+        # Refine at full resolution (the coarse grid can be off by a few per cent).
+        f_lo, f_hi = 0.0, s_max
+        for _ in range(8):
+            f = frac(s, True)
+            if lo <= f <= hi:
+                break
+            if f < lo:
+                f_lo = s
+            else:
+                f_hi = s
+            s = 0.5 * (f_lo + f_hi)
+        else:
+            continue
+        vis, t, col = last_full
+        vis = vis.reshape(depth.shape)
+        new_depth = np.where(vis, t.reshape(depth.shape), depth).astype(np.float32)
+        new_color = np.where(vis[..., None], col.reshape(depth.shape + (3,)), frame.color).astype(np.uint8)
+        mask = vis | (frame.changed_mask if isinstance(frame, MaskedFrame) else False)
+        return MaskedFrame(new_color, new_depth, intr, None if frame.T_world_cam is None else frame.T_world_cam.copy(),
+                           frame.frame_id, frame.timestamp, changed_mask=mask)
+    raise DatasetError(
+        f"frame {frame.frame_id}: could not place occluders covering {lo:.0%}-{hi:.0%} of its valid pixels "
+        f"in {max_tries} tries"
+    )
+
+
+def paste_moved_structure(frame: Frame, sources: Sequence[Frame], rng: np.random.Generator | int,
+                          coverage: tuple[float, float] = (0.1, 0.3), min_shift_m: float = 0.5,
+                          max_tries: int = 20) -> MaskedFrame:
+    """Paste into ``frame`` a patch of mapped structure cut from another frame, at a place where it is not.
+
+    Where :func:`paste_occluders` adds objects the map never saw, this shows the map's own structure at a
+    wrong place, as moved furniture does: a rectangle of one of ``sources`` (colour and depth) is cut
+    around a random pixel, keeping the pixels at or in front of that pixel's surface (the object it hits,
+    with its silhouette), and pasted at another position of ``frame``. The patch keeps its own geometry:
+    each pixel keeps its distance from the camera along the shifted ray (the patch turned about the camera
+    centre). A pasted pixel is kept only where its world point (under ``frame``'s pose) lies at least
+    ``min_shift_m`` from where that structure really is (under the source's pose) and its depth differs
+    from ``frame``'s own by more than 10 cm, so that the patch never shows mapped structure at its place.
+
+    Args:
+        frame: an RGB-D frame with a pose; not modified.
+        sources: frames with poses to cut from (entries that are ``frame`` itself are skipped); the same
+            size and intrinsics as ``frame``.
+        rng: a numpy Generator (or an int seed) choosing the source, the patch and where it goes.
+        coverage: (low, high) fraction of ``frame``'s valid pixels the patch covers, 0 < low <= high < 1.
+        min_shift_m: least distance (metres) between a pasted point and its true place.
+        max_tries: patches to try before giving up.
+    Returns:
+        MaskedFrame with the new colour and depth; ``changed_mask`` marks the pasted pixels (ORed with the
+        input's mask if it already is a MaskedFrame).
+    Raises:
+        DatasetError: ``frame`` has no pose or no valid depth, no source fits, or no patch reached the coverage.
+    """
+    lo, hi = float(coverage[0]), float(coverage[1])
+    if not 0.0 < lo <= hi < 1.0:
+        raise ValueError(f"coverage must satisfy 0 < low <= high < 1, got {coverage}")
+    if not isinstance(rng, np.random.Generator):
+        rng = np.random.default_rng(rng)
+    if frame.T_world_cam is None:
+        raise DatasetError(f"frame {frame.frame_id}: no pose, cannot tell where pasted structure would be")
+    depth = np.asarray(frame.depth, dtype=np.float32)
+    valid = depth > 0
+    n_valid = int(valid.sum())
+    if n_valid == 0:
+        raise DatasetError(f"frame {frame.frame_id}: no valid depth, cannot measure the pasted coverage")
+    H, W = depth.shape
+    srcs = [s for s in sources if s is not frame and s.T_world_cam is not None and s.depth.shape == depth.shape
+            and s.frame_id != frame.frame_id]
+    if not srcs:
+        raise DatasetError(f"frame {frame.frame_id}: no other frame with a pose and the same size to cut from")
+    intr = frame.intrinsics
+    uu, vv = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    ray = np.stack([(uu - intr.cx) / intr.fx, (vv - intr.cy) / intr.fy, np.ones_like(uu)], axis=-1)  # z = 1
+    ray_len = np.linalg.norm(ray, axis=-1)
+    T_t = np.asarray(frame.T_world_cam, np.float64)
+    target = rng.uniform(lo, hi)
+    scale = 1.0  # grows or shrinks the patch towards the target coverage
+    for _ in range(max_tries):
+        src = srcs[int(rng.integers(0, len(srcs)))]
+        sd = np.asarray(src.depth, dtype=np.float32)
+        aspect = float(np.exp(rng.uniform(np.log(0.5), np.log(2.0))))
+        area = min(0.9 * H * W, scale * target * n_valid)
+        ph = int(np.clip(round(np.sqrt(area / aspect)), 4, H - 1))
+        pw = int(np.clip(round(np.sqrt(area * aspect)), 4, W - 1))
+        r0, c0 = int(rng.integers(0, H - ph + 1)), int(rng.integers(0, W - pw + 1))  # cut here
+        r1, c1 = int(rng.integers(0, H - ph + 1)), int(rng.integers(0, W - pw + 1))  # paste here
+        patch_d = sd[r0:r0 + ph, c0:c0 + pw]
+        seed_d = float(patch_d[ph // 2, pw // 2])
+        if seed_d <= 0:
+            continue
+        keep = (patch_d > 0) & (patch_d <= 1.15 * seed_d)  # the seed's surface and what is in front of it
+        dist = patch_d.astype(np.float64) * ray_len[r0:r0 + ph, c0:c0 + pw]
+        new_d = dist / ray_len[r1:r1 + ph, c1:c1 + pw]
+        new_pts = ray[r1:r1 + ph, c1:c1 + pw] * new_d[..., None]
+        true_pts = ray[r0:r0 + ph, c0:c0 + pw] * patch_d[..., None].astype(np.float64)
+        T_s = np.asarray(src.T_world_cam, np.float64)
+        w_new = new_pts @ T_t[:3, :3].T + T_t[:3, 3]
+        w_true = true_pts @ T_s[:3, :3].T + T_s[:3, 3]
+        tgt_d = depth[r1:r1 + ph, c1:c1 + pw]
+        keep &= np.linalg.norm(w_new - w_true, axis=-1) >= min_shift_m
+        keep &= (tgt_d <= 0) | (np.abs(new_d - tgt_d) > 0.1)
+        mask = np.zeros((H, W), bool)
+        mask[r1:r1 + ph, c1:c1 + pw] = keep
+        frac = float((mask & valid).sum()) / n_valid
+        if not lo <= frac <= hi:
+            scale *= float(np.clip(target / max(frac, 1e-3), 0.5, 2.0))
+            continue
+        new_depth = depth.copy()
+        new_depth[r1:r1 + ph, c1:c1 + pw][keep] = new_d[keep].astype(np.float32)
+        new_color = np.array(frame.color, dtype=np.uint8, copy=True)
+        new_color[r1:r1 + ph, c1:c1 + pw][keep] = np.asarray(src.color)[r0:r0 + ph, c0:c0 + pw][keep]
+        changed = mask | (frame.changed_mask if isinstance(frame, MaskedFrame) else False)
+        return MaskedFrame(new_color, new_depth, intr, T_t.copy(), frame.frame_id, frame.timestamp, changed_mask=changed)
+    raise DatasetError(f"frame {frame.frame_id}: could not paste moved structure covering {lo:.0%}-{hi:.0%} of its "
+                       f"valid pixels in {max_tries} tries")
+
+
+__all__ = ["paste_moved_structure", "paste_occluders"]
