@@ -20,7 +20,7 @@ PACKAGE = Path(__file__).resolve().parent
 
 #: the modules (files or packages, relative to ``nr_reloc/``) whose code decides what a map holds
 MAP_STAGE_CODE = ("camera.py", "geometry.py", "configtools.py", "datasets", "scene.py", "partition.py", "features.py",
-                  "routing.py", "training.py", "router.py", "leaves.py", "mapdir.py", "mapping.py", "consistency.py",
+                  "routing.py", "training", "router.py", "leaves.py", "mapdir.py", "mapping.py", "consistency.py",
                   "refine", "forest.py")
 #: the same without the consistency stage's code, for maps built without that stage (their content
 #: does not depend on refinement)

@@ -99,7 +99,7 @@ def test_fault_6_map_resume_checks_the_schedule_too(tiny_map, tmp_path, capsys):
 
 
 def test_fault_6_an_interrupted_level_never_replaces_a_complete_one(tiny_map, tmp_path, monkeypatch):
-    import nr_reloc.training as training
+    from nr_reloc.training import loop  # train_tree saves through the loop module's save_checkpoint
     from nr_reloc.datasets import open_sequence
     from nr_reloc.partition import SpacePartitionTree
     from nr_reloc.pipeline import Relocalizer
@@ -107,25 +107,25 @@ def test_fault_6_an_interrupted_level_never_replaces_a_complete_one(tiny_map, tm
     m = copy_map(tiny_map, tmp_path / "m")
     md = MapDirectory(m)
     cfg = MapBuildConfig.from_dict({**TINY, "training": {**TINY["training"], "epochs": 4}})
-    real_save = training.save_checkpoint
+    real_save = loop.save_checkpoint
 
     def save_then_stop(path, payload):
         real_save(path, payload)
         if not payload["complete"]:
             raise KeyboardInterrupt  # Ctrl-C right after the first unfinished epoch was written
 
-    monkeypatch.setattr(training, "save_checkpoint", save_then_stop)
+    monkeypatch.setattr(loop, "save_checkpoint", save_then_stop)
     with pytest.raises(KeyboardInterrupt):
-        training.train_tree(open_sequence(SPEC), SpacePartitionTree.load(md), md, cfg.network_config(),
-                            cfg.training_config(), resume=True, change_schedule=True, progress=False)
-    monkeypatch.setattr(training, "save_checkpoint", real_save)
+        loop.train_tree(open_sequence(SPEC), SpacePartitionTree.load(md), md, cfg.network_config(),
+                        cfg.training_config(), resume=True, change_schedule=True, progress=False)
+    monkeypatch.setattr(loop, "save_checkpoint", real_save)
     Relocalizer.from_map_dir(m)  # the complete checkpoints are still in place: the map loads
     assert (m / "routing" / "level_0.partial.pt").exists()
     # resuming goes on from the unfinished epoch and then replaces the level
-    res = training.train_tree(open_sequence(SPEC), SpacePartitionTree.load(md), md, cfg.network_config(),
-                              cfg.training_config(), resume=True, change_schedule=True, progress=False)
+    res = loop.train_tree(open_sequence(SPEC), SpacePartitionTree.load(md), md, cfg.network_config(),
+                          cfg.training_config(), resume=True, change_schedule=True, progress=False)
     assert [r.epochs for r in res] == [4, 4]
-    assert training.load_checkpoint(m / "routing" / "level_0.pt")["epoch"] == 3
+    assert loop.load_checkpoint(m / "routing" / "level_0.pt")["epoch"] == 3
     assert not list((m / "routing").glob("*.partial.pt"))
 
 

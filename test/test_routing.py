@@ -352,7 +352,7 @@ DDP_SCRIPT = textwrap.dedent("""
     from nr_reloc.mapdir import MapDirectory
     from nr_reloc.partition import SpacePartitionTree, TreeConfig
     from nr_reloc.routing import RoutingNetworkConfig
-    from nr_reloc import training
+    from nr_reloc.training import loop  # the loop looks these names up in its own module
     from nr_reloc.training import TrainingConfig, train_tree
     # Run by torchrun (two ranks, a 64-sample batch: 32 per rank), or alone with one 32-sample
     # batch: the data rank 0 gets under torchrun (same seeds, same initial weights), trained alone.
@@ -368,18 +368,18 @@ DDP_SCRIPT = textwrap.dedent("""
     net = RoutingNetworkConfig(n_context=16, query_widths=(8,), context_widths=(8, 16), classifier_widths=(32,),
                                hyper_widths=(16,), min_context_points=2)
     seen = {{}}
-    orig = training.sample_batch
+    orig = loop.sample_batch
     def spy(*a, **k):
         b = orig(*a, **k)
         seen.setdefault("n", b.query.shape[0])
         return b
-    training.sample_batch = spy
+    loop.sample_batch = spy
     nets = []
-    class Recorded(training.RoutingNetwork):  # keeps every level's network to read its final weights
+    class Recorded(loop.RoutingNetwork):  # keeps every level's network to read its final weights
         def __init__(self, *a, **k):
             super().__init__(*a, **k)
             nets.append(self)
-    training.RoutingNetwork = Recorded
+    loop.RoutingNetwork = Recorded
     train_tree(frames, tree, md, net, TrainingConfig(frame_step=1, stride=2, batch_size=32 if alone else 64, epochs=1,
                steps_per_epoch=6), progress=False)
     torch.save([{{k: v.detach().cpu() for k, v in n.state_dict().items()}} for n in nets],
