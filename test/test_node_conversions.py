@@ -18,6 +18,7 @@ from sensor_msgs.msg import Image, PointCloud2
 
 from nr_reloc.camera import Intrinsics
 from nr_reloc.node import conversions as cv
+from nr_reloc.node.conversions import clouds, images
 from nr_reloc.node.timing import FrameTiming, TimingWindow
 
 H, W = 37, 53  # odd sizes, so that rows of 16-bit images can be padded by an odd number of bytes
@@ -28,7 +29,7 @@ STAMP = cv.seconds_to_stamp(12.5)
 # -- the reference (the conversions as first written) -------------------------------------------
 
 def ref_image_to_array(msg):
-    channels, dtype = cv._LAYOUT[msg.encoding]
+    channels, dtype = images._LAYOUT[msg.encoding]
     h, w, step = int(msg.height), int(msg.width), int(msg.step)
     row_bytes = w * channels * dtype.itemsize
     buf = np.frombuffer(msg.data, dtype=np.uint8)
@@ -43,7 +44,7 @@ def ref_image_to_array(msg):
 
 
 def ref_color(msg):
-    return np.ascontiguousarray(ref_image_to_array(msg)[:, :, cv._TO_RGB[msg.encoding]])
+    return np.ascontiguousarray(ref_image_to_array(msg)[:, :, images._TO_RGB[msg.encoding]])
 
 
 def ref_depth(msg):
@@ -57,7 +58,7 @@ def ref_depth(msg):
 def ref_cloud_bytes(points, colors):
     pts = np.asarray(points, dtype=np.float32).reshape(-1, 3)
     col = np.asarray(colors, dtype=np.uint8).reshape(-1, 3)
-    rec = np.empty(len(pts), cv._CLOUD_DTYPE)
+    rec = np.empty(len(pts), clouds._CLOUD_DTYPE)
     rec["x"], rec["y"], rec["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
     c = col.astype(np.uint32)
     rec["rgb"] = (c[:, 0] << 16) | (c[:, 1] << 8) | c[:, 2]
@@ -185,7 +186,7 @@ def test_min_valid_fraction_counts_like_the_reference():
     for enc in ("16UC1", "32FC1"):
         msg = cv.depth_to_image(d, enc)
         n_ref = int(np.count_nonzero(ref_depth(msg) > 0))
-        assert cv._depth_valid_count(cv.image_view(msg), enc) == n_ref
+        assert images._depth_valid_count(cv.image_view(msg), enc) == n_ref
         cv.depth_from_image(msg, min_valid_fraction=n_ref / d.size)
         with pytest.raises(cv.FrameRejected, match="depth_all_invalid"):
             cv.depth_from_image(msg, min_valid_fraction=(n_ref + 1) / d.size)

@@ -1,4 +1,5 @@
-"""Conversions between ROS messages and nr_reloc's numpy types (no cv_bridge).
+"""``sensor_msgs/Image`` and ``sensor_msgs/CameraInfo`` <-> numpy, and the nr_reloc Frame of a
+synchronized colour / depth / camera_info set (no cv_bridge).
 
 Images: ``sensor_msgs/Image`` <-> numpy for the colour encodings rgb8, bgr8, rgba8, bgra8, mono8
 (always returned as (H, W, 3) uint8 RGB) and the depth encodings 16UC1 (millimetres, 0 =
@@ -8,31 +9,19 @@ invalid) and 32FC1 (metres; NaN / Inf / <= 0 = invalid as in REP 118), always re
 
 Everything a sensor stream can get wrong raises :class:`FrameRejected`, whose ``reason`` is one
 of the stable identifiers in :data:`REJECT_REASONS` (the node counts rejections per reason).
-
-Poses: 4x4 camera-to-world matrices (float64, metres) <-> ``geometry_msgs`` poses; ROS
-quaternions are (x, y, z, w). Covariances are 6x6 in ROS order (x, y, z, roll, pitch, yaw),
-stored row-major in the message's 36 floats.
-
-Point clouds: camera-frame points (N, 3) float32 + colours (N, 3) uint8 RGB <->
-``sensor_msgs/PointCloud2`` with float32 fields x, y, z and the usual packed ``rgb`` float32
-(bytes 0x00RRGGBB of a little-endian uint32 reinterpreted as float32), 16 bytes per point.
 """
 
 from __future__ import annotations
 
-import array
-
 import numpy as np
 from builtin_interfaces.msg import Time
-from geometry_msgs.msg import Pose, PoseWithCovarianceStamped
-from sensor_msgs.msg import CameraInfo, Image, PointCloud2, PointField
+from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import Header
 
 from nr_reloc.camera import Intrinsics
 from nr_reloc.datasets.frame import Frame
 from nr_reloc.errors import NrRelocError
-from nr_reloc.geometry import matrix_to_quat_wxyz, quat_wxyz_to_matrix, rigidity_error
-from nr_reloc.result import RelocalizationResult
+from nr_reloc.node.conversions.stamps import stamp_to_seconds
 
 UNSUPPORTED_ENCODING = "unsupported_encoding"
 SIZE_MISMATCH = "size_mismatch"
@@ -76,18 +65,6 @@ class FrameRejected(NrRelocError, ValueError):
         self.reason = reason
         self.detail = detail
         super().__init__(f"{reason}: {detail}")
-
-
-# ---------------------------------------------------------------------------------------------
-# stamps
-
-def stamp_to_seconds(stamp: Time) -> float:
-    return float(stamp.sec) + float(stamp.nanosec) * 1e-9
-
-
-def seconds_to_stamp(t: float) -> Time:
-    ns = int(round(float(t) * 1e9))
-    return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -381,146 +358,3 @@ def frame_from_messages(
     """
     intr = check_messages(color, depth, info, min_valid_depth_fraction, max_pixels, min_side)
     return frame_from_checked(color, depth, intr)
-
-
-# ---------------------------------------------------------------------------------------------
-# poses
-
-def matrix_to_pose(T: np.ndarray) -> Pose:
-    """geometry_msgs/Pose of a rigid (4, 4) transform (e.g. T_world_cam)."""
-    T = np.asarray(T, dtype=np.float64)
-    why = rigidity_error(T)
-    if why is not None:
-        raise ValueError(f"pose is not a rigid transform: {why}")
-    q = matrix_to_quat_wxyz(T[:3, :3])
-    p = Pose()
-    p.position.x, p.position.y, p.position.z = (float(v) for v in T[:3, 3])
-    p.orientation.w, p.orientation.x, p.orientation.y, p.orientation.z = (float(v) for v in q)
-    return p
-
-
-def pose_to_matrix(pose: Pose) -> np.ndarray:
-    """(4, 4) float64 transform of a geometry_msgs/Pose (quaternion normalised)."""
-    o, t = pose.orientation, pose.position
-    q = np.array([o.w, o.x, o.y, o.z], dtype=np.float64)
-    n = np.linalg.norm(q)
-    if not np.isfinite(n) or n < 1e-9:
-        raise ValueError(f"pose orientation ({o.x}, {o.y}, {o.z}, {o.w}) is not a valid quaternion")
-    T = np.eye(4)
-    T[:3, :3] = quat_wxyz_to_matrix(q / n)
-    T[:3, 3] = [t.x, t.y, t.z]
-    return T
-
-
-def pose_with_covariance(T: np.ndarray, covariance: np.ndarray, stamp: Time, frame_id: str) -> PoseWithCovarianceStamped:
-    """PoseWithCovarianceStamped of T with a (6, 6) ROS-order covariance stored row-major."""
-    cov = np.asarray(covariance, dtype=np.float64)
-    if cov.shape != (6, 6) or not np.isfinite(cov).all():
-        raise ValueError(f"covariance must be a finite 6x6 matrix, got shape {cov.shape}")
-    msg = PoseWithCovarianceStamped()
-    msg.header = Header(stamp=stamp, frame_id=frame_id)
-    msg.pose.pose = matrix_to_pose(T)
-    msg.pose.covariance = cov.reshape(36).tolist()
-    return msg
-
-
-def result_to_pose_msg(result: RelocalizationResult, stamp: Time, frame_id: str) -> PoseWithCovarianceStamped:
-    """The result's T_world_cam and covariance as a message in ``frame_id`` (the map frame)."""
-    if result.T_world_cam is None:
-        raise ValueError(f"relocalization result has no pose ({result.reason})")
-    return pose_with_covariance(result.T_world_cam, result.covariance, stamp, frame_id)
-
-
-def pose_msg_to_matrix_and_covariance(msg: PoseWithCovarianceStamped) -> tuple[np.ndarray, np.ndarray]:
-    """(T (4, 4), covariance (6, 6)) of a PoseWithCovarianceStamped."""
-    return pose_to_matrix(msg.pose.pose), np.asarray(msg.pose.covariance, dtype=np.float64).reshape(6, 6)
-
-
-# ---------------------------------------------------------------------------------------------
-# point clouds
-
-_CLOUD_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("rgb", "<u4")])
-_FIELD_DTYPES = {
-    PointField.INT8: "i1", PointField.UINT8: "u1", PointField.INT16: "i2", PointField.UINT16: "u2",
-    PointField.INT32: "i4", PointField.UINT32: "u4", PointField.FLOAT32: "f4", PointField.FLOAT64: "f8",
-}
-
-
-def points_to_cloud(points: np.ndarray, colors: np.ndarray, stamp: Time, frame_id: str) -> PointCloud2:
-    """PointCloud2 (height 1) of (N, 3) points (float32, metres) and (N, 3) uint8 RGB colours."""
-    pts = np.asarray(points, dtype=np.float32).reshape(-1, 3)
-    col = np.asarray(colors, dtype=np.uint8).reshape(-1, 3)
-    if len(pts) != len(col):
-        raise ValueError(f"{len(pts)} points but {len(col)} colours")
-    # One structured array of 16-byte records filled column-wise, then copied once into the message.
-    rec = np.empty(len(pts), _CLOUD_DTYPE)
-    rec["x"], rec["y"], rec["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
-    rgb = rec["rgb"]
-    np.left_shift(col[:, 0], 16, out=rgb, dtype=np.uint32)
-    rgb |= np.left_shift(col[:, 1], 8, dtype=np.uint32)
-    rgb |= col[:, 2]
-    msg = PointCloud2()
-    msg.header = Header(stamp=stamp, frame_id=frame_id)
-    msg.height, msg.width = 1, len(pts)
-    msg.fields = [
-        PointField(name="x", offset=0, datatype=PointField.FLOAT32, count=1),
-        PointField(name="y", offset=4, datatype=PointField.FLOAT32, count=1),
-        PointField(name="z", offset=8, datatype=PointField.FLOAT32, count=1),
-        # rgb is declared FLOAT32 by convention (PCL / RViz); its bits are the packed uint32.
-        PointField(name="rgb", offset=12, datatype=PointField.FLOAT32, count=1),
-    ]
-    msg.is_bigendian = False
-    msg.point_step = _CLOUD_DTYPE.itemsize
-    msg.row_step = msg.point_step * len(pts)
-    msg.is_dense = bool(np.isfinite(pts).all())
-    data = array.array("B")
-    data.frombytes(memoryview(rec).cast("B"))  # one copy; an array.array is taken as is by the message
-    msg.data = data
-    return msg
-
-
-def voxel_subsample(points: np.ndarray, voxel: float) -> np.ndarray:
-    """Indices of one point (the first) per cube of edge ``voxel`` metres of (N, 3) ``points``,
-    in input order; keeps each kept point's own colour (a mean would blend them)."""
-    pts = np.asarray(points, np.float64).reshape(-1, 3)
-    if len(pts) == 0 or voxel <= 0:
-        return np.arange(len(pts))
-    cell = np.floor(pts / voxel).astype(np.int64)
-    cell -= cell.min(axis=0)
-    dims = cell.max(axis=0) + 1
-    keys = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
-    _, first = np.unique(keys, return_index=True)
-    return np.sort(first)
-
-
-def cloud_to_points(msg: PointCloud2) -> tuple[np.ndarray, np.ndarray]:
-    """(points (N, 3) float32, colours (N, 3) uint8 RGB) of a PointCloud2 with x, y, z and rgb
-    (FLOAT32 or UINT32 packed) fields at any offsets; missing rgb gives zeros."""
-    by_name = {f.name: f for f in msg.fields}
-    for name in ("x", "y", "z"):
-        if name not in by_name:
-            raise ValueError(f"point cloud has no '{name}' field (fields: {list(by_name)})")
-    order = ">" if msg.is_bigendian else "<"
-    names, formats, offsets = [], [], []
-    for name in ("x", "y", "z", "rgb"):
-        f = by_name.get(name)
-        if f is None:
-            continue
-        fmt = "u4" if name == "rgb" else _FIELD_DTYPES[f.datatype]
-        names.append(name)
-        formats.append(order + fmt)
-        offsets.append(f.offset)
-    dt = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": msg.point_step})
-    n = msg.width * msg.height
-    raw = np.frombuffer(msg.data, dtype=np.uint8)
-    if msg.row_step * msg.height != raw.size or msg.point_step * msg.width > msg.row_step:
-        raise ValueError(f"point cloud buffer of {raw.size} bytes does not fit {msg.width}x{msg.height} points of {msg.point_step} bytes")
-    rows = raw.reshape(msg.height, msg.row_step)[:, : msg.point_step * msg.width]
-    rec = np.ascontiguousarray(rows).reshape(-1).view(dt)[:n]
-    pts = np.stack([rec["x"], rec["y"], rec["z"]], axis=1).astype(np.float32)
-    if "rgb" in names:
-        rgb = rec["rgb"].astype(np.uint32)
-        col = np.stack([(rgb >> 16) & 255, (rgb >> 8) & 255, rgb & 255], axis=1).astype(np.uint8)
-    else:
-        col = np.zeros((n, 3), np.uint8)
-    return pts, col
