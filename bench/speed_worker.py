@@ -29,7 +29,10 @@ def main() -> int:
     torch.set_num_threads(1)
     import nr_reloc
     from nr_reloc.datasets import open_sequence
-    from nr_reloc.datasets.occluders import paste_occluders
+    try:
+        from nr_reloc.datasets.occluders import paste_occluders
+    except ImportError:  # the source trees from before the occluder paster had a module of its own
+        from nr_reloc.datasets.synthetic import paste_occluders
     from nr_reloc.pipeline import Relocalizer
 
     reloc = Relocalizer.from_map_dir(args.map)
