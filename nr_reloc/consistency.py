@@ -22,11 +22,8 @@ from the fused cameras; every shift is stored with that distance, and the spread
 function of it (:class:`nr_reloc.confidence.MapConsistency`). The distance is a view distance
 (:func:`nr_reloc.confidence.view_distance`): centre distance plus the median observed depth times
 the angle between the optical axes, since a camera turned on the spot sees other surfaces as
-surely as one that moved. It is taken to the k-th nearest fused camera rather than the nearest:
-a fused surface is the average of every view that saw it, and one close camera says little when
-the rest are far (a held-out frame at the edge of its removed block). k is the one whose distances
-explain the shifts best (:func:`nr_reloc.confidence.choose_support_views`). The map's own cameras
-(centres and axes) are stored beside it, so a query's map term is taken at its distance from them.
+surely as one that moved. The map's own cameras (centres and axes) are stored beside it, so a
+query's map term is taken at its view distance from them.
 Their spread is stored in the manifest's ``consistency`` section and is the map term of every
 reported pose covariance.
 """
