@@ -74,7 +74,7 @@ def demo_map(work: Path) -> Path:
 
 def frame_rows(report, name: str, consistency=None) -> list[dict]:
     """Per accepted frame with ground truth: errors, predicted sigmas, NEES and coverage flags (and
-    the pose's view distance from the map's cameras (MapConsistency.support_distance_m), given the map's ``consistency``)."""
+    the pose's distance from the nearest mapping camera, given the map's ``consistency``)."""
     from nr_reloc.confidence import CHI2_3DOF_95, nees, pose_error_vectors
 
     rows = []
@@ -89,9 +89,9 @@ def frame_rows(report, name: str, consistency=None) -> list[dict]:
                        position_sigma_m=r.position_sigma_m, rotation_sigma_deg=r.rotation_sigma_deg,
                        nees_position=n_p, nees_rotation=n_r, inside95_position=bool(n_p <= CHI2_3DOF_95),
                        inside95_rotation=bool(n_r <= CHI2_3DOF_95))
-            d = None if consistency is None else consistency.support_distance_m(r.T_world_cam)
+            d = None if consistency is None else consistency.nearest_map_camera_m(r.T_world_cam)
             if d is not None:
-                row["view_distance_m"] = d
+                row["nearest_map_camera_m"] = d
         rows.append(row)
     return rows
 

@@ -149,20 +149,16 @@ class MapConsistency:
             (over every accepted refinement: a frame is refined once per design).
         rotation_sigma_deg: (3,) root mean square rotation about each world axis, degrees.
         shifts: per accepted refinement ``{"frame_id", "shift_m", "rotation_deg"}`` (norms) and,
-            where measured, ``"view_distance_m"``: the view distance (:func:`view_distance`) of
-            the frame's recorded pose from the ``support_views``-th nearest camera its model was
-            fused from (``"nearest_map_camera_m"`` in maps built before: the nearest).
+            where measured, ``"nearest_map_camera_m"``: the view distance (:func:`view_distance`)
+            of the frame's recorded pose from the nearest camera its model was fused from.
         disagreeing: ids of frames whose shift exceeds the build's warning limits.
         rejected: ids of held-out frames whose refinement from the recorded pose failed the
             acceptance test (their part of the scene is not seen well enough by the other frames).
         source: ``"held_out_frames"`` (measured at map build) or ``"fixed_floor"`` (a stand-in).
         distance_model: how the mean square shift grows with the view distance ``d`` (m) from
-            the fused cameras, ``a + b d^2`` (:func:`fit_distance_model`): ``{"position": [a m^2,
-            b m^2/m^2], "rotation": [a deg^2, b deg^2/m^2], "mean_d2": mean d^2 of the shifts,
-            "max_distance_m", "log_likelihood"}``; None when the distances were not measured
-            (maps built before) or fewer than 5 shifts.
-        support_views: ``d`` is taken to the k-th nearest fused camera, this k
-            (:func:`choose_support_views`; 1 = the nearest, as in maps built before it).
+            the nearest fused camera, ``a + b d^2``: ``{"position": [a m^2, b m^2/m^2], "rotation":
+            [a deg^2, b deg^2/m^2], "mean_d2": mean d^2 of the shifts, "max_distance_m"}``; None
+            when the distances were not measured (maps built before) or fewer than 5 shifts.
         map_camera_centres_m: (M,3) camera centres of the frames the map was fused from, world
             metres, thinned (:func:`thin_cameras`; empty when not recorded).
         map_camera_axes: (M,3) their unit optical axes (world; empty in maps built before them:
@@ -183,7 +179,6 @@ class MapConsistency:
     map_camera_centres_m: list[list[float]] = field(default_factory=list)
     map_camera_axes: list[list[float]] = field(default_factory=list)
     view_depth_m: float = 0.0
-    support_views: int = 1
 
     def __post_init__(self) -> None:
         self._centres = np.asarray(self.map_camera_centres_m, np.float64).reshape(-1, 3)
@@ -204,9 +199,8 @@ class MapConsistency:
         (rad), world axes, of K refinements of the frames ``frame_ids`` (an id may repeat: one
         frame refined in several designs); the frames beyond the warning limits are listed as
         disagreeing. With ``distances_m`` ((K,) view distances, m, from the nearest fused camera
-        at ``view_depth_m``, or (K,J) to the J nearest, ascending) the growth of the spread with
-        distance is fitted (:func:`fit_distance_model`; with J columns at the k-th nearest that
-        fits best, :func:`choose_support_views`); ``map_cameras`` ((M,4,4) T_world_cam of the fused frames)
+        at ``view_depth_m``) the growth of the spread with distance is fitted
+        (:func:`fit_distance_model`); ``map_cameras`` ((M,4,4) T_world_cam of the fused frames)
         are stored for the query's distance.
 
         With ``frame_covariances`` ((K,6,6) ROS order: the frame term each refinement reported)
@@ -231,50 +225,45 @@ class MapConsistency:
         rot = tuple(float(x) for x in np.sqrt(_less_noise(np.mean(w**2, axis=0), np.mean(vw, axis=0))))
         tn = np.linalg.norm(t, axis=1)
         wn = np.linalg.norm(w, axis=1)
-        k, model, d = 1, None, None
-        if distances_m is not None:
-            dm = np.asarray(distances_m, np.float64).reshape(len(t), -1)
-            k, model = choose_support_views(dm, tn, wn, vt.sum(axis=1), vw.sum(axis=1))
-            d = dm[:, k - 1]
+        d = None if distances_m is None else np.asarray(distances_m, np.float64).reshape(-1)
         rows = []
         for i, (f, a, b) in enumerate(zip(frame_ids, tn, wn)):
             row = {"frame_id": f, "shift_m": round(float(a), 5), "rotation_deg": round(float(b), 4)}
             if d is not None:
-                row["view_distance_m"] = round(float(d[i]), 4)
+                row["nearest_map_camera_m"] = round(float(d[i]), 4)
             if frame_covariances is not None:
                 row["frame_sigma_m"] = round(float(np.sqrt(vt[i].sum())), 5)
                 row["frame_sigma_deg"] = round(float(np.sqrt(vw[i].sum())), 4)
             rows.append(row)
         off = list(dict.fromkeys(f for f, a, b in zip(frame_ids, tn, wn) if a > warn_distance_m or b > warn_angle_deg))
+        model = fit_distance_model(d, tn, wn, vt.sum(axis=1), vw.sum(axis=1)) if d is not None else None
         centres, axes = (np.zeros((0, 3)), np.zeros((0, 3))) if map_cameras is None else thin_cameras(map_cameras)
         return cls(len(set(frame_ids)), int(n_tried), pos, rot, rows, off, list(rejected), distance_model=model,
                    map_camera_centres_m=centres.round(4).tolist(), map_camera_axes=axes.round(4).tolist(),
-                   view_depth_m=float(view_depth_m) if axes.size else 0.0, support_views=int(k))
+                   view_depth_m=float(view_depth_m) if axes.size else 0.0)
 
-    def support_distance_m(self, pose: np.ndarray | None) -> float | None:
-        """View distance (m, :func:`view_distance`) of a (4,4) T_world_cam from the
-        ``support_views``-th nearest camera the map was fused from (a (3,) camera centre: centre
-        distance alone), or None when the map does not record them."""
+    def nearest_map_camera_m(self, pose: np.ndarray | None) -> float | None:
+        """View distance (m, :func:`view_distance`) of a (4,4) T_world_cam from the nearest camera
+        the map was fused from (a (3,) camera centre: centre distance alone), or None when the map
+        does not record them."""
         if pose is None or len(self._centres) == 0:
             return None
         pose = np.asarray(pose, np.float64)
-        k = self.support_views
         if pose.shape != (4, 4) or self._axes is None:
-            return view_distance(pose.reshape(-1)[:3] if pose.shape != (4, 4) else pose[:3, 3], None, self._centres, None, 0.0, k)
-        return view_distance(pose[:3, 3], pose[:3, 2], self._centres, self._axes, self.view_depth_m, k)
+            return view_distance(pose.reshape(-1)[:3] if pose.shape != (4, 4) else pose[:3, 3], None, self._centres, None, 0.0)
+        return view_distance(pose[:3, 3], pose[:3, 2], self._centres, self._axes, self.view_depth_m)
 
     def distance_factors(self, pose: np.ndarray | None) -> tuple[float, float]:
         """(position, rotation) variance factors at a (4,4) T_world_cam (or a (3,) camera centre):
         the fitted mean square shift at its distance from the map's cameras over the one at the
         held-out frames' mean (1 at that mean, more farther out, down to the model's intercept
         close to a mapping camera); (1, 1) without a distance model or pose."""
-        d = self.support_distance_m(pose)
+        d = self.nearest_map_camera_m(pose)
         return (1.0, 1.0) if d is None or not self.distance_model else self._variance_ratios(d)
 
     def sigma_growth(self, distance_m: float) -> tuple[float, float] | None:
-        """(position, rotation) factor of the map term's sigma at ``distance_m`` from the
-        ``support_views``-th nearest mapping camera over the one at the held-out frames' mean
-        distance; None without a model."""
+        """(position, rotation) factor of the map term's sigma at ``distance_m`` from the nearest
+        mapping camera over the one at the held-out frames' mean distance; None without a model."""
         if not self.distance_model:
             return None
         fp, fr = self._variance_ratios(distance_m)
@@ -310,8 +299,7 @@ class MapConsistency:
                    tuple(float(x) for x in d["rotation_sigma_deg"]), list(d.get("shifts", [])), list(d.get("disagreeing", [])),
                    list(d.get("rejected", [])), str(d.get("source", "held_out_frames")), d.get("distance_model"),
                    [list(map(float, c)) for c in d.get("map_camera_centres_m", [])],
-                   [list(map(float, c)) for c in d.get("map_camera_axes", [])], float(d.get("view_depth_m", 0.0)),
-                   int(d.get("support_views", 1)))
+                   [list(map(float, c)) for c in d.get("map_camera_axes", [])], float(d.get("view_depth_m", 0.0)))
 
     def summary_line(self) -> str:
         """One line for logs and the CLI."""
@@ -320,21 +308,15 @@ class MapConsistency:
         line = f"map consistency over {self.n_frames} held-out frames: position {p} cm, rotation {r} deg (x / y / z)"
         g = self.sigma_growth(0.5)
         if g is not None:
-            nth = "nearest" if self.support_views == 1 else f"{_ordinal(self.support_views)} nearest"
-            line += (f"; at 0.5 m (view distance, 1 rad = {self.view_depth_m:.2f} m) from the {nth} mapping camera "
+            line += (f"; at 0.5 m (view distance, 1 rad = {self.view_depth_m:.2f} m) from the nearest mapping camera "
                      f"x{g[0]:.2f} / x{g[1]:.2f} (held-out frames up to {float(self.distance_model['max_distance_m']):.2f} m)")
         return line
 
 
-def _ordinal(n: int) -> str:
-    return f"{n}{'th' if 10 <= n % 100 <= 20 else {1: 'st', 2: 'nd', 3: 'rd'}.get(n % 10, 'th')}"
-
-
 def view_distance(centre: np.ndarray, axis: np.ndarray | None, centres: np.ndarray, axes: np.ndarray | None,
-                  view_depth_m: float, k: int = 1) -> float:
-    """How far a camera's view is from the ``k``-th nearest of K others, metres: centre distance
-    plus ``view_depth_m`` times the angle between the optical axes (radians), the ``k``-th
-    smallest over the K (the farthest when K < ``k``).
+                  view_depth_m: float) -> float:
+    """How far a camera's view is from the nearest of K others, metres: centre distance plus
+    ``view_depth_m`` times the angle between the optical axes (radians), minimized over the K.
 
     A camera turned by an angle at the same place sees surfaces at depth ``z`` displaced by about
     ``z`` times that angle, as far as a camera moved by that much would: the map is checked
@@ -344,112 +326,50 @@ def view_distance(centre: np.ndarray, axis: np.ndarray | None, centres: np.ndarr
     Args:
         centre: (3,) world camera centre; axis: (3,) its unit optical axis (world).
         centres: (K,3) world camera centres; axes: (K,3) their unit optical axes.
-        k: which nearest (1 = the nearest; see :func:`view_distances` for all of them).
     Returns:
         The distance (inf when K is 0).
     """
-    d = view_distances(centre, axis, centres, axes, view_depth_m, k)
-    return float(d[-1]) if len(d) else float("inf")
-
-
-def view_distances(centre: np.ndarray, axis: np.ndarray | None, centres: np.ndarray, axes: np.ndarray | None,
-                   view_depth_m: float, k_max: int) -> np.ndarray:
-    """(min(K, k_max),) the smallest view distances (:func:`view_distance`) of a camera from K
-    others, ascending, metres."""
     c = np.asarray(centres, np.float64).reshape(-1, 3)
     if len(c) == 0:
-        return np.zeros(0)
+        return float("inf")
     d = np.sqrt(np.sum((c - np.asarray(centre, np.float64)) ** 2, axis=1))
     if axis is not None and axes is not None and view_depth_m > 0:
         cos = np.clip(np.asarray(axes, np.float64).reshape(-1, 3) @ np.asarray(axis, np.float64), -1.0, 1.0)
         d = d + view_depth_m * np.arccos(cos)
-    k = max(1, min(int(k_max), len(d)))
-    return np.sort(np.partition(d, k - 1)[:k])
+    return float(d.min())
 
 
 def fit_distance_model(distances_m: np.ndarray, shift_m: np.ndarray, rotation_deg: np.ndarray,
                        frame_var_m2: np.ndarray | None = None, frame_var_deg2: np.ndarray | None = None) -> dict[str, Any] | None:
-    """Maximum-likelihood fit of how the shifts grow with the view distance ``d`` from the fused
-    cameras, for position (m) and rotation (deg): a shift is taken as Gaussian with variance
-    ``(a + b d^2 + f) / 3`` per axis, ``f`` the trace of its refinement's own frame-term variance
-    (``frame_var_m2`` / ``frame_var_deg2``, (K,); 0 when not given: that noise is the query's own
-    frame term, see :meth:`MapConsistency.from_shifts`), with ``b >= 0`` and ``a`` at no less than
-    a tenth of the mean square shift, so that a pose right at a mapping camera keeps a map term.
+    """Least-squares fit of the squared shift norms against the squared distance from the nearest
+    fused camera, ``|shift|^2 = a + b d^2`` with ``a, b >= 0``, for position (m) and rotation (deg).
 
-    Likelihood, not least squares on the squared norms: those are chi-square distributed, their
-    scatter grows with their mean, and a least-squares fit follows the few largest (on 7-Scenes it
-    put the growth half as high again as the likelihood does).
-
-    Returns:
-        ``{"position": [a m^2, b m^2/m^2], "rotation": [a deg^2, b deg^2/m^2], "mean_d2",
-        "max_distance_m", "log_likelihood"}`` (the last summed over both, for comparing
-        distance definitions on the same shifts), or None with fewer than 5 finite distances.
+    ``frame_var_m2`` / ``frame_var_deg2`` ((K,) traces of each refinement's own frame-term
+    variance, m^2 / deg^2) are subtracted from the squared norms first (see
+    :meth:`MapConsistency.from_shifts`). The intercept is kept at no less than a tenth of the
+    mean square shift, so that a pose right at a mapping camera keeps a map term. Returns None
+    with fewer than 5 finite shifts.
     """
+    from scipy.optimize import nnls
+
     d = np.asarray(distances_m, np.float64)
     ok = np.isfinite(d)
     if ok.sum() < 5:
         return None
     d2 = d[ok] ** 2
     out: dict[str, Any] = {"mean_d2": float(np.mean(d2)), "max_distance_m": float(np.sqrt(d2.max()))}
+    a_mat = np.stack([np.ones_like(d2), d2], axis=1)
     noise = [np.zeros(len(d)) if v is None else np.asarray(v, np.float64).reshape(-1) for v in (frame_var_m2, frame_var_deg2)]
-    total = 0.0
-    for name, y, v in (("position", np.asarray(shift_m, np.float64) ** 2, noise[0]),
-                       ("rotation", np.asarray(rotation_deg, np.float64) ** 2, noise[1])):
-        a, b, ll = _fit_variance_law(d2, y[ok], np.clip(v[ok], 0.0, None), 0.1 * float(np.mean(y[ok])))
-        out[name] = [a, b]
-        total += ll
-    out["log_likelihood"] = total
+    for name, y_all, v in (("position", np.asarray(shift_m, np.float64) ** 2, noise[0]),
+                           ("rotation", np.asarray(rotation_deg, np.float64) ** 2, noise[1])):
+        floor = 0.1 * float(np.mean(y_all[ok]))
+        y = y_all[ok] - v[ok]
+        (a, b), _ = nnls(a_mat, y)
+        if a < floor:  # refit the slope with the intercept held at the floor
+            b = max(0.0, float(np.dot(d2, y - floor) / max(np.dot(d2, d2), 1e-300)))
+            a = floor
+        out[name] = [float(a), float(b)]
     return out
-
-
-def _fit_variance_law(d2: np.ndarray, y: np.ndarray, f: np.ndarray, floor: float) -> tuple[float, float, float]:
-    """(a, b, log-likelihood) maximizing ``sum -1.5 log v - 1.5 y / v`` with ``v = a + b d2 + f``,
-    ``a >= floor``, ``b >= 0`` (3-dof Gaussian shifts with squared norms ``y``; constants dropped)."""
-    from scipy.optimize import minimize
-
-    scale, dscale = float(np.mean(y)), float(np.mean(d2))
-    if not scale > 0:  # no shift at all: nothing grows
-        return float(floor), 0.0, 0.0
-    dscale = dscale if dscale > 0 else 1.0
-    yy, ff, dd = y / scale, f / scale, d2 / dscale
-
-    def nll(p):
-        v = p[0] + p[1] * dd + ff
-        g = 1.5 * (1.0 / v - yy / v**2)
-        return float(np.sum(1.5 * np.log(v) + 1.5 * yy / v)), np.array([g.sum(), (g * dd).sum()])
-
-    lo = max(floor / scale, 1e-9)
-    r = minimize(nll, [max(lo, 0.5), 0.5], jac=True, method="L-BFGS-B", bounds=[(lo, None), (0.0, None)])
-    a, b = (float(x) for x in r.x)
-    return a * scale, b * scale / dscale, -float(r.fun) - 1.5 * len(y) * np.log(scale)
-
-
-def choose_support_views(distances_m: np.ndarray, shift_m: np.ndarray, rotation_deg: np.ndarray,
-                         frame_var_m2: np.ndarray | None = None, frame_var_deg2: np.ndarray | None = None
-                         ) -> tuple[int, dict[str, Any] | None]:
-    """Which nearest fused camera the view distance is taken to: (k, its :func:`fit_distance_model`).
-
-    A surface in a fused model is the average of every view that saw it, so how far a view is
-    from what built its model is better told by its distance to the k-th nearest fused camera than
-    to the nearest one alone; k is the one whose distances explain the shifts best (largest
-    likelihood). On 7-Scenes the likelihood rose from the nearest camera to about the 20th and
-    was flat to the 35th.
-
-    Args:
-        distances_m: (K,J) ascending view distances of each of K shifts to its J nearest fused
-            cameras (J >= 1; a frame with fewer cameras repeats its farthest).
-        shift_m, rotation_deg, frame_var_m2, frame_var_deg2: as :func:`fit_distance_model`.
-    Returns:
-        (k in 1..J, the model at k); (1, None) when no model can be fitted.
-    """
-    d = np.asarray(distances_m, np.float64)
-    d = d.reshape(len(d), -1)
-    best: tuple[int, dict[str, Any] | None] = (1, None)
-    for k in range(1, d.shape[1] + 1):
-        m = fit_distance_model(d[:, k - 1], shift_m, rotation_deg, frame_var_m2, frame_var_deg2)
-        if m is not None and (best[1] is None or m["log_likelihood"] > best[1]["log_likelihood"]):
-            best = (k, m)
-    return best
 
 
 def _less_noise(mean_square: np.ndarray, mean_noise: np.ndarray) -> np.ndarray:

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from nr_reloc.confidence import MapConsistency, pose_error_vectors, thin_cameras, view_distances
+from nr_reloc.confidence import MapConsistency, pose_error_vectors, view_distance
 from nr_reloc.configtools import config_from_dict
 from nr_reloc.datasets.frame import FrameSequence
 
@@ -67,11 +67,6 @@ class ConsistencyConfig:
             shifts are measured up to the distances queries come from (on 7-Scenes 2 m blocks
             put held-out frames up to 0.45 m from the nearest fused camera; queries were at most
             0.53 m away). Its shifts are pooled with the first design's.
-        max_support_views: a query's map term is taken at its view distance from the k-th
-            nearest fused camera, k the one among 1..this whose distances best explain the held-out
-            shifts (:func:`nr_reloc.confidence.choose_support_views`). A fused surface averages
-            every view that saw it: on 7-Scenes the likelihood rose from the nearest camera to about
-            the 20th and was flat to the 35th; 50 leaves room above that.
         min_frames: with fewer accepted held-out frames the spread is not trusted: nothing is
             stored and the relocalizer uses the fixed floor (with a warning).
         warn_distance_m / warn_angle_deg: a held-out frame whose refinement moves it farther than
@@ -84,17 +79,16 @@ class ConsistencyConfig:
     folds: int = 4
     block_path_m: float = 0.5
     far_block_path_m: float = 2.0
-    max_support_views: int = 50
     min_frames: int = 5
     warn_distance_m: float = 0.05
     warn_angle_deg: float = 5.0
 
     def __post_init__(self) -> None:
         if self.frame_step < 0 or self.max_frames < 1 or self.min_frames < 1 or self.folds < 1 or self.block_path_m < 0 \
-                or self.far_block_path_m < 0 or self.max_support_views < 1:
+                or self.far_block_path_m < 0:
             raise ValueError(f"consistency.frame_step, block_path_m and far_block_path_m must be >= 0, max_frames, min_frames and "
                              f"folds >= 1, got {self.frame_step}, {self.block_path_m}, {self.far_block_path_m}, {self.max_frames}, "
-                             f"{self.min_frames}, {self.folds} (and max_support_views >= 1, got {self.max_support_views})")
+                             f"{self.min_frames}, {self.folds}")
         if not (self.warn_distance_m > 0 and self.warn_angle_deg > 0):
             raise ValueError("consistency.warn_distance_m and warn_angle_deg must be positive")
 
@@ -185,18 +179,10 @@ def estimate(frames: FrameSequence, groups: list[tuple[list[int], object, np.nda
         covs.append(res.covariance)
     # A turn of one radian counts for as much as a move by the depth the frames typically see.
     view_depth = float(np.median(depths)) if depths else 0.0
-    # To each of the nearest fused cameras, thinned as the map's own are (so that a held-out frame
-    # and a query count their k-th nearest among the same kind of set); a frame whose model has
-    # fewer cameras repeats its farthest.
-    thinned = {id(c): thin_cameras(c) for c in cams}
-    dists = np.full((len(starts), max(1, config.max_support_views)), np.inf)
-    for i, (T0, c) in enumerate(zip(starts, cams)):
-        d = view_distances(T0[:3, 3], T0[:3, 2], *thinned[id(c)], view_depth, dists.shape[1])
-        if len(d):
-            dists[i, :len(d)], dists[i, len(d):] = d, d[-1]
+    dists = [view_distance(T0[:3, 3], T0[:3, 2], c[:, :3, 3], c[:, :3, 2], view_depth) for T0, c in zip(starts, cams)]
     return MapConsistency.from_shifts(ids, np.array(shifts).reshape(-1, 3), np.array(rots).reshape(-1, 3), len(tried),
                                       sorted(set(rejected) - set(ids)), config.warn_distance_m, config.warn_angle_deg,
-                                      distances_m=dists, map_cameras=map_cameras,
+                                      distances_m=np.array(dists), map_cameras=map_cameras,
                                       frame_covariances=np.array(covs).reshape(-1, 6, 6), view_depth_m=view_depth)
 
 

@@ -177,7 +177,7 @@ def test_injected_pose_noise_is_recovered_by_the_consistency_estimate(tmp_path, 
     # map's own cameras are stored for the query's distance.
     assert c.distance_model is not None and len(c.map_camera_centres_m) >= 16
     assert len(c.map_camera_axes) == len(c.map_camera_centres_m) and 1.0 < c.view_depth_m < 6.0
-    assert all(np.isfinite(r["view_distance_m"]) for r in c.shifts)
+    assert all(np.isfinite(r["nearest_map_camera_m"]) for r in c.shifts)
     assert len(c.shifts) > c.n_frames if folds > 1 else len(c.shifts) == c.n_frames  # two designs with folds
     assert MapConsistency.from_dict(MapDirectory(tmp_path / "m").section("consistency")) == c
 
@@ -239,8 +239,8 @@ def test_the_map_term_grows_with_the_distance_from_the_mapping_cameras(tmp_path)
     cams = np.tile(np.eye(4), (2, 1, 1))
     cams[:, :3, 3] = centres
     c = MapConsistency.from_shifts([f"f{i}" for i in range(n)], t, w, n, [], 0.5, 20.0, distances_m=d, map_cameras=cams)
-    assert c.support_distance_m([0.5, 0.3, 1.0]) == pytest.approx(np.hypot(0.5, 0.3))
-    assert c.support_distance_m(np.array([[1.0, 0, 0, 0.5], [0, 1, 0, 0.3], [0, 0, 1, 1.0], [0, 0, 0, 1]])) == pytest.approx(
+    assert c.nearest_map_camera_m([0.5, 0.3, 1.0]) == pytest.approx(np.hypot(0.5, 0.3))
+    assert c.nearest_map_camera_m(np.array([[1.0, 0, 0, 0.5], [0, 1, 0, 0.3], [0, 0, 1, 1.0], [0, 0, 0, 1]])) == pytest.approx(
         np.hypot(0.5, 0.3))  # view_depth_m 0: centre distance alone
     mean_d = np.sqrt(np.mean(d**2))
     at_mean = c.covariance(np.array([0.0, mean_d, 1.0]))
@@ -250,7 +250,7 @@ def test_the_map_term_grows_with_the_distance_from_the_mapping_cameras(tmp_path)
     assert np.diag(far)[0] / np.diag(at_mean)[0] == pytest.approx(expected_far, rel=0.25)
     assert np.diag(near)[0] < np.diag(at_mean)[0] < np.diag(far)[0]
     assert np.diag(near)[3] < np.diag(at_mean)[3] < np.diag(far)[3]
-    assert all(r["view_distance_m"] == pytest.approx(x, abs=1e-4) for r, x in zip(c.shifts, d))
+    assert all(r["nearest_map_camera_m"] == pytest.approx(x, abs=1e-4) for r, x in zip(c.shifts, d))
     # Round trip, and a section without distances (maps built before) keeps a constant map term.
     md = MapDirectory(tmp_path / "m", create=True)
     md.set_section("consistency", c.to_dict())
@@ -269,7 +269,7 @@ def test_a_map_term_close_to_a_mapping_camera_keeps_a_tenth_of_the_mean_square()
     shift = 0.1 * d  # no error at all at a camera, by construction
     m = fit_distance_model(d, shift, np.zeros_like(d) + 0.3)
     assert m["position"][0] == pytest.approx(0.1 * np.mean(shift**2))
-    assert m["rotation"][1] == pytest.approx(0.0, abs=1e-6)
+    assert m["rotation"][1] == pytest.approx(0.0, abs=1e-12)
     assert fit_distance_model(d[:4], shift[:4], shift[:4]) is None
 
 
@@ -329,36 +329,9 @@ def test_a_camera_turned_on_the_spot_is_as_far_in_view_as_one_moved_by_depth_tim
     here = np.eye(4)
     away = np.eye(4)
     away[:3, :3] = Rotation.from_euler("y", 10, degrees=True).as_matrix()
-    assert c.support_distance_m(away) == pytest.approx(2.0 * np.radians(10))
+    assert c.nearest_map_camera_m(away) == pytest.approx(2.0 * np.radians(10))
     assert c.covariance(away)[0, 0] > c.covariance(here)[0, 0]
     back = MapConsistency.from_dict(c.to_dict())
-    assert back == c and back.support_distance_m(away) == pytest.approx(c.support_distance_m(away))
+    assert back == c and back.nearest_map_camera_m(away) == pytest.approx(c.nearest_map_camera_m(away))
     legacy = MapConsistency.from_dict({k: v for k, v in c.to_dict().items() if k not in ("map_camera_axes", "view_depth_m")})
-    assert legacy.support_distance_m(away) == pytest.approx(0.0)
-
-
-def test_the_map_term_is_taken_at_the_distance_from_the_kth_nearest_camera_that_explains_the_shifts_best():
-    """Shifts whose spread follows the distance to the 8th nearest fused camera (not the nearest):
-    the likelihood picks k = 8 from the distances to the 30 nearest; the query's map term is then
-    taken at its distance from the map's 8th nearest camera; a map built before (no k) uses the nearest."""
-    from nr_reloc.confidence import choose_support_views, view_distance
-
-    rng = np.random.default_rng(11)
-    n, j, k_true = 600, 30, 8
-    d = np.sort(rng.uniform(0.0, 1.0, (n, j)) ** 0.5 * rng.uniform(0.2, 1.5, (n, 1)), axis=1)
-    t = rng.normal(0.0, 1.0, (n, 3)) * np.sqrt(0.003**2 + 0.04**2 * d[:, k_true - 1] ** 2)[:, None]
-    w = rng.normal(0.0, 1.0, (n, 3)) * np.radians(np.sqrt(0.1**2 + 0.5**2 * d[:, k_true - 1] ** 2))[:, None]
-    k, model = choose_support_views(d, np.linalg.norm(t, axis=1), np.degrees(np.linalg.norm(w, axis=1)))
-    assert abs(k - k_true) <= 1, k
-    assert model["position"][1] == pytest.approx(3 * 0.04**2, rel=0.3)
-
-    cams = np.tile(np.eye(4), (20, 1, 1))
-    cams[:, 0, 3] = np.arange(20) * 0.1  # cameras 10 cm apart along x
-    c = MapConsistency.from_shifts([f"f{i}" for i in range(n)], t, np.radians(w), n, [], 0.5, 20.0, distances_m=d,
-                                   map_cameras=cams)
-    assert c.support_views == k and c.shifts[0]["view_distance_m"] == pytest.approx(d[0, k - 1], abs=1e-4)
-    assert c.support_distance_m(np.array([-0.3, 0.0, 0.0])) == pytest.approx(0.3 + 0.1 * (k - 1))
-    assert view_distance([-0.3, 0.0, 0.0], None, cams[:, :3, 3], None, 0.0, k=100) == pytest.approx(0.3 + 1.9)
-    assert MapConsistency.from_dict(c.to_dict()) == c
-    legacy = MapConsistency.from_dict({key: v for key, v in c.to_dict().items() if key != "support_views"})
-    assert legacy.support_distance_m(np.array([-0.3, 0.0, 0.0])) == pytest.approx(0.3)
+    assert legacy.nearest_map_camera_m(away) == pytest.approx(0.0)
