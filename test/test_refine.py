@@ -161,32 +161,12 @@ def test_foreground_points_are_left_out(room, view):
     refiner = PoseRefiner(room.points, room.normals, room.render_depth, PoseRefinerConfig(render_scale=1.0))
     pts = backproject(depth, frame.intrinsics)
     valid = depth > 0
-    kept = refiner.near_model_surface(pts[valid].astype(np.float64), frame.intrinsics, T_true, margin=0.15)
+    kept = refiner.without_foreground(pts[valid].astype(np.float64), frame.intrinsics, T_true, margin=0.15)
     assert len(kept) == np.count_nonzero(valid & ~slab)
     np.testing.assert_allclose(np.sort(kept[:, 2]), np.sort(depth[valid & ~slab].astype(np.float64)), atol=1e-6)
     # nothing is dropped from the unchanged frame
     clean = backproject(frame.depth, frame.intrinsics)[frame.depth > 0].astype(np.float64)
-    assert len(refiner.near_model_surface(clean, frame.intrinsics, T_true, margin=0.15, behind_margin=0.15)) == len(clean)
-
-
-def test_points_seen_where_a_mapped_object_has_gone_are_left_out(room, view):
-    """A frame that sees 30 cm past the model over its left third (an object mapped there has been
-    taken away): exactly those points are dropped at the true pose by the filter's far side, and
-    kept when it is off."""
-    from nr_reloc.camera import backproject
-
-    T_true, frame = view
-    depth = frame.depth.copy()
-    w = depth.shape[1]
-    gone = np.zeros(depth.shape, bool)
-    gone[:, : w // 3] = depth[:, : w // 3] > 0.5
-    depth[gone] += 0.30
-    refiner = PoseRefiner(room.points, room.normals, room.render_depth, PoseRefinerConfig(render_scale=1.0))
-    valid = depth > 0
-    pts = backproject(depth, frame.intrinsics)[valid].astype(np.float64)
-    kept = refiner.near_model_surface(pts, frame.intrinsics, T_true, margin=0.15, behind_margin=0.15)
-    np.testing.assert_allclose(np.sort(kept[:, 2]), np.sort(depth[valid & ~gone].astype(np.float64)), atol=1e-6)
-    assert len(refiner.near_model_surface(pts, frame.intrinsics, T_true, margin=0.15)) == len(pts)
+    assert len(refiner.without_foreground(clean, frame.intrinsics, T_true, margin=0.15)) == len(clean)
 
 
 def test_fallback_candidates_are_refined_only_while_none_passes(room, view):

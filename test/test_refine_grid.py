@@ -88,10 +88,9 @@ def _align_reference(refiner, pts_cam, T0, intr, first_stage=0):
             if keep.sum() >= 3:
                 tp, tn = tp[keep], tn[keep]
         src = pts_cam
-        if cfg.o3d_foreground_factor > 0 or cfg.o3d_background_margin > 0:
-            front = cfg.o3d_foreground_factor * dist if cfg.o3d_foreground_factor > 0 else np.inf
-            behind = max(cfg.o3d_background_margin, dist) if cfg.o3d_background_margin > 0 else np.inf
-            static = _near_surface_reference(refiner.render_depth_fn, pts_cam, intr, T, front, behind, cfg.render_scale)
+        if cfg.o3d_foreground_factor > 0:
+            static = _not_in_front_reference(refiner.render_depth_fn, pts_cam, intr, T, cfg.o3d_foreground_factor * dist,
+                                             cfg.render_scale)
             if len(static) >= cfg.min_frame_points:
                 src = static
         T = _o3d_icp(src, tp, tn, T, float(dist), int(iters))
@@ -99,7 +98,7 @@ def _align_reference(refiner, pts_cam, T0, intr, first_stage=0):
     return T
 
 
-def _near_surface_reference(render_fn, pts_cam, intr, T, margin, behind, scale):
+def _not_in_front_reference(render_fn, pts_cam, intr, T, margin, scale):
     small = intr.scaled(scale)
     ren = render_fn(T, small)
     uv, z = project(pts_cam, small)
@@ -108,7 +107,7 @@ def _near_surface_reference(render_fn, pts_cam, intr, T, margin, behind, scale):
     inside = (z > 0) & (u >= 0) & (u < small.width) & (v >= 0) & (v < small.height)
     r = np.zeros(len(pts_cam), np.float32)
     r[inside] = ren[v[inside], u[inside]]
-    return pts_cam[~((r > 0) & ((z < r - margin) | (z > r + behind)))]
+    return pts_cam[~((r > 0) & (z < r - margin))]
 
 
 def test_cached_stage_targets_give_the_per_call_open3d_result(room, view):
@@ -129,14 +128,13 @@ def test_cached_stage_targets_give_the_per_call_open3d_result(room, view):
             np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
 
 
-def test_surface_filter_renders_only_the_pixels_it_needs(room, view):
+def test_foreground_filter_renders_only_the_pixels_it_needs(room, view):
     T, frame = view
     pts = PoseRefiner(room.points, room.normals, room.render_depth).prepare_frame_points(frame.depth, frame.intrinsics)
-    # in front, outside the image, behind the camera, far behind the model
-    pts = np.concatenate([pts, [[0.0, 0.0, 0.5], [5.0, 0.0, 1.0], [0.0, 0.0, -1.0], [0.0, 0.0, 30.0]]])
-    for margin, behind in ((0.02, np.inf), (0.15, np.inf), (0.02, 0.02), (0.15, 0.05)):
-        got = acceptance.points_near_surface(room.render_depth, pts, frame.intrinsics, T, margin, 0.5, behind)
-        want = _near_surface_reference(room.render_depth, pts, frame.intrinsics, T, margin, behind, 0.5)
+    pts = np.concatenate([pts, [[0.0, 0.0, 0.5], [5.0, 0.0, 1.0], [0.0, 0.0, -1.0]]])  # in front, outside, behind
+    for margin in (0.02, 0.15):
+        got = acceptance.points_not_in_front(room.render_depth, pts, frame.intrinsics, T, margin, 0.5)
+        want = _not_in_front_reference(room.render_depth, pts, frame.intrinsics, T, margin, 0.5)
         assert np.array_equal(got, want)
 
 

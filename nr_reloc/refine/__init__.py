@@ -112,7 +112,7 @@ class PoseRefiner:
         # One neighbour search of the map points for the fitness and the covariance's correspondences.
         self._grid = PointGrid(self.map_points, max(self.config.fitness_distance, self._reach()))
         self._icp = IcpAligner(self.map_points, map_normals, self.config,
-                               self.near_model_surface if render_depth_fn is not None else None)
+                               self.without_foreground if render_depth_fn is not None else None)
 
     @classmethod
     def from_scene(cls, scene: Any, config: PoseRefinerConfig | None = None) -> "PoseRefiner":
@@ -142,13 +142,10 @@ class PoseRefiner:
             return float("nan"), 0.0, 0.0
         return acceptance.depth_agreement(self.render_depth_fn, depth, intr, T_world_cam, self.config)
 
-    def near_model_surface(self, pts_cam: np.ndarray, intr: Intrinsics, T_world_cam: np.ndarray, margin: float,
-                           behind_margin: float = float("inf")) -> np.ndarray:
-        """The camera-frame points (N,3) that lie neither more than ``margin`` metres in front of
-        the model rendered at ``T_world_cam`` nor more than ``behind_margin`` behind it (points
-        where the model renders nothing are kept; :func:`acceptance.points_near_surface`)."""
-        return acceptance.points_near_surface(self.render_depth_fn, pts_cam, intr, T_world_cam, margin, self.config.render_scale,
-                                              behind_margin)
+    def without_foreground(self, pts_cam: np.ndarray, intr: Intrinsics, T_world_cam: np.ndarray, margin: float) -> np.ndarray:
+        """The camera-frame points (N,3) that do not lie more than ``margin`` metres in front of the
+        model rendered at ``T_world_cam`` (points where the model renders nothing are kept)."""
+        return acceptance.points_not_in_front(self.render_depth_fn, pts_cam, intr, T_world_cam, margin, self.config.render_scale)
 
     def colour_samples(self, depth: np.ndarray, color: np.ndarray, intr: Intrinsics) -> tuple[np.ndarray, np.ndarray] | None:
         """Colour-check samples of a frame, or None when the check cannot run (:meth:`ColourCheck.samples`)."""

@@ -7,8 +7,7 @@ Each check is a small function of (frame, model, pose) returning a value:
 - :class:`ColourCheck`: grey-level correlation of the frame and the model's colours;
 
 and :func:`verdict` turns the values into the reason a pose is rejected (None when it passes).
-:func:`points_near_surface` is the filter ICP uses against objects added or removed since mapping
-(same rendering as the depth check).
+:func:`points_not_in_front` is the foreground filter ICP uses (same rendering as the depth check).
 """
 
 from __future__ import annotations
@@ -77,12 +76,11 @@ def depth_agreement(render_fn: RenderDepthFn, depth: np.ndarray, intr: Intrinsic
     return float(diff.mean()), overlap, see_through
 
 
-def points_near_surface(render_fn: RenderDepthFn, pts_cam: np.ndarray, intr: Intrinsics, T_world_cam: np.ndarray, margin: float,
-                        scale: float, behind_margin: float = float("inf")) -> np.ndarray:
-    """The camera-frame points (N,3) that lie neither more than ``margin`` metres in front of the
-    model rendered at ``T_world_cam`` (objects added since mapping) nor more than
-    ``behind_margin`` behind it (surfaces seen where a mapped object has gone), at ``scale`` of
-    the frame's resolution; points where the model renders nothing are kept."""
+def points_not_in_front(render_fn: RenderDepthFn, pts_cam: np.ndarray, intr: Intrinsics, T_world_cam: np.ndarray, margin: float,
+                        scale: float) -> np.ndarray:
+    """The camera-frame points (N,3) that do not lie more than ``margin`` metres in front of the
+    model rendered at ``T_world_cam`` (at ``scale`` of the frame's resolution; points where the
+    model renders nothing are kept)."""
     small = intr.scaled(scale) if scale != 1.0 else intr
     uv, z = project(pts_cam, small)
     with np.errstate(invalid="ignore"):
@@ -93,7 +91,7 @@ def points_near_surface(render_fn: RenderDepthFn, pts_cam: np.ndarray, intr: Int
     if inside.any():
         # Only the pixels the points land on are rendered.
         r[inside] = np.asarray(render_fn(T_world_cam, small, np.stack([u[inside], v[inside]], axis=1)), np.float32)
-    return pts_cam[~((r > 0) & ((z < r - margin) | (z > r + behind_margin)))]
+    return pts_cam[~((r > 0) & (z < r - margin))]
 
 
 class ColourCheck:

@@ -49,17 +49,6 @@ class PoseRefinerConfig:
             there at mapping time (people, moved furniture) otherwise pull point-to-plane ICP
             towards themselves; on 7-Scenes queries with pasted occluders ICP started at the
             recorded pose drifted 9.5 cm without it. Needs the intrinsics (``align(..., intr=)``).
-        o3d_background_margin: before each Open3D stage, frame points farther from the camera
-            than the rendered model by more than this, metres, or by more than the stage's
-            correspondence distance if that is larger, are left out of that stage (0 = off): they
-            see past a mapped surface, where an object stood at mapping time, and the model points
-            nearest to them belong to that object or to the rim of the hole it left. 0.1 m: what
-            the acceptance check counts as seeing through the model (``see_through_margin``). In
-            the demo's changed room (40-48 % of the pixels changed) refinement started at the true
-            pose ended 9.2 cm off on frame 52 without it, 3.1 cm with it. The stage's distance
-            alone as the margin (2.5 cm at the finest stage) also freed frames 50-51, but moved
-            frames 41-44 by 2-5 cm, and a finest-stage-only job started 10 cm off kept a biased
-            part of the frame and stopped 7 cm short.
         o3d_crop_margin: the first stage's target is cropped to the frame's box under the
             initial pose grown by this margin, metres (0 = whole map; must exceed the initial
             pose error); later stages crop to twice the previous stage's distance.
@@ -133,7 +122,6 @@ class PoseRefinerConfig:
     o3d_iterations: tuple[int, ...] = (15, 15, 20)
     o3d_target_voxels: tuple[float, ...] = (0.05, 0.03, 0.015)
     o3d_foreground_factor: float = 1.0
-    o3d_background_margin: float = 0.1
     o3d_crop_margin: float = 0.3
     kiss_voxel_sizes: tuple[float, ...] = (0.3, 0.1, 0.04)
     kiss_max_distances: tuple[float, ...] = (0.3, 0.1, 0.04)
@@ -171,9 +159,6 @@ class PoseRefinerConfig:
         if self.covariance_cell < 0 or self.covariance_alternatives_within < 0:
             raise ValueError(f"covariance_cell and covariance_alternatives_within must be >= 0 (0 = off), got {self.covariance_cell}, "
                              f"{self.covariance_alternatives_within}")
-        if not (self.o3d_foreground_factor >= 0 and self.o3d_background_margin >= 0):
-            raise ValueError(f"o3d_foreground_factor and o3d_background_margin must be >= 0 (0 = off), got "
-                             f"{self.o3d_foreground_factor}, {self.o3d_background_margin}")
         if self.colour_tie_depth_tolerance < 0 or self.colour_tie_margin < 0:
             raise ValueError("colour_tie_depth_tolerance and colour_tie_margin must be >= 0")
         if not -1.0 <= self.min_colour_agreement <= 1.0 or not self.colour_distance > 0:

@@ -25,9 +25,8 @@ from nr_reloc.geometry import project_to_so3, transform_points
 from nr_reloc.refine.config import BACKENDS, PoseRefinerConfig
 from nr_reloc.refine.grid import PointGrid
 
-#: ``(pts_cam (N,3), intrinsics, T_world_cam, front margin m, behind margin m) -> the points near
-#: the model's surface`` (neither farther in front of it nor behind it than the margins)
-SurfaceFilter = Callable[[np.ndarray, Intrinsics, np.ndarray, float, float], np.ndarray]
+#: ``(pts_cam (N,3), intrinsics, T_world_cam, margin m) -> the points not in front of the model``
+ForegroundFilter = Callable[[np.ndarray, Intrinsics, np.ndarray, float], np.ndarray]
 
 
 def voxel_downsample(points: np.ndarray, voxel: float, normals: np.ndarray | None = None):
@@ -65,19 +64,19 @@ class IcpAligner:
     """The scene model's ICP targets (built lazily, once per map) and the two backends."""
 
     def __init__(self, map_points: np.ndarray, map_normals: np.ndarray | None, config: PoseRefinerConfig,
-                 surface_filter: SurfaceFilter | None = None):
+                 foreground_filter: ForegroundFilter | None = None):
         """
         Args:
             map_points: (P,3) float64 world points of the (downsampled) scene model, metres.
             map_normals: (P,3) unit normals beside them, or None (estimated on first use).
             config: the refinement settings (stage schedules of both backends).
-            surface_filter: drops frame points in front of or behind the model (Open3D backend,
-                ``o3d_foreground_factor`` / ``o3d_background_margin``); None disables that filtering.
+            foreground_filter: drops frame points in front of the model (Open3D backend,
+                ``o3d_foreground_factor``); None disables that filtering.
         """
         self.map_points = map_points
         self.map_normals = map_normals
         self.config = config
-        self.surface_filter = surface_filter
+        self.foreground_filter = foreground_filter
         self._o3d_targets: list[PointGrid] | None = None
         self._kiss_maps = None
 
@@ -124,11 +123,8 @@ class IcpAligner:
                 if grid.count_in_box(lo, hi) >= 3:
                     box = np.stack([lo, hi])
             src = pts_cam
-            if (cfg.o3d_foreground_factor > 0 or cfg.o3d_background_margin > 0) and self.surface_filter is not None \
-                    and intr is not None:
-                front = cfg.o3d_foreground_factor * float(dist) if cfg.o3d_foreground_factor > 0 else np.inf
-                behind = max(cfg.o3d_background_margin, float(dist)) if cfg.o3d_background_margin > 0 else np.inf
-                static = self.surface_filter(pts_cam, intr, T, front, behind)
+            if cfg.o3d_foreground_factor > 0 and self.foreground_filter is not None and intr is not None:
+                static = self.foreground_filter(pts_cam, intr, T, cfg.o3d_foreground_factor * float(dist))
                 if len(static) >= cfg.min_frame_points:
                     src = static
             T = grid.icp(src, T, float(dist), int(iters), box)
@@ -163,7 +159,7 @@ class IcpAligner:
         """ICP of camera-frame points (N,3) from initial T_world_cam ``T0`` with the chosen backend.
 
         ``intr`` (the frame's intrinsics) enables the Open3D backend's foreground filtering
-        (``o3d_foreground_factor``, ``o3d_background_margin``); ``fine_only`` runs the finest stage alone."""
+        (``o3d_foreground_factor``); ``fine_only`` runs the finest stage alone."""
         b = backend or self.config.backend
         # Recorded poses are often orthonormal only to ~1e-4; kiss-icp (Sophus) aborts the
         # process on such a rotation, so every initial guess is projected onto SO(3) first.
