@@ -171,7 +171,7 @@ def build_demo_maps(work: Path, args, variants: dict[str, dict]) -> tuple[dict, 
     from bench.bench_neural_tree import demo_room
     from nr_reloc.configtools import config_to_dict
     from nr_reloc.mapcache import MAP_STAGE_CODE_WITHOUT_CONSISTENCY as CODE
-    from nr_reloc.mapcache import cached_map, map_build_key
+    from nr_reloc.mapcache import cached_map, map_build_key, map_settings
     from nr_reloc.mapping import build_map
 
     demo_args = SimpleNamespace(epochs=None, steps_per_epoch=None, syn_map=args.syn_map, syn_query=args.syn_query,
@@ -195,7 +195,7 @@ def build_demo_maps(work: Path, args, variants: dict[str, dict]) -> tuple[dict, 
             (path / "build.json").write_text(json.dumps(built))
             print(f"demo map {name}: {built}", flush=True)
 
-        key = map_build_key({"scene": scene_key, "config": config_to_dict(cfg)}, code=CODE)
+        key = map_build_key({"scene": scene_key, "config": map_settings(cfg, consistency=False)}, code=CODE)
         reused = cached_map(work / f"map_{name}", key, build, seed_from=scene_dir)
         info[name] = {**json.loads((work / f"map_{name}" / "build.json").read_text()), "build_key": key,
                       "reused_from_earlier_run": reused}

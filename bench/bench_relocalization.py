@@ -83,7 +83,7 @@ def build_maps(work: Path, data: Path, map_frames, variants: dict[str, dict], pr
     (:func:`nr_reloc.mapcache.map_build_key`); otherwise it is built again."""
     from nr_reloc.configtools import config_to_dict
     from nr_reloc.mapcache import MAP_STAGE_CODE_WITHOUT_CONSISTENCY as CODE
-    from nr_reloc.mapcache import cached_map, map_build_key
+    from nr_reloc.mapcache import cached_map, map_build_key, map_settings
     from nr_reloc.mapping import MapBuildConfig, build_map
 
     base_cfg = MapBuildConfig.from_yaml(ROOT / "config" / "map_cpu.yaml")
@@ -112,7 +112,7 @@ def build_maps(work: Path, data: Path, map_frames, variants: dict[str, dict], pr
             (path / "build.json").write_text(json.dumps(built))
             print(f"map {name}: {built}", flush=True)
 
-        key = map_build_key({"scene": scene_key, "config": config_to_dict(cfg)}, code=CODE)  # no consistency stage
+        key = map_build_key({"scene": scene_key, "config": map_settings(cfg, consistency=False)}, code=CODE)
         reused = cached_map(d, key, build, seed_from=scene_dir)
         info[name] = {**json.loads((d / "build.json").read_text()), "build_key": key, "reused_from_earlier_run": reused}
     return info

@@ -55,6 +55,18 @@ def map_build_key(config: Any = None, extra_files: Iterable[str | Path] = (), co
     return h.hexdigest()[:16]
 
 
+def map_settings(config: Any, consistency: bool = True) -> dict[str, Any]:
+    """A MapBuildConfig as the JSON-able dict a build key hashes; without ``consistency`` (a map
+    built without that stage) its section is left out, so that changing it does not rebuild maps
+    whose content it cannot affect."""
+    from nr_reloc.configtools import config_to_dict
+
+    d = config_to_dict(config)
+    if not consistency:
+        d.pop("consistency", None)
+    return d
+
+
 def stored_key(map_dir: Path) -> str | None:
     """The key a finished :func:`cached_map` build stored in ``map_dir``, or None."""
     f = Path(map_dir) / KEY_FILE

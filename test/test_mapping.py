@@ -124,3 +124,16 @@ def test_cached_maps_are_rebuilt_when_code_or_settings_change(tmp_path):
         cached_map(target, key, interrupted)
     assert stored_key(target) != key  # a half-built map is never taken for the finished one
     assert cached_map(target, key, build) is False and (target / "content.txt").read_text() == "3"
+
+
+def test_map_settings_leave_out_the_consistency_section_of_maps_built_without_it():
+    from nr_reloc.mapcache import map_build_key, map_settings
+    from nr_reloc.mapping import MapBuildConfig
+
+    a, b = MapBuildConfig(), MapBuildConfig()
+    b.consistency.frame_step = a.consistency.frame_step + 1
+    assert "consistency" in map_settings(a) and "consistency" not in map_settings(a, consistency=False)
+    assert map_build_key(map_settings(a, consistency=False)) == map_build_key(map_settings(b, consistency=False))
+    assert map_build_key(map_settings(a)) != map_build_key(map_settings(b))
+    b.tree.levels = a.tree.levels + 1  # every other section still counts
+    assert map_build_key(map_settings(a, consistency=False)) != map_build_key(map_settings(b, consistency=False))
