@@ -300,6 +300,40 @@ def rejection_by_kind(router, frames, kinds, n_queries: int = 1024, top_k: int =
     return {name: [round(r / max(n, 1), 4), n] for name, (r, n) in sorted(tot.items())}
 
 
+def correspondences_by_kind(router, leaves, scene_points, frames, kinds, n_queries: int = 1024, top_k: int = 4) -> dict:
+    """Per kind of query pixel (:func:`change_kinds`), with the queries of :func:`rejection_fractions`:
+    ``in_map``, the share whose true surface point (the frame's recorded pose) lies within 2 cm of the
+    scene model, and ``kept_with_true_mode``, the share of the pixels the routing keeps that have a leaf
+    mode within RANSAC's inlier distance of that point (a kept pixel without one can only give RANSAC
+    wrong correspondences); {kind: {"pixels", "in_map", "kept", "kept_with_true_mode"}}."""
+    from scipy.spatial import cKDTree
+
+    from nr_reloc.pipeline import RelocalizerConfig
+
+    cfg = RelocalizerConfig()
+    near_map = cKDTree(np.asarray(scene_points, np.float64))
+    tot: dict[str, list[int]] = {}
+    for i, f in enumerate(frames):
+        out = router.route(f, n_queries, top_k, rng=np.random.default_rng([1, i]))
+        cand = leaves.modes_of(out.leaf_ids, out.leaf_probs, modes_per_leaf=cfg.leaves.modes_per_leaf,
+                               skip_uninformative=cfg.leaves.skip_uninformative)
+        T = np.asarray(f.T_world_cam, np.float64)
+        world = out.points_cam.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+        in_map = near_map.query(world)[0] <= 0.02
+        d2 = np.where(cand.valid, np.sum((cand.means - world[:, None, :]) ** 2, axis=-1), np.inf)
+        true_mode = d2.min(axis=1) <= cfg.ransac.inlier_threshold ** 2
+        k = kinds[i][out.pixels[:, 1], out.pixels[:, 0]]
+        for name in np.unique(k):
+            sel = k == name
+            t = tot.setdefault(str(name), [0, 0, 0, 0])
+            t[0] += int(sel.sum())
+            t[1] += int(np.sum(sel & in_map))
+            t[2] += int(np.sum(sel & out.inlier_mask))
+            t[3] += int(np.sum(sel & out.inlier_mask & true_mode))
+    return {name: {"pixels": n, "in_map": round(m / max(n, 1), 4), "kept": kept,
+                   "kept_with_true_mode": round(good / max(kept, 1), 4)} for name, (n, m, kept, good) in sorted(tot.items())}
+
+
 def changed_room_poses(md_path: Path, query_frames, refine: bool, router=None, leaves=None) -> dict:
     """Pose(5cm,5deg), success rate, median RANSAC inlier ratio and median routing / total time of the
     relocalizer on the changed room (the map's own router and leaves unless ``router`` / ``leaves``)."""
@@ -461,6 +495,7 @@ def part_outliers(args) -> dict:
 
     from nr_reloc.datasets import open_sequence
     from nr_reloc.leaves import LeafModes
+    from nr_reloc.scene import SceneModel
 
     cfg, map_spec, query_spec, mapping, query_frames = demo_room(args)
     map_frames = list(mapping)
@@ -475,6 +510,8 @@ def part_outliers(args) -> dict:
     build_map(mapping, base, cfg, source=map_spec, stages=("scene", "tree", "leaves"), progress=False)
     base_seconds = time.perf_counter() - t0
     tree = SpacePartitionTree.load(MapDirectory(base))
+    base_leaves = LeafModes.load(MapDirectory(base))
+    base_points = SceneModel.load(MapDirectory(base)).points
     net_cfg = cfg.network_config()
     res = {}
     for key, overrides in outlier_variants(args):
@@ -495,6 +532,7 @@ def part_outliers(args) -> dict:
                     "changed_pixels": rejection["changed_pixels"], "static_pixels": rejection["static_pixels"],
                     "train_seconds": round(secs, 1),
                     "rejected_by_kind": rejection_by_kind(router, query_frames, kinds),
+                    "correspondences_by_kind": correspondences_by_kind(router, base_leaves, base_points, query_frames, kinds),
                     "level_accuracy_static_pixels": ev["level_accuracy"],
                     "top4_leaf_accuracy_static_pixels": ev["top4_leaf_accuracy"],
                     "changed_room": {("refined" if r else "ransac_only"): changed_room_poses(md_path, query_frames, r)
@@ -601,6 +639,18 @@ def markdown(res: dict) -> list[str]:
                       "surfaces seen where a removed or moved object stood; moved furniture and vase; added furniture; "
                       "the person:", "", "| tree | rule | " + " | ".join(kinds) + " |",
                       "| --- | --- | " + " | ".join("---" for _ in kinds) + " |"] + rows + [""]
+        rows = []
+        for k, v in res["outlier_rejection"].items():
+            byk = v.get("correspondences_by_kind")
+            if byk:
+                rows.append(f"| {k.replace('_', ' ')} | " + " | ".join(
+                    f"{byk[n]['in_map']} / {byk[n]['kept_with_true_mode']} ({byk[n]['kept']})" if n in byk else "-"
+                    for n in kinds) + " |")
+        if rows:
+            lines += ["What the pixels of each kind give RANSAC (argmax rule): the share whose true surface point lies "
+                      "within 2 cm of the scene model / the share of the kept ones (in brackets) with a leaf mode within "
+                      "RANSAC's inlier distance (0.2 m) of it:", "", "| tree | " + " | ".join(kinds) + " |",
+                      "| --- | " + " | ".join("---" for _ in kinds) + " |"] + rows + [""]
     if "seven_occluders" in res:
         so = res["seven_occluders"]
         lines += [f"Occluder-augmented training on 7-Scenes ({so['setup']['map']}; queries {so['setup']['queries']}, "
