@@ -317,8 +317,7 @@ def correspondences_by_kind(router, leaves, scene_points, frames, kinds, n_queri
         out = router.route(f, n_queries, top_k, rng=np.random.default_rng([1, i]))
         cand = leaves.modes_of(out.leaf_ids, out.leaf_probs, modes_per_leaf=cfg.leaves.modes_per_leaf,
                                skip_uninformative=cfg.leaves.skip_uninformative)
-        T = np.asarray(f.T_world_cam, np.float64)
-        world = out.points_cam.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+        world = transform_points(np.asarray(f.T_world_cam, np.float64), out.points_cam.astype(np.float64))
         in_map = near_map.query(world)[0] <= 0.02
         d2 = np.where(cand.valid, np.sum((cand.means - world[:, None, :]) ** 2, axis=-1), np.inf)
         true_mode = d2.min(axis=1) <= cfg.ransac.inlier_threshold ** 2
