@@ -217,6 +217,12 @@ def outlier_variants(args) -> list[tuple[str, dict]]:
         out.append(("with_occluder_and_moved_structure_training",
                     {"occluder_copies": args.occluder_copies, "moved_copies": args.moved_copies,
                      "occluder_sample_fraction": args.moved_fraction}))
+    if args.revealed_copies:
+        out.append(("with_revealed_surface_training", {"revealed_copies": args.revealed_copies,
+                                                       "occluder_sample_fraction": args.revealed_fraction}))
+        out.append(("with_occluder_and_revealed_surface_training",
+                    {"occluder_copies": args.occluder_copies, "revealed_copies": args.revealed_copies,
+                     "occluder_sample_fraction": args.revealed_fraction}))
     for name, overrides in args.extra_variant or []:
         out.append((name, json.loads(overrides)))
     if args.variants:
@@ -521,7 +527,7 @@ def part_outliers(args) -> dict:
         shutil.copytree(base, md_path)
         md = MapDirectory(md_path)
         t0 = time.perf_counter()
-        train_tree(map_frames, tree, md, net_cfg, tcfg, preset_name=cfg.preset, progress=True)
+        train_tree(map_frames, tree, md, net_cfg, tcfg, preset_name=cfg.preset, progress=True, scene_points=base_points)
         secs = time.perf_counter() - t0
         router = NeuralRouter.load(md)
         rejection = rejection_fractions(router, query_frames)
@@ -556,6 +562,8 @@ def part_outliers(args) -> dict:
                           "(TrainingConfig.occluder_seed); the changed room has no pasted occluders",
         "moved_structure_seeds": "default_rng(20,000,000 + k) for the k-th moved-structure copy "
                                  "(TrainingConfig.moved_seed), patches cut from the mapping frames only",
+        "revealed_surface_seeds": "default_rng(30,000,000 + k) for the k-th revealed-surface copy "
+                                  "(TrainingConfig.revealed_seed), rectangles of the mapping frames only",
         "threshold_calibration": f"{calib_spec}, odd frames ({args.syn_query}); the evaluated frames are its even ones",
         "tree_nodes_per_depth": [int(np.sum(tree.depth == d)) for d in range(tree.levels)], "preset": cfg.preset}}
 
@@ -723,6 +731,10 @@ def main() -> None:
                     help="outliers part: moved-structure copies per mapping frame of the moved-structure variants (0: none)")
     ap.add_argument("--moved-fraction", type=float, default=0.3,
                     help="outliers part: occluder_sample_fraction of the moved-structure variants")
+    ap.add_argument("--revealed-copies", type=int, default=1,
+                    help="outliers part: revealed-surface copies per mapping frame of the revealed-surface variants (0: none)")
+    ap.add_argument("--revealed-fraction", type=float, default=0.3,
+                    help="outliers part: occluder_sample_fraction of the revealed-surface variants")
     ap.add_argument("--extra-variant", nargs=2, action="append", metavar=("NAME", "JSON"),
                     help='another variant: its name and training overrides, e.g. x \'{"outlier_fraction": 0.5}\'')
     ap.add_argument("--variants", nargs="+", help="train only these variants (names as in the results)")

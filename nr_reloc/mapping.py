@@ -217,7 +217,7 @@ def _tree_stages(frames: FrameSequence, md: MapDirectory, scene: SceneModel, tre
         t = time.perf_counter()
         log.info("stage 3/4%s: training the routing networks (preset %s)", which, config.preset)
         train_tree(frames, tree, md, config.network_config(), config.training_config(), preset_name=config.preset,
-                   resume=resume, progress=progress, change_schedule=change_schedule)
+                   resume=resume, progress=progress, change_schedule=change_schedule, scene_points=scene.points)
         add("routing", time.perf_counter() - t)
 
     if "leaves" in stages:

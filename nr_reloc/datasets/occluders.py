@@ -12,7 +12,7 @@ pixels. Occluders are built in the camera frame (x right, y down, z forward, met
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -256,4 +256,154 @@ def paste_moved_structure(frame: Frame, sources: Sequence[Frame], rng: np.random
                        f"valid pixels in {max_tries} tries")
 
 
-__all__ = ["paste_moved_structure", "paste_occluders"]
+def _harmonic_fill(values: np.ndarray, unknown: np.ndarray) -> np.ndarray:
+    """Fill ``unknown`` pixels of (h, w) ``values`` with the harmonic (Laplace) interpolation of the
+    known ones around them (4-neighbours; the image border is a no-flux boundary)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.linalg import spsolve
+
+    h, w = values.shape
+    idx = -np.ones((h, w), np.int64)
+    uv = np.nonzero(unknown)
+    n = len(uv[0])
+    out = values.astype(np.float64, copy=True)
+    if n == 0:
+        return out
+    idx[uv] = np.arange(n)
+    rows, cols, diag, rhs = [], [], np.zeros(n), np.zeros(n)
+    for dr, dc in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+        r, c = uv[0] + dr, uv[1] + dc
+        inside = (r >= 0) & (r < h) & (c >= 0) & (c < w)
+        me = np.flatnonzero(inside)
+        r, c = r[inside], c[inside]
+        diag[me] += 1.0
+        other = idx[r, c]
+        free = other >= 0
+        rows.append(me[free]), cols.append(other[free])
+        np.add.at(rhs, me[~free], values[r[~free], c[~free]])
+    rows, cols = np.concatenate(rows), np.concatenate(cols)
+    A = coo_matrix((np.concatenate([diag, -np.ones(len(rows))]),
+                    (np.concatenate([np.arange(n), rows]), np.concatenate([np.arange(n), cols]))), shape=(n, n)).tocsr()
+    if np.any(diag == 0):
+        raise ValueError("an unknown pixel has no neighbour")
+    out[uv] = spsolve(A, rhs)
+    return out
+
+
+def remove_foreground(frame: Frame, rng: np.random.Generator | int, coverage: tuple[float, float] = (0.05, 0.3),
+                      free_space: Callable[[np.ndarray], np.ndarray] | None = None, min_behind_m: float = 0.1,
+                      max_tries: int = 20) -> MaskedFrame:
+    """Replace what stands in front inside a rectangle of ``frame`` by the surfaces around it, as a
+    removed or moved object leaves the surfaces behind it in view.
+
+    A moved object uncovers surfaces no mapping frame saw; they look like the room (the same wall and
+    floor) but lie where the map has nothing. Inside a random rectangle, the surfaces around it are
+    continued: inverse depth, which is linear in the pixel coordinates on a plane, is interpolated
+    harmonically from the valid pixels around the rectangle (so a plane continues exactly, a concave
+    corner comes out in front of the true one and is left alone). A pixel whose observed surface lies
+    more than ``min_behind_m`` in front of that continuation is replaced by it, and takes the colour of
+    the pixel mirrored across the nearest kept pixel (the surroundings' texture continued rather than
+    smeared). A replaced pixel is kept only where ``free_space`` (when given) says its world point lies
+    off the mapped structure, so that no surface the map has is shown as new.
+
+    Args:
+        frame: an RGB-D frame with a pose; not modified.
+        rng: a numpy Generator (or an int seed) choosing the rectangles.
+        coverage: (low, high) fraction of ``frame``'s valid pixels replaced, 0 < low <= high < 1.
+        free_space: maps (N,3) world points (metres) to (N,) bool, True off the mapped structure
+            (e.g. no scene-model point within a few centimetres); None keeps every replaced pixel.
+        min_behind_m: least depth (metres) the continuation lies behind the observed surface.
+        max_tries: rectangles to try before giving up.
+    Returns:
+        MaskedFrame with the new colour and depth; ``changed_mask`` marks the replaced pixels (ORed
+        with the input's mask if it already is a MaskedFrame).
+    Raises:
+        DatasetError: ``frame`` has no pose or no valid depth, or no rectangle reached the coverage.
+    """
+    import cv2
+
+    lo, hi = float(coverage[0]), float(coverage[1])
+    if not 0.0 < lo <= hi < 1.0:
+        raise ValueError(f"coverage must satisfy 0 < low <= high < 1, got {coverage}")
+    if min_behind_m <= 0:
+        raise ValueError(f"min_behind_m must be > 0, got {min_behind_m}")
+    if not isinstance(rng, np.random.Generator):
+        rng = np.random.default_rng(rng)
+    if frame.T_world_cam is None:
+        raise DatasetError(f"frame {frame.frame_id}: no pose, cannot tell whether uncovered surfaces are mapped")
+    depth = np.asarray(frame.depth, dtype=np.float32)
+    valid = depth > 0
+    n_valid = int(valid.sum())
+    if n_valid == 0:
+        raise DatasetError(f"frame {frame.frame_id}: no valid depth, cannot measure the removed coverage")
+    H, W = depth.shape
+    intr = frame.intrinsics
+    # The continuation is smooth: solve it on a grid of about 160 x 120 and interpolate.
+    step = max(1, int(round(min(H, W) / 120)))
+    inv_lo = np.zeros(((H + step - 1) // step, (W + step - 1) // step))
+    cnt = np.zeros_like(inv_lo)
+    rr, cc = np.nonzero(valid)
+    np.add.at(inv_lo, (rr // step, cc // step), 1.0 / depth[rr, cc])
+    np.add.at(cnt, (rr // step, cc // step), 1.0)
+    known_lo = cnt > 0
+    inv_lo[known_lo] /= cnt[known_lo]
+    h, w = inv_lo.shape
+    color = np.asarray(frame.color, dtype=np.uint8)
+    T = np.asarray(frame.T_world_cam, np.float64)
+    uu, vv = np.meshgrid(np.arange(W), np.arange(H))
+    target = rng.uniform(lo, hi)
+    scale = 1.0
+    for _ in range(max_tries):
+        aspect = float(np.exp(rng.uniform(np.log(0.5), np.log(2.0))))
+        # Only what stands in front of the continuation is replaced: start at twice the target area.
+        area = min(0.6 * H * W, 2.0 * scale * target * n_valid)
+        ph = int(np.clip(round(np.sqrt(area / aspect)), 2 * step, H - 2 * step))
+        pw = int(np.clip(round(np.sqrt(area * aspect)), 2 * step, W - 2 * step))
+        r0, c0 = int(rng.integers(0, H - ph + 1)), int(rng.integers(0, W - pw + 1))
+        a0, b0, a1, b1 = r0 // step, c0 // step, (r0 + ph - 1) // step + 1, (c0 + pw - 1) // step + 1
+        unknown = np.zeros((h, w), bool)
+        unknown[a0:a1, b0:b1] = True
+        # Sensor holes next to the rectangle are solved for too; farther ones are no-flux borders.
+        win = np.zeros((h, w), bool)
+        win[max(0, a0 - 4):a1 + 4, max(0, b0 - 4):b1 + 4] = True
+        unknown |= win & ~known_lo
+        if unknown.all() or not (~unknown & known_lo).any():
+            continue
+        filled = _harmonic_fill(np.where(unknown, 0.0, inv_lo), unknown & win)
+        inv_bg = cv2.resize(filled.astype(np.float32), (w * step, h * step), interpolation=cv2.INTER_LINEAR)
+        inv_bg = inv_bg[:H, :W]
+        with np.errstate(divide="ignore"):
+            d_bg = np.where(inv_bg > 1e-3, 1.0 / np.maximum(inv_bg, 1e-3), 0.0).astype(np.float32)
+        rect = np.zeros((H, W), bool)
+        rect[r0:r0 + ph, c0:c0 + pw] = True
+        mask = rect & valid & (d_bg > depth + min_behind_m) & (d_bg < 2.0 * float(depth.max()))
+        if free_space is not None and mask.any():
+            r, c = np.nonzero(mask)
+            z = d_bg[r, c].astype(np.float64)
+            p = np.stack([(c - intr.cx) / intr.fx * z, (r - intr.cy) / intr.fy * z, z], axis=1)
+            off = np.asarray(free_space(p @ T[:3, :3].T + T[:3, 3]), bool)
+            mask[r[~off], c[~off]] = False
+        frac = float(mask.sum()) / n_valid
+        if not lo <= frac <= hi:
+            scale *= float(np.clip(target / max(frac, 1e-3), 0.5, 2.0))
+            continue
+        new_depth = depth.copy()
+        new_depth[mask] = d_bg[mask]
+        # Nearest kept pixel b of each replaced pixel p; the colour comes from 2b - p where that is kept.
+        _, lab = cv2.distanceTransformWithLabels((~mask).astype(np.uint8) ^ 1, cv2.DIST_L2, 5,
+                                                 labelType=cv2.DIST_LABEL_PIXEL)
+        kept = np.flatnonzero(~mask.reshape(-1))
+        r, c = np.nonzero(mask)
+        nearest = kept[lab[r, c] - 1] if len(kept) else np.zeros(0, np.int64)
+        br, bc = np.divmod(nearest, W)
+        mr, mc = np.clip(2 * br - r, 0, H - 1), np.clip(2 * bc - c, 0, W - 1)
+        use_mirror = ~mask[mr, mc]
+        sr, sc = np.where(use_mirror, mr, br), np.where(use_mirror, mc, bc)
+        new_color = color.copy()
+        new_color[r, c] = color[sr, sc]
+        changed = mask | (frame.changed_mask if isinstance(frame, MaskedFrame) else False)
+        return MaskedFrame(new_color, new_depth, intr, T.copy(), frame.frame_id, frame.timestamp, changed_mask=changed)
+    raise DatasetError(f"frame {frame.frame_id}: could not uncover background covering {lo:.0%}-{hi:.0%} of its "
+                       f"valid pixels in {max_tries} tries")
+
+__all__ = ["paste_moved_structure", "paste_occluders", "remove_foreground"]

@@ -50,6 +50,15 @@ class TrainingConfig:
             default (20,000,000) keeps these apart from the training occluders (``occluder_seed`` + k) and
             from every seed the benches evaluate on (below 1,000,000).
         moved_min_shift_m: least distance (metres) between a pasted point and where that structure is.
+        revealed_copies: copies of each used mapping frame in which what stands in front inside a
+            rectangle is replaced by the surfaces around it continued, where those lie off the scene
+            model (no model point within 3 cm), as a removed or moved object leaves surfaces no mapping
+            frame saw (:func:`nr_reloc.datasets.occluders.remove_foreground`); their pixels are
+            outliers (0: off, as in the paper). Needs ``outlier_labels``; comes after a frame's occluded
+            and moved copies.
+        revealed_coverage: (low, high) fraction of a revealed copy's valid pixels replaced.
+        revealed_seed: the k-th revealed copy is drawn with ``numpy.random.default_rng(revealed_seed + k)``,
+            apart from the other training seeds and from every seed the benches evaluate on.
     """
 
     frame_step: int = 2
@@ -74,6 +83,9 @@ class TrainingConfig:
     moved_copies: int = 0
     moved_seed: int = 20_000_000
     moved_min_shift_m: float = 0.5
+    revealed_copies: int = 0
+    revealed_coverage: Any = (0.05, 0.3)
+    revealed_seed: int = 30_000_000
 
     def __post_init__(self) -> None:
         # Types first: a YAML typo ("x", 1e-3 as a string) must fail here, not hours into training.
@@ -81,7 +93,7 @@ class TrainingConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int):
                 raise ConfigError(f"TrainingConfig.{name} must be an integer, got {v!r}")
-        for name in ("occluder_copies", "occluder_seed", "moved_copies", "moved_seed"):
+        for name in ("occluder_copies", "occluder_seed", "moved_copies", "moved_seed", "revealed_copies", "revealed_seed"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ConfigError(f"TrainingConfig.{name} must be an integer >= 0, got {v!r}")
@@ -105,11 +117,15 @@ class TrainingConfig:
             raise ConfigError(f"TrainingConfig.device must be auto, cpu or cuda, got {self.device!r}")
         if isinstance(self.epochs, tuple):
             self.epochs = list(self.epochs)
-        self.occluder_coverage = [float(x) for x in self.occluder_coverage]
-        cov = self.occluder_coverage
-        if len(cov) != 2 or not 0.0 < cov[0] <= cov[1] < 1.0:
-            raise ConfigError(f"TrainingConfig.occluder_coverage must be (low, high) with 0 < low <= high < 1, "
-                              f"got {self.occluder_coverage}")
+        for name in ("occluder_coverage", "revealed_coverage"):
+            try:
+                cov = [float(x) for x in getattr(self, name)]
+            except (TypeError, ValueError):
+                cov = []
+            if len(cov) != 2 or not 0.0 < cov[0] <= cov[1] < 1.0:
+                raise ConfigError(f"TrainingConfig.{name} must be (low, high) with 0 < low <= high < 1, "
+                                  f"got {getattr(self, name)!r}")
+            setattr(self, name, cov)
         if self.occluder_copies < 0:
             raise ConfigError(f"TrainingConfig.occluder_copies must be >= 0, got {self.occluder_copies}")
         if not 0.0 <= self.occluder_sample_fraction < 1.0:
@@ -121,6 +137,8 @@ class TrainingConfig:
             raise ConfigError(f"TrainingConfig.moved_min_shift_m must be > 0, got {self.moved_min_shift_m}")
         if self.moved_copies > 0 and not self.outlier_labels:
             raise ConfigError("TrainingConfig.moved_copies needs outlier_labels (moved structure trains the outlier class)")
+        if self.revealed_copies > 0 and not self.outlier_labels:
+            raise ConfigError("TrainingConfig.revealed_copies needs outlier_labels (revealed surfaces train the outlier class)")
 
     @classmethod
     def from_dict(cls, d: dict[str, Any] | None) -> "TrainingConfig":

@@ -52,17 +52,35 @@ class TrainingData:
                     normal_window: int = 5, progress: bool = False, occluder_copies: int = 0,
                     occluder_coverage: Sequence[float] = (0.1, 0.3),
                     occluder_seed: int = 10_000_000, moved_copies: int = 0, moved_seed: int = 20_000_000,
-                    moved_min_shift_m: float = 0.5) -> "TrainingData":
+                    moved_min_shift_m: float = 0.5, revealed_copies: int = 0,
+                    revealed_coverage: Sequence[float] = (0.05, 0.3), revealed_seed: int = 30_000_000,
+                    scene_points: np.ndarray | None = None) -> "TrainingData":
         """Prepare every frame with a pose; with ``occluder_copies`` > 0 each is followed by that many
         copies with pasted occluders (the k-th copy overall seeded ``occluder_seed + k``), then with
         ``moved_copies`` > 0 by that many copies with moved structure from another of ``frames`` (the k-th
-        seeded ``moved_seed + k``; see :func:`nr_reloc.datasets.occluders.paste_moved_structure`). A frame
-        on which a generator cannot reach the coverage gets no such copy."""
+        seeded ``moved_seed + k``; see :func:`nr_reloc.datasets.occluders.paste_moved_structure`), then with
+        ``revealed_copies`` > 0 by that many copies with foreground replaced by the surfaces around it where
+        those lie off ``scene_points`` ((P,3) world points of the scene model, required then; the k-th copy
+        seeded ``revealed_seed + k``; see :func:`nr_reloc.datasets.occluders.remove_foreground`). A frame on
+        which a generator cannot reach the coverage gets no such copy."""
         from nr_reloc.datasets.frame import DatasetError
-        from nr_reloc.datasets.occluders import paste_moved_structure, paste_occluders
+        from nr_reloc.datasets.occluders import paste_moved_structure, paste_occluders, remove_foreground
+
+        free_space = None
+        if revealed_copies > 0:
+            if scene_points is None or len(scene_points) == 0:
+                raise MapError("revealed-surface training needs the scene model's points (to keep mapped "
+                               "surfaces out of the revealed ones)")
+            from nr_reloc.refine.grid import PointGrid
+
+            # 3 cm: the scene model's own spacing and noise; a revealed point nearer is mapped surface.
+            grid = PointGrid(scene_points, 0.03)
+
+            def free_space(p: np.ndarray) -> np.ndarray:
+                return ~np.isfinite(grid.nearest(p, 0.03)[0])
 
         cols, pts, nrms, vals, labs, occs, fx = [], [], [], [], [], [], None
-        n_copies = n_moved = 0
+        n_copies = n_moved = n_revealed = 0
         if moved_copies > 0:
             frames = list(frames)  # the patches are cut from other frames
             sources = [f for f in frames if f.T_world_cam is not None]
@@ -107,10 +125,14 @@ class TrainingData:
                 n_moved += 1
                 add_pasted(f, "moved-structure", lambda: paste_moved_structure(f, sources, rng, tuple(occluder_coverage),
                                                                                moved_min_shift_m))
+            for _ in range(revealed_copies):
+                rng = np.random.default_rng(revealed_seed + n_revealed)
+                n_revealed += 1
+                add_pasted(f, "revealed-surface", lambda: remove_foreground(f, rng, tuple(revealed_coverage), free_space))
         if not cols:
             raise MapError("no mapping frame with a pose to train on")
         return cls(np.stack(cols), np.stack(pts), np.stack(nrms), np.stack(vals), np.stack(labs), float(fx),
-                   np.stack(occs) if occluder_copies > 0 or moved_copies > 0 else None)
+                   np.stack(occs) if occluder_copies > 0 or moved_copies > 0 or revealed_copies > 0 else None)
 
     @property
     def n_frames(self) -> int:

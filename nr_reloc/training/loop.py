@@ -43,7 +43,7 @@ def _seed(config: TrainingConfig, depth: int, epoch: int, rank: int) -> tuple[np
 def train_tree(frames: Sequence[Frame] | Iterable[Frame], tree: SpacePartitionTree, map_dir: MapDirectory,
                net_config: RoutingNetworkConfig, config: TrainingConfig | None = None, preset_name: str = "custom",
                resume: bool = False, progress: bool = True, data: TrainingData | None = None,
-               change_schedule: bool = False) -> list[LevelResult]:
+               change_schedule: bool = False, scene_points: np.ndarray | None = None) -> list[LevelResult]:
     """Train the routing network of every level and write the checkpoints to ``map_dir`` section "routing".
 
     Each level's epoch checkpoints go to ``level_<d>.partial.pt`` and replace ``level_<d>.pt`` only when
@@ -61,12 +61,13 @@ def train_tree(frames: Sequence[Frame] | Iterable[Frame], tree: SpacePartitionTr
     Raises:
         MapError: with ``resume``, a checkpoint of another tree, network or training settings, or of another
             schedule without ``change_schedule``.
+        scene_points: (P,3) world points of the scene model, metres; needed by ``config.revealed_copies``.
     """
     config = config or TrainingConfig()
     ctx = DistributedContext.from_env(config.device)
     try:
         return _train(frames, tree, map_dir, net_config, config, preset_name, resume, progress, data, ctx,
-                      change_schedule)
+                      change_schedule, scene_points)
     finally:
         ctx.close()
 
@@ -111,7 +112,8 @@ def _check_resumable(path, ck: dict, tree, net_config, config: TrainingConfig, d
                        "without schedule options")
 
 
-def _train(frames, tree, map_dir, net_config, config, preset_name, resume, progress, data, ctx, change_schedule=False):
+def _train(frames, tree, map_dir, net_config, config, preset_name, resume, progress, data, ctx, change_schedule=False,
+           scene_points=None):
     show = progress and ctx.is_main
     if data is None:
         frames = list(frames)[:: config.frame_step]
@@ -119,7 +121,10 @@ def _train(frames, tree, map_dir, net_config, config, preset_name, resume, progr
                                         occluder_copies=config.occluder_copies,
                                         occluder_coverage=config.occluder_coverage, occluder_seed=config.occluder_seed,
                                         moved_copies=config.moved_copies, moved_seed=config.moved_seed,
-                                        moved_min_shift_m=config.moved_min_shift_m)
+                                        moved_min_shift_m=config.moved_min_shift_m,
+                                        revealed_copies=config.revealed_copies,
+                                        revealed_coverage=config.revealed_coverage, revealed_seed=config.revealed_seed,
+                                        scene_points=scene_points)
     routes_all = tree.routes(np.arange(tree.n_nodes))
     child_mask_all = tree.child_mask()
     out_dir = map_dir.section_dir(SECTION, create=ctx.is_main)
