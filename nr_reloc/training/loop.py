@@ -229,6 +229,7 @@ def _train(frames, tree, map_dir, net_config, config, preset_name, resume, progr
             "outlier_labels": config.outlier_labels,
             "occluder_copies": config.occluder_copies,
             "moved_copies": config.moved_copies,
+            "revealed_copies": config.revealed_copies,
             "network_config": net_config.to_dict(),
             "train_seconds": float(sum(r.seconds for r in results)),
             "training_accuracy": [float(r.final_accuracy) for r in results],
