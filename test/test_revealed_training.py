@@ -11,7 +11,7 @@ from test_occluder_training import small_room_and_tree
 from nr_reloc.camera import Intrinsics
 from nr_reloc.configtools import ConfigError
 from nr_reloc.datasets.frame import DatasetError, Frame
-from nr_reloc.datasets.occluders import _harmonic_fill, remove_foreground
+from nr_reloc.datasets.occluders import remove_foreground
 from nr_reloc.features import prepare_image
 from nr_reloc.geometry import transform_points
 from nr_reloc.mapdir import MapDirectory, MapError
@@ -24,37 +24,42 @@ SEED = 777
 COV = (0.05, 0.3)
 
 
-def test_harmonic_fill_continues_a_plane_exactly():
-    # Inverse depth of a plane is linear in the pixel coordinates; the fill must reproduce it.
-    v, u = np.mgrid[0:40, 0:60].astype(np.float64)
-    lin = 0.5 + 0.01 * u - 0.004 * v
-    hole = np.zeros(lin.shape, bool)
-    hole[10:30, 5:50] = True
-    filled = _harmonic_fill(np.where(hole, 0.0, lin), hole)
-    np.testing.assert_allclose(filled, lin, atol=1e-9)
-    np.testing.assert_array_equal(filled[~hole], lin[~hole])
+INTR = Intrinsics(fx=120.0, fy=120.0, cx=80.0, cy=60.0, width=160, height=120)
+_RAY = np.stack([(np.arange(160)[None, :] - 80.0) / 120.0 + 0 * np.arange(120)[:, None],
+                 (np.arange(120)[:, None] - 60.0) / 120.0 + 0 * np.arange(160)[None, :], np.ones((120, 160))], axis=-1)
+
+
+def _plane_depth(n, d) -> np.ndarray:
+    """(120, 160) depth of the plane n . x + d = 0 (camera frame; inf where the ray misses it)."""
+    nr = _RAY @ np.asarray(n, float)
+    with np.errstate(divide="ignore"):
+        return np.where(nr < 0, -d / nr, np.inf)
+
+
+def _frame(depth: np.ndarray, name: str) -> Frame:
+    color = np.random.default_rng(0).integers(0, 255, depth.shape + (3,)).astype(np.uint8)
+    return Frame(color, depth.astype(np.float32), INTR, np.eye(4), name, 0.0)
+
+
+WALL = (np.array([0.3, 0.0, -1.0]) / np.linalg.norm([0.3, 0.0, -1.0]), 2.0)  # a wall 2 m away, turned
 
 
 def _wall_and_box(box_z: float = 1.2) -> Frame:
-    """A 160 x 120 view of a wall 2 m away with a box in front of it (textured, pose identity)."""
-    intr = Intrinsics(fx=120.0, fy=120.0, cx=80.0, cy=60.0, width=160, height=120)
-    depth = np.full((120, 160), 2.0, np.float32)
+    """A 160 x 120 view of a turned wall with a box in front of it (textured, pose identity)."""
+    depth = _plane_depth(*WALL)
     depth[40:80, 60:110] = box_z
-    rng = np.random.default_rng(0)
-    color = rng.integers(0, 255, (120, 160, 3)).astype(np.uint8)
-    return Frame(color, depth, intr, np.eye(4), "wall_and_box", 0.0)
+    return _frame(depth, "wall_and_box")
 
 
-def test_removed_foreground_shows_the_surroundings_behind_it():
+def test_removed_foreground_shows_the_surface_behind_it():
     f = _wall_and_box()
     m = remove_foreground(f, np.random.default_rng(SEED), COV)
     mask, valid = m.changed_mask, f.depth > 0
     assert COV[0] <= mask.sum() / valid.sum() <= COV[1]
-    # Only the box is replaced, by surfaces at least 10 cm behind it and no farther than the wall
-    # around it (the continuation never overshoots what surrounds it).
-    assert not mask[f.depth == 2.0].any()
-    assert np.all(m.depth[mask] >= f.depth[mask] + 0.1)
-    assert np.all(m.depth[mask] <= 2.0 + 1e-3)
+    # Only the box is replaced, by the wall continued behind it (exactly: it is one plane).
+    wall = _plane_depth(*WALL)
+    assert not mask[f.depth != 1.2].any()
+    np.testing.assert_allclose(m.depth[mask], wall[mask], atol=5e-3)
     np.testing.assert_array_equal(m.depth[~mask], f.depth[~mask])
     np.testing.assert_array_equal(m.color[~mask], f.color[~mask])
     # Replaced colours are the frame's own kept colours (continued texture), not new ones.
@@ -62,6 +67,20 @@ def test_removed_foreground_shows_the_surroundings_behind_it():
     assert all(tuple(c) in kept for c in m.color[mask])
     # Deterministic in the seed.
     np.testing.assert_array_equal(remove_foreground(f, np.random.default_rng(SEED), COV).changed_mask, mask)
+
+
+def test_behind_a_cupboard_in_a_corner_the_wall_and_the_floor_meet():
+    # Camera 1.2 m above a floor, looking at a wall 2.5 m away; a cupboard in front of the corner.
+    floor, wall = (np.array([0.0, -1.0, 0.0]), 1.2), (np.array([0.0, 0.0, -1.0]), 2.5)
+    room = np.minimum(_plane_depth(*floor), _plane_depth(*wall))
+    depth = room.copy()
+    depth[50:110, 50:110] = 1.9
+    f = _frame(depth, "corner")
+    m = remove_foreground(f, np.random.default_rng(SEED), (0.05, 0.2))
+    mask = m.changed_mask
+    assert mask.sum() > 0 and not mask[depth != 1.9].any()
+    # The nearest continued surface behind the cupboard: the wall above the corner, the floor below.
+    np.testing.assert_allclose(m.depth[mask], room[mask], atol=5e-3)
 
 
 def test_surfaces_the_map_has_are_never_shown_as_revealed():
@@ -74,7 +93,7 @@ def test_surfaces_the_map_has_are_never_shown_as_revealed():
     r, c = np.nonzero(m.changed_mask)
     assert len(r) and np.all((c - f.intrinsics.cx) > 0)
     # A flat wall has nothing in front of it.
-    flat = Frame(f.color, np.full_like(f.depth, 2.0), f.intrinsics, np.eye(4), "flat", 0.0)
+    flat = _frame(_plane_depth(*WALL), "flat")
     with pytest.raises(DatasetError):
         remove_foreground(flat, SEED, COV)
     with pytest.raises(DatasetError, match="no pose"):

@@ -256,63 +256,66 @@ def paste_moved_structure(frame: Frame, sources: Sequence[Frame], rng: np.random
                        f"valid pixels in {max_tries} tries")
 
 
-def _harmonic_fill(values: np.ndarray, unknown: np.ndarray) -> np.ndarray:
-    """Fill ``unknown`` pixels of (h, w) ``values`` with the harmonic (Laplace) interpolation of the
-    known ones around them (4-neighbours; the image border is a no-flux boundary)."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.linalg import spsolve
-
-    h, w = values.shape
-    idx = -np.ones((h, w), np.int64)
-    uv = np.nonzero(unknown)
-    n = len(uv[0])
-    out = values.astype(np.float64, copy=True)
-    if n == 0:
-        return out
-    idx[uv] = np.arange(n)
-    rows, cols, diag, rhs = [], [], np.zeros(n), np.zeros(n)
-    for dr, dc in ((-1, 0), (1, 0), (0, -1), (0, 1)):
-        r, c = uv[0] + dr, uv[1] + dc
-        inside = (r >= 0) & (r < h) & (c >= 0) & (c < w)
-        me = np.flatnonzero(inside)
-        r, c = r[inside], c[inside]
-        diag[me] += 1.0
-        other = idx[r, c]
-        free = other >= 0
-        rows.append(me[free]), cols.append(other[free])
-        np.add.at(rhs, me[~free], values[r[~free], c[~free]])
-    rows, cols = np.concatenate(rows), np.concatenate(cols)
-    A = coo_matrix((np.concatenate([diag, -np.ones(len(rows))]),
-                    (np.concatenate([np.arange(n), rows]), np.concatenate([np.arange(n), cols]))), shape=(n, n)).tocsr()
-    if np.any(diag == 0):
-        raise ValueError("an unknown pixel has no neighbour")
-    out[uv] = spsolve(A, rhs)
-    return out
+def _fit_planes(points: np.ndarray, rng: np.random.Generator, max_planes: int = 4, min_share: float = 0.1,
+                hypotheses: int = 128) -> tuple[np.ndarray, float]:
+    """Planes of (N,3) camera-frame points, found one after another by RANSAC (each refitted to its
+    inliers by least squares and its inliers removed) while at least ``min_share`` of the points
+    support one. Returns (K,4) ``(n, d)`` with ``n . x + d = 0``, ``|n| = 1``, oriented so that the
+    camera centre lies on the positive side (``d > 0``), and the inlier band used (metres)."""
+    out = []
+    rest = np.asarray(points, np.float64)
+    need = max(30, int(min_share * len(rest)))
+    # Inlier band: about the depth noise of a structured-light or time-of-flight sensor there.
+    tol = 0.01 + 0.01 * float(np.median(rest[:, 2])) if len(rest) else 0.0
+    while len(out) < max_planes and len(rest) >= need:
+        tri = rest[rng.integers(0, len(rest), (hypotheses, 3))]
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        norm = np.linalg.norm(n, axis=1)
+        ok = norm > 1e-9
+        if not ok.any():
+            break
+        n = n[ok] / norm[ok, None]
+        d = -np.einsum("hk,hk->h", n, tri[ok, 0])
+        support = np.abs(rest @ n.T + d) < tol  # (N, H)
+        best = int(np.argmax(support.sum(axis=0)))
+        inl = support[:, best]
+        if inl.sum() < need:
+            break
+        c = rest[inl].mean(axis=0)
+        nb = np.linalg.svd(rest[inl] - c, full_matrices=False)[2][2]
+        db = -float(nb @ c)
+        if db < 0:
+            nb, db = -nb, -db
+        inl = np.abs(rest @ nb + db) < tol
+        out.append(np.append(nb, db))
+        rest = rest[~inl]
+    return np.array(out).reshape(-1, 4), tol
 
 
 def remove_foreground(frame: Frame, rng: np.random.Generator | int, coverage: tuple[float, float] = (0.05, 0.3),
                       free_space: Callable[[np.ndarray], np.ndarray] | None = None, min_behind_m: float = 0.1,
                       max_tries: int = 20) -> MaskedFrame:
-    """Replace what stands in front inside a rectangle of ``frame`` by the surfaces around it, as a
-    removed or moved object leaves the surfaces behind it in view.
+    """Replace what stands in front inside a rectangle of ``frame`` by the surfaces around it continued,
+    as a removed or moved object leaves the surfaces behind it in view.
 
     A moved object uncovers surfaces no mapping frame saw; they look like the room (the same wall and
-    floor) but lie where the map has nothing. Inside a random rectangle, the surfaces around it are
-    continued: inverse depth, which is linear in the pixel coordinates on a plane, is interpolated
-    harmonically from the valid pixels around the rectangle (so a plane continues exactly, a concave
-    corner comes out in front of the true one and is left alone). A pixel whose observed surface lies
-    more than ``min_behind_m`` in front of that continuation is replaced by it, and takes the colour of
-    the pixel mirrored across the nearest kept pixel (the surroundings' texture continued rather than
-    smeared). A replaced pixel is kept only where ``free_space`` (when given) says its world point lies
-    off the mapped structure, so that no surface the map has is shown as new.
+    floor) but lie where the map has nothing. The planes of the pixels around a random rectangle (a
+    band of about a fortieth of the image) are found by RANSAC and continued behind it: a pixel of the
+    rectangle whose ray meets one of them more than ``min_behind_m`` behind its observed surface is
+    replaced by the nearest such meeting (inside a room the nearest surface behind an object is what
+    its removal shows: the wall behind a cupboard, and the floor in front of that wall, meet at their
+    corner). It takes the colour of the pixel mirrored across the nearest kept pixel (the
+    surroundings' texture continued rather than smeared). A replaced pixel is kept only where
+    ``free_space`` (when given) says its world point lies off the mapped structure, so that no surface
+    the map has is shown as new.
 
     Args:
         frame: an RGB-D frame with a pose; not modified.
-        rng: a numpy Generator (or an int seed) choosing the rectangles.
+        rng: a numpy Generator (or an int seed) choosing the rectangles and the planes' samples.
         coverage: (low, high) fraction of ``frame``'s valid pixels replaced, 0 < low <= high < 1.
         free_space: maps (N,3) world points (metres) to (N,) bool, True off the mapped structure
             (e.g. no scene-model point within a few centimetres); None keeps every replaced pixel.
-        min_behind_m: least depth (metres) the continuation lies behind the observed surface.
+        min_behind_m: least depth (metres) a continued surface lies behind the observed one.
         max_tries: rectangles to try before giving up.
     Returns:
         MaskedFrame with the new colour and depth; ``changed_mask`` marks the replaced pixels (ORed
@@ -338,69 +341,65 @@ def remove_foreground(frame: Frame, rng: np.random.Generator | int, coverage: tu
         raise DatasetError(f"frame {frame.frame_id}: no valid depth, cannot measure the removed coverage")
     H, W = depth.shape
     intr = frame.intrinsics
-    # The continuation is smooth: solve it on a grid of about 160 x 120 and interpolate.
-    step = max(1, int(round(min(H, W) / 120)))
-    inv_lo = np.zeros(((H + step - 1) // step, (W + step - 1) // step))
-    cnt = np.zeros_like(inv_lo)
-    rr, cc = np.nonzero(valid)
-    np.add.at(inv_lo, (rr // step, cc // step), 1.0 / depth[rr, cc])
-    np.add.at(cnt, (rr // step, cc // step), 1.0)
-    known_lo = cnt > 0
-    inv_lo[known_lo] /= cnt[known_lo]
-    h, w = inv_lo.shape
+    uu, vv = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    ray = np.stack([(uu - intr.cx) / intr.fx, (vv - intr.cy) / intr.fy, np.ones_like(uu)], axis=-1)  # z = 1
+    band = max(3, min(H, W) // 40)
     color = np.asarray(frame.color, dtype=np.uint8)
     T = np.asarray(frame.T_world_cam, np.float64)
-    uu, vv = np.meshgrid(np.arange(W), np.arange(H))
     target = rng.uniform(lo, hi)
     scale = 1.0
     for _ in range(max_tries):
         aspect = float(np.exp(rng.uniform(np.log(0.5), np.log(2.0))))
-        # Only what stands in front of the continuation is replaced: start at twice the target area.
+        # Only what stands in front of a continued surface is replaced: start at twice the target area.
         area = min(0.6 * H * W, 2.0 * scale * target * n_valid)
-        ph = int(np.clip(round(np.sqrt(area / aspect)), 2 * step, H - 2 * step))
-        pw = int(np.clip(round(np.sqrt(area * aspect)), 2 * step, W - 2 * step))
+        ph = int(np.clip(round(np.sqrt(area / aspect)), 4, H - 2))
+        pw = int(np.clip(round(np.sqrt(area * aspect)), 4, W - 2))
         r0, c0 = int(rng.integers(0, H - ph + 1)), int(rng.integers(0, W - pw + 1))
-        a0, b0, a1, b1 = r0 // step, c0 // step, (r0 + ph - 1) // step + 1, (c0 + pw - 1) // step + 1
-        unknown = np.zeros((h, w), bool)
-        unknown[a0:a1, b0:b1] = True
-        # Sensor holes next to the rectangle are solved for too; farther ones are no-flux borders.
-        win = np.zeros((h, w), bool)
-        win[max(0, a0 - 4):a1 + 4, max(0, b0 - 4):b1 + 4] = True
-        unknown |= win & ~known_lo
-        if unknown.all() or not (~unknown & known_lo).any():
-            continue
-        filled = _harmonic_fill(np.where(unknown, 0.0, inv_lo), unknown & win)
-        inv_bg = cv2.resize(filled.astype(np.float32), (w * step, h * step), interpolation=cv2.INTER_LINEAR)
-        inv_bg = inv_bg[:H, :W]
-        with np.errstate(divide="ignore"):
-            d_bg = np.where(inv_bg > 1e-3, 1.0 / np.maximum(inv_bg, 1e-3), 0.0).astype(np.float32)
         rect = np.zeros((H, W), bool)
         rect[r0:r0 + ph, c0:c0 + pw] = True
-        mask = rect & valid & (d_bg > depth + min_behind_m) & (d_bg < 2.0 * float(depth.max()))
-        if free_space is not None and mask.any():
-            r, c = np.nonzero(mask)
-            z = d_bg[r, c].astype(np.float64)
-            p = np.stack([(c - intr.cx) / intr.fx * z, (r - intr.cy) / intr.fy * z, z], axis=1)
-            off = np.asarray(free_space(p @ T[:3, :3].T + T[:3, 3]), bool)
-            mask[r[~off], c[~off]] = False
-        frac = float(mask.sum()) / n_valid
+        ring = np.zeros((H, W), bool)
+        ring[max(0, r0 - band):r0 + ph + band, max(0, c0 - band):c0 + pw + band] = True
+        ring &= ~rect & valid
+        rp = np.flatnonzero(ring.reshape(-1))
+        if len(rp) < 30:
+            scale *= 1.5
+            continue
+        rp = rp[rng.permutation(len(rp))[:2000]]
+        ring_far = float(depth.reshape(-1)[rp].max())
+        planes, tol = _fit_planes(ray.reshape(-1, 3)[rp] * depth.reshape(-1)[rp, None], rng)
+        if len(planes) == 0:
+            continue
+        r, c = np.nonzero(rect & valid)
+        p_obs = ray[r, c] * depth[r, c, None]
+        # A pixel on one of the surrounding planes is surroundings itself (a floor seen past a wall's
+        # extension), not something standing in front.
+        on_plane = (np.abs(p_obs @ planes[:, :3].T + planes[:, 3]) < tol).any(axis=1)
+        nr = ray[r, c] @ planes[:, :3].T  # (M, K)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z = np.where(nr < -1e-6, -planes[:, 3] / nr, np.inf)
+        z = np.where(z > depth[r, c, None] + min_behind_m, z, np.inf).min(axis=1)
+        # Nothing uncovered lies beyond the farthest of what surrounds it.
+        hit = np.isfinite(z) & ~on_plane & (z <= 1.05 * ring_far)
+        r, c, z = r[hit], c[hit], z[hit]
+        if free_space is not None and len(z):
+            off = np.asarray(free_space((ray[r, c] * z[:, None]) @ T[:3, :3].T + T[:3, 3]), bool)
+            r, c, z = r[off], c[off], z[off]
+        frac = len(z) / n_valid
         if not lo <= frac <= hi:
             scale *= float(np.clip(target / max(frac, 1e-3), 0.5, 2.0))
             continue
+        mask = np.zeros((H, W), bool)
+        mask[r, c] = True
         new_depth = depth.copy()
-        new_depth[mask] = d_bg[mask]
+        new_depth[r, c] = z.astype(np.float32)
         # Nearest kept pixel b of each replaced pixel p; the colour comes from 2b - p where that is kept.
-        _, lab = cv2.distanceTransformWithLabels((~mask).astype(np.uint8) ^ 1, cv2.DIST_L2, 5,
-                                                 labelType=cv2.DIST_LABEL_PIXEL)
+        _, lab = cv2.distanceTransformWithLabels(mask.astype(np.uint8), cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
         kept = np.flatnonzero(~mask.reshape(-1))
-        r, c = np.nonzero(mask)
-        nearest = kept[lab[r, c] - 1] if len(kept) else np.zeros(0, np.int64)
-        br, bc = np.divmod(nearest, W)
+        br, bc = np.divmod(kept[lab[r, c] - 1], W)
         mr, mc = np.clip(2 * br - r, 0, H - 1), np.clip(2 * bc - c, 0, W - 1)
         use_mirror = ~mask[mr, mc]
-        sr, sc = np.where(use_mirror, mr, br), np.where(use_mirror, mc, bc)
         new_color = color.copy()
-        new_color[r, c] = color[sr, sc]
+        new_color[r, c] = color[np.where(use_mirror, mr, br), np.where(use_mirror, mc, bc)]
         changed = mask | (frame.changed_mask if isinstance(frame, MaskedFrame) else False)
         return MaskedFrame(new_color, new_depth, intr, T.copy(), frame.frame_id, frame.timestamp, changed_mask=changed)
     raise DatasetError(f"frame {frame.frame_id}: could not uncover background covering {lo:.0%}-{hi:.0%} of its "
