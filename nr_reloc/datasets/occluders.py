@@ -304,7 +304,9 @@ def remove_foreground(frame: Frame, rng: np.random.Generator | int, coverage: tu
     rectangle whose ray meets one of them more than ``min_behind_m`` behind its observed surface is
     replaced by the nearest such meeting (inside a room the nearest surface behind an object is what
     its removal shows: the wall behind a cupboard, and the floor in front of that wall, meet at their
-    corner). It takes the colour of the pixel mirrored across the nearest kept pixel (the
+    corner). Where the replaced pixels reach a side of the rectangle, it would cut an object with a
+    straight edge that no real removal leaves, so the rectangle grows on that side until the whole
+    object is inside (a try fails when it still cuts after six steps). A replaced pixel takes the colour of the pixel mirrored across the nearest kept pixel (the
     surroundings' texture continued rather than smeared). A replaced pixel is kept only where
     ``free_space`` (when given) says its world point lies off the mapped structure, so that no surface
     the map has is shown as new.
@@ -346,30 +348,25 @@ def remove_foreground(frame: Frame, rng: np.random.Generator | int, coverage: tu
     band = max(3, min(H, W) // 40)
     color = np.asarray(frame.color, dtype=np.uint8)
     T = np.asarray(frame.T_world_cam, np.float64)
-    target = rng.uniform(lo, hi)
-    scale = 1.0
-    for _ in range(max_tries):
-        aspect = float(np.exp(rng.uniform(np.log(0.5), np.log(2.0))))
-        # Only what stands in front of a continued surface is replaced: start at twice the target area.
-        area = min(0.6 * H * W, 2.0 * scale * target * n_valid)
-        ph = int(np.clip(round(np.sqrt(area / aspect)), 4, H - 2))
-        pw = int(np.clip(round(np.sqrt(area * aspect)), 4, W - 2))
-        r0, c0 = int(rng.integers(0, H - ph + 1)), int(rng.integers(0, W - pw + 1))
-        rect = np.zeros((H, W), bool)
-        rect[r0:r0 + ph, c0:c0 + pw] = True
+
+    def behind(box: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """Pixels (rows, cols) of the box ``[r0, r1, c0, c1]`` whose ray meets a plane of the band
+        around it well behind the observed surface, and that depth; None without planes."""
+        r0, r1, c0, c1 = box
         ring = np.zeros((H, W), bool)
-        ring[max(0, r0 - band):r0 + ph + band, max(0, c0 - band):c0 + pw + band] = True
-        ring &= ~rect & valid
-        rp = np.flatnonzero(ring.reshape(-1))
+        ring[max(0, r0 - band):r1 + band, max(0, c0 - band):c1 + band] = True
+        ring[r0:r1, c0:c1] = False
+        rp = np.flatnonzero((ring & valid).reshape(-1))
         if len(rp) < 30:
-            scale *= 1.5
-            continue
+            return None
         rp = rp[rng.permutation(len(rp))[:2000]]
         ring_far = float(depth.reshape(-1)[rp].max())
         planes, tol = _fit_planes(ray.reshape(-1, 3)[rp] * depth.reshape(-1)[rp, None], rng)
         if len(planes) == 0:
-            continue
-        r, c = np.nonzero(rect & valid)
+            return None
+        inside = np.zeros((H, W), bool)
+        inside[r0:r1, c0:c1] = True
+        r, c = np.nonzero(inside & valid)
         p_obs = ray[r, c] * depth[r, c, None]
         # A pixel on one of the surrounding planes is surroundings itself (a floor seen past a wall's
         # extension), not something standing in front.
@@ -380,7 +377,37 @@ def remove_foreground(frame: Frame, rng: np.random.Generator | int, coverage: tu
         z = np.where(z > depth[r, c, None] + min_behind_m, z, np.inf).min(axis=1)
         # Nothing uncovered lies beyond the farthest of what surrounds it.
         hit = np.isfinite(z) & ~on_plane & (z <= 1.05 * ring_far)
-        r, c, z = r[hit], c[hit], z[hit]
+        return r[hit], c[hit], z[hit]
+
+    target = rng.uniform(lo, hi)
+    scale = 1.0
+    for _ in range(max_tries):
+        aspect = float(np.exp(rng.uniform(np.log(0.5), np.log(2.0))))
+        # Only what stands in front of a continued surface is replaced: start at twice the target area.
+        area = min(0.6 * H * W, 2.0 * scale * target * n_valid)
+        ph = int(np.clip(round(np.sqrt(area / aspect)), 4, H - 2))
+        pw = int(np.clip(round(np.sqrt(area * aspect)), 4, W - 2))
+        r0, c0 = int(rng.integers(0, H - ph + 1)), int(rng.integers(0, W - pw + 1))
+        box = [r0, r0 + ph, c0, c0 + pw]
+        grow = band + max(ph, pw) // 4
+        for _ in range(6):
+            got = behind(box)
+            if got is None:
+                break
+            r, c, z = got
+            # A side the replaced pixels reach cuts an object (a straight edge through it, which no
+            # real removal leaves): the rectangle grows there until the whole object is inside.
+            cut = [box[0] > 0 and (r == box[0]).sum() >= 3, box[1] < H and (r == box[1] - 1).sum() >= 3,
+                   box[2] > 0 and (c == box[2]).sum() >= 3, box[3] < W and (c == box[3] - 1).sum() >= 3]
+            if not any(cut):
+                break
+            box = [max(0, box[0] - grow * cut[0]), min(H, box[1] + grow * cut[1]),
+                   max(0, box[2] - grow * cut[2]), min(W, box[3] + grow * cut[3])]
+        else:
+            got = None
+        if got is None:
+            scale *= 0.7
+            continue
         if free_space is not None and len(z):
             off = np.asarray(free_space((ray[r, c] * z[:, None]) @ T[:3, :3].T + T[:3, 3]), bool)
             r, c, z = r[off], c[off], z[off]
@@ -404,5 +431,6 @@ def remove_foreground(frame: Frame, rng: np.random.Generator | int, coverage: tu
         return MaskedFrame(new_color, new_depth, intr, T.copy(), frame.frame_id, frame.timestamp, changed_mask=changed)
     raise DatasetError(f"frame {frame.frame_id}: could not uncover background covering {lo:.0%}-{hi:.0%} of its "
                        f"valid pixels in {max_tries} tries")
+
 
 __all__ = ["paste_moved_structure", "paste_occluders", "remove_foreground"]
