@@ -211,18 +211,12 @@ def outlier_variants(args) -> list[tuple[str, dict]]:
     for frac in args.occluder_fractions:
         name = "with_occluder_training" + ("" if len(args.occluder_fractions) == 1 else f"_{frac:g}")
         out.append((name, {"occluder_copies": args.occluder_copies, "occluder_sample_fraction": frac}))
-    if args.moved_copies:
-        out.append(("with_moved_structure_training", {"moved_copies": args.moved_copies,
-                                                      "occluder_sample_fraction": args.moved_fraction}))
-        out.append(("with_occluder_and_moved_structure_training",
-                    {"occluder_copies": args.occluder_copies, "moved_copies": args.moved_copies,
-                     "occluder_sample_fraction": args.moved_fraction}))
-    if args.revealed_copies:
-        out.append(("with_revealed_surface_training", {"revealed_copies": args.revealed_copies,
-                                                       "occluder_sample_fraction": args.revealed_fraction}))
-        out.append(("with_occluder_and_revealed_surface_training",
-                    {"occluder_copies": args.occluder_copies, "revealed_copies": args.revealed_copies,
-                     "occluder_sample_fraction": args.revealed_fraction}))
+    for kind, label, copies, frac in (("moved", "moved_structure", args.moved_copies, args.moved_fraction),
+                                      ("revealed", "revealed_surface", args.revealed_copies, args.revealed_fraction)):
+        if copies:
+            out.append((f"with_{label}_training", {f"{kind}_copies": copies, "occluder_sample_fraction": frac}))
+            out.append((f"with_occluder_and_{label}_training", {"occluder_copies": args.occluder_copies,
+                                                                f"{kind}_copies": copies, "occluder_sample_fraction": frac}))
     for name, overrides in args.extra_variant or []:
         out.append((name, json.loads(overrides)))
     if args.variants:

@@ -13,7 +13,8 @@ preset: cpu             # routing network sizes: cpu (two CPU cores) | paper (GP
 network: {}             # overrides of the preset's RoutingNetworkConfig, e.g. {n_context: 64}
 training: {}            # overrides of the preset's TrainingConfig, e.g. {epochs: 12, steps_per_epoch: 500},
                         # {occluder_copies: 1, occluder_sample_fraction: 0.3} for occluder-augmented outlier training,
-                        # {moved_copies: 1} to add moved-structure copies (off: more static pixels rejected)
+                        # {moved_copies: 1} to add moved-structure copies (off: more static pixels rejected),
+                        # {revealed_copies: 1} for revealed-surface copies (off: revealed walls not learned)
 forest_trees: 1         # trees of the neural forest (paper appendix A); 4 trees: 4x training and routing time
 leaves:                 # leaf modes (nr_reloc.leaves.LeafModesConfig)
   bandwidth: 0.05       # mean shift kernel, metres (paper: 0.05)

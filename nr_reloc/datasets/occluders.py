@@ -5,9 +5,11 @@ and for training the outlier class.
 of the camera of any RGB-D frame, with correct depth ordering, covering a requested fraction of the
 frame's valid pixels: objects the map never saw. :func:`paste_moved_structure` pastes a patch of
 mapped structure cut from another frame at a place where it is not, as moved furniture looks.
+:func:`remove_foreground` takes what stands in front out of a rectangle and continues the surrounding
+planes behind it, as the surfaces a removed object uncovers.
 
-Both return a :class:`~nr_reloc.datasets.frame.MaskedFrame` whose ``changed_mask`` marks the pasted
-pixels. Occluders are built in the camera frame (x right, y down, z forward, metres).
+All three return a :class:`~nr_reloc.datasets.frame.MaskedFrame` whose ``changed_mask`` marks the
+changed pixels. Occluders are built in the camera frame (x right, y down, z forward, metres).
 """
 
 from __future__ import annotations
@@ -22,6 +24,26 @@ from nr_reloc.datasets.shapes import Part, RayScene, RoomObject, person_parts, r
 from nr_reloc.scene import pinhole_rays
 
 _CAM_LIGHT = np.array([0.3, -0.6, -0.74]) / np.linalg.norm([0.3, -0.6, -0.74])
+
+
+def _checked(frame: Frame, rng: np.random.Generator | int, coverage: Sequence[float], what: str,
+             pose_for: str | None = None) -> tuple[float, float, np.random.Generator, np.ndarray, np.ndarray, int]:
+    """The checks every generator here makes: (low, high) of ``coverage``, the Generator, the frame's
+    depth (H, W) float32, its valid mask and count. ``pose_for`` (what the pose is needed for) makes a
+    frame without a pose an error."""
+    lo, hi = float(coverage[0]), float(coverage[1])
+    if not 0.0 < lo <= hi < 1.0:
+        raise ValueError(f"coverage must satisfy 0 < low <= high < 1, got {coverage}")
+    if not isinstance(rng, np.random.Generator):
+        rng = np.random.default_rng(rng)
+    if pose_for is not None and frame.T_world_cam is None:
+        raise DatasetError(f"frame {frame.frame_id}: no pose, cannot tell {pose_for}")
+    depth = np.asarray(frame.depth, dtype=np.float32)
+    valid = depth > 0
+    n_valid = int(valid.sum())
+    if n_valid == 0:
+        raise DatasetError(f"frame {frame.frame_id}: no valid depth, cannot measure the {what} coverage")
+    return lo, hi, rng, depth, valid, n_valid
 
 
 def _random_occluder(rng: np.random.Generator, intr: Intrinsics, z: float, name: str) -> RoomObject:
@@ -85,16 +107,7 @@ def paste_occluders(frame: Frame, rng: np.random.Generator | int, coverage: tupl
     Raises:
         DatasetError: the frame has no valid depth, or no shape set reached the coverage.
     """
-    lo, hi = float(coverage[0]), float(coverage[1])
-    if not 0.0 < lo <= hi < 1.0:
-        raise ValueError(f"coverage must satisfy 0 < low <= high < 1, got {coverage}")
-    if not isinstance(rng, np.random.Generator):
-        rng = np.random.default_rng(rng)
-    depth = np.asarray(frame.depth, dtype=np.float32)
-    valid = depth > 0
-    n_valid = int(valid.sum())
-    if n_valid == 0:
-        raise DatasetError(f"frame {frame.frame_id}: no valid depth, cannot measure occluder coverage")
+    lo, hi, rng, depth, valid, n_valid = _checked(frame, rng, coverage, "occluder")
     intr = frame.intrinsics
     rays = pinhole_rays(np.eye(4), intr).reshape(-1, 6)
     # A coarse grid of every 4th pixel for the scale search; the final check is at full resolution.
@@ -192,18 +205,7 @@ def paste_moved_structure(frame: Frame, sources: Sequence[Frame], rng: np.random
     Raises:
         DatasetError: ``frame`` has no pose or no valid depth, no source fits, or no patch reached the coverage.
     """
-    lo, hi = float(coverage[0]), float(coverage[1])
-    if not 0.0 < lo <= hi < 1.0:
-        raise ValueError(f"coverage must satisfy 0 < low <= high < 1, got {coverage}")
-    if not isinstance(rng, np.random.Generator):
-        rng = np.random.default_rng(rng)
-    if frame.T_world_cam is None:
-        raise DatasetError(f"frame {frame.frame_id}: no pose, cannot tell where pasted structure would be")
-    depth = np.asarray(frame.depth, dtype=np.float32)
-    valid = depth > 0
-    n_valid = int(valid.sum())
-    if n_valid == 0:
-        raise DatasetError(f"frame {frame.frame_id}: no valid depth, cannot measure the pasted coverage")
+    lo, hi, rng, depth, valid, n_valid = _checked(frame, rng, coverage, "pasted", "where pasted structure would be")
     H, W = depth.shape
     srcs = [s for s in sources if s is not frame and s.T_world_cam is not None and s.depth.shape == depth.shape
             and s.frame_id != frame.frame_id]
@@ -327,20 +329,10 @@ def remove_foreground(frame: Frame, rng: np.random.Generator | int, coverage: tu
     """
     import cv2
 
-    lo, hi = float(coverage[0]), float(coverage[1])
-    if not 0.0 < lo <= hi < 1.0:
-        raise ValueError(f"coverage must satisfy 0 < low <= high < 1, got {coverage}")
     if min_behind_m <= 0:
         raise ValueError(f"min_behind_m must be > 0, got {min_behind_m}")
-    if not isinstance(rng, np.random.Generator):
-        rng = np.random.default_rng(rng)
-    if frame.T_world_cam is None:
-        raise DatasetError(f"frame {frame.frame_id}: no pose, cannot tell whether uncovered surfaces are mapped")
-    depth = np.asarray(frame.depth, dtype=np.float32)
-    valid = depth > 0
-    n_valid = int(valid.sum())
-    if n_valid == 0:
-        raise DatasetError(f"frame {frame.frame_id}: no valid depth, cannot measure the removed coverage")
+    lo, hi, rng, depth, valid, n_valid = _checked(frame, rng, coverage, "removed",
+                                                  "whether uncovered surfaces are mapped")
     H, W = depth.shape
     intr = frame.intrinsics
     uu, vv = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))

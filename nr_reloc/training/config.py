@@ -55,7 +55,9 @@ class TrainingConfig:
             model (no model point within 3 cm), as a removed or moved object leaves surfaces no mapping
             frame saw (:func:`nr_reloc.datasets.occluders.remove_foreground`); their pixels are
             outliers (0: off, as in the paper). Needs ``outlier_labels``; comes after a frame's occluded
-            and moved copies.
+            and moved copies. Off by default: on the demo room the tree learned to reject the generated
+            surfaces (85 % of fresh ones) but not the true revealed walls (1 %), and it rejected more
+            static pixels (bench_neural_tree --part outliers, bench/README.md).
         revealed_coverage: (low, high) fraction of a revealed copy's valid pixels replaced.
         revealed_seed: the k-th revealed copy is drawn with ``numpy.random.default_rng(revealed_seed + k)``,
             apart from the other training seeds and from every seed the benches evaluate on.
