@@ -21,6 +21,7 @@ import numpy as np
 from nr_reloc.camera import Intrinsics
 from nr_reloc.datasets.frame import DatasetError, Frame, MaskedFrame
 from nr_reloc.datasets.shapes import Part, RayScene, RoomObject, person_parts, random_texture
+from nr_reloc.geometry import transform_points
 from nr_reloc.scene import pinhole_rays
 
 _CAM_LIGHT = np.array([0.3, -0.6, -0.74]) / np.linalg.norm([0.3, -0.6, -0.74])
@@ -44,6 +45,12 @@ def _checked(frame: Frame, rng: np.random.Generator | int, coverage: Sequence[fl
     if n_valid == 0:
         raise DatasetError(f"frame {frame.frame_id}: no valid depth, cannot measure the {what} coverage")
     return lo, hi, rng, depth, valid, n_valid
+
+
+def _pixel_rays(intr: Intrinsics, H: int, W: int) -> np.ndarray:
+    """(H, W, 3) float64 camera-frame ray of every pixel, scaled to z = 1 (a point is ray * depth)."""
+    uu, vv = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    return np.stack([(uu - intr.cx) / intr.fx, (vv - intr.cy) / intr.fy, np.ones_like(uu)], axis=-1)
 
 
 def _random_occluder(rng: np.random.Generator, intr: Intrinsics, z: float, name: str) -> RoomObject:
@@ -212,8 +219,7 @@ def paste_moved_structure(frame: Frame, sources: Sequence[Frame], rng: np.random
     if not srcs:
         raise DatasetError(f"frame {frame.frame_id}: no other frame with a pose and the same size to cut from")
     intr = frame.intrinsics
-    uu, vv = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
-    ray = np.stack([(uu - intr.cx) / intr.fx, (vv - intr.cy) / intr.fy, np.ones_like(uu)], axis=-1)  # z = 1
+    ray = _pixel_rays(intr, H, W)
     ray_len = np.linalg.norm(ray, axis=-1)
     T_t = np.asarray(frame.T_world_cam, np.float64)
     target = rng.uniform(lo, hi)
@@ -308,10 +314,10 @@ def remove_foreground(frame: Frame, rng: np.random.Generator | int, coverage: tu
     its removal shows: the wall behind a cupboard, and the floor in front of that wall, meet at their
     corner). Where the replaced pixels reach a side of the rectangle, it would cut an object with a
     straight edge that no real removal leaves, so the rectangle grows on that side until the whole
-    object is inside (a try fails when it still cuts after six steps). A replaced pixel takes the colour of the pixel mirrored across the nearest kept pixel (the
-    surroundings' texture continued rather than smeared). A replaced pixel is kept only where
-    ``free_space`` (when given) says its world point lies off the mapped structure, so that no surface
-    the map has is shown as new.
+    object is inside (a try fails when it still cuts after six steps). A replaced pixel takes the
+    colour of the pixel mirrored across the nearest kept pixel (the surroundings' texture continued
+    rather than smeared), and is kept only where ``free_space`` (when given) says its world point lies
+    off the mapped structure, so that no surface the map has is shown as new.
 
     Args:
         frame: an RGB-D frame with a pose; not modified.
@@ -335,8 +341,7 @@ def remove_foreground(frame: Frame, rng: np.random.Generator | int, coverage: tu
                                                   "whether uncovered surfaces are mapped")
     H, W = depth.shape
     intr = frame.intrinsics
-    uu, vv = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
-    ray = np.stack([(uu - intr.cx) / intr.fx, (vv - intr.cy) / intr.fy, np.ones_like(uu)], axis=-1)  # z = 1
+    ray = _pixel_rays(intr, H, W)
     band = max(3, min(H, W) // 40)
     color = np.asarray(frame.color, dtype=np.uint8)
     T = np.asarray(frame.T_world_cam, np.float64)
@@ -401,7 +406,7 @@ def remove_foreground(frame: Frame, rng: np.random.Generator | int, coverage: tu
             scale *= 0.7
             continue
         if free_space is not None and len(z):
-            off = np.asarray(free_space((ray[r, c] * z[:, None]) @ T[:3, :3].T + T[:3, 3]), bool)
+            off = np.asarray(free_space(transform_points(T, ray[r, c] * z[:, None])), bool)
             r, c, z = r[off], c[off], z[off]
         frac = len(z) / n_valid
         if not lo <= frac <= hi:
