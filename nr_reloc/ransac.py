@@ -189,8 +189,7 @@ class _Modes:
         self.count = self.valid.sum(axis=1).astype(np.int64)
         self.mu = np.ascontiguousarray(np.take_along_axis(np.asarray(means, np.float64), order[..., None], axis=1))
         cov = np.ascontiguousarray(np.take_along_axis(np.asarray(covs, np.float64), order[..., None, None], axis=1))
-        # inv(cov) and its whitening W (W^T W = info, upper triangular: LM residuals W (q - mu)).
-        self.info6, self.white6 = kernels.information_and_whitening(cov, self.count)
+        self.info6 = kernels.information(cov, self.count)
 
     def euclidean2(self, q: np.ndarray, idx: np.ndarray) -> np.ndarray:
         """q (H,S,3) -> (H,S,K) squared distances to the modes (invalid slots = inf)."""
@@ -225,7 +224,7 @@ class PreemptiveRansac:
         T = np.ascontiguousarray(T, np.float64)
         idx = np.asarray(idx, np.int64)
         mode, n_inl = kernels.assign_nearest(T, p, idx, modes.mu, modes.count, float(cfg.inlier_threshold) ** 2)
-        T, hess, cost = kernels.levenberg_marquardt(T, p, idx, modes.mu, modes.white6, mode, n_inl, int(iterations),
+        T, hess, cost = kernels.levenberg_marquardt(T, p, idx, modes.mu, modes.info6, mode, n_inl, int(iterations),
                                                     float(cfg.lm_lambda), int(max(cfg.min_refine_inliers, 3)))
         return T, hess, cost, n_inl.astype(np.float64)
 

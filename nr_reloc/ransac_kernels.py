@@ -11,7 +11,6 @@ Shared argument conventions:
     idx: (S,) int64 indices of the sampled queries.
     mu: (Q,K,3) float64 mode means (world frame); only the first ``count[q]`` slots of query q are read.
     info6: (Q,K,6) float64 mode information matrices as (a00, a01, a02, a11, a12, a22).
-    white6: (Q,K,6) float64 upper-triangular whitening W (W^T W = info) as (w00, w01, w02, w11, w12, w22).
     count: (Q,) int64 valid modes per query (valid slots come first).
 """
 
@@ -94,14 +93,19 @@ def assign_nearest(T, points, idx, mu, count, threshold2):
 
 
 @njit(cache=True, error_model="numpy")
-def _cost_terms(T, points, idx, mu, white6, mode, h, hess, grad, need_terms):
-    """0.5 * sum of squared whitened residuals of pose T (4,4) over the inliers of hypothesis h;
-    with ``need_terms`` also J^T J into hess (6,6) and J^T r into grad (6,), J = W [I, -[x]x]."""
+def _cost_terms(T, points, idx, mu, info6, mode, h, hess, grad, need_terms):
+    """0.5 * sum of squared Mahalanobis distances of pose T (4,4) over the inliers of hypothesis h;
+    with ``need_terms`` also J^T J into hess (6,6) and J^T r into grad (6,).
+
+    The residual of an inlier is W d (d = T p - mu, W^T W = info), with Jacobian J = W [I, -[x]x]
+    for the update exp(delta) T. Both products are formed from info directly: J^T r = [g, x X g]
+    with g = info d, and J^T J = [[info, M^T], [M, -M [x]x]] with M = [x]x info, which takes about
+    half the arithmetic of accumulating the three rows of J.
+    """
     cost = 0.0
     if need_terms:
         hess[:, :] = 0.0
         grad[:] = 0.0
-    jrow = np.empty(6)
     for s in range(idx.shape[0]):
         k = mode[h, s]
         if k < 0:
@@ -112,27 +116,46 @@ def _cost_terms(T, points, idx, mu, white6, mode, h, hess, grad, need_terms):
         x1 = T[1, 0] * p0 + T[1, 1] * p1 + T[1, 2] * p2 + T[1, 3]
         x2 = T[2, 0] * p0 + T[2, 1] * p1 + T[2, 2] * p2 + T[2, 3]
         d0, d1, d2 = x0 - mu[q, k, 0], x1 - mu[q, k, 1], x2 - mu[q, k, 2]
-        w = white6[q, k]
-        # Rows of the upper-triangular W.
-        for i in range(3):
-            if i == 0:
-                wa, wb, wc = w[0], w[1], w[2]
-            elif i == 1:
-                wa, wb, wc = 0.0, w[3], w[4]
-            else:
-                wa, wb, wc = 0.0, 0.0, w[5]
-            ri = wa * d0 + wb * d1 + wc * d2
-            cost += 0.5 * ri * ri
-            if need_terms:
-                # Row i of W [I, -[x]x]: (w_i, x x w_i).
-                jrow[0], jrow[1], jrow[2] = wa, wb, wc
-                jrow[3] = x1 * wc - x2 * wb
-                jrow[4] = x2 * wa - x0 * wc
-                jrow[5] = x0 * wb - x1 * wa
-                for a in range(6):
-                    grad[a] += jrow[a] * ri
-                    for b in range(a, 6):
-                        hess[a, b] += jrow[a] * jrow[b]
+        a00, a01, a02 = info6[q, k, 0], info6[q, k, 1], info6[q, k, 2]
+        a11, a12, a22 = info6[q, k, 3], info6[q, k, 4], info6[q, k, 5]
+        g0 = a00 * d0 + a01 * d1 + a02 * d2
+        g1 = a01 * d0 + a11 * d1 + a12 * d2
+        g2 = a02 * d0 + a12 * d1 + a22 * d2
+        cost += 0.5 * (d0 * g0 + d1 * g1 + d2 * g2)
+        if not need_terms:
+            continue
+        grad[0] += g0
+        grad[1] += g1
+        grad[2] += g2
+        grad[3] += x1 * g2 - x2 * g1
+        grad[4] += x2 * g0 - x0 * g2
+        grad[5] += x0 * g1 - x1 * g0
+        # Upper triangle only; the lower one is mirrored at the end.
+        hess[0, 0] += a00
+        hess[0, 1] += a01
+        hess[0, 2] += a02
+        hess[1, 1] += a11
+        hess[1, 2] += a12
+        hess[2, 2] += a22
+        # M = [x]x info, [x]x = [[0, -x2, x1], [x2, 0, -x0], [-x1, x0, 0]].
+        m00, m01, m02 = x1 * a02 - x2 * a01, x1 * a12 - x2 * a11, x1 * a22 - x2 * a12
+        m10, m11, m12 = x2 * a00 - x0 * a02, x2 * a01 - x0 * a12, x2 * a02 - x0 * a22
+        m20, m21, m22 = x0 * a01 - x1 * a00, x0 * a11 - x1 * a01, x0 * a12 - x1 * a02
+        hess[0, 3] += m00
+        hess[0, 4] += m10
+        hess[0, 5] += m20
+        hess[1, 3] += m01
+        hess[1, 4] += m11
+        hess[1, 5] += m21
+        hess[2, 3] += m02
+        hess[2, 4] += m12
+        hess[2, 5] += m22
+        hess[3, 3] += m02 * x1 - m01 * x2
+        hess[3, 4] += m00 * x2 - m02 * x0
+        hess[3, 5] += m01 * x0 - m00 * x1
+        hess[4, 4] += m10 * x2 - m12 * x0
+        hess[4, 5] += m11 * x0 - m10 * x1
+        hess[5, 5] += m21 * x0 - m20 * x1
     if need_terms:
         for a in range(6):
             for b in range(a):
@@ -163,8 +186,8 @@ def _se3_exp(xi, out):
 
 
 @njit(cache=True, error_model="numpy")
-def levenberg_marquardt(T, points, idx, mu, white6, mode, n_inl, iterations, lam0, min_inliers):
-    """LM on the whitened residuals of each pose's inliers (``mode`` from :func:`assign_nearest`).
+def levenberg_marquardt(T, points, idx, mu, info6, mode, n_inl, iterations, lam0, min_inliers):
+    """LM on the Mahalanobis residuals of each pose's inliers (``mode`` from :func:`assign_nearest`).
 
     Per iteration every active pose (at least ``min_inliers`` inliers) tries the damped step
     ``(H + lam diag(H) + 1e-9 I) delta = -g``, ``T <- exp(delta) T``; a step that lowers the cost is
@@ -181,7 +204,7 @@ def levenberg_marquardt(T, points, idx, mu, white6, mode, n_inl, iterations, lam
     lam = np.full(n_h, lam0)
     active = n_inl >= min_inliers
     for h in range(n_h):
-        cost[h] = _cost_terms(T[h], points, idx, mu, white6, mode, h, hess[h], grad[h], True)
+        cost[h] = _cost_terms(T[h], points, idx, mu, info6, mode, h, hess[h], grad[h], True)
     T_try = np.empty((4, 4))
     step = np.empty((4, 4))
     damp = np.empty((6, 6))
@@ -198,12 +221,12 @@ def levenberg_marquardt(T, points, idx, mu, white6, mode, n_inl, iterations, lam
             delta = -np.linalg.solve(damp, grad[h])
             _se3_exp(delta, step)
             T_try[:, :] = step @ T[h]
-            c_try = _cost_terms(T_try, points, idx, mu, white6, mode, h, hess[h], grad[h], False)
+            c_try = _cost_terms(T_try, points, idx, mu, info6, mode, h, hess[h], grad[h], False)
             if c_try < cost[h]:
                 T[h] = T_try
                 lam[h] *= 0.1
                 any_better = True
-                cost[h] = _cost_terms(T[h], points, idx, mu, white6, mode, h, hess[h], grad[h], True)
+                cost[h] = _cost_terms(T[h], points, idx, mu, info6, mode, h, hess[h], grad[h], True)
             else:
                 lam[h] *= 10.0
         if not any_better:
@@ -281,24 +304,21 @@ def first_rigid_third(points, mu, cdf, count, qi, ki, q3, u3, min_camera, min_wo
 
 
 @njit(cache=True, error_model="numpy")
-def information_and_whitening(covs, count):
-    """Information matrices and their whitening of the valid modes (closed-form 3x3 inverse and Cholesky).
+def information(covs, count):
+    """Information matrices of the valid modes (closed-form 3x3 inverse).
 
     Args:
         covs: (Q,K,3,3) float64 mode covariances (positive definite in the first count[q] slots).
     Returns:
-        info6 (Q,K,6) (a00, a01, a02, a11, a12, a22) of inv(cov), symmetrized; white6 (Q,K,6) the upper
-        triangular W = L^T (w00, w01, w02, w11, w12, w22) with L L^T = info. Slots past count[q] hold
-        the identity.
+        info6 (Q,K,6) (a00, a01, a02, a11, a12, a22) of inv(cov), symmetrized. Slots past
+        count[q] hold the identity.
     """
     n_q, n_k = covs.shape[0], covs.shape[1]
     info6 = np.zeros((n_q, n_k, 6))
-    white6 = np.zeros((n_q, n_k, 6))
     for q in range(n_q):
         for k in range(n_k):
             if k >= count[q]:
                 info6[q, k, 0] = info6[q, k, 3] = info6[q, k, 5] = 1.0
-                white6[q, k, 0] = white6[q, k, 3] = white6[q, k, 5] = 1.0
                 continue
             c = covs[q, k]
             s00, s11, s22 = c[0, 0], c[1, 1], c[2, 2]
@@ -311,16 +331,6 @@ def information_and_whitening(covs, count):
             b12 = s01 * s02 - s00 * s12
             b22 = s00 * s11 - s01 * s01
             inv_det = 1.0 / (s00 * b00 + s01 * b01 + s02 * b02)
-            a00, a01, a02, a11, a12, a22 = b00 * inv_det, b01 * inv_det, b02 * inv_det, b11 * inv_det, b12 * inv_det, b22 * inv_det
-            info6[q, k, 0], info6[q, k, 1], info6[q, k, 2] = a00, a01, a02
-            info6[q, k, 3], info6[q, k, 4], info6[q, k, 5] = a11, a12, a22
-            # Cholesky info = L L^T (lower L); W = L^T.
-            l00 = np.sqrt(a00)
-            l10 = a01 / l00
-            l20 = a02 / l00
-            l11 = np.sqrt(a11 - l10 * l10)
-            l21 = (a12 - l20 * l10) / l11
-            l22 = np.sqrt(a22 - l20 * l20 - l21 * l21)
-            white6[q, k, 0], white6[q, k, 1], white6[q, k, 2] = l00, l10, l20
-            white6[q, k, 3], white6[q, k, 4], white6[q, k, 5] = l11, l21, l22
-    return info6, white6
+            info6[q, k, 0], info6[q, k, 1], info6[q, k, 2] = b00 * inv_det, b01 * inv_det, b02 * inv_det
+            info6[q, k, 3], info6[q, k, 4], info6[q, k, 5] = b11 * inv_det, b12 * inv_det, b22 * inv_det
+    return info6

@@ -275,12 +275,11 @@ def test_pipeline_poses_on_the_test_room_do_not_move(view):
         assert translation_error_m(a.T_world_cam, T) < 0.05
 
 
-def test_information_and_whitening_equal_inverse_and_cholesky():
+def test_information_equals_the_inverse():
     pc, means, covs, valid, _ = _problem(5)
     modes = _Modes(means, covs, valid)
-    info, white = _reference_modes(modes.mu, np.take_along_axis(covs, modes.order[..., None, None], axis=1), modes.valid)
+    info, _ = _reference_modes(modes.mu, np.take_along_axis(covs, modes.order[..., None, None], axis=1), modes.valid)
     iu = np.triu_indices(3)
     v = modes.valid
     np.testing.assert_allclose(modes.info6[v], info[..., iu[0], iu[1]][v], rtol=1e-9, atol=1e-6)
-    np.testing.assert_allclose(modes.white6[v], white[..., iu[0], iu[1]][v], rtol=1e-9, atol=1e-8)
     assert np.all(modes.info6[~v] == [1, 0, 0, 1, 0, 1])
