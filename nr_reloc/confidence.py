@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from nr_reloc.geometry import voxel_keys
 from nr_reloc.ransac import twist_covariance_to_ros
 
 #: chi-square 95 % quantile with 3 degrees of freedom (the position or rotation ellipsoid)
@@ -76,11 +77,10 @@ def point_to_plane_covariance(q_world: np.ndarray, s_world: np.ndarray, n_world:
     inv = np.where(free, 0.0, 1.0 / np.where(free, 1.0, lam))
     h_pinv = (vec * inv) @ vec.T
     if cluster_size > 0:
-        cell = np.floor(q / cluster_size).astype(np.int64)
-        _, label = np.unique(cell, axis=0, return_inverse=True)
+        _, label = np.unique(voxel_keys(q, cluster_size), return_inverse=True)
         label = label.reshape(-1)
-        g = np.zeros((int(label.max()) + 1, 6))
-        np.add.at(g, label, jac * r[:, None])
+        jr = jac * r[:, None]
+        g = np.stack([np.bincount(label, weights=jr[:, i]) for i in range(6)], axis=1)
         n_c = len(g)
         # Small-sample correction of the cluster-robust estimate (as in Liang-Zeger / CR1).
         meat = (g.T @ g) * (n_c / max(n_c - 6, 1))

@@ -17,6 +17,21 @@ def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     return out
 
 
+def voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
+    """(N,) int64 key of the cube of edge ``voxel`` metres holding each of (N, 3) ``points``.
+
+    Keys are equal exactly for points in the same cube and sort like the cubes' integer
+    coordinates (x first, then y, then z), so a 1-D ``np.unique`` of them groups the points as a
+    row-wise unique of the coordinates would, much faster.
+    """
+    cell = np.floor(np.asarray(points, np.float64).reshape(-1, 3) / voxel).astype(np.int64)
+    if len(cell) == 0:
+        return np.zeros(0, np.int64)
+    cell -= cell.min(axis=0)
+    dims = cell.max(axis=0) + 1
+    return (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
+
+
 def invert(T: np.ndarray) -> np.ndarray:
     """Inverse of a rigid (4, 4) transform."""
     R = T[:3, :3]

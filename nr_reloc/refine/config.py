@@ -43,6 +43,9 @@ class PoseRefinerConfig:
         o3d_iterations: Open3D ICP iterations per stage (same length as o3d_max_distances).
         o3d_target_voxels: voxel size of the map used as the target of each Open3D stage, metres
             (coarse stages need no fine map; each stage's target is built once per map).
+        o3d_source_voxels: voxel size of the frame cloud each Open3D stage aligns, metres (empty, or
+            a value at most ``frame_voxel_size``: the frame cloud as it is). A coarse stage moves
+            the pose by centimetres and needs no more source points than it has target points.
         o3d_foreground_factor: before each Open3D stage, frame points nearer to the camera than
             the model rendered at the current pose by more than this factor times the stage's
             correspondence distance are left out of that stage (0 = off). Objects that were not
@@ -121,6 +124,7 @@ class PoseRefinerConfig:
     o3d_max_distances: tuple[float, ...] = (0.15, 0.06, 0.025)
     o3d_iterations: tuple[int, ...] = (15, 15, 20)
     o3d_target_voxels: tuple[float, ...] = (0.05, 0.03, 0.015)
+    o3d_source_voxels: tuple[float, ...] = ()
     o3d_foreground_factor: float = 1.0
     o3d_crop_margin: float = 0.3
     kiss_voxel_sizes: tuple[float, ...] = (0.3, 0.1, 0.04)
@@ -150,6 +154,8 @@ class PoseRefinerConfig:
             raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
         if not (len(self.o3d_max_distances) == len(self.o3d_iterations) == len(self.o3d_target_voxels)):
             raise ValueError("o3d_max_distances, o3d_iterations and o3d_target_voxels must have the same length")
+        if self.o3d_source_voxels and len(self.o3d_source_voxels) != len(self.o3d_max_distances):
+            raise ValueError("o3d_source_voxels must be empty or as long as o3d_max_distances")
         if not (len(self.kiss_voxel_sizes) == len(self.kiss_max_distances) == len(self.kiss_kernels)):
             raise ValueError("kiss_voxel_sizes, kiss_max_distances and kiss_kernels must have the same length")
         if self.n_candidates < 1 or self.depth_stride < 1 or self.colour_stride < 1:

@@ -21,7 +21,7 @@ from typing import Callable
 import numpy as np
 
 from nr_reloc.camera import Intrinsics, backproject_pixels
-from nr_reloc.geometry import project_to_so3, transform_points
+from nr_reloc.geometry import project_to_so3, transform_points, voxel_keys
 from nr_reloc.refine.config import BACKENDS, PoseRefinerConfig
 from nr_reloc.refine.grid import PointGrid
 
@@ -33,12 +33,7 @@ def voxel_downsample(points: np.ndarray, voxel: float, normals: np.ndarray | Non
     """Mean of the points in each voxel of size ``voxel`` metres; (N,3) -> (M,3) (normals averaged too)."""
     if voxel <= 0 or len(points) == 0:
         return points, normals
-    cell = np.floor(points / voxel).astype(np.int64)
-    cell -= cell.min(axis=0)
-    dims = cell.max(axis=0) + 1
-    # One int64 key per voxel: a 1-D unique is much faster than unique over rows.
-    keys = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
-    _, inv, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    _, inv, counts = np.unique(voxel_keys(points, voxel), return_inverse=True, return_counts=True)
     inv = inv.reshape(-1)
     out = np.stack([np.bincount(inv, weights=points[:, i], minlength=len(counts)) for i in range(3)], axis=1)
     out /= counts[:, None]
@@ -112,19 +107,25 @@ class IcpAligner:
         if first_stage > 0 and margin > 0:
             # The margin the whole schedule would give this stage: the start is meant to be close.
             margin = min(margin, 2.0 * float(cfg.o3d_max_distances[first_stage - 1]))
-        stages = list(zip(targets, cfg.o3d_max_distances, cfg.o3d_iterations))[first_stage:]
-        for grid, dist, iters in stages:
+        voxels = cfg.o3d_source_voxels or (0.0,) * len(targets)
+        stages = list(zip(targets, cfg.o3d_max_distances, cfg.o3d_iterations, voxels))[first_stage:]
+        for grid, dist, iters, voxel in stages:
+            pts = pts_cam
+            if voxel > cfg.frame_voxel_size:
+                coarse, _ = voxel_downsample(pts_cam, float(voxel))
+                if len(coarse) >= cfg.min_frame_points:
+                    pts = coarse
             box = None
             if margin > 0:
                 # Only the part of the map near the frame (its box under the current pose, plus
                 # a margin) is a correspondence.
-                q = transform_points(T, pts_cam)
+                q = transform_points(T, pts)
                 lo, hi = q.min(axis=0) - margin, q.max(axis=0) + margin
                 if grid.count_in_box(lo, hi) >= 3:
                     box = np.stack([lo, hi])
-            src = pts_cam
+            src = pts
             if cfg.o3d_foreground_factor > 0 and self.foreground_filter is not None and intr is not None:
-                static = self.foreground_filter(pts_cam, intr, T, cfg.o3d_foreground_factor * float(dist))
+                static = self.foreground_filter(pts, intr, T, cfg.o3d_foreground_factor * float(dist))
                 if len(static) >= cfg.min_frame_points:
                     src = static
             T = grid.icp(src, T, float(dist), int(iters), box)

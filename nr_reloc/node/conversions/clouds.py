@@ -14,6 +14,8 @@ from builtin_interfaces.msg import Time
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Header
 
+from nr_reloc.geometry import voxel_keys
+
 _CLOUD_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("rgb", "<u4")])
 _FIELD_DTYPES = {
     PointField.INT8: "i1", PointField.UINT8: "u1", PointField.INT16: "i2", PointField.UINT16: "u2",
@@ -60,11 +62,7 @@ def voxel_subsample(points: np.ndarray, voxel: float) -> np.ndarray:
     pts = np.asarray(points, np.float64).reshape(-1, 3)
     if len(pts) == 0 or voxel <= 0:
         return np.arange(len(pts))
-    cell = np.floor(pts / voxel).astype(np.int64)
-    cell -= cell.min(axis=0)
-    dims = cell.max(axis=0) + 1
-    keys = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
-    _, first = np.unique(keys, return_index=True)
+    _, first = np.unique(voxel_keys(pts, voxel), return_index=True)
     return np.sort(first)
 
 
