@@ -148,7 +148,7 @@ class NeuralRouter:
         net = self.networks[d]
         uniq, inv = torch.unique(pair_node, return_inverse=True)
         params = net.hyper(net.identity(self._routes[uniq]))
-        logits = net.classify(emb[pair_query], params, inv, self._child_mask[pair_node])
+        logits = net.classify(emb, params, inv, self._child_mask[pair_node], pair_query)
         return torch.softmax(logits, dim=1)
 
     @torch.no_grad()

@@ -174,20 +174,24 @@ class RoutingNetwork(nn.Module):
         return out
 
     def classify(self, embedding: torch.Tensor, node_params: list, pair_node: torch.Tensor,
-                 child_mask: torch.Tensor) -> torch.Tensor:
+                 child_mask: torch.Tensor, pair_query: torch.Tensor | None = None) -> torch.Tensor:
         """Logits of P (query, node) pairs.
 
         Args:
-            embedding: (P, D) query embeddings (rows repeated per candidate node as needed).
+            embedding: (Q, D) query embeddings.
             node_params: HyperNetwork output for U unique nodes.
             pair_node: (P,) int64 index into the U nodes.
             child_mask: (P, branching) bool, existing children of each pair's node.
+            pair_query: (P,) int64 index into the Q queries; None: pair i is query i (P = Q).
         Returns: (P, branching + 1) logits, empty children set to a large negative value.
         """
         x = embedding
-        for layer, (scale, shift) in zip(self.hidden, node_params):
-            x = layer(x)
-            x = nn.functional.group_norm(x, 1)
+        for i, (layer, (scale, shift)) in enumerate(zip(self.hidden, node_params)):
+            x = nn.functional.group_norm(layer(x), 1)
+            if i == 0 and pair_query is not None:
+                # The first layer and its normalization see the query alone: once per query, not
+                # once per candidate node (a quarter of the rows with four routes per query).
+                x = x[pair_query]
             x = torch.relu(x * scale[pair_node] + shift[pair_node])
         logits = self.out(x)
         full_mask = torch.cat([child_mask, torch.ones_like(child_mask[:, :1])], dim=1)
