@@ -64,6 +64,7 @@ refine:                    # nr_reloc.refine.PoseRefinerConfig
   o3d_max_distances: [0.15, 0.06, 0.025]  # coarse to fine correspondence distances
   o3d_iterations: [15, 15, 20]
   o3d_target_voxels: [0.05, 0.03, 0.015]  # map voxel size used as each stage's target
+  o3d_source_voxels: [0.06, 0.05, 0.0]    # frame cloud voxel size per stage (<= frame_voxel_size: the frame cloud as is)
   o3d_foreground_factor: 1.0  # drop points in front of the rendered model by > factor x stage distance (new objects); 0 = off
   o3d_crop_margin: 0.3     # first stage's target cropped to the frame's box under the initial pose + margin
   kiss_voxel_sizes: [0.3, 0.1, 0.04]

@@ -44,7 +44,7 @@ def test_refinement_keeps_the_candidate_whose_depth_agrees(room, view):
     ICP is held still (no iterations) so the candidates reach the choice as given."""
     T, frame = view
     cfg = PoseRefinerConfig(n_candidates=3, dedupe_distance=0.01, o3d_max_distances=(0.004,), o3d_iterations=(0,),
-                            o3d_target_voxels=(0.015,))
+                            o3d_target_voxels=(0.015,), o3d_source_voxels=())
     refiner = PoseRefiner(room.points, room.normals, room.render_depth, cfg)
     along_view, sideways = np.eye(4), np.eye(4)
     along_view[2, 3], sideways[0, 3] = 0.04, 0.04  # camera frame: 4 cm along the optical axis / to the side
@@ -128,10 +128,14 @@ def test_config_validation():
         PoseRefinerConfig.from_dict({"backend": "icp9000"})
     with pytest.raises(ConfigError, match="unknown key"):
         PoseRefinerConfig.from_dict({"fitnes_distance": 0.1})
-    cfg = PoseRefinerConfig.from_dict({"o3d_max_distances": [0.1, 0.05], "o3d_iterations": [10, 10], "o3d_target_voxels": [0.03, 0.015]})
+    cfg = PoseRefinerConfig.from_dict({"o3d_max_distances": [0.1, 0.05], "o3d_iterations": [10, 10], "o3d_target_voxels": [0.03, 0.015],
+                                       "o3d_source_voxels": [0.05, 0.0]})
     with pytest.raises(ConfigError, match="same length"):
         PoseRefinerConfig.from_dict({"o3d_max_distances": [0.1, 0.05]})
+    with pytest.raises(ConfigError, match="o3d_source_voxels"):
+        PoseRefinerConfig.from_dict({"o3d_max_distances": [0.1, 0.05], "o3d_iterations": [10, 10], "o3d_target_voxels": [0.03, 0.015]})
     assert cfg.o3d_max_distances == (0.1, 0.05)
+    assert cfg.o3d_source_voxels == (0.05, 0.0)
 
 
 def test_near_duplicate_candidates_are_refined_once(room, view):
@@ -242,7 +246,7 @@ def test_fine_only_runs_the_finest_stage_alone(room, view):
     for backend in ("open3d", "kiss"):
         cfg = PoseRefinerConfig(backend=backend, o3d_crop_margin=0.0)
         last = PoseRefinerConfig(backend=backend, o3d_crop_margin=0.0, o3d_max_distances=cfg.o3d_max_distances[-1:], o3d_iterations=cfg.o3d_iterations[-1:],
-                                 o3d_target_voxels=cfg.o3d_target_voxels[-1:], kiss_voxel_sizes=cfg.kiss_voxel_sizes[-1:],
+                                 o3d_target_voxels=cfg.o3d_target_voxels[-1:], o3d_source_voxels=cfg.o3d_source_voxels[-1:], kiss_voxel_sizes=cfg.kiss_voxel_sizes[-1:],
                                  kiss_max_distances=cfg.kiss_max_distances[-1:], kiss_kernels=cfg.kiss_kernels[-1:])
         full = PoseRefiner(room.points, room.normals, room.render_depth, cfg)
         single = PoseRefiner(room.points, room.normals, room.render_depth, last)

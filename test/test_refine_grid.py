@@ -76,20 +76,24 @@ def _align_reference(refiner, pts_cam, T0, intr, first_stage=0):
     margin = cfg.o3d_crop_margin
     if first_stage > 0 and margin > 0:
         margin = min(margin, 2.0 * float(cfg.o3d_max_distances[first_stage - 1]))
-    for voxel, dist, iters in list(zip(cfg.o3d_target_voxels, cfg.o3d_max_distances, cfg.o3d_iterations))[first_stage:]:
+    for voxel, dist, iters, src_voxel in list(zip(cfg.o3d_target_voxels, cfg.o3d_max_distances, cfg.o3d_iterations,
+                                                  cfg.o3d_source_voxels))[first_stage:]:
+        pts = pts_cam
+        if src_voxel > cfg.frame_voxel_size:
+            pts, _ = voxel_downsample(pts_cam, float(src_voxel))
         if voxel > cfg.map_voxel_size:
             tp, tn = voxel_downsample(refiner.map_points, float(voxel), normals)
         else:
             tp, tn = refiner.map_points, normals
         tp, tn = np.asarray(tp, np.float64), np.asarray(tn, np.float64)
         if margin > 0:
-            q = transform_points(T, pts_cam)
+            q = transform_points(T, pts)
             keep = np.all((tp >= q.min(axis=0) - margin) & (tp <= q.max(axis=0) + margin), axis=1)
             if keep.sum() >= 3:
                 tp, tn = tp[keep], tn[keep]
-        src = pts_cam
+        src = pts
         if cfg.o3d_foreground_factor > 0:
-            static = _not_in_front_reference(refiner.render_depth_fn, pts_cam, intr, T, cfg.o3d_foreground_factor * dist,
+            static = _not_in_front_reference(refiner.render_depth_fn, pts, intr, T, cfg.o3d_foreground_factor * dist,
                                              cfg.render_scale)
             if len(static) >= cfg.min_frame_points:
                 src = static
