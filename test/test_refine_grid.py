@@ -32,6 +32,7 @@ def test_nearest_within_radius_matches_a_kd_tree():
         assert np.array_equal(np.isfinite(d), found) and found.any() and not found.all()
         assert np.array_equal(idx[found], it[found]) and np.all(idx[~found] == -1)
         np.testing.assert_allclose(d[found], dt[found], rtol=0, atol=1e-12)
+        assert np.array_equal(grid.within(q, radius), found)
     with pytest.raises(ValueError):
         PointGrid(pts, 0.05).nearest(q, 0.06)  # a radius beyond the cell would miss neighbours
 

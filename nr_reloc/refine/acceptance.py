@@ -39,8 +39,7 @@ def fitness(grid: PointGrid, pts_cam: np.ndarray, T_world_cam: np.ndarray, dista
     """Fraction of camera points (N,3) within ``distance`` metres of the model points in ``grid`` under the pose."""
     if len(pts_cam) == 0:
         return 0.0
-    d, _ = grid.nearest(transform_points(T_world_cam, pts_cam), distance)
-    return float(np.mean(np.isfinite(d)))
+    return float(np.mean(grid.within(transform_points(T_world_cam, pts_cam), distance)))
 
 
 def depth_agreement(render_fn: RenderDepthFn, depth: np.ndarray, intr: Intrinsics, T_world_cam: np.ndarray,

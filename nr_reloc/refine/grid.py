@@ -67,6 +67,12 @@ class PointGrid:
         idx = np.where(ok, self.order[np.maximum(j, 0)], -1)
         return np.where(ok, np.sqrt(d2), np.inf), idx
 
+    def within(self, query: np.ndarray, radius: float) -> np.ndarray:
+        """(N,) bool: whether some grid point lies within ``radius`` of each query (N,3) (the search
+        stops at the first one found, so this is faster than :meth:`nearest`)."""
+        q = np.ascontiguousarray(np.asarray(query, np.float64).reshape(-1, 3))
+        return _any_within(q, self.keys, self.columns, self.points, self.origin, self.dims, self.cell, self._check(radius) ** 2, _NO_BOX)
+
     def count_in_box(self, lo: np.ndarray, hi: np.ndarray) -> int:
         """Number of grid points inside the axis-aligned box [lo, hi]."""
         return int(_count_in_box(self.points, np.asarray(lo, np.float64), np.asarray(hi, np.float64)))
@@ -99,9 +105,10 @@ def _gap2(x, lo, cell):
 
 
 @njit(cache=True, nogil=True)
-def _nearest_one(x, y, z, keys, columns, pts, origin, dims, cell, r2, box, guess):
+def _nearest_one(x, y, z, keys, columns, pts, origin, dims, cell, r2, box, guess, first_hit=False):
     """(squared distance, sorted index) of the nearest grid point in ``box`` within sqrt(r2); (inf, -1) if none.
-    ``guess`` (a sorted index in ``box``, or -1) is a likely answer, to prune the search with."""
+    ``guess`` (a sorted index in ``box``, or -1) is a likely answer, to prune the search with. With
+    ``first_hit`` the first point found within sqrt(r2) is returned instead of the nearest."""
     cx = np.int64(np.floor(x / cell)) - origin[0]
     cy = np.int64(np.floor(y / cell)) - origin[1]
     cz = np.int64(np.floor(z / cell)) - origin[2]
@@ -155,6 +162,8 @@ def _nearest_one(x, y, z, keys, columns, pts, origin, dims, cell, r2, box, guess
             if d2 < best and d2 <= r2 and box[0, 0] <= px <= box[1, 0] and box[0, 1] <= py <= box[1, 1] and box[0, 2] <= pz <= box[1, 2]:
                 best = d2
                 bj = j
+                if first_hit:
+                    return best, bj
             j += 1
     return best, bj
 
@@ -167,6 +176,15 @@ def _nearest(q, keys, columns, pts, origin, dims, cell, r2, box):
     for i in range(n):
         d2[i], idx[i] = _nearest_one(q[i, 0], q[i, 1], q[i, 2], keys, columns, pts, origin, dims, cell, r2, box, -1)
     return d2, idx
+
+
+@njit(cache=True, nogil=True)
+def _any_within(q, keys, columns, pts, origin, dims, cell, r2, box):
+    n = q.shape[0]
+    out = np.zeros(n, np.bool_)
+    for i in range(n):
+        out[i] = _nearest_one(q[i, 0], q[i, 1], q[i, 2], keys, columns, pts, origin, dims, cell, r2, box, -1, True)[1] >= 0
+    return out
 
 
 @njit(cache=True, nogil=True)
