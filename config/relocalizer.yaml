@@ -75,6 +75,7 @@ refine:                    # nr_reloc.refine.PoseRefinerConfig
   render_scale: 0.25       # depth comparison resolution (fraction of the frame's)
   min_overlap: 0.1         # rendered depth must cover this fraction of the observed pixels
   depth_error_cap: 1.0     # per-pixel |depth difference| clipped here before averaging
+  depth_error_front_cap: 0.1  # ... and at this where the frame is in front of the model (occluders hide it at any pose)
   see_through_margin: 0.1  # observed this far behind the model counts as seeing through it
   max_see_through: 0.2     # reject poses with more see-through pixels than this fraction
   fitness_distance: 0.05   # a frame point within this of the model is explained

@@ -128,6 +128,8 @@ def test_config_validation():
         PoseRefinerConfig.from_dict({"backend": "icp9000"})
     with pytest.raises(ConfigError, match="unknown key"):
         PoseRefinerConfig.from_dict({"fitnes_distance": 0.1})
+    with pytest.raises(ConfigError, match="depth_error_front_cap"):
+        PoseRefinerConfig.from_dict({"depth_error_front_cap": -0.1})
     cfg = PoseRefinerConfig.from_dict({"o3d_max_distances": [0.1, 0.05], "o3d_iterations": [10, 10], "o3d_target_voxels": [0.03, 0.015],
                                        "o3d_source_voxels": [0.05, 0.0]})
     with pytest.raises(ConfigError, match="same length"):
@@ -348,3 +350,31 @@ def test_moved_objects_do_not_drag_a_close_pose_along_a_free_direction(changed_r
         assert kept.success, kept.reason
         assert translation_error_m(kept.T_world_cam, f.T_world_cam) < 0.01
         assert kept.refined_fine_only[kept.candidate_index]
+
+
+@pytest.mark.parametrize("front_cap, winner", [(0.1, "truth"), (0.0, "shifted")])
+def test_an_occluder_in_front_does_not_cost_the_true_pose_the_choice(room, view, front_cap, winner):
+    """Most of the frame hidden by something 0.5 m in front of the mapped surfaces. A candidate
+    8 cm forward along the optical axis renders every surface 8 cm nearer: its visible pixels
+    disagree by 8 cm (not yet seeing through), its occluded ones by 8 cm less than the truth's.
+    Counting the occluder's full depth difference, that wrong pose agrees better on average; with
+    the in-front differences clipped (``depth_error_front_cap``) the truth wins. ICP is held still
+    and the fitness gate off, so the two candidates reach the choice as given."""
+    T, frame = view
+    depth = frame.depth.copy()
+    valid = depth > 0
+    occluded = np.zeros_like(valid)
+    occluded[:, : int(0.65 * depth.shape[1])] = True
+    depth[occluded & valid] -= 0.5
+    forward = np.eye(4)
+    forward[2, 3] = 0.08
+    cfg = PoseRefinerConfig(n_candidates=2, fine_only_candidates=0, min_fitness=0.0, o3d_max_distances=(0.004,), o3d_iterations=(0,),
+                            o3d_target_voxels=(0.015,), o3d_source_voxels=(), depth_error_front_cap=front_cap)
+    refiner = PoseRefiner(room.points, room.normals, room.render_depth, cfg)
+    res = refiner.refine(depth, frame.intrinsics, np.stack([T @ forward, T]))
+    assert res.success, res.reason
+    assert np.all(np.asarray(res.candidate_depth_error) > 0)
+    chosen = res.refined_from[res.candidate_index]
+    assert chosen == (1 if winner == "truth" else 0), (res.refined_from, res.candidate_depth_error)
+    if winner == "truth":
+        assert translation_error_m(res.T_world_cam, T) < 1e-6

@@ -155,6 +155,9 @@ def _depth_agreement_reference(render_fn, depth, intr, T, cfg):
         return float("nan"), overlap, 1.0
     signed = obs[both] - ren[both]
     diff = np.minimum(np.abs(signed), cfg.depth_error_cap)
+    if cfg.depth_error_front_cap > 0:
+        front = signed < 0
+        diff[front] = np.minimum(diff[front], cfg.depth_error_front_cap)
     return float(diff.mean()), overlap, float(np.mean(signed > cfg.see_through_margin))
 
 
@@ -163,10 +166,12 @@ def test_depth_agreement_renders_only_the_observed_pixels(room, view):
     depth = frame.depth.copy()
     depth[:, :40] = 0.0  # holes
     depth[30:60, 50:90] = 0.8  # something in front
-    cfg = PoseRefinerConfig(render_scale=0.5)
-    for T_eval in (T, perturb(T, 0.1, 5.0, np.random.default_rng(6))):
-        got = acceptance.depth_agreement(room.render_depth, depth, frame.intrinsics, T_eval, cfg)
-        assert got == _depth_agreement_reference(room.render_depth, depth, frame.intrinsics, T_eval, cfg)
+    configs = (PoseRefinerConfig(render_scale=0.5), PoseRefinerConfig(render_scale=0.5, depth_error_front_cap=0.0),
+               PoseRefinerConfig(render_scale=0.5, depth_error_front_cap=0.05, depth_error_cap=0.3))
+    for cfg in configs:
+        for T_eval in (T, perturb(T, 0.1, 5.0, np.random.default_rng(6))):
+            got = acceptance.depth_agreement(room.render_depth, depth, frame.intrinsics, T_eval, cfg)
+            assert got == _depth_agreement_reference(room.render_depth, depth, frame.intrinsics, T_eval, cfg)
     away = np.eye(4)
     away[:3, 3] = (50.0, 50.0, 50.0)  # outside the room: nothing rendered
     assert np.isnan(acceptance.depth_agreement(room.render_depth, depth, frame.intrinsics, away, cfg)[0])

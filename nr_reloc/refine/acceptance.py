@@ -72,6 +72,9 @@ def depth_agreement(render_fn: RenderDepthFn, depth: np.ndarray, intr: Intrinsic
     diff = np.abs(signed)
     if cfg.depth_error_cap > 0:
         diff = np.minimum(diff, cfg.depth_error_cap)
+    if cfg.depth_error_front_cap > 0:
+        # In front of the model: an occluder hides it at any pose, so it weighs little.
+        diff = np.where(signed < 0, np.minimum(diff, cfg.depth_error_front_cap), diff)
     return float(diff.mean()), overlap, see_through
 
 

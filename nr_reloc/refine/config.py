@@ -67,6 +67,16 @@ class PoseRefinerConfig:
             observed valid pixels (the comparison is invalid otherwise).
         depth_error_cap: absolute depth differences are clipped here before averaging, metres, so
             a few moved objects do not outweigh the rest of the frame (0 = no clipping).
+        depth_error_front_cap: where the frame is observed in front of the rendered model, the
+            difference is clipped at the smaller of this and ``depth_error_cap``, metres (0 = at
+            ``depth_error_cap`` alone). Something in front of the model (a person, an object
+            added since mapping) hides the model at the right pose as much as at a wrong one,
+            and the mean depth error chooses between candidates: with the full difference
+            counted, a wrong pose that puts mapped surfaces near the occluder's depth can agree
+            better on average than the right pose behind it (7-Scenes queries 40-60 % covered: a pose 88 cm / 60 deg off chosen over
+            one 6.7 cm off). Observed behind the model is seeing through it, which only a wrong
+            pose (or a removed object) explains, and keeps the full difference. 0.1 m: the
+            ``see_through_margin``, the same tolerance the other way.
         see_through_margin: an observed depth more than this behind the rendered one counts as
             seeing through the model, metres.
         max_see_through: a pose with a larger fraction of see-through pixels is rejected.
@@ -137,6 +147,7 @@ class PoseRefinerConfig:
     render_scale: float = 0.25
     min_overlap: float = 0.1
     depth_error_cap: float = 1.0
+    depth_error_front_cap: float = 0.1
     see_through_margin: float = 0.1
     max_see_through: float = 0.2
     fitness_distance: float = 0.05
@@ -164,6 +175,9 @@ class PoseRefinerConfig:
             raise ValueError("n_candidates, depth_stride and colour_stride must be >= 1")
         if self.fine_only_candidates < 0 or self.fallback_candidates < 0:
             raise ValueError("fine_only_candidates and fallback_candidates must be >= 0")
+        if self.depth_error_cap < 0 or self.depth_error_front_cap < 0:
+            raise ValueError(f"depth_error_cap and depth_error_front_cap must be >= 0 (0 = no clipping), got {self.depth_error_cap}, "
+                             f"{self.depth_error_front_cap}")
         if self.covariance_cell < 0 or self.covariance_alternatives_within < 0:
             raise ValueError(f"covariance_cell and covariance_alternatives_within must be >= 0 (0 = off), got {self.covariance_cell}, "
                              f"{self.covariance_alternatives_within}")
