@@ -48,7 +48,9 @@ def depth_agreement(render_fn: RenderDepthFn, depth: np.ndarray, intr: Intrinsic
 
     Returns:
         (mean abs depth difference m, overlap fraction, see-through fraction). The error is
-        nan where the overlap is below ``min_overlap``. See-through pixels are observed
+        nan where the overlap is below ``min_overlap``; each pixel's difference is clipped at
+        ``depth_error_cap``, and where the frame is in front of the model at
+        ``depth_error_front_cap``. See-through pixels are observed
         farther than the rendered model surface by more than ``see_through_margin``: the
         camera would be looking through a mapped surface. Objects added since mapping only
         ever appear in front of the model, so many see-through pixels mean a wrong pose.

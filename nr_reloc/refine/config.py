@@ -73,10 +73,11 @@ class PoseRefinerConfig:
             added since mapping) hides the model at the right pose as much as at a wrong one,
             and the mean depth error chooses between candidates: with the full difference
             counted, a wrong pose that puts mapped surfaces near the occluder's depth can agree
-            better on average than the right pose behind it (7-Scenes queries 40-60 % covered: a pose 88 cm / 60 deg off chosen over
-            one 6.7 cm off). Observed behind the model is seeing through it, which only a wrong
-            pose (or a removed object) explains, and keeps the full difference. 0.1 m: the
-            ``see_through_margin``, the same tolerance the other way.
+            better on average than the right pose behind it (7-Scenes queries 40-60 % covered:
+            a pose 88 cm / 60 deg off chosen over one 6.7 cm off). Observed behind the model is
+            seeing through it, which only a wrong pose (or a removed object) explains, and keeps
+            the full difference. 0.1 m: the ``see_through_margin``, the same tolerance the other
+            way.
         see_through_margin: an observed depth more than this behind the rendered one counts as
             seeing through the model, metres.
         max_see_through: a pose with a larger fraction of see-through pixels is rejected.
