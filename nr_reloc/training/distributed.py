@@ -82,6 +82,13 @@ class DistributedContext:
 
     def close(self) -> None:
         if self.owns_group:
+            import gc
+
             import torch.distributed as dist
 
+            # DistributedDataParallel wrappers sit in reference cycles and hold the process group:
+            # collected only at some later garbage collection, at worst during interpreter
+            # shutdown, where tearing down gloo's threads can abort the process (SIGABRT after a
+            # finished run). Collect them while the group is still whole.
+            gc.collect()
             dist.destroy_process_group()
