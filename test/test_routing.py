@@ -343,8 +343,11 @@ def test_resume_continues_a_partial_level(tmp_path):
 
 # ---------------------------------------------------------------------- distributed
 DDP_SCRIPT = textwrap.dedent("""
-    import os, sys
+    import gc, os, sys
     import numpy as np, torch
+    # Only explicit collections: what is left uncollected at the end does not depend on when the
+    # collector happened to run.
+    gc.disable()
     sys.path.insert(0, {root!r})
     from nr_reloc.datasets.synthetic import make_synthetic_scene
     from nr_reloc.features import prepare_image
@@ -382,11 +385,16 @@ DDP_SCRIPT = textwrap.dedent("""
     loop.RoutingNetwork = Recorded
     train_tree(frames, tree, md, net, TrainingConfig(frame_step=1, stride=2, batch_size=32 if alone else 64, epochs=1,
                steps_per_epoch=6), progress=False)
+    # DistributedDataParallel wrappers sit in reference cycles and hold the process group; one still
+    # alive at interpreter shutdown can abort the process while gloo is torn down.
+    from torch.nn.parallel import DistributedDataParallel
+    ddp_alive = sum(isinstance(o, DistributedDataParallel) for o in gc.get_objects())
     torch.save([{{k: v.detach().cpu() for k, v in n.state_dict().items()}} for n in nets],
                os.path.join({out_dir!r}, tag + "_weights.pt"))
     # One file per rank: both ranks share torchrun's stdout, where lines can interleave.
     with open(os.path.join({out_dir!r}, tag + ".txt"), "w") as f:
-        f.write(" ".join(["RANK", rank, "WORLD", os.environ.get("WORLD_SIZE", "1"), "BATCH", str(seen["n"])]))
+        f.write(" ".join(["RANK", rank, "WORLD", os.environ.get("WORLD_SIZE", "1"), "BATCH", str(seen["n"]),
+                          "DDP_ALIVE", str(ddp_alive)]))
 """)
 
 
@@ -413,6 +421,7 @@ def test_ddp_training_keeps_the_ranks_in_sync(tmp_path):
     lines = [p.read_text().split() for p in sorted(tmp_path.glob("rank*.txt"))]
     assert sorted(l[1] for l in lines) == ["0", "1"] and all(l[3] == "2" for l in lines)
     assert all(l[5] == "32" for l in lines)  # the 64-sample batch is split between the two ranks
+    assert all(l[7] == "0" for l in lines), lines  # no DDP wrapper outlives the training's process group
     assert (tmp_path / "alone.txt").read_text().split()[5] == "32"
     md = MapDirectory(map_dir)
     assert md.section("routing")["levels"] == ["level_0.pt", "level_1.pt"]
