@@ -27,20 +27,15 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "test"))
 sys.path.insert(0, str(ROOT))
 
 from bench.common import BenchRun  # noqa: E402
 from nr_reloc.metrics import pose_correct  # noqa: E402
+from node_helpers.tiny_map import tiny_map_settings  # noqa: E402
 
-#: map settings: the size of the node tests' tiny map (a 3-level 8-way tree, a small network)
-TINY = {
-    "scene": {"voxel_size_m": 0.03, "sdf_trunc_m": 0.12, "frame_stride": 1, "depth_max_m": 8.0},
-    "tree": {"levels": 3, "branching": 8},
-    "network": {"n_context": 24, "query_widths": [16, 16], "context_widths": [16, 32],
-                "classifier_widths": [64, 64], "hyper_widths": [32], "min_context_points": 4},
-    "training": {"frame_step": 1, "stride": 2, "batch_size": 128, "epochs": 3, "steps_per_epoch": 100,
-                 "lr_step_epochs": 3, "lr": 3e-3, "seed": 0, "device": "cpu"},
-}
+#: map settings: the node tests' tiny map (a 3-level 8-way tree, a small network)
+TINY = tiny_map_settings()
 
 
 def main() -> int:

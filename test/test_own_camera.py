@@ -17,16 +17,10 @@ from nr_reloc.bags.topics import BagError
 from nr_reloc.cli import main as cli_main
 from nr_reloc.datasets import DatasetError, open_sequence
 from nr_reloc.geometry import rotation_error_deg, translation_error_m
+from node_helpers.tiny_map import tiny_map_settings
 
 N_FRAMES = 24
-TINY = {
-    "scene": {"voxel_size_m": 0.03, "sdf_trunc_m": 0.12, "frame_stride": 1, "depth_max_m": 8.0},
-    "tree": {"levels": 3, "branching": 8},
-    "network": {"n_context": 24, "query_widths": [16, 16], "context_widths": [16, 32],
-                "classifier_widths": [64, 64], "hyper_widths": [32], "min_context_points": 4},
-    "training": {"frame_step": 1, "stride": 2, "batch_size": 128, "epochs": 3, "steps_per_epoch": 100,
-                 "lr_step_epochs": 3, "lr": 3e-3, "seed": 0, "device": "cpu"},
-}
+TINY = tiny_map_settings()  # the node tests' tiny map
 
 
 TOPICS = ["--color-topic", COLOR, "--depth-topic", DEPTH, "--camera-info-topic", INFO, "--pose-topic", ODOM]

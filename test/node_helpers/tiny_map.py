@@ -23,6 +23,19 @@ def library_ready() -> str | None:
     return "map-building stages not available yet: " + "; ".join(missing) if missing else None
 
 
+def tiny_map_settings(seed: int = SCENE_SEED, epochs: int = 3, steps_per_epoch: int = 100) -> dict:
+    """The tiny map's settings, as a MapBuildConfig dict (also what `nr-reloc map --config` reads)."""
+    return {
+        "scene": {"voxel_size_m": 0.03, "sdf_trunc_m": 0.12, "frame_stride": 1, "depth_max_m": 8.0},
+        "tree": {"levels": 3, "branching": 8},
+        "network": {"n_context": 24, "query_widths": [16, 16], "context_widths": [16, 32],
+                    "classifier_widths": [64, 64], "hyper_widths": [32], "min_context_points": 4},
+        "training": {"frame_step": 1, "stride": 2, "batch_size": 128, "epochs": epochs,
+                     "steps_per_epoch": steps_per_epoch, "lr_step_epochs": 3, "lr": 3e-3, "seed": seed,
+                     "device": "cpu"},
+    }
+
+
 def build_tiny_map(map_dir: Path, seed: int = SCENE_SEED, n_map: int = N_MAP, epochs: int = 3,
                    steps_per_epoch: int = 100, log=print) -> dict:
     """Build the map of the synthetic room ``seed`` with nr_reloc.mapping.build_map; returns seconds per stage."""
@@ -34,15 +47,7 @@ def build_tiny_map(map_dir: Path, seed: int = SCENE_SEED, n_map: int = N_MAP, ep
     torch.set_num_threads(2)
     torch.manual_seed(seed)
     map_seq, _, _ = make_synthetic_scene(seed=seed, n_map=n_map, n_query=4, width=WIDTH, height=HEIGHT)
-    config = MapBuildConfig.from_dict({
-        "scene": {"voxel_size_m": 0.03, "sdf_trunc_m": 0.12, "frame_stride": 1, "depth_max_m": 8.0},
-        "tree": {"levels": 3, "branching": 8},
-        "network": {"n_context": 24, "query_widths": [16, 16], "context_widths": [16, 32],
-                    "classifier_widths": [64, 64], "hyper_widths": [32], "min_context_points": 4},
-        "training": {"frame_step": 1, "stride": 2, "batch_size": 128, "epochs": epochs,
-                     "steps_per_epoch": steps_per_epoch, "lr_step_epochs": 3, "lr": 3e-3, "seed": seed,
-                     "device": "cpu"},
-    })
+    config = MapBuildConfig.from_dict(tiny_map_settings(seed, epochs, steps_per_epoch))
     report = build_map(map_seq, map_dir, config, source=map_seq.spec, progress=False)
     log(f"tiny map built in {sum(report.seconds.values()):.1f} s: {report.seconds}")
     return report.seconds
