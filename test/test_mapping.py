@@ -137,3 +137,39 @@ def test_map_settings_leave_out_the_consistency_section_of_maps_built_without_it
     assert map_build_key(map_settings(a)) != map_build_key(map_settings(b))
     b.tree.levels = a.tree.levels + 1  # every other section still counts
     assert map_build_key(map_settings(a, consistency=False)) != map_build_key(map_settings(b, consistency=False))
+
+
+def test_the_same_frames_build_the_same_map(tmp_path):
+    """Two builds of one room give the same partition, routing weights and leaf modes, bit for bit:
+    a figure measured on a map is reproduced by building it again. (The scene model's points come
+    out of the multi-threaded extraction as the same set in another order, which no later stage
+    follows.)"""
+    import numpy as np
+    import torch
+
+    from nr_reloc.routing import load_checkpoint
+
+    dirs = []
+    for k in range(2):
+        torch.manual_seed(1234 + k)  # the build must not depend on the caller's global seed
+        build_map(open_sequence(SPEC), tmp_path / f"m{k}", MapBuildConfig.from_dict(TINY), progress=False)
+        dirs.append(MapDirectory(tmp_path / f"m{k}"))
+    a, b = dirs
+
+    def arrays(md, section, name):
+        with np.load(md.section_dir(section) / name) as z:
+            return {k: z[k] for k in z.files}
+
+    for section, name in (("tree", "tree.npz"), ("leaves", "leaf_modes.npz")):
+        x, y = arrays(a, section, name), arrays(b, section, name)
+        assert x.keys() == y.keys()
+        for k in x:
+            assert np.array_equal(x[k], y[k]), f"{section}/{name}: {k}"
+    pa, pb = arrays(a, "scene", "points.npz"), arrays(b, "scene", "points.npz")
+    rows = [np.concatenate([p["points"], p["normals"], p["colors"].astype(np.float32)], axis=1) for p in (pa, pb)]
+    assert np.array_equal(*(r[np.lexsort(r.T[::-1])] for r in rows))
+    assert a.section("routing")["levels"] == b.section("routing")["levels"]
+    for name in a.section("routing")["levels"]:
+        wa = load_checkpoint(a.section_dir("routing") / name)["model"]
+        wb = load_checkpoint(b.section_dir("routing") / name)["model"]
+        assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa), name
