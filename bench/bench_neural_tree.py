@@ -201,6 +201,10 @@ def part_seven_occluders(args) -> dict:
     clean = list(open_sequence(str(SEVEN), indices=q_idx))
     occluded_seq = OccludedSequence(open_sequence(str(SEVEN), indices=q_idx))
     occluded = list(occluded_seq)
+    # Calibration frames for the outlier threshold: the query frames halfway between the evaluated ones.
+    cal_idx = [i + args.occ_query_step // 2 for i in q_idx if i + args.occ_query_step // 2 < 1000]
+    calibration = list(OccludedSequence(open_sequence(str(SEVEN), indices=cal_idx)))
+    calibration_desc = f"occluded queries {cal_idx[0]}-{cal_idx[-1]} every {args.occ_query_step} ({len(cal_idx)} frames)"
     base = WORK / "neural_tree_7scenes_occ_base"
     if base.exists():
         shutil.rmtree(base)
@@ -230,21 +234,21 @@ def part_seven_occluders(args) -> dict:
                     "clean": {("refined" if r else "ransac_only"): changed_room_poses(md_path, clean, r) for r in (False, True)},
                     "occluded": {("refined" if r else "ransac_only"): changed_room_poses(md_path, occluded, r)
                                  for r in (False, True)}}
-        sweep = []
-        for t in sorted(args.thresholds or []):
-            router.outlier_threshold = t
-            rj = rejection_fractions(router, occluded)
-            sweep.append({"threshold": t, "occluder_rejected": rj["changed_rejected"], "static_rejected": rj["static_rejected"]})
-        if sweep:
-            out[key]["outlier_threshold_sweep"] = sweep
-        if args.seven_threshold is not None:
+        # The operating point: the lowest threshold of the grid that rejects at most 10 % of the static
+        # pixels of occluded frames apart from the evaluated ones (or --seven-threshold as given).
+        op = threshold_operating_point(router, calibration, occluded, args.seven_thresholds)
+        out[key]["calibration"] = {"frames": calibration_desc, "static_max": op["static_max"],
+                                   "sweep": op["sweep"], "calibrated_threshold": (op["calibrated"] or {}).get("threshold")}
+        threshold = args.seven_threshold if args.seven_threshold is not None else out[key]["calibration"]["calibrated_threshold"]
+        if threshold is not None:
             from nr_reloc.leaves import LeafModes
 
-            router.outlier_threshold = args.seven_threshold
+            router.outlier_threshold = threshold
             rj = rejection_fractions(router, occluded)
             leaves = LeafModes.load(md)
             out[key]["at_threshold"] = {
-                "threshold": args.seven_threshold, "occluder_rejected": rj["changed_rejected"],
+                "threshold": threshold, "chosen_by": "calibration" if args.seven_threshold is None else "--seven-threshold",
+                "occluder_rejected": rj["changed_rejected"],
                 "static_rejected": rj["static_rejected"],
                 "clean": {("refined" if r else "ransac_only"): changed_room_poses(md_path, clean, r, router, leaves)
                           for r in (False, True)},
@@ -424,8 +428,12 @@ def main() -> None:
     ap.add_argument("--variants", nargs="+", help="train only these variants (names as in the results)")
     ap.add_argument("--thresholds", type=float, nargs="*", default=[0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8],
                     help="outliers part: outlier-probability thresholds swept (none: no sweep)")
+    ap.add_argument("--seven-thresholds", type=float, nargs="+", default=[0.2, 0.5, 0.8, 0.9, 0.95, 0.99],
+                    help="seven_occluders part: outlier-probability thresholds swept; the lowest that rejects at most "
+                         "10 %% of the static pixels of the calibration frames is the operating point")
     ap.add_argument("--seven-threshold", type=float,
-                    help="seven_occluders part: also measure rejection and poses at this outlier threshold")
+                    help="seven_occluders part: measure rejection and poses at this outlier threshold instead of the "
+                         "calibrated one")
     ap.add_argument("--occ-query-step", type=int, default=8,
                     help="seven_occluders part: every N-th query frame of 600-999")
     ap.add_argument("--forest-trees", type=int, default=4, help="forest part: trees of the forest (the paper: 4)")

@@ -100,12 +100,16 @@ def markdown(res: dict) -> list[str]:
                 rows.append(f"| {k.replace('_', ' ')} | {a['threshold']} | {a['occluder_rejected']} | {a['static_rejected']} | "
                             f"{c['ransac_only']['pose_5cm5deg']} / {c['refined']['pose_5cm5deg']} | "
                             f"{o['ransac_only']['pose_5cm5deg']} / {o['refined']['pose_5cm5deg']} | "
-                            + ", ".join(f"{s['threshold']:g}: {s['occluder_rejected']} / {s['static_rejected']}"
-                                        for s in v.get("outlier_threshold_sweep", [])) + " |")
+                            + ", ".join(f"{s['threshold']:g}: {s['changed_rejected']} / {s['static_rejected']} "
+                                        f"(calibration static {s['calibration_static_rejected']})"
+                                        for s in v.get("calibration", {}).get("sweep", [])) + " |")
         if rows:
-            lines += ["The same trees at an outlier-probability threshold (`--seven-threshold`):", "",
+            cal = next((v["calibration"] for v in so.values() if isinstance(v, dict) and "calibration" in v), None)
+            how = (f"calibrated as the lowest of the grid that rejects at most {cal['static_max']:.0%} of the static pixels of "
+                   f"{cal['frames']}, frames apart from the evaluated ones" if cal else "`--seven-threshold`")
+            lines += [f"The same trees at an outlier-probability threshold ({how}; `--seven-threshold` overrides it):", "",
                       "| tree | threshold | occluder pixels rejected | static pixels rejected | Pose(5cm,5deg) clean RANSAC only / "
-                      "refined | occluded RANSAC only / refined | sweep (threshold: occluder / static) |",
+                      "refined | occluded RANSAC only / refined | sweep on the evaluated frames (threshold: occluder / static) |",
                       "| --- | --- | --- | --- | --- | --- | --- |"] + rows + [""]
     if "forest" in res:
         fo = res["forest"]
