@@ -177,8 +177,8 @@ class PoseRefinerConfig:
         if self.fine_only_candidates < 0 or self.fallback_candidates < 0:
             raise ValueError("fine_only_candidates and fallback_candidates must be >= 0")
         if self.depth_error_cap < 0 or self.depth_error_front_cap < 0:
-            raise ValueError(f"depth_error_cap and depth_error_front_cap must be >= 0 (0 = no clipping), got {self.depth_error_cap}, "
-                             f"{self.depth_error_front_cap}")
+            raise ValueError(f"depth_error_cap (0 = no clipping) and depth_error_front_cap (0 = at depth_error_cap alone) must be "
+                             f">= 0, got {self.depth_error_cap}, {self.depth_error_front_cap}")
         if self.covariance_cell < 0 or self.covariance_alternatives_within < 0:
             raise ValueError(f"covariance_cell and covariance_alternatives_within must be >= 0 (0 = off), got {self.covariance_cell}, "
                              f"{self.covariance_alternatives_within}")
