@@ -18,7 +18,8 @@ Parts (run all by default; each merges its keys into bench/results/neural_tree.j
   figures and poses at it.
 - ``seven_occluders``: 7-Scenes with the occluded queries of ``bench_relocalization.py``: occluder pixels
   rejected and Pose(5cm,5deg) clean / occluded with and without refinement, with vs without
-  occluder-augmented training.
+  occluder-augmented training; the same at the outlier threshold calibrated on other occluded frames
+  (those halfway between the evaluated ones) as on the demo room.
 - ``forest``: a neural forest (``MapBuildConfig.forest_trees``, paper appendix A) on the same demo room
   against its first tree alone: training time, routing time, Pose(5cm,5deg) with and without refinement.
 
