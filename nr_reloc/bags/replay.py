@@ -169,25 +169,35 @@ class BagPlayer:
                 raise BagError(f"bag {self.bag_dir} has no topic(s) {', '.join(unknown)}")
             if not conns:
                 raise BagError(f"bag {self.bag_dir} holds no topics to replay")
-            if node is None:
+            own_node = node is None
+            if own_node:
                 if not rclpy.ok():
                     rclpy.init(args=[])
                     own_context = True
-                node = rclpy.create_node(cfg.node_name)
-                own_node = True
-            else:
-                own_node = False
-            pubs = {}
-            for c in conns:
-                if c.topic in pubs:
-                    continue
-                pubs[c.topic] = node.create_publisher(_message_class(c.msgtype), cfg.remap.get(c.topic, c.topic), qos_from_bag(c.ext.offered_qos_profiles))
-            self._clock_pub = None
-            if cfg.clock_hz > 0:
-                from rclpy.qos import QoSProfile
-                from rosgraph_msgs.msg import Clock
+            try:
+                if own_node:
+                    node = rclpy.create_node(cfg.node_name)
+                pubs = {}
+                for c in conns:
+                    if c.topic in pubs:
+                        continue
+                    pubs[c.topic] = node.create_publisher(_message_class(c.msgtype), cfg.remap.get(c.topic, c.topic),
+                                                          qos_from_bag(c.ext.offered_qos_profiles))
+                self._clock_pub = None
+                if cfg.clock_hz > 0:
+                    from rclpy.qos import QoSProfile
+                    from rosgraph_msgs.msg import Clock
 
-                self._clock_pub = node.create_publisher(Clock, "/clock", QoSProfile(depth=10))
+                    self._clock_pub = node.create_publisher(Clock, "/clock", QoSProfile(depth=10))
+            except Exception:
+                # Ctrl-C while the node is being set up: rclpy's SIGINT handler has shut the context
+                # down, and creating the node or its publishers then fails. That is a stop, not an error.
+                stopped = not (node.context.ok() if node is not None else rclpy.ok())
+                if node is not None and own_node:
+                    node.destroy_node()
+                if stopped:
+                    return self._stats
+                raise
             try:
                 stats = self._publish(reader, conns, pubs, node)
                 # Reliable subscribers may not have received the last messages yet: destroying the
