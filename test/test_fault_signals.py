@@ -1,14 +1,15 @@
-"""Signals (issue cases 15 and 16): SIGTERM during `convert` removes the partial output, a later
+"""Signals (fault matrix cases 15 and 16): SIGTERM during `convert` removes the partial output, a later
 conversion cleans what a SIGKILL left, and SIGTERM stops `replay` at once even at a tiny rate."""
 
 import os
 import signal
 import subprocess
+import sys
 import time
 
 import pytest
 
-from fault_helpers import run_cli, spawn_cli, write_seven_scenes
+from fault_helpers import cli_env, run_cli, spawn_cli, write_seven_scenes
 from nr_reloc.bags.convert import write_bag
 from nr_reloc.datasets import open_sequence
 
@@ -90,16 +91,51 @@ def test_fault_16_signals_stop_a_slow_replay_at_once(tmp_path, sig, limit_s, cod
     log = tmp_path / "replay.log"
     # 30 Hz stamps at rate 0.002: 16.7 s between frames, so the replay is asleep almost all the time
     proc = spawn_cli(["replay", bag, "--rate", "0.002"], log)
+    noticed = None
     try:
         time.sleep(8.0)  # past start-up (imports, rclpy, publishers): now waiting for the next message
         assert proc.poll() is None, log.read_text()
         t0 = time.monotonic()
         os.kill(proc.pid, sig)
-        rc = proc.wait(30)
+        while proc.poll() is None and time.monotonic() - t0 < 30:
+            # Ctrl-C ends the replay with its summary (or "interrupted" before rclpy is up).
+            if noticed is None and any(w in log.read_text(errors="replace") for w in ("published", "interrupted")):
+                noticed = time.monotonic() - t0
+            time.sleep(0.01)
+        rc = proc.wait(1)
         elapsed = time.monotonic() - t0
     finally:
         if proc.poll() is None:
             os.kill(proc.pid, signal.SIGKILL)
             proc.wait(10)
-    assert elapsed < limit_s, f"replay took {elapsed:.2f} s to stop"
+    assert "Traceback" not in log.read_text(errors="replace"), log.read_text()
     assert rc in codes
+    if sig == signal.SIGTERM:
+        assert elapsed < limit_s, f"replay took {elapsed:.2f} s to stop"
+    else:
+        # The replay stops waiting at once; the interpreter's teardown after it (DDS participants,
+        # torch) takes 1-3 s and is not what this checks. Asleep, the replay would not have woken
+        # for another 8 s or more.
+        noticed = elapsed if noticed is None else noticed
+        assert noticed < limit_s, f"replay took {noticed:.2f} s to notice Ctrl-C"
+        assert elapsed < 15.0, f"replay took {elapsed:.2f} s to exit after Ctrl-C"
+
+
+def test_ctrl_c_while_the_replay_starts_is_a_stop_not_an_error(tmp_path):
+    """SIGINT between rclpy.init (which installs rclpy's handler) and the node's creation: the handler
+    shuts the context down, creating the node then fails, and the replay stops without a traceback."""
+    bag = tmp_path / "bag"
+    write_bag(open_sequence("synthetic:seed=1,path=map,n=2,size=96x72"), bag, progress=False)
+    script = (
+        "import sys, rclpy\n"
+        "from nr_reloc.bags.replay import BagPlayer, ReplayConfig\n"
+        "real = rclpy.create_node\n"
+        "def interrupted(*a, **k):\n"
+        "    rclpy.shutdown()  # what rclpy's SIGINT handler does\n"
+        "    return real(*a, **k)\n"
+        "rclpy.create_node = interrupted\n"
+        "stats = BagPlayer(sys.argv[1], ReplayConfig()).play()\n"
+        "print('published', sum(stats.published.values()), 'ok', rclpy.ok())\n")
+    r = subprocess.run([sys.executable, "-c", script, str(bag)], capture_output=True, text=True, env=cli_env(), timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "published 0 ok False" in r.stdout, r.stdout + r.stderr
