@@ -17,9 +17,11 @@ def bag(tmp_path_factory):
 
 def test_replay_clock_publishes_the_bag_time(bag, tmp_path):
     color = [t for t, _ in _bag_raw(bag, COLOR_TOPIC)]
-    # 6 frames at 30 Hz played at half speed: 0.33 s of wall time, /clock at 50 Hz in between
+    # 6 frames at 30 Hz played at quarter speed: 0.67 s of wall time, /clock at 50 Hz in between. (The
+    # probe's /clock subscription can be matched up to a few tenths of a second after its image one,
+    # which starts the replay; ticks before it are not received.)
     rec, replay = _replay_into_probe(tmp_path, ["/clock:rosgraph_msgs/msg/Clock", f"{COLOR_TOPIC}:sensor_msgs/msg/Image"],
-                                     [str(bag), "--rate", "0.5", "--clock", "50"], ["--idle", "2"])
+                                     [str(bag), "--rate", "0.25", "--clock", "50"], ["--idle", "2"])
     out, err = replay.communicate(timeout=30)
     assert replay.returncode == 0, err
     clock = rec["/clock"]["stamps"]
@@ -28,7 +30,7 @@ def test_replay_clock_publishes_the_bag_time(bag, tmp_path):
     assert clock[0] >= color[0] and clock[-1] == color[-1]
     assert set(color) <= set(clock)  # every message is preceded by its own time
     between = [c for c in clock if c not in set(color)]
-    assert len(between) >= 8  # ticks while waiting for the next message (about 16 expected)
+    assert len(between) >= 8  # ticks while waiting for the next message (about 33 expected)
 
 
 def test_replay_without_clock_publishes_none(bag, tmp_path):
