@@ -1,4 +1,4 @@
-"""Damaged bags (issue case 14): bags are written with chunk CRCs that rosbags and mcap both accept, and
+"""Damaged bags (fault matrix case 14): bags are written with chunk CRCs that rosbags and mcap both accept, and
 a damaged chunk is an error naming the bag and where its messages broke, never frames with wrong
 colour and depth."""
 

@@ -1,4 +1,4 @@
-"""Faults of input data and command-line arguments (issue cases 10-13): a truncated image is an error
+"""Faults of input data and command-line arguments (fault matrix cases 10-13): a truncated image is an error
 naming the file, and arguments that cannot work are usage errors (exit code 2, one line) found
 before any work."""
 

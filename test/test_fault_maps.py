@@ -1,4 +1,4 @@
-"""Faults of maps and training (issue cases 5-9): nothing a bad input, a damaged file or an interruption does
+"""Faults of maps and training (fault matrix cases 5-9): nothing a bad input, a damaged file or an interruption does
 may lose a working map, and every damaged section is refused at load with its file named."""
 
 import shutil

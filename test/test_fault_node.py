@@ -1,4 +1,4 @@
-"""Faults a caller or a config file could inflict on reloc_node (issue 12, cases 1-4): each is
+"""Faults a caller or a config file could inflict on reloc_node (fault matrix cases 1-4): each is
 answered with a reason or stops the node at start-up with one line; none kills or hangs it.
 
 The node runs as a real process (test-double solver from test/node_helpers/coord_room.py unless

@@ -24,7 +24,7 @@ class QueueAwareExecutor(MultiThreadedExecutor):
 
     Callbacks of a group given to :meth:`dedicate` run on a pool of their own: the node's service
     calls block their thread until a frame answers them, and on the shared pool ten waiting calls
-    took every thread, so no frame arrived to answer them (issue: 6 frames in 8 s at 10 Hz). An
+    took every thread, so no frame arrived to answer them (measured: 6 frames in 8 s at 10 Hz). An
     ``async`` callback awaiting a future would not help here: rclpy 7.1 yields such a task again
     on every spin, so waiting calls would keep the spin thread busy instead.
     """
