@@ -299,7 +299,9 @@ class _ScriptedConflict(_ScriptedAgreement):
 
 @pytest.mark.parametrize("far_depth_error, conflicts, far_counts", [
     (0.050, True, True),    # the geometry clearly prefers the far pose; only colour rejected it
-    (0.115, True, False),   # within the 1 cm tie band: geometry cannot tell, colour decides
+    (0.115, True, True),    # within the 1 cm tie band: colour picks the pose, the covariance keeps the other place
+    (0.128, True, True),    # worse, but by less than the band: geometry still cannot tell them apart
+    (0.135, True, False),   # worse by more than the band: the geometry rules it out too
     (0.050, False, False),  # switched off
 ])
 def test_a_pose_won_on_colour_against_the_geometry_reports_the_other_place(room, view, far_depth_error, conflicts, far_counts):

@@ -49,7 +49,8 @@ class RefineResult:
             (point-to-plane Hessian scaled by the inliers' residual variance,
             :func:`nr_reloc.confidence.point_to_plane_covariance`, plus the spread of the other
             refined poses that pass the acceptance test nearby and of those the geometry prefers
-            but the colour check rejected, :func:`nr_reloc.confidence.alternatives_covariance`);
+            or cannot tell from it but the colour check rejected,
+            :func:`nr_reloc.confidence.alternatives_covariance`);
             set on success only.
         residual_sigma: standard deviation of the inliers' point-to-plane residuals, metres.
         colour_agreement: grey-level correlation of frame and model at that pose (nan if not checked).
@@ -307,7 +308,7 @@ class PoseRefiner:
         if cfg.covariance_alternatives_within > 0:
             alts |= passes & (np.linalg.norm(refined[:, :3, 3] - T[:3, 3], axis=1) <= cfg.covariance_alternatives_within)
         if cfg.covariance_geometry_conflicts and np.isfinite(derr[best]):
-            alts |= geometric(n_done) & ~passes & (derr < derr[best] - cfg.colour_tie_depth_tolerance)
+            alts |= geometric(n_done) & ~passes & (derr <= derr[best] + cfg.colour_tie_depth_tolerance)
         alts[best] = False
         if alts.any():
             cov = cov + alternatives_covariance(refined[alts], T)
