@@ -5,10 +5,13 @@ neural-routing :class:`~nr_reloc.pipeline.Relocalizer`, the FPFH baseline, ...) 
 given an output directory:
 
 - ``frames.csv``: one row per frame: id, ground truth present, success, reason, errors, DCRE,
-  per-stage timings (ms);
+  1-sigma position / rotation and whether the accepted pose was flagged ``uncertain``, per-stage
+  timings (ms);
 - ``summary.json``: the RIO-10 summary (:mod:`nr_reloc.metrics`), the outcome counts (correct,
-  accepted but wrong, grossly wrong, failed), labelled medians (over accepted frames, and over all
-  frames with failures as infinite), plus median per-stage timings;
+  accepted but wrong, grossly wrong, failed), the accepted poses flagged uncertain (``n_uncertain``,
+  ``n_uncertain_wrong`` of them outside 5 cm / 5 deg),
+  labelled medians (over accepted frames, and over all frames with failures as infinite), plus
+  median per-stage timings;
 - ``submission.txt``: RIO-10 submission lines ``<frame_id> qw qx qy qz tx ty tz`` (camera-to-world)
   for every frame with an accepted pose, ground truth or not; failed frames are left out, which
   the benchmark counts as N/A;
@@ -42,7 +45,7 @@ from nr_reloc.evaluation_plots import plot_error_curves, plot_trajectory
 from nr_reloc.geometry import matrix_to_quat_wxyz, rigidity_error, rotation_error_deg, translation_error_m
 from nr_reloc.metrics import (
     DCRE_THRESHOLDS, GROSS_THRESHOLD_DEG, GROSS_THRESHOLD_M, OUTLIER_THRESHOLD, POSE_THRESHOLD_DEG, POSE_THRESHOLD_M, FrameErrors, MetricsSummary,
-    RenderDepth, frame_errors, summarize_errors,
+    RenderDepth, frame_errors, pose_correct, summarize_errors,
 )
 from nr_reloc.result import RelocalizationResult
 
@@ -72,6 +75,9 @@ class FrameRecord:
         timings_ms: per-stage times from the result, plus ``wall`` measured around ``relocalize``;
             ``total`` falls back to ``wall`` when the result gives none.
         position_sigma_m / rotation_sigma_deg: the result's 1-sigma position (m) / rotation (deg).
+        uncertain: the pose was accepted but flagged as too uncertain to use (its sigma over
+            ``confidence.max_position_sigma_m`` / ``max_rotation_sigma_deg``, with
+            ``confidence.on_uncertain: flag``); False for rejected frames.
         covariance: (6,6) ROS-order covariance of the accepted pose, or None.
     """
 
@@ -89,6 +95,7 @@ class FrameRecord:
     timings_ms: dict[str, float] = field(default_factory=dict)
     position_sigma_m: float = float("nan")
     rotation_sigma_deg: float = float("nan")
+    uncertain: bool = False
     covariance: np.ndarray | None = None
 
 
@@ -153,6 +160,12 @@ class EvaluationReport:
         }
         sig = [r.position_sigma_m for r in self.records if r.success and math.isfinite(r.position_sigma_m)]
         out["median_position_sigma_m"] = float(np.median(sig)) if sig else None
+        # Flagged poses are accepted and scored like the others; this says how many a user with
+        # confidence.on_uncertain: fail would have seen as failures instead.
+        flagged = [r for r in self.records if r.success and r.uncertain]
+        out["n_uncertain"] = len(flagged)
+        out["n_uncertain_wrong"] = sum(1 for r in flagged if r.errors is not None
+                                       and not pose_correct(r.errors.translation_m, r.errors.rotation_deg))
         out["median_ms"] = dict(self.median_ms)
         out["dcre_depth"] = self.dcre_depth
         out["thresholds"] = {
@@ -287,6 +300,7 @@ def _record(
         T_gt=T_gt, errors=None, n_inliers=int(result.n_inliers), fitness=float(result.fitness),
         timings_ms=timings, position_sigma_m=float(getattr(result, "position_sigma_m", float("nan"))),
         rotation_sigma_deg=float(getattr(result, "rotation_sigma_deg", float("nan"))),
+        uncertain=success and bool(getattr(result, "uncertain", False)),
         covariance=np.asarray(result.covariance, np.float64) if success and result.covariance is not None else None,
     )
     if T_gt is not None:
@@ -316,7 +330,7 @@ def write_csv(report: EvaluationReport, path: str | os.PathLike) -> Path:
     header = [
         "frame_id", "has_ground_truth", "success", "reason", "translation_m", "rotation_deg", "dcre",
         "candidate_translation_m", "candidate_rotation_deg", "n_inliers", "fitness",
-        "position_sigma_m", "rotation_sigma_deg", "qw", "qx", "qy", "qz", "tx", "ty", "tz",
+        "position_sigma_m", "rotation_sigma_deg", "uncertain", "qw", "qx", "qy", "qz", "tx", "ty", "tz",
     ] + [f"ms_{k}" for k in stages]
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
@@ -332,7 +346,7 @@ def write_csv(report: EvaluationReport, path: str | os.PathLike) -> Path:
                     _fmt(e.translation_m if e else None), _fmt(e.rotation_deg if e else None),
                     _fmt(e.dcre if e else None),
                     _fmt(r.candidate_translation_m), _fmt(r.candidate_rotation_deg), r.n_inliers, _fmt(r.fitness),
-                    _fmt(r.position_sigma_m), _fmt(r.rotation_sigma_deg), *pose,
+                    _fmt(r.position_sigma_m), _fmt(r.rotation_sigma_deg), int(r.uncertain) if r.success else "", *pose,
                 ]
                 + [_fmt(r.timings_ms.get(k)) for k in stages]
             )
@@ -358,13 +372,14 @@ _TABLE_COLUMNS = (
     ("median t all frames (cm)", "median_translation_m_all", "{:.1f}"),
     ("accepted wrong", "accepted_wrong", "{:.3f}"),
     ("gross wrong", "gross_wrong", "{:.3f}"),
+    ("flagged uncertain (n)", "n_uncertain", "{:d}"),
 )
 
 
 def summary_markdown(summaries: Mapping[str, Mapping[str, Any]] | EvaluationReport) -> str:
     """Markdown table, one row per method, of RIO-10 summaries (``EvaluationReport.summary_dict()``
     dicts keyed by a row name, or one report). Median errors are over accepted frames; accepted
-    wrong / gross wrong are fractions of all frames. Adds the median total time per frame when present."""
+    wrong / gross wrong are fractions of all frames, flagged uncertain a count of accepted poses. Adds the median total time per frame when present."""
     if isinstance(summaries, EvaluationReport):
         summaries = {summaries.method: summaries.summary_dict()}
     head = ["method", "frames"] + [c[0] for c in _TABLE_COLUMNS] + ["median ms/frame"]

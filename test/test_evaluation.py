@@ -55,10 +55,13 @@ class ScriptedRelocalizer:
         if i == 1:
             T = T @ se3_exp(np.array([0.1, 0, 0, 0, 0, 0]))  # 10 cm off -> 5 px on the 2 m plane
         if i == 2:
-            return RelocalizationResult(False, "too few inliers", T_world_cam=T @ se3_exp(np.full(6, 0.01)), timings_ms=timings)
+            # a failure's flag means nothing: it must not be counted as a flagged pose
+            return RelocalizationResult(False, "too few inliers", T_world_cam=T @ se3_exp(np.full(6, 0.01)), timings_ms=timings,
+                                        uncertain=True)
         if i == 3:
             T = T @ se3_exp(np.array([0, 0, 0, 0, np.radians(10.0), 0]))
-        return RelocalizationResult(True, "ok", T_world_cam=T, timings_ms=timings, n_inliers=100, fitness=0.9)
+        # frames 1 (10 cm off) and 4 (exact) are accepted but flagged too uncertain to use
+        return RelocalizationResult(True, "ok", T_world_cam=T, timings_ms=timings, n_inliers=100, fitness=0.9, uncertain=i in (1, 4))
 
 
 def constant_plane_render(T_world_cam, intrinsics):
@@ -100,6 +103,8 @@ def test_evaluate_writes_consistent_outputs(tmp_path):
     assert s["counts"]["correct"] == 2 and s["counts"]["accepted_wrong"] == 2 and s["counts"]["failed"] == 1
     assert s["accepted_wrong"] == pytest.approx(2 / 5)
     assert s["medians"]["accepted_frames"]["translation_m"] == pytest.approx(0.0, abs=1e-9)
+    # flagged poses stay accepted and scored; the summary says how many, and how many were wrong
+    assert s["n_uncertain"] == 2 and s["n_uncertain_wrong"] == 1
 
     assert json.loads((tmp_path / "summary.json").read_text()) == json.loads(json.dumps(s))
 
@@ -112,6 +117,7 @@ def test_evaluate_writes_consistent_outputs(tmp_path):
     assert float(rows[3]["rotation_deg"]) == pytest.approx(10.0)
     assert rows[5]["has_ground_truth"] == "0" and rows[5]["translation_m"] == "" and rows[5]["success"] == "1"
     assert float(rows[0]["ms_refine"]) == 2.0 and "ms_wall" in rows[0]
+    assert [r["uncertain"] for r in rows] == ["0", "1", "", "0", "1", "0"]
 
     lines = (tmp_path / "submission.txt").read_text().splitlines()
     # every accepted pose is submitted, also the frame without ground truth; the failure is not
@@ -151,10 +157,11 @@ def test_evaluate_counts_invalid_success_as_failure_and_without_depth_source():
 def test_summary_markdown_rows():
     md = summary_markdown({
         "nr": {"n_with_ground_truth": 40, "pose_5cm5deg": 0.9, "dcre_005": 0.8, "dcre_015": 0.9, "outlier_05": 0.05,
-               "na": 0.0, "score": 1.75, "median_translation_m": 0.021, "median_rotation_deg": 1.3, "median_ms": {"total": 420.0}},
+               "na": 0.0, "score": 1.75, "median_translation_m": 0.021, "median_rotation_deg": 1.3, "n_uncertain": 3,
+               "median_ms": {"total": 420.0}},
         "baseline": {"n_with_ground_truth": 40, "pose_5cm5deg": 0.4, "dcre_005": None, "na": 0.5, "median_ms": {}},
     })
     lines = md.strip().splitlines()
     assert len(lines) == 4
-    assert lines[2] == "| nr | 40 | 0.900 | 0.800 | 0.900 | 0.050 | 0.000 | 1.750 | 2.1 | 1.30 | n/a | n/a | n/a | 420 |"
+    assert lines[2] == "| nr | 40 | 0.900 | 0.800 | 0.900 | 0.050 | 0.000 | 1.750 | 2.1 | 1.30 | n/a | n/a | n/a | 3 | 420 |"
     assert "| baseline | 40 | 0.400 | n/a |" in lines[3]
