@@ -75,6 +75,7 @@
     #   map_to_camera: publish map_frame -> tf_child_frame, a frame of its own ("" = <camera>_reloc),
     #     never the driver's optical frame (it already has a parent).
     #   none: no TF.
+    # A pose flagged uncertain (sigma over confidence.max_position_sigma_m) is not broadcast: TF has no covariance.
     tf_mode: map_to_odom
     # false: no TF whatever tf_mode says (the switch of configurations written before tf_mode).
     broadcast_tf: true

@@ -87,6 +87,21 @@ def test_map_to_camera_uses_a_frame_of_its_own_and_missing_odometry_publishes_no
     assert [lvl for lvl, _ in node.logger.lines] == ["warning"]  # said once, not per frame
 
 
+@pytest.mark.parametrize("mode", ["map_to_odom", "map_to_camera"])
+def test_a_pose_flagged_uncertain_is_not_broadcast(mode):
+    T_map_cam = _pose([1.0, 2.0, 0.5], [3.0, 2.5, 0.2])
+    node = _Node()
+    bc = _Broadcaster()
+    out = node_tf.TfOutput(node, mode, "map", "odom", "base_link", "", broadcaster=bc,
+                           buffer=_Buffer({("odom", "cam_optical"): _pose([0.2, -0.1, 0.5], [1.0, 0.4, 0.4])}))
+    for _ in range(3):
+        out.publish(T_map_cam, conv.seconds_to_stamp(1.0), "cam_optical", uncertain=True)
+    assert not bc.sent
+    assert [lvl for lvl, _ in node.logger.lines] == ["warning"]  # said once, not per frame
+    out.publish(T_map_cam, conv.seconds_to_stamp(2.0), "cam_optical")
+    assert len(bc.sent) == 1  # the next confident pose is broadcast as usual
+
+
 def test_initialpose_is_the_base_pose_where_tf_knows_it_else_the_camera_pose():
     T_map_cam = _pose([1.0, 2.0, 0.5], [3.0, 2.5, 0.2])
     T_cam_base = _pose([0.0, 0.3, -0.1], [1.0, 0.5, 0.2])

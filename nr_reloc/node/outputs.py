@@ -59,7 +59,7 @@ class Outputs:
 
     def publish_result(self, job: Job, result: RelocalizationResult, settings: NodeSettings
                        ) -> tuple[RelocalizationResult, PoseWithCovarianceStamped | None]:
-        """Pose (+ /initialpose, TF) of an accepted result and the clouds of any result.
+        """Pose (+ /initialpose, TF unless flagged uncertain) of an accepted result and the clouds of any result.
 
         Returns the result (turned into a failure when its pose cannot be expressed) and the
         published pose message, or None.
@@ -77,7 +77,7 @@ class Outputs:
                 if self.initialpose is None:
                     self.initialpose = self._node.create_publisher(PoseWithCovarianceStamped, "/initialpose", _RELIABLE)
                 self.initialpose.publish(self.tf.initial_pose(pose_msg, job.camera_frame))
-            self.tf.publish(result.T_world_cam, job.stamp, job.camera_frame)
+            self.tf.publish(result.T_world_cam, job.stamp, job.camera_frame, uncertain=bool(result.uncertain))
         if s.publish_clouds:
             # Built only for a topic somebody subscribes to (as image_transport's lazy publishers do).
             if self.inliers.get_subscription_count() > 0:

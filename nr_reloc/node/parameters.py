@@ -81,7 +81,8 @@ NODE_PARAMETERS: dict[str, tuple[Any, str, tuple | None, tuple | None]] = {
     "publish_initialpose": (False, "Also publish accepted poses on /initialpose (nav2 / AMCL). The pose is the camera's.", None, None),
     "tf_mode": ("map_to_odom", "TF per REP-105: map_to_odom (map_frame -> odom_frame from the relocalized camera and "
                                "odom -> camera at the image stamp), map_to_camera (map_frame -> tf_child_frame), or none. "
-                               "Without tf2_ros (pip ROS wheels) it falls back to none with one log line.", None, None),
+                               "Without tf2_ros (pip ROS wheels) it falls back to none with one log line. A pose flagged "
+                               "uncertain is not broadcast (TF has no covariance).", None, None),
     "broadcast_tf": (True, "false: no TF whatever tf_mode says (the switch of configurations written before tf_mode).",
                      None, None),
     "odom_frame": ("odom", "Odometry frame: the child of map_frame in tf_mode map_to_odom.", None, None),

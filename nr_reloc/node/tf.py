@@ -104,8 +104,20 @@ class TfOutput:
             return None
         return transform_to_matrix(t)
 
-    def publish(self, T_map_cam: np.ndarray, stamp: Any, camera_frame: str) -> None:
-        """The TF of the mode for one accepted camera pose (nothing for ``none``)."""
+    def publish(self, T_map_cam: np.ndarray, stamp: Any, camera_frame: str, uncertain: bool = False) -> None:
+        """The TF of the mode for one accepted camera pose (nothing for ``none``).
+
+        A pose flagged ``uncertain`` (accepted with a sigma over the relocalizer's limit,
+        ``confidence.on_uncertain: flag``) is not broadcast: a transform carries no covariance,
+        and every TF user would take it as the map frame (on the changed room such poses were
+        up to 1.86 m off). ``~/pose`` and ``/initialpose`` still carry it with its covariance.
+        """
+        if uncertain:
+            if self.mode != "none" and "uncertain" not in self._warned:
+                self._warned.add("uncertain")
+                self._logger.warning("a pose flagged uncertain is not broadcast on TF (it is published on ~/pose with its "
+                                     "covariance); said once")
+            return
         if self.mode == "map_to_camera":
             child = self.child_frame or f"{camera_frame}_reloc"
             self._broadcaster.sendTransform(transform_msg(T_map_cam, stamp, self.map_frame, child))
