@@ -1,6 +1,7 @@
 """The node's TF output per REP-105 with stand-ins for tf2_ros (not on the pip wheels): the
 map -> odom transform that puts the odometry's camera onto the relocalized pose, the separate
-child frame of map_to_camera, the base-frame /initialpose, and the clean fallback without tf2."""
+child frame of map_to_camera, no TF for a pose flagged uncertain, the base-frame /initialpose, and
+the clean fallback without tf2."""
 
 from __future__ import annotations
 
@@ -125,3 +126,38 @@ def test_without_tf2_every_mode_falls_back_to_none_with_one_line():
     out.publish(np.eye(4), conv.seconds_to_stamp(1.0), "cam")  # a no-op, no error
     msg = conv.pose_with_covariance(np.eye(4), np.eye(6), conv.seconds_to_stamp(1.0), "map")
     assert out.initial_pose(msg, "cam") is msg
+
+
+def test_the_node_outputs_publish_a_flagged_pose_on_pose_but_not_on_tf():
+    """The wiring: Outputs.publish_result hands the result's flag to the TF output."""
+    import rclpy
+    from node_helpers.ros_procs import new_domain_id
+
+    from nr_reloc.node.mailbox import Job
+    from nr_reloc.node.outputs import Outputs
+    from nr_reloc.node.parameters import declare_parameters
+    from nr_reloc.result import RelocalizationResult
+
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx, domain_id=new_domain_id())
+    try:
+        node = rclpy.create_node("tf_flag_probe", context=ctx)
+        try:
+            settings = declare_parameters(node)
+            out = Outputs(node, settings)
+            bc = _Broadcaster()
+            out.tf = node_tf.TfOutput(_Node(), "map_to_camera", "map", "odom", "base_link", "", broadcaster=bc,
+                                      buffer=_Buffer({}))
+            T = _pose([1.0, 2.0, 0.5], [3.0, 2.5, 0.2])
+            job = Job(frame=None, stamp=conv.seconds_to_stamp(4.0), camera_frame="cam_optical")
+            for uncertain, n_sent in ((True, 0), (False, 1)):
+                res = RelocalizationResult(True, "ok", T_world_cam=T, covariance=np.eye(6) * (1.0 if uncertain else 1e-4),
+                                           uncertain=uncertain)
+                res, pose_msg = out.publish_result(job, res, settings)
+                assert res.success and pose_msg is not None  # ~/pose carries it either way
+                assert len(bc.sent) == n_sent
+            out.destroy()
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.shutdown(context=ctx)
