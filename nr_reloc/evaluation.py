@@ -379,7 +379,8 @@ _TABLE_COLUMNS = (
 def summary_markdown(summaries: Mapping[str, Mapping[str, Any]] | EvaluationReport) -> str:
     """Markdown table, one row per method, of RIO-10 summaries (``EvaluationReport.summary_dict()``
     dicts keyed by a row name, or one report). Median errors are over accepted frames; accepted
-    wrong / gross wrong are fractions of all frames, flagged uncertain a count of accepted poses. Adds the median total time per frame when present."""
+    wrong / gross wrong are fractions of all frames, flagged uncertain a count of accepted poses.
+    Adds the median total time per frame when present."""
     if isinstance(summaries, EvaluationReport):
         summaries = {summaries.method: summaries.summary_dict()}
     head = ["method", "frames"] + [c[0] for c in _TABLE_COLUMNS] + ["median ms/frame"]

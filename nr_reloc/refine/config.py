@@ -117,14 +117,14 @@ class PoseRefinerConfig:
             than the chosen pose's plus ``colour_tie_depth_tolerance`` but fail the colour check:
             the geometry prefers another place or cannot tell it from the chosen one, and only
             colour settled it. Colour does settle which pose is reported (the tie-break), but it
-            is not proof: in the changed rooms wrong poses 6 cm to 0.9 m off pass it at 0.7-0.8.
+            is not proof: in the changed rooms wrong poses 6 cm to 1.9 m off pass it at 0.57-0.81.
             So the covariance says how far the other place is (such a pose gets a sigma of the
             order of that distance and is flagged or failed by
             ``confidence.max_position_sigma_m``). Over the 7-Scenes queries (clean, three occluder
             sets, two heavily occluded sets) no accepted pose has such a candidate. On the changed
             rooms (the demo room's 80 queries on its map and 20 on four more training seeds, seeds
             1 and 2 of the generator with 40) it widens 5 of the 7 accepted poses more than 5 cm
-            off: three that claimed 0.2-0.8 cm (6 cm, 11 cm and 0.84 m off) get 0.2-0.5 m and are
+            off: three that claimed 0.2-0.8 cm (6 cm, 11 cm and 0.84 m off) get 0.18-0.5 m and are
             flagged, two were flagged already. It widens 5 right ones too: one 2.6 cm off to a
             22 cm sigma (flagged), three 1 mm off to 6-7 cm; one was flagged already.
     """
