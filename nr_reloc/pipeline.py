@@ -37,6 +37,8 @@ log = logging.getLogger("nr_reloc.pipeline")
 
 #: Frames whose camera differs from every mapping camera by more than this get a warning (once per camera).
 INTRINSICS_WARN_DIFFERENCE = 0.01
+#: Likewise for the lens: the largest distortion coefficient difference that passes without a warning.
+DISTORTION_WARN_DIFFERENCE = 1e-3
 
 
 @dataclass
@@ -229,6 +231,7 @@ class Relocalizer:
         self.ransac = PreemptiveRansac(self.config.ransac)
         self.refiner = PoseRefiner.from_scene(scene, self.config.refine) if self.config.use_refinement else None
         self._cameras_checked: set[Intrinsics] = set()
+        self._lenses_checked: set[Any] = set()
 
     def check_intrinsics(self, intrinsics: Intrinsics) -> float | None:
         """Relative difference of ``intrinsics`` from the nearest mapping camera (None if the map does
@@ -245,6 +248,30 @@ class Relocalizer:
                         100.0 * diff, m.fx, m.fy, m.cx, m.cy, m.width, m.height)
         self._cameras_checked.add(intrinsics)
         return diff
+
+    def check_distortion(self, undistorted_from: Any) -> float | None:
+        """Largest coefficient difference of a frame's removed lens distortion (None: its images were
+        pinhole) from the nearest mapping camera's (None if the map does not record them); logs a
+        warning the first time a lens differs: a query undistorted differently from the map (or not
+        at all) sees straight edges bent against the model."""
+        mapped = list(getattr(self.scene, "mapping_distortions", []) or [])
+        if not mapped:
+            return None
+
+        def diff(a: Any, b: Any) -> float:
+            if a is None and b is None:
+                return 0.0
+            return (a if a is not None else b).difference(b if a is not None else a)
+
+        d = min(diff(m, undistorted_from) for m in mapped)
+        if d > DISTORTION_WARN_DIFFERENCE and undistorted_from not in self._lenses_checked:
+            def name(x: Any) -> str:
+                return "none (pinhole images)" if x is None else f"{x.model} D = {list(x.coefficients)}"
+
+            log.warning("query lens distortion %s differs from the map's (%s): give the query frames the distortion of "
+                        "their camera (--distortion, or CameraInfo D)", name(undistorted_from), name(mapped[0]))
+        self._lenses_checked.add(undistorted_from)
+        return d
 
     @classmethod
     def from_map_dir(cls, map_dir: str | os.PathLike, config: RelocalizerConfig | None = None, device: str = "cpu") -> "Relocalizer":
@@ -316,6 +343,7 @@ class Relocalizer:
         if depth.ndim != 2 or depth.shape != (frame.intrinsics.height, frame.intrinsics.width):
             return fail(f"depth image shape {depth.shape} does not match the intrinsics {frame.intrinsics.width}x{frame.intrinsics.height}")
         self.check_intrinsics(frame.intrinsics)
+        self.check_distortion(getattr(frame, "undistorted_from", None))
         n_valid = int(np.count_nonzero(np.isfinite(depth) & (depth > 0)))
         if n_valid < 3:
             return fail("frame has no valid depth")

@@ -260,6 +260,7 @@ class SceneModel:
         fused_ids: list[str] = []
         n_no_pose = n_no_depth = 0
         K_cache: dict[Intrinsics, o3c.Tensor] = {}
+        lenses: dict[Any, None] = {}  # distinct lens distortions removed from the fused frames, in order
         bar = progress_bar(_frames_with_indices(frames, cfg.frame_stride), total=total, desc="fusing TSDF", unit="frame",
                            enabled=progress)
         for pos, frame in bar:
@@ -277,6 +278,7 @@ class SceneModel:
                 n_no_depth += 1
                 continue
             intr = frame.intrinsics
+            lenses.setdefault(getattr(frame, "undistorted_from", None), None)
             if intr not in K_cache:
                 # Open3D looks up the pixel of a projected voxel by truncating its coordinates; our
                 # pixel centres sit at integer coordinates, so shifting the principal point by half a
@@ -329,6 +331,8 @@ class SceneModel:
             # The camera of the mapping frames: relocalizing with another one is allowed (the method
             # works in metric camera coordinates) but worth a warning, so the map remembers it.
             "intrinsics": [dataclasses.asdict(k) for k in K_cache],
+            # Likewise its lens: the distortion removed from the mapping images (None: they were pinhole).
+            "distortions": [None if d is None else d.to_dict() for d in lenses],
         }
         log.info("fused %d frames in %.1f s: %d points, %d mesh vertices", len(fused_indices), fuse_seconds,
                  len(points), len(mesh.vertices))
@@ -342,6 +346,21 @@ class SceneModel:
             try:
                 out.append(Intrinsics(**k))
             except (TypeError, ValueError):
+                continue  # a hand-edited manifest entry: nothing to compare against
+        return out
+
+    @property
+    def mapping_distortions(self) -> list[Any]:
+        """The distinct lens distortions removed from the fused mapping frames
+        (:class:`nr_reloc.distortion.LensDistortion`, None for frames recorded as pinhole images);
+        empty for maps built before they were recorded."""
+        from nr_reloc.distortion import LensDistortion
+
+        out: list[Any] = []
+        for d in self.info.get("distortions") or []:
+            try:
+                out.append(None if d is None else LensDistortion.from_dict(d))
+            except (KeyError, TypeError, ValueError):
                 continue  # a hand-edited manifest entry: nothing to compare against
         return out
 
@@ -388,6 +407,7 @@ class SceneModel:
             "frame_ids": list(self.info.get("frame_ids", [])),
             "n_frames_fused": len(self.info.get("frame_indices", [])),
             "intrinsics": list(self.info.get("intrinsics", [])),
+            "distortions": list(self.info.get("distortions") or []),
             "fuse_seconds": self.info.get("fuse_seconds"),
             "n_points": int(len(self.points)),
             "n_mesh_vertices": int(len(self.mesh.vertices)),
@@ -444,7 +464,7 @@ class SceneModel:
         except NrRelocError as e:
             raise MapError(str(e)) from None
         info = {k: summary.get(k) for k in ("source", "source_name", "source_options", "frame_indices", "frame_ids",
-                                           "fuse_seconds", "intrinsics")}
+                                           "fuse_seconds", "intrinsics", "distortions")}
         try:
             return cls(points, normals, colors, mesh, cfg, info)
         except SceneModelError as e:

@@ -393,6 +393,14 @@ def malformed_scenario(r: Running, good_frames: list, max_error_m: float, timeou
     send(conv.color_to_image(np.zeros((2, 2, 3), np.uint8), "rgb8", stamp=st),
          conv.depth_to_image(np.ones((2, 2), np.float32), "16UC1", stamp=st))
     expected[conv.TOO_SMALL] += 1
+    # 7. A fisheye lens (equidistant with a non-zero D): nr_reloc undistorts plumb_bob and rational_polynomial only.
+    st = stamp()
+    c, d, info = frame_messages(T, st)
+    info.distortion_model, info.d = "equidistant", [0.1, 0.01, 0.0, 0.0]
+    send(c, d, info)
+    expected[conv.UNSUPPORTED_DISTORTION] += 1
+    probe.info_pub.publish(good_info)
+    time.sleep(0.5)
 
     n_bad = sum(expected.values())
     assert probe.wait_until(lambda: probe.statuses[-1].frames_rejected >= n_bad, 15), r.node.output()

@@ -132,8 +132,9 @@ def test_checked_frame_equals_the_reference_frame(color_enc, depth_enc):
     c = _as_received(cv.color_to_image(_rgb(), color_enc, stamp=STAMP, frame_id="cam"))
     d = _as_received(cv.depth_to_image(_depth_m(), depth_enc, stamp=STAMP, frame_id="cam"))
     info = cv.camera_info_from_intrinsics(INTR, STAMP)
-    intr = cv.check_messages(c, d, info)
-    f = cv.frame_from_checked(c, d, intr)
+    intr, lens = cv.check_messages(c, d, info)
+    assert lens is None
+    f = cv.frame_from_checked(c, d, intr, lens)
     _identical(f.color, ref_color(c))
     _identical(f.depth, ref_depth(d))
     g = cv.frame_from_messages(c, d, info)

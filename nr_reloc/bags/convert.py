@@ -41,6 +41,7 @@ from nr_reloc.bags.topics import (
 from nr_reloc.camera import Intrinsics
 from nr_reloc.datasets.frame import Frame, FrameSequence
 from nr_reloc.datasets.imageio import metres_to_depth_raw
+from nr_reloc.distortion import PLUMB_BOB, LensDistortion
 from nr_reloc.fsutil import staged_directory
 from nr_reloc.geometry import matrix_to_quat_wxyz
 
@@ -101,13 +102,13 @@ class _Messages:
         msg = self.Image(self.header(stamp_ns, CAMERA_FRAME), h, w, "16UC1", 0, w * 2, mm.view(np.uint8).reshape(-1))
         return self.ts.serialize_cdr(msg, IMAGE_TYPE)
 
-    def camera_info(self, k: Intrinsics, stamp_ns: int) -> memoryview:
+    def camera_info(self, k: Intrinsics, stamp_ns: int, lens: LensDistortion | None = None) -> memoryview:
         msg = self.CameraInfo(
             header=self.header(stamp_ns, CAMERA_FRAME),
             height=k.height,
             width=k.width,
-            distortion_model="plumb_bob",
-            d=np.zeros(5),
+            distortion_model=PLUMB_BOB if lens is None else lens.model,
+            d=np.zeros(5) if lens is None else np.asarray(lens.coefficients, np.float64),
             k=np.array([k.fx, 0.0, k.cx, 0.0, k.fy, k.cy, 0.0, 0.0, 1.0]),
             r=np.eye(3).reshape(-1),
             p=np.array([k.fx, 0.0, k.cx, 0.0, 0.0, k.fy, k.cy, 0.0, 0.0, 0.0, 1.0, 0.0]),
@@ -160,6 +161,7 @@ def write_bag(
     layout: BagLayout = BagLayout(),
     source: dict | None = None,
     progress: bool = True,
+    distortion: LensDistortion | None = None,
 ) -> ConvertStats:
     """Write ``frames`` to the rosbag2 MCAP directory ``out``.
 
@@ -170,6 +172,9 @@ def write_bag(
         overwrite: replace an existing bag at ``out``.
         layout: topic names.
         source: extra facts recorded in metadata.yaml custom_data (``nr_reloc.source``, JSON).
+        distortion: the lens distortion of the frames' images, written into camera_info (``distortion_model``
+            and ``D``; the images are stored as they are). None: the sequence's own ``lens_distortion``
+            if it declares one, else D = 0.
     Returns:
         ConvertStats of the finished bag.
     Raises:
@@ -184,6 +189,9 @@ def write_bag(
     why = rate_problem(rate, n)
     if why:
         raise BagError(why)
+    lens = distortion if distortion is not None else getattr(frames, "lens_distortion", None)
+    if lens is not None and lens.is_zero:
+        lens = None
     t0 = time.perf_counter()
     with staged_directory(out) as bag_path:
         ts = typestore()
@@ -208,7 +216,7 @@ def write_bag(
                 last_ns = stamp_ns
                 # camera_info first: a subscriber that pairs images with the newest camera_info then
                 # has it before the first image pair arrives.
-                writer.write(conn["info"], stamp_ns, msgs.camera_info(f.intrinsics, stamp_ns))
+                writer.write(conn["info"], stamp_ns, msgs.camera_info(f.intrinsics, stamp_ns, lens))
                 writer.write(conn["color"], stamp_ns, msgs.color(f.color, stamp_ns))
                 writer.write(conn["depth"], stamp_ns, msgs.depth(f.depth, stamp_ns))
                 if f.T_world_cam is not None:

@@ -4,7 +4,9 @@
 (within ``max_dt``), the nearest camera_info and, where one lies within ``max_dt``, the
 ground-truth pose; topic names default to those nr_reloc writes (:mod:`nr_reloc.bags.topics`).
 Opening the bag scans it once for stamps and reads the small camera_info and pose messages;
-images are read and decoded only in ``__getitem__``.
+images are read and decoded only in ``__getitem__``. The frames are the recorded images; a lens
+distortion in camera_info (``D``) is declared as ``lens_distortion`` and removed by
+:func:`nr_reloc.datasets.open_sequence`.
 
 Errors (all :class:`~nr_reloc.bags.topics.BagError`, a DatasetError) name the bag and the problem:
 not a bag directory, unreadable / truncated / corrupt storage, missing topics or topics of the
@@ -28,6 +30,7 @@ from nr_reloc.camera import Intrinsics
 from nr_reloc.datasets._indexed import IndexedFileSequence
 from nr_reloc.datasets.frame import Frame
 from nr_reloc.datasets.tum import associate
+from nr_reloc.distortion import LensDistortion, UnsupportedDistortion, lens_from_camera_info
 from nr_reloc.geometry import interpolate_poses, matrix_to_quat_wxyz, pose_from_quat_trans, rigidity_error
 
 
@@ -169,6 +172,7 @@ class BagSequence(IndexedFileSequence):
             wanted = [c for c in (by_topic[layout.color], by_topic[layout.depth], by_topic[layout.camera_info], by_topic.get(layout.pose)) if c]
             stamps: dict[str, list[tuple[int, int]]] = {"color": [], "depth": []}
             infos: list[tuple[int, Intrinsics]] = []
+            lenses: set[LensDistortion | None] = set()
             poses: list[tuple[int, np.ndarray]] = []
             for conn, log_t, raw in self._guard(lambda: reader.messages(connections=wanted)):
                 if conn.topic == layout.color:
@@ -178,6 +182,7 @@ class BagSequence(IndexedFileSequence):
                 elif conn.topic == layout.camera_info:
                     msg = self._deserialize(raw, CAMERA_INFO_TYPE)
                     infos.append((header_stamp_ns(raw), self._intrinsics(msg)))
+                    lenses.add(self._lens(msg))
                 else:
                     msg = self._deserialize(raw, pose_type)
                     poses.append((header_stamp_ns(raw), self._pose(msg, pose_type)))
@@ -186,6 +191,7 @@ class BagSequence(IndexedFileSequence):
         if not infos:
             raise BagError(f"bag {self.root} holds no messages on {layout.camera_info}")
         self._intrinsics_list = [k for _, k in infos]
+        self._lenses = lenses
 
         color = np.array(sorted(stamps["color"]), dtype=np.int64).reshape(-1, 2)
         depth = np.array(sorted(stamps["depth"]), dtype=np.int64).reshape(-1, 2)
@@ -224,6 +230,19 @@ class BagSequence(IndexedFileSequence):
     def n_without_pose(self) -> int:
         """Frames (of the current selection) that got no pose from the pose topic."""
         return sum(r.pose is None for r in self._records)
+
+    @property
+    def lens_distortion(self) -> LensDistortion | None:
+        """The lens distortion its camera_info declares (None: D is zero or empty), which
+        :func:`nr_reloc.datasets.open_sequence` removes from the images.
+
+        Raises:
+            BagError: the camera_info messages declare different distortions.
+        """
+        if len(self._lenses) > 1:
+            raise BagError(f"bag {self.root}: camera_info on {self.layout.camera_info} changes its distortion within the bag "
+                           f"({len(self._lenses)} different D); pass --distortion to say which applies")
+        return next(iter(self._lenses), None)
 
     @property
     def open_options(self) -> dict:
@@ -285,6 +304,12 @@ class BagSequence(IndexedFileSequence):
             return Intrinsics(float(k[0]), float(k[4]), float(k[2]), float(k[5]), int(msg.width), int(msg.height))
         except ValueError as e:
             raise BagError(f"bag {self.root}: camera_info on {self.layout.camera_info} is invalid: {e}") from None
+
+    def _lens(self, msg) -> LensDistortion | None:
+        try:
+            return lens_from_camera_info(str(msg.distortion_model), np.asarray(msg.d, np.float64).tolist())
+        except UnsupportedDistortion as e:
+            raise BagError(f"bag {self.root}: {e}") from None
 
     def _pose(self, msg, typ: str) -> np.ndarray:
         pose = msg.pose.pose if typ in (POSE_COV_TYPE, ODOMETRY_TYPE) else msg.pose

@@ -1,7 +1,8 @@
 """Options of every command that reads a sequence: the user's camera calibration and bag topics.
 
-``--intrinsics`` / ``--depth-scale`` apply to any layout (nr_reloc.datasets.camera_override); the
-topic options to rosbag2 bags (MCAP or sqlite3) of one's own camera (nr_reloc.bags.reader).
+``--intrinsics`` / ``--depth-scale`` / ``--distortion`` apply to any layout
+(nr_reloc.datasets.camera_override); the topic options to rosbag2 bags (MCAP or sqlite3) of one's
+own camera (nr_reloc.bags.reader).
 """
 
 from __future__ import annotations
@@ -19,6 +20,10 @@ def add_sequence_arguments(p: argparse.ArgumentParser, bag_topics: bool = True) 
                    help="pinhole of the colour camera in pixels, replacing the layout's own calibration")
     g.add_argument("--depth-scale", type=float, metavar="UNITS_PER_METRE",
                    help="raw depth units per metre of the recording (1000 = millimetres, 5000 = TUM; in a bag: of its 16UC1 depth)")
+    g.add_argument("--distortion", nargs="+", type=float, metavar="K",
+                   help="lens distortion of the recorded images: K1 K2 P1 P2 K3 (plumb_bob, OpenCV order) or 8 numbers "
+                   "(rational_polynomial), removed from colour and depth; replaces a bag's camera_info D "
+                   "(0 0 0 0 0: the images are already rectified)")
     if not bag_topics:
         return
     g = p.add_argument_group("bag topics (rosbag2 bags of one's own camera)")
@@ -38,7 +43,7 @@ def add_sequence_arguments(p: argparse.ArgumentParser, bag_topics: bool = True) 
 
 def sequence_options(args: argparse.Namespace) -> dict[str, Any]:
     """Keyword arguments of :func:`nr_reloc.datasets.open_sequence` from the options given (only those)."""
-    names = {"intrinsics": "intrinsics", "depth_scale": "depth_units_per_metre", "color_topic": "color_topic",
+    names = {"intrinsics": "intrinsics", "depth_scale": "depth_units_per_metre", "distortion": "distortion", "color_topic": "color_topic",
              "depth_topic": "depth_topic", "camera_info_topic": "camera_info_topic", "pose_topic": "pose_topic",
              "pose_max_gap": "pose_max_gap", "camera_extrinsics": "camera_extrinsics"}
     return {kw: getattr(args, a) for a, kw in names.items() if getattr(args, a, None) is not None}

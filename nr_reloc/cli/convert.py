@@ -104,15 +104,21 @@ def run(args) -> int:
     if args.frames:
         source["frames"] = args.frames
     camera = sequence_options(args)
-    if camera:
+    lens = None
+    if "distortion" in camera:
+        # The images are written as recorded; the lens goes into camera_info, where readers remove it.
+        from nr_reloc.datasets.camera_override import parse_distortion
+
+        lens = parse_distortion(camera["distortion"])
+    if camera.keys() - {"distortion"}:
         from nr_reloc.datasets.camera_override import CameraOverride
 
         seq = CameraOverride(seq, camera.get("intrinsics"), camera.get("depth_units_per_metre"))
-        source.update(camera)
+    source.update(camera)
     why = conv.rate_problem(rate, len(seq))
     if why:
         raise UsageError(f"--rate: {why}")
-    stats = conv.write_bag(seq, args.out, rate=rate, overwrite=args.overwrite, source=source)
+    stats = conv.write_bag(seq, args.out, rate=rate, overwrite=args.overwrite, source=source, distortion=lens)
     print(
         f"wrote {stats.path}: {stats.frames} frames ({stats.poses} with ground truth), "
         f"{stats.bytes / 1e6:.1f} MB in {stats.seconds:.1f} s"

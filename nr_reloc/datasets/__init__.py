@@ -101,8 +101,8 @@ def detect_layout(path: str | os.PathLike) -> str:
 
 def open_sequence(path: str | os.PathLike, indices: Sequence[int] | None = None, *,
                   intrinsics: Sequence[float] | None = None, depth_units_per_metre: float | None = None,
-                  **kw) -> FrameSequence:
-    """Open a sequence directory of any supported layout.
+                  distortion: Sequence[float] | None = None, **kw) -> FrameSequence:
+    """Open a sequence directory of any supported layout; its frames come as pinhole images.
 
     Args:
         path: the directory, optionally with a Python-style slice suffix ``"dir:start:stop:step"``
@@ -110,6 +110,10 @@ def open_sequence(path: str | os.PathLike, indices: Sequence[int] | None = None,
         indices: explicit positions to keep (applied after the slice).
         intrinsics: (fx, fy, cx, cy) pixels replacing the layout's own calibration, any layout.
         depth_units_per_metre: raw depth units per metre replacing the layout's own (1000 = mm).
+        distortion: the lens distortion of the recorded images, (k1, k2, p1, p2, k3) (plumb_bob) or
+            8 numbers (rational_polynomial), removed from colour and depth of every frame; it
+            replaces what the layout declares (a bag's camera_info D, a synthetic sensor's lens).
+            All zeros: the images are pinhole as they are.
         **kw: passed to the loader (e.g. ``max_dt=`` for TUM, ``depth="rendered"`` for RIO-10).
     """
     if depth_units_per_metre is not None and not str(path).startswith("synthetic:") \
@@ -117,11 +121,13 @@ def open_sequence(path: str | os.PathLike, indices: Sequence[int] | None = None,
         kw["depth_units_per_metre"] = depth_units_per_metre  # the bag decodes 16UC1 with it
         depth_units_per_metre = None
     seq = _open(path, indices, **kw)
-    if intrinsics is None and depth_units_per_metre is None:
+    if distortion is None:
+        distortion = getattr(seq, "lens_distortion", None)  # what the recording declares
+    if intrinsics is None and depth_units_per_metre is None and distortion is None:
         return seq
     from nr_reloc.datasets.camera_override import CameraOverride
 
-    return CameraOverride(seq, intrinsics, depth_units_per_metre)
+    return CameraOverride(seq, intrinsics, depth_units_per_metre, distortion)
 
 
 def _open(path: str | os.PathLike, indices: Sequence[int] | None = None, **kw) -> FrameSequence:

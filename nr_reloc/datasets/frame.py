@@ -3,13 +3,16 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Iterator, Protocol, Sequence as _Seq
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Iterator, Protocol, Sequence as _Seq
 
 import numpy as np
 
 from nr_reloc.camera import Intrinsics
 from nr_reloc.errors import NrRelocError, UsageError
+
+if TYPE_CHECKING:
+    from nr_reloc.distortion import LensDistortion
 
 
 class DatasetError(NrRelocError, ValueError):
@@ -32,6 +35,9 @@ class Frame:
             valid ground truth (e.g. RIO-10 test frames or INF pose files).
         frame_id: dataset-unique id, e.g. ``"seq01_02/frame-000123"`` or ``"frame-000123"``.
         timestamp: seconds (synthesized at the sequence's nominal rate when the dataset has none).
+        undistorted_from: the lens distortion already removed from ``color`` and ``depth``
+            (:mod:`nr_reloc.distortion`), None where the images came as recorded. Maps remember it
+            of their mapping frames, so that a query camera with another lens is noticed.
     """
 
     color: np.ndarray
@@ -40,6 +46,7 @@ class Frame:
     T_world_cam: np.ndarray | None
     frame_id: str
     timestamp: float
+    undistorted_from: "LensDistortion | None" = field(default=None, kw_only=True)
 
     @property
     def has_pose(self) -> bool:

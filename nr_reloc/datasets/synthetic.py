@@ -16,6 +16,9 @@ Rendering is exact ray casting with Open3D's ``RaycastingScene`` (vectorized ove
 is z-depth in metres, colour gets a view-independent Lambertian shading.
 
 Occluders and moved structure pasted into real frames are :mod:`nr_reloc.datasets.occluders`.
+A sequence may be seen through a sensor model that errs like a real camera (depth noise and
+quantisation, lens distortion, colour / depth time offset and motion blur, noisy reference poses):
+:mod:`nr_reloc.datasets.sensor`, selected by ``sensor=`` in the spec.
 
 World frame of the room: z up, origin at the centre of the floor, metres.
 """
@@ -29,6 +32,7 @@ import numpy as np
 
 from nr_reloc.camera import Intrinsics
 from nr_reloc.datasets.frame import DatasetError, Frame, MaskedFrame
+from nr_reloc.datasets.sensor import SENSORS, SensorModel, frames_per_second_along, pose_along
 from nr_reloc.datasets.shapes import Part, RayScene, RoomObject, person_parts, random_texture
 from nr_reloc.geometry import look_at
 from nr_reloc.scene import pinhole_rays
@@ -278,17 +282,27 @@ class SyntheticSequence:
     """A lazy FrameSequence rendering a SyntheticRoom along given poses.
 
     Frames of the changed room are MaskedFrame. ``spec`` is a string that :func:`open_synthetic`
-    turns back into the same sequence (None for custom poses).
+    turns back into the same sequence (None for custom poses). With a ``sensor``, the frames are
+    what that camera records along the (closed) path: raw images with its lens distortion
+    (declared as ``lens_distortion``), noisy depth, colour offset in time and blurred, and the
+    reference pose of the recording rather than the true one (:mod:`nr_reloc.datasets.sensor`).
     """
 
     def __init__(self, room: SyntheticRoom, poses: np.ndarray, intrinsics: Intrinsics, changed: bool = False,
-                 name: str = "synthetic", spec: str | None = None):
+                 name: str = "synthetic", spec: str | None = None, sensor: SensorModel | None = None):
         self.room = room
         self.poses = np.asarray(poses, dtype=np.float64)
         self.intrinsics = intrinsics
         self.changed = bool(changed)
         self.name = name
         self.spec = spec
+        self.sensor = sensor
+        self._distortion_maps = None
+
+    @property
+    def lens_distortion(self):
+        """The lens distortion of the raw frames (the sensor's), or None."""
+        return None if self.sensor is None else self.sensor.distortion
 
     def __len__(self) -> int:
         return len(self.poses)
@@ -299,8 +313,44 @@ class SyntheticSequence:
         if not -n <= i < n:
             raise IndexError(f"frame index {index} out of range for {self.name} ({n} frames)")
         i %= n
+        if self.sensor is not None:
+            return self._sensor_frame(i)
         return self.room.render_frame(self.poses[i], self.intrinsics, self.changed,
                                       frame_id=f"{self.name}/frame-{i:06d}", timestamp=i / SYNTHETIC_FPS)
+
+    def _sensor_frame(self, i: int) -> Frame:
+        from nr_reloc.distortion import distort_images, distortion_maps
+
+        sensor, k = self.sensor, self.intrinsics
+        rng = np.random.default_rng([self.room.seed, 0x5E5, int(self.changed), i])
+        fps = frames_per_second_along(self.poses, i, sensor.walking_speed_mps)
+        T_depth = self.poses[i]
+        _, depth, keys = self.room.render_full(T_depth, k, self.changed)
+        # Colour: the mean of renders over the exposure, which starts color_time_offset_s after depth's.
+        t0 = sensor.color_time_offset_s - sensor.exposure_s / 2
+        times = t0 + sensor.exposure_s * (np.arange(sensor.blur_samples) + 0.5) / sensor.blur_samples
+        acc = np.zeros((k.height, k.width, 3), np.float64)
+        for t in times:
+            c, _, _ = self.room.render_full(pose_along(self.poses, i + t * fps), k, self.changed)
+            acc += c
+        color = np.clip(acc / len(times) + 0.5, 0, 255).astype(np.uint8)
+        depth = sensor.noisy_depth(depth, rng)
+        mask = None
+        if self.changed:
+            _, _, k0 = self.room.render_full(T_depth, k, False)
+            mask = keys != k0
+        if sensor.distortion is not None and not sensor.distortion.is_zero:
+            if self._distortion_maps is None:
+                self._distortion_maps = distortion_maps(k, sensor.distortion)
+            color, depth = distort_images(color, depth, k, sensor.distortion, self._distortion_maps)
+            if mask is not None:
+                _, m = distort_images(color, mask.astype(np.float32), k, sensor.distortion, self._distortion_maps)
+                mask = m > 0.5
+        T_ref = sensor.reference_pose(pose_along(self.poses, i + sensor.reference_time_offset_s * fps), rng)
+        fid, ts = f"{self.name}/frame-{i:06d}", i / SYNTHETIC_FPS
+        if mask is None:
+            return Frame(color, depth, k, T_ref, fid, ts)
+        return MaskedFrame(color, depth, k, T_ref, fid, ts, changed_mask=mask)
 
     def __iter__(self) -> Iterator[Frame]:
         for i in range(len(self)):
@@ -311,16 +361,21 @@ class SyntheticSequence:
 
 
 def synthetic_sequence(seed: int = 0, path: str = "map", n: int = 60, width: int = 160, height: int = 120,
-                       ceiling: bool = True, room: SyntheticRoom | None = None) -> SyntheticSequence:
+                       ceiling: bool = True, room: SyntheticRoom | None = None, sensor: str = "ideal") -> SyntheticSequence:
     """The mapped room along the mapping loop (``path="map"``) or the changed room along the query
-    loop (``path="query"``), ``n`` frames of ``width`` x ``height``."""
+    loop (``path="query"``), ``n`` frames of ``width`` x ``height``, seen by the named ``sensor``
+    (:data:`nr_reloc.datasets.sensor.SENSORS`; ``ideal``: exact frames)."""
     if path not in ("map", "query"):
         raise ValueError(f"path must be 'map' or 'query', got {path!r}")
+    if sensor not in SENSORS:
+        raise ValueError(f"sensor must be one of {', '.join(SENSORS)}, got {sensor!r}")
     room = room if room is not None else SyntheticRoom(seed, ceiling=ceiling)
     spec = f"{SPEC_PREFIX}seed={room.seed},path={path},n={n},size={width}x{height}" + ("" if room.ceiling else ",ceiling=0")
+    spec += "" if sensor == "ideal" else f",sensor={sensor}"
     query = path == "query"
     return SyntheticSequence(room, room.trajectory(n, query=query), synthetic_intrinsics(width, height), changed=query,
-                             name=f"synthetic{room.seed}_{path}", spec=spec)
+                             name=f"synthetic{room.seed}_{path}" + ("" if sensor == "ideal" else f"_{sensor}"), spec=spec,
+                             sensor=SENSORS[sensor])
 
 
 def open_synthetic(spec: str) -> SyntheticSequence:
@@ -333,12 +388,12 @@ def open_synthetic(spec: str) -> SyntheticSequence:
         raise DatasetError(f"{spec!r} is not a synthetic sequence (expected {SPEC_PREFIX}seed=...,path=...,n=...,size=WxH)")
     try:
         kv = dict(item.split("=", 1) for item in spec[len(SPEC_PREFIX):].split(",") if item)
-        unknown = set(kv) - {"seed", "path", "n", "size", "ceiling"}
+        unknown = set(kv) - {"seed", "path", "n", "size", "ceiling", "sensor"}
         if unknown:
             raise ValueError(f"unknown key(s) {sorted(unknown)}")
         w, h = (int(x) for x in kv.get("size", "160x120").split("x"))
         return synthetic_sequence(int(kv.get("seed", 0)), kv.get("path", "map"), int(kv.get("n", 60)), w, h,
-                                  ceiling=kv.get("ceiling", "1") != "0")
+                                  ceiling=kv.get("ceiling", "1") != "0", sensor=kv.get("sensor", "ideal"))
     except ValueError as e:
         raise DatasetError(f"bad synthetic sequence spec {spec!r}: {e}") from None
 

@@ -57,6 +57,7 @@ from rclpy.timer import Timer
 from std_srvs.srv import Trigger
 
 from nr_reloc.confidence import sigmas
+from nr_reloc.distortion import UndistorterCache
 from nr_reloc.errors import NrRelocError
 from nr_reloc.mapdir import MapDirectory
 from nr_reloc.node import conversions as conv
@@ -109,6 +110,8 @@ class RelocNode(SolverWorker, LifecycleNode):
         self._worker: threading.Thread | None = None
         self._active = False
         self._latest_info: CameraInfo | None = None
+        # Undistortion tables of the camera(s) seen, rebuilt when camera_info's K, size or D change.
+        self._undistorters = UndistorterCache()
         self._last_warn: dict[str, float] = {}
         self.counters = {"received": 0, "processed": 0, "dropped": 0, "rejected": 0, "ignored": 0}
         self.reject_counts: dict[str, int] = {r: 0 for r in conv.REJECT_REASONS}
@@ -320,7 +323,7 @@ class RelocNode(SolverWorker, LifecycleNode):
         try:
             # Every check now, on views of the buffers; the images are converted only if the
             # solver takes this frame (a frame replaced in the mailbox costs no copies).
-            intr = conv.check_messages(color, depth, info if s.sync_camera_info else self._latest_info,
+            intr, lens = conv.check_messages(color, depth, info if s.sync_camera_info else self._latest_info,
                                        s.min_valid_depth_fraction, max_pixels=s.max_pixels, min_side=s.min_image_side)
         except conv.FrameRejected as e:
             self._reject(e)
@@ -331,7 +334,8 @@ class RelocNode(SolverWorker, LifecycleNode):
                 self.counters["ignored"] += 1
                 return
         cam_frame = s.camera_frame or color.header.frame_id or "camera"
-        job = Job(lambda: conv.frame_from_checked(color, depth, intr), color.header.stamp, cam_frame, received_at)
+        job = Job(lambda: conv.frame_from_checked(color, depth, intr, lens, self._undistorters), color.header.stamp, cam_frame,
+                  received_at)
         job.queued_at = time.monotonic()
         if self._mailbox.put(job):
             with self._lock:

@@ -22,6 +22,7 @@ class FedFrame:
     deserialize_ms: float
     timing: object  # nr_reloc.node.timing.FrameTiming
     success: bool
+    result: object = None  # nr_reloc.result.RelocalizationResult
 
 
 class InProcessNode:
@@ -47,11 +48,13 @@ class InProcessNode:
         self.node.trigger_activate()
         self._done = threading.Event()
         self._last_success = False
+        self._last_result = None
         handle = self.node._handle_result
 
         def handled(job, result, active):
             out = handle(job, result, active)
             self._last_success = bool(result.success)
+            self._last_result = result
             self._done.set()
             return out
 
@@ -83,7 +86,7 @@ class InProcessNode:
             raise RuntimeError(f"no result within {timeout} s (counters {self.node.counters})")
         while len(self.node.timings) == n:  # recorded right after _handle_result returns
             time.sleep(0.0002)
-        return FedFrame(deser_ms, self.node.timings.snapshot()[-1], self._last_success)
+        return FedFrame(deser_ms, self.node.timings.snapshot()[-1], self._last_success, self._last_result)
 
     def close(self) -> None:
         import rclpy

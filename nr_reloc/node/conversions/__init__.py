@@ -11,9 +11,10 @@ and the voxel subsampling of the map cloud) and :mod:`~nr_reloc.node.conversions
 from nr_reloc.node.conversions.clouds import cloud_to_points, points_to_cloud, voxel_subsample
 from nr_reloc.node.conversions.images import (BAD_CAMERA_INFO, COLOR_ENCODINGS, DEPTH_ALL_INVALID, DEPTH_ENCODINGS,
                                               DEPTH_NAN, MISSING_CAMERA_INFO, REJECT_REASONS, SIZE_MISMATCH, TOO_LARGE,
-                                              TOO_SMALL, UNSUPPORTED_ENCODING, FrameRejected, array_to_image,
-                                              camera_info_from_intrinsics, check_image_size, check_messages,
-                                              color_from_image, color_to_image, depth_from_image, depth_to_image,
+                                              TOO_SMALL, UNSUPPORTED_DISTORTION, UNSUPPORTED_ENCODING, FrameRejected,
+                                              array_to_image, camera_info_from_intrinsics, check_image_size,
+                                              check_messages, color_from_image, color_to_image, depth_from_image,
+                                              depth_to_image, distortion_from_camera_info,
                                               frame_from_checked, frame_from_messages, image_to_array, image_view,
                                               intrinsics_from_camera_info)
 from nr_reloc.node.conversions.poses import (matrix_to_pose, pose_msg_to_matrix_and_covariance, pose_to_matrix,
@@ -23,9 +24,9 @@ from nr_reloc.node.conversions.stamps import seconds_to_stamp, stamp_to_seconds
 __all__ = [
     # images and camera info
     "BAD_CAMERA_INFO", "COLOR_ENCODINGS", "DEPTH_ALL_INVALID", "DEPTH_ENCODINGS", "DEPTH_NAN", "MISSING_CAMERA_INFO",
-    "REJECT_REASONS", "SIZE_MISMATCH", "TOO_LARGE", "TOO_SMALL", "UNSUPPORTED_ENCODING", "FrameRejected",
-    "array_to_image", "camera_info_from_intrinsics", "check_image_size", "check_messages", "color_from_image",
-    "color_to_image", "depth_from_image", "depth_to_image", "frame_from_checked", "frame_from_messages",
+    "REJECT_REASONS", "SIZE_MISMATCH", "TOO_LARGE", "TOO_SMALL", "UNSUPPORTED_DISTORTION", "UNSUPPORTED_ENCODING",
+    "FrameRejected", "array_to_image", "camera_info_from_intrinsics", "check_image_size", "check_messages",
+    "color_from_image", "color_to_image", "depth_from_image", "depth_to_image", "distortion_from_camera_info", "frame_from_checked", "frame_from_messages",
     "image_to_array", "image_view", "intrinsics_from_camera_info",
     # poses
     "matrix_to_pose", "pose_msg_to_matrix_and_covariance", "pose_to_matrix", "pose_with_covariance",

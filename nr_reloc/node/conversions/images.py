@@ -20,6 +20,7 @@ from std_msgs.msg import Header
 
 from nr_reloc.camera import Intrinsics
 from nr_reloc.datasets.frame import Frame
+from nr_reloc.distortion import LensDistortion, Undistorter, UndistorterCache, UnsupportedDistortion, lens_from_camera_info
 from nr_reloc.errors import NrRelocError
 from nr_reloc.node.conversions.stamps import stamp_to_seconds
 
@@ -31,9 +32,10 @@ DEPTH_NAN = "depth_nan"
 DEPTH_ALL_INVALID = "depth_all_invalid"
 TOO_LARGE = "too_large"
 TOO_SMALL = "too_small"
+UNSUPPORTED_DISTORTION = "unsupported_distortion"
 
 REJECT_REASONS = (UNSUPPORTED_ENCODING, SIZE_MISMATCH, MISSING_CAMERA_INFO, BAD_CAMERA_INFO, DEPTH_NAN, DEPTH_ALL_INVALID,
-                  TOO_LARGE, TOO_SMALL)
+                  TOO_LARGE, TOO_SMALL, UNSUPPORTED_DISTORTION)
 """Every reason a frame can be rejected for, in the order the status message lists them."""
 
 COLOR_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8", "mono8")
@@ -263,7 +265,8 @@ def depth_to_image(depth_m: np.ndarray, encoding: str = "16UC1", **kw) -> Image:
 def intrinsics_from_camera_info(msg: CameraInfo | None) -> Intrinsics:
     """Pinhole intrinsics from ``CameraInfo.k`` (fx = k[0], fy = k[4], cx = k[2], cy = k[5]).
 
-    The images are expected rectified and depth registered to colour; distortion is ignored.
+    Depth is expected registered to colour; the lens distortion is read by
+    :func:`distortion_from_camera_info`.
     Raises:
         FrameRejected: ``missing_camera_info`` for None, ``bad_camera_info`` for a zero /
             non-finite focal length or a zero image size.
@@ -279,12 +282,27 @@ def intrinsics_from_camera_info(msg: CameraInfo | None) -> Intrinsics:
     return Intrinsics(float(fx), float(fy), float(cx), float(cy), int(msg.width), int(msg.height))
 
 
-def camera_info_from_intrinsics(intr: Intrinsics, stamp: Time | None = None, frame_id: str = "") -> CameraInfo:
+def distortion_from_camera_info(msg: CameraInfo) -> LensDistortion | None:
+    """The lens distortion of ``msg`` (``distortion_model`` and ``d``), None where D is empty or zero.
+
+    Raises:
+        FrameRejected: ``unsupported_distortion`` for a model other than plumb_bob / rational_polynomial
+            with a non-zero D (``equidistant`` included) or a D that does not fit its model.
+    """
+    try:
+        return lens_from_camera_info(str(msg.distortion_model), [float(v) for v in msg.d])
+    except UnsupportedDistortion as e:
+        raise FrameRejected(UNSUPPORTED_DISTORTION, str(e)) from None
+
+
+def camera_info_from_intrinsics(intr: Intrinsics, stamp: Time | None = None, frame_id: str = "",
+                                distortion: LensDistortion | None = None) -> CameraInfo:
+    """A CameraInfo of the pinhole ``intr`` (K and P) with ``distortion`` as its model and D (None: D = 0)."""
     msg = CameraInfo()
     msg.header = Header(stamp=stamp if stamp is not None else Time(), frame_id=frame_id)
     msg.width, msg.height = int(intr.width), int(intr.height)
-    msg.distortion_model = "plumb_bob"
-    msg.d = [0.0] * 5
+    msg.distortion_model = "plumb_bob" if distortion is None else distortion.model
+    msg.d = [0.0] * 5 if distortion is None else [float(v) for v in distortion.coefficients]
     msg.k = [intr.fx, 0.0, intr.cx, 0.0, intr.fy, intr.cy, 0.0, 0.0, 1.0]
     msg.r = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
     msg.p = [intr.fx, 0.0, intr.cx, 0.0, 0.0, intr.fy, intr.cy, 0.0, 0.0, 0.0, 1.0, 0.0]
@@ -308,16 +326,18 @@ def check_image_size(msg: Image, max_pixels: int | None = None, min_side: int = 
 def check_messages(
     color: Image, depth: Image, info: CameraInfo | None, min_valid_depth_fraction: float = 0.0,
     max_pixels: int | None = None, min_side: int = 1,
-) -> Intrinsics:
+) -> tuple[Intrinsics, LensDistortion | None]:
     """Every check of :func:`frame_from_messages`, on views of the buffers (nothing is copied).
 
     The node runs this when a synchronized set arrives, so that every bad frame is counted,
     and builds the Frame (:func:`frame_from_checked`) only for the frames it solves.
-    Returns the camera intrinsics; raises :class:`FrameRejected` for anything that does not fit.
+    Returns the camera intrinsics and lens distortion (None: pinhole images); raises
+    :class:`FrameRejected` for anything that does not fit.
     """
     check_image_size(color, max_pixels, min_side)
     check_image_size(depth, max_pixels, min_side)
     intr = intrinsics_from_camera_info(info)
+    lens = distortion_from_camera_info(info)
     if color.encoding not in COLOR_ENCODINGS:
         raise FrameRejected(UNSUPPORTED_ENCODING, f"colour encoding {color.encoding!r} is not one of {', '.join(COLOR_ENCODINGS)}")
     c = image_view(color)
@@ -329,19 +349,28 @@ def check_messages(
         raise FrameRejected(SIZE_MISMATCH, f"colour is {c.shape[1]}x{c.shape[0]} but depth is {d.shape[1]}x{d.shape[0]} (depth must be registered to colour)")
     if (intr.height, intr.width) != d.shape:
         raise FrameRejected(SIZE_MISMATCH, f"camera_info says {intr.width}x{intr.height} but the images are {d.shape[1]}x{d.shape[0]}")
-    return intr
+    return intr, lens
 
 
-def frame_from_checked(color: Image, depth: Image, intr: Intrinsics) -> Frame:
-    """The Frame of a set that passed :func:`check_messages`: one pass over each image."""
+def frame_from_checked(color: Image, depth: Image, intr: Intrinsics, lens: LensDistortion | None = None,
+                       undistorters: UndistorterCache | None = None) -> Frame:
+    """The Frame of a set that passed :func:`check_messages`: one pass over each image, and a remap
+    of each when the camera has a lens distortion (``lens``; its tables come from ``undistorters``,
+    built once per camera, or are built for this frame alone)."""
     st = color.header.stamp
+    rgb = _rgb_of_view(image_view(color), color.encoding)
+    metres = _metres_of_view(image_view(depth), depth.encoding)
+    if lens is not None:
+        u = undistorters.get(intr, lens) if undistorters is not None else Undistorter(intr, lens)
+        rgb, metres = u.undistort_color(rgb), u.undistort_depth(metres)
     return Frame(
-        color=_rgb_of_view(image_view(color), color.encoding),
-        depth=_metres_of_view(image_view(depth), depth.encoding),
+        color=rgb,
+        depth=metres,
         intrinsics=intr,
         T_world_cam=None,
         frame_id=f"{color.header.frame_id}@{st.sec}.{st.nanosec:09d}",
         timestamp=stamp_to_seconds(st),
+        undistorted_from=lens,
     )
 
 
@@ -356,5 +385,5 @@ def frame_from_messages(
     (see :func:`check_image_size`). Raises :class:`FrameRejected` for anything that does not fit
     (:func:`check_messages`).
     """
-    intr = check_messages(color, depth, info, min_valid_depth_fraction, max_pixels, min_side)
-    return frame_from_checked(color, depth, intr)
+    intr, lens = check_messages(color, depth, info, min_valid_depth_fraction, max_pixels, min_side)
+    return frame_from_checked(color, depth, intr, lens)
