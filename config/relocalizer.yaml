@@ -54,6 +54,9 @@ refine:                    # nr_reloc.refine.PoseRefinerConfig
   n_candidates: 4          # RANSAC candidates refined
   fallback_candidates: 8   # further candidates refined, one at a time, while none passes the acceptance test
   fine_only_candidates: 1  # first candidates also refined with the finest ICP stage alone (moved objects pull the coarse stages)
+  basin_probes: 6          # ICP restarted this many times around the chosen pose (+-x, +-y, +-z of its camera; 0 = off),
+                           # then chosen again among all: the candidates may all sit in a wrong basin beside the right one
+  basin_probe_distance: 0.1  # metres from the chosen pose (beyond the fine stages' reach, within the coarse stage's)
   dedupe_distance: 0.05    # skip a candidate within 5 cm ...
   dedupe_angle_deg: 3.0    # ... and 3 deg of a better one (ICP would reach the same pose)
   depth_stride: 4          # depth subsampling before back-projection
@@ -98,6 +101,15 @@ confidence:                # nr_reloc.confidence.ConfidenceConfig
   max_position_sigma_m: 0.10   # poses with a larger 1-sigma position (worst direction) are too uncertain (0 = no limit)
   max_rotation_sigma_deg: 0.0  # same for rotation, degrees (0 = no limit)
   on_uncertain: flag           # flag: success with `uncertain` set | fail: report a failure with the reason
+calibration:               # nr_reloc.calibration.CovarianceCalibration: C = weights x (frame, alternatives, map terms) + floor^2
+  position_frame_scale: 1.0
+  position_alternatives_scale: 1.0
+  position_map_scale: 1.0
+  position_floor_m: 0.0
+  rotation_frame_scale: 1.0
+  rotation_alternatives_scale: 1.0
+  rotation_map_scale: 1.0
+  rotation_floor_deg: 0.0
 seed: 0                    # query sampling and RANSAC seed: same frame, same result
 retries: 0                 # a failed frame tried again this many times with fresh draws (seed + k); off: retried frames
                            # are accepted wrongly more often than first draws (bench/results/retries.md)

@@ -22,6 +22,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from nr_reloc.calibration import CovarianceCalibration
 from nr_reloc.camera import Intrinsics, intrinsics_difference
 from nr_reloc.confidence import ConfidenceConfig, MapConsistency, sigmas
 from nr_reloc.configtools import ConfigError, config_from_dict, config_from_yaml, config_to_dict
@@ -89,6 +90,9 @@ class RelocalizerConfig:
             noise of the fit, not how far the map itself may be off; maps built now measure that
             on held-out mapping frames (:class:`nr_reloc.confidence.MapConsistency`) instead.
         confidence: limits on the 1-sigma position / rotation and what to do beyond them.
+        calibration: how the frame, alternatives and map terms of the covariance add up
+            (:class:`nr_reloc.calibration.CovarianceCalibration`; the defaults are fitted on the
+            bench scenes).
         seed: seeds query sampling and RANSAC; the same frame gives the same result.
         retries: a frame that fails after routing (too few routed queries, RANSAC, refinement or
             acceptance) is tried again this many times with fresh draws (draw k seeds with
@@ -117,6 +121,7 @@ class RelocalizerConfig:
     covariance_floor_m: float = 0.01
     covariance_floor_deg: float = 0.5
     confidence: ConfidenceConfig = field(default_factory=ConfidenceConfig)
+    calibration: CovarianceCalibration = field(default_factory=CovarianceCalibration)
     seed: int = 0
     retries: int = 0
     torch_threads: int = 1
@@ -320,13 +325,18 @@ class Relocalizer:
             if why is not None:
                 raise NrRelocError(f"prior_T_world_cam is not a rigid transform: {why}")
 
-        def accepted(T: np.ndarray, frame_cov: np.ndarray, **kw) -> RelocalizationResult:
-            # The frame term (what this view constrains) plus the map term (how far the map may be
-            # off its recorded poses): independent, so their covariances add.
+        def accepted(T: np.ndarray, frame_cov: np.ndarray, alternatives_cov: np.ndarray | None = None, **kw) -> RelocalizationResult:
+            # The frame term (what this view constrains), the alternatives (other basins the
+            # evidence cannot rule out) and the map term (how far the map may be off its recorded
+            # poses): independent, so their covariances add, as the calibration weighs them.
             # The map term is taken where the pose is: the farther its view from the mapping
             # cameras', the less the map agrees with poses recorded there
             # (MapConsistency.distance_factors).
-            cov = np.asarray(frame_cov, np.float64) + self.consistency.covariance(np.asarray(T, np.float64))
+            terms = {"frame": np.asarray(frame_cov, np.float64),
+                     "alternatives": np.zeros((6, 6)) if alternatives_cov is None else np.asarray(alternatives_cov, np.float64),
+                     "map": self.consistency.covariance(np.asarray(T, np.float64))}
+            cov = cfg.calibration.combine(terms)
+            kw["covariance_terms"] = terms
             ps, rs = sigmas(cov)
             why = cfg.confidence.too_uncertain(ps, rs)
             if why is not None and cfg.confidence.on_uncertain == "fail":
@@ -426,4 +436,4 @@ class Relocalizer:
         if extra["n_inliers"] < cfg.min_ransac_inliers:
             # ICP slid into a pose the routed correspondences do not support (e.g. a symmetric room).
             return fail(f"refined pose explains only {extra['n_inliers']} routed queries (< {cfg.min_ransac_inliers})", T_world_cam=fres.T_world_cam, fitness=fres.fitness, **extra)
-        return accepted(fres.T_world_cam, fres.covariance, fitness=fres.fitness, **extra)
+        return accepted(fres.T_world_cam, fres.covariance_frame, fres.covariance_alternatives, fitness=fres.fitness, **extra)

@@ -26,7 +26,10 @@ class RelocalizationResult:
             On failure it may still hold the best rejected candidate for diagnostics.
         covariance: (6, 6) float64 pose covariance in ROS order (x, y, z, roll, pitch, yaw),
             metres and radians, expressed in the world frame: the refinement's point-to-plane
-            term plus the map's consistency term (:mod:`nr_reloc.confidence`).
+            term, the spread of alternative poses and the map's consistency term
+            (:mod:`nr_reloc.confidence`), weighed by the calibration (:mod:`nr_reloc.calibration`).
+        covariance_terms: those terms, ``{"frame", "alternatives", "map"}`` -> (6, 6), as they were
+            before the calibration weighed them (empty when no pose was accepted or judged).
         position_sigma_m / rotation_sigma_deg: 1-sigma position (m) and rotation (deg) of that
             covariance along its worst direction; nan when no pose was found.
         uncertain: the pose is a success but its sigma exceeds the configured limit
@@ -45,6 +48,7 @@ class RelocalizationResult:
     reason: str
     T_world_cam: np.ndarray | None = None
     covariance: np.ndarray = field(default_factory=lambda: np.eye(6) * 1e3)
+    covariance_terms: dict[str, np.ndarray] = field(default_factory=dict)
     inlier_points_cam: np.ndarray = field(default_factory=_empty_points)
     inlier_colors: np.ndarray = field(default_factory=_empty_colors)
     outlier_points_cam: np.ndarray = field(default_factory=_empty_points)

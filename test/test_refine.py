@@ -44,7 +44,7 @@ def test_refinement_keeps_the_candidate_whose_depth_agrees(room, view):
     ICP is held still (no iterations) so the candidates reach the choice as given."""
     T, frame = view
     cfg = PoseRefinerConfig(n_candidates=3, dedupe_distance=0.01, o3d_max_distances=(0.004,), o3d_iterations=(0,),
-                            o3d_target_voxels=(0.015,), o3d_source_voxels=())
+                            o3d_target_voxels=(0.015,), o3d_source_voxels=(), basin_probes=0)  # the candidates alone
     refiner = PoseRefiner(room.points, room.normals, room.render_depth, cfg)
     along_view, sideways = np.eye(4), np.eye(4)
     along_view[2, 3], sideways[0, 3] = 0.04, 0.04  # camera frame: 4 cm along the optical axis / to the side
@@ -63,7 +63,7 @@ def test_refinement_keeps_the_candidate_whose_depth_agrees(room, view):
 
 def test_refinement_refines_every_candidate_and_drops_those_that_fail_the_gate(room, view):
     T, frame = view
-    refiner = PoseRefiner(room.points, room.normals, room.render_depth, PoseRefinerConfig(n_candidates=3))
+    refiner = PoseRefiner(room.points, room.normals, room.render_depth, PoseRefinerConfig(n_candidates=3, basin_probes=0))
     rng = np.random.default_rng(1)
     wrong = perturb(T, 1.2, 40.0, rng)
     cands = np.stack([wrong, perturb(T, 0.05, 3.0, rng), perturb(wrong, 0.1, 5.0, rng)])
@@ -142,7 +142,7 @@ def test_config_validation():
 
 def test_near_duplicate_candidates_are_refined_once(room, view):
     T, frame = view
-    refiner = PoseRefiner(room.points, room.normals, room.render_depth, PoseRefinerConfig(n_candidates=3))
+    refiner = PoseRefiner(room.points, room.normals, room.render_depth, PoseRefinerConfig(n_candidates=3, basin_probes=0))
     rng = np.random.default_rng(4)
     a = perturb(T, 0.05, 2.0, rng)
     b = perturb(a, 0.005, 0.5, rng)  # same basin as a
@@ -202,7 +202,8 @@ def test_an_acceptable_candidate_wins_over_a_better_agreeing_unacceptable_one(ro
             return next(self.verdicts)
 
     refiner = Scripted(room.points, room.normals, room.render_depth,
-                       PoseRefinerConfig(n_candidates=2, fine_only_candidates=0, dedupe_distance=0, dedupe_angle_deg=0))
+                       PoseRefinerConfig(n_candidates=2, fine_only_candidates=0, dedupe_distance=0, dedupe_angle_deg=0,
+                                         basin_probes=0))
     res = refiner.refine(frame.depth, frame.intrinsics, np.stack([perturb(T, 0.05, 3.0, np.random.default_rng(9)), T]))
     assert res.success and res.candidate_index == 1, res.reason
 
@@ -262,7 +263,8 @@ class _ScriptedAgreement(PoseRefiner):
 
     def __init__(self, room, script, **cfg):
         super().__init__(room.points, room.normals, room.render_depth, PoseRefinerConfig(fine_only_candidates=0, dedupe_distance=0,
-                                                                                     dedupe_angle_deg=0, **cfg), scene_colors=room.colors)
+                                                                                     dedupe_angle_deg=0, basin_probes=0, **cfg),
+                         scene_colors=room.colors)
         self.depth_script = iter([(d, 0.9, 0.0) for d, _ in script])
         self.colour_script = iter([c for _, c in script])
 
@@ -370,7 +372,7 @@ def test_an_occluder_in_front_does_not_cost_the_true_pose_the_choice(room, view,
     depth[occluded & valid] -= 0.5
     forward = np.eye(4)
     forward[2, 3] = 0.08
-    cfg = PoseRefinerConfig(n_candidates=2, fine_only_candidates=0, min_fitness=0.0, o3d_max_distances=(0.004,), o3d_iterations=(0,),
+    cfg = PoseRefinerConfig(n_candidates=2, fine_only_candidates=0, min_fitness=0.0, basin_probes=0, o3d_max_distances=(0.004,), o3d_iterations=(0,),
                             o3d_target_voxels=(0.015,), o3d_source_voxels=(), depth_error_front_cap=front_cap)
     refiner = PoseRefiner(room.points, room.normals, room.render_depth, cfg)
     res = refiner.refine(depth, frame.intrinsics, np.stack([T @ forward, T]))
@@ -380,3 +382,43 @@ def test_an_occluder_in_front_does_not_cost_the_true_pose_the_choice(room, view,
     assert chosen == (1 if winner == "truth" else 0), (res.refined_from, res.candidate_depth_error)
     if winner == "truth":
         assert translation_error_m(res.T_world_cam, T) < 1e-6
+
+
+class _TwoBasins(PoseRefiner):
+    """ICP stand-in with two basins of its cost, the true pose and a wrong one beside it: from
+    any start within the coarse stage's 15 cm reach of a basin, it lands on the nearer one (the
+    acceptance measures are the real ones)."""
+
+    def __init__(self, room, basins, **cfg):
+        super().__init__(room.points, room.normals, room.render_depth, PoseRefinerConfig(**cfg), scene_colors=room.colors)
+        self.basins = [np.asarray(b, np.float64) for b in basins]
+
+    def align(self, pts_cam, T0, backend=None, intr=None, fine_only=False):
+        d = [np.linalg.norm(b[:3, 3] - np.asarray(T0)[:3, 3]) for b in self.basins]
+        k = int(np.argmin(d))
+        return self.basins[k].copy() if d[k] < 0.15 else np.asarray(T0, np.float64)
+
+
+@pytest.mark.parametrize("probes", [6, 0])
+def test_the_basin_search_finds_the_right_pose_beside_a_wrong_basin(room, view, probes):
+    """Every candidate lies in a wrong basin 8 cm to the side of the truth (along no axis of the
+    camera), as RANSAC poses on a real room did 12-13 cm from it; the probes around the first choice
+    reach the right basin, whose depth agrees better, and it is reported. The wrong basin passes the
+    acceptance test too (fitness 0.72 in this room), so it widens the covariance to its distance."""
+    T, frame = view
+    offset = T[:3, :3] @ np.array([0.07, -0.045, 0.0])  # 8.3 cm, camera x and y
+    wrong = T.copy()
+    wrong[:3, 3] += offset
+    rng = np.random.default_rng(21)
+    cands = np.stack([perturb(wrong, 0.02, 1.0, rng) for _ in range(3)])
+    refiner = _TwoBasins(room, [T, wrong], n_candidates=3, basin_probes=probes, covariance_alternatives_within=0.15)
+    res = refiner.refine(frame.depth, frame.intrinsics, cands, color=frame.color)
+    assert res.success, res.reason
+    if probes:
+        assert translation_error_m(res.T_world_cam, T) < 1e-6, (res.refined_from, res.candidate_depth_error)
+        assert res.refined_from[res.candidate_index] == -1  # found by a probe
+        sigma = np.sqrt(np.linalg.eigvalsh(res.covariance_alternatives[:3, :3]).max())
+        assert 0.04 < sigma < 0.09  # the other basin, 8 cm away, is in the covariance
+        assert np.allclose(res.covariance, res.covariance_frame + res.covariance_alternatives)
+    else:  # without the search the wrong basin is all there is
+        assert translation_error_m(res.T_world_cam, wrong) < 1e-6

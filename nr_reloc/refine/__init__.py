@@ -45,20 +45,21 @@ class RefineResult:
         depth_error: mean absolute rendered-vs-observed depth difference, metres (nan if not rendered).
         overlap: fraction of observed valid pixels the rendered depth covers.
         see_through: fraction of overlapping pixels observed behind the rendered model surface.
-        covariance: (6,6) ROS order (x y z roll pitch yaw), the frame term of the pose covariance
-            (point-to-plane Hessian scaled by the inliers' residual variance,
-            :func:`nr_reloc.confidence.point_to_plane_covariance`, plus the spread of the other
-            refined poses that pass the acceptance test nearby and of those the geometry prefers
-            or cannot tell from it but the colour check rejected,
-            :func:`nr_reloc.confidence.alternatives_covariance`);
-            set on success only.
+        covariance: (6,6) ROS order (x y z roll pitch yaw), ``covariance_frame`` plus
+            ``covariance_alternatives``; set on success only.
+        covariance_frame: (6,6) the frame term: the point-to-plane Hessian scaled by the inliers'
+            residual variance (:func:`nr_reloc.confidence.point_to_plane_covariance`).
+        covariance_alternatives: (6,6) the spread of the other refined poses (basin probes
+            included) that pass the acceptance test nearby, and of those the geometry prefers or
+            cannot tell from the chosen one but the colour check rejected
+            (:func:`nr_reloc.confidence.alternatives_covariance`); zeros when there is none.
         residual_sigma: standard deviation of the inliers' point-to-plane residuals, metres.
         colour_agreement: grey-level correlation of frame and model at that pose (nan if not checked).
         candidate_index: index into ``refined`` of the chosen pose (-1 if none).
         refined: (R,4,4) every refined pose; candidate_fitness / candidate_depth_error /
             candidate_colour_agreement (R,); refined_from (R,) the index of the input candidate
-            each started from (among the distinct ones), refined_fine_only (R,) whether only the
-            finest ICP stage ran.
+            each started from (among the distinct ones; -1: a basin probe around the first
+            choice), refined_fine_only (R,) whether only the finest ICP stage ran.
         timings_ms: ``icp``, ``render``, ``total``.
     """
 
@@ -70,6 +71,8 @@ class RefineResult:
     overlap: float = 0.0
     see_through: float = 1.0
     covariance: np.ndarray = field(default_factory=lambda: np.eye(6) * 1e3)
+    covariance_frame: np.ndarray = field(default_factory=lambda: np.eye(6) * 1e3)
+    covariance_alternatives: np.ndarray = field(default_factory=lambda: np.zeros((6, 6)))
     candidate_index: int = -1
     refined: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))
     refined_from: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
@@ -201,7 +204,7 @@ class PoseRefiner:
 
     def refine(self, depth: np.ndarray, intr: Intrinsics, candidates: np.ndarray, backend: str | None = None, n_candidates: int | None = None,
                color: np.ndarray | None = None) -> RefineResult:
-        """Refine candidate poses of one frame and accept or reject the best.
+        """Refine candidate poses of one frame, look for other basins around the best, and accept or reject it.
 
         Args:
             depth: (H,W) float32 observed depth, metres, 0 = invalid.
@@ -209,7 +212,9 @@ class PoseRefiner:
             candidates: (C,4,4) or (4,4) T_world_cam initial poses, best first; the first
                 ``n_candidates`` distinct ones are refined (the first ``fine_only_candidates``
                 of them also with the finest stage alone), then up to ``fallback_candidates``
-                more while none passes the acceptance test.
+                more while none passes the acceptance test. ICP from each then starts again
+                ``basin_probe_distance`` away from the chosen pose along its camera axes
+                (:meth:`basin_probes`); the choice is made again among all.
             backend: override of ``config.backend``.
             n_candidates: override of ``config.n_candidates``.
             color: (H,W,3) uint8 RGB of the frame, registered to ``depth``; enables the colour
@@ -226,63 +231,37 @@ class PoseRefiner:
         pts = self.prepare_frame_points(depth, intr)
         if len(pts) < cfg.min_frame_points:
             return RefineResult(False, f"too few valid depth points for refinement ({len(pts)} < {cfg.min_frame_points})", timings_ms={"total": (time.perf_counter() - t0) * 1e3})
-        t_icp = 0.0
-        t_render = 0.0
-        # Refinement jobs in order: (candidate index, finest stage only?).
+        # Refinement jobs in order: (candidate index, finest stage only?); basin probes are added as (-1, False).
         jobs = [(i, fine) for i in range(len(cands)) for fine in ((False, True) if i < cfg.fine_only_candidates else (False,))]
-        n_jobs = len(jobs)
-        refined = np.zeros((n_jobs, 4, 4))
-        fit = np.zeros(n_jobs)
-        derr = np.full(n_jobs, np.nan)
-        overlap = np.zeros(n_jobs)
-        see = np.ones(n_jobs)
-        ncc = np.full(n_jobs, np.nan)
+        ev = _Evaluations(len(jobs) + cfg.basin_probes)
         samples = self.colour_samples(depth, color, intr)
+        clock = {"icp": 0.0, "render": 0.0}
 
-        def geometric(n: int) -> np.ndarray:
-            ok = (fit[:n] >= cfg.min_fitness) & (see[:n] <= cfg.max_see_through)
-            return ok & np.isfinite(derr[:n]) if self.render_depth_fn is not None else ok
-
-        def passing(n: int) -> np.ndarray:
-            return geometric(n) & acceptance.colour_passes(ncc[:n], cfg)
-
-        n_done = 0
-        for j, (i, fine) in enumerate(jobs):  # a handful of candidates; each ICP is internally vectorized
-            if i >= n_first and passing(j).any():
-                break  # fallback candidates only while none of the refined ones is acceptable
+        def run(T0: np.ndarray, job: tuple[int, bool]) -> None:
             a = time.perf_counter()
-            refined[j] = self.align(pts, cands[i], backend, intr, fine_only=fine)
-            fit[j] = self.fitness(pts, refined[j])
+            T = self.align(pts, T0, backend, intr, fine_only=job[1])
+            fit = self.fitness(pts, T)
             b = time.perf_counter()
-            derr[j], overlap[j], see[j] = self.depth_agreement(depth, intr, refined[j])
-            ncc[j] = self.colour_agreement(samples, refined[j])
-            t_render += time.perf_counter() - b
-            t_icp += b - a
-            n_done = j + 1
-        refined, fit, derr, overlap, see, ncc = (refined[:n_done], fit[:n_done], derr[:n_done], overlap[:n_done], see[:n_done],
-                                                 ncc[:n_done])
-        # Candidates that pass the acceptance test come first: with objects in front of the
-        # model a wrong pose can agree better on average depth (the occluders' pixels weigh on
-        # every candidate) while it looks through mapped walls, and would hide a good one.
-        passes = passing(n_done)
-        refined_from = np.array([i for i, _ in jobs[:n_done]], np.int64)
-        fine_only = np.array([fine for _, fine in jobs[:n_done]], bool)
-        pool = passes if passes.any() else np.ones(n_done, bool)
-        # A finest-stage-only result is often short of convergence, and mean depth error is too
-        # coarse a judge at the centimetre level (on 7-Scenes choosing them by it cost 20 points of
-        # Pose(5cm,5deg)): they win only through the colour tie-break, or when nothing else passes.
-        first_pool = pool & ~fine_only if (pool & ~fine_only).any() else pool
-        if self.render_depth_fn is not None and np.any(np.isfinite(derr[first_pool])):
-            best = int(np.nanargmin(np.where(first_pool, derr, np.nan)))
-            if cfg.colour_tie_depth_tolerance > 0 and np.isfinite(ncc[best]):
-                # Geometry cannot tell these apart; colour can.
-                tied = pool & (derr <= derr[best] + cfg.colour_tie_depth_tolerance) & (ncc >= ncc[best] + cfg.colour_tie_margin)
-                if tied.any():
-                    best = int(np.nanargmax(np.where(tied, ncc, np.nan)))
-        else:
-            best = int(np.argmax(np.where(first_pool, fit, -np.inf)))
+            derr, overlap, see = self.depth_agreement(depth, intr, T)
+            ncc = self.colour_agreement(samples, T)
+            clock["render"] += time.perf_counter() - b
+            clock["icp"] += b - a
+            ev.add(T, fit, derr, overlap, see, ncc, job)
+
+        for i, fine in jobs:  # a handful of candidates; each ICP is internally vectorized
+            if i >= n_first and self._passing(ev).any():
+                break  # fallback candidates only while none of the refined ones is acceptable
+            run(cands[i], (i, fine))
+        best = self._choose(ev)
+        if cfg.basin_probes > 0 and self._passing(ev)[best]:
+            for T0 in self.basin_probes(ev.T[best]):
+                run(T0, (-1, False))
+            best = self._choose(ev)
+        n_done = ev.n
+        refined, fit, derr, overlap, see, ncc = ev.T[:n_done], ev.fit[:n_done], ev.derr[:n_done], ev.overlap[:n_done], ev.see[:n_done], ev.ncc[:n_done]
+        passes = self._passing(ev)
         T = refined[best]
-        timings = {"icp": t_icp * 1e3, "render": t_render * 1e3}
+        timings = {"icp": clock["icp"] * 1e3, "render": clock["render"] * 1e3}
         common = dict(
             T_world_cam=T,
             fitness=float(fit[best]),
@@ -291,8 +270,8 @@ class PoseRefiner:
             see_through=float(see[best]),
             candidate_index=best,
             refined=refined,
-            refined_from=refined_from,
-            refined_fine_only=fine_only,
+            refined_from=np.array([i for i, _ in ev.jobs], np.int64),
+            refined_fine_only=np.array([f for _, f in ev.jobs], bool),
             candidate_fitness=fit,
             candidate_depth_error=derr,
             colour_agreement=float(ncc[best]),
@@ -308,9 +287,78 @@ class PoseRefiner:
         if cfg.covariance_alternatives_within > 0:
             alts |= passes & (np.linalg.norm(refined[:, :3, 3] - T[:3, 3], axis=1) <= cfg.covariance_alternatives_within)
         if cfg.covariance_geometry_conflicts and np.isfinite(derr[best]):
-            alts |= geometric(n_done) & ~passes & (derr <= derr[best] + cfg.colour_tie_depth_tolerance)
+            alts |= self._geometric(ev) & ~passes & (derr <= derr[best] + cfg.colour_tie_depth_tolerance)
         alts[best] = False
-        if alts.any():
-            cov = cov + alternatives_covariance(refined[alts], T)
+        alt_cov = alternatives_covariance(refined[alts], T) if alts.any() else np.zeros((6, 6))
         timings["total"] = (time.perf_counter() - t0) * 1e3
-        return RefineResult(True, "ok", covariance=cov, residual_sigma=residual_sigma, timings_ms=timings, **common)
+        return RefineResult(True, "ok", covariance=cov + alt_cov, covariance_frame=cov, covariance_alternatives=alt_cov,
+                            residual_sigma=residual_sigma, timings_ms=timings, **common)
+
+    def basin_probes(self, T_world_cam: np.ndarray) -> np.ndarray:
+        """(P,4,4) starts ``basin_probe_distance`` metres from a pose along +-x, +-y, +-z of its camera
+        (the first ``basin_probes`` of those six, in that order).
+
+        A RANSAC pose and its refinement can sit in the wrong basin of the ICP cost: on a real room
+        the pose a relocalizer chose was 12-13 cm from the one refinement started at the truth
+        reaches, with higher fitness but worse depth and colour agreement, and no candidate started
+        near the right one. Starting again around the choice, beyond the fine stages' reach and
+        within the coarse stage's, reaches the neighbouring basins.
+        """
+        T = np.asarray(T_world_cam, np.float64)
+        d = self.config.basin_probe_distance
+        steps = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], np.float64)[: self.config.basin_probes]
+        out = np.repeat(T[None], len(steps), axis=0)
+        out[:, :3, 3] += d * steps @ T[:3, :3].T
+        return out
+
+    def _geometric(self, ev: "_Evaluations") -> np.ndarray:
+        cfg, n = self.config, ev.n
+        ok = (ev.fit[:n] >= cfg.min_fitness) & (ev.see[:n] <= cfg.max_see_through)
+        return ok & np.isfinite(ev.derr[:n]) if self.render_depth_fn is not None else ok
+
+    def _passing(self, ev: "_Evaluations") -> np.ndarray:
+        return self._geometric(ev) & acceptance.colour_passes(ev.ncc[: ev.n], self.config)
+
+    def _choose(self, ev: "_Evaluations") -> int:
+        """Index of the refined pose to report among the ``ev.n`` evaluated ones."""
+        cfg, n = self.config, ev.n
+        derr, fit, ncc = ev.derr[:n], ev.fit[:n], ev.ncc[:n]
+        fine_only = np.array([f for _, f in ev.jobs], bool)
+        # Candidates that pass the acceptance test come first: with objects in front of the
+        # model a wrong pose can agree better on average depth (the occluders' pixels weigh on
+        # every candidate) while it looks through mapped walls, and would hide a good one.
+        passes = self._passing(ev)
+        pool = passes if passes.any() else np.ones(n, bool)
+        # A finest-stage-only result is often short of convergence, and mean depth error is too
+        # coarse a judge at the centimetre level: they win only through the colour tie-break,
+        # or when nothing else passes.
+        first_pool = pool & ~fine_only if (pool & ~fine_only).any() else pool
+        if self.render_depth_fn is not None and np.any(np.isfinite(derr[first_pool])):
+            best = int(np.nanargmin(np.where(first_pool, derr, np.nan)))
+            if cfg.colour_tie_depth_tolerance > 0 and np.isfinite(ncc[best]):
+                # Geometry cannot tell these apart; colour can.
+                tied = pool & (derr <= derr[best] + cfg.colour_tie_depth_tolerance) & (ncc >= ncc[best] + cfg.colour_tie_margin)
+                if tied.any():
+                    best = int(np.nanargmax(np.where(tied, ncc, np.nan)))
+            return best
+        return int(np.argmax(np.where(first_pool, fit, -np.inf)))
+
+
+class _Evaluations:
+    """The refined poses of one frame and their acceptance measures, filled in order."""
+
+    def __init__(self, capacity: int):
+        self.n = 0
+        self.T = np.zeros((capacity, 4, 4))
+        self.fit = np.zeros(capacity)
+        self.derr = np.full(capacity, np.nan)
+        self.overlap = np.zeros(capacity)
+        self.see = np.ones(capacity)
+        self.ncc = np.full(capacity, np.nan)
+        self.jobs: list[tuple[int, bool]] = []
+
+    def add(self, T, fit, derr, overlap, see, ncc, job) -> None:
+        j = self.n
+        self.T[j], self.fit[j], self.derr[j], self.overlap[j], self.see[j], self.ncc[j] = T, fit, derr, overlap, see, ncc
+        self.jobs.append(job)
+        self.n += 1

@@ -31,6 +31,14 @@ class PoseRefinerConfig:
             5.5 cm along the wall (found within 2 mm by RANSAC). Such a result is chosen only
             through the colour tie-break (``colour_tie_depth_tolerance``) or when no other refined
             pose passes the acceptance test.
+        basin_probes: after the candidates, ICP starts again from this many poses around the chosen
+            one (``basin_probe_distance`` along +-x, +-y, +-z of its camera, in that order; 0 = off),
+            and the choice is made again among every refined pose: the RANSAC candidates may all
+            lie in one wrong basin of the ICP cost next to the right one
+            (:meth:`nr_reloc.refine.PoseRefiner.basin_probes`). Probes that pass the acceptance
+            test also widen the covariance (``covariance_alternatives_within``).
+        basin_probe_distance: how far from the chosen pose the probes start, metres: beyond the
+            reach of the fine ICP stages (6 and 2.5 cm), within the coarse stage's (15 cm).
         dedupe_distance / dedupe_angle_deg: a candidate within both limits of a better one is
             skipped (ICP would reach the same pose); metres / degrees, 0 and 0 disable it.
         depth_stride: the frame's depth image is subsampled by this step before back-projection.
@@ -133,6 +141,8 @@ class PoseRefinerConfig:
     n_candidates: int = 4
     fallback_candidates: int = 8
     fine_only_candidates: int = 1
+    basin_probes: int = 6
+    basin_probe_distance: float = 0.1
     dedupe_distance: float = 0.05
     dedupe_angle_deg: float = 3.0
     depth_stride: int = 4
@@ -182,6 +192,9 @@ class PoseRefinerConfig:
             raise ValueError("n_candidates, depth_stride and colour_stride must be >= 1")
         if self.fine_only_candidates < 0 or self.fallback_candidates < 0:
             raise ValueError("fine_only_candidates and fallback_candidates must be >= 0")
+        if not 0 <= self.basin_probes <= 6 or self.basin_probe_distance < 0:
+            raise ValueError(f"basin_probes must lie in 0..6 (0 = off) and basin_probe_distance be >= 0, got {self.basin_probes}, "
+                             f"{self.basin_probe_distance}")
         if self.depth_error_cap < 0 or self.depth_error_front_cap < 0:
             raise ValueError(f"depth_error_cap (0 = no clipping) and depth_error_front_cap (0 = at depth_error_cap alone) must be "
                              f">= 0, got {self.depth_error_cap}, {self.depth_error_front_cap}")
