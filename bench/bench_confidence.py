@@ -1,26 +1,27 @@
-"""Calibration of the reported pose covariance: does a pose say how far off it may be?
+"""Calibration of the reported pose covariance, leave one scene out: does a pose say how far off it
+may be, in a room whose figures no constant was fitted on?
 
-Datasets (every accepted pose is compared with the recorded pose):
+Scenes (bench/scenes.py; every accepted pose is compared with the recorded pose): 7-Scenes
+redkitchen (map 0-599, queries 600-999 every ``--query-step``-th, clean and with three sets of
+pasted occluders), the study room's two fragments (another room and sensor; map 0-34, queries
+35-49), the synthetic room under seeds 1 and 2 seen by the Kinect-like sensor (changed-room
+queries), and the demo's changed room (exact frames).
 
-- ``7scenes_clean``: 7-Scenes redkitchen, map frames 0-599, queries 600-999 (every ``--query-step``-th);
-- ``7scenes_occluded_set{0,1,2}``: the same queries with the pasted occluders of
-  bench_relocalization.py (seed = frame index + 100003 x set);
-- ``demo_changed_room``: the map and queries of ``nr-reloc demo`` (synthetic room, 80 mapping
-  frames, 320x240) with 80 queries of its changed version along the demo's query loop (the demo's
-  20 and the 60 between them: 20 accepted poses can only show a coverage of 1.00 or <= 0.95);
-- ``7scenes_recorded_poses_agree`` / ``_disagree``: the consistency subsets of
-  bench_gt_consistency.py (query frames whose recorded pose agrees with the nearest mapping views'
-  within 5 cm, or not), pooled over the clean and occluded sets.
+Every accepted pose keeps its covariance terms (frame, alternatives, map). The calibration that
+weighs them (:class:`nr_reloc.calibration.CovarianceCalibration`) is fitted by maximum likelihood
+on the accepted poses of every scene but one, and that scene is reported with it; the fit on all
+scenes is the shipped default (config/relocalizer.yaml). Figures per query set: Pose(5cm,5deg);
+the same for refinement started at the recorded pose (the data's floor: what a relocalizer that
+always found the right basin would reach); coverage of the 95 % ellipsoid (chi-square, 3 dof)
+for position and rotation, mean NEES; median predicted 1-sigma position; the sigma ratio (median
+sigma of poses more than 5 cm off over that of poses within 2 cm). The same figures with the
+terms simply added (weights 1, no floor) are kept beside them (``uncalibrated``).
 
-Per dataset: ``n`` accepted poses, ``coverage95_position`` / ``coverage95_rotation`` (fraction whose
-position / rotation error lies inside the predicted 95 % ellipsoid, chi-square with 3 dof),
-``nees_position_mean``, ``accepted_wrong`` / ``gross_wrong`` (counts), Pose(5cm,5deg), and the
-median and 10-90 % spread of the predicted 1-sigma position. The sigma ratio: median predicted
-sigma of poses more than 5 cm off over that of poses within 2 cm.
+The 7-Scenes subsets where the recorded poses agree with the mapping views (or not) come from
+bench_gt_consistency.py's results.
 
-Maps are built (or reused) under bench/work/ as bench_relocalization.py builds them; the
-consistency stage is run on them when their manifest lacks it.
-Writes bench/results/confidence.json, .md and confidence_calibration.png.
+Writes bench/results/confidence.json, .md and confidence_calibration.png; the raw per-pose rows go
+to bench/work/confidence/rows.json (``--from-rows`` reruns the analysis on them alone).
 Reproduce: scripts/env.sh python bench/bench_confidence.py
 """
 
@@ -37,11 +38,11 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from bench_relocalization import DATA, OccludedSequence, build_maps, seven_scenes_map_frames  # noqa: E402
 from common import BenchRun  # noqa: E402
+from scenes import WORK, scenes  # noqa: E402
 
 RESULTS = ROOT / "bench" / "results"
-WORK = ROOT / "bench" / "work"
+ROWS = WORK / "confidence" / "rows.json"
 
 
 def ensure_consistency(map_dir: Path, frames, config_path: Path, reuse: bool) -> dict:
@@ -58,59 +59,91 @@ def ensure_consistency(map_dir: Path, frames, config_path: Path, reuse: bool) ->
     return md.section("consistency")
 
 
-def demo_map(work: Path) -> Path:
-    """The map of ``nr-reloc demo`` (same spec and config), rebuilt when the map code or config changed."""
-    from nr_reloc.datasets import open_sequence
-    from nr_reloc.mapcache import cached_map, map_build_key
-    from nr_reloc.mapping import MapBuildConfig, build_map
+def collect(scene, reloc, seq, set_name: str, out_dir: Path) -> list[dict]:
+    """Relocalize ``seq``; one row per frame with the errors, the covariance terms of an accepted pose
+    and the result of refinement started at the recorded pose."""
+    from nr_reloc.confidence import pose_error_vectors
+    from nr_reloc.evaluation import evaluate
+    from nr_reloc.metrics import POSE_THRESHOLD_DEG, POSE_THRESHOLD_M
+    from nr_reloc.refine import PoseRefiner
+    from nr_reloc.scene import SceneModel
 
-    spec = "synthetic:seed=0,path=map,n=80,size=320x240"
-    cfg = MapBuildConfig.from_yaml(ROOT / "config" / "map_demo.yaml")
-    d = work / "map"
-    cached_map(d, map_build_key({"spec": spec, "config": cfg}),
-               lambda path: build_map(open_sequence(spec), path, cfg, progress=False))
-    return d
+    import dataclasses
 
+    # Refinement alone, from the recorded pose: the probes would search for another basin, the
+    # floor is what the right basin gives.
+    truth_refiner = PoseRefiner.from_scene(reloc.scene, dataclasses.replace(reloc.config.refine, basin_probes=0))
+    extra: dict[str, dict] = {}
 
-def frame_rows(report, name: str, consistency=None) -> list[dict]:
-    """Per accepted frame with ground truth: errors, predicted sigmas, NEES and coverage flags (and
-    the pose's distance from the nearest mapping camera, given the map's ``consistency``)."""
-    from nr_reloc.confidence import CHI2_3DOF_95, nees, pose_error_vectors
+    def on_result(frame, result) -> None:
+        row: dict = {}
+        if result.success and result.covariance_terms:
+            row["terms"] = {k: np.asarray(v).tolist() for k, v in result.covariance_terms.items()}
+        if frame.T_world_cam is not None:
+            fr = truth_refiner.refine(frame.depth, frame.intrinsics, frame.T_world_cam[None], color=frame.color)
+            ok = False
+            if fr.success:
+                dt, dw = pose_error_vectors(fr.T_world_cam, frame.T_world_cam)
+                ok = bool(np.linalg.norm(dt) < POSE_THRESHOLD_M and np.degrees(np.linalg.norm(dw)) < POSE_THRESHOLD_DEG)
+            row["floor_ok"] = ok
+        extra[frame.frame_id] = row
 
+    scene_model = reloc.scene if isinstance(reloc.scene, SceneModel) else None
+    rep = evaluate(reloc, seq, render_depth=None if scene_model is None else scene_model.render_depth, out_dir=out_dir / set_name,
+                   progress=False, method=set_name, on_result=on_result)
     rows = []
-    for r in report.records:
-        row = {"dataset": name, "frame_id": r.frame_id, "success": bool(r.success), "reason": r.reason}
-        if r.success and r.T_gt is not None and r.covariance is not None:
+    for r in rep.records:
+        row = {"scene": scene.name, "dataset": set_name, "frame_id": r.frame_id, "success": bool(r.success), "reason": r.reason,
+               "uncertain": bool(r.uncertain), **extra.get(r.frame_id, {})}
+        if r.success and r.T_gt is not None:
             dt, dw = pose_error_vectors(r.T_world_cam, r.T_gt)
-            cov = r.covariance
-            n_p, n_r = nees(dt, cov[:3, :3]), nees(dw, cov[3:, 3:])
-            row.update(translation_m=float(np.linalg.norm(dt)), rotation_deg=float(np.degrees(np.linalg.norm(dw))),
-                       dcre=float(r.errors.dcre) if r.errors is not None else float("nan"),
-                       position_sigma_m=r.position_sigma_m, rotation_sigma_deg=r.rotation_sigma_deg,
-                       nees_position=n_p, nees_rotation=n_r, inside95_position=bool(n_p <= CHI2_3DOF_95),
-                       inside95_rotation=bool(n_r <= CHI2_3DOF_95))
-            d = None if consistency is None else consistency.nearest_map_camera_m(r.T_world_cam)
+            row.update(position_error_m=dt.tolist(), rotation_error_rad=dw.tolist(), translation_m=float(np.linalg.norm(dt)),
+                       rotation_deg=float(np.degrees(np.linalg.norm(dw))),
+                       dcre=float(r.errors.dcre) if r.errors is not None else float("nan"))
+            d = reloc.consistency.nearest_map_camera_m(r.T_world_cam)
             if d is not None:
                 row["nearest_map_camera_m"] = d
         rows.append(row)
     return rows
 
 
-def stats(rows: list[dict], summary: dict | None = None) -> dict:
-    """The calibration figures of one dataset from its frame rows (and evaluation summary)."""
-    acc = [r for r in rows if "nees_position" in r]
-    out: dict = {"frames": len(rows), "n": len(acc)}
-    if summary is not None:
-        out.update(pose_5cm5deg=summary["pose_5cm5deg"], accepted_wrong=summary["counts"]["accepted_wrong"],
-                   gross_wrong=summary["counts"]["gross_wrong"], failed=summary["counts"]["failed"])
-    else:
-        from nr_reloc.metrics import GROSS_THRESHOLD_DEG, GROSS_THRESHOLD_M, OUTLIER_THRESHOLD, POSE_THRESHOLD_DEG, POSE_THRESHOLD_M
+def samples(rows: list[dict]):
+    from nr_reloc.calibration import CalibrationSample
 
-        ok = [r["translation_m"] < POSE_THRESHOLD_M and r["rotation_deg"] < POSE_THRESHOLD_DEG for r in acc]
-        gross = [r["translation_m"] > GROSS_THRESHOLD_M or r["rotation_deg"] > GROSS_THRESHOLD_DEG or r["dcre"] >= OUTLIER_THRESHOLD
-                 for r in acc]
-        out.update(pose_5cm5deg=sum(ok) / max(1, len(rows)), accepted_wrong=len(acc) - sum(ok), gross_wrong=int(sum(gross)),
-                   failed=len(rows) - len(acc))
+    return [CalibrationSample(np.array(r["position_error_m"]), np.array(r["rotation_error_rad"]),
+                              {k: np.array(v) for k, v in r["terms"].items()}) for r in rows if "terms" in r and "position_error_m" in r]
+
+
+def judged(rows: list[dict], calibration) -> list[dict]:
+    """Rows with the covariance of ``calibration``: predicted sigmas, NEES, inside the 95 % ellipsoid."""
+    from nr_reloc.confidence import CHI2_3DOF_95, nees, sigmas
+
+    out = []
+    for r in rows:
+        r = dict(r)
+        if "terms" in r and "position_error_m" in r:
+            cov = calibration.combine({k: np.array(v) for k, v in r["terms"].items()})
+            n_p, n_r = nees(np.array(r["position_error_m"]), cov[:3, :3]), nees(np.array(r["rotation_error_rad"]), cov[3:, 3:])
+            ps, rs = sigmas(cov)
+            r.update(position_sigma_m=ps, rotation_sigma_deg=rs, nees_position=n_p, nees_rotation=n_r,
+                     inside95_position=bool(n_p <= CHI2_3DOF_95), inside95_rotation=bool(n_r <= CHI2_3DOF_95))
+        out.append(r)
+    return out
+
+
+def stats(rows: list[dict]) -> dict:
+    """The figures of one query set from its judged rows."""
+    from nr_reloc.metrics import GROSS_THRESHOLD_DEG, GROSS_THRESHOLD_M, OUTLIER_THRESHOLD, POSE_THRESHOLD_DEG, POSE_THRESHOLD_M
+
+    acc = [r for r in rows if "nees_position" in r]
+    ok = [r["translation_m"] < POSE_THRESHOLD_M and r["rotation_deg"] < POSE_THRESHOLD_DEG for r in acc]
+    gross = [r["translation_m"] > GROSS_THRESHOLD_M or r["rotation_deg"] > GROSS_THRESHOLD_DEG or r.get("dcre", 0) >= OUTLIER_THRESHOLD
+             for r in acc]
+    floor = [r["floor_ok"] for r in rows if "floor_ok" in r]
+    out: dict = {"frames": len(rows), "n": len(acc), "pose_5cm5deg": sum(ok) / max(1, len(rows)),
+                 "floor_pose_5cm5deg": (sum(floor) / len(floor)) if floor else None,
+                 "accepted_wrong": len(acc) - sum(ok), "gross_wrong": int(sum(gross)), "failed": len(rows) - len(acc),
+                 "flagged_uncertain": sum(bool(r.get("uncertain")) for r in acc)}
     if not acc:
         return out
     t = np.array([r["translation_m"] for r in acc])
@@ -133,6 +166,39 @@ def stats(rows: list[dict], summary: dict | None = None) -> dict:
     return out
 
 
+def analyse(rows: list[dict]) -> dict:
+    """Leave-one-scene-out calibration and the figures of every query set (and of the 7-Scenes subsets)."""
+    from nr_reloc.calibration import CovarianceCalibration, calibration_to_dict, fit_calibration
+
+    names = list(dict.fromkeys(r["scene"] for r in rows))
+    fits, judged_rows = {}, []
+    for name in names:
+        fit = fit_calibration(samples([r for r in rows if r["scene"] != name]))
+        fits[name] = calibration_to_dict(fit)
+        judged_rows += judged([r for r in rows if r["scene"] == name], fit)
+    all_fit = fit_calibration(samples(rows))
+    plain = judged(rows, CovarianceCalibration())
+    datasets: dict = {}
+    for ds in dict.fromkeys(r["dataset"] for r in rows):
+        d = stats([r for r in judged_rows if r["dataset"] == ds])
+        d["scene"] = next(r["scene"] for r in rows if r["dataset"] == ds)
+        d["uncalibrated"] = {k: v for k, v in stats([r for r in plain if r["dataset"] == ds]).items()
+                             if k.startswith(("coverage", "nees", "position_sigma_median", "sigma_ratio"))}
+        datasets[ds] = d
+    gt = RESULTS / "gt_consistency_7scenes.json"
+    if gt.exists():
+        from nr_reloc.metrics import POSE_THRESHOLD_M
+
+        per = {f["frame_id"]: f for f in json.loads(gt.read_text())["frames"]}
+        agree = {fid for fid, f in per.items() if f["pairwise_shift_m"] < POSE_THRESHOLD_M}
+        seven = [r for r in judged_rows if r["scene"] == "7scenes"]
+        for label, ids in (("agree", agree), ("disagree", set(per) - agree)):
+            datasets[f"7scenes_recorded_poses_{label}"] = dict(stats([r for r in seven if r["frame_id"] in ids]), scene="7scenes",
+                                                               subset=True)
+    return {"calibration_left_out": fits, "calibration_all_scenes": calibration_to_dict(all_fit), "datasets": datasets,
+            "frames": judged_rows}
+
+
 def plot(rows: list[dict], path: Path) -> None:
     import matplotlib
 
@@ -142,9 +208,8 @@ def plot(rows: list[dict], path: Path) -> None:
     from nr_reloc.confidence import CHI2_3DOF_95
 
     fig, ax = plt.subplots(figsize=(6.8, 5.6), dpi=110)
-    names = sorted({r["dataset"] for r in rows if "nees_position" in r and "subset" not in r})
-    for name in names:
-        acc = [r for r in rows if r["dataset"] == name and "nees_position" in r]
+    for name in dict.fromkeys(r["scene"] for r in rows):
+        acc = [r for r in rows if r["scene"] == name and "nees_position" in r]
         ax.loglog([r["position_sigma_m"] * 100 for r in acc], [max(r["translation_m"], 1e-5) * 100 for r in acc], "o", ms=3.5,
                   alpha=0.7, label=f"{name} ({len(acc)})")
     lo, hi = 1e-2, 1e2
@@ -153,9 +218,9 @@ def plot(rows: list[dict], path: Path) -> None:
     ax.loglog(x, np.sqrt(CHI2_3DOF_95) * x, "--", color="0.3", lw=0.8, label="error = 95 % radius (isotropic)")
     ax.set_xlim(lo, 30)
     ax.set_ylim(1e-3, hi)
-    ax.set_xlabel("predicted 1-sigma position, worst direction (cm)")
+    ax.set_xlabel("predicted 1-sigma position, worst direction (cm), calibrated without the pose's scene")
     ax.set_ylabel("actual position error vs recorded pose (cm)")
-    ax.set_title("nr_reloc pose covariance: predicted vs actual, accepted poses", fontsize=9)
+    ax.set_title("nr_reloc pose covariance, leave one scene out: predicted vs actual", fontsize=9)
     ax.grid(True, which="both", alpha=0.25)
     ax.legend(fontsize=7, loc="upper left")
     fig.tight_layout()
@@ -165,76 +230,50 @@ def plot(rows: list[dict], path: Path) -> None:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", type=Path, default=DATA)
     ap.add_argument("--query-step", type=int, default=4)
     ap.add_argument("--occluder-sets", type=int, default=3)
-    ap.add_argument("--skip-demo", action="store_true")
     ap.add_argument("--demo-queries", type=int, default=80, help="changed-room queries along the demo's query loop (default 80)")
+    ap.add_argument("--only", nargs="*", help="scene names (default: every scene whose data is here)")
     ap.add_argument("--reuse-consistency", action="store_true", help="keep a consistency section the maps already have")
+    ap.add_argument("--from-rows", action="store_true", help=f"analyse the rows of the last run ({ROWS.relative_to(ROOT)}) again")
     args = ap.parse_args()
-    map_frames = seven_scenes_map_frames(args.data)
-
-    from nr_reloc.datasets import open_sequence
-    from nr_reloc.evaluation import evaluate
-    from nr_reloc.pipeline import Relocalizer
-    from nr_reloc.scene import SceneModel
-
     run = BenchRun(__file__)
-    work = WORK / "reloc_7scenes"
-    build_maps(work, args.data, map_frames, {"full": {}}, False)
-    map_dir = work / "map_full"
-    cons = {"7scenes": ensure_consistency(map_dir, map_frames, ROOT / "config" / "map_cpu.yaml", args.reuse_consistency)}
-    q_idx = list(range(600, 1000, args.query_step))
-    reloc = Relocalizer.from_map_dir(map_dir)
-    scene = SceneModel.load(map_dir)
-    sets = {"7scenes_clean": open_sequence(str(args.data), indices=q_idx)}
-    for k in range(args.occluder_sets):
-        sets[f"7scenes_occluded_set{k}"] = OccludedSequence(open_sequence(str(args.data), indices=q_idx), seed_offset=k)
-    rows: list[dict] = []
-    datasets: dict = {}
-    out_dir = WORK / "confidence"
-    for name, seq in sets.items():
-        rep = evaluate(reloc, seq, render_depth=scene.render_depth, out_dir=out_dir / name, progress=False, method=name)
-        r = frame_rows(rep, name, reloc.consistency)
-        rows += r
-        datasets[name] = stats(r, rep.summary_dict())
-        print(name, json.dumps(datasets[name]), flush=True)
 
-    if not args.skip_demo:
-        dmap = demo_map(WORK / "confidence_demo")
-        cons["demo"] = ensure_consistency(dmap, open_sequence("synthetic:seed=0,path=map,n=80,size=320x240"),
-                                          ROOT / "config" / "map_demo.yaml", args.reuse_consistency)
-        dscene = SceneModel.load(dmap)
-        dreloc = Relocalizer.from_map_dir(dmap)
-        rep = evaluate(dreloc, open_sequence(f"synthetic:seed=0,path=query,n={args.demo_queries},size=320x240"),
-                       render_depth=dscene.render_depth, out_dir=out_dir / "demo_changed_room", progress=False, method="demo")
-        r = frame_rows(rep, "demo_changed_room", dreloc.consistency)
-        rows += r
-        datasets["demo_changed_room"] = stats(r, rep.summary_dict())
-        print("demo_changed_room", json.dumps(datasets["demo_changed_room"]), flush=True)
+    skipped, cons = {}, {}
+    if args.from_rows:
+        saved = json.loads(ROWS.read_text())
+        rows, cons, skipped = saved["rows"], saved["map_consistency"], saved["skipped"]
+    else:
+        from nr_reloc.pipeline import Relocalizer
 
-    gt = RESULTS / "gt_consistency_7scenes.json"
-    if gt.exists():
-        from nr_reloc.metrics import POSE_THRESHOLD_M
-
-        per = {f["frame_id"]: f for f in json.loads(gt.read_text())["frames"]}
-        agree = {fid for fid, f in per.items() if f["pairwise_shift_m"] < POSE_THRESHOLD_M}
-        seven = [r for r in rows if r["dataset"].startswith("7scenes")]
-        for label, ids in (("agree", agree), ("disagree", set(per) - agree)):
-            sub = [dict(r, subset=True) for r in seven if r["frame_id"] in ids]
-            datasets[f"7scenes_recorded_poses_{label}"] = stats(sub)
-    pooled = [r for r in rows if r["dataset"].startswith("7scenes")]
-    datasets["7scenes_all_sets_pooled"] = stats(pooled)
-
-    plot(rows, RESULTS / "confidence_calibration.png")
+        rows = []
+        for scene in scenes(args.query_step, args.occluder_sets, args.demo_queries):
+            if args.only and scene.name not in args.only:
+                continue
+            why = scene.available()
+            if why:
+                skipped[scene.name] = why
+                print(f"{scene.name}: skipped ({why})", flush=True)
+                continue
+            map_dir = scene.map_dir()
+            c = ensure_consistency(map_dir, scene.mapping(), scene.config, args.reuse_consistency)
+            cons[scene.name] = {x: c[x] for x in ("n_frames", "n_tried", "position_sigma_m", "rotation_sigma_deg", "disagreeing")}
+            reloc = Relocalizer.from_map_dir(map_dir)
+            for set_name, seq in scene.queries().items():
+                r = collect(scene, reloc, seq, set_name, WORK / "confidence")
+                rows += r
+                print(set_name, json.dumps({k: v for k, v in stats(judged(r, reloc.config.calibration)).items()
+                                            if not isinstance(v, dict)}), flush=True)
+        ROWS.parent.mkdir(parents=True, exist_ok=True)
+        ROWS.write_text(json.dumps({"rows": rows, "map_consistency": cons, "skipped": skipped}))
+    res = analyse(rows)
+    plot(res["frames"], RESULTS / "confidence_calibration.png")
     results = {
-        "setup": {"map": "7-Scenes redkitchen frames 0-599 (config/map_cpu.yaml); demo: synthetic seed 0, 80 frames, "
-                  f"{args.demo_queries} changed-room queries",
-                  "queries": f"600-999 every {args.query_step}", "config": "config/relocalizer.yaml defaults"},
-        "map_consistency": {k: {x: v[x] for x in ("n_frames", "n_tried", "position_sigma_m", "rotation_sigma_deg", "disagreeing")}
-                            for k, v in cons.items()},
-        "datasets": datasets,
-        "frames": rows,
+        "setup": {"scenes": sorted(cons), "skipped": skipped, "queries_7scenes": f"600-999 every {args.query_step}",
+                  "calibration": "fitted on every other scene (maximum likelihood), reported on the scene left out",
+                  "config": "config/relocalizer.yaml defaults"},
+        "map_consistency": cons,
+        **res,
     }
     run.write("confidence", results, markdown(results), json_default=float)
     print(markdown(results))
@@ -246,21 +285,32 @@ def _f(v, fmt="{:.3f}"):
 
 
 def markdown(res: dict) -> str:
-    lines = ["# Pose covariance calibration", "",
-             "| dataset | frames | n accepted | Pose(5cm,5deg) | coverage95 position | coverage95 rotation | NEES position mean | "
-             "accepted wrong | gross wrong | sigma median cm | sigma p10-p90 cm | sigma ratio (>5 cm / <=2 cm) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["# Pose covariance calibration, leave one scene out", "",
+             "Each scene's figures use the calibration fitted on the other scenes; `uncalibrated`: the terms simply added.", "",
+             "| query set | scene | frames | accepted | Pose(5cm,5deg) | from the truth (floor) | coverage95 position | coverage95 rotation | "
+             "NEES position | sigma median cm | sigma ratio (>5 cm / <=2 cm) | uncalibrated coverage95 pos / rot | uncalibrated sigma ratio |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, d in res["datasets"].items():
-        spread = "n/a" if "position_sigma_p10_m" not in d else f"{100 * d['position_sigma_p10_m']:.2f}-{100 * d['position_sigma_p90_m']:.2f}"
-        lines.append(f"| {name} | {d['frames']} | {d['n']} | {_f(d.get('pose_5cm5deg'))} | {_f(d.get('coverage95_position'))} | "
-                     f"{_f(d.get('coverage95_rotation'))} | {_f(d.get('nees_position_mean'), '{:.2f}')} | {d.get('accepted_wrong')} | "
-                     f"{d.get('gross_wrong')} | {_f(d.get('position_sigma_median_m') and 100 * d['position_sigma_median_m'], '{:.2f}')} | "
-                     f"{spread} | {_f(d.get('sigma_ratio_off5_vs_within2'), '{:.2f}')} |")
+        u = d.get("uncalibrated", {})
+        lines.append(
+            f"| {name} | {d['scene']} | {d['frames']} | {d['n']} | {_f(d.get('pose_5cm5deg'))} | {_f(d.get('floor_pose_5cm5deg'))} | "
+            f"{_f(d.get('coverage95_position'))} | {_f(d.get('coverage95_rotation'))} | {_f(d.get('nees_position_mean'), '{:.2f}')} | "
+            f"{_f(d.get('position_sigma_median_m') and 100 * d['position_sigma_median_m'], '{:.2f}')} | "
+            f"{_f(d.get('sigma_ratio_off5_vs_within2'), '{:.2f}')} | "
+            f"{_f(u.get('coverage95_position'))} / {_f(u.get('coverage95_rotation'))} | {_f(u.get('sigma_ratio_off5_vs_within2'), '{:.2f}')} |")
+    lines += ["", "Calibration fitted on every scene but the one named (weights of the frame / alternatives / map terms, floor):", "",
+              "| left out | position weights | position floor cm | rotation weights | rotation floor deg |", "|---|---|---|---|---|"]
+    for name, c in [*res["calibration_left_out"].items(), ("(none: the shipped default)", res["calibration_all_scenes"])]:
+        lines.append(f"| {name} | {c['position_frame_scale']:.3g} / {c['position_alternatives_scale']:.3g} / {c['position_map_scale']:.3g} | "
+                     f"{100 * c['position_floor_m']:.2f} | {c['rotation_frame_scale']:.3g} / {c['rotation_alternatives_scale']:.3g} / "
+                     f"{c['rotation_map_scale']:.3g} | {c['rotation_floor_deg']:.2f} |")
     lines += ["", "Map consistency (held-out mapping frames refined from their recorded pose; RMS per world axis x / y / z):", "",
               "| map | frames | position cm | rotation deg | disagreeing frames |", "|---|---|---|---|---|"]
     for k, c in res["map_consistency"].items():
         lines.append(f"| {k} | {c['n_frames']} of {c['n_tried']} | {' / '.join(f'{100 * x:.2f}' for x in c['position_sigma_m']) or 'none (fixed floor)'} | "
                      f"{' / '.join(f'{x:.2f}' for x in c['rotation_sigma_deg'])} | {len(c['disagreeing'])} |")
+    if res["setup"]["skipped"]:
+        lines += ["", "Skipped: " + "; ".join(f"{k} ({v})" for k, v in res["setup"]["skipped"].items())]
     lines += ["", "Plot: `bench/results/confidence_calibration.png`.", ""]
     return "\n".join(lines)
 

@@ -29,7 +29,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.bench_confidence import demo_map  # noqa: E402
+from bench.scenes import demo_map  # noqa: E402
 from bench.bench_relocalization import OccludedSequence, seven_scenes_map_frames  # noqa: E402
 from bench.common import BenchRun  # noqa: E402
 

@@ -65,12 +65,12 @@ class Worker:
         self.proc.wait(timeout=60)
 
 
-def before_tree(work: Path) -> Path:
-    """A detached git worktree of BEFORE_COMMIT (made once)."""
-    path = work / "before"
+def before_tree(work: Path, commit: str = BEFORE_COMMIT) -> Path:
+    """A detached git worktree of ``commit`` (made once per commit)."""
+    path = work / ("before" if commit == BEFORE_COMMIT else f"before-{commit}")
     if not (path / "nr_reloc" / "__init__.py").exists():
         subprocess.run(["git", "worktree", "prune"], cwd=ROOT, check=True)
-        subprocess.run(["git", "worktree", "add", "--force", "--detach", str(path), BEFORE_COMMIT], cwd=ROOT, check=True,
+        subprocess.run(["git", "worktree", "add", "--force", "--detach", str(path), commit], cwd=ROOT, check=True,
                        capture_output=True)
     return path
 
@@ -147,6 +147,8 @@ def main() -> int:
     ap.add_argument("--occluder-sets", type=int, default=3, help="occluder sets run for accuracy (set 0 is also timed)")
     ap.add_argument("--drift-frames", type=int, default=1000, help="consecutive frames of the drift check (0: skip)")
     ap.add_argument("--work", type=Path, default=ROOT / "bench" / "work" / "speed")
+    ap.add_argument("--before", default=BEFORE_COMMIT, metavar="COMMIT",
+                    help=f"the code to compare against (default {BEFORE_COMMIT}, the last before the speed work)")
     ap.add_argument("--maps", type=Path, default=ROOT / "bench" / "work" / "reloc_7scenes",
                     help="map cache shared with bench_relocalization.py (map_full is built there if missing or stale)")
     ap.add_argument("--map", type=Path, default=None, help="use this map directory as it is instead (no build check)")
@@ -167,7 +169,7 @@ def main() -> int:
     gt_seq = open_sequence(str(args.data), indices=q_idx)
     gts = {i: gt_seq[n].T_world_cam for n, i in enumerate(q_idx)}
 
-    workers = {"before": Worker("before", before_tree(args.work), map_dir, args.data), "after": Worker("after", ROOT, map_dir, args.data)}
+    workers = {"before": Worker("before", before_tree(args.work, args.before), map_dir, args.data), "after": Worker("after", ROOT, map_dir, args.data)}
     for w in workers.values():  # warm-up: compiled kernels, caches, lazy imports
         w.ask("clean", q_idx[0])
     rows: dict[str, list[dict]] = {"before": [], "after": []}
@@ -180,7 +182,7 @@ def main() -> int:
     for w in workers.values():
         w.close()
 
-    result = {"before_commit": BEFORE_COMMIT,
+    result = {"before_commit": args.before,
               "setup": {"map": "frames 0-599, config/map_cpu.yaml", "queries": f"7-Scenes redkitchen 600-999 every {args.query_step} "
                         f"({len(q_idx)} frames), clean + {args.occluder_sets} occluder sets",
                         "frames_per_set": len(q_idx)},

@@ -33,6 +33,7 @@ STUDY = SHARED / "study_room"
 STUDY_INTRINSICS = (570.342205, 570.342205, 320.0, 240.0)
 WORK = ROOT / "bench" / "work"
 SYNTHETIC_SIZE = "320x240"
+STAGES_BEFORE_CONSISTENCY = ("scene", "tree", "routing", "leaves")
 
 
 @dataclass
@@ -50,7 +51,8 @@ class Scene:
     build_dir: Path = field(default=None)  # type: ignore[assignment]
 
     def map_dir(self) -> Path:
-        from nr_reloc.mapcache import cached_map, map_build_key
+        from nr_reloc.mapcache import MAP_STAGE_CODE_WITHOUT_CONSISTENCY as CODE
+        from nr_reloc.mapcache import cached_map, map_build_key, map_settings
         from nr_reloc.mapping import MapBuildConfig, build_map
 
         if self.name == "7scenes":  # the map bench_relocalization builds and every 7-Scenes figure uses
@@ -67,10 +69,27 @@ class Scene:
         frames = self.mapping()
         d = WORK / "scenes" / self.name
         d.parent.mkdir(parents=True, exist_ok=True)
+        # Without the consistency stage, which the confidence bench runs on the code of the day: the
+        # routing networks need not be trained again when only refinement changed.
         key = map_build_key({"scene": self.name, "source": getattr(frames, "open_options", None), "n": len(frames),
-                             "config": cfg})
-        cached_map(d, key, lambda path: build_map(frames, path, cfg, progress=False))
+                             "config": map_settings(cfg, consistency=False)}, code=CODE)
+        cached_map(d, key, lambda path: build_map(frames, path, cfg, stages=STAGES_BEFORE_CONSISTENCY, progress=False))
         return d
+
+
+def demo_map(work: Path) -> Path:
+    """The map of ``nr-reloc demo`` (same spec and config) under ``work/map``, rebuilt when the map code or
+    config changed."""
+    from nr_reloc.datasets import open_sequence
+    from nr_reloc.mapcache import cached_map, map_build_key
+    from nr_reloc.mapping import MapBuildConfig, build_map
+
+    spec = f"synthetic:seed=0,path=map,n=80,size={SYNTHETIC_SIZE}"
+    cfg = MapBuildConfig.from_yaml(ROOT / "config" / "map_demo.yaml")
+    d = work / "map"
+    cached_map(d, map_build_key({"spec": spec, "config": cfg}),
+               lambda path: build_map(open_sequence(spec), path, cfg, progress=False))
+    return d
 
 
 def _seven_available() -> str | None:

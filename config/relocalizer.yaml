@@ -54,9 +54,10 @@ refine:                    # nr_reloc.refine.PoseRefinerConfig
   n_candidates: 4          # RANSAC candidates refined
   fallback_candidates: 8   # further candidates refined, one at a time, while none passes the acceptance test
   fine_only_candidates: 1  # first candidates also refined with the finest ICP stage alone (moved objects pull the coarse stages)
-  basin_probes: 6          # ICP restarted this many times around the chosen pose (+-x, +-y, +-z of its camera; 0 = off),
+  basin_probes: 4          # ICP restarted this many times around the chosen pose (+-x, +-y, +-z of its camera; 0 = off),
                            # then chosen again among all: the candidates may all sit in a wrong basin beside the right one
   basin_probe_distance: 0.1  # metres from the chosen pose (beyond the fine stages' reach, within the coarse stage's)
+  basin_probe_stages: 1    # ICP stages a probe runs before its basin is compared with the chosen one (the rest only if another)
   dedupe_distance: 0.05    # skip a candidate within 5 cm ...
   dedupe_angle_deg: 3.0    # ... and 3 deg of a better one (ICP would reach the same pose)
   depth_stride: 4          # depth subsampling before back-projection

@@ -292,7 +292,7 @@ def test_colour_breaks_depth_ties(room, view, script, tolerance, winner):
 class _ScriptedConflict(_ScriptedAgreement):
     """Scripted verdicts, candidates kept where they start and every one fitting the geometry."""
 
-    def align(self, pts_cam, T0, backend=None, intr=None, fine_only=False):
+    def align(self, pts_cam, T0, backend=None, intr=None, fine_only=False, first_stage=0, stop_stage=None):
         return np.asarray(T0, np.float64)
 
     def fitness(self, pts_cam, T_world_cam):
@@ -393,7 +393,7 @@ class _TwoBasins(PoseRefiner):
         super().__init__(room.points, room.normals, room.render_depth, PoseRefinerConfig(**cfg), scene_colors=room.colors)
         self.basins = [np.asarray(b, np.float64) for b in basins]
 
-    def align(self, pts_cam, T0, backend=None, intr=None, fine_only=False):
+    def align(self, pts_cam, T0, backend=None, intr=None, fine_only=False, first_stage=0, stop_stage=None):
         d = [np.linalg.norm(b[:3, 3] - np.asarray(T0)[:3, 3]) for b in self.basins]
         k = int(np.argmin(d))
         return self.basins[k].copy() if d[k] < 0.15 else np.asarray(T0, np.float64)

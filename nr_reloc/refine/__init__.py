@@ -130,9 +130,9 @@ class PoseRefiner:
         return self._icp.normals()
 
     def align(self, pts_cam: np.ndarray, T0: np.ndarray, backend: str | None = None, intr: Intrinsics | None = None,
-              fine_only: bool = False) -> np.ndarray:
+              fine_only: bool = False, first_stage: int = 0, stop_stage: int | None = None) -> np.ndarray:
         """ICP of camera-frame points (N,3) from initial T_world_cam ``T0`` (:meth:`IcpAligner.align`)."""
-        return self._icp.align(pts_cam, T0, backend, intr, fine_only)
+        return self._icp.align(pts_cam, T0, backend, intr, fine_only, first_stage, stop_stage)
 
     # ------------------------------------------------------------------ checks
     def fitness(self, pts_cam: np.ndarray, T_world_cam: np.ndarray) -> float:
@@ -237,9 +237,9 @@ class PoseRefiner:
         samples = self.colour_samples(depth, color, intr)
         clock = {"icp": 0.0, "render": 0.0}
 
-        def run(T0: np.ndarray, job: tuple[int, bool]) -> None:
+        def run(T0: np.ndarray, job: tuple[int, bool], first_stage: int = 0) -> None:
             a = time.perf_counter()
-            T = self.align(pts, T0, backend, intr, fine_only=job[1])
+            T = self.align(pts, T0, backend, intr, fine_only=job[1], first_stage=first_stage)
             fit = self.fitness(pts, T)
             b = time.perf_counter()
             derr, overlap, see = self.depth_agreement(depth, intr, T)
@@ -254,8 +254,15 @@ class PoseRefiner:
             run(cands[i], (i, fine))
         best = self._choose(ev)
         if cfg.basin_probes > 0 and self._passing(ev)[best]:
-            for T0 in self.basin_probes(ev.T[best]):
-                run(T0, (-1, False))
+            chosen = ev.T[best].copy()
+            for T0 in self.basin_probes(chosen):
+                # Which basin the probe falls into, from the first stage(s) alone; only one other
+                # than the chosen pose's is refined to the end and judged.
+                a = time.perf_counter()
+                Tc = self.align(pts, T0, backend, intr, stop_stage=cfg.basin_probe_stages)
+                clock["icp"] += time.perf_counter() - a
+                if np.linalg.norm(Tc[:3, 3] - chosen[:3, 3]) > cfg.dedupe_distance:
+                    run(Tc, (-1, False), first_stage=cfg.basin_probe_stages)
             best = self._choose(ev)
         n_done = ev.n
         refined, fit, derr, overlap, see, ncc = ev.T[:n_done], ev.fit[:n_done], ev.derr[:n_done], ev.overlap[:n_done], ev.see[:n_done], ev.ncc[:n_done]

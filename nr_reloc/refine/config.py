@@ -36,9 +36,15 @@ class PoseRefinerConfig:
             and the choice is made again among every refined pose: the RANSAC candidates may all
             lie in one wrong basin of the ICP cost next to the right one
             (:meth:`nr_reloc.refine.PoseRefiner.basin_probes`). Probes that pass the acceptance
-            test also widen the covariance (``covariance_alternatives_within``).
+            test also widen the covariance (``covariance_alternatives_within``). Four: sideways and
+            up / down, where views of walls and floors leave the pose free to slide; along the
+            optical axis the depth comparison constrains it.
         basin_probe_distance: how far from the chosen pose the probes start, metres: beyond the
             reach of the fine ICP stages (6 and 2.5 cm), within the coarse stage's (15 cm).
+        basin_probe_stages: a probe runs this many ICP stages (coarse first) to find which basin it
+            falls into; only a probe that ends farther than ``dedupe_distance`` from the chosen pose
+            goes on through the remaining stages and the acceptance measures. One stage costs about
+            a fifth of a full refinement and its judging (7-Scenes queries).
         dedupe_distance / dedupe_angle_deg: a candidate within both limits of a better one is
             skipped (ICP would reach the same pose); metres / degrees, 0 and 0 disable it.
         depth_stride: the frame's depth image is subsampled by this step before back-projection.
@@ -141,8 +147,9 @@ class PoseRefinerConfig:
     n_candidates: int = 4
     fallback_candidates: int = 8
     fine_only_candidates: int = 1
-    basin_probes: int = 6
+    basin_probes: int = 4
     basin_probe_distance: float = 0.1
+    basin_probe_stages: int = 1
     dedupe_distance: float = 0.05
     dedupe_angle_deg: float = 3.0
     depth_stride: int = 4
@@ -192,6 +199,8 @@ class PoseRefinerConfig:
             raise ValueError("n_candidates, depth_stride and colour_stride must be >= 1")
         if self.fine_only_candidates < 0 or self.fallback_candidates < 0:
             raise ValueError("fine_only_candidates and fallback_candidates must be >= 0")
+        if self.basin_probe_stages < 1:
+            raise ValueError(f"basin_probe_stages must be >= 1, got {self.basin_probe_stages}")
         if not 0 <= self.basin_probes <= 6 or self.basin_probe_distance < 0:
             raise ValueError(f"basin_probes must lie in 0..6 (0 = off) and basin_probe_distance be >= 0, got {self.basin_probes}, "
                              f"{self.basin_probe_distance}")

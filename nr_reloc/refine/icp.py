@@ -99,7 +99,8 @@ class IcpAligner:
                 self._o3d_targets.append(PointGrid(p, float(dist), n))
         return self._o3d_targets
 
-    def _align_open3d(self, pts_cam: np.ndarray, T0: np.ndarray, intr: Intrinsics | None = None, first_stage: int = 0) -> np.ndarray:
+    def _align_open3d(self, pts_cam: np.ndarray, T0: np.ndarray, intr: Intrinsics | None = None, first_stage: int = 0,
+                      stop_stage: int | None = None) -> np.ndarray:
         cfg = self.config
         targets = self.open3d_targets()
         T = np.asarray(T0, np.float64).copy()
@@ -108,7 +109,7 @@ class IcpAligner:
             # The margin the whole schedule would give this stage: the start is meant to be close.
             margin = min(margin, 2.0 * float(cfg.o3d_max_distances[first_stage - 1]))
         voxels = cfg.o3d_source_voxels or (0.0,) * len(targets)
-        stages = list(zip(targets, cfg.o3d_max_distances, cfg.o3d_iterations, voxels))[first_stage:]
+        stages = list(zip(targets, cfg.o3d_max_distances, cfg.o3d_iterations, voxels))[first_stage:stop_stage]
         for grid, dist, iters, voxel in stages:
             pts = pts_cam
             if voxel > cfg.frame_voxel_size:
@@ -148,19 +149,21 @@ class IcpAligner:
             self._kiss_maps = (maps, reg)
         return self._kiss_maps
 
-    def _align_kiss(self, pts_cam: np.ndarray, T0: np.ndarray, first_stage: int = 0) -> np.ndarray:
+    def _align_kiss(self, pts_cam: np.ndarray, T0: np.ndarray, first_stage: int = 0, stop_stage: int | None = None) -> np.ndarray:
         maps, reg = self._kiss()
         T = np.asarray(T0, np.float64).copy()
-        for m, dist, kernel in list(zip(maps, self.config.kiss_max_distances, self.config.kiss_kernels))[first_stage:]:
+        for m, dist, kernel in list(zip(maps, self.config.kiss_max_distances, self.config.kiss_kernels))[first_stage:stop_stage]:
             T = np.asarray(reg.align_points_to_map(pts_cam, m, T, float(dist), float(kernel)), np.float64)
         return T
 
     def align(self, pts_cam: np.ndarray, T0: np.ndarray, backend: str | None = None, intr: Intrinsics | None = None,
-              fine_only: bool = False) -> np.ndarray:
+              fine_only: bool = False, first_stage: int = 0, stop_stage: int | None = None) -> np.ndarray:
         """ICP of camera-frame points (N,3) from initial T_world_cam ``T0`` with the chosen backend.
 
         ``intr`` (the frame's intrinsics) enables the Open3D backend's foreground filtering
-        (``o3d_foreground_factor``); ``fine_only`` runs the finest stage alone."""
+        (``o3d_foreground_factor``); ``fine_only`` runs the finest stage alone; ``first_stage`` /
+        ``stop_stage`` run the stages ``first_stage .. stop_stage - 1`` of the schedule only (the
+        first stage alone says which basin a start falls into, at a fraction of the cost)."""
         b = backend or self.config.backend
         # Recorded poses are often orthonormal only to ~1e-4; kiss-icp (Sophus) aborts the
         # process on such a rotation, so every initial guess is projected onto SO(3) first.
@@ -168,7 +171,7 @@ class IcpAligner:
         T0[:3, :3] = project_to_so3(T0[:3, :3])
         T0[3] = (0.0, 0.0, 0.0, 1.0)
         if b == "open3d":
-            return self._align_open3d(pts_cam, T0, intr, len(self.config.o3d_max_distances) - 1 if fine_only else 0)
+            return self._align_open3d(pts_cam, T0, intr, len(self.config.o3d_max_distances) - 1 if fine_only else first_stage, stop_stage)
         if b == "kiss":
-            return self._align_kiss(pts_cam, T0, len(self.config.kiss_max_distances) - 1 if fine_only else 0)
+            return self._align_kiss(pts_cam, T0, len(self.config.kiss_max_distances) - 1 if fine_only else first_stage, stop_stage)
         raise ValueError(f"unknown refinement backend {b!r}; expected one of {BACKENDS}")
