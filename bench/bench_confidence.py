@@ -85,6 +85,7 @@ def collect(scene, reloc, seq, set_name: str, out_dir: Path) -> list[dict]:
             if fr.success:
                 dt, dw = pose_error_vectors(fr.T_world_cam, frame.T_world_cam)
                 ok = bool(np.linalg.norm(dt) < POSE_THRESHOLD_M and np.degrees(np.linalg.norm(dw)) < POSE_THRESHOLD_DEG)
+                row.update(floor_translation_m=float(np.linalg.norm(dt)), floor_rotation_deg=float(np.degrees(np.linalg.norm(dw))))
             row["floor_ok"] = ok
         extra[frame.frame_id] = row
 
@@ -108,10 +109,14 @@ def collect(scene, reloc, seq, set_name: str, out_dir: Path) -> list[dict]:
 
 
 def samples(rows: list[dict]):
+    """Calibration samples of the accepted poses whose recorded pose agrees with the map (refinement
+    started there stays within 5 cm / 5 deg): where it does not, the error is the reference's, which
+    no covariance of the relocalizer can be asked to describe."""
     from nr_reloc.calibration import CalibrationSample
 
     return [CalibrationSample(np.array(r["position_error_m"]), np.array(r["rotation_error_rad"]),
-                              {k: np.array(v) for k, v in r["terms"].items()}) for r in rows if "terms" in r and "position_error_m" in r]
+                              {k: np.array(v) for k, v in r["terms"].items()})
+            for r in rows if "terms" in r and "position_error_m" in r and r.get("floor_ok")]
 
 
 def judged(rows: list[dict], calibration) -> list[dict]:
@@ -182,6 +187,8 @@ def analyse(rows: list[dict]) -> dict:
     for ds in dict.fromkeys(r["dataset"] for r in rows):
         d = stats([r for r in judged_rows if r["dataset"] == ds])
         d["scene"] = next(r["scene"] for r in rows if r["dataset"] == ds)
+        agree = [r for r in judged_rows if r["dataset"] == ds and r.get("floor_ok")]
+        d["reference_agrees"] = {k: v for k, v in stats(agree).items() if not isinstance(v, dict)}
         d["uncalibrated"] = {k: v for k, v in stats([r for r in plain if r["dataset"] == ds]).items()
                              if k.startswith(("coverage", "nees", "position_sigma_median", "sigma_ratio"))}
         datasets[ds] = d
@@ -298,6 +305,18 @@ def markdown(res: dict) -> str:
             f"{_f(d.get('position_sigma_median_m') and 100 * d['position_sigma_median_m'], '{:.2f}')} | "
             f"{_f(d.get('sigma_ratio_off5_vs_within2'), '{:.2f}')} | "
             f"{_f(u.get('coverage95_position'))} / {_f(u.get('coverage95_rotation'))} | {_f(u.get('sigma_ratio_off5_vs_within2'), '{:.2f}')} |")
+    lines += ["", "Where the recorded pose agrees with the map (refinement started at it stays within 5 cm / 5 deg; the calibration "
+              "is fitted on such poses only):", "",
+              "| query set | frames | accepted | Pose(5cm,5deg) | coverage95 position | coverage95 rotation | NEES position | "
+              "sigma median cm | sigma ratio (>5 cm / <=2 cm) |", "|---|---|---|---|---|---|---|---|---|"]
+    for name, d in res["datasets"].items():
+        a = d.get("reference_agrees")
+        if not a:
+            continue
+        lines.append(f"| {name} | {a['frames']} | {a['n']} | {_f(a.get('pose_5cm5deg'))} | {_f(a.get('coverage95_position'))} | "
+                     f"{_f(a.get('coverage95_rotation'))} | {_f(a.get('nees_position_mean'), '{:.2f}')} | "
+                     f"{_f(a.get('position_sigma_median_m') and 100 * a['position_sigma_median_m'], '{:.2f}')} | "
+                     f"{_f(a.get('sigma_ratio_off5_vs_within2'), '{:.2f}')} |")
     lines += ["", "Calibration fitted on every scene but the one named (weights of the frame / alternatives / map terms, floor):", "",
               "| left out | position weights | position floor cm | rotation weights | rotation floor deg |", "|---|---|---|---|---|"]
     for name, c in [*res["calibration_left_out"].items(), ("(none: the shipped default)", res["calibration_all_scenes"])]:
