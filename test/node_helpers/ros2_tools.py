@@ -1,11 +1,14 @@
-"""The real ROS 2 Jazzy command line (``ros2 launch / lifecycle / param / service / topic``) for
-tests, installed from ``../shared/ros2-tools`` (wheels + composition_interfaces) into the build
-tree, never into the project's virtual environment.
+"""The real ROS 2 Jazzy command line (``ros2 launch / lifecycle / param / service / topic``) and
+the real tf2 stack (``tf2_ros``) for tests, installed from ``../shared/ros2-tools`` (wheels +
+package sources) into the build tree, never into the project's virtual environment.
 
 ``build/ros2-tools/venv`` is a virtual environment of its own that sees the project's packages
 (a ``.pth`` adds the project venv's site-packages) and holds only the CLI wheels;
-``build/ros2-tools/ws`` is the colcon install space of composition_interfaces. The same steps as
-the shared folder's install.sh, with the project venv on AMENT_PREFIX_PATH while building.
+``build/ros2-tools/ws`` is the colcon install space of every package under the shared ``src/``
+(composition_interfaces, which launch_ros imports, and tf2, tf2_msgs, tf2_py, tf2_ros_py). The
+same steps as the shared folder's install.sh, with the project venv on AMENT_PREFIX_PATH while
+building. :func:`tf2_env` gives a process environment in which ``import tf2_ros`` works;
+:func:`import_tf2_ros` makes it work in the calling process.
 """
 
 from __future__ import annotations
@@ -27,12 +30,21 @@ ROS2 = VENV / "bin" / "ros2"
 _READY = BASE / ".ready"
 
 
+def _sources() -> list[Path]:
+    """The package folders under the shared ``src/`` (each one a colcon package)."""
+    return sorted(p for p in (SHARED_TOOLS / "src").iterdir() if (p / "package.xml").exists())
+
+
 def _stamp() -> str:
-    return "\n".join(sorted(p.name for p in (SHARED_TOOLS / "wheels").glob("*.whl")))
+    """What an install was made from: the wheels and the source packages (with their package.xml)."""
+    wheels = sorted(p.name for p in (SHARED_TOOLS / "wheels").glob("*.whl"))
+    sources = [f"{p.name} {(p / 'package.xml').stat().st_size}" for p in _sources()]
+    return "\n".join(wheels + sources)
 
 
 def ensure_installed() -> str | None:
-    """Install the CLI once (about a minute); None when ready, else why it is not available."""
+    """Install the CLI and build the shared sources once (about a minute and a half on 2 cores);
+    None when ready, else why it is not available."""
     if not SHARED_TOOLS.is_dir():
         return f"{SHARED_TOOLS} is absent: the real ros2 CLI is not available here"
     if _READY.exists() and _READY.read_text() == _stamp() and ROS2.exists():
@@ -52,7 +64,7 @@ def ensure_installed() -> str | None:
         with tempfile.TemporaryDirectory() as work:
             src = Path(work) / "src"
             src.mkdir()
-            subprocess.run(["cp", "-r", str(SHARED_TOOLS / "src" / "composition_interfaces"), str(src)], check=True)
+            subprocess.run(["cp", "-r"] + [str(p) for p in _sources()] + [str(src)], check=True)
             env = dict(os.environ, AMENT_PREFIX_PATH=sys.prefix, CMAKE_PREFIX_PATH=sys.prefix)
             colcon = str(Path(sys.executable).parent / "colcon")
             subprocess.run([colcon, "--log-base", f"{work}/log", "build", "--build-base", f"{work}/build",
@@ -67,19 +79,76 @@ def ensure_installed() -> str | None:
     return None
 
 
-def cli_env(env: dict[str, str]) -> dict[str, str]:
-    """``env`` (a node test environment) extended so that ``ros2`` finds every package."""
+def _prepend(env: dict[str, str], name: str, *paths: str) -> None:
+    old = [p for p in env.get(name, "").split(os.pathsep) if p and p not in paths]
+    env[name] = os.pathsep.join(list(paths) + old)
+
+
+def tf2_env(env: dict[str, str]) -> dict[str, str]:
+    """``env`` extended so that a Python process started with it imports ``tf2_ros`` (and the
+    tf2_msgs types) from the install space: its site-packages, its libraries, its prefix."""
     env = dict(env)
     py = next((WS / "lib").glob("python3*/site-packages"), None)
+    if py is not None:
+        _prepend(env, "PYTHONPATH", str(py))
+    _prepend(env, "LD_LIBRARY_PATH", str(WS / "lib"))
     prefixes = [p for p in env.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if p]
-    for extra in (str(ROOT / "install" / "nr_reloc"), str(ROOT / "install" / "nr_reloc_msgs"), str(WS), str(VENV), sys.prefix):
+    env["AMENT_PREFIX_PATH"] = os.pathsep.join(prefixes + [str(WS)] * (str(WS) not in prefixes))
+    return env
+
+
+def import_tf2_ros():
+    """``tf2_ros`` in this process: the installation's own where it has one (a ROS install), else
+    the one built here from ../shared (installed first if needed), else a skip of the test because
+    ../shared/ros2-tools is absent. Processes started afterwards inherit the environment (see
+    :func:`tf2_env`).
+
+    A shared library's dependencies are found on the LD_LIBRARY_PATH the process started with, so
+    the install space's libraries are loaded by full path first (their sonames then resolve);
+    type-support libraries are looked up by name on LD_LIBRARY_PATH at run time, which is set here.
+    """
+    import ctypes
+    import importlib
+
+    try:
+        return importlib.import_module("tf2_ros")
+    except ImportError:
+        pass
+    import pytest
+    from conftest import require_shared
+
+    require_shared("ros2-tools/src/tf2_ros_py")
+    why = ensure_installed()
+    if why:
+        pytest.fail(why)
+    os.environ.update(tf2_env(dict(os.environ)))
+    py = next((WS / "lib").glob("python3*/site-packages"))
+    if str(py) not in sys.path:
+        sys.path.insert(0, str(py))
+    pending = sorted((WS / "lib").glob("lib*.so"))
+    for _ in range(len(pending)):  # in dependency order: retry what needs a library not loaded yet
+        failed = []
+        for lib in pending:
+            try:
+                ctypes.CDLL(str(lib), mode=ctypes.RTLD_GLOBAL)
+            except OSError:
+                failed.append(lib)
+        if not failed or len(failed) == len(pending):
+            break
+        pending = failed
+    importlib.invalidate_caches()
+    return importlib.import_module("tf2_ros")
+
+
+def cli_env(env: dict[str, str]) -> dict[str, str]:
+    """``env`` (a node test environment) extended so that ``ros2`` finds every package."""
+    env = tf2_env(env)
+    prefixes = [p for p in env.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if p]
+    for extra in (str(ROOT / "install" / "nr_reloc"), str(ROOT / "install" / "nr_reloc_msgs"), str(VENV), sys.prefix):
         if extra not in prefixes:
             prefixes.append(extra)
     env["AMENT_PREFIX_PATH"] = os.pathsep.join(prefixes)
-    if py is not None:
-        env["PYTHONPATH"] = os.pathsep.join([str(py)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
-    env["LD_LIBRARY_PATH"] = os.pathsep.join([str(WS / "lib")] + [p for p in env.get("LD_LIBRARY_PATH", "").split(os.pathsep) if p])
-    env["PATH"] = os.pathsep.join([str(VENV / "bin"), env.get("PATH", "")])
+    _prepend(env, "PATH", str(VENV / "bin"))
     return env
 
 
