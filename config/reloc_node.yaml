@@ -82,9 +82,13 @@
     odom_frame: odom
     base_frame: base_link
     tf_child_frame: ""
+    # Longest wait for odom -> camera (and camera -> base_frame) at the image stamp, for odometry
+    # that lags the image, seconds (0-10; the solver thread waits). A lookup that fails skips the
+    # TF of that pose (throttled warning, counted in ~/status and /diagnostics); ~/pose still has it.
+    tf_lookup_timeout_s: 0.1  # [live]
     # ~/status rate in Hz (0-100); status is also published after every processed frame; 0 = only then.
     status_rate_hz: 2.0
-    # Shortest interval between two warnings for the same frame rejection reason, seconds.
+    # Shortest interval between two warnings for the same frame rejection reason (or missing transform), seconds.
     warn_throttle_s: 5.0  # [live]
     # Single relocalizer settings (names = keys of config/relocalizer.yaml). Left out, they take
     # the value of relocalizer_config, or the library default (so every parameter has a value and

@@ -40,7 +40,7 @@ class Outputs:
         self.map_cloud = None
         s = settings
         self.tf = TfOutput(node, s.tf_mode if s.broadcast_tf else "none", s.map_frame, s.odom_frame, s.base_frame,
-                           s.tf_child_frame)
+                           s.tf_child_frame, s.tf_lookup_timeout_s, s.warn_throttle_s)
 
     def publish_map_cloud(self, scene, voxel_m: float, frame_id: str) -> int:
         """The scene model (``points`` (P, 3) world metres, optional ``colors`` (P, 3) uint8), one
@@ -73,6 +73,7 @@ class Outputs:
                 result = RelocalizationResult(success=False, reason=f"solver returned an unusable pose: {e}")
         if pose_msg is not None:
             self.pose.publish(pose_msg)
+            self.tf.lookup_timeout_s, self.tf.warn_throttle_s = s.tf_lookup_timeout_s, s.warn_throttle_s  # both live
             if s.publish_initialpose:
                 if self.initialpose is None:
                     self.initialpose = self._node.create_publisher(PoseWithCovarianceStamped, "/initialpose", _RELIABLE)
@@ -89,6 +90,7 @@ class Outputs:
         return result, pose_msg
 
     def destroy(self) -> None:
+        self.tf.destroy()
         for pub in (self.pose, self.inliers, self.outliers, self.status, self.initialpose, self.map_cloud):
             if pub is not None:
                 self._node.destroy_publisher(pub)

@@ -80,9 +80,10 @@ NODE_PARAMETERS: dict[str, tuple[Any, str, tuple | None, tuple | None]] = {
     "publish_clouds": (True, "Publish ~/inliers and ~/outliers point clouds (each built only while it has a subscriber).", None, None),
     "publish_initialpose": (False, "Also publish accepted poses on /initialpose (nav2 / AMCL). The pose is the camera's.", None, None),
     "tf_mode": ("map_to_odom", "TF per REP-105: map_to_odom (map_frame -> odom_frame from the relocalized camera and "
-                               "odom -> camera at the image stamp), map_to_camera (map_frame -> tf_child_frame), or none. "
-                               "Without tf2_ros (pip ROS wheels) it falls back to none with one log line. A pose flagged "
-                               "uncertain is not broadcast (TF has no covariance).", None, None),
+                               "odom -> camera at the image stamp; skipped, with a throttled warning, where that lookup "
+                               "fails), map_to_camera (map_frame -> tf_child_frame), or none. Without tf2_ros (pip ROS "
+                               "wheels) it falls back to none with one log line. A pose flagged uncertain is not broadcast "
+                               "(TF has no covariance).", None, None),
     "broadcast_tf": (True, "false: no TF whatever tf_mode says (the switch of configurations written before tf_mode).",
                      None, None),
     "odom_frame": ("odom", "Odometry frame: the child of map_frame in tf_mode map_to_odom.", None, None),
@@ -90,8 +91,12 @@ NODE_PARAMETERS: dict[str, tuple[Any, str, tuple | None, tuple | None]] = {
                                 "else the camera's.", None, None),
     "tf_child_frame": ("", "Child frame of tf_mode map_to_camera; empty = '<camera frame>_reloc', a frame of its own "
                            "(the driver's optical frame already has a parent).", None, None),
+    "tf_lookup_timeout_s": (0.1, "Longest wait for odom -> camera (and camera -> base_frame) at the image stamp to be "
+                                 "in TF, for odometry that lags the image; frames TF does not connect are not waited "
+                                 "for. The solver thread waits, so keep it short, seconds.", None, (0.0, 10.0)),
     "status_rate_hz": (2.0, "Rate of ~/status messages (also sent after every processed frame); 0 = only after frames.", None, (0.0, 100.0)),
-    "warn_throttle_s": (5.0, "Shortest interval between two warnings for the same rejection reason, seconds.", None, (0.0, 3600.0)),
+    "warn_throttle_s": (5.0, "Shortest interval between two warnings for the same rejection reason (or the same "
+                             "missing transform), seconds.", None, (0.0, 3600.0)),
 }
 
 # Parameters fixed while the node runs, and why (shown in their descriptions); every other one
@@ -172,6 +177,7 @@ class NodeSettings:
     odom_frame: str
     base_frame: str
     tf_child_frame: str
+    tf_lookup_timeout_s: float
     status_rate_hz: float
     warn_throttle_s: float
     relocalizer_overrides: dict = field(default_factory=dict)

@@ -425,9 +425,15 @@ class RelocNode(SolverWorker, LifecycleNode):
             msg.frames_rejected = self.counters["rejected"]
             msg.reject_reasons = list(self.reject_counts)
             msg.reject_counts = [int(v) for v in self.reject_counts.values()]
+        outputs = self._outputs
+        if outputs is not None:
+            for name, value in outputs.tf.summary().items():
+                setattr(msg, name, value)
         return msg
 
     def publish_diagnostics(self) -> None:
+        outputs = self._outputs
+        tf_values = {} if outputs is None else outputs.tf.summary()
         with self._lock:
             r = self._last_result
             snap = DiagnosticsSnapshot(
@@ -439,7 +445,7 @@ class RelocNode(SolverWorker, LifecycleNode):
                 latency_ms=self._last_latency_ms, last_reason="" if r is None else r.reason,
                 extra={"image_stamp_age_ms": "n/a (stamps not in the node's clock)" if self._last_stamp_age_ms is None
                        else f"{self._last_stamp_age_ms:.1f}",
-                       "timed_frames": str(len(self.timings)),
+                       "timed_frames": str(len(self.timings)), **tf_values,
                        **{f"median_{k}": f"{v:.2f}" for k, v in self.timings.medians().items()}})
         self._diag_pub.publish(diagnostic_array(self._diag.status(snap, time.monotonic()), self.get_clock().now().to_msg()))
 

@@ -29,3 +29,10 @@ uint64 frames_rejected
 # Rejected frames by reason, parallel arrays.
 string[] reject_reasons
 uint64[] reject_counts
+# TF of accepted poses: the mode in effect (tf_mode, or none where tf2_ros is not importable), the
+# transforms broadcast, and the accepted poses whose TF was skipped because a lookup at the image
+# stamp failed (the last reason in tf_last_skipped). Poses flagged uncertain are in neither count.
+string tf_mode
+uint64 tf_sent
+uint64 tf_skipped
+string tf_last_skipped
