@@ -86,10 +86,15 @@ class CoordinateColourRelocalizer:
         delay_s: extra time spent per frame (to make the solver slower than the input stream).
         n_samples: pixels used per frame (fixed seed).
         inlier_distance: residual below which a correspondence counts as an inlier, metres.
+        uncertain_every: every n-th accepted pose is flagged ``uncertain`` with a 1 m / 0.1 rad
+            sigma (as the relocalizer's ``confidence.on_uncertain: flag`` does); 0 = none.
     """
 
-    def __init__(self, delay_s: float = 0.0, n_samples: int = 1500, inlier_distance: float = 0.03):
+    def __init__(self, delay_s: float = 0.0, n_samples: int = 1500, inlier_distance: float = 0.03,
+                 uncertain_every: int = 0):
         self.delay_s = delay_s
+        self.uncertain_every = uncertain_every
+        self._accepted = 0
         self.n_samples = n_samples
         self.inlier_distance = inlier_distance
         self.scene = RoomSurface()
@@ -115,12 +120,15 @@ class CoordinateColourRelocalizer:
             inl = residual < self.inlier_distance
         ratio = float(inl.mean()) if inl.size else 0.0
         ok = ratio >= 0.6
+        self._accepted += ok
+        uncertain = ok and self.uncertain_every > 0 and self._accepted % self.uncertain_every == 0
         total = (time.perf_counter() - t0) * 1e3
         return RelocalizationResult(
             success=ok,
             reason="ok" if ok else f"only {100 * ratio:.0f}% of correspondences agree",
             T_world_cam=T,
-            covariance=np.diag([1e-4, 1e-4, 1e-4, 1e-5, 1e-5, 1e-5]),
+            covariance=np.diag([1.0, 1.0, 1.0, 1e-2, 1e-2, 1e-2] if uncertain else [1e-4, 1e-4, 1e-4, 1e-5, 1e-5, 1e-5]),
+            uncertain=uncertain,
             inlier_points_cam=cam[inl].astype(np.float32),
             inlier_colors=col[inl],
             outlier_points_cam=cam[~inl].astype(np.float32),

@@ -1,6 +1,6 @@
 """reloc_node with the coordinate-colour test solver instead of a trained map (tests only).
 
-Usage: double_node.py [--delay SECONDS] --ros-args ...  (same ROS parameters as reloc_node;
+Usage: double_node.py [--delay SECONDS] [--uncertain-every N] --ros-args ...  (same ROS parameters as reloc_node;
 map_dir must still name an existing map directory, its contents are not read).
 """
 
@@ -17,11 +17,12 @@ from nr_reloc.node.main import run  # noqa: E402
 
 def main() -> int:
     argv = sys.argv[1:]
-    delay = 0.0
-    if argv[:1] == ["--delay"]:
-        delay = float(argv[1])
+    options = {"--delay": 0.0, "--uncertain-every": 0}
+    while argv[:1] and argv[0] in options:
+        options[argv[0]] = type(options[argv[0]])(argv[1])
         argv = argv[2:]
-    return run([sys.argv[0]] + argv, relocalizer_factory=lambda settings: CoordinateColourRelocalizer(delay_s=delay))
+    return run([sys.argv[0]] + argv, relocalizer_factory=lambda settings: CoordinateColourRelocalizer(
+        delay_s=options["--delay"], uncertain_every=options["--uncertain-every"]))
 
 
 if __name__ == "__main__":

@@ -27,7 +27,14 @@ def new_domain_id() -> int:
 
 
 def ros_env(domain_id: int, **extra: str) -> dict[str, str]:
+    """The environment of a process a test starts: its own domain, loopback DDS, the project and
+    these helpers importable, and ``tf2_ros`` importable (built from ../shared where the
+    installation has none, as on a ROS install where the node always finds it)."""
+    from node_helpers import ros2_tools
+
     env = dict(os.environ)
+    if ros2_tools.ensure_installed() is None:
+        env = ros2_tools.tf2_env(env)
     env["ROS_DOMAIN_ID"] = str(domain_id)
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(SHM_PROFILE)
