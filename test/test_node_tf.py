@@ -10,7 +10,6 @@ and for the fallback of an installation without tf2_ros."""
 from __future__ import annotations
 
 import re
-import sys
 import time
 
 import numpy as np
@@ -19,8 +18,7 @@ import pytest
 pytest.importorskip("rclpy", reason="ROS 2 Python packages are not importable")
 
 from node_helpers import coord_room, ros2_tools  # noqa: E402
-from node_helpers.ros_procs import HELPERS, RosProbe, Spawned, new_domain_id, ros_env  # noqa: E402
-from node_helpers.running import PARAMS, frame_messages, map_stub, stamp_ns  # noqa: E402,F401 (fixture)
+from node_helpers.running import frame_messages, map_stub, running, stamp_ns  # noqa: E402,F401 (fixtures)
 from node_helpers.tf_tree import BASE, CAMERA, ODOM, T_BASE_CAM, TfTree  # noqa: E402
 
 from nr_reloc.geometry import invert, look_at, rotation_error_deg, translation_error_m  # noqa: E402
@@ -100,29 +98,25 @@ def test_without_tf2_every_mode_falls_back_to_none_with_one_line(monkeypatch):
 
 
 class _TfNode:
-    """The test-solver node (every third pose flagged uncertain) on a fresh domain, a probe that
-    feeds it frames and keeps its outputs, and the robot's TF tree; stopped by pid at the end."""
+    """The test-solver node (every third pose flagged uncertain, continuous mode, /initialpose on)
+    with its probe (``running``), and the robot's TF tree on the probe's node."""
 
-    def __init__(self, tmp_path, map_dir, tf2_ros, params: list[str], odom_rate_hz: float = 50.0, odom_lag_s: float = 0.0):
+    def __init__(self, running, tf2_ros, params: list[str], odom_rate_hz: float = 50.0):
         from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import PoseWithCovarianceStamped
         from rclpy.qos import QoSProfile, ReliabilityPolicy
 
-        self.domain = new_domain_id()
-        cmd = [sys.executable, str(HELPERS / "double_node.py"), "--uncertain-every", str(UNCERTAIN_EVERY), "--ros-args",
-               "--params-file", str(PARAMS), "-p", f"map_dir:={map_dir}", "-p", "mode:=continuous",
-               "-p", "publish_initialpose:=true", "-p", "warn_throttle_s:=3600.0"]
-        self.node = Spawned(cmd + sum((["-p", p] for p in params), []), ros_env(self.domain), tmp_path / "node.log")
-        self.tree = TfTree(self.domain, tf2_ros, odom_rate_hz=odom_rate_hz, odom_lag_s=odom_lag_s)
-        self.probe = RosProbe(self.domain)
+        args = ["mode:=continuous", "publish_initialpose:=true", "warn_throttle_s:=3600.0"] + params
+        self.r = running(sum((["-p", a] for a in args), []), uncertain_every=UNCERTAIN_EVERY)
+        self.node, self.probe = self.r.node, self.r.probe
+        self.tree = TfTree(self.probe.node, tf2_ros, odom_rate_hz=odom_rate_hz)
+        assert self.tree.wait_for_listeners(1), self.node.output()
+        time.sleep(0.5)  # odometry older than the first frame's stamp
         self.initialposes: list = []
         self.diagnostics: list = []
         rel = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
         self.probe.node.create_subscription(PoseWithCovarianceStamped, "/initialpose", self.probe._keep(self.initialposes), rel)
         self.probe.node.create_subscription(DiagnosticArray, "/diagnostics", self.probe._keep(self.diagnostics), rel)
-        if not self.probe.wait_for_node(30.0):
-            self.close()
-            pytest.fail(f"node did not come up:\n{self.node.output()}")
 
     def stream(self, n: int, rate_hz: float = 4.0, age_s: float = 0.1) -> list[int]:
         """Publish ``n`` frames of the test room, each stamped ``age_s`` before now (a camera's
@@ -150,24 +144,13 @@ class _TfNode:
             time.sleep(1.0)
 
     def close(self) -> int:
-        self.probe.close()
         self.tree.close()
-        return self.node.stop(timeout=15)
+        return self.r.close()
 
 
 @pytest.fixture
-def tf_node(tmp_path, map_stub, tf2_ros):
-    started: list[_TfNode] = []
-
-    def start(params: list[str], **kw) -> _TfNode:
-        r = _TfNode(tmp_path, map_stub, tf2_ros, params, **kw)
-        started.append(r)
-        return r
-
-    yield start
-    for r in started:
-        if r.node.running():
-            r.close()
+def tf_node(running, tf2_ros):
+    return lambda params, **kw: _TfNode(running, tf2_ros, params, **kw)
 
 
 def _is_uncertain(pose_msg) -> bool:
@@ -213,7 +196,7 @@ def test_tf_with_a_real_tree_puts_the_camera_on_the_relocalized_pose(tf_node, mo
             else:
                 _assert_same_pose(r.tree.lookup("map", child, stamp_msg), T_map_cam, "TF map -> camera_reloc vs ~/pose")
         if mode == "map_to_camera":  # the driver's frame keeps its one parent, base_link
-            r.tree.lookup(ODOM, CAMERA, next(iter(poses.values())).header.stamp)
+            r.tree.lookup(ODOM, CAMERA, poses[max(poses)].header.stamp)
             assert not r.tree.buffer.can_transform("map", CAMERA, _latest())
     finally:
         rc = r.close()
@@ -240,8 +223,7 @@ def test_a_failed_lookup_skips_the_tf_not_the_pose_and_is_counted(tf_node):
         assert n_poses >= 2 and status.tf_skipped == n_poses - n_poses // UNCERTAIN_EVERY and status.tf_sent == 0, status
         assert "LookupException" in status.tf_last_skipped and f"odom -> {CAMERA}" in status.tf_last_skipped
 
-        r.tree.odom_lag_s = 2.0
-        r.tree.node.create_timer(0.02, r.tree._send_odometry)
+        r.tree.start_odometry(50.0, lag_s=2.0)
         time.sleep(1.0)
         r.stream(n_first)
         r.settle()

@@ -99,10 +99,12 @@ class Spawned:
 
 
 def node_command(params_file: Path | None = None, ros_args: list[str] = (), double: bool = False,
-                 delay_s: float = 0.0) -> list[str]:
-    """Command line of the installed ``reloc_node`` (or of the test-double variant)."""
+                 delay_s: float = 0.0, uncertain_every: int = 0) -> list[str]:
+    """Command line of the installed ``reloc_node`` (or of the test-double variant, whose solver
+    takes ``delay_s`` more per frame and flags every ``uncertain_every``-th accepted pose)."""
     if double:
-        cmd = [sys.executable, str(HELPERS / "double_node.py"), "--delay", str(delay_s)]
+        cmd = [sys.executable, str(HELPERS / "double_node.py"), "--delay", str(delay_s),
+               "--uncertain-every", str(uncertain_every)]
     else:
         cmd = [str(INSTALLED_NODE)]
     cmd += ["--ros-args"]

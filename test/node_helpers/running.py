@@ -34,13 +34,15 @@ def map_stub(tmp_path) -> Path:
 class Running:
     """A double-solver node + probe on a fresh domain; everything is stopped by pid at the end."""
 
-    def __init__(self, tmp_path: Path, map_dir: Path, params: list[str], delay_s: float = 0.0, real: bool = False):
+    def __init__(self, tmp_path: Path, map_dir: Path, params: list[str], delay_s: float = 0.0, real: bool = False,
+                 uncertain_every: int = 0):
         self.tmp = tmp_path
         self.domain = new_domain_id()
         self.env = ros_env(self.domain)
         if real and not INSTALLED_NODE.exists():
             pytest.fail(f"installed executable {INSTALLED_NODE.relative_to(ROOT)} missing (colcon build first)")
-        cmd = node_command(PARAMS, ["-p", f"map_dir:={map_dir}"] + params, double=not real, delay_s=delay_s)
+        cmd = node_command(PARAMS, ["-p", f"map_dir:={map_dir}"] + params, double=not real, delay_s=delay_s,
+                           uncertain_every=uncertain_every)
         self.node = Spawned(cmd, self.env, tmp_path / "node.log")
         self.extra: list[Spawned] = []
         self.probe = RosProbe(self.domain)
@@ -64,8 +66,9 @@ class Running:
 def running(tmp_path, map_stub):
     started: list[Running] = []
 
-    def start(params: list[str] = (), delay_s: float = 0.0, map_dir: Path | None = None) -> Running:
-        r = Running(tmp_path, map_dir or map_stub, list(params), delay_s, real=map_dir is not None)
+    def start(params: list[str] = (), delay_s: float = 0.0, map_dir: Path | None = None, uncertain_every: int = 0) -> Running:
+        r = Running(tmp_path, map_dir or map_stub, list(params), delay_s, real=map_dir is not None,
+                    uncertain_every=uncertain_every)
         started.append(r)
         return r
 

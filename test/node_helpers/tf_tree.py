@@ -10,6 +10,7 @@ seen on ``/tf`` (the node's own), and a ``tf2_ros.Buffer`` fed by a ``TransformL
 from __future__ import annotations
 
 import threading
+import time
 
 import numpy as np
 
@@ -34,45 +35,47 @@ def odometry(t: float) -> np.ndarray:
 
 
 class TfTree:
-    """The tree above on its own rclpy context (domain ``domain_id``), spun on a thread.
+    """The tree above, published and listened to through ``node``, an rclpy node that is spun
+    elsewhere (e.g. a :class:`node_helpers.ros_procs.RosProbe`'s).
 
     Args:
         tf2_ros: the module (``node_helpers.ros2_tools.import_tf2_ros()``).
-        odom_rate_hz: rate of ``odom -> base_link``; 0 = no odometry (only the static transform).
+        odom_rate_hz: rate of ``odom -> base_link``; 0 = none until :meth:`start_odometry`.
     """
 
-    def __init__(self, domain_id: int, tf2_ros, odom_rate_hz: float = 50.0, odom_lag_s: float = 0.0):
-        import rclpy
+    def __init__(self, node, tf2_ros, odom_rate_hz: float = 50.0, odom_lag_s: float = 0.0):
         from rclpy.duration import Duration
-        from rclpy.executors import SingleThreadedExecutor
         from rclpy.qos import QoSProfile
         from tf2_msgs.msg import TFMessage
 
+        self.node = node
         self.odom_lag_s = odom_lag_s
-        self.ctx = rclpy.context.Context()
-        rclpy.init(context=self.ctx, domain_id=domain_id)
-        self.node = rclpy.create_node("test_tf_tree", context=self.ctx)
-        self._t0 = self.node.get_clock().now()
+        self._t0 = node.get_clock().now()
         self.lock = threading.Lock()
         self.seen: list = []  # TransformStamped of /tf, in arrival order
         self.buffer = tf2_ros.Buffer(cache_time=Duration(seconds=120.0))
-        self.listener = tf2_ros.TransformListener(self.buffer, self.node)
-        self.node.create_subscription(TFMessage, "/tf", self._keep, QoSProfile(depth=100))
-        self._static = tf2_ros.StaticTransformBroadcaster(self.node)
+        self.listener = tf2_ros.TransformListener(self.buffer, node)
+        node.create_subscription(TFMessage, "/tf", self._keep, QoSProfile(depth=100))
+        self._static = tf2_ros.StaticTransformBroadcaster(node)
         self._static.sendTransform(node_tf.transform_msg(T_BASE_CAM, self._t0.to_msg(), BASE, CAMERA))
-        self._odom = tf2_ros.TransformBroadcaster(self.node)
+        self._odom = tf2_ros.TransformBroadcaster(node)
         if odom_rate_hz > 0:
-            self.node.create_timer(1.0 / odom_rate_hz, self._send_odometry)
-        self._executor = SingleThreadedExecutor(context=self.ctx)
-        self._executor.add_node(self.node)
-        self._thread = threading.Thread(target=self._spin, daemon=True)
-        self._thread.start()
+            self.start_odometry(odom_rate_hz, odom_lag_s)
 
-    def _spin(self) -> None:
-        try:
-            self._executor.spin()
-        except Exception:  # context shut down
-            pass
+    def start_odometry(self, rate_hz: float = 50.0, lag_s: float = 0.0) -> None:
+        """Publish ``odom -> base_link`` at ``rate_hz``, stamped ``lag_s`` before now."""
+        self.odom_lag_s = lag_s
+        self.node.create_timer(1.0 / rate_hz, self._send_odometry)
+
+    def wait_for_listeners(self, n: int = 1, timeout_s: float = 30.0) -> bool:
+        """True once ``n`` TF listeners besides the tree's own subscribe to /tf_static (the node
+        then has the camera mount before its first pose)."""
+        end = time.monotonic() + timeout_s
+        while self._static.pub_tf.get_subscription_count() < n + 1:
+            if time.monotonic() > end:
+                return False
+            time.sleep(0.05)
+        return True
 
     def _keep(self, msg) -> None:
         with self.lock:
@@ -103,16 +106,5 @@ class TfTree:
         return node_tf.transform_to_matrix(t)
 
     def close(self) -> None:
-        import rclpy
-
+        """Stop listening (before the node is destroyed)."""
         self.listener.unregister()
-        self._executor.shutdown(timeout_sec=2.0)
-        self._thread.join(timeout=5.0)
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.ctx)
-
-    def __enter__(self) -> "TfTree":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
