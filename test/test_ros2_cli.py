@@ -1,7 +1,8 @@
 """reloc_node driven by the real ROS 2 command line (from ../shared/ros2-tools, installed into the
 build tree): ``ros2 launch`` of the installed launch file on a real tiny map, ``ros2 lifecycle``
 transitions, ``ros2 param set / dump`` (a dump restarts an identical node), ``ros2 service call``
-with a streamed scene, and ``ros2 topic echo --once`` of the pose, /diagnostics and the map cloud.
+with a streamed scene, and ``ros2 topic echo --once`` of the pose, /diagnostics, the map cloud and
+the ``map -> odom`` on /tf (the node's real tf2_ros against a robot TF tree the test publishes).
 Also ``ros2 interface show`` under scripts/env.sh (the venv on AMENT_PREFIX_PATH)."""
 
 from __future__ import annotations
@@ -19,8 +20,10 @@ pytest.importorskip("rclpy", reason="ROS 2 Python packages are not importable")
 import nr_reloc_msgs.srv  # noqa: E402,F401  (our own package: not built is an error, never a skip)
 
 from node_helpers import ros2_tools  # noqa: E402
-from node_helpers.ros_procs import HELPERS, INSTALLED_NODE, ROOT, Spawned, new_domain_id, read_ground_truth, ros_env  # noqa: E402
+from node_helpers.ros_procs import (HELPERS, INSTALLED_NODE, ROOT, RosProbe, Spawned, new_domain_id,  # noqa: E402
+                                   read_ground_truth, ros_env)
 from node_helpers.running import good_frame_indices, tiny_map  # noqa: E402, F401 (fixtures)
+from node_helpers.tf_tree import TfTree  # noqa: E402
 
 from nr_reloc.geometry import translation_error_m  # noqa: E402
 
@@ -73,6 +76,7 @@ def test_launch_lifecycle_params_service_and_topics_with_the_ros2_cli(cli, tiny_
                       "color_topic:=/color/image", "depth_topic:=/depth/image", "camera_info_topic:=/color/camera_info"],
                      env, tmp_path / "launch.log", group=True)
     procs: list[Spawned] = []
+    probe = tree = None
     try:
         run = lambda *a, timeout=60: cli.ros2(list(a), env, timeout)  # noqa: E731
         state = _until(lambda: "unconfigured" in run("lifecycle", "get", "/reloc_node").stdout, 60)
@@ -100,6 +104,10 @@ def test_launch_lifecycle_params_service_and_topics_with_the_ros2_cli(cli, tiny_
         assert flat["relocalizer.routing.n_queries"] == 512 and flat["map_dir"] == str(tiny_map)
         assert flat["autostart"] is False and "relocalizer.seed" in flat and len(flat) > 40
 
+        # The robot's TF tree (odometry + camera mount), so that map -> odom can be sent.
+        probe = RosProbe(int(env["ROS_DOMAIN_ID"]))
+        tree = TfTree(probe.node, ros2_tools.import_tf2_ros())
+        assert tree.wait_for_listeners(1), launch.output()
         # A streamed scene: the service answers with the right pose.
         gt_file = tmp_path / "gt.jsonl"
         procs.append(Spawned([sys.executable, str(HELPERS / "stream_frames.py"), "--scene", "synthetic", "--split", "map",
@@ -123,6 +131,8 @@ def test_launch_lifecycle_params_service_and_topics_with_the_ros2_cli(cli, tiny_
         assert "Set parameter successful" in run("param", "set", "/reloc_node", "mode", "continuous").stdout
         out = run("topic", "echo", "--once", "/reloc_node/pose", timeout=90).stdout
         assert "frame_id: map" in out and "position:" in out, out + launch.output()
+        out = run("topic", "echo", "--once", "--filter", "m.transforms[0].header.frame_id == 'map'", "/tf", timeout=90).stdout
+        assert re.search(r"frame_id: map\s+child_frame_id: odom", out), out + launch.output()
 
         # deactivate / cleanup / shutdown: the launched process ends cleanly.
         assert "Transitioning successful" in run("lifecycle", "set", "/reloc_node", "deactivate").stdout
@@ -144,6 +154,10 @@ def test_launch_lifecycle_params_service_and_topics_with_the_ros2_cli(cli, tiny_
     finally:
         for p in procs:
             p.stop(timeout=10)
+        if tree is not None:
+            tree.close()
+        if probe is not None:
+            probe.close()
         launch.stop(timeout=15)
         cli.stop_daemon(env)
 
