@@ -78,7 +78,8 @@ NODE_PARAMETERS: dict[str, tuple[Any, str, tuple | None, tuple | None]] = {
     "map_cloud_voxel_m": (0.05, "The scene model is published once per loaded map on ~/map_cloud (latched), one point "
                                 "per cube of this edge, metres; 0 = no ~/map_cloud.", None, (0.0, 10.0)),
     "publish_clouds": (True, "Publish ~/inliers and ~/outliers point clouds (each built only while it has a subscriber).", None, None),
-    "publish_initialpose": (False, "Also publish accepted poses on /initialpose (nav2 / AMCL). The pose is the camera's.", None, None),
+    "publish_initialpose": (False, "Also publish accepted poses on /initialpose (nav2 / AMCL): base_frame's pose where TF knows "
+                                        "camera -> base_frame at the image stamp, else the camera's.", None, None),
     "tf_mode": ("map_to_odom", "TF per REP-105: map_to_odom (map_frame -> odom_frame from the relocalized camera and "
                                "odom -> camera at the image stamp; skipped, with a throttled warning, where that lookup "
                                "fails), map_to_camera (map_frame -> tf_child_frame), or none. Without tf2_ros (pip ROS "

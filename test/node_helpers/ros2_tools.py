@@ -43,7 +43,7 @@ def _stamp() -> str:
 
 
 def ensure_installed() -> str | None:
-    """Install the CLI and build the shared sources once (about a minute and a half on 2 cores);
+    """Install the CLI and build the shared sources once (about a minute on 2 cores);
     None when ready, else why it is not available."""
     if not SHARED_TOOLS.is_dir():
         return f"{SHARED_TOOLS} is absent: the real ros2 CLI is not available here"
