@@ -27,7 +27,14 @@ def new_domain_id() -> int:
 
 
 def ros_env(domain_id: int, **extra: str) -> dict[str, str]:
+    """The environment of a process a test starts: its own domain, loopback DDS, the project and
+    these helpers importable, and ``tf2_ros`` importable (built from ../shared where the
+    installation has none, as on a ROS install where the node always finds it)."""
+    from node_helpers import ros2_tools
+
     env = dict(os.environ)
+    if ros2_tools.ensure_installed() is None:
+        env = ros2_tools.tf2_env(env)
     env["ROS_DOMAIN_ID"] = str(domain_id)
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(SHM_PROFILE)
@@ -92,10 +99,12 @@ class Spawned:
 
 
 def node_command(params_file: Path | None = None, ros_args: list[str] = (), double: bool = False,
-                 delay_s: float = 0.0) -> list[str]:
-    """Command line of the installed ``reloc_node`` (or of the test-double variant)."""
+                 delay_s: float = 0.0, uncertain_every: int = 0) -> list[str]:
+    """Command line of the installed ``reloc_node`` (or of the test-double variant, whose solver
+    takes ``delay_s`` more per frame and flags every ``uncertain_every``-th accepted pose)."""
     if double:
-        cmd = [sys.executable, str(HELPERS / "double_node.py"), "--delay", str(delay_s)]
+        cmd = [sys.executable, str(HELPERS / "double_node.py"), "--delay", str(delay_s),
+               "--uncertain-every", str(uncertain_every)]
     else:
         cmd = [str(INSTALLED_NODE)]
     cmd += ["--ros-args"]
