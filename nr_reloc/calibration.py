@@ -105,11 +105,15 @@ def _block_nll(params: np.ndarray, errors: np.ndarray, blocks: np.ndarray, floor
 
 
 def fit_calibration(samples: Iterable[CalibrationSample], max_position_error_m: float = 0.5,
-                    max_rotation_error_deg: float = 20.0) -> CovarianceCalibration:
+                    max_rotation_error_deg: float = 20.0, fitted: tuple[str, ...] = ("frame", "map")) -> CovarianceCalibration:
     """Maximum-likelihood weights and floors of the terms on poses with references.
 
     Poses off by more than ``max_position_error_m`` / ``max_rotation_error_deg`` (gross failures, not
-    a covariance's business) are left out. A term that is zero on every sample keeps weight 1.
+    a covariance's business) are left out. Only the ``fitted`` terms get a weight; the others, and a
+    term that is zero on every sample, keep weight 1. The alternatives term is not fitted by
+    default: it is not a noise model to scale but the measured distance to other poses the
+    evidence cannot rule out, and most such spreads sit on right poses, so a fit over pooled scenes
+    weighs it down (to 0.001-0.003 on the bench scenes) and with it the one sign a wrong pose gives.
     Weights are searched in [1e-3, 1e3] and floors in [1e-5 m, 0.5 m] / [1e-3 deg, 20 deg].
 
     Raises:
@@ -126,7 +130,7 @@ def fit_calibration(samples: Iterable[CalibrationSample], max_position_error_m: 
                                            ("rotation", slice(3, 6), 1.0, np.radians(1e-3), np.radians(20.0))):
         e = np.array([x.position_error_m if block == "position" else x.rotation_error_rad for x in s], np.float64)
         blocks = np.array([[np.asarray(x.terms.get(t, np.zeros((6, 6))), np.float64)[sl, sl] for t in TERMS] for x in s])
-        present = np.array([np.any(blocks[:, k] != 0) for k in range(len(TERMS))])
+        present = np.array([t in fitted and np.any(blocks[:, k] != 0) for k, t in enumerate(TERMS)])
         x0 = np.zeros(len(TERMS) + 1)
         x0[-1] = np.log(max(lo, float(np.median(np.linalg.norm(e, axis=1))) / 4))
         bounds = [(np.log(1e-3), np.log(1e3)) if p else (0.0, 0.0) for p in present] + [(np.log(lo), np.log(hi))]

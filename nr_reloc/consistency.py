@@ -68,7 +68,8 @@ class ConsistencyConfig:
             put held-out frames up to 0.45 m from the nearest fused camera; queries were at most
             0.53 m away). Its shifts are pooled with the first design's.
         min_frames: with fewer accepted held-out frames the spread is not trusted: nothing is
-            stored and the relocalizer uses the fixed floor (with a warning).
+            stored and the relocalizer uses the fixed floor (with a warning). A sequence too short
+            to give twice this many at ``frame_step`` is held out more densely (:func:`held_out_positions`).
         warn_distance_m / warn_angle_deg: a held-out frame whose refinement moves it farther than
             this from its recorded pose is named in a warning (and in ``disagreeing``): the map
             and its recorded poses disagree there.
@@ -103,10 +104,15 @@ def held_out_positions(n_frames: int, fuse_stride: int, config: ConsistencyConfi
 
     With ``fuse_stride`` > 1 they are placed on frames fusion skips anyway (``p % fuse_stride != 0``),
     so the scene model is unchanged; with 1 and one fold they are removed from fusion (:func:`fused_positions`).
+    A sequence for which ``frame_step`` would leave fewer than ``2 * min_frames`` positions (a
+    35-frame recording: 3) takes every ``n_frames / (2 * min_frames)``-th frame instead, so that a
+    short map still measures its map term rather than falling back to the fixed floor.
     """
     step = config.frame_step
     if step <= 0 or n_frames < 2:
         return []
+    if n_frames // step < 2 * config.min_frames:
+        step = max(1, min(step, n_frames // (2 * config.min_frames)))
     offset = step // 2
     if fuse_stride > 1 and offset % fuse_stride == 0:
         offset += 1

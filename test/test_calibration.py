@@ -45,6 +45,6 @@ def test_fitting_recovers_the_weights_errors_were_drawn_with():
     fit = fit_calibration(samples)
     for k, v in truth.items():
         assert getattr(fit, k) == pytest.approx(v, rel=0.2), (k, getattr(fit, k))
-    assert fit.position_alternatives_scale == 1.0  # no sample has the term: left as it is
+    assert fit.position_alternatives_scale == 1.0  # not fitted (and no sample has the term)
     with pytest.raises(ValueError, match="at least 5"):
         fit_calibration(samples[:3])

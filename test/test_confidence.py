@@ -104,6 +104,10 @@ def test_held_out_frames_avoid_the_fused_ones():
     assert held_out_positions(600, 1, cfg)[:2] == [5, 15]
     assert len(held_out_positions(600, 2, ConsistencyConfig(frame_step=10, max_frames=7))) == 7
     assert held_out_positions(600, 2, ConsistencyConfig(frame_step=0)) == []
+    # A short recording is held out more densely, so that it still measures its map term.
+    short = held_out_positions(35, 2, cfg)
+    assert len(short) >= cfg.min_frames and all(p % 2 == 1 for p in short)
+    assert len(held_out_positions(35, 2, ConsistencyConfig(frame_step=10, min_frames=2))) == 4  # twice min_frames
     # Checked against other folds, the map itself fuses what it would without the estimate; checked
     # against its own model (one fold), a frame it would fuse is removed from fusion.
     held = held_out_positions(40, 1, cfg)
