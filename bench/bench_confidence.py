@@ -9,8 +9,8 @@ queries), and the demo's changed room (exact frames).
 
 Every accepted pose keeps its covariance terms (frame, alternatives, map). The calibration that
 weighs them (:class:`nr_reloc.calibration.CovarianceCalibration`) is fitted by maximum likelihood
-on the accepted poses of every scene but one, and that scene is reported with it; the fit on all
-scenes is the shipped default (config/relocalizer.yaml). Figures per query set: Pose(5cm,5deg);
+on the accepted poses of every scene but one (each scene weighing the same), and that scene is
+reported with it, beside the terms simply added (the shipped default, config/relocalizer.yaml). Figures per query set: Pose(5cm,5deg);
 the same for refinement started at the recorded pose (the data's floor: what a relocalizer that
 always found the right basin would reach); coverage of the 95 % ellipsoid (chi-square, 3 dof)
 for position and rotation, mean NEES; median predicted 1-sigma position; the sigma ratio (median
@@ -108,15 +108,17 @@ def collect(scene, reloc, seq, set_name: str, out_dir: Path) -> list[dict]:
     return rows
 
 
-def samples(rows: list[dict]):
-    """Calibration samples of the accepted poses whose recorded pose agrees with the map (refinement
-    started there stays within 5 cm / 5 deg): where it does not, the error is the reference's, which
-    no covariance of the relocalizer can be asked to describe."""
-    from nr_reloc.calibration import CalibrationSample
+def fit(rows: list[dict]):
+    """The calibration fitted on the accepted poses of ``rows`` whose recorded pose agrees with the map
+    (refinement started there stays within 5 cm / 5 deg: where it does not, the error is the
+    reference's, which no covariance of the relocalizer can be asked to describe), every scene
+    weighing the same."""
+    from nr_reloc.calibration import CalibrationSample, fit_calibration
 
-    return [CalibrationSample(np.array(r["position_error_m"]), np.array(r["rotation_error_rad"]),
-                              {k: np.array(v) for k, v in r["terms"].items()})
-            for r in rows if "terms" in r and "position_error_m" in r and r.get("floor_ok")]
+    use = [r for r in rows if "terms" in r and "position_error_m" in r and r.get("floor_ok")]
+    return fit_calibration([CalibrationSample(np.array(r["position_error_m"]), np.array(r["rotation_error_rad"]),
+                                              {k: np.array(v) for k, v in r["terms"].items()}) for r in use],
+                           groups=[r["scene"] for r in use])
 
 
 def judged(rows: list[dict], calibration) -> list[dict]:
@@ -173,15 +175,15 @@ def stats(rows: list[dict]) -> dict:
 
 def analyse(rows: list[dict]) -> dict:
     """Leave-one-scene-out calibration and the figures of every query set (and of the 7-Scenes subsets)."""
-    from nr_reloc.calibration import CovarianceCalibration, calibration_to_dict, fit_calibration
+    from nr_reloc.calibration import CovarianceCalibration, calibration_to_dict
 
     names = list(dict.fromkeys(r["scene"] for r in rows))
     fits, judged_rows = {}, []
     for name in names:
-        fit = fit_calibration(samples([r for r in rows if r["scene"] != name]))
-        fits[name] = calibration_to_dict(fit)
-        judged_rows += judged([r for r in rows if r["scene"] == name], fit)
-    all_fit = fit_calibration(samples(rows))
+        left_out = fit([r for r in rows if r["scene"] != name])
+        fits[name] = calibration_to_dict(left_out)
+        judged_rows += judged([r for r in rows if r["scene"] == name], left_out)
+    all_fit = fit(rows)
     plain = judged(rows, CovarianceCalibration())
     datasets: dict = {}
     for ds in dict.fromkeys(r["dataset"] for r in rows):
@@ -319,7 +321,7 @@ def markdown(res: dict) -> str:
                      f"{_f(a.get('sigma_ratio_off5_vs_within2'), '{:.2f}')} |")
     lines += ["", "Calibration fitted on every scene but the one named (weights of the frame / alternatives / map terms, floor):", "",
               "| left out | position weights | position floor cm | rotation weights | rotation floor deg |", "|---|---|---|---|---|"]
-    for name, c in [*res["calibration_left_out"].items(), ("(none: the shipped default)", res["calibration_all_scenes"])]:
+    for name, c in [*res["calibration_left_out"].items(), ("(none: fitted on every scene)", res["calibration_all_scenes"])]:
         lines.append(f"| {name} | {c['position_frame_scale']:.3g} / {c['position_alternatives_scale']:.3g} / {c['position_map_scale']:.3g} | "
                      f"{100 * c['position_floor_m']:.2f} | {c['rotation_frame_scale']:.3g} / {c['rotation_alternatives_scale']:.3g} / "
                      f"{c['rotation_map_scale']:.3g} | {c['rotation_floor_deg']:.2f} |")

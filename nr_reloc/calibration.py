@@ -31,8 +31,8 @@ TERMS = ("frame", "alternatives", "map")
 
 @dataclass
 class CovarianceCalibration:
-    """Weights of the covariance terms and a floor, per block (the fit on the bench scenes by default,
-    config/relocalizer.yaml names the command).
+    """Weights of the covariance terms and a floor, per block (unit weights and no floor by default:
+    the terms simply added).
 
     Attributes:
         position_frame_scale / position_alternatives_scale / position_map_scale: weights of each term's
@@ -92,20 +92,21 @@ class CalibrationSample:
     terms: dict[str, np.ndarray]
 
 
-def _block_nll(params: np.ndarray, errors: np.ndarray, blocks: np.ndarray, floor_scale: float) -> float:
-    """Mean Gaussian negative log-likelihood of (N,3) errors under (N,T,3,3) term blocks weighted by
-    exp(params[:T]) plus a floor of (exp(params[T]) * floor_scale)^2."""
+def _block_nll(params: np.ndarray, errors: np.ndarray, blocks: np.ndarray, floor_scale: float, weights: np.ndarray) -> float:
+    """Weighted mean Gaussian negative log-likelihood of (N,3) errors under (N,T,3,3) term blocks
+    weighted by exp(params[:T]) plus a floor of (exp(params[T]) * floor_scale)^2."""
     w = np.exp(params[:-1])
     cov = np.einsum("t,ntij->nij", w, blocks) + (np.exp(params[-1]) * floor_scale) ** 2 * np.eye(3)
     sign, logdet = np.linalg.slogdet(cov)
     if np.any(sign <= 0):
         return 1e12
     maha = np.einsum("ni,ni->n", errors, np.linalg.solve(cov, errors[..., None])[..., 0])
-    return float(np.mean(logdet + maha))
+    return float(np.sum(weights * (logdet + maha)) / np.sum(weights))
 
 
 def fit_calibration(samples: Iterable[CalibrationSample], max_position_error_m: float = 0.5,
-                    max_rotation_error_deg: float = 20.0, fitted: tuple[str, ...] = ("frame", "map")) -> CovarianceCalibration:
+                    max_rotation_error_deg: float = 20.0, fitted: tuple[str, ...] = ("frame", "map"),
+                    groups: Iterable[str] | None = None) -> CovarianceCalibration:
     """Maximum-likelihood weights and floors of the terms on poses with references.
 
     Poses off by more than ``max_position_error_m`` / ``max_rotation_error_deg`` (gross failures, not
@@ -115,14 +116,25 @@ def fit_calibration(samples: Iterable[CalibrationSample], max_position_error_m: 
     evidence cannot rule out, and most such spreads sit on right poses, so a fit over pooled scenes
     weighs it down (to 0.001-0.003 on the bench scenes) and with it the one sign a wrong pose gives.
     Weights are searched in [1e-3, 1e3] and floors in [1e-5 m, 0.5 m] / [1e-3 deg, 20 deg].
+    With ``groups`` (one name per sample, e.g. its scene) every group weighs the same in the
+    likelihood, however many poses it has: a calibration is to hold on a scene it was not fitted on,
+    and one scene with many queries would otherwise decide it alone.
 
     Raises:
         ValueError: fewer than 5 usable samples.
     """
     from scipy.optimize import minimize
 
-    s = [x for x in samples if np.linalg.norm(x.position_error_m) <= max_position_error_m
-         and np.degrees(np.linalg.norm(x.rotation_error_rad)) <= max_rotation_error_deg]
+    items = list(samples)
+    names = [None] * len(items) if groups is None else list(groups)
+    if len(names) != len(items):
+        raise ValueError(f"groups names {len(names)} samples, there are {len(items)}")
+    keep = [i for i, x in enumerate(items) if np.linalg.norm(x.position_error_m) <= max_position_error_m
+            and np.degrees(np.linalg.norm(x.rotation_error_rad)) <= max_rotation_error_deg]
+    s = [items[i] for i in keep]
+    kept_names = [names[i] for i in keep]
+    count = {g: kept_names.count(g) for g in set(kept_names)}
+    sample_weights = np.array([1.0 / count[g] for g in kept_names])
     if len(s) < 5:
         raise ValueError(f"need at least 5 accepted poses within the error limits to fit a calibration, got {len(s)}")
     out: dict[str, float] = {}
@@ -134,7 +146,7 @@ def fit_calibration(samples: Iterable[CalibrationSample], max_position_error_m: 
         x0 = np.zeros(len(TERMS) + 1)
         x0[-1] = np.log(max(lo, float(np.median(np.linalg.norm(e, axis=1))) / 4))
         bounds = [(np.log(1e-3), np.log(1e3)) if p else (0.0, 0.0) for p in present] + [(np.log(lo), np.log(hi))]
-        res = minimize(_block_nll, x0, args=(e, blocks, floor_scale), method="L-BFGS-B", bounds=bounds)
+        res = minimize(_block_nll, x0, args=(e, blocks, floor_scale, sample_weights), method="L-BFGS-B", bounds=bounds)
         w = np.exp(res.x)
         for k, t in enumerate(TERMS):
             out[f"{block}_{t}_scale"] = float(w[k]) if present[k] else 1.0

@@ -91,8 +91,7 @@ class RelocalizerConfig:
             on held-out mapping frames (:class:`nr_reloc.confidence.MapConsistency`) instead.
         confidence: limits on the 1-sigma position / rotation and what to do beyond them.
         calibration: how the frame, alternatives and map terms of the covariance add up
-            (:class:`nr_reloc.calibration.CovarianceCalibration`; the defaults are fitted on the
-            bench scenes).
+            (:class:`nr_reloc.calibration.CovarianceCalibration`; by default they are simply added).
         seed: seeds query sampling and RANSAC; the same frame gives the same result.
         retries: a frame that fails after routing (too few routed queries, RANSAC, refinement or
             acceptance) is tried again this many times with fresh draws (draw k seeds with
