@@ -295,9 +295,10 @@ def _f(v, fmt="{:.3f}"):
 
 def markdown(res: dict) -> str:
     lines = ["# Pose covariance calibration, leave one scene out", "",
-             "Each scene's figures use the calibration fitted on the other scenes; `uncalibrated`: the terms simply added.", "",
+             "Coverage, NEES and sigma: with the calibration fitted on the other scenes; the last two columns: with the terms "
+             "simply added (unit weights, the shipped default).", "",
              "| query set | scene | frames | accepted | Pose(5cm,5deg) | from the truth (floor) | coverage95 position | coverage95 rotation | "
-             "NEES position | sigma median cm | sigma ratio (>5 cm / <=2 cm) | uncalibrated coverage95 pos / rot | uncalibrated sigma ratio |",
+             "NEES position | sigma median cm | sigma ratio (>5 cm / <=2 cm) | shipped: coverage95 pos / rot | shipped: sigma ratio |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, d in res["datasets"].items():
         u = d.get("uncalibrated", {})
