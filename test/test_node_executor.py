@@ -31,9 +31,12 @@ def test_a_queued_callback_task_is_submitted_once_and_still_runs(ros_context):
     ran = collections.Counter()
     group = ReentrantCallbackGroup()
 
+    blocking = threading.Event()
+
     def blocker():  # occupies the pool's only worker
         ran["blocker"] += 1
-        release.wait(10)
+        blocking.set()
+        release.wait(60)
 
     def quick():
         ran["quick"] += 1
@@ -49,14 +52,19 @@ def test_a_queued_callback_task_is_submitted_once_and_still_runs(ros_context):
 
     executor._executor.submit = counting_submit
     try:
-        t_end = time.monotonic() + 0.5
-        while time.monotonic() < t_end:  # the worker is blocked: later tasks wait in the queue
+        # Spun until the blocker holds the worker (an event; 60 s is a bound, not a speed), then 100
+        # spins more: the worker is blocked, so later tasks wait in the queue.
+        t_end = time.monotonic() + 60.0
+        while time.monotonic() < t_end and not blocking.is_set():
+            executor.spin_once(timeout_sec=0.01)
+        assert blocking.is_set(), "the blocker never ran"
+        for _ in range(100):
             executor.spin_once(timeout_sec=0.01)
         assert ran["blocker"] == 1 and ran["quick"] == 0
         # Yielded again on every spin, but each queued task went to the pool once.
         assert submits and max(submits.values()) == 1
         release.set()
-        t_end = time.monotonic() + 5.0
+        t_end = time.monotonic() + 60.0
         while time.monotonic() < t_end and ran["quick"] == 0:
             executor.spin_once(timeout_sec=0.01)
         assert ran["quick"] >= 1
@@ -77,7 +85,7 @@ def test_a_callback_exception_reaches_the_spinning_thread(ros_context):
     timer = node.create_timer(0.001, boom)
     try:
         with pytest.raises(RuntimeError, match="callback failed"):
-            t_end = time.monotonic() + 5.0
+            t_end = time.monotonic() + 60.0
             while time.monotonic() < t_end:
                 executor.spin_once(timeout_sec=0.01)
     finally:
