@@ -1,6 +1,7 @@
 """Signals (fault matrix cases 15 and 16): SIGTERM during `convert` removes the partial output, a later
 conversion cleans what a SIGKILL left, and SIGTERM stops `replay` at once even at a tiny rate."""
 
+import json
 import os
 import signal
 import subprocess
@@ -83,42 +84,57 @@ def test_fault_15_a_running_conversion_is_not_disturbed(tmp_path):
         sleeper.wait(10)
 
 
-@pytest.mark.parametrize("sig,limit_s,codes", [(signal.SIGTERM, 0.5, (143,)), (signal.SIGINT, 3.0, (0, 130))],
-                         ids=["sigterm", "sigint"])
-def test_fault_16_signals_stop_a_slow_replay_at_once(tmp_path, sig, limit_s, codes):
+@pytest.mark.parametrize("sig,codes", [(signal.SIGTERM, (143,)), (signal.SIGINT, (0, 130))], ids=["sigterm", "sigint"])
+def test_fault_16_signals_stop_a_slow_replay_at_once(tmp_path, sig, codes):
+    from nr_reloc.bags.topics import COLOR_TOPIC
+
     bag = tmp_path / "bag"
     write_bag(open_sequence("synthetic:seed=1,path=map,n=4,size=96x72"), bag, progress=False)
     log = tmp_path / "replay.log"
-    # 30 Hz stamps at rate 0.002: 16.7 s between frames, so the replay is asleep almost all the time
-    proc = spawn_cli(["replay", bag, "--rate", "0.002"], log)
-    noticed = None
+    # 30 Hz stamps at rate 0.0002: 167 s between frames. A probe that ends once it has the first frame
+    # tells when the replay has published it and is asleep until the second (an event, not a wait).
+    ready = tmp_path / "probe.ready"
+    probe = subprocess.Popen([sys.executable, "-m", "nr_reloc.bags.probe", f"{COLOR_TOPIC}:sensor_msgs/msg/Image",
+                              "--count", "1", "--drain", "0", "--timeout", "120", "--ready-file", str(ready)],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=cli_env())
+    proc = None
     try:
-        time.sleep(8.0)  # past start-up (imports, rclpy, publishers): now waiting for the next message
+        deadline = time.monotonic() + 60
+        while not ready.exists():
+            assert probe.poll() is None and time.monotonic() < deadline, probe.communicate()[1]
+            time.sleep(0.05)
+        proc = spawn_cli(["replay", bag, "--rate", "0.0002", "--wait-for-subscribers", "60"], log)
+        out, err = probe.communicate(timeout=130)
+        assert probe.returncode == 0 and json.loads(out)[COLOR_TOPIC]["count"] == 1, (out, err)
         assert proc.poll() is None, log.read_text()
         t0 = time.monotonic()
         os.kill(proc.pid, sig)
-        while proc.poll() is None and time.monotonic() - t0 < 30:
-            # Ctrl-C ends the replay with its summary (or "interrupted" before rclpy is up).
-            if noticed is None and any(w in log.read_text(errors="replace") for w in ("published", "interrupted")):
-                noticed = time.monotonic() - t0
-            time.sleep(0.01)
-        rc = proc.wait(1)
+        rc = proc.wait(60)  # a replay that slept on would take another 167 s
         elapsed = time.monotonic() - t0
     finally:
-        if proc.poll() is None:
-            os.kill(proc.pid, signal.SIGKILL)
-            proc.wait(10)
-    assert "Traceback" not in log.read_text(errors="replace"), log.read_text()
-    assert rc in codes
-    if sig == signal.SIGTERM:
-        assert elapsed < limit_s, f"replay took {elapsed:.2f} s to stop"
-    else:
-        # The replay stops waiting at once; the interpreter's teardown after it (DDS participants,
-        # torch) takes 1-3 s and is not what this checks. Asleep, the replay would not have woken
-        # for another 8 s or more.
-        noticed = elapsed if noticed is None else noticed
-        assert noticed < limit_s, f"replay took {noticed:.2f} s to notice Ctrl-C"
-        assert elapsed < 15.0, f"replay took {elapsed:.2f} s to exit after Ctrl-C"
+        for p in (probe, proc):
+            if p is not None and p.poll() is None:
+                os.kill(p.pid, signal.SIGKILL)
+                p.wait(10)
+    text = log.read_text(errors="replace")
+    assert "Traceback" not in text, text
+    assert rc in codes, text
+    # Bounds 10x what the replay needs (SIGTERM: well under 0.5 s; Ctrl-C: stop and the teardown of
+    # DDS and torch, 1-3 s), both far below the 167 s it would sleep.
+    assert elapsed < (5.0 if sig == signal.SIGTERM else 30.0), f"replay took {elapsed:.2f} s to stop"
+    if sig == signal.SIGINT:
+        # Its summary: it stopped while asleep after the first frame, before the second was due.
+        assert "(0 pass(es))" in text, text  # the pass was not finished
+        assert f"published {_first_frame_messages(bag)} messages" in text, text
+
+
+def _first_frame_messages(bag) -> int:
+    """The bag's messages logged with its first frame (within 10 ms of the first log time)."""
+    from rosbags.rosbag2 import Reader
+
+    with Reader(bag) as r:
+        times = sorted(t for _, t, _ in r.messages())
+    return sum(t < times[0] + 10_000_000 for t in times)
 
 
 def test_ctrl_c_while_the_replay_starts_is_a_stop_not_an_error(tmp_path):
