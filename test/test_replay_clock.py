@@ -34,9 +34,13 @@ def test_replay_clock_publishes_the_bag_time(bag, tmp_path):
 
 
 def test_replay_without_clock_publishes_none(bag, tmp_path):
+    # Played at a tenth of the speed: 1.7 s between the first and the last frame, several times what
+    # the probe's /clock subscription needs to be matched (see above), so a replay that published the
+    # clock anyway would be seen doing so.
     rec, replay = _replay_into_probe(tmp_path, [f"{COLOR_TOPIC}:sensor_msgs/msg/Image", "/clock:rosgraph_msgs/msg/Clock"],
-                                     [str(bag), "--rate", "2"], ["--idle", "2"])
+                                     [str(bag), "--rate", "0.1"], ["--idle", "3"])
     replay.communicate(timeout=30)
+    assert replay.returncode == 0
     assert rec[COLOR_TOPIC]["count"] == 6 and rec["/clock"]["count"] == 0
 
 
