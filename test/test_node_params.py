@@ -192,12 +192,13 @@ def test_live_relocalizer_changes_reach_the_solver_config_between_frames(map_stu
             assert node.relocalizer is solver
             results = node.set_parameters([Parameter("relocalizer.routing.top_k", value=2),
                                            Parameter("relocalizer.ransac.inlier_threshold", value=0.1),
-                                           Parameter("relocalizer.retries", value=0)])
+                                           Parameter("relocalizer.retries", value=2)])
             assert all(r.successful for r in results), results
-            assert solver.config.routing.top_k == 4  # not in the middle of a frame: the solver thread sets it
+            # Not in the middle of a frame: the solver thread sets them (each differs from its default).
+            assert (solver.config.routing.top_k, solver.config.ransac.inlier_threshold, solver.config.retries) == (4, 0.2, 0)
             node._apply_config_changes()
             assert solver.config.routing.top_k == 2 and solver.config.ransac.inlier_threshold == 0.1
-            assert solver.config.retries == 0
+            assert solver.config.retries == 2
             bad = node.set_parameters([Parameter("relocalizer.routing.top_k", value=0)])
             assert not bad[0].successful  # out of range
         finally:
