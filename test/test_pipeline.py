@@ -215,6 +215,33 @@ def test_a_prior_pose_is_refined_as_a_candidate_and_checked(room, leaves):
         reloc.relocalize(frame, prior_T_world_cam=np.ones((4, 4)))
 
 
+def test_a_prior_pose_is_used_where_ransac_offers_no_good_candidate(room, leaves):
+    """RANSAC's candidates all moved 1.5 m / 60 deg off (its success and inliers kept): without a prior
+    no right pose can come out; with a prior near the truth, the pose comes from refining the prior."""
+    import dataclasses
+
+    from _analytic_room import perturb
+
+    T = look_at(*VIEWS[0])
+    frame = room.frame(T, small_intrinsics())
+    reloc = Relocalizer(room, GroundTruthOracleRouter(leaves), leaves, RelocalizerConfig.from_dict({"routing": {"n_queries": 256}}))
+    solve = reloc.ransac.solve
+    moved = np.random.default_rng(2)
+
+    def wrong_candidates(*args, **kwargs):
+        r = solve(*args, **kwargs)
+        cands = np.stack([perturb(c, 1.5, 60.0, moved) for c in r.candidates])
+        return dataclasses.replace(r, T_world_cam=cands[0], candidates=cands)
+
+    reloc.ransac.solve = wrong_candidates
+    alone = reloc.relocalize(frame)
+    assert not (alone.success and translation_error_m(alone.T_world_cam, T) < 0.05), alone.reason
+    prior = perturb(T, 0.08, 4.0, np.random.default_rng(0))
+    res = reloc.relocalize(frame, prior_T_world_cam=prior)
+    assert res.success, res.reason
+    assert translation_error_m(res.T_world_cam, T) < 0.02 and rotation_error_deg(res.T_world_cam, T) < 1.0
+
+
 def test_routing_runs_on_the_configured_torch_threads_and_restores_them(room, leaves):
     """A library user who never calls torch.set_num_threads still routes on one thread (the
     default); 0 keeps the caller's setting; the caller's setting is back afterwards."""
