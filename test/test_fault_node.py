@@ -100,6 +100,11 @@ def test_fault_1_bad_request_fields_are_answered_and_never_kill_the_node(running
     o.w *= 1.001
     resp = probe.call(probe.relocalize, req, 30)
     assert resp is not None and resp.success and resp.message == "ok", resp
+    # ... it reaches the solver: the stand-in fails a pose 2 m from its prior, saying so.
+    req.prior.pose.pose.position.y += 2.0
+    req.max_attempts = 1
+    resp = probe.call(probe.relocalize, req, 30)
+    assert resp is not None and not resp.success and "from the prior" in resp.message, resp
     assert r.node.running()
     assert r.close() == 0
     assert "Traceback" not in r.node.output()
@@ -126,7 +131,7 @@ def test_fault_2_waiting_requests_do_not_starve_frames_and_extra_ones_are_busy(r
     assert busy is not None and not busy.success and busy.message.startswith("busy:"), busy
     assert time.monotonic() - t0 < 5
     # Frames at 10 Hz now: every waiting caller is answered from the same stream.
-    _, gt_file = _stream(r, tmp_path, rate=10, duration=40)
+    stream, gt_file = _stream(r, tmp_path, rate=10, duration=40)
     end = time.monotonic() + 30
     while time.monotonic() < end and not all(f.done() for f in futures):
         time.sleep(0.1)
@@ -137,11 +142,20 @@ def test_fault_2_waiting_requests_do_not_starve_frames_and_extra_ones_are_busy(r
     for a in answers:
         T, _ = conv.pose_msg_to_matrix_and_covariance(a.pose)
         assert translation_error_m(T, gt[stamp_ns(a.pose.header.stamp)]) < 0.01
-    # Frames kept arriving at about the stream's rate while requests waited and were solved.
-    st = probe.latest_status()
-    assert st.frames_received >= 3 and st.frames_processed <= st.frames_received
     # The slots are free again.
     assert probe.call(probe.relocalize, req, 20).success
+    # Frames kept arriving at the stream's rate while requests waited and were solved: once the
+    # stream has stopped, the node has received (nearly) every frame it published (one JSON line each).
+    end = time.monotonic() + 60
+    while time.monotonic() < end and len(read_ground_truth(gt_file)) < 30:
+        time.sleep(0.2)
+    stream.stop(timeout=10)
+    published = len(read_ground_truth(gt_file))
+    assert published >= 30, published
+    assert probe.wait_until(lambda: probe.statuses and probe.statuses[-1].frames_received >= 0.8 * published, 10), \
+        (published, probe.latest_status())
+    st = probe.latest_status()
+    assert st.frames_processed <= st.frames_received
     assert r.close() == 0
 
 

@@ -203,10 +203,17 @@ def test_on_demand_service_relocalizes_streamed_frames(running, tmp_path):
     assert st.has_pose and st.frames_processed >= 1 and st.inlier_count == resp.inlier_count
     assert list(st.reject_reasons) == list(conv.REJECT_REASONS)
 
-    # A prior is accepted; a prior in another frame is refused without solving.
+    # A prior is accepted and reaches the solver (the stand-in fails a pose 0.5 m or more from its
+    # prior: one 2 m off is answered so); a prior in another frame is refused without solving.
     req.use_prior = True
     req.prior = resp.pose
     assert probe.call(probe.relocalize, req, 20).success
+    req.prior.pose.pose.position.x += 2.0
+    req.max_attempts = 1
+    far = probe.call(probe.relocalize, req, 20)
+    assert far is not None and not far.success and "from the prior" in far.message, far
+    req.prior.pose.pose.position.x -= 2.0
+    req.max_attempts = 0
     req.prior.header.frame_id = "odom"
     bad = probe.call(probe.relocalize, req, 20)
     assert not bad.success and "expected the map frame" in bad.message

@@ -82,11 +82,17 @@ class RoomSurface:
 class CoordinateColourRelocalizer:
     """Solves T_world_cam from the coordinate colours of :func:`render` (test double).
 
+    A prior (``prior_T_world_cam``) is checked as the real relocalizer's refinement would reject a wrong
+    one: a solution farther than ``PRIOR_GATE_M`` from the prior fails, the reason naming the prior, so
+    a test sees whether a request's prior reached the solver.
+
     Args:
         delay_s: extra time spent per frame (to make the solver slower than the input stream).
         n_samples: pixels used per frame (fixed seed).
         inlier_distance: residual below which a correspondence counts as an inlier, metres.
     """
+
+    PRIOR_GATE_M = 0.5
 
     def __init__(self, delay_s: float = 0.0, n_samples: int = 1500, inlier_distance: float = 0.03):
         self.delay_s = delay_s
@@ -115,10 +121,15 @@ class CoordinateColourRelocalizer:
             inl = residual < self.inlier_distance
         ratio = float(inl.mean()) if inl.size else 0.0
         ok = ratio >= 0.6
+        reason = "ok" if ok else f"only {100 * ratio:.0f}% of correspondences agree"
+        if ok and prior_T_world_cam is not None:
+            off = float(np.linalg.norm(np.asarray(prior_T_world_cam)[:3, 3] - T[:3, 3]))
+            if off > self.PRIOR_GATE_M:
+                ok, reason = False, f"the solved pose lies {off:.2f} m from the prior"
         total = (time.perf_counter() - t0) * 1e3
         return RelocalizationResult(
             success=ok,
-            reason="ok" if ok else f"only {100 * ratio:.0f}% of correspondences agree",
+            reason=reason,
             T_world_cam=T,
             covariance=np.diag([1e-4, 1e-4, 1e-4, 1e-5, 1e-5, 1e-5]),
             inlier_points_cam=cam[inl].astype(np.float32),
