@@ -111,5 +111,41 @@ def test_training_with_moved_copies_and_the_outlier_threshold(room, tmp_path):
     # Threshold 1: the outlier class never ends a route; a tiny one ends every route.
     assert route[1.0].inlier_mask.sum() >= route[None].inlier_mask.sum()
     assert not route[1e-6].inlier_mask.any()
+    # With the root's outlier probability set to 0.9 for every other pixel: the argmax rule and any
+    # threshold up to 0.9 make those pixels outliers; a threshold above 0.9 (1 among them) keeps them,
+    # routed as without the outlier class; the other pixels are routed alike by all.
+    from nr_reloc.router import sample_queries
+
+    def routed(t, patched=True):
+        router = NeuralRouter.load(md, outlier_threshold=t)
+        real = router._node_probs
+
+        def outlier_at_root(d, emb, qi, nodes):
+            p = real(d, emb, qi, nodes)
+            if d == 0:
+                m = p.shape[1] - 1
+                odd = qi % 2 == 1
+                p[odd, :m] *= 0.1 / p[odd, :m].sum(dim=1, keepdim=True)
+                p[odd, m] = 0.9
+            return p
+
+        if patched:
+            router._node_probs = outlier_at_root
+        im = router.prepare(f)
+        ids, _, kept = router.route_pixels(im, sample_queries(im, 256, np.random.default_rng(0)), 4)
+        return ids, kept
+
+    odd = np.arange(256) % 2 == 1
+    free_ids, free_kept = routed(1.0, patched=False)
+    assert free_kept[odd].sum() > 100
+    for t in (None, 0.5, 0.85, 0.95, 1.0):
+        ids, kept = routed(t)
+        own_ids, own_kept = routed(t, patched=False)
+        np.testing.assert_array_equal(kept[~odd], own_kept[~odd])
+        if t is None or t < 0.9:
+            assert not kept[odd].any(), t
+        else:
+            np.testing.assert_array_equal(kept[odd], free_kept[odd])
+            np.testing.assert_array_equal(ids[odd], free_ids[odd])
     with pytest.raises(ValueError, match="outlier_threshold"):
         NeuralRouter.load(md, outlier_threshold=1.5)
