@@ -87,15 +87,41 @@ def test_occluder_samples_get_the_outlier_label_at_every_level(room, depth):
     assert not b0.is_outlier.any() and np.all(b0.target.numpy() < tree.branching)
 
 
-def test_training_with_occluder_copies_runs_from_the_config(room, tmp_path):
-    frames, tree, _, _ = room
+def spy_on_batches(monkeypatch) -> list[dict]:
+    """Record, for every batch the training loop draws, the frames of its training data, the occluder
+    pixels it was offered and how many of its samples are outliers (the loop's own ``sample_batch``)."""
+    import nr_reloc.training.loop as loop
+
+    seen = []
+    real = loop.sample_batch
+
+    def recording(data, *args, occluder_flat=None, **kwargs):
+        b = real(data, *args, occluder_flat=occluder_flat, **kwargs)
+        seen.append({"n_frames": data.n_frames, "occluder_pixels": 0 if occluder_flat is None else len(occluder_flat),
+                     "outlier_samples": int(b.is_outlier.sum()), "samples": len(b.is_outlier)})
+        return b
+
+    monkeypatch.setattr(loop, "sample_batch", recording)
+    return seen
+
+
+def test_training_with_occluder_copies_runs_from_the_config(room, tmp_path, monkeypatch):
+    frames, tree, _, occ = room
     torch.set_num_threads(1)
     md = MapDirectory(tmp_path / "m", create=True)
     tree.save(md)
     cfg = TrainingConfig(frame_step=2, stride=STRIDE, batch_size=32, epochs=1, steps_per_epoch=3,
-                         occluder_copies=1, occluder_seed=SEED)
+                         occluder_copies=1, occluder_seed=SEED, outlier_fraction=0.0, occluder_sample_fraction=0.25)
+    seen = spy_on_batches(monkeypatch)
     train_tree(frames, tree, md, TINY_NET, cfg, preset_name="tiny", progress=False)
     assert md.section("routing")["occluder_copies"] == 1
+    # The networks were trained on the occluded copies: each used frame and its copy, the pasted
+    # pixels offered to every batch, and a quarter of each batch drawn from them as outliers.
+    used = len(frames[::2])
+    assert len(seen) == 3 * (tree.levels - 1)
+    for s in seen:
+        assert s["n_frames"] == 2 * used and s["occluder_pixels"] > 0
+        assert s["outlier_samples"] == round(0.25 * s["samples"])
 
 
 def test_occluder_options_are_checked():

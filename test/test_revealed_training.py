@@ -156,12 +156,23 @@ def test_revealed_options_are_checked():
     assert TrainingConfig().revealed_copies == 0  # off by default, as in the paper
 
 
-def test_training_with_revealed_copies(room, tmp_path):
+def test_training_with_revealed_copies(room, tmp_path, monkeypatch):
+    from test_occluder_training import spy_on_batches
+
     frames, tree, pts, _, _ = room
     torch.set_num_threads(1)
     md = MapDirectory(tmp_path / "m", create=True)
     tree.save(md)
     cfg = TrainingConfig(frame_step=1, stride=STRIDE, batch_size=32, epochs=1, steps_per_epoch=3, revealed_copies=1,
-                         revealed_coverage=list(COV), revealed_seed=SEED)
+                         revealed_coverage=list(COV), revealed_seed=SEED, outlier_fraction=0.0,
+                         occluder_sample_fraction=0.25)
+    seen = spy_on_batches(monkeypatch)
     train_tree(frames, tree, md, TINY_NET, cfg, preset_name="tiny", progress=False, scene_points=pts)
     assert md.section("routing")["revealed_copies"] == 1
+    # The networks were trained on the revealed copies: the frames and their copies (a frame with
+    # nothing in front to reveal has none), the revealed pixels
+    # offered to every batch, and a quarter of each batch drawn from them as outliers.
+    assert len(seen) == 3 * (tree.levels - 1)
+    for s in seen:
+        assert len(frames) < s["n_frames"] <= 2 * len(frames) and s["occluder_pixels"] > 0
+        assert s["outlier_samples"] == round(0.25 * s["samples"])
