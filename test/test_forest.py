@@ -16,6 +16,7 @@ from nr_reloc.partition import SpacePartitionTree, TreeConfig
 from nr_reloc.pipeline import Relocalizer
 from nr_reloc.router import NeuralRouter
 from nr_reloc.configtools import ConfigError
+from nr_reloc.geometry import translation_error_m
 
 MAP_SPEC = "synthetic:seed=0,path=map,n=12,size=160x120"
 QUERY_SPEC = "synthetic:seed=0,path=query,n=2,size=160x120"
@@ -88,9 +89,23 @@ def test_forest_maps_save_and_load(forest_map):
     np.testing.assert_array_equal(a.means, b.means)
     # The relocalizer loads the forest from the map directory and pools its correspondences.
     reloc = Relocalizer.from_map_dir(forest_map)
-    assert isinstance(reloc.router, NeuralForest)
+    assert isinstance(reloc.router, NeuralForest) and reloc.leaves.n_leaves == t0.n_nodes + t1.n_nodes
+    asked = []
+    real_modes_of = reloc.leaves.modes_of
+
+    def recording(leaf_ids, *args, **kwargs):
+        asked.append(np.asarray(leaf_ids).copy())
+        return real_modes_of(leaf_ids, *args, **kwargs)
+
+    reloc.leaves.modes_of = recording
     res = reloc.relocalize(f)
     assert res.reason  # a result (success or a reason), not an exception
+    # Every routed pixel asked for the modes of both trees' leaves (top_k columns each), in pooled numbering.
+    ids = asked[0]
+    k = reloc.config.routing.top_k
+    assert ids.shape[1] == 2 * k
+    assert np.all(ids[:, :k] < t0.n_nodes) and np.all((ids[:, k:] == -1) | (ids[:, k:] >= t0.n_nodes))
+    assert (ids[:, :k] >= 0).any() and (ids[:, k:] >= t0.n_nodes).any()
 
 
 def test_a_map_written_before_forests_still_loads(forest_map, tmp_path):
