@@ -143,7 +143,7 @@ def node_cases(work: Path, map_dir: Path, spec: str) -> list[tuple[str, str, str
         resp = probe.call(probe.relocalize, req, 30)
         if resp is None:
             return "no answer within 30 s", "hang"
-        ok = not resp.success and alive_and_answering(node, probe)
+        ok = not resp.success and "prior" in resp.message.lower() and alive_and_answering(node, probe)
         return f"success={resp.success} message={resp.message!r}", "ok" if ok else "silent_wrong"
 
     add("node_relocalize_nan_prior", "answered success=false naming the prior", bad_prior)
