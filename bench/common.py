@@ -11,6 +11,12 @@ file without that section was not written by a bench of this directory
     run = BenchRun(__file__)
     ...measure...
     run.write("bags", result, markdown_lines)
+
+Figures in ``bench/results`` come from committed code: a bench run from a tree that differs from its
+commit (``git_state``) refuses to write them there unless it was given ``--allow-dirty`` (taken off the
+command line here, before the bench parses its own options), which the provenance then records
+(``allow_dirty``, and in ``command``). ``bench/stale.py`` lists the results whose code has changed
+since.
 """
 
 from __future__ import annotations
@@ -33,6 +39,16 @@ PROVENANCE_KEYS = ("written_by", "started_utc", "written_utc", "wall_seconds", "
                    "git_dirty_paths", "python", "platform")
 #: the first line of the provenance paragraph of every results .md file
 MARKDOWN_MARKER = "Provenance:"
+
+#: the option that lets a bench write bench/results from a tree that differs from its commit
+ALLOW_DIRTY_FLAG = "--allow-dirty"
+ALLOW_DIRTY = ALLOW_DIRTY_FLAG in sys.argv[1:]
+if ALLOW_DIRTY:
+    sys.argv[:] = [a for i, a in enumerate(sys.argv) if i == 0 or a != ALLOW_DIRTY_FLAG]
+
+
+class DirtyTreeError(SystemExit):
+    """A bench was asked to write bench/results from a tree that differs from its commit."""
 
 
 def _git(*args: str) -> str:
@@ -89,11 +105,18 @@ class BenchRun:
         except ValueError:
             self.written_by = path.name
         argv = list(sys.argv if command is None else command)
-        self.command = shlex.join(["python", self.written_by, *argv[1:]])
+        self.allow_dirty = ALLOW_DIRTY or ALLOW_DIRTY_FLAG in argv[1:]
+        argv = [a for i, a in enumerate(argv) if i == 0 or a != ALLOW_DIRTY_FLAG]
+        self.command = shlex.join(["python", self.written_by, *argv[1:], *([ALLOW_DIRTY_FLAG] if self.allow_dirty else [])])
         self.started_utc = _utc()
         self.load_before = _load()
         self._t0 = time.perf_counter()
         self.git_commit, self.git_dirty, self.git_dirty_paths = git_state()
+        if self.git_dirty and not self.allow_dirty:
+            # Said at once, so a long run is not wasted: its figures would not be written.
+            print(f"{self.written_by}: the tree differs from {self.git_commit[:12]} ({', '.join(self.git_dirty_paths[:5])}"
+                  f"{', ...' if len(self.git_dirty_paths) > 5 else ''}): results will not be written to bench/results "
+                  f"(commit first, or pass {ALLOW_DIRTY_FLAG})", file=sys.stderr, flush=True)
 
     def provenance(self) -> dict:
         """The provenance section as of now (load average and wall time at the moment of the call)."""
@@ -113,13 +136,15 @@ class BenchRun:
             "git_commit": self.git_commit,
             "git_dirty": self.git_dirty,
             "git_dirty_paths": self.git_dirty_paths[:50],
+            "allow_dirty": self.allow_dirty,
             "python": platform.python_version(),
             "platform": platform.platform(),
         }
 
     def markdown(self, prov: dict) -> list[str]:
         """The provenance paragraph that ends every results .md file."""
-        dirty = f"with {len(prov['git_dirty_paths'])} changed file(s)" if prov["git_dirty"] else "clean tree"
+        dirty = (f"with {len(prov['git_dirty_paths'])} changed file(s), {ALLOW_DIRTY_FLAG}" if prov["git_dirty"]
+                 else "clean tree")
         return [
             f"{MARKDOWN_MARKER} written by `{prov['written_by']}` at {prov['written_utc']} "
             f"({prov['wall_seconds']:.0f} s), commit {prov['git_commit'][:12]} ({dirty}); "
@@ -133,8 +158,17 @@ class BenchRun:
     def write(self, name: str, result: dict, markdown: str | list[str], results_dir: Path | None = None,
               json_default=None) -> tuple[Path, Path]:
         """Write ``<results_dir>/<name>.json`` (``result`` plus ``provenance``) and ``<name>.md``
-        (``markdown`` plus the provenance paragraph); may be called again as results accumulate."""
+        (``markdown`` plus the provenance paragraph); may be called again as results accumulate.
+
+        Raises:
+            DirtyTreeError: the files would go to bench/results, the tree differed from its commit when
+                the run started, and ``--allow-dirty`` was not given.
+        """
         out_dir = Path(results_dir) if results_dir is not None else RESULTS
+        if self.git_dirty and not self.allow_dirty and out_dir.resolve() == RESULTS.resolve():
+            raise DirtyTreeError(f"{self.written_by}: not writing bench/results/{name}.json: the tree differs from "
+                                 f"commit {self.git_commit[:12]} ({', '.join(self.git_dirty_paths[:5])}); commit first, "
+                                 f"or run again with {ALLOW_DIRTY_FLAG} (recorded in the results)")
         out_dir.mkdir(parents=True, exist_ok=True)
         prov = self.provenance()
         data = {k: v for k, v in result.items() if k != "provenance"}

@@ -83,3 +83,30 @@ def test_bench_run_writes_both_files_with_provenance(tmp_path, monkeypatch):
     text = mpath.read_text()
     assert text.startswith("# Title\n") and f"{MARKDOWN_MARKER} written by `bench/bench_bags.py`" in text
     assert prov["git_commit"] in text or prov["git_commit"][:12] in text
+
+
+def test_a_bench_refuses_to_write_results_from_a_dirty_tree_unless_allowed(tmp_path, monkeypatch):
+    import bench.common as common
+
+    monkeypatch.setattr(common, "RESULTS", tmp_path)
+    monkeypatch.setattr(common, "git_state", lambda: ("a" * 40, True, ["nr_reloc/pipeline.py"]))
+    monkeypatch.setattr(sys, "argv", ["bench/bench_bags.py", "--repeats", "1"])
+    run = BenchRun(BENCH / "bench_bags.py")
+    with pytest.raises(common.DirtyTreeError, match="--allow-dirty"):
+        run.write("bags", {"figure": 1}, ["# Title"])
+    assert not (tmp_path / "bags.json").exists()
+    # Elsewhere than bench/results (a partial run's folder) it writes.
+    other = tmp_path / "partial"
+    run.write("bags", {"figure": 1}, ["# Title"], results_dir=other)
+    assert json.loads((other / "bags.json").read_text())["provenance"]["allow_dirty"] is False
+    # With the flag (as given on the bench's command line) it writes, and says so.
+    run = BenchRun(BENCH / "bench_bags.py", command=["bench/bench_bags.py", "--allow-dirty", "--repeats", "1"])
+    jpath, mpath = run.write("bags", {"figure": 1}, ["# Title"])
+    prov = json.loads(jpath.read_text())["provenance"]
+    assert prov["allow_dirty"] is True and prov["git_dirty"] is True
+    assert prov["command"] == "python bench/bench_bags.py --repeats 1 --allow-dirty"
+    assert "--allow-dirty" in mpath.read_text()
+    # A clean tree needs no flag.
+    monkeypatch.setattr(common, "git_state", lambda: ("a" * 40, False, []))
+    jpath, _ = BenchRun(BENCH / "bench_bags.py").write("bags", {"figure": 2}, ["# Title"])
+    assert json.loads(jpath.read_text())["provenance"]["allow_dirty"] is False
