@@ -12,7 +12,9 @@ Every case states what must happen and records what did, with a verdict:
 
 Writes bench/results/faults.json (``cases``, ``ok``, per case ``name``, ``category``, ``expected``,
 ``observed``, ``verdict``) and faults.md. ``--soak`` adds the soak (continuous mode at 30 Hz, ten
-concurrent service callers every 30 s; 600 s unless ``--soak-seconds``) under ``soak``.
+concurrent service callers every 30 s; 600 s unless ``--soak-seconds``) under ``soak``: the 7-Scenes
+query frames 600-999 (every 8th) streamed to a node on the 7-Scenes map of frames 0-599, the same
+frames relocalized offline first, in the same run, for the success rate the calls are held to.
 
     scripts/env.sh python bench/bench_faults.py [--soak [--soak-seconds S]] [--only SUBSTRING]
 """
@@ -286,12 +288,29 @@ def signal_cases(mx: Matrix, p: dict[str, Path], work: Path) -> None:
                f"exit {rc}; map unchanged: {same}; leftovers: {left}", v)
 
 
+def seven_scenes_map(data: Path) -> Path:
+    """The full 7-Scenes map of frames 0-599 (``config/map_cpu.yaml``), built or found cached by
+    ``bench_relocalization.build_maps`` in ``bench/work/reloc_7scenes``."""
+    from bench_relocalization import build_maps
+    from nr_reloc.datasets import open_sequence
+
+    if not (data / "camera-intrinsics.txt").exists():
+        raise SystemExit(f"7-Scenes data not found at {data}")
+    work = ROOT / "bench" / "work" / "reloc_7scenes"
+    work.mkdir(parents=True, exist_ok=True)
+    build_maps(work, data, open_sequence(str(data), indices=range(600)), {"full": {}}, False)
+    return work / "map_full"
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--soak", action="store_true", help="also run the soak (continuous 30 Hz node, 10 callers every 30 s)")
     ap.add_argument("--soak-seconds", type=float, default=600.0, help="soak length (default 600 s)")
     ap.add_argument("--soak-only", action="store_true", help="run only the soak")
     ap.add_argument("--only", help="run only the cases whose name holds one of these comma-separated texts")
+    ap.add_argument("--soak-data", type=Path, default=ROOT.parent / "shared" / "data" / "7scenes_redkitchen_seq01",
+                    help="7-Scenes sequence of the soak: its map is frames 0-599 (bench_relocalization's cached map)")
+    ap.add_argument("--soak-frames", default="600:1000:8", help="the soak's streamed query frames, START:STOP:STEP")
     args = ap.parse_args()
     if not NR_RELOC.exists():
         print(f"{NR_RELOC} is missing: build the workspace first (scripts/bootstrap.sh)", file=sys.stderr)
@@ -302,7 +321,10 @@ def main() -> int:
     mx = Matrix(args.only)
     if not args.soak_only:
         run_matrix(mx, p, WORK)
-    soak = fault_node.soak(WORK, p["map"], SPEC, args.soak_seconds) if args.soak or args.soak_only else None
+    soak = None
+    if args.soak or args.soak_only:
+        soak_map = seven_scenes_map(args.soak_data)
+        soak = fault_node.soak(WORK, soak_map, f"{args.soak_data}:{args.soak_frames}", args.soak_seconds)
     # A partial run (--only, --soak-only) leaves the committed results alone.
     out_dir = RESULTS if args.only is None and not args.soak_only else WORK / "results"
     doc, lines = results_document(mx.rows, soak, time.monotonic() - t0)

@@ -6,6 +6,7 @@ Each case returns ``(observed, verdict)``; verdicts are those of bench_faults.py
 
 from __future__ import annotations
 
+import json
 import sys
 import threading
 import time
@@ -34,11 +35,12 @@ def start_node(work: Path, map_dir: Path, mode: str = "on_demand", extra: list[s
     return node, probe, env
 
 
-def stream(env, work: Path, spec: str, rate: float, duration: float, tag: str) -> Spawned:
-    """The test streamer publishing the frames of ``spec`` at ``rate`` Hz for ``duration`` s (best effort)."""
+def stream(env, work: Path, spec: str, rate: float, duration: float, tag: str, gt_out: Path | None = None) -> Spawned:
+    """The test streamer publishing the frames of ``spec`` at ``rate`` Hz for ``duration`` s (best effort);
+    with ``gt_out``, one JSON line per published frame (its stamp and index in ``spec``)."""
     cmd = [sys.executable, str(HELPERS / "stream_frames.py"), "--scene", "sequence", "--sequence", spec,
            "--rate", str(rate), "--duration", str(duration), "--best-effort"]
-    return Spawned(cmd, env, work / f"{tag}.log")
+    return Spawned(cmd + (["--gt-out", str(gt_out)] if gt_out is not None else []), env, work / f"{tag}.log")
 
 
 def request(probe, timeout_s: float, attempts: int = 1):
@@ -267,18 +269,47 @@ def node_start_case(work: Path, map_dir: Path, extra: list[str], needle: str, ta
 
 
 # ---------------------------------------------------------------------- soak
-def soak(work: Path, map_dir: Path, spec: str, seconds: float, callers: int = 10, every_s: float = 30.0,
-         call_timeout_s: float = 5.0) -> dict:
-    """Continuous mode at 30 Hz for ``seconds`` with ``callers`` concurrent ~/relocalize calls every ``every_s``.
+def offline_outcomes(map_dir: Path, spec: str) -> list[dict]:
+    """Each frame of ``spec`` relocalized in this process by the node's own solver loader with the
+    node's default settings (one torch thread): per frame its index in ``spec``, success and reason."""
+    import torch
 
-    Returns the figures: calls answered within their timeout, RSS at the start and end of the run
-    (after a warm-up of a tenth of the run, at least 10 s) and its growth, per-frame latency (status
-    ``latency_ms``) per minute and its trend.
+    from nr_reloc.datasets import open_sequence
+    from nr_reloc.node.parameters import NODE_PARAMETERS, load_relocalizer
+
+    threads = int(NODE_PARAMETERS["torch_threads"][0])
+    torch.set_num_threads(threads)
+    reloc = load_relocalizer(str(map_dir), "", {}, "cpu", threads)
+    out = []
+    for i, frame in enumerate(open_sequence(spec)):
+        res = reloc.relocalize(frame)
+        out.append({"index": i, "success": bool(res.success), "reason": res.reason})
+    return out
+
+
+def soak(work: Path, map_dir: Path, spec: str, seconds: float, callers: int = 10, every_s: float = 30.0,
+         call_timeout_s: float = 5.0, max_points_below_offline: float = 5.0) -> dict:
+    """Continuous mode at 30 Hz on the frames of ``spec`` for ``seconds`` with ``callers`` concurrent
+    ~/relocalize calls (one attempt each) every ``every_s``.
+
+    The same frames are first relocalized offline in this process (``offline_outcomes``). Returns the
+    figures: every call (when, answered within its timeout, latency, success, the node's message, the
+    frame that answered it, and how that frame did offline), the calls answered and succeeded, the
+    offline success rate, RSS at the start and end of the run (after a warm-up of a tenth of the run,
+    at least 10 s) and its growth, per-frame latency (status ``latency_ms``) per minute and its trend.
+    ``ok``: the node stayed up, every call was answered within its timeout, the calls' success rate is
+    at most ``max_points_below_offline`` points from the offline one, RSS grew by at most 5 %, and the
+    last quarter's median latency is at most 1.2 x the first quarter's + 5 ms.
     """
     import psutil
 
+    t_offline = time.monotonic()
+    offline = offline_outcomes(map_dir, spec)
+    offline_seconds = time.monotonic() - t_offline
+    offline_rate = sum(o["success"] for o in offline) / len(offline) if offline else float("nan")
     node, probe, env = start_node(work, map_dir, mode="continuous", tag="soak_node")
-    st = stream(env, work, spec, 30.0, seconds + 30, "soak_stream")
+    gt_file = work / "soak_stream_gt.jsonl"
+    st = stream(env, work, spec, 30.0, seconds + 30, "soak_stream", gt_out=gt_file)
     proc = psutil.Process(node.pid)
     rss, lat, calls = [], [], []
     t0 = time.monotonic()
@@ -303,11 +334,14 @@ def soak(work: Path, map_dir: Path, spec: str, seconds: float, callers: int = 10
                     t.start()
                 for t in threads:
                     t.join(call_timeout_s + 10)
-                # Answered within its timeout: the node's own timeout plus 1 s for transport.
-                calls += [{"t_s": round(now, 1),
-                           "answered": a is not None and a[0] is not None and a[1] <= call_timeout_s + 1.0,
-                           "seconds": None if a is None else round(a[1], 2),
-                           "success": None if a is None or a[0] is None else bool(a[0].success)} for a in answers]
+                for a in answers:
+                    r = None if a is None else a[0]
+                    stamp = None if r is None else r.pose.header.stamp.sec * 10**9 + r.pose.header.stamp.nanosec
+                    # Answered within its timeout: the node's own timeout plus 1 s for transport.
+                    calls.append({"t_s": round(now, 1), "answered": r is not None and a[1] <= call_timeout_s + 1.0,
+                                  "seconds": None if a is None else round(a[1], 3),
+                                  "success": None if r is None else bool(r.success),
+                                  "reason": None if r is None else r.message, "stamp_ns": stamp or None})
                 next_calls += every_s
             time.sleep(1.0)
         died = not node.running()
@@ -315,6 +349,18 @@ def soak(work: Path, map_dir: Path, spec: str, seconds: float, callers: int = 10
         st.stop(timeout=5)
         probe.close()
         node.stop(timeout=20)
+    # The frame that answered each call, from the stream's stamps.
+    index_of = {}
+    if gt_file.exists():
+        for line in gt_file.read_text().splitlines():
+            try:
+                rec = json.loads(line)
+            except ValueError:
+                continue
+            index_of[rec["stamp_ns"]] = rec["index"]
+    for c in calls:
+        c["frame"] = index_of.get(c.pop("stamp_ns"))
+        c["frame_offline_success"] = None if c["frame"] is None else offline[c["frame"]]["success"]
     warm = max(10.0, 0.1 * seconds)
     r = np.array([v for t, v in rss if t >= warm]) if rss else np.zeros(0)
     rss_start = float(np.median(r[: max(1, len(r) // 10)])) if len(r) else float("nan")
@@ -324,14 +370,25 @@ def soak(work: Path, map_dir: Path, spec: str, seconds: float, callers: int = 10
                for m in range(int(np.ceil(seconds / 60))) if np.any((la[:, 0] >= m * 60) & (la[:, 0] < (m + 1) * 60))]
     slope = float(np.polyfit(la[:, 0] / 60.0, la[:, 1], 1)[0]) if len(la) > 10 else float("nan")
     answered = sum(c["answered"] for c in calls)
+    succeeded = sum(bool(c["success"]) for c in calls)
+    call_rate = succeeded / len(calls) if calls else float("nan")
     first_q = float(np.median(la[la[:, 0] < max(warm, seconds / 4), 1])) if len(la) else float("nan")
     last_q = float(np.median(la[la[:, 0] >= 3 * seconds / 4, 1])) if len(la) else float("nan")
     growth = (rss_end - rss_start) / rss_start * 100 if rss_start == rss_start and rss_start > 0 else float("nan")
-    ok = (not died and answered == len(calls) and len(calls) > 0 and growth <= 5.0
-          and (last_q != last_q or first_q != first_q or last_q <= 1.2 * first_q + 5.0))
+    latency_flat = last_q == last_q and first_q == first_q and last_q <= 1.2 * first_q + 5.0
+    rate_ok = bool(calls) and offline_rate == offline_rate and abs(call_rate - offline_rate) * 100 <= max_points_below_offline
+    ok = not died and answered == len(calls) and len(calls) > 0 and rate_ok and growth <= 5.0 and latency_flat
+    lat_s = sorted(c["seconds"] for c in calls if c["seconds"] is not None)
     return {
-        "seconds": seconds, "rate_hz": 30.0, "callers": callers, "calls_every_s": every_s,
-        "call_timeout_s": call_timeout_s, "calls": len(calls), "calls_answered_within_timeout": answered,
+        "seconds": seconds, "rate_hz": 30.0, "frames": spec, "map": Path(map_dir).name, "callers": callers,
+        "calls_every_s": every_s, "call_timeout_s": call_timeout_s, "calls": len(calls),
+        "calls_answered_within_timeout": answered, "calls_succeeded": succeeded,
+        "call_success_rate": round(call_rate, 4), "offline_success_rate": round(offline_rate, 4),
+        "offline_frames": len(offline), "offline_seconds": round(offline_seconds, 1),
+        "offline_failed_frames": [o for o in offline if not o["success"]],
+        "calls_on_frames_failed_offline": sum(c["frame_offline_success"] is False for c in calls),
+        "call_seconds_median": round(float(np.median(lat_s)), 3) if lat_s else None,
+        "call_seconds_max": lat_s[-1] if lat_s else None,
         "node_died": died, "rss_mb_start": round(rss_start, 1), "rss_mb_end": round(rss_end, 1),
         "rss_growth_percent": round(growth, 2), "latency_ms_median_per_minute": per_min,
         "latency_ms_first_quarter": round(first_q, 1), "latency_ms_last_quarter": round(last_q, 1),
