@@ -1,4 +1,7 @@
-"""Refinement backends on 7-Scenes redkitchen: Open3D point-to-plane ICP vs kiss-icp, same candidates.
+"""Refinement backends on 7-Scenes redkitchen: the default point-to-plane ICP vs kiss-icp, same candidates.
+
+The default backend, named ``open3d``, runs the algorithm of Open3D's ``registration_icp``
+(point-to-plane) on the targets bucketed once per map (``nr_reloc.refine.grid``), not Open3D itself.
 
 Map: the TSDF scene model of frames 0-599 (nr_reloc.scene defaults, cached in bench/work/map_7scenes,
 shared with bench_baseline.py). Queries: every 10th frame of 600-999 (40 frames). Candidates: the
@@ -123,13 +126,14 @@ def main() -> int:
         del refiner
 
     lines = [
-        "# Refinement backends: Open3D point-to-plane vs kiss-icp, 7-Scenes redkitchen",
+        "# Refinement backends: the default point-to-plane ICP (`open3d`) vs kiss-icp, 7-Scenes redkitchen",
         "",
         f"Scene model of map frames 0-599; {len(frames)} query frames (every 10th of 600-999); ground truth perturbed",
         "by the listed error (fixed seed), two candidates per level and frame, identical for both backends.",
         "Converged = ICP result within 5 cm / 5 deg of the recorded pose (its floor vs the map is ~1-2 cm, ~1.5 deg).",
         "",
-        "Variants: `open3d` and `kiss` are the PoseRefinerConfig defaults of each backend; `kiss-2stage` is kiss-icp with",
+        "Variants: `open3d` and `kiss` are the PoseRefinerConfig defaults of each backend (`open3d`: Open3D's point-to-plane "
+        "algorithm on the map's bucketed targets, nr_reloc/refine/grid.py, not Open3D itself); `kiss-2stage` is kiss-icp with",
         "voxel maps 0.15 / 0.05 m, kernels 0.05 / 0.015 m, 5 points per voxel, 30 iterations.",
         "",
         "| backend | initial error | converged | median t (cm) | median r (deg) | median ICP ms |",
