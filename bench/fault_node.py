@@ -380,7 +380,8 @@ def soak(work: Path, map_dir: Path, spec: str, seconds: float, callers: int = 10
     ok = not died and answered == len(calls) and len(calls) > 0 and rate_ok and growth <= 5.0 and latency_flat
     lat_s = sorted(c["seconds"] for c in calls if c["seconds"] is not None)
     return {
-        "seconds": seconds, "rate_hz": 30.0, "frames": spec, "map": Path(map_dir).name, "callers": callers,
+        "seconds": seconds, "rate_hz": 30.0, "frames": spec.replace(f"{ROOT.parent}/", "../"), "map": Path(map_dir).name,
+        "callers": callers,
         "calls_every_s": every_s, "call_timeout_s": call_timeout_s, "calls": len(calls),
         "calls_answered_within_timeout": answered, "calls_succeeded": succeeded,
         "call_success_rate": round(call_rate, 4), "offline_success_rate": round(offline_rate, 4),
