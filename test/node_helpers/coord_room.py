@@ -82,6 +82,10 @@ class RoomSurface:
 class CoordinateColourRelocalizer:
     """Solves T_world_cam from the coordinate colours of :func:`render` (test double).
 
+    A prior (``prior_T_world_cam``) is checked as the real relocalizer's refinement would reject a wrong
+    one: a solution farther than ``PRIOR_GATE_M`` from the prior fails, the reason naming the prior, so
+    a test sees whether a request's prior reached the solver.
+
     Args:
         delay_s: extra time spent per frame (to make the solver slower than the input stream).
         n_samples: pixels used per frame (fixed seed).
@@ -89,6 +93,8 @@ class CoordinateColourRelocalizer:
         uncertain_every: every n-th accepted pose is flagged ``uncertain`` with a 1 m / 0.1 rad
             sigma (as the relocalizer's ``confidence.on_uncertain: flag`` does); 0 = none.
     """
+
+    PRIOR_GATE_M = 0.5
 
     def __init__(self, delay_s: float = 0.0, n_samples: int = 1500, inlier_distance: float = 0.03,
                  uncertain_every: int = 0):
@@ -120,12 +126,17 @@ class CoordinateColourRelocalizer:
             inl = residual < self.inlier_distance
         ratio = float(inl.mean()) if inl.size else 0.0
         ok = ratio >= 0.6
+        reason = "ok" if ok else f"only {100 * ratio:.0f}% of correspondences agree"
+        if ok and prior_T_world_cam is not None:
+            off = float(np.linalg.norm(np.asarray(prior_T_world_cam)[:3, 3] - T[:3, 3]))
+            if off > self.PRIOR_GATE_M:
+                ok, reason = False, f"the solved pose lies {off:.2f} m from the prior"
         self._accepted += ok
         uncertain = ok and self.uncertain_every > 0 and self._accepted % self.uncertain_every == 0
         total = (time.perf_counter() - t0) * 1e3
         return RelocalizationResult(
             success=ok,
-            reason="ok" if ok else f"only {100 * ratio:.0f}% of correspondences agree",
+            reason=reason,
             T_world_cam=T,
             covariance=np.diag([1.0, 1.0, 1.0, 1e-2, 1e-2, 1e-2] if uncertain else [1e-4, 1e-4, 1e-4, 1e-5, 1e-5, 1e-5]),
             uncertain=uncertain,
