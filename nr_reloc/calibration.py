@@ -114,7 +114,7 @@ def fit_calibration(samples: Iterable[CalibrationSample], max_position_error_m: 
     term that is zero on every sample, keep weight 1. The alternatives term is not fitted by
     default: it is not a noise model to scale but the measured distance to other poses the
     evidence cannot rule out, and most such spreads sit on right poses, so a fit over pooled scenes
-    weighs it down (to 0.001-0.003 on the bench scenes) and with it the one sign a wrong pose gives.
+    weighs it down to almost nothing, and with it the one sign a wrong pose gives.
     Weights are searched in [1e-3, 1e3] and floors in [1e-5 m, 0.5 m] / [1e-3 deg, 20 deg].
     With ``groups`` (one name per sample, e.g. its scene) every group weighs the same in the
     likelihood, however many poses it has: a calibration is to hold on a scene it was not fitted on,

@@ -6,17 +6,16 @@ with the relocalizer's default settings), against a scene model that leaves out 
 sequence around it: the camera path is cut into blocks of ``block_path_m`` of motion, dealt
 round-robin to ``folds`` folds, and the held-out frames of each fold are refined against a model fused from the
 blocks of the other folds (so the map itself keeps every frame it would fuse anyway: holding frames
-out of the map's own fusion changed the demo room's map enough to accept a pose 81 cm off that it
-rejected before). With one fold the frames are checked against the map's own model and are kept
-out of its fusion instead. A frame right next to fused frames agrees with the model almost by
-construction (on 7-Scenes 0.8 cm RMS per axis, while queries were off by twice that); a query comes
-back to the scene from elsewhere, and so does a frame checked against the rest of the sequence. The shifts of the camera centre and
+out of the map's own fusion changes the map that queries are relocalized against). With one fold the
+frames are checked against the map's own model and are kept out of its fusion instead. A frame right
+next to fused frames agrees with the model almost by construction, far better than queries do; a
+query comes back to the scene from elsewhere, and so does a frame checked against the rest of the
+sequence. The shifts of the camera centre and
 orientation show how far the map may be off the poses it was built from: tracking drift between
 passes, a blurred model where they overlap, depth bias.
 
-The shifts grow with how far a frame is from the cameras its model was fused from (on 7-Scenes
-1.4 cm / 0.5 deg RMS within 10 cm of a fused camera, 2.6 cm / 1.0 deg at 30-45 cm), and so do a
-query's errors (its reference poses drift the farther it strays from where the map was
+The shifts grow with how far a frame is from the cameras its model was fused from (bench/README.md,
+*Pose confidence*, gives the growth on 7-Scenes), and so do a query's errors (its reference poses drift the farther it strays from where the map was
 recorded). A second design with longer blocks (``far_block_path_m``) puts held-out frames farther
 from the fused cameras; every shift is stored with that distance, and the spread is modelled as a
 function of it (:class:`nr_reloc.confidence.MapConsistency`). The distance is a view distance

@@ -71,9 +71,9 @@ class RoutingNetworkConfig:
 PRESETS: dict[str, RoutingNetworkConfig] = {
     # The paper's sizes; meant for a GPU (one 256-query step with N = 600 takes seconds on two CPU cores).
     "paper": RoutingNetworkConfig(),
-    # Sized by measurement on a shared 2-core CPU (bench/bench_neural_tree.py): N = 48 with wider layers
-    # routed 1024 queries in 122-125 ms; these sizes route them in 75-85 ms (one torch thread) and train a
-    # 4-level 16-way tree on 7-Scenes in about 5 min.
+    # Sized by measurement on a shared 2-core CPU (bench/bench_neural_tree.py; bench/README.md, *Neural
+    # tree*): small enough to route a frame's queries and train a 4-level tree within minutes on a CPU,
+    # where a larger context and wider layers routed markedly slower for no better refined pose.
     "cpu": RoutingNetworkConfig(
         n_context=32,
         query_widths=(32, 32),

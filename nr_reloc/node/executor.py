@@ -18,13 +18,13 @@ class QueueAwareExecutor(MultiThreadedExecutor):
     rclpy 7.1 (Jazzy) yields a task that sits in the pool's queue, not yet started, again on every
     spin: the spin thread then loops without waiting, submits the task over and over, grows its
     list of futures and holds the GIL most of the time (ros2/rclpy#1452, changed upstream in
-    ros2/rclpy#1547). Here it starved the solver thread: with 640x480 input at 30 Hz and a service
-    call waiting, a 0.4 s solve took 2-24 s. A task still queued is not resubmitted; the spin
+    ros2/rclpy#1547). Here it starved the solver thread: with a service call waiting, a solve took
+    many times its own time (bench/README.md, *ROS node*). A task still queued is not resubmitted; the spin
     thread sleeps a millisecond instead so the pool's workers get the GIL to start it.
 
     Callbacks of a group given to :meth:`dedicate` run on a pool of their own: the node's service
     calls block their thread until a frame answers them, and on the shared pool ten waiting calls
-    took every thread, so no frame arrived to answer them (measured: 6 frames in 8 s at 10 Hz). An
+    took every thread, so almost no frame arrived to answer them. An
     ``async`` callback awaiting a future would not help here: rclpy 7.1 yields such a task again
     on every spin, so waiting calls would keep the spin thread busy instead.
     """
