@@ -10,9 +10,9 @@ Variants (the paper's ablation table, plus ours), each with and without refineme
 - ``occluder-augmented outlier training``: ``training.occluder_copies: 1``,
   ``occluder_sample_fraction: 0.15`` (as ``bench_neural_tree.py``'s occluder variant).
 
-Datasets: 7-Scenes redkitchen seq-01, map frames 0-599 (maps through ``bench_relocalization.build_maps``,
+Datasets: 7-Scenes redkitchen seq-01, map frames 0-599 (maps through ``bench.harness.build_maps``,
 cached under ``bench/work/reloc_7scenes``), queries 600-999 every ``--query-step``-th, clean and with
-occluder set 0 of ``bench_relocalization.OccludedSequence``; and the demo's changed room
+occluder set 0 of ``bench.harness.OccludedSequence``; and the demo's changed room
 (``bench_neural_tree.demo_room``: ``config/map_demo.yaml``, static room mapped, changed room queried, every
 query frame), with the same variant overrides applied to the demo config.
 
@@ -49,12 +49,15 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.common import BenchRun  # noqa: E402
+from bench.harness import (CONFIG, RESULTS, SEVEN, SEVEN_SCENES_SPLIT, WORK, BenchRun, OccludedSequence,  # noqa: E402
+                           build_maps, build_variant_maps, require_seven_scenes, seed_torch, seven_scenes_map_sequence,
+                           seven_scenes_queries)
 
-WORK = ROOT / "bench" / "work"
+#: what the results keep of a demo map's build record
+DEMO_MAP_INFO = ("seconds", "tree_nodes", "modes", "build_key", "reused_from_earlier_run")
 POSE_M, POSE_DEG = 0.05, 5.0
 
-#: (name, map key, map overrides as bench_relocalization.build_maps takes them, relocalizer overrides)
+#: (name, map key, map overrides as bench.harness.build_maps takes them, relocalizer overrides)
 VARIANTS = (
     ("full", "full", {}, {}),
     ("without outlier class", "no_outlier", {"training": {"outlier_labels": False}}, {}),
@@ -166,39 +169,17 @@ def summarize(rows: list[dict], stage: str) -> dict:
 
 def build_demo_maps(work: Path, args, variants: dict[str, dict]) -> tuple[dict, str, list]:
     """The demo room's maps (``bench_neural_tree.demo_room``): the scene model once, then tree + routing +
-    leaves per variant (overrides as :func:`bench.bench_relocalization.build_maps` takes them), cached
-    under ``work`` by code and settings. Returns (build info per variant, query spec, query frames)."""
+    leaves per variant (overrides as :func:`bench.harness.build_maps` takes them), cached under ``work``
+    by code and settings. Returns (build info per variant, query spec, query frames)."""
     from bench.bench_neural_tree import demo_room
-    from nr_reloc.configtools import config_to_dict
-    from nr_reloc.mapcache import MAP_STAGE_CODE_WITHOUT_CONSISTENCY as CODE
-    from nr_reloc.mapcache import cached_map, map_build_key, map_settings
-    from nr_reloc.mapping import build_map
+    from nr_reloc.mapping import MapBuildConfig
 
     demo_args = SimpleNamespace(epochs=None, steps_per_epoch=None, syn_map=args.syn_map, syn_query=args.syn_query,
                                 syn_size=args.syn_size)
-    base_cfg, map_spec, query_spec, mapping, query_frames = demo_room(demo_args)
-    scene_key = map_build_key({"source": map_spec, "scene": config_to_dict(base_cfg.scene)}, code=CODE)
-    scene_dir = work / "scene_only"
-    cached_map(scene_dir, scene_key, lambda d: build_map(mapping, d, base_cfg, source=map_spec, stages=("scene",), progress=False))
-    info = {}
-    for name, overrides in variants.items():
-        cfg, _, _, _, _ = demo_room(demo_args)
-        if "levels" in overrides:
-            cfg.tree.levels = overrides["levels"]
-        if "root_box" in overrides:
-            cfg.tree.root_box = overrides["root_box"]
-        cfg.training.update(overrides.get("training", {}))
-
-        def build(path: Path, cfg=cfg, name=name) -> None:
-            rep = build_map(mapping, path, cfg, source=map_spec, stages=("tree", "routing", "leaves"), progress=False)
-            built = {"seconds": rep.seconds, "tree_nodes": rep.tree_nodes, "modes": rep.modes}
-            (path / "build.json").write_text(json.dumps(built))
-            print(f"demo map {name}: {built}", flush=True)
-
-        key = map_build_key({"scene": scene_key, "config": map_settings(cfg, consistency=False)}, code=CODE)
-        reused = cached_map(work / f"map_{name}", key, build, seed_from=scene_dir)
-        info[name] = {**json.loads((work / f"map_{name}" / "build.json").read_text()), "build_key": key,
-                      "reused_from_earlier_run": reused}
+    _, map_spec, query_spec, mapping, query_frames = demo_room(demo_args)
+    built = build_variant_maps(work, mapping, lambda: MapBuildConfig.from_yaml(CONFIG / "map_demo.yaml"), map_spec,
+                               variants, source=map_spec, label="demo map")
+    info = {name: {k: v for k, v in built[name].items() if k in DEMO_MAP_INFO} for name in variants}
     return info, query_spec, query_frames
 
 
@@ -251,9 +232,9 @@ def markdown(res: dict) -> list[str]:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data" / "7scenes_redkitchen_seq01")
+    ap.add_argument("--data", type=Path, default=SEVEN)
     ap.add_argument("--query-step", type=int, default=8, choices=(4, 8),
-                    help="every N-th 7-Scenes query frame of 600-999 (default 8: 50 frames; 4: 100 frames)")
+                    help=f"every N-th 7-Scenes query frame of {SEVEN_SCENES_SPLIT.query_text} (default 8: 50 frames; 4: 100 frames)")
     ap.add_argument("--syn-map", type=int, default=80, help="demo room: mapping frames (bench_neural_tree's default)")
     ap.add_argument("--syn-query", type=int, default=20, help="demo room: changed-room query frames")
     ap.add_argument("--syn-size", default="320x240", help="demo room: image size WxH (the demo's)")
@@ -266,30 +247,24 @@ def main() -> int:
     args = ap.parse_args()
     run = BenchRun(__file__)
     if args.annotate:
-        res = json.loads((ROOT / "bench" / "results" / "ablation.json").read_text())
+        res = json.loads((RESULTS / "ablation.json").read_text())
         if "measured_by" not in res:
             res["measured_by"] = res.pop("provenance")
         names = [r["name"] for r in res["rows"]]
         res["findings"] = {k: v for k, v in json.loads(args.findings.read_text()).items() if k in names}
         run.write("ablation", res, markdown(res), json_default=float)
         return 0
-    if not (args.data / "camera-intrinsics.txt").exists():
-        raise SystemExit(f"7-Scenes data not found at {args.data}")
-
-    import torch
+    require_seven_scenes(args.data)
 
     from bench.bench_neural_tree import rejection_fractions
-    from bench.bench_relocalization import OccludedSequence, build_maps
-    from nr_reloc.datasets import open_sequence
     from nr_reloc.pipeline import Relocalizer, RelocalizerConfig
 
-    torch.manual_seed(0)
-    torch.set_num_threads(1)
+    seed_torch(1)
     map_variants = {key: ov for _, key, ov, _ in VARIANTS}
     seven_work, demo_work = WORK / "reloc_7scenes", WORK / "ablation_demo"
     seven_work.mkdir(parents=True, exist_ok=True)
     demo_work.mkdir(parents=True, exist_ok=True)
-    map_frames = open_sequence(str(args.data), indices=range(600))
+    map_frames = seven_scenes_map_sequence(args.data)
     maps: dict = {"seven_scenes": {}, "demo_room": {}}
 
     def get_maps(key: str, which=("seven", "demo")):
@@ -312,10 +287,12 @@ def main() -> int:
         print(json.dumps(maps, indent=1, default=str))
         return 0
     query_spec, changed = get_maps("full")
-    q_idx = list(range(600, 1000, args.query_step))
-    clean = list(open_sequence(str(args.data), indices=q_idx))
-    occluded = list(OccludedSequence(open_sequence(str(args.data), indices=q_idx)))
-    res: dict = {"setup": {"map_frames": "0-599", "query_frames": f"600-999 every {args.query_step} ({len(q_idx)} frames)",
+    split = SEVEN_SCENES_SPLIT
+    q_idx = split.queries(args.query_step)
+    clean = list(seven_scenes_queries(args.data, args.query_step))
+    occluded = list(OccludedSequence(seven_scenes_queries(args.data, args.query_step)))
+    res: dict = {"setup": {"map_frames": split.map_text,
+                           "query_frames": f"{split.query_text} every {args.query_step} ({len(q_idx)} frames)",
                            "occluded": "bench_relocalization.OccludedSequence, occluder set 0",
                            "changed_room": f"{query_spec}, {len(changed)} frames, maps of config/map_demo.yaml "
                                            f"(synthetic:seed=0,path=map,n={args.syn_map},size={args.syn_size})",

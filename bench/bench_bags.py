@@ -26,9 +26,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-DEFAULT_DATA = ROOT.parent / "shared" / "data" / "7scenes_redkitchen_seq01"
 
-from bench.common import BenchRun  # noqa: E402
+from bench.harness import SEVEN, BenchRun  # noqa: E402
 
 
 def replay_once(bag: Path, tmp: Path, n_frames: int, env: dict) -> dict:
@@ -71,7 +70,7 @@ def replay_once(bag: Path, tmp: Path, n_frames: int, env: dict) -> dict:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", type=Path, default=DEFAULT_DATA)
+    ap.add_argument("--data", type=Path, default=SEVEN)
     ap.add_argument("--repeats", type=int, default=3, help="conversion runs (median reported)")
     ap.add_argument("--replays", type=int, default=2, help="replay runs (median rate, worst drops reported)")
     args = ap.parse_args()

@@ -18,36 +18,10 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-DEFAULT_DATA = ROOT.parent / "shared" / "data" / "7scenes_redkitchen_seq01"
-RESULTS = ROOT / "bench" / "results"
-WORK = ROOT / "bench" / "work"
 
-from bench.common import BenchRun  # noqa: E402
+from bench.harness import (RESULTS, SEVEN, SEVEN_SCENES_SPLIT, WORK, BenchRun, load_or_fuse_scene,  # noqa: E402
+                           seven_scenes_available)
 from nr_reloc.metrics import pose_correct  # noqa: E402
-
-
-def load_or_fuse_scene(map_dir: Path, data: Path, n_map: int):
-    from nr_reloc.datasets import open_sequence
-    from nr_reloc.mapdir import MapDirectory
-    from nr_reloc.scene import SceneModel
-
-    if (map_dir / "manifest.json").exists() and MapDirectory(map_dir).has_section("scene"):
-        md = MapDirectory(map_dir)
-        sec = md.section("scene")
-        idx = sec.get("frame_indices") or []
-        if idx and (min(idx) < 0 or max(idx) >= n_map):
-            raise SystemExit(f"{map_dir}: its scene model fuses frames {min(idx)}-{max(idx)}, not the map split 0-{n_map - 1}")
-        t0 = time.perf_counter()
-        scene = SceneModel.load(md)
-        print(f"loaded scene model of {map_dir} ({len(scene.points)} points) in {time.perf_counter() - t0:.1f} s")
-        return scene, sec
-    frames = open_sequence(str(data), indices=range(n_map))
-    t0 = time.perf_counter()
-    scene = SceneModel.fuse(frames, source=str(data))
-    print(f"fused scene model of frames 0-{n_map - 1}: {len(scene.points)} points in {time.perf_counter() - t0:.1f} s")
-    md = MapDirectory(map_dir, create=True)
-    scene.save(md)
-    return scene, md.section("scene")
 
 
 def measure_baseline(scene, queries, config_path=None, out_dir=None, method="baseline (FPFH+RANSAC+refine)"):
@@ -72,11 +46,13 @@ def measure_baseline(scene, queries, config_path=None, out_dir=None, method="bas
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", type=Path, default=DEFAULT_DATA, help="7-Scenes sequence directory")
+    ap.add_argument("--data", type=Path, default=SEVEN, help="7-Scenes sequence directory")
     ap.add_argument("--map-dir", type=Path, default=WORK / "map_7scenes", help="map directory with (or to receive) the scene model")
-    ap.add_argument("--n-map", type=int, default=600, help="mapping frames 0..n-1 (default 600)")
-    ap.add_argument("--query-start", type=int, default=600)
-    ap.add_argument("--query-stop", type=int, default=1000)
+    split = SEVEN_SCENES_SPLIT
+    ap.add_argument("--n-map", type=int, default=split.map_frames.stop,
+                    help=f"mapping frames 0..n-1 (default {split.map_frames.stop})")
+    ap.add_argument("--query-start", type=int, default=split.query_frames.start)
+    ap.add_argument("--query-stop", type=int, default=split.query_frames.stop)
     ap.add_argument("--query-step", type=int, default=10)
     ap.add_argument("--config", help="relocalizer YAML (refine settings; optional 'baseline:' section)")
     ap.add_argument("--out", type=Path, default=RESULTS, help="results directory")
@@ -84,8 +60,9 @@ def main() -> int:
     args = ap.parse_args()
     run = BenchRun(__file__)
 
-    if not (args.data / "camera-intrinsics.txt").exists():
-        print(f"7-Scenes data not found at {args.data}", file=sys.stderr)
+    why = seven_scenes_available(args.data)
+    if why:
+        print(why, file=sys.stderr)
         return 1
     import numpy as np
     import open3d as o3d

@@ -36,12 +36,10 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "bench"))
 
-from common import BenchRun  # noqa: E402
-from scenes import WORK, scenes  # noqa: E402
+from bench.harness import RESULTS, SEVEN_SCENES_SPLIT, WORK, BenchRun  # noqa: E402
+from bench.scenes import scenes  # noqa: E402
 
-RESULTS = ROOT / "bench" / "results"
 ROWS = WORK / "confidence" / "rows.json"
 
 
@@ -278,7 +276,7 @@ def main() -> int:
     res = analyse(rows)
     plot(res["frames"], RESULTS / "confidence_calibration.png")
     results = {
-        "setup": {"scenes": sorted(cons), "skipped": skipped, "queries_7scenes": f"600-999 every {args.query_step}",
+        "setup": {"scenes": sorted(cons), "skipped": skipped, "queries_7scenes": f"{SEVEN_SCENES_SPLIT.query_text} every {args.query_step}",
                   "calibration": "fitted on every other scene (maximum likelihood), reported on the scene left out",
                   "config": "config/relocalizer.yaml defaults"},
         "map_consistency": cons,

@@ -35,9 +35,8 @@ sys.path.insert(0, str(ROOT / "bench"))
 sys.path.insert(0, str(ROOT))
 
 import fault_node  # noqa: E402
-from common import BenchRun  # noqa: E402
-from fault_helpers import SPEC, TINY, tree_snapshot  # noqa: E402
-from fault_inputs import copy, damage_bag, damaged_maps, prepare, write_yaml  # noqa: E402
+from bench.harness import SEVEN, SEVEN_SCENES_SPLIT, BenchRun, seven_scenes_map  # noqa: E402
+from fault_inputs import SPEC, TINY, copy, damage_bag, damaged_maps, prepare, tree_snapshot, write_yaml  # noqa: E402
 from fault_matrix import (NR_RELOC, RESULTS, WORK, Matrix, Run, error_verdict, signal_and_wait, spawn, stop,  # noqa: E402
                           results_document, wait_for_partial)
 
@@ -288,29 +287,17 @@ def signal_cases(mx: Matrix, p: dict[str, Path], work: Path) -> None:
                f"exit {rc}; map unchanged: {same}; leftovers: {left}", v)
 
 
-def seven_scenes_map(data: Path) -> Path:
-    """The full 7-Scenes map of frames 0-599 (``config/map_cpu.yaml``), built or found cached by
-    ``bench_relocalization.build_maps`` in ``bench/work/reloc_7scenes``."""
-    from bench_relocalization import build_maps
-    from nr_reloc.datasets import open_sequence
-
-    if not (data / "camera-intrinsics.txt").exists():
-        raise SystemExit(f"7-Scenes data not found at {data}")
-    work = ROOT / "bench" / "work" / "reloc_7scenes"
-    work.mkdir(parents=True, exist_ok=True)
-    build_maps(work, data, open_sequence(str(data), indices=range(600)), {"full": {}}, False)
-    return work / "map_full"
-
-
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--soak", action="store_true", help="also run the soak (continuous 30 Hz node, 10 callers every 30 s)")
     ap.add_argument("--soak-seconds", type=float, default=600.0, help="soak length (default 600 s)")
     ap.add_argument("--soak-only", action="store_true", help="run only the soak")
     ap.add_argument("--only", help="run only the cases whose name holds one of these comma-separated texts")
-    ap.add_argument("--soak-data", type=Path, default=ROOT.parent / "shared" / "data" / "7scenes_redkitchen_seq01",
-                    help="7-Scenes sequence of the soak: its map is frames 0-599 (bench_relocalization's cached map)")
-    ap.add_argument("--soak-frames", default="600:1000:8", help="the soak's streamed query frames, START:STOP:STEP")
+    q = SEVEN_SCENES_SPLIT.query_frames
+    ap.add_argument("--soak-data", type=Path, default=SEVEN,
+                    help=f"7-Scenes sequence of the soak: its map is frames {SEVEN_SCENES_SPLIT.map_text} "
+                         "(bench_relocalization's cached map)")
+    ap.add_argument("--soak-frames", default=f"{q.start}:{q.stop}:8", help="the soak's streamed query frames, START:STOP:STEP")
     args = ap.parse_args()
     if not NR_RELOC.exists():
         print(f"{NR_RELOC} is missing: build the workspace first (scripts/bootstrap.sh)", file=sys.stderr)

@@ -44,14 +44,13 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "bench"))
 
-from bench.common import BenchRun  # noqa: E402
+from bench.harness import (RESULTS, SEVEN, SEVEN_SCENES_SPLIT, BenchRun, OccludedSequence,  # noqa: E402
+                           require_seven_scenes, seven_scenes_queries)
+from bench.harness import WORK as BENCH_WORK  # noqa: E402
 from nr_reloc.metrics import POSE_THRESHOLD_DEG, POSE_THRESHOLD_M  # noqa: E402
 
-DATA = ROOT.parent / "shared" / "data" / "7scenes_redkitchen_seq01"
-RESULTS = ROOT / "bench" / "results"
-WORK = ROOT / "bench" / "work" / "reloc_7scenes"
+WORK = BENCH_WORK / "reloc_7scenes"
 
 
 def pairwise_disagreement(query, mapping, pose_of_map, n_views: int = 3) -> tuple[float, float, list[int]]:
@@ -98,31 +97,29 @@ def pose_ok(row: dict | None) -> bool:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", type=Path, default=DATA)
+    ap.add_argument("--data", type=Path, default=SEVEN)
     ap.add_argument("--query-step", type=int, default=4)
     ap.add_argument("--map-dir", type=Path, default=WORK / "map_full", help="scene model (built by bench_relocalization.py)")
     ap.add_argument("--eval-dir", type=Path, default=WORK / "eval", help="bench_relocalization.py per-run reports")
     args = ap.parse_args()
     run = BenchRun(__file__)
-    if not (args.data / "camera-intrinsics.txt").exists():
-        raise SystemExit(f"7-Scenes data not found at {args.data}")
+    require_seven_scenes(args.data)
     if not (args.map_dir / "manifest.json").exists():
         raise SystemExit(f"no scene model at {args.map_dir}: run bench/bench_relocalization.py first")
 
     from tqdm import tqdm
 
-    from bench_relocalization import OccludedSequence
     from nr_reloc.datasets import open_sequence
     from nr_reloc.geometry import rotation_error_deg, translation_error_m
     from nr_reloc.refine import PoseRefiner
     from nr_reloc.scene import SceneModel
 
-    map_idx = list(range(0, 600, 2))  # the frames the scene model fuses
+    map_idx = list(SEVEN_SCENES_SPLIT.map_frames[::2])  # the frames the scene model fuses
     mapping = open_sequence(str(args.data), indices=map_idx)
     pose_of_map = np.stack([mapping[i].T_world_cam for i in range(len(mapping))])
-    q_idx = list(range(600, 1000, args.query_step))
-    clean = open_sequence(str(args.data), indices=q_idx)
-    occluded = OccludedSequence(open_sequence(str(args.data), indices=q_idx))
+    q_idx = SEVEN_SCENES_SPLIT.queries(args.query_step)
+    clean = seven_scenes_queries(args.data, args.query_step)
+    occluded = OccludedSequence(seven_scenes_queries(args.data, args.query_step))
     scene = SceneModel.load(args.map_dir)
     refiner = PoseRefiner.from_scene(scene)
     runs = {k: read_frames_csv(args.eval_dir / k / "frames.csv") for k in ("full_clean", "full_occluded")}
@@ -131,7 +128,7 @@ def main() -> int:
 
     # Occluder sets: set 0 is ``occluded``; bench_relocalization names further ones full_occluded_set<k>.
     set_runs = {0: "full_occluded", **{int(k.removeprefix("full_occluded_set")): k for k in extra_sets}}
-    occluder_sets = {k: occluded if k == 0 else OccludedSequence(open_sequence(str(args.data), indices=q_idx), seed_offset=k)
+    occluder_sets = {k: occluded if k == 0 else OccludedSequence(seven_scenes_queries(args.data, args.query_step), seed_offset=k)
                      for k in set_runs}
 
     def shift_from_recorded(ref, frame, G, remove_occluders: bool = False) -> float:
@@ -208,7 +205,8 @@ def main() -> int:
     summary["frames_pairwise_shift_over_5cm"] = int(sum(r["pairwise_shift_m"] > 0.05 for r in rows))
     summary["frames_map_occluded_shift_over_5cm"] = int(sum(r["map_occluded_shift_m"] > 0.05 for r in rows))
     summary["frames_map_clean_shift_over_5cm"] = int(sum(r["map_clean_shift_m"] > 0.05 for r in rows))
-    out = {"setup": {"map_frames": "0-599 (every 2nd fused)", "query_frames": f"600-999 every {args.query_step}"},
+    out = {"setup": {"map_frames": f"{SEVEN_SCENES_SPLIT.map_text} (every 2nd fused)",
+                     "query_frames": f"{SEVEN_SCENES_SPLIT.query_text} every {args.query_step}"},
            "summary": summary, "frames": rows}
     run.write("gt_consistency_7scenes", out, markdown(out), json_default=float)
     plot(rows, RESULTS / "gt_consistency_7scenes.png")
@@ -222,7 +220,8 @@ def markdown(out: dict) -> str:
     def pct(v):
         return "n/a" if v is None else f"{100 * v:.0f}"
 
-    lines = ["# Recorded-pose consistency of 7-Scenes redkitchen (map 0-599, queries 600-999)", "",
+    lines = [f"# Recorded-pose consistency of 7-Scenes redkitchen (map {SEVEN_SCENES_SPLIT.map_text}, "
+             f"queries {SEVEN_SCENES_SPLIT.query_text})", "",
              f"Median camera shift that aligns a query to its nearest mapping views: {100 * s['median_pairwise_shift_m']:.1f} cm; "
              f"over 5 cm for {s['frames_pairwise_shift_over_5cm']} of {s['n_frames']} queries.",
              f"Refinement against the scene model started at the recorded pose ends more than 5 cm away for "

@@ -41,7 +41,8 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.common import BenchRun  # noqa: E402
+from bench.harness import (RESULTS, SEVEN, SEVEN_SCENES_SPLIT, WORK, BenchRun, OccludedSequence,  # noqa: E402
+                           seven_scenes_map_sequence, seven_scenes_queries)
 from bench.neural_tree_measures import (change_kinds, changed_room_poses, correspondences_by_kind, evaluate_routing,  # noqa: E402
                                         rejection_by_kind, rejection_fractions, threshold_operating_point)
 from bench.neural_tree_report import markdown  # noqa: E402
@@ -53,9 +54,6 @@ from nr_reloc.router import NeuralRouter  # noqa: E402
 from nr_reloc.routing import RoutingNetwork, preset  # noqa: E402
 from nr_reloc.training import DEFAULT_TRAINING, TrainingConfig, TrainingData, LevelSpec, sample_batch, train_tree  # noqa: E402
 
-RESULTS = ROOT / "bench" / "results"
-WORK = ROOT / "bench" / "work"
-SEVEN = ROOT.parent / "shared" / "data" / "7scenes_redkitchen_seq01"
 
 
 def paper_step_seconds(tree: SpacePartitionTree, data: TrainingData, steps: int = 4) -> float:
@@ -87,22 +85,23 @@ def part_seven(args, run: BenchRun) -> dict:
     if not SEVEN.exists():
         raise SystemExit(f"7-Scenes data not found at {SEVEN}")
     full = SevenScenesSequence(SEVEN)
-    mapping = SubSequence(full, range(0, 600), name="redkitchen_map")
-    query = SubSequence(full, range(600, 1000, args.query_step), name="redkitchen_query")
+    split = SEVEN_SCENES_SPLIT
+    mapping = SubSequence(full, split.map_frames, name="redkitchen_map")
+    query = SubSequence(full, split.query_frames[::args.query_step], name="redkitchen_query")
     tdict = dict(DEFAULT_TRAINING[args.preset])
     if args.epochs:
         tdict.update(epochs=args.epochs, steps_per_epoch=args.steps_per_epoch or tdict["steps_per_epoch"])
     tcfg = TrainingConfig.from_dict(tdict)
     tree_cfg = TreeConfig(levels=args.levels, branching=args.branching)
     md_path = WORK / f"neural_tree_7scenes_{args.preset}"
-    key = map_build_key({"map_frames": [0, 600], "scene_stride": args.scene_stride, "tree": tree_cfg,
+    key = map_build_key({"map_frames": [split.map_frames.start, split.map_frames.stop], "scene_stride": args.scene_stride, "tree": tree_cfg,
                          "network": preset(args.preset).to_dict(), "training": tdict, "threads": args.threads})
 
     def build(path: Path) -> None:
         md = MapDirectory(path, create=True)
         t0 = time.perf_counter()
         scene = SceneModel.fuse(mapping, SceneModelConfig(frame_stride=args.scene_stride), source=str(SEVEN),
-                                frame_indices=list(range(600)), progress=False)
+                                frame_indices=list(split.map_frames), progress=False)
         scene.save(md)
         scene_seconds = time.perf_counter() - t0
         tree = SpacePartitionTree.build(scene.points, tree_cfg)
@@ -147,7 +146,7 @@ def part_seven(args, run: BenchRun) -> dict:
         **ev,
     }
     if args.paper_step:
-        data = TrainingData.from_frames([mapping[i] for i in range(0, 600, 60)], tree)
+        data = TrainingData.from_frames([mapping[i] for i in split.map_frames[::60]], tree)
         out["paper_preset"] = {
             "ran": False,
             "step_seconds_256": round(paper_step_seconds(tree, data), 3),
@@ -188,7 +187,6 @@ def part_seven_occluders(args) -> dict:
     are built once."""
     import dataclasses
 
-    from bench.bench_relocalization import OccludedSequence
     from nr_reloc.datasets import open_sequence
     from nr_reloc.mapping import MapBuildConfig, build_map
 
@@ -197,13 +195,14 @@ def part_seven_occluders(args) -> dict:
     cfg = MapBuildConfig.from_yaml(ROOT / "config" / "map_cpu.yaml")
     if args.epochs:
         cfg.training.update(epochs=args.epochs, steps_per_epoch=args.steps_per_epoch or 500)
-    mapping = open_sequence(str(SEVEN), indices=range(600))
-    q_idx = list(range(600, 1000, args.occ_query_step))
-    clean = list(open_sequence(str(SEVEN), indices=q_idx))
-    occluded_seq = OccludedSequence(open_sequence(str(SEVEN), indices=q_idx))
+    split = SEVEN_SCENES_SPLIT
+    mapping = seven_scenes_map_sequence(SEVEN)
+    q_idx = split.queries(args.occ_query_step)
+    clean = list(seven_scenes_queries(SEVEN, args.occ_query_step))
+    occluded_seq = OccludedSequence(seven_scenes_queries(SEVEN, args.occ_query_step))
     occluded = list(occluded_seq)
     # Calibration frames for the outlier threshold: the query frames halfway between the evaluated ones.
-    cal_idx = [i + args.occ_query_step // 2 for i in q_idx if i + args.occ_query_step // 2 < 1000]
+    cal_idx = [i + args.occ_query_step // 2 for i in q_idx if i + args.occ_query_step // 2 < split.query_frames.stop]
     calibration = list(OccludedSequence(open_sequence(str(SEVEN), indices=cal_idx)))
     calibration_desc = f"occluded queries {cal_idx[0]}-{cal_idx[-1]} every {args.occ_query_step} ({len(cal_idx)} frames)"
     base = WORK / "neural_tree_7scenes_occ_base"
@@ -214,7 +213,7 @@ def part_seven_occluders(args) -> dict:
     base_seconds = time.perf_counter() - t0
     tree = SpacePartitionTree.load(MapDirectory(base))
     out = {"setup": {"map": "7-Scenes redkitchen seq-01 frames 0-599, config/map_cpu.yaml",
-                     "queries": f"600-999 every {args.occ_query_step} ({len(q_idx)} frames)",
+                     "queries": f"{split.query_text} every {args.occ_query_step} ({len(q_idx)} frames)",
                      "query_occluders": "paste_occluders seed = frame index, coverage 20-40 % (bench_relocalization.py)",
                      "training_occluders": "default_rng(10,000,000 + k) for the k-th occluded copy",
                      "training_overrides": dict(cfg.training), "scene_tree_leaves_seconds": round(base_seconds, 1)}}
@@ -405,7 +404,7 @@ def main() -> None:
     ap.add_argument("--preset", default="cpu", choices=["cpu", "paper"])
     ap.add_argument("--levels", type=int, default=4)
     ap.add_argument("--branching", type=int, default=16)
-    ap.add_argument("--query-step", type=int, default=2, help="use every N-th query frame of 600-999")
+    ap.add_argument("--query-step", type=int, default=2, help=f"use every N-th query frame of {SEVEN_SCENES_SPLIT.query_text}")
     ap.add_argument("--scene-stride", type=int, default=5, help="fuse every N-th mapping frame for the scene model")
     ap.add_argument("--reuse", action="store_true", help="reuse the 7-Scenes map in bench/work when the code of the map "
                     "stages and the settings are the ones it was built with (else it is built again)")
@@ -436,7 +435,7 @@ def main() -> None:
                     help="seven_occluders part: measure rejection and poses at this outlier threshold instead of the "
                          "calibrated one")
     ap.add_argument("--occ-query-step", type=int, default=8,
-                    help="seven_occluders part: every N-th query frame of 600-999")
+                    help=f"seven_occluders part: every N-th query frame of {SEVEN_SCENES_SPLIT.query_text}")
     ap.add_argument("--forest-trees", type=int, default=4, help="forest part: trees of the forest (the paper: 4)")
     ap.add_argument("--threads", type=int, default=1,
                     help="torch threads for training (2 threads ran 10-70x slower than 1 on the loaded shared machine)")

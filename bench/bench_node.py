@@ -39,9 +39,9 @@ sys.path.insert(0, str(ROOT))
 
 from node_helpers.ros_procs import (  # noqa: E402
     HELPERS, INSTALLED_NODE, RosProbe, Spawned, new_domain_id, node_command, read_ground_truth, ros_env)
-from node_helpers.tiny_map import HEIGHT, N_MAP, SCENE_SEED, WIDTH, build_tiny_map, library_ready  # noqa: E402
+from bench.tiny_map import HEIGHT, N_MAP, SCENE_SEED, WIDTH, build_tiny_map, library_ready  # noqa: E402
 
-from bench.common import BenchRun  # noqa: E402
+from bench.harness import BenchRun  # noqa: E402
 
 WORK = ROOT / "bench" / "work" / "node"
 PARAMS = ROOT / "config" / "reloc_node.yaml"
@@ -404,7 +404,7 @@ def main() -> int:
         from nr_reloc.mapcache import cached_map, map_build_key
 
         map_dir = WORK / "tiny_map"
-        key = map_build_key({"epochs": MAP_EPOCHS, "steps_per_epoch": MAP_STEPS}, extra_files=[HELPERS / "tiny_map.py"])
+        key = map_build_key({"epochs": MAP_EPOCHS, "steps_per_epoch": MAP_STEPS}, extra_files=[ROOT / "bench" / "tiny_map.py"])
         cached_map(map_dir, key, lambda d: build_tiny_map(d, epochs=MAP_EPOCHS, steps_per_epoch=MAP_STEPS))
     node_params = ["-p", f"relocalizer.routing.n_queries:={args.n_queries}", "-p", "status_rate_hz:=2.0"]
     if args.frames:

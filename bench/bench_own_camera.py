@@ -27,12 +27,11 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "test"))
 sys.path.insert(0, str(ROOT))
 
-from bench.common import BenchRun  # noqa: E402
+from bench.harness import BenchRun  # noqa: E402
+from bench.tiny_map import tiny_map_settings  # noqa: E402
 from nr_reloc.metrics import pose_correct  # noqa: E402
-from node_helpers.tiny_map import tiny_map_settings  # noqa: E402
 
 #: map settings: the node tests' tiny map (a 3-level 8-way tree, a small network)
 TINY = tiny_map_settings()

@@ -26,11 +26,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "bench"))
-DEFAULT_DATA = ROOT.parent / "shared" / "data" / "7scenes_redkitchen_seq01"
-WORK = ROOT / "bench" / "work"
 
-from bench.common import BenchRun  # noqa: E402
+from bench.harness import SEVEN, SEVEN_SCENES_SPLIT, WORK, BenchRun, load_or_fuse_scene  # noqa: E402
 from nr_reloc.metrics import pose_correct  # noqa: E402
 
 
@@ -96,7 +93,7 @@ def evaluate(reloc, frames) -> dict:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", default=str(DEFAULT_DATA))
+    ap.add_argument("--data", default=str(SEVEN))
     ap.add_argument("--map-dir", default=str(WORK / "map_7scenes"))
     ap.add_argument("--frames", type=int, default=40)
     ap.add_argument("--misroute", type=float, default=0.3, help="fraction of queries sent to a random leaf")
@@ -105,16 +102,15 @@ def main() -> int:
     args = ap.parse_args()
     run = BenchRun(__file__)
 
-    from bench_baseline import load_or_fuse_scene
-
     from nr_reloc.datasets import open_sequence
     from nr_reloc.leaves import LeafModes, collect_leaf_points
     from nr_reloc.partition import SpacePartitionTree, TreeConfig
     from nr_reloc.pipeline import Relocalizer, RelocalizerConfig
 
-    scene, _ = load_or_fuse_scene(Path(args.map_dir), Path(args.data), 600)
+    split = SEVEN_SCENES_SPLIT
+    scene, _ = load_or_fuse_scene(Path(args.map_dir), Path(args.data), split.map_frames.stop)
     tree = SpacePartitionTree.build(scene.points, TreeConfig())
-    pts = collect_leaf_points(open_sequence(args.data, indices=range(600)))
+    pts = collect_leaf_points(open_sequence(args.data, indices=range(split.map_frames.stop)))
     t0 = time.perf_counter()
     leaves = LeafModes.fit_tree(pts, tree)
     fit_s = time.perf_counter() - t0
@@ -124,7 +120,7 @@ def main() -> int:
     nonempty = np.flatnonzero(leaves.modes_per_leaf_count > 0)
     router = GroundTruthOracleRouter(tree, nonempty, args.misroute)
 
-    seq = open_sequence(args.data, indices=list(range(600, 1000, 10))[: args.frames])
+    seq = open_sequence(args.data, indices=split.queries(10)[: args.frames])
     frames = [seq[i] for i in range(len(seq))]
     rows = {}
     variants = (("full", RelocalizerConfig()), ("without refinement", RelocalizerConfig.from_dict({"use_refinement": False})))

@@ -28,8 +28,6 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-DEFAULT_DATA = ROOT.parent / "shared" / "data" / "7scenes_redkitchen_seq01"
-WORK = ROOT / "bench" / "work"
 LEVELS = [(0.05, 2.5), (0.10, 5.0), (0.20, 10.0)]  # (metres, degrees)
 # Variants: the shipped defaults of each backend, and kiss-icp with a lighter two-stage schedule.
 VARIANTS = {
@@ -40,29 +38,27 @@ VARIANTS = {
 }
 
 
-from bench.common import BenchRun  # noqa: E402
+from bench.harness import SEVEN, SEVEN_SCENES_SPLIT, WORK, BenchRun, load_or_fuse_scene  # noqa: E402
 from nr_reloc.metrics import pose_correct  # noqa: E402
 from nr_reloc.geometry import perturb_pose as perturb  # noqa: E402,F401
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", default=str(DEFAULT_DATA))
+    ap.add_argument("--data", default=str(SEVEN))
     ap.add_argument("--map-dir", default=str(WORK / "map_7scenes"))
-    ap.add_argument("--frames", type=int, default=40, help="query frames (every 10th from 600)")
+    ap.add_argument("--frames", type=int, default=40,
+                    help=f"query frames (every 10th from {SEVEN_SCENES_SPLIT.query_frames.start})")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     run = BenchRun(__file__)
-
-    sys.path.insert(0, str(ROOT / "bench"))
-    from bench_baseline import load_or_fuse_scene
 
     from nr_reloc.datasets import open_sequence
     from nr_reloc.geometry import rotation_error_deg, translation_error_m
     from nr_reloc.refine import PoseRefiner, PoseRefinerConfig
 
-    scene, _ = load_or_fuse_scene(Path(args.map_dir), Path(args.data), 600)
-    query_idx = list(range(600, 1000, 10))[: args.frames]
+    scene, _ = load_or_fuse_scene(Path(args.map_dir), Path(args.data), SEVEN_SCENES_SPLIT.map_frames.stop)
+    query_idx = SEVEN_SCENES_SPLIT.queries(10)[: args.frames]
     seq = open_sequence(args.data, indices=query_idx)
     rng = np.random.default_rng(args.seed)
     frames = [seq[i] for i in range(len(seq))]

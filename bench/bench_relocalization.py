@@ -17,125 +17,25 @@ Reproduce: scripts/env.sh python bench/bench_relocalization.py
 from __future__ import annotations
 
 import argparse
-import json
 import shutil
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-DATA = ROOT.parent / "shared" / "data" / "7scenes_redkitchen_seq01"
-RESULTS = ROOT / "bench" / "results"
 
-from bench.common import BenchRun  # noqa: E402
-
-KEYS = ("pose_5cm5deg", "dcre_005", "dcre_015", "outlier_05", "na", "score", "median_translation_m", "median_rotation_deg")
-
-
-class OccludedSequence:
-    """Query frames with pasted occluders; deterministic per frame (seed = on-disk frame index, plus
-    ``seed_offset`` x 100003 for further independent occluder sets)."""
-
-    def __init__(self, base, coverage=(0.2, 0.4), seed_offset: int = 0):
-        self.base, self.coverage, self.seed_offset = base, coverage, int(seed_offset)
-        self.name = base.name + "+occluders" + (f"{self.seed_offset}" if self.seed_offset else "")
-        self.indices = list(getattr(base, "indices", range(len(base))))
-        self.coverages: dict[str, float] = {}
-
-    def __len__(self):
-        return len(self.base)
-
-    def __getitem__(self, i):
-        from nr_reloc.datasets.occluders import paste_occluders
-
-        f = self.base[i]
-        occ = paste_occluders(f, np.random.default_rng(self.indices[i] + 100003 * self.seed_offset), self.coverage)
-        valid = f.depth > 0
-        self.coverages[f.frame_id] = float(np.count_nonzero(occ.changed_mask & valid) / max(1, np.count_nonzero(valid)))
-        return occ
-
-    def __iter__(self):
-        for i in range(len(self)):
-            yield self[i]
-
-
-def seven_scenes_map_frames(data: Path):
-    """The mapping frames 0-599 of the 7-Scenes sequence at ``data`` (exits with a message when it is
-    absent), with torch seeded and on one thread as every accuracy bench runs it."""
-    import torch
-
-    from nr_reloc.datasets import open_sequence
-
-    if not (data / "camera-intrinsics.txt").exists():
-        raise SystemExit(f"7-Scenes data not found at {data}")
-    torch.manual_seed(0)
-    torch.set_num_threads(1)
-    return open_sequence(str(data), indices=range(600))
-
-
-def build_maps(work: Path, data: Path, map_frames, variants: dict[str, dict], progress: bool) -> dict[str, dict]:
-    """Build the scene once, then one tree + routing + leaves per variant (overrides: ``levels``,
-    ``root_box`` of the tree, ``training`` options, ``network`` sizes over the preset's). A map of an earlier run is
-    reused only when the code of the map stages and its settings are the ones it was built with
-    (:func:`nr_reloc.mapcache.map_build_key`); otherwise it is built again."""
-    from nr_reloc.configtools import config_to_dict
-    from nr_reloc.mapcache import MAP_STAGE_CODE_WITHOUT_CONSISTENCY as CODE
-    from nr_reloc.mapcache import cached_map, map_build_key, map_settings
-    from nr_reloc.mapping import MapBuildConfig, build_map
-
-    base_cfg = MapBuildConfig.from_yaml(ROOT / "config" / "map_cpu.yaml")
-    source = {"data": data.name, "frames": list(getattr(map_frames, "indices", range(len(map_frames))))}
-    scene_key = map_build_key({"source": source, "scene": config_to_dict(base_cfg.scene)}, code=CODE)
-    scene_dir = work / "scene_only"
-    info = {}
-    t = time.perf_counter()
-    if not cached_map(scene_dir, scene_key, lambda d: build_map(map_frames, d, base_cfg, stages=("scene",), progress=progress)):
-        info["scene_seconds"] = time.perf_counter() - t
-    for name, overrides in variants.items():
-        cfg = MapBuildConfig.from_yaml(ROOT / "config" / "map_cpu.yaml")
-        if "levels" in overrides:
-            cfg.tree.levels = overrides["levels"]
-        if "root_box" in overrides:
-            cfg.tree.root_box = overrides["root_box"]
-        cfg.training.update(overrides.get("training", {}))
-        cfg.network.update(overrides.get("network", {}))
-        d = work / f"map_{name}"
-
-        def build(path: Path, cfg=cfg, name=name) -> None:
-            t = time.perf_counter()
-            rep = build_map(map_frames, path, cfg, stages=("tree", "routing", "leaves"), progress=progress)
-            built = {"seconds": rep.seconds, "total_seconds": time.perf_counter() - t, "tree_nodes": rep.tree_nodes,
-                     "modes": rep.modes, "leaves_with_modes": rep.leaves_with_modes}
-            (path / "build.json").write_text(json.dumps(built))
-            print(f"map {name}: {built}", flush=True)
-
-        key = map_build_key({"scene": scene_key, "config": map_settings(cfg, consistency=False)}, code=CODE)
-        reused = cached_map(d, key, build, seed_from=scene_dir)
-        info[name] = {**json.loads((d / "build.json").read_text()), "build_key": key, "reused_from_earlier_run": reused}
-    return info
-
-
-def run_eval(method, queries, scene, out_dir: Path, name: str, progress: bool) -> dict:
-    from nr_reloc.evaluation import evaluate
-
-    t = time.perf_counter()
-    rep = evaluate(method, queries, render_depth=scene.render_depth, out_dir=out_dir, progress=progress, method=name)
-    s = rep.summary_dict()
-    row = {"name": name, **{k: s.get(k) for k in KEYS}, "median_ms": s["median_ms"], "n_frames": s["n_frames"],
-           "wall_seconds": round(time.perf_counter() - t, 1)}
-    print(f"{name}: " + ", ".join(f"{k}={row[k]:.3f}" for k in KEYS[:6] if row[k] is not None)
-          + f", total {row['median_ms'].get('total', float('nan')):.0f} ms", flush=True)
-    return row
+from bench.harness import (KEYS, RESULTS, SEVEN, SEVEN_SCENES_SPLIT, WORK, BenchRun, OccludedSequence,  # noqa: E402
+                           build_maps, require_seven_scenes, run_eval, seed_torch, seven_scenes_map_sequence,
+                           seven_scenes_queries)
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", type=Path, default=DATA)
+    ap.add_argument("--data", type=Path, default=SEVEN)
     ap.add_argument("--query-step", type=int, default=4, help="every N-th query frame of 600-999 (default 4: 100 frames)")
-    ap.add_argument("--work", type=Path, default=ROOT / "bench" / "work" / "reloc_7scenes")
+    ap.add_argument("--work", type=Path, default=WORK / "reloc_7scenes")
     ap.add_argument("--skip-ablation", action="store_true")
     ap.add_argument("--skip-baseline", action="store_true")
     ap.add_argument("--progress", action="store_true")
@@ -143,24 +43,21 @@ def main() -> int:
                     "the first is the one of the per-frame reports and the ablation)")
     args = ap.parse_args()
     run = BenchRun(__file__)
-    if not (args.data / "camera-intrinsics.txt").exists():
-        raise SystemExit(f"7-Scenes data not found at {args.data}")
-
-    import torch
+    require_seven_scenes(args.data)
 
     from nr_reloc.baseline import GlobalRegistrationBaseline
-    from nr_reloc.datasets import open_sequence
     from nr_reloc.pipeline import Relocalizer, RelocalizerConfig
     from nr_reloc.scene import SceneModel
 
-    torch.manual_seed(0)
-    torch.set_num_threads(1)  # as the CLI and the node default to: much faster when the cores are shared
+    seed_torch(1)
     args.work.mkdir(parents=True, exist_ok=True)
-    map_frames = open_sequence(str(args.data), indices=range(600))
-    q_idx = list(range(600, 1000, args.query_step))
-    clean = open_sequence(str(args.data), indices=q_idx)
-    occluded = OccludedSequence(open_sequence(str(args.data), indices=q_idx))
-    results: dict = {"setup": {"map_frames": "0-599", "query_frames": f"600-999 every {args.query_step} ({len(q_idx)} frames)",
+    split = SEVEN_SCENES_SPLIT
+    map_frames = seven_scenes_map_sequence(args.data)
+    q_idx = split.queries(args.query_step)
+    clean = seven_scenes_queries(args.data, args.query_step)
+    occluded = OccludedSequence(seven_scenes_queries(args.data, args.query_step))
+    results: dict = {"setup": {"map_frames": split.map_text,
+                               "query_frames": f"{split.query_text} every {args.query_step} ({len(q_idx)} frames)",
                                "config": "config/map_cpu.yaml + config/relocalizer.yaml defaults"},
                      "ablation": []}
 
@@ -194,7 +91,7 @@ def main() -> int:
     write()
     sets = [{"seed_offset": 0, **{k: main_occ[k] for k in KEYS}}]
     for k in range(1, args.occluder_sets):
-        occ_k = OccludedSequence(open_sequence(str(args.data), indices=q_idx), seed_offset=k)
+        occ_k = OccludedSequence(seven_scenes_queries(args.data, args.query_step), seed_offset=k)
         row = run_eval(reloc("full"), occ_k, scene, out / f"full_occluded_set{k}", f"full (occluder set {k})", args.progress)
         sets.append({"seed_offset": k, **{m: row[m] for m in KEYS}})
     results["occluder_sets"] = sets

@@ -29,11 +29,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.scenes import demo_map  # noqa: E402
-from bench.bench_relocalization import OccludedSequence, seven_scenes_map_frames  # noqa: E402
-from bench.common import BenchRun  # noqa: E402
+from bench.harness import (CONFIG, SEVEN, SEVEN_SCENES_SPLIT, WORK, BenchRun, OccludedSequence, demo_map,  # noqa: E402
+                           seven_scenes_map_frames, seven_scenes_queries, synthetic_sequence)
 
-WORK = ROOT / "bench" / "work"
 MAX_RETRIES = 2
 
 
@@ -109,18 +107,18 @@ def markdown(result: dict) -> str:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data" / "7scenes_redkitchen_seq01")
-    ap.add_argument("--query-step", type=int, default=4, help="7-Scenes queries: every this-many of 600-999 (default 4)")
+    ap.add_argument("--data", type=Path, default=SEVEN)
+    ap.add_argument("--query-step", type=int, default=4,
+                    help=f"7-Scenes queries: every this-many of {SEVEN_SCENES_SPLIT.query_text} (default 4)")
     ap.add_argument("--demo-queries", type=int, default=80, help="changed-room queries (default 80, as bench_confidence)")
     ap.add_argument("--skip-seven", action="store_true", help="only the demo room")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args()
     run = BenchRun(__file__)
 
-    from nr_reloc.datasets import open_sequence
     from nr_reloc.pipeline import Relocalizer, RelocalizerConfig
 
-    base = RelocalizerConfig.from_yaml(ROOT / "config" / "relocalizer.yaml")
+    base = RelocalizerConfig.from_yaml(CONFIG / "relocalizer.yaml")
 
     def relocalizers(map_dir):
         out = []
@@ -132,18 +130,18 @@ def main() -> int:
 
     sets: dict[str, tuple[Path, list]] = {}
     dmap = demo_map(WORK / "confidence_demo")
-    sets["demo_changed_room"] = (dmap, list(open_sequence(f"synthetic:seed=0,path=query,n={args.demo_queries},size=320x240")))
+    sets["demo_changed_room"] = (dmap, list(synthetic_sequence(0, "query", args.demo_queries)))
     if not args.skip_seven:
         seven_scenes_map_frames(args.data)  # exits with a message when the data is absent; seeds torch, one thread
         smap = WORK / "reloc_7scenes" / "map_full"
         if not (smap / "manifest.json").exists():
             raise SystemExit(f"no 7-Scenes map at {smap}: run bench/bench_relocalization.py first")
-        q_idx = list(range(600, 1000, args.query_step))
-        sets["7scenes_clean"] = (smap, list(open_sequence(str(args.data), indices=q_idx)))
+        sets["7scenes_clean"] = (smap, list(seven_scenes_queries(args.data, args.query_step)))
         for k in range(3):
-            sets[f"7scenes_occluded_set{k}"] = (smap, list(OccludedSequence(open_sequence(str(args.data), indices=q_idx), seed_offset=k)))
+            sets[f"7scenes_occluded_set{k}"] = (smap, list(OccludedSequence(seven_scenes_queries(args.data, args.query_step),
+                                                                            seed_offset=k)))
         for k in (5, 6):
-            sets[f"7scenes_heavy_occluders_set{k}"] = (smap, list(OccludedSequence(open_sequence(str(args.data), indices=q_idx),
+            sets[f"7scenes_heavy_occluders_set{k}"] = (smap, list(OccludedSequence(seven_scenes_queries(args.data, args.query_step),
                                                                                    coverage=(0.4, 0.6), seed_offset=k)))
     result: dict = {"setup": {"max_retries": MAX_RETRIES, "seed": base.seed, "query_step": args.query_step,
                               "demo_queries": args.demo_queries}, "sets": {}}

@@ -23,11 +23,10 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "bench"))
 
-from bench_neural_tree import evaluate_routing  # noqa: E402
-from bench_relocalization import DATA, OccludedSequence, build_maps, seven_scenes_map_frames  # noqa: E402
-from common import BenchRun  # noqa: E402
+from bench.bench_neural_tree import evaluate_routing  # noqa: E402
+from bench.harness import (SEVEN, SEVEN_SCENES_SPLIT, WORK, BenchRun, OccludedSequence, build_maps,  # noqa: E402
+                           relocalize_rows, seven_scenes_map_frames, seven_scenes_queries)
 from nr_reloc.metrics import pose_correct  # noqa: E402
 
 #: the network sizes compared: overrides of the cpu preset (``full`` is the cpu preset itself)
@@ -46,14 +45,11 @@ def pose_figures(map_dir: Path, sets: dict, refine: bool) -> dict:
     reloc = Relocalizer.from_map_dir(map_dir, RelocalizerConfig.from_dict({"use_refinement": refine}))
     out = {}
     for name, seq in sets.items():
-        ok, routing, total = [], [], []
-        for i in range(len(seq)):
-            f = seq[i]
-            r = reloc.relocalize(f)
-            ok.append(bool(r.success) and pose_correct(translation_error_m(r.T_world_cam, f.T_world_cam),
-                                                       rotation_error_deg(r.T_world_cam, f.T_world_cam)))
-            routing.append(r.timings_ms.get("routing", np.nan))
-            total.append(r.timings_ms.get("total", np.nan))
+        rows = relocalize_rows(reloc, seq, lambda f, r: {
+            "ok": bool(r.success) and pose_correct(translation_error_m(r.T_world_cam, f.T_world_cam),
+                                                   rotation_error_deg(r.T_world_cam, f.T_world_cam)),
+            "routing": r.timings_ms.get("routing", np.nan), "total": r.timings_ms.get("total", np.nan)})
+        ok, routing, total = ([row[k] for row in rows] for k in ("ok", "routing", "total"))
         out[name] = {"pose_5cm5deg": float(np.mean(ok)), "median_routing_ms": float(np.nanmedian(routing)),
                      "median_total_ms": float(np.nanmedian(total)), "n_frames": len(ok)}
     return out
@@ -61,22 +57,21 @@ def pose_figures(map_dir: Path, sets: dict, refine: bool) -> dict:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", type=Path, default=DATA)
-    ap.add_argument("--query-step", type=int, default=8, help="every N-th query frame of 600-999 (default 8: 50 frames)")
-    ap.add_argument("--work", type=Path, default=ROOT / "bench" / "work" / "reloc_7scenes")
+    ap.add_argument("--data", type=Path, default=SEVEN)
+    ap.add_argument("--query-step", type=int, default=8,
+                    help=f"every N-th query frame of {SEVEN_SCENES_SPLIT.query_text} (default 8: 50 frames)")
+    ap.add_argument("--work", type=Path, default=WORK / "reloc_7scenes")
     args = ap.parse_args()
     map_frames = seven_scenes_map_frames(args.data)
 
-    from nr_reloc.datasets import open_sequence
     from nr_reloc.mapdir import MapDirectory
     from nr_reloc.mapinfo import map_info
     from nr_reloc.router import NeuralRouter
 
     run = BenchRun(__file__)
     built = build_maps(args.work, args.data, map_frames, {k: ({"network": v} if v else {}) for k, v in SIZES.items()}, False)
-    q_idx = list(range(600, 1000, args.query_step))
-    sets = {"clean": open_sequence(str(args.data), indices=q_idx),
-            "occluded_set0": OccludedSequence(open_sequence(str(args.data), indices=q_idx), seed_offset=0)}
+    sets = {"clean": seven_scenes_queries(args.data, args.query_step),
+            "occluded_set0": OccludedSequence(seven_scenes_queries(args.data, args.query_step), seed_offset=0)}
     rows = []
     for name, net in SIZES.items():
         d = args.work / f"map_{name}"
@@ -91,7 +86,7 @@ def main() -> int:
         rows.append(row)
         print(json.dumps(row), flush=True)
     res = {"setup": {"map": "7-Scenes redkitchen frames 0-599, config/map_cpu.yaml (cpu training schedule)",
-                     "queries": f"600-999 every {args.query_step}, clean and occluder set 0", "torch_threads": 1},
+                     "queries": f"{SEVEN_SCENES_SPLIT.query_text} every {args.query_step}, clean and occluder set 0", "torch_threads": 1},
            "variants": rows}
     run.write("routing_preset", res, markdown(res))
     print(markdown(res))

@@ -26,9 +26,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-DEFAULT_DATA = ROOT.parent / "shared" / "data" / "7scenes_redkitchen_seq01"
 
-from bench.common import BenchRun  # noqa: E402
+from bench.harness import SEVEN, SEVEN_SCENES_SPLIT, BenchRun  # noqa: E402
 
 
 def run_single(args: argparse.Namespace) -> dict:
@@ -41,9 +40,10 @@ def run_single(args: argparse.Namespace) -> dict:
 
     cfg = SceneModelConfig(frame_stride=args.stride, block_resolution=args.block_resolution,
                            voxel_size_m=args.voxel, sdf_trunc_m=args.trunc)
-    mapping = SevenScenesSequence(args.data, indices=range(0, 600))
+    split = SEVEN_SCENES_SPLIT
+    mapping = SevenScenesSequence(args.data, indices=split.map_frames)
     t0 = time.perf_counter()
-    scene = SceneModel.fuse(mapping, cfg, source=str(args.data), frame_indices=list(range(600)), progress=False)
+    scene = SceneModel.fuse(mapping, cfg, source=str(args.data), frame_indices=list(split.map_frames), progress=False)
     fuse_s = time.perf_counter() - t0
     rss_after_fuse = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
@@ -57,7 +57,7 @@ def run_single(args: argparse.Namespace) -> dict:
         loaded = SceneModel.load(md)
         load_s = time.perf_counter() - t1
 
-    query_idx = list(range(600, 1000, args.query_step))
+    query_idx = split.queries(args.query_step)
     queries = SevenScenesSequence(args.data, indices=query_idx)
     t1 = time.perf_counter()
     _ = loaded.raycasting_scene
@@ -100,7 +100,7 @@ def run_single(args: argparse.Namespace) -> dict:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", type=Path, default=DEFAULT_DATA, help="7-Scenes sequence directory")
+    ap.add_argument("--data", type=Path, default=SEVEN, help="7-Scenes sequence directory")
     ap.add_argument("--strides", default="1,2,4", help="frame strides to measure (comma separated)")
     ap.add_argument("--block-resolutions", default="8,16", help="block resolutions to measure at the chosen stride")
     ap.add_argument("--voxel", type=float, default=0.01)

@@ -27,10 +27,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-DATA = ROOT.parent / "shared" / "data" / "7scenes_redkitchen_seq01"
-RESULTS = ROOT / "bench" / "results"
 
-from bench.common import BenchRun  # noqa: E402
+from bench.harness import (RESULTS, SEVEN, SEVEN_SCENES_SPLIT, WORK, BenchRun, build_maps,  # noqa: E402
+                           require_seven_scenes, seven_scenes_map_sequence, seven_scenes_queries)
 
 #: the last commit before the per-frame path was made fast (compiled RANSAC and routing kernels)
 BEFORE_COMMIT = "9075653"
@@ -142,31 +141,29 @@ def markdown(r: dict) -> list[str]:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", type=Path, default=DATA)
-    ap.add_argument("--query-step", type=int, default=4, help="every N-th query frame of 600-999 (default 4: 100 frames)")
+    ap.add_argument("--data", type=Path, default=SEVEN)
+    ap.add_argument("--query-step", type=int, default=4,
+                    help=f"every N-th query frame of {SEVEN_SCENES_SPLIT.query_text} (default 4: 100 frames)")
     ap.add_argument("--occluder-sets", type=int, default=3, help="occluder sets run for accuracy (set 0 is also timed)")
     ap.add_argument("--drift-frames", type=int, default=1000, help="consecutive frames of the drift check (0: skip)")
-    ap.add_argument("--work", type=Path, default=ROOT / "bench" / "work" / "speed")
+    ap.add_argument("--work", type=Path, default=WORK / "speed")
     ap.add_argument("--before", default=BEFORE_COMMIT, metavar="COMMIT",
                     help=f"the code to compare against (default {BEFORE_COMMIT}, the last before the speed work)")
-    ap.add_argument("--maps", type=Path, default=ROOT / "bench" / "work" / "reloc_7scenes",
+    ap.add_argument("--maps", type=Path, default=WORK / "reloc_7scenes",
                     help="map cache shared with bench_relocalization.py (map_full is built there if missing or stale)")
     ap.add_argument("--map", type=Path, default=None, help="use this map directory as it is instead (no build check)")
     args = ap.parse_args()
     run = BenchRun(__file__)
-    if not (args.data / "camera-intrinsics.txt").exists():
-        raise SystemExit(f"7-Scenes data not found at {args.data}")
+    require_seven_scenes(args.data)
 
-    from bench.bench_relocalization import build_maps
-    from nr_reloc.datasets import open_sequence
     from nr_reloc.progress import progress
 
     args.work.mkdir(parents=True, exist_ok=True)
     if args.map is None:
-        build_maps(args.maps, args.data, open_sequence(str(args.data), indices=range(600)), {"full": {}}, progress=False)
+        build_maps(args.maps, args.data, seven_scenes_map_sequence(args.data), {"full": {}}, progress=False)
     map_dir = args.map or args.maps / "map_full"
-    q_idx = list(range(600, 1000, args.query_step))
-    gt_seq = open_sequence(str(args.data), indices=q_idx)
+    q_idx = SEVEN_SCENES_SPLIT.queries(args.query_step)
+    gt_seq = seven_scenes_queries(args.data, args.query_step)
     gts = {i: gt_seq[n].T_world_cam for n, i in enumerate(q_idx)}
 
     workers = {"before": Worker("before", before_tree(args.work, args.before), map_dir, args.data), "after": Worker("after", ROOT, map_dir, args.data)}
@@ -183,7 +180,8 @@ def main() -> int:
         w.close()
 
     result = {"before_commit": args.before,
-              "setup": {"map": "frames 0-599, config/map_cpu.yaml", "queries": f"7-Scenes redkitchen 600-999 every {args.query_step} "
+              "setup": {"map": f"frames {SEVEN_SCENES_SPLIT.map_text}, config/map_cpu.yaml",
+                        "queries": f"7-Scenes redkitchen {SEVEN_SCENES_SPLIT.query_text} every {args.query_step} "
                         f"({len(q_idx)} frames), clean + {args.occluder_sets} occluder sets",
                         "frames_per_set": len(q_idx)},
               "before": summarize(rows["before"], gts), "after": summarize(rows["after"], gts)}

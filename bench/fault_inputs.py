@@ -1,5 +1,6 @@
 """Inputs of bench/bench_faults.py: the tiny map, sequences and bag every case starts from, and their
-damaged copies (map sections, bag chunks)."""
+damaged copies (map sections, bag chunks). The fault tests (test/fault_helpers.py) build theirs with
+the same functions."""
 
 from __future__ import annotations
 
@@ -10,7 +11,54 @@ from pathlib import Path
 
 import numpy as np
 
-from fault_helpers import TINY, build_tiny_map, write_seven_scenes
+#: the tiny map's mapping frames and settings (a MapBuildConfig dict, the one of the mapping tests)
+SPEC = "synthetic:seed=1,path=map,n=8,size=96x72"
+TINY = {
+    "scene": {"voxel_size_m": 0.04, "sdf_trunc_m": 0.16, "frame_stride": 1, "depth_max_m": 8.0},
+    "tree": {"levels": 3, "branching": 4},
+    "network": {"n_context": 8, "query_widths": [8], "context_widths": [8, 8], "classifier_widths": [16],
+                "hyper_widths": [8], "min_context_points": 2},
+    "training": {"frame_step": 1, "stride": 4, "batch_size": 32, "epochs": 1, "steps_per_epoch": 3, "device": "cpu"},
+    "leaves": {"frame_stride": 2, "pixel_stride": 4},
+}
+
+
+def build_tiny_map(map_dir: Path, spec: str = SPEC, **training) -> Path:
+    """A complete tiny map (all four sections) of the synthetic room, in about 5 s."""
+    from nr_reloc.datasets import open_sequence
+    from nr_reloc.mapping import MapBuildConfig, build_map
+
+    cfg = {**TINY, "training": {**TINY["training"], **training}}
+    build_map(open_sequence(spec), map_dir, MapBuildConfig.from_dict(cfg), source=spec, progress=False)
+    return map_dir
+
+
+def write_seven_scenes(root: Path, n: int = 8, size: str = "96x72", distinct: int | None = None) -> Path:
+    """A 7-Scenes-layout directory (PNG colour, mm depth PNG, pose text) of the synthetic room's mapping
+    path; with ``distinct`` only that many frames are rendered and the rest are copies (fast to write
+    many large frames)."""
+    from nr_reloc.datasets import open_sequence
+    from nr_reloc.datasets.imageio import metres_to_depth_raw, write_color, write_depth_raw, write_pose_matrix
+
+    root.mkdir(parents=True, exist_ok=True)
+    k = n if distinct is None else min(n, distinct)
+    seq = open_sequence(f"synthetic:seed=1,path=map,n={k},size={size}")
+    K = seq[0].intrinsics
+    np.savetxt(root / "camera-intrinsics.txt", np.array([[K.fx, 0, K.cx], [0, K.fy, K.cy], [0, 0, 1]]))
+    for i in range(k):
+        f = seq[i]
+        write_color(root / f"frame-{i:06d}.color.png", f.color)
+        write_depth_raw(root / f"frame-{i:06d}.depth.png", metres_to_depth_raw(f.depth))
+        write_pose_matrix(root / f"frame-{i:06d}.pose.txt", f.T_world_cam)
+    for i in range(k, n):
+        for kind in ("color.png", "depth.png", "pose.txt"):
+            shutil.copyfile(root / f"frame-{i % k:06d}.{kind}", root / f"frame-{i:06d}.{kind}")
+    return root
+
+
+def tree_snapshot(path: Path) -> dict[str, bytes]:
+    """Relative path -> bytes of every file under ``path`` (to show a directory was not touched)."""
+    return {str(p.relative_to(path)): p.read_bytes() for p in sorted(path.rglob("*")) if p.is_file()}
 
 
 def write_yaml(path: Path, data: dict) -> Path:

@@ -11,7 +11,7 @@ import subprocess
 import time
 from pathlib import Path
 
-from fault_helpers import tree_snapshot
+from fault_inputs import tree_snapshot
 from node_helpers.ros_procs import new_domain_id, ros_env
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -25,14 +25,11 @@ from typing import Callable
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "bench"))
 
-SHARED = ROOT.parent / "shared" / "data"
-SEVEN = SHARED / "7scenes_redkitchen_seq01"
-STUDY = SHARED / "study_room"
-STUDY_INTRINSICS = (570.342205, 570.342205, 320.0, 240.0)
-WORK = ROOT / "bench" / "work"
-SYNTHETIC_SIZE = "320x240"
+from bench.harness import (CONFIG, SEVEN, STUDY, WORK, OccludedSequence, seed_torch, seven_scenes_available,  # noqa: E402
+                           seven_scenes_map, seven_scenes_map_frames, seven_scenes_queries, study_room_sequence,
+                           synthetic_sequence)
+
 STAGES_BEFORE_CONSISTENCY = ("scene", "tree", "routing", "leaves")
 
 
@@ -55,16 +52,9 @@ class Scene:
         from nr_reloc.mapcache import cached_map, map_build_key, map_settings
         from nr_reloc.mapping import MapBuildConfig, build_map
 
+        seed_torch(1)
         if self.name == "7scenes":  # the map bench_relocalization builds and every 7-Scenes figure uses
-            from bench_relocalization import build_maps, seven_scenes_map_frames
-
-            work = WORK / "reloc_7scenes"
-            build_maps(work, SEVEN, seven_scenes_map_frames(SEVEN), {"full": {}}, False)
-            return work / "map_full"
-        import torch
-
-        torch.manual_seed(0)
-        torch.set_num_threads(1)
+            return seven_scenes_map(SEVEN)
         cfg = MapBuildConfig.from_yaml(self.config)
         frames = self.mapping()
         d = WORK / "scenes" / self.name
@@ -77,73 +67,32 @@ class Scene:
         return d
 
 
-def demo_map(work: Path) -> Path:
-    """The map of ``nr-reloc demo`` (same spec and config) under ``work/map``, rebuilt when the map code or
-    config changed."""
-    from nr_reloc.datasets import open_sequence
-    from nr_reloc.mapcache import cached_map, map_build_key
-    from nr_reloc.mapping import MapBuildConfig, build_map
-
-    spec = f"synthetic:seed=0,path=map,n=80,size={SYNTHETIC_SIZE}"
-    cfg = MapBuildConfig.from_yaml(ROOT / "config" / "map_demo.yaml")
-    d = work / "map"
-    cached_map(d, map_build_key({"spec": spec, "config": cfg}),
-               lambda path: build_map(open_sequence(spec), path, cfg, progress=False))
-    return d
-
-
-def _seven_available() -> str | None:
-    return None if (SEVEN / "camera-intrinsics.txt").exists() else f"7-Scenes data not found at {SEVEN}"
-
-
 def _study_available() -> str | None:
     return None if STUDY.is_dir() else f"study room data not found at {STUDY}"
 
 
 def _seven_queries(query_step: int = 4, occluder_sets: int = 3) -> dict:
-    from bench_relocalization import OccludedSequence
-
-    from nr_reloc.datasets import open_sequence
-
-    q_idx = list(range(600, 1000, query_step))
-    sets = {"7scenes_clean": open_sequence(str(SEVEN), indices=q_idx)}
+    sets = {"7scenes_clean": seven_scenes_queries(SEVEN, query_step)}
     for k in range(occluder_sets):
-        sets[f"7scenes_occluded_set{k}"] = OccludedSequence(open_sequence(str(SEVEN), indices=q_idx), seed_offset=k)
+        sets[f"7scenes_occluded_set{k}"] = OccludedSequence(seven_scenes_queries(SEVEN, query_step), seed_offset=k)
     return sets
-
-
-def _study(fragment: int, part: str):
-    from nr_reloc.datasets import open_sequence
-
-    d = STUDY / f"fragment-{fragment}-rgbd-frames"
-    sl = "0:35" if part == "map" else "35:50"
-    return open_sequence(f"{d}:{sl}", intrinsics=STUDY_INTRINSICS)
-
-
-def _synthetic(seed: int, path: str, n: int, sensor: str = "kinect"):
-    from nr_reloc.datasets import open_sequence
-
-    extra = "" if sensor == "ideal" else f",sensor={sensor}"
-    return open_sequence(f"synthetic:seed={seed},path={path},n={n},size={SYNTHETIC_SIZE}{extra}")
 
 
 def scenes(query_step: int = 4, occluder_sets: int = 3, demo_queries: int = 80) -> list[Scene]:
     """Every bench scene, in report order."""
-    from bench_relocalization import seven_scenes_map_frames
-
     out = [Scene("7scenes", lambda: seven_scenes_map_frames(SEVEN), lambda: _seven_queries(query_step, occluder_sets),
-                 ROOT / "config" / "map_cpu.yaml", _seven_available)]
+                 CONFIG / "map_cpu.yaml", lambda: seven_scenes_available(SEVEN))]
     for frag in (1, 2):
-        out.append(Scene(f"study_room_{frag}", lambda f=frag: _study(f, "map"),
-                         lambda f=frag: {f"study_room_{f}": _study(f, "query")}, ROOT / "config" / "map_cpu.yaml",
+        out.append(Scene(f"study_room_{frag}", lambda f=frag: study_room_sequence(f, "map"),
+                         lambda f=frag: {f"study_room_{f}": study_room_sequence(f, "query")}, CONFIG / "map_cpu.yaml",
                          _study_available))
     for seed in (1, 2):
-        out.append(Scene(f"synthetic{seed}_kinect", lambda s=seed: _synthetic(s, "map", 80),
-                         lambda s=seed: {f"synthetic{s}_kinect_changed_room": _synthetic(s, "query", 40)},
-                         ROOT / "config" / "map_demo.yaml"))
-    out.append(Scene("demo_changed_room", lambda: _synthetic(0, "map", 80, "ideal"),
-                     lambda: {"demo_changed_room": _synthetic(0, "query", demo_queries, "ideal")},
-                     ROOT / "config" / "map_demo.yaml"))
+        out.append(Scene(f"synthetic{seed}_kinect", lambda s=seed: synthetic_sequence(s, "map", 80, "kinect"),
+                         lambda s=seed: {f"synthetic{s}_kinect_changed_room": synthetic_sequence(s, "query", 40, "kinect")},
+                         CONFIG / "map_demo.yaml"))
+    out.append(Scene("demo_changed_room", lambda: synthetic_sequence(0, "map", 80),
+                     lambda: {"demo_changed_room": synthetic_sequence(0, "query", demo_queries)},
+                     CONFIG / "map_demo.yaml"))
     return out
 
 

@@ -19,7 +19,7 @@ from nr_reloc.distortion import (LensDistortion, Undistorter, UnsupportedDistort
                                  lens_from_camera_info)
 from nr_reloc.geometry import quat_wxyz_to_matrix, rotation_error_deg, translation_error_m
 from node_helpers.running import good_frame_indices, tiny_map  # noqa: F401  (fixtures)
-from node_helpers.tiny_map import HEIGHT, N_MAP, SCENE_SEED, WIDTH
+from bench.tiny_map import HEIGHT, N_MAP, SCENE_SEED, WIDTH
 
 #: A Kinect v1 colour lens (plumb_bob), strong enough to move corner pixels by tens of pixels.
 KINECT_D = (0.2624, -0.9531, -0.0054, 0.0026, 1.1633)

@@ -454,7 +454,7 @@ REAL_PARAMS = ["-p", "relocalizer.routing.n_queries:=512", "-p", "default_timeou
 
 
 def _synthetic_map_frames(indices):
-    from node_helpers.tiny_map import HEIGHT, N_MAP, SCENE_SEED, WIDTH
+    from bench.tiny_map import HEIGHT, N_MAP, SCENE_SEED, WIDTH
 
     from nr_reloc.datasets.synthetic import make_synthetic_scene
 
@@ -463,7 +463,7 @@ def _synthetic_map_frames(indices):
 
 
 def test_installed_node_relocalizes_a_synthetic_stream_on_a_real_map(running, tiny_map, good_frame_indices, tmp_path):
-    from node_helpers.tiny_map import HEIGHT, N_MAP, SCENE_SEED, WIDTH
+    from bench.tiny_map import HEIGHT, N_MAP, SCENE_SEED, WIDTH
 
     r = running(REAL_PARAMS, map_dir=tiny_map)
     gt_file = tmp_path / "gt.jsonl"

@@ -17,7 +17,7 @@ from nr_reloc.bags.topics import BagError
 from nr_reloc.cli import main as cli_main
 from nr_reloc.datasets import DatasetError, open_sequence
 from nr_reloc.geometry import rotation_error_deg, translation_error_m
-from node_helpers.tiny_map import tiny_map_settings
+from bench.tiny_map import tiny_map_settings
 
 N_FRAMES = 24
 TINY = tiny_map_settings()  # the node tests' tiny map

@@ -107,7 +107,7 @@ def processes():
 
 
 def test_replayed_bag_through_the_node_matches_eval_bag(tiny_map, good_frame_indices, tmp_path, processes):
-    from node_helpers.tiny_map import HEIGHT, N_MAP, SCENE_SEED, WIDTH
+    from bench.tiny_map import HEIGHT, N_MAP, SCENE_SEED, WIDTH
 
     from nr_reloc.bags.convert import write_bag
     from nr_reloc.datasets.synthetic import make_synthetic_scene

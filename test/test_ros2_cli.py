@@ -69,7 +69,7 @@ def _response_pose(text: str) -> tuple[int, np.ndarray]:
 
 
 def test_launch_lifecycle_params_service_and_topics_with_the_ros2_cli(cli, tiny_map, good_frame_indices, tmp_path):
-    from node_helpers.tiny_map import HEIGHT, N_MAP, SCENE_SEED, WIDTH
+    from bench.tiny_map import HEIGHT, N_MAP, SCENE_SEED, WIDTH
 
     env = cli.cli_env(ros_env(new_domain_id(), ROS_LOG_DIR=str(tmp_path / "ros_log")))
     launch = Spawned([str(cli.ROS2), "launch", "nr_reloc", "reloc.launch.py", f"map_dir:={tiny_map}", "autostart:=false",
@@ -191,7 +191,7 @@ def test_ros2_run_starts_an_active_node_with_autostart(cli, tiny_map, tmp_path):
 def test_replay_with_clock_and_use_sim_time_gives_poses_and_status(cli, tiny_map, good_frame_indices, tmp_path):
     """A bag replayed with ``nr-reloc replay --clock`` into a node launched with ``use_sim_time:=true``:
     poses stamped in the bag's time, at the right place, and a status whose latency is processing time."""
-    from node_helpers.tiny_map import HEIGHT, N_MAP, SCENE_SEED, WIDTH
+    from bench.tiny_map import HEIGHT, N_MAP, SCENE_SEED, WIDTH
 
     from nr_reloc.bags.convert import STAMP_BASE_S, write_bag
     from nr_reloc.bags.reader import BagSequence

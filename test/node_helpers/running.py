@@ -121,7 +121,7 @@ def run_installed(args: list[str], tmp_path: Path, timeout: float = 30.0) -> tup
 def tiny_map(request, tmp_path_factory) -> Path:
     """A real map of the synthetic room (scene + tree + routing + leaves), built once and cached
     under .pytest_cache keyed by the code of the stages that write it (nr_reloc.mapcache)."""
-    from node_helpers.tiny_map import build_tiny_map, library_ready
+    from bench.tiny_map import build_tiny_map, library_ready
 
     from nr_reloc.mapcache import cached_map, map_build_key
 
@@ -131,7 +131,7 @@ def tiny_map(request, tmp_path_factory) -> Path:
     cache_provider = getattr(request.config, "cache", None)  # None under -p no:cacheprovider
     cache = Path(cache_provider.mkdir("nr_reloc_node_tiny_map")) if cache_provider else tmp_path_factory.mktemp("tiny_map")
     target = cache / "map"
-    cached_map(target, map_build_key(extra_files=[HELPERS / "tiny_map.py"]), build_tiny_map)
+    cached_map(target, map_build_key(extra_files=[ROOT / "bench" / "tiny_map.py"]), build_tiny_map)
     return target
 
 
@@ -140,7 +140,7 @@ def good_frame_indices(tiny_map) -> list[int]:
     """Mapping frames the tiny map's Relocalizer solves correctly (cached beside the map)."""
     import json
 
-    from node_helpers.tiny_map import relocalizable_frames
+    from bench.tiny_map import relocalizable_frames
 
     f = tiny_map / "node_test_good_frames.json"
     if not f.exists():
