@@ -12,7 +12,12 @@ One function wires the stages that each module implements:
    :mod:`nr_reloc.leaves`).
 
 Everything lands in one map directory (:mod:`nr_reloc.mapdir`), which
-:meth:`nr_reloc.pipeline.Relocalizer.from_map_dir` loads.
+:meth:`nr_reloc.pipeline.Relocalizer.from_map_dir` loads. :func:`build_map` runs any of the stages;
+:func:`train_map` (``nr-reloc train``) runs stages 2-3 alone on an existing map, or on a new one started
+from its mapping frames, with the training settings its checkpoints record.
+
+Under ``torchrun`` every process runs the same stages; only the first (``RANK`` 0) writes the partition
+and the checkpoints (:func:`is_main_process`).
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ import os
 import shutil
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -122,6 +128,13 @@ class MapBuildReport:
     leaves_with_modes: int = 0
     modes: int = 0
     consistency: MapConsistency | None = None
+    levels: list = field(default_factory=list)  # LevelResult of every routing level trained (all trees)
+
+
+def is_main_process() -> bool:
+    """False in the processes ``torchrun`` starts besides the first (``RANK`` > 0): they train their
+    share of every batch but write nothing to the map and print nothing."""
+    return int(os.environ.get("RANK", "0")) == 0
 
 
 def build_map(frames: FrameSequence, map_dir: str | os.PathLike | MapDirectory, config: MapBuildConfig | None = None,
@@ -179,8 +192,9 @@ def build_map(frames: FrameSequence, map_dir: str | os.PathLike | MapDirectory, 
     for t in range(n_trees):
         tmd = md if t == 0 else MapDirectory(md.path / tree_subdir(t), create=True)
         tree_config = dataclasses.replace(config.tree, root_yaw_deg=config.tree.root_yaw_deg + yaws[t])
-        _tree_stages(frames, tmd, scene, tree_config, config, stages, resume, progress, report,
-                     f" (tree {t + 1}/{n_trees})" if n_trees > 1 else "", leaf_points, change_schedule)
+        _tree_stages(frames, tmd, scene.points, tree_config, config, stages, resume, progress, report,
+                     f" (tree {t + 1}/{n_trees})" if n_trees > 1 else "", leaf_points, change_schedule,
+                     scene_points=scene.points)
     if "tree" in stages:
         stale = md.path / "forest"
         for old in sorted(stale.glob("tree_*")) if stale.is_dir() else []:
@@ -191,12 +205,17 @@ def build_map(frames: FrameSequence, map_dir: str | os.PathLike | MapDirectory, 
     return report
 
 
-def _tree_stages(frames: FrameSequence, md: MapDirectory, scene: SceneModel, tree_config: TreeConfig,
+def _tree_stages(frames: FrameSequence, md: MapDirectory, points: np.ndarray | None, tree_config: TreeConfig,
                  config: MapBuildConfig, stages: tuple[str, ...], resume: bool, progress: bool,
                  report: MapBuildReport, which: str, leaf_points: np.ndarray | None,
-                 change_schedule: bool = False) -> None:
-    """Stages 2-4 (partition, routing networks, leaf modes) of one tree into ``md``; seconds and sizes
-    add up over the trees of a forest."""
+                 change_schedule: bool = False, scene_points: np.ndarray | None = None) -> None:
+    """Stages 2-4 (partition, routing networks, leaf modes) of one tree into ``md``; seconds, sizes and
+    level results add up over the trees of a forest.
+
+    ``points`` ((P,3) world points, metres) are what the partition is built over (needed with the
+    ``tree`` stage only); ``scene_points`` are the scene model's, which the revealed training copies need
+    (None for a map without a scene model).
+    """
     from nr_reloc.training import train_tree
 
     def add(stage: str, seconds: float) -> None:
@@ -204,9 +223,10 @@ def _tree_stages(frames: FrameSequence, md: MapDirectory, scene: SceneModel, tre
 
     t = time.perf_counter()
     if "tree" in stages:
-        log.info("stage 2/4%s: space partition over %d scene points", which, len(scene.points))
-        tree = SpacePartitionTree.build(scene.points, tree_config)
-        tree.save(md)
+        log.info("stage 2/4%s: space partition over %d scene points", which, len(points))
+        tree = SpacePartitionTree.build(points, tree_config)
+        if is_main_process():  # every process builds the same tree; one writes it
+            tree.save(md)
         add("tree", time.perf_counter() - t)
     else:
         tree = SpacePartitionTree.load(md)
@@ -216,8 +236,9 @@ def _tree_stages(frames: FrameSequence, md: MapDirectory, scene: SceneModel, tre
     if "routing" in stages:
         t = time.perf_counter()
         log.info("stage 3/4%s: training the routing networks (preset %s)", which, config.preset)
-        train_tree(frames, tree, md, config.network_config(), config.training_config(), preset_name=config.preset,
-                   resume=resume, progress=progress, change_schedule=change_schedule, scene_points=scene.points)
+        report.levels += train_tree(frames, tree, md, config.network_config(), config.training_config(),
+                                    preset_name=config.preset, resume=resume, progress=progress,
+                                    change_schedule=change_schedule, scene_points=scene_points)
         add("routing", time.perf_counter() - t)
 
     if "leaves" in stages:
@@ -228,6 +249,166 @@ def _tree_stages(frames: FrameSequence, md: MapDirectory, scene: SceneModel, tre
         add("leaves", time.perf_counter() - t)
         report.modes += leaves.n_modes
         report.leaves_with_modes += int(np.count_nonzero(leaves.modes_per_leaf_count > 0))
+
+
+# ---------------------------------------------------------------------- retraining (nr-reloc train)
+def open_training_map(path: str | os.PathLike, new: bool) -> MapDirectory:
+    """The map :func:`train_map` trains: an existing map directory, or (only if ``new``, i.e. the mapping
+    frames are given) a new one at a path that does not exist yet. A folder that is not a map is never
+    written into.
+
+    Raises:
+        MapError: otherwise, before anything is created.
+    """
+    p = Path(path)
+    if p.exists():
+        if not p.is_dir() or not (p / "manifest.json").is_file():
+            raise MapError(f"{p} is not an nr_reloc map directory (no manifest.json); refusing to write into it")
+        return MapDirectory(p)
+    if not new:
+        raise MapError(f"map directory {p} does not exist: build it with 'nr-reloc map', or give the mapping "
+                       "frames with --sequence to start a new map there")
+    if not p.parent.is_dir():
+        raise MapError(f"cannot create the map {p}: {p.parent} does not exist")
+    return MapDirectory(p, create=True)
+
+
+def mapping_frames(md: MapDirectory, sequence: str | None = None, options: dict | None = None) -> FrameSequence:
+    """The mapping sequence of a map: ``sequence`` if given (opened with the
+    :func:`nr_reloc.datasets.open_sequence` keywords ``options``), else the scene section's ``source``
+    over the range of its recorded ``frame_indices`` (a strided fusion subset is expanded to every frame
+    of its range), reopened with the options the map was built with.
+
+    Raises:
+        MapError: no ``sequence`` and the map records none.
+    """
+    from nr_reloc.datasets import open_sequence
+
+    if sequence:
+        return open_sequence(sequence, **(options or {}))
+    if not md.has_section("scene"):
+        raise MapError(f"map {md.path} has no scene section: give the mapping frames with --sequence")
+    sec = md.section("scene")
+    src = sec.get("source")
+    if not src:
+        raise MapError(f"the scene section of {md.path} does not record its source sequence: give --sequence")
+    idx = [int(i) for i in sec.get("frame_indices") or []]
+    if len(idx) >= 2 and len(set(np.diff(idx))) == 1 and idx[1] > idx[0]:
+        idx = list(range(idx[0], idx[-1] + 1))
+    # Reopened as the map was built (--intrinsics, --depth-scale, bag topics given to `nr-reloc map`).
+    return open_sequence(src, indices=idx or None, **(sec.get("source_options") or {}))
+
+
+def frame_points(frames: FrameSequence, stride: int = 8, frame_step: int = 10) -> np.ndarray:
+    """(P,3) world points, metres, of every ``frame_step``-th posed frame's depth at every ``stride``-th
+    pixel: what a map without a scene model is partitioned over.
+
+    Raises:
+        MapError: no frame has a pose.
+    """
+    from nr_reloc.camera import backproject
+    from nr_reloc.geometry import transform_points
+
+    pts = []
+    for i in range(0, len(frames), frame_step):
+        f = frames[i]
+        if f.T_world_cam is None:
+            continue
+        p = backproject(f.depth[::stride, ::stride], f.intrinsics.scaled(1.0 / stride))
+        p = p[p[..., 2] > 0]
+        pts.append(transform_points(f.T_world_cam, p.astype(np.float64)))
+    if not pts:
+        raise MapError("no mapping frame with a pose: cannot build the space partition")
+    return np.concatenate(pts)
+
+
+def training_build_config(md: MapDirectory, preset: str | None = None, training: dict[str, Any] | None = None,
+                          resume: bool = False) -> MapBuildConfig:
+    """The map-build settings :func:`train_map` trains with: on ``resume`` (of a map with a partition and
+    checkpoints) the preset, network and training settings the first checkpoint records, else the
+    ``preset``'s (default ``"cpu"``); ``training`` (:class:`nr_reloc.training.TrainingConfig` fields) on
+    top. ``preset`` given on ``resume`` replaces the recorded network by the preset's.
+
+    Raises:
+        ConfigError: a bad training or network setting.
+    """
+    from nr_reloc.routing import PRESETS
+    from nr_reloc.training import recorded_training
+
+    recorded = recorded_training(md) if resume and md.has_section("tree") else None
+    if recorded is None:
+        return MapBuildConfig(preset=preset or "cpu", training=dict(training or {}))
+    tcfg, preset_name, net = recorded
+    tcfg.update(training or {})
+    if preset:
+        return MapBuildConfig(preset=preset, training=tcfg)
+    # The recorded settings are complete, so they replace the preset's defaults whole; a network trained
+    # outside a preset ("custom") keeps its recorded sizes on the cpu preset's base.
+    return MapBuildConfig(preset=preset_name if preset_name in PRESETS else "cpu", network=net, training=tcfg)
+
+
+def train_map(map_dir: str | os.PathLike, sequence: str | None = None, *, sequence_options: dict | None = None,
+              preset: str | None = None, training: dict[str, Any] | None = None, tree: dict[str, Any] | None = None,
+              rebuild_tree: bool = False, resume: bool = False, change_schedule: bool = False,
+              progress: bool = True) -> MapBuildReport:
+    """Stages 2-3 of :func:`build_map` alone: the space partition (kept when the map has one, unless
+    ``rebuild_tree`` or ``tree`` options are given) and the routing networks of a one-tree map.
+
+    Args:
+        map_dir: an existing map, or a path to start a new one at (only with ``sequence``).
+        sequence: the mapping frames (``PATH[:start:stop:step]``); default: the ones the map's scene
+            section records (:func:`mapping_frames`). ``sequence_options``: its open_sequence keywords.
+        preset: routing network sizes (default ``"cpu"``; on ``resume`` the recorded one).
+        training: :class:`nr_reloc.training.TrainingConfig` fields over the preset's (or recorded) ones.
+        tree: :class:`nr_reloc.partition.TreeConfig` fields of a new partition; with the ``"paper"``
+            preset it has 5 levels unless ``levels`` is given (the paper's 5-level 16-way tree).
+        resume, change_schedule: as in :func:`build_map`; ``resume`` continues with the settings and
+            schedule the checkpoints record (:func:`training_build_config`).
+    The partition is built over the scene model's points, or over back-projected mapping frames
+    (:func:`frame_points`) on a map without one.
+
+    Raises:
+        MapError: a folder that is not a map, no mapping frames, a neural forest (its trees would be
+            trained apart), ``resume`` with a new partition, or checkpoints that cannot be resumed.
+        ConfigError / DatasetError: bad settings or an unreadable sequence, before the map is created.
+    """
+    from nr_reloc.forest import SECTION as FOREST, tree_dirs
+
+    frames = None
+    if sequence:
+        from nr_reloc.datasets import open_sequence
+
+        frames = open_sequence(sequence, **(sequence_options or {}))  # a bad sequence is refused before the map is created
+    md = open_training_map(map_dir, new=frames is not None)
+    if md.has_section(FOREST) and len(tree_dirs(md)) > 1:
+        # Training the first tree alone would leave a forest whose trees were trained differently
+        # (and whose leaves no longer match a rebuilt first tree).
+        raise MapError(f"{md.path} is a neural forest of {len(tree_dirs(md))} trees; 'nr-reloc train' trains one tree. "
+                       f"Rebuild the forest with 'nr-reloc map <sequence> {md.path} --stages tree routing leaves'")
+    if frames is None:
+        frames = mapping_frames(md)
+    if len(frames) == 0:
+        raise MapError("the mapping sequence is empty")
+    config = training_build_config(md, preset, training, resume)
+
+    tree_opts = dict(tree or {})
+    stages: tuple[str, ...] = ("routing",)
+    points = scene_points = None
+    if rebuild_tree or tree_opts or not md.has_section("tree"):
+        if config.preset == "paper":
+            tree_opts.setdefault("levels", 5)
+        if resume and md.has_section("routing"):
+            raise MapError("--resume with a new partition would mix trees: drop --resume or --rebuild-tree")
+        config.tree = TreeConfig.from_dict(tree_opts)
+        stages = ("tree", "routing")
+    if md.has_section("scene") and ("tree" in stages or config.training_config().revealed_copies):
+        scene_points = SceneModel.load(md).points
+    if "tree" in stages:
+        points = scene_points if scene_points is not None else frame_points(frames)
+    report = MapBuildReport()
+    _tree_stages(frames, md, points, config.tree, config, stages, resume, progress, report, "", None,
+                 change_schedule, scene_points=scene_points)
+    return report
 
 
 def config_to_dict(config: MapBuildConfig) -> dict[str, Any]:

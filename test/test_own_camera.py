@@ -81,7 +81,7 @@ def test_map_and_relocalize_a_bag_of_ones_own_camera(own_bag, tmp_path, capsys):
     # The map remembers how its frames were read, so retraining needs no topic flags.
     sec = json.loads((tmp_path / "m" / "manifest.json").read_text())["sections"]["scene"]
     assert sec["source_options"]["pose_topic"] == ODOM and sec["n_frames_fused"] == N_FRAMES
-    from nr_reloc.cli.train import mapping_frames
+    from nr_reloc.mapping import mapping_frames
     from nr_reloc.mapdir import MapDirectory
 
     again = mapping_frames(MapDirectory(tmp_path / "m"), None)
