@@ -130,6 +130,17 @@ class MapBuildReport:
     consistency: MapConsistency | None = None
     levels: list = field(default_factory=list)  # LevelResult of every routing level trained (all trees)
 
+    def summary_dict(self, map_dir: str | os.PathLike, seconds_total: float) -> dict[str, Any]:
+        """JSON-able summary (what ``nr-reloc map`` prints): seconds rounded to 0.1, sizes, and the
+        consistency figures without their per-frame arrays (those stay in the map's manifest)."""
+        summary = {"map_dir": str(map_dir), "seconds_total": round(seconds_total, 1),
+                   "seconds": {k: round(v, 1) for k, v in self.seconds.items()}, "scene_points": self.scene_points,
+                   "tree_nodes": self.tree_nodes, "leaves_with_modes": self.leaves_with_modes, "modes": self.modes}
+        if self.consistency is not None:
+            summary["consistency"] = {k: v for k, v in self.consistency.to_dict().items()
+                                      if k not in ("shifts", "map_camera_centres_m", "map_camera_axes")}
+        return summary
+
 
 def is_main_process() -> bool:
     """False in the processes ``torchrun`` starts besides the first (``RANK`` > 0): they train their
@@ -203,6 +214,24 @@ def build_map(frames: FrameSequence, map_dir: str | os.PathLike | MapDirectory, 
         md.set_section(FOREST, {"n_trees": n_trees, "trees": [tree_subdir(t) for t in range(1, n_trees)],
                                 "root_yaw_deg": [config.tree.root_yaw_deg + y for y in yaws]})
     return report
+
+
+def build_map_dir(frames: FrameSequence, out: str | os.PathLike, config: MapBuildConfig | None = None, *,
+                  stages: tuple[str, ...] | None = None, resume: bool = False, change_schedule: bool = False,
+                  progress: bool = True) -> MapBuildReport:
+    """:func:`build_map` into ``out`` such that a failure (or a signal) midway leaves an existing map as it
+    was: a full build (``stages`` None, no ``resume``) goes to a hidden sibling that replaces ``out`` only
+    once complete (:func:`nr_reloc.fsutil.staged_directory`); ``stages`` given or ``resume`` update ``out``
+    in place. Whether an existing ``out`` may be replaced is the caller's to check first."""
+    from nr_reloc.fsutil import staged_directory
+
+    out = Path(out)
+    if stages is not None or resume:
+        return build_map(frames, out, config, stages=tuple(stages or STAGES), resume=resume, progress=progress,
+                         change_schedule=change_schedule)
+    out.parent.mkdir(parents=True, exist_ok=True)  # e.g. maps/ on a fresh checkout
+    with staged_directory(out) as tmp:
+        return build_map(frames, tmp, config, stages=STAGES, progress=progress)
 
 
 def _tree_stages(frames: FrameSequence, md: MapDirectory, points: np.ndarray | None, tree_config: TreeConfig,

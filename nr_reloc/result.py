@@ -62,3 +62,38 @@ class RelocalizationResult:
     uncertain: bool = False
     timings_ms: dict[str, float] = field(default_factory=dict)
     draws: int = 1
+
+
+def result_summary(result: RelocalizationResult, frame_id: str, T_world_cam_true: np.ndarray | None = None) -> dict:
+    """JSON-able summary of one result (what ``nr-reloc relocalize --json`` prints per frame).
+
+    Keys: ``frame_id``, ``success``, ``reason``, ``n_inliers``, ``n_outliers``, ``fitness``, ``timings_ms``
+    (rounded to 0.01 ms); with a pose also ``q_wxyz`` and ``t`` (camera-to-world rotation as a w x y z
+    quaternion, translation in metres), ``position_std_m`` (1-sigma along x, y, z of the world frame),
+    ``position_sigma_m`` / ``rotation_sigma_deg`` (1-sigma along the worst direction, as the node's
+    ``~/relocalize`` response and ``~/status`` give) and ``uncertain``; with a pose and the true (4,4)
+    ``T_world_cam_true`` also ``translation_error_m`` and ``rotation_error_deg``.
+    """
+    from nr_reloc.geometry import matrix_to_quat_wxyz, rotation_error_deg, translation_error_m
+
+    d = {
+        "frame_id": frame_id,
+        "success": bool(result.success),
+        "reason": result.reason,
+        "n_inliers": int(result.n_inliers),
+        "n_outliers": int(result.n_outliers),
+        "fitness": float(result.fitness),
+        "timings_ms": {k: round(float(v), 2) for k, v in result.timings_ms.items()},
+    }
+    T = result.T_world_cam
+    if T is not None:
+        d["q_wxyz"] = [float(x) for x in matrix_to_quat_wxyz(T[:3, :3])]
+        d["t"] = [float(x) for x in T[:3, 3]]
+        d["position_std_m"] = [float(x) for x in np.sqrt(np.clip(np.diag(result.covariance)[:3], 0, None))]
+        d["position_sigma_m"] = float(result.position_sigma_m)
+        d["rotation_sigma_deg"] = float(result.rotation_sigma_deg)
+        d["uncertain"] = bool(result.uncertain)
+        if T_world_cam_true is not None:
+            d["translation_error_m"] = translation_error_m(T, T_world_cam_true)
+            d["rotation_error_deg"] = rotation_error_deg(T, T_world_cam_true)
+    return d

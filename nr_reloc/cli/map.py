@@ -10,7 +10,6 @@ from pathlib import Path
 
 from nr_reloc.cli._sequence_args import add_sequence_arguments, sequence_options
 from nr_reloc.errors import NrRelocError
-from nr_reloc.fsutil import staged_directory
 
 
 def register(subparsers) -> None:
@@ -41,7 +40,7 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from nr_reloc.datasets import open_sequence
-    from nr_reloc.mapping import STAGES, MapBuildConfig, build_map
+    from nr_reloc.mapping import MapBuildConfig, build_map_dir
 
     out = Path(args.map_dir)
     partial = bool(args.stages) or args.resume
@@ -67,23 +66,11 @@ def run(args: argparse.Namespace) -> int:
     if n_no_pose:
         print(f"nr-reloc map: {n_no_pose} of {len(frames)} frames have no pose and are skipped", file=sys.stderr)
     t = time.perf_counter()
-    stages = tuple(args.stages or STAGES)
-    if partial:
-        report = build_map(frames, out, config, stages=stages, resume=args.resume, progress=not args.no_progress,
-                           change_schedule=args.change_schedule)
-    else:
-        # A full build goes to a hidden sibling and replaces the output only once complete, so a
-        # failure (or a signal) midway leaves an existing map as it was.
-        out.parent.mkdir(parents=True, exist_ok=True)  # e.g. maps/ on a fresh checkout
-        with staged_directory(out) as tmp:
-            report = build_map(frames, tmp, config, stages=stages, progress=not args.no_progress)
-    summary = {"map_dir": str(out), "seconds_total": round(time.perf_counter() - t, 1),
-               "seconds": {k: round(v, 1) for k, v in report.seconds.items()}, "scene_points": report.scene_points,
-               "tree_nodes": report.tree_nodes, "leaves_with_modes": report.leaves_with_modes, "modes": report.modes}
-    c = report.consistency
-    if c is not None:
+    report = build_map_dir(frames, out, config, stages=tuple(args.stages) if args.stages else None, resume=args.resume,
+                           change_schedule=args.change_schedule, progress=not args.no_progress)
+    summary = report.summary_dict(out, time.perf_counter() - t)
+    if report.consistency is not None:
         # Per-frame shifts and the camera centres stay in the manifest (`nr-reloc info --json`).
-        summary["consistency"] = {k: v for k, v in c.to_dict().items() if k not in ("shifts", "map_camera_centres_m", "map_camera_axes")}
-        print(c.summary_line())
+        print(report.consistency.summary_line())
     print(json.dumps(summary, indent=2))
     return 0

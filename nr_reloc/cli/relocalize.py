@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 
-import numpy as np
-
 from nr_reloc.cli._sequence_args import add_sequence_arguments, sequence_options
 
 
@@ -29,43 +27,16 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def result_dict(frame, result) -> dict:
-    """JSON-able summary of one result (pose as ``q_wxyz`` and ``t``, errors if the frame has ground truth)."""
-    from nr_reloc.geometry import matrix_to_quat_wxyz, rotation_error_deg, translation_error_m
-
-    d = {
-        "frame_id": frame.frame_id,
-        "success": bool(result.success),
-        "reason": result.reason,
-        "n_inliers": int(result.n_inliers),
-        "n_outliers": int(result.n_outliers),
-        "fitness": float(result.fitness),
-        "timings_ms": {k: round(float(v), 2) for k, v in result.timings_ms.items()},
-    }
-    T = result.T_world_cam
-    if T is not None:
-        d["q_wxyz"] = [float(x) for x in matrix_to_quat_wxyz(T[:3, :3])]
-        d["t"] = [float(x) for x in T[:3, 3]]
-        d["position_std_m"] = [float(x) for x in np.sqrt(np.clip(np.diag(result.covariance)[:3], 0, None))]
-        # 1-sigma along the worst direction, as in the ~/relocalize response and ~/status
-        d["position_sigma_m"] = float(result.position_sigma_m)
-        d["rotation_sigma_deg"] = float(result.rotation_sigma_deg)
-        d["uncertain"] = bool(result.uncertain)
-        if frame.T_world_cam is not None:
-            d["translation_error_m"] = translation_error_m(T, frame.T_world_cam)
-            d["rotation_error_deg"] = rotation_error_deg(T, frame.T_world_cam)
-    return d
-
-
 def run(args) -> int:
     from nr_reloc.cli._reloc_common import build_method, open_query, resolve_device
+    from nr_reloc.result import result_summary
 
     frames = open_query(args.sequence, args.bag, args.frames, sequence_options(args))
     reloc, _ = build_method(args.method, args.map_dir, args.config, resolve_device(args.device))
     n_ok = 0
     for i in range(len(frames)):
         frame = frames[i]
-        d = result_dict(frame, reloc.relocalize(frame))
+        d = result_summary(reloc.relocalize(frame), frame.frame_id, frame.T_world_cam)
         n_ok += d["success"]
         if args.json:
             print(json.dumps(d))
