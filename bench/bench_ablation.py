@@ -169,7 +169,6 @@ def build_demo_maps(work: Path, args, variants: dict[str, dict]) -> tuple[dict, 
     leaves per variant (overrides as :func:`bench.bench_relocalization.build_maps` takes them), cached
     under ``work`` by code and settings. Returns (build info per variant, query spec, query frames)."""
     from bench.bench_neural_tree import demo_room
-    from nr_reloc.configtools import config_to_dict
     from nr_reloc.mapcache import MAP_STAGE_CODE_WITHOUT_CONSISTENCY as CODE
     from nr_reloc.mapcache import cached_map, map_build_key, map_settings
     from nr_reloc.mapping import build_map
@@ -177,7 +176,7 @@ def build_demo_maps(work: Path, args, variants: dict[str, dict]) -> tuple[dict, 
     demo_args = SimpleNamespace(epochs=None, steps_per_epoch=None, syn_map=args.syn_map, syn_query=args.syn_query,
                                 syn_size=args.syn_size)
     base_cfg, map_spec, query_spec, mapping, query_frames = demo_room(demo_args)
-    scene_key = map_build_key({"source": map_spec, "scene": config_to_dict(base_cfg.scene)}, code=CODE)
+    scene_key = map_build_key({"source": map_spec, "scene": base_cfg.scene.to_dict()}, code=CODE)
     scene_dir = work / "scene_only"
     cached_map(scene_dir, scene_key, lambda d: build_map(mapping, d, base_cfg, source=map_spec, stages=("scene",), progress=False))
     info = {}

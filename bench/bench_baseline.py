@@ -90,7 +90,6 @@ def main() -> int:
     import numpy as np
     import open3d as o3d
 
-    from nr_reloc.configtools import config_to_dict
     from nr_reloc.datasets import open_sequence
     from nr_reloc.evaluation import summary_markdown
 
@@ -126,7 +125,7 @@ def main() -> int:
         "accuracy_identical_across_runs": deterministic,
         "dcre_depth": s["dcre_depth"],
         "baseline_setup_s": round(setup_s, 2),
-        "config": {"baseline": config_to_dict(bcfg), "refine": config_to_dict(cfg.refine), "use_refinement": cfg.use_refinement},
+        "config": {"baseline": bcfg.to_dict(), "refine": cfg.refine.to_dict(), "use_refinement": cfg.use_refinement},
         "scene_model": {k: scene_section.get(k) for k in ("n_points", "n_frames_fused", "fuse_seconds", "config")},
         "failure_reasons": _reasons(report),
         "accepted_outside_5cm5deg": [

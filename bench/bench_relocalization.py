@@ -81,14 +81,13 @@ def build_maps(work: Path, data: Path, map_frames, variants: dict[str, dict], pr
     ``root_box`` of the tree, ``training`` options, ``network`` sizes over the preset's). A map of an earlier run is
     reused only when the code of the map stages and its settings are the ones it was built with
     (:func:`nr_reloc.mapcache.map_build_key`); otherwise it is built again."""
-    from nr_reloc.configtools import config_to_dict
     from nr_reloc.mapcache import MAP_STAGE_CODE_WITHOUT_CONSISTENCY as CODE
     from nr_reloc.mapcache import cached_map, map_build_key, map_settings
     from nr_reloc.mapping import MapBuildConfig, build_map
 
     base_cfg = MapBuildConfig.from_yaml(ROOT / "config" / "map_cpu.yaml")
     source = {"data": data.name, "frames": list(getattr(map_frames, "indices", range(len(map_frames))))}
-    scene_key = map_build_key({"source": source, "scene": config_to_dict(base_cfg.scene)}, code=CODE)
+    scene_key = map_build_key({"source": source, "scene": base_cfg.scene.to_dict()}, code=CODE)
     scene_dir = work / "scene_only"
     info = {}
     t = time.perf_counter()

@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from nr_reloc.camera import backproject
-from nr_reloc.configtools import config_from_dict
+from nr_reloc.config import Config, option
 from nr_reloc.datasets.frame import Frame
 from nr_reloc.errors import NrRelocError
 from nr_reloc.geometry import rigidity_error
@@ -32,52 +32,28 @@ log = logging.getLogger(__name__)
 
 
 @dataclass
-class BaselineConfig:
-    """Options of :class:`GlobalRegistrationBaseline` (lengths in metres).
+class BaselineConfig(Config):
+    """Options of :class:`GlobalRegistrationBaseline` (lengths in metres)."""
 
-    Attributes:
-        voxel_size: voxel of both point clouds before FPFH and RANSAC (Open3D's tutorial setting).
-        normal_radius: radius for normal estimation, in voxels.
-        feature_radius: FPFH radius, in voxels.
-        normal_max_nn / feature_max_nn: neighbour caps of the two searches.
-        max_correspondence_distance: RANSAC inlier distance, in voxels.
-        edge_length_ratio: RANSAC pre-check: edges of the sampled triangles must agree within this ratio.
-        ransac_n: correspondences per hypothesis.
-        max_iterations / confidence: RANSAC stopping criteria.
-        min_depth / max_depth: range of query depths used.
-        min_points: fewest downsampled query points to attempt registration.
-        min_fitness: without a refiner, accept the RANSAC pose only if at least this fraction of
-            the query points lies within the inlier distance of the model.
-        seed: seed of Open3D's random generator (RANSAC sampling).
-        threads: CPU threads for the KD-tree feature matching (-1 = all).
-    """
+    config_name = "baseline config"
 
-    voxel_size: float = 0.05
-    normal_radius: float = 2.0
-    feature_radius: float = 5.0
-    normal_max_nn: int = 30
-    feature_max_nn: int = 100
-    max_correspondence_distance: float = 1.5
-    edge_length_ratio: float = 0.9
-    ransac_n: int = 3
-    max_iterations: int = 100000
-    confidence: float = 0.999
-    min_depth: float = 0.1
-    max_depth: float = 6.0
-    min_points: int = 50
-    min_fitness: float = 0.3
-    seed: int = 0
-    threads: int = -1
-
-    def __post_init__(self) -> None:
-        if not self.voxel_size > 0:
-            raise ValueError(f"voxel_size must be positive, got {self.voxel_size}")
-        if self.ransac_n < 3:
-            raise ValueError(f"ransac_n must be at least 3, got {self.ransac_n}")
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any] | None, where: str = "baseline config") -> "BaselineConfig":
-        return config_from_dict(cls, data, where)
+    voxel_size: float = option(0.05, "voxel of both point clouds before FPFH and RANSAC (Open3D's tutorial setting)", gt=0)
+    normal_radius: float = option(2.0, "radius of the normal estimation, in voxels")
+    feature_radius: float = option(5.0, "FPFH radius, in voxels")
+    normal_max_nn: int = option(30, "neighbour cap of the normal estimation")
+    feature_max_nn: int = option(100, "neighbour cap of the FPFH search")
+    max_correspondence_distance: float = option(1.5, "RANSAC inlier distance, in voxels")
+    edge_length_ratio: float = option(0.9, "RANSAC pre-check: edges of the sampled triangles must agree within this ratio")
+    ransac_n: int = option(3, "correspondences per hypothesis", ge=3)
+    max_iterations: int = option(100000, "RANSAC iterations at most")
+    confidence: float = option(0.999, "RANSAC stopping confidence")
+    min_depth: float = option(0.1, "query depths below this are not used")
+    max_depth: float = option(6.0, "query depths beyond this are not used")
+    min_points: int = option(50, "fewest downsampled query points to attempt registration")
+    min_fitness: float = option(0.3, "without a refiner, accept the RANSAC pose only if at least this fraction of the "
+                                "query points lies within the inlier distance of the model")
+    seed: int = option(0, "seed of Open3D's random generator (RANSAC sampling)")
+    threads: int = option(-1, "CPU threads for the KD-tree feature matching (-1 = all)")
 
 
 def _o3d():

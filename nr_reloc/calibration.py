@@ -25,37 +25,28 @@ from typing import Any, Iterable, Mapping
 
 import numpy as np
 
+from nr_reloc.config import Config, option
+
 #: names of the covariance terms, in the order of the calibration's weights
 TERMS = ("frame", "alternatives", "map")
 
 
 @dataclass
-class CovarianceCalibration:
+class CovarianceCalibration(Config):
     """Weights of the covariance terms and a floor, per block (unit weights and no floor by default:
-    the terms simply added).
+    the terms simply added)."""
 
-    Attributes:
-        position_frame_scale / position_alternatives_scale / position_map_scale: weights of each term's
-            position block (1 = as the term is).
-        position_floor_m: a standard deviation added on every position axis, metres: the error no term
-            models (the reference poses' own, the scene model's blur).
-        rotation_frame_scale / rotation_alternatives_scale / rotation_map_scale: likewise for rotation.
-        rotation_floor_deg: the rotation floor, degrees.
-    """
+    config_name = "calibration"
 
-    position_frame_scale: float = 1.0
-    position_alternatives_scale: float = 1.0
-    position_map_scale: float = 1.0
-    position_floor_m: float = 0.0
-    rotation_frame_scale: float = 1.0
-    rotation_alternatives_scale: float = 1.0
-    rotation_map_scale: float = 1.0
-    rotation_floor_deg: float = 0.0
-
-    def __post_init__(self) -> None:
-        for name, v in vars(self).items():
-            if not (np.isfinite(v) and v >= 0):
-                raise ValueError(f"calibration.{name} must be a finite number >= 0, got {v}")
+    position_frame_scale: float = option(1.0, "weight of the frame term's position block (1 = as the term is)", ge=0)
+    position_alternatives_scale: float = option(1.0, "weight of the alternatives term's position block", ge=0)
+    position_map_scale: float = option(1.0, "weight of the map term's position block", ge=0)
+    position_floor_m: float = option(0.0, "standard deviation added on every position axis, metres: the error no term "
+                                     "models (the reference poses' own, the scene model's blur)", ge=0)
+    rotation_frame_scale: float = option(1.0, "weight of the frame term's rotation block", ge=0)
+    rotation_alternatives_scale: float = option(1.0, "weight of the alternatives term's rotation block", ge=0)
+    rotation_map_scale: float = option(1.0, "weight of the map term's rotation block", ge=0)
+    rotation_floor_deg: float = option(0.0, "standard deviation added on every rotation axis, degrees", ge=0)
 
     def weights(self, block: str) -> tuple[float, float, float]:
         """(frame, alternatives, map) weights of ``"position"`` or ``"rotation"``."""

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from nr_reloc.config import Config, option
 from nr_reloc.geometry import voxel_keys
 from nr_reloc.ransac import twist_covariance_to_ros
 
@@ -396,32 +397,18 @@ UNCERTAIN_ACTIONS = ("fail", "flag")
 
 
 @dataclass
-class ConfidenceConfig:
+class ConfidenceConfig(Config):
     """What the relocalizer does with a pose whose covariance says it is too uncertain to use.
 
-    Attributes:
-        max_position_sigma_m: a pose whose 1-sigma position (worst direction, :func:`sigmas`)
-            exceeds this, metres, is too uncertain (0 = no limit). 10 cm: beyond it a robot's
-            initial pose is of little use, and an accepted pose in a view that constrains every
-            direction stays far below it.
-        max_rotation_sigma_deg: likewise for the 1-sigma rotation, degrees (0 = no limit).
-        on_uncertain: ``"fail"`` reports such a pose as a failure with the reason (the pose kept
-            for diagnostics), ``"flag"`` reports it as a success with ``uncertain`` set. Flag by
-            default: on the 7-Scenes queries with occluders, 0-2 poses per 100 exceed 10 cm, all
-            within 2 cm of the reference and none of the wrong ones (their sigma comes from
-            acceptable alternatives 10-15 cm away); failing them costs Pose(5cm,5deg).
-    """
+    A pose in a view that constrains every direction stays far below the default position limit;
+    beyond it a robot's initial pose is of little use. Flagging (not failing) is the default: the
+    few right poses above the limit would otherwise count as failures."""
 
-    max_position_sigma_m: float = 0.10
-    max_rotation_sigma_deg: float = 0.0
-    on_uncertain: str = "flag"
-
-    def __post_init__(self) -> None:
-        if not (self.max_position_sigma_m >= 0 and self.max_rotation_sigma_deg >= 0):
-            raise ValueError(f"confidence.max_position_sigma_m and max_rotation_sigma_deg must be >= 0 (0 = no limit), got "
-                             f"{self.max_position_sigma_m}, {self.max_rotation_sigma_deg}")
-        if self.on_uncertain not in UNCERTAIN_ACTIONS:
-            raise ValueError(f"confidence.on_uncertain must be one of {UNCERTAIN_ACTIONS}, got {self.on_uncertain!r}")
+    max_position_sigma_m: float = option(0.10, "a pose whose 1-sigma position (worst direction, sigmas()) exceeds this, "
+                                         "metres, is too uncertain (0 = no limit)", ge=0)
+    max_rotation_sigma_deg: float = option(0.0, "likewise for the 1-sigma rotation, degrees (0 = no limit)", ge=0)
+    on_uncertain: str = option("flag", "fail: report such a pose as a failure with the reason (the pose kept for "
+                               "diagnostics); flag: report it as a success with uncertain set", choices=UNCERTAIN_ACTIONS)
 
     def too_uncertain(self, position_sigma_m: float, rotation_sigma_deg: float) -> str | None:
         """The reason a pose with these sigmas is too uncertain, or None."""

@@ -36,66 +36,36 @@ from dataclasses import dataclass
 import numpy as np
 
 from nr_reloc.confidence import MapConsistency, pose_error_vectors, view_distance
-from nr_reloc.configtools import config_from_dict
+from nr_reloc.config import Config, option
 from nr_reloc.datasets.frame import FrameSequence
 
 log = logging.getLogger("nr_reloc.consistency")
 
 
 @dataclass
-class ConsistencyConfig:
-    """Which mapping frames are held out, and when one counts as disagreeing.
+class ConsistencyConfig(Config):
+    """Which mapping frames are held out to measure the map's consistency, and when one counts as
+    disagreeing. Blocks are measured in camera motion, not frames, so the frame rate does not matter."""
 
-    Attributes:
-        frame_step: one held-out frame every this-many mapping frames (0 = no consistency
-            estimate; the relocalizer then uses the fixed covariance floor). Where fusion skips
-            frames (``scene.frame_stride`` > 1) the held-out frames are chosen among the skipped
-            ones.
-        max_frames: at most this many held-out frames (spread evenly over the sequence).
-        folds: held-out frames of one fold are refined against a model fused from the other
-            folds' blocks (one extra fusion per fold). 1 = against the map's own scene model
-            (optimistic: neighbouring frames are fused).
-        block_path_m: length of the blocks dealt to the folds, in metres of camera motion (camera
-            centre travel plus rotation in radians times 1 m, so turning on the spot counts too;
-            0 = one contiguous block per fold). 0.5 m: long enough that a held-out frame's nearest
-            fused views are some way off (on 7-Scenes up to 0.25 m, where queries were a median
-            0.27 m from the nearest mapping camera), short enough that the other folds still see
-            what it sees on a path that never comes back. Measured in motion, not frames, so the
-            frame rate does not matter.
-        far_block_path_m: a second design with blocks this long (0 = none): the same held-out
-            frames refined against models without a longer stretch around them, so that the
-            shifts are measured up to the distances queries come from (on 7-Scenes 2 m blocks
-            put held-out frames up to 0.45 m from the nearest fused camera; queries were at most
-            0.53 m away). Its shifts are pooled with the first design's.
-        min_frames: with fewer accepted held-out frames the spread is not trusted: nothing is
-            stored and the relocalizer uses the fixed floor (with a warning). A sequence too short
-            to give twice this many at ``frame_step`` is held out more densely (:func:`held_out_positions`).
-        warn_distance_m / warn_angle_deg: a held-out frame whose refinement moves it farther than
-            this from its recorded pose is named in a warning (and in ``disagreeing``): the map
-            and its recorded poses disagree there.
-    """
+    config_name = "consistency"
 
-    frame_step: int = 10
-    max_frames: int = 60
-    folds: int = 4
-    block_path_m: float = 0.5
-    far_block_path_m: float = 2.0
-    min_frames: int = 5
-    warn_distance_m: float = 0.05
-    warn_angle_deg: float = 5.0
-
-    def __post_init__(self) -> None:
-        if self.frame_step < 0 or self.max_frames < 1 or self.min_frames < 1 or self.folds < 1 or self.block_path_m < 0 \
-                or self.far_block_path_m < 0:
-            raise ValueError(f"consistency.frame_step, block_path_m and far_block_path_m must be >= 0, max_frames, min_frames and "
-                             f"folds >= 1, got {self.frame_step}, {self.block_path_m}, {self.far_block_path_m}, {self.max_frames}, "
-                             f"{self.min_frames}, {self.folds}")
-        if not (self.warn_distance_m > 0 and self.warn_angle_deg > 0):
-            raise ValueError("consistency.warn_distance_m and warn_angle_deg must be positive")
-
-    @classmethod
-    def from_dict(cls, data) -> "ConsistencyConfig":
-        return config_from_dict(cls, data, "consistency")
+    frame_step: int = option(10, "one held-out frame every this-many mapping frames (0 = no consistency estimate: the "
+                             "relocalizer uses the fixed covariance floor); where fusion skips frames they are chosen "
+                             "among the skipped ones", ge=0)
+    max_frames: int = option(60, "at most this many held-out frames, spread evenly over the sequence", ge=1)
+    folds: int = option(4, "held-out frames of one fold are refined against a model fused from the other folds' blocks "
+                        "(one fusion per fold); 1 = against the map's own model (optimistic: neighbours are fused)", ge=1)
+    block_path_m: float = option(0.5, "length of the blocks dealt to the folds, metres of camera motion (centre travel "
+                                 "plus rotation in radians x 1 m); long enough that a held-out frame's nearest fused views "
+                                 "are some way off, short enough that the other folds still see what it sees "
+                                 "(0 = one contiguous block per fold)", ge=0)
+    far_block_path_m: float = option(2.0, "a second design with blocks this long, so that shifts are measured up to the "
+                                     "distances queries come from; its shifts are pooled with the first's (0 = none)", ge=0)
+    min_frames: int = option(5, "with fewer accepted held-out frames nothing is stored and the relocalizer uses the fixed "
+                             "floor; a sequence too short for twice this many at frame_step is held out more densely", ge=1)
+    warn_distance_m: float = option(0.05, "a held-out frame that refinement moves farther than this from its recorded "
+                                    "pose (metres) is named in a warning and in disagreeing", gt=0)
+    warn_angle_deg: float = option(5.0, "likewise for the rotation, degrees", gt=0)
 
 
 def held_out_positions(n_frames: int, fuse_stride: int, config: ConsistencyConfig) -> list[int]:

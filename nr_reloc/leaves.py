@@ -24,7 +24,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from nr_reloc.camera import backproject
-from nr_reloc.configtools import config_from_dict, config_to_dict
+from nr_reloc.config import Config, option
 from nr_reloc.datasets.frame import Frame
 from nr_reloc.geometry import transform_points
 from nr_reloc.mapdir import MapDirectory, MapError
@@ -34,61 +34,33 @@ FILE_NAME = "leaf_modes.npz"
 
 
 @dataclass
-class LeafModesConfig:
-    """Mean shift and Gaussian fitting per leaf, and how the modes are used at query time.
+class LeafModesConfig(Config):
+    """Mean shift and Gaussian fitting per leaf (used by ``nr-reloc map``), and how the modes are
+    used at query time (``modes_per_leaf``, ``skip_uninformative``; nr_reloc.pipeline)."""
 
-    Fitting (``nr-reloc map``):
-        bandwidth: mean shift Gaussian kernel standard deviation, metres (the paper: 0.05).
-        max_points_per_leaf: a leaf's points are randomly subsampled to at most this many before
-            the Gaussians are fitted (the authors' code: 50,000).
-        max_kernel_points: points used for the kernel density in the mean shift iterations
-            (a random subset of the leaf's points); bounds the cost per leaf.
-        max_seeds: mean shift starting points per leaf (a random subset of the kernel points).
-        max_iterations: mean shift iterations at most.
-        convergence_tol: a seed has converged when it moves less than this fraction of the
-            bandwidth in one iteration.
-        min_points: leaves with fewer points get no modes (the authors' code: 10).
-        min_mode_points: a mode must explain at least this many of the leaf's points.
-        assign_radius: points farther than this many bandwidths from every mode belong to none.
-        max_modes: leaves with at least this many modes are flagged uninformative (paper: 20).
-        covariance_regularization: added to the covariance diagonal, m^2 (keeps thin modes, e.g.
-            on a wall, invertible and tolerant to depth noise).
-        seed: subsampling seed.
-        frame_stride, pixel_stride: collect_leaf_points takes every ``frame_stride``-th mapping
-            frame and every ``pixel_stride``-th pixel of it (the authors' code: 10 and 4).
-    Query time (nr_reloc.pipeline):
-        modes_per_leaf: at most this many modes (largest weight first) of each routed leaf become
-            correspondence candidates.
-        skip_uninformative: drop leaves flagged uninformative from the candidates.
-    """
+    config_name = "leaves"
 
-    bandwidth: float = 0.05
-    max_points_per_leaf: int = 50000
-    max_kernel_points: int = 1000
-    max_seeds: int = 128
-    max_iterations: int = 100
-    convergence_tol: float = 1e-2
-    min_points: int = 10
-    min_mode_points: int = 3
-    assign_radius: float = 3.0
-    max_modes: int = 20
-    covariance_regularization: float = 1e-4
-    seed: int = 0
-    modes_per_leaf: int = 10
-    skip_uninformative: bool = True
-    frame_stride: int = 10
-    pixel_stride: int = 4
-
-    def __post_init__(self) -> None:
-        if not self.bandwidth > 0:
-            raise ValueError(f"bandwidth must be positive, got {self.bandwidth}")
-        for name in ("max_points_per_leaf", "max_kernel_points", "max_seeds", "max_iterations", "max_modes", "modes_per_leaf"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any] | None) -> "LeafModesConfig":
-        return config_from_dict(cls, data, "leaves")
+    bandwidth: float = option(0.05, "mean shift Gaussian kernel standard deviation, metres (paper: 0.05)", gt=0)
+    max_points_per_leaf: int = option(50000, "a leaf's points are randomly subsampled to at most this many before the "
+                                      "Gaussians are fitted (the authors' code: 50,000)", ge=1)
+    max_kernel_points: int = option(1000, "points of the kernel density in the mean shift iterations (a random subset of "
+                                    "the leaf's points); bounds the cost per leaf", ge=1)
+    max_seeds: int = option(128, "mean shift starting points per leaf (a random subset of the kernel points)", ge=1)
+    max_iterations: int = option(100, "mean shift iterations at most", ge=1)
+    convergence_tol: float = option(1e-2, "a seed has converged when it moves less than this fraction of the bandwidth "
+                                    "in one iteration")
+    min_points: int = option(10, "leaves with fewer points get no modes (the authors' code: 10)")
+    min_mode_points: int = option(3, "a mode must explain at least this many of the leaf's points")
+    assign_radius: float = option(3.0, "points farther than this many bandwidths from every mode belong to none")
+    max_modes: int = option(20, "leaves with at least this many modes are flagged uninformative (paper: 20)", ge=1)
+    covariance_regularization: float = option(1e-4, "added to the covariance diagonal, m^2: keeps thin modes (on a "
+                                              "wall) invertible and tolerant to depth noise")
+    seed: int = option(0, "subsampling seed", ge=0)
+    modes_per_leaf: int = option(10, "query time: at most this many modes (largest weight first) of each routed leaf "
+                                 "become correspondence candidates", ge=1)
+    skip_uninformative: bool = option(True, "query time: drop leaves flagged uninformative from the candidates")
+    frame_stride: int = option(10, "collect_leaf_points takes every frame_stride-th mapping frame (the authors' code: 10)")
+    pixel_stride: int = option(4, "... and every pixel_stride-th pixel of it (the authors' code: 4)")
 
 
 @dataclass
@@ -388,7 +360,7 @@ class LeafModes:
                 "n_leaves_with_modes": int(np.count_nonzero(self.modes_per_leaf_count)),
                 "n_modes": self.n_modes,
                 "n_uninformative": int(self.uninformative.sum()),
-                "config": config_to_dict(self.config),
+                "config": self.config.to_dict(),
             },
         )
 

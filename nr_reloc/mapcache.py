@@ -19,7 +19,7 @@ from typing import Any, Callable, Iterable
 PACKAGE = Path(__file__).resolve().parent
 
 #: the modules (files or packages, relative to ``nr_reloc/``) whose code decides what a map holds
-MAP_STAGE_CODE = ("camera.py", "geometry.py", "configtools.py", "datasets", "scene.py", "partition.py", "features.py",
+MAP_STAGE_CODE = ("camera.py", "geometry.py", "config.py", "datasets", "scene.py", "partition.py", "features.py",
                   "routing.py", "training", "router.py", "leaves.py", "mapdir.py", "mapping.py", "consistency.py",
                   "refine", "forest.py")
 #: the same without the consistency stage's code, for maps built without that stage (their content
@@ -59,9 +59,7 @@ def map_settings(config: Any, consistency: bool = True) -> dict[str, Any]:
     """A MapBuildConfig as the JSON-able dict a build key hashes; without ``consistency`` (a map
     built without that stage) its section is left out, so that changing it does not rebuild maps
     whose content it cannot affect."""
-    from nr_reloc.configtools import config_to_dict
-
-    d = config_to_dict(config)
+    d = config.to_dict()
     if not consistency:
         d.pop("consistency", None)
     return d

@@ -23,12 +23,11 @@ import os
 import shutil
 import time
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 from nr_reloc import consistency as consistency_stage
 from nr_reloc.confidence import MapConsistency
-from nr_reloc.configtools import ConfigError, config_from_dict, config_from_yaml
+from nr_reloc.config import Config, ConfigError, option
 from nr_reloc.consistency import ConsistencyConfig
 from nr_reloc.datasets.frame import FrameSequence, SubSequence
 from nr_reloc.leaves import LeafModes, LeafModesConfig, collect_leaf_points
@@ -42,74 +41,52 @@ STAGES = ("scene", "consistency", "tree", "routing", "leaves")
 
 
 @dataclass
-class MapBuildConfig:
-    """Settings of every map-building stage (``config/map_cpu.yaml`` documents the shipped values).
+class MapBuildConfig(Config):
+    """Settings of every map-building stage (``config/map_cpu.yaml`` documents the shipped values)."""
 
-    Attributes:
-        scene: TSDF fusion settings.
-        tree: shape of the space partition.
-        preset: routing network sizes, ``"cpu"`` (trains on two CPU cores in under 30 minutes) or
-            ``"paper"`` (the paper's sizes, for a GPU).
-        network: overrides of the preset's :class:`nr_reloc.routing.RoutingNetworkConfig` fields.
-        training: overrides of the preset's default :class:`nr_reloc.training.TrainingConfig` fields.
-        leaves: mean shift and Gaussian fitting per leaf, and which mapping pixels feed it.
-        consistency: which mapping frames are held out of fusion to measure the map's consistency.
-        forest_trees: trees of the neural forest (paper appendix A): tree ``t`` of ``n`` partitions the
-            scene in a root box turned by ``90 * t / n`` degrees (:mod:`nr_reloc.forest`), with routing
-            networks and leaf modes of its own. 1 (default): one tree, as the paper's main results; more
-            trees multiply training and routing time (``bench/bench_neural_tree.py --part forest``).
-    """
+    config_name = "map config"
 
-    scene: SceneModelConfig = field(default_factory=SceneModelConfig)
-    tree: TreeConfig = field(default_factory=TreeConfig)
-    preset: str = "cpu"
-    network: dict = field(default_factory=dict)
-    training: dict = field(default_factory=dict)
-    leaves: LeafModesConfig = field(default_factory=LeafModesConfig)
-    consistency: ConsistencyConfig = field(default_factory=ConsistencyConfig)
+    scene: SceneModelConfig = option(description="TSDF fusion settings", default_factory=SceneModelConfig)
+    tree: TreeConfig = option(description="shape of the space partition", default_factory=TreeConfig)
+    preset: str = option("cpu", "routing network sizes: cpu (trains on two CPU cores) or paper (the paper's sizes, for "
+                         "a GPU)")
+    network: dict = option(description="overrides of the preset's nr_reloc.routing.RoutingNetworkConfig fields",
+                           default_factory=dict)
+    training: dict = option(description="overrides of the preset's default nr_reloc.training.TrainingConfig fields",
+                            default_factory=dict)
+    leaves: LeafModesConfig = option(description="mean shift and Gaussian fitting per leaf, and which mapping pixels "
+                                     "feed it", default_factory=LeafModesConfig)
+    consistency: ConsistencyConfig = option(description="which mapping frames are held out of fusion to measure the "
+                                            "map's consistency", default_factory=ConsistencyConfig)
 
-    forest_trees: int = 1
-
-    def __post_init__(self) -> None:
-        self.validate()
+    forest_trees: int = option(1, "trees of the neural forest (paper appendix A): tree t of n partitions the scene in a "
+                               "root box turned by 90 * t / n degrees, with routing networks and leaf modes of its own; "
+                               "1: one tree, as the paper's main results; more multiply training and routing time", ge=1)
 
     def validate(self) -> None:
-        """Check every section now (call again after changing fields).
+        """Check the network and training overrides now (call again after changing them).
 
-        The network and training overrides become their dataclasses only at the routing stage, after
-        minutes of fusion and partitioning: a typo there must fail before any work.
+        They become their dataclasses only at the routing stage, after minutes of fusion and
+        partitioning: a typo there must fail before any work.
         Raises:
             ConfigError: naming the bad key.
         """
-        for name in ("network", "training"):
-            if not isinstance(getattr(self, name), dict):
-                raise ConfigError(f"'{name}' must be a mapping of options, got {getattr(self, name)!r}")
         self.network_config()
         self.training_config()
-        if isinstance(self.forest_trees, bool) or not isinstance(self.forest_trees, int) or self.forest_trees < 1:
-            raise ConfigError(f"forest_trees must be an integer >= 1, got {self.forest_trees!r}")
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any] | None, where: str = "map config") -> "MapBuildConfig":
-        return config_from_dict(cls, data, where)
-
-    @classmethod
-    def from_yaml(cls, path: str | os.PathLike) -> "MapBuildConfig":
-        return config_from_yaml(cls, path, "map config")
 
     def network_config(self):
         from nr_reloc.routing import RoutingNetworkConfig, preset
 
         base = preset(self.preset).to_dict()
         base.update(self.network)
-        return RoutingNetworkConfig.from_dict(base)
+        return RoutingNetworkConfig.from_dict(base, "network")
 
     def training_config(self):
         from nr_reloc.training import DEFAULT_TRAINING, TrainingConfig
 
         base = dict(DEFAULT_TRAINING.get(self.preset, {}))
         base.update(self.training)
-        return TrainingConfig.from_dict(base)
+        return TrainingConfig.from_dict(base, "training")
 
 
 @dataclass
@@ -229,7 +206,3 @@ def _tree_stages(frames: FrameSequence, md: MapDirectory, scene: SceneModel, tre
         report.modes += leaves.n_modes
         report.leaves_with_modes += int(np.count_nonzero(leaves.modes_per_leaf_count > 0))
 
-
-def config_to_dict(config: MapBuildConfig) -> dict[str, Any]:
-    """Plain-dict form of a config (for reports and manifests)."""
-    return dataclasses.asdict(config)

@@ -22,11 +22,10 @@ from __future__ import annotations
 
 import json
 from dataclasses import asdict, dataclass
-from typing import Any
 
 import numpy as np
 
-from nr_reloc.configtools import ConfigError, config_from_dict
+from nr_reloc.config import Config, option
 from nr_reloc.mapdir import MapDirectory, MapError
 
 TREE_FORMAT_VERSION = 1
@@ -34,44 +33,24 @@ SECTION = "tree"
 _ARRAYS_FILE = "tree.npz"
 
 
+def _power_of_two(b: int) -> bool:
+    return b >= 2 and not b & (b - 1)
+
+
 @dataclass
-class TreeConfig:
-    """Shape of the space partition.
+class TreeConfig(Config):
+    """Shape of the space partition (the paper's tree has 5 levels of 16-way branching)."""
 
-    Attributes:
-        levels: number of node depths including the root (paper: 5); ``levels - 1`` routing levels.
-        branching: children per node, a power of two (paper: 16).
-        root_box: ``"aabb"`` (axis-aligned bounding box, the paper's default) or ``"pca"`` (compact box
-            along the principal axes of the points, appendix A: +1.8 points).
-        padding: metres added on every side of the root box, so that query points slightly outside
-            the mapped surface still fall in the tree.
-        min_points: a node holding fewer scene points than this is pruned as empty.
-        root_yaw_deg: turn the root box (AABB or PCA) by this angle (degrees) about its shortest axis
-            (the vertical in a room) before fitting it to the points: the trees of a neural forest
-            (paper appendix A) differ by this angle. 0 keeps the box as it is.
-    """
-
-    levels: int = 4
-    branching: int = 16
-    root_box: str = "aabb"
-    padding: float = 0.05
-    min_points: int = 1
-    root_yaw_deg: float = 0.0
-
-    def __post_init__(self) -> None:
-        if self.levels < 2:
-            raise ConfigError(f"TreeConfig.levels must be >= 2 (root + leaves), got {self.levels}")
-        b = int(self.branching)
-        if b < 2 or b & (b - 1):
-            raise ConfigError(f"TreeConfig.branching must be a power of two >= 2, got {self.branching}")
-        if self.root_box not in ("aabb", "pca"):
-            raise ConfigError(f"TreeConfig.root_box must be 'aabb' or 'pca', got {self.root_box!r}")
-        if self.padding < 0 or self.min_points < 1:
-            raise ConfigError(f"TreeConfig: padding must be >= 0 and min_points >= 1, got {self.padding}, {self.min_points}")
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any] | None) -> "TreeConfig":
-        return config_from_dict(cls, d)
+    levels: int = option(4, "number of node depths including the root (paper: 5); levels - 1 routing levels", ge=2)
+    branching: int = option(16, "children per node, a power of two (paper: 16)",
+                            check=(_power_of_two, "a power of two >= 2"))
+    root_box: str = option("aabb", "aabb (axis-aligned bounding box, the paper's default) or pca (compact box along the "
+                           "principal axes of the points, appendix A)", choices=("aabb", "pca"))
+    padding: float = option(0.05, "metres added on every side of the root box, so that query points slightly outside "
+                            "the mapped surface still fall in the tree", ge=0)
+    min_points: int = option(1, "a node holding fewer scene points than this is pruned as empty", ge=1)
+    root_yaw_deg: float = option(0.0, "turn the root box by this angle (degrees) about its shortest axis (the vertical "
+                                 "in a room) before fitting it; the trees of a neural forest differ by it")
 
 
 def cut_grid(size: np.ndarray, z: int) -> tuple[np.ndarray, list[int]]:

@@ -10,14 +10,10 @@ RelocalizationResult with the reason; it never raises for bad luck or empty dept
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import logging
-import math
-import numbers
 import os
 import time
-import typing
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
@@ -25,7 +21,7 @@ import numpy as np
 from nr_reloc.calibration import CovarianceCalibration
 from nr_reloc.camera import Intrinsics, intrinsics_difference
 from nr_reloc.confidence import ConfidenceConfig, MapConsistency, sigmas
-from nr_reloc.configtools import ConfigError, config_from_dict, config_from_yaml, config_to_dict
+from nr_reloc.config import Config, option
 from nr_reloc.datasets.frame import Frame
 from nr_reloc.errors import NrRelocError
 from nr_reloc.geometry import rigidity_error
@@ -43,147 +39,62 @@ DISTORTION_WARN_DIFFERENCE = 1e-3
 
 
 @dataclass
-class RoutingStageConfig:
-    """Query sampling and routing.
+class RoutingStageConfig(Config):
+    """Query sampling and routing."""
 
-    Attributes:
-        n_queries: query pixels sampled per frame (the authors' code: 2048 of a 4x-downsampled image).
-        top_k: leaves kept per query (multi-leaf routing; 1 disables it).
-        use_inlier_mask: drop queries whose every route chose the outlier class.
-        min_inliers: fewer usable routed queries than this fails the frame before RANSAC.
-        outlier_threshold: None (default, the paper's rule: a route is dropped where the outlier class has
-            the highest probability) or t in (0, 1]: dropped where the outlier probability is >= t. Applied
-            to the router of a map loaded by :meth:`Relocalizer.from_map_dir`.
-    """
+    n_queries: int = option(1024, "query pixels sampled per frame (the authors' code: 2048 of a 4x-downsampled image)",
+                            ge=3)
+    top_k: int = option(4, "leaves kept per query (multi-leaf routing; 1 disables it)", ge=1)
+    use_inlier_mask: bool = option(True, "drop queries whose every route chose the outlier class")
+    min_inliers: int = option(20, "fewer usable routed queries than this fails the frame before RANSAC")
+    outlier_threshold: float | None = option(None, "null: a route is dropped where the outlier class has the highest "
+                                             "probability (the paper's rule); t in (0, 1]: where the outlier "
+                                             "probability is >= t (applied to the router of a map loaded by "
+                                             "Relocalizer.from_map_dir)", gt=0.0, le=1.0)
 
-    n_queries: int = 1024
-    top_k: int = 4
-    use_inlier_mask: bool = True
-    min_inliers: int = 20
-    outlier_threshold: float | None = None
-
-    def __post_init__(self) -> None:
-        if self.n_queries < 3 or self.top_k < 1:
-            raise ValueError(f"n_queries must be >= 3 and top_k >= 1, got {self.n_queries}, {self.top_k}")
-        from nr_reloc.router import check_outlier_threshold
-
-        self.outlier_threshold = check_outlier_threshold(self.outlier_threshold)
+    def validate(self) -> None:
+        if self.outlier_threshold is not None:
+            self.outlier_threshold = float(self.outlier_threshold)
 
 
 @dataclass
-class RelocalizerConfig:
+class RelocalizerConfig(Config):
     """Every stage's settings; the YAML file config/relocalizer.yaml documents the defaults.
 
-    Attributes:
-        routing: RoutingStageConfig.
-        leaves: LeafModesConfig (its query-time keys: ``modes_per_leaf``, ``skip_uninformative``;
-            fitting keys are used when the map is built).
-        ransac: PreemptiveRansacConfig.
-        refine: PoseRefinerConfig.
-        use_refinement: refine against the scene model (False: accept the RANSAC pose as it is,
-            judged only by its inlier count; for ablations).
-        min_ransac_inliers: a pose (from RANSAC, and again after refinement) explaining fewer
-            routed queries than this is rejected.
-        covariance_floor_m / covariance_floor_deg: the map term of the covariance for maps built
-            without a consistency estimate (standard deviations added as variances to the
-            position / orientation diagonal). The Hessian-based term only reflects the residual
-            noise of the fit, not how far the map itself may be off; maps built now measure that
-            on held-out mapping frames (:class:`nr_reloc.confidence.MapConsistency`) instead.
-        confidence: limits on the 1-sigma position / rotation and what to do beyond them.
-        calibration: how the frame, alternatives and map terms of the covariance add up
-            (:class:`nr_reloc.calibration.CovarianceCalibration`; by default they are simply added).
-        seed: seeds query sampling and RANSAC; the same frame gives the same result.
-        retries: a frame that fails after routing (too few routed queries, RANSAC, refinement or
-            acceptance) is tried again this many times with fresh draws (draw k seeds with
-            ``seed + k``, without the prior): which pixels are routed and which hypotheses RANSAC
-            grows are random, and a frame whose first draw left no acceptable candidate is sometimes
-            found with another. Off by default: on the frames that fail, a second draw is judged by
-            the same acceptance test at a lower precision than first draws (bench_retries: of 14
-            failed frames it accepted in the demo room and the 7-Scenes sets with 40-60 % occluded,
-            9 were within 5 cm / 5 deg and 5 were not, one by more than 25 cm; first draws there were
-            73-99 % right). A failing frame costs up to (1 + retries) times a successful one; frames
-            found on the first draw are unaffected.
-        torch_threads: torch CPU threads while a frame is routed (set for the call, then restored).
-            The routing networks are small: one thread is as fast as several on an idle machine
-            and many times faster on a busy one (torch's own default, one thread per core, made
-            routing 9x slower on a loaded 2-core machine). 0 leaves the process's setting
-            (``torch.set_num_threads``) alone, as the CLI's ``--threads`` and the node's
-            ``torch_threads`` parameter do.
+    Values are checked here, not where they are used: a NaN floor or a negative seed otherwise
+    passes every frame through the solver and fails (or prints NaN) only there.
     """
 
-    routing: RoutingStageConfig = field(default_factory=RoutingStageConfig)
-    leaves: LeafModesConfig = field(default_factory=LeafModesConfig)
-    ransac: PreemptiveRansacConfig = field(default_factory=PreemptiveRansacConfig)
-    refine: PoseRefinerConfig = field(default_factory=PoseRefinerConfig)
-    use_refinement: bool = True
-    min_ransac_inliers: int = 10
-    covariance_floor_m: float = 0.01
-    covariance_floor_deg: float = 0.5
-    confidence: ConfidenceConfig = field(default_factory=ConfidenceConfig)
-    calibration: CovarianceCalibration = field(default_factory=CovarianceCalibration)
-    seed: int = 0
-    retries: int = 0
-    torch_threads: int = 1
+    config_name = "relocalizer config"
 
-    def __post_init__(self) -> None:
-        # Checked here, not where the values are used: a NaN floor or a negative seed otherwise
-        # passes every frame through the solver and fails (or prints NaN) only there.
-        _check_config_values(self)
-        for name in ("min_ransac_inliers", "covariance_floor_m", "covariance_floor_deg", "retries", "torch_threads"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any] | None, where: str = "relocalizer config") -> "RelocalizerConfig":
-        """Build from a nested dict; unknown keys at any level raise ConfigError."""
-        return config_from_dict(cls, data, where)
-
-    @classmethod
-    def from_yaml(cls, path: str | os.PathLike) -> "RelocalizerConfig":
-        return config_from_yaml(cls, path, "relocalizer config")
-
-    def to_dict(self) -> dict[str, Any]:
-        return config_to_dict(self)
-
-
-def _check_config_values(config: Any, prefix: str = "") -> None:
-    """Every value of a (nested) config dataclass has its declared type; numbers are finite and
-    seeds (fields named ``seed``) are >= 0.
-
-    Raises:
-        ValueError: naming the first offending key by its dotted path (e.g. ``refine.min_fitness``).
-    """
-    hints = typing.get_type_hints(type(config))
-    for f in dataclasses.fields(config):
-        name, value, kind = prefix + f.name, getattr(config, f.name), hints.get(f.name)
-        if isinstance(kind, type) and dataclasses.is_dataclass(kind):
-            _check_config_values(value, name + ".")
-            continue
-        if typing.get_origin(kind) is tuple:
-            args = [a for a in typing.get_args(kind) if a is not Ellipsis]
-            if not isinstance(value, (tuple, list)):
-                raise ValueError(f"{name} must be a list, got {value!r}")
-            for item in value:
-                _check_scalar(f"{name} item", item, args[0] if len(args) == 1 else None)
-            continue
-        _check_scalar(name, value, kind)
-
-
-def _check_scalar(name: str, value: Any, kind: Any) -> None:
-    if kind is bool and not isinstance(value, bool):
-        raise ValueError(f"{name} must be true or false, got {value!r}")
-    if kind is int:
-        if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-            raise ValueError(f"{name} must be an integer, got {value!r}")
-        if name.split(".")[-1] == "seed" and value < 0:
-            raise ValueError(f"{name} must be >= 0, got {value}")
-    if kind is float:
-        if isinstance(value, bool) or not isinstance(value, numbers.Real):
-            raise ValueError(f"{name} must be a number, got {value!r}")
-        if not math.isfinite(value):
-            raise ValueError(f"{name} must be a finite number, got {value}")
-    if kind is str and not isinstance(value, str):
-        raise ValueError(f"{name} must be a string, got {value!r}")
+    routing: RoutingStageConfig = option(description="query sampling and routing", default_factory=RoutingStageConfig)
+    leaves: LeafModesConfig = option(description="leaf modes; its query-time keys are modes_per_leaf and "
+                                     "skip_uninformative, the fitting keys are used when the map is built",
+                                     default_factory=LeafModesConfig)
+    ransac: PreemptiveRansacConfig = option(description="preemptive RANSAC", default_factory=PreemptiveRansacConfig)
+    refine: PoseRefinerConfig = option(description="refinement against the scene model and the acceptance test",
+                                       default_factory=PoseRefinerConfig)
+    use_refinement: bool = option(True, "refine against the scene model (false: accept the RANSAC pose as it is, judged "
+                                  "only by its inlier count; for ablations)")
+    min_ransac_inliers: int = option(10, "a pose (from RANSAC, and again after refinement) explaining fewer routed "
+                                     "queries than this is rejected", ge=0)
+    covariance_floor_m: float = option(0.01, "map term of the covariance (standard deviation, metres, on the position "
+                                       "diagonal) for maps built without a consistency estimate; maps built now measure "
+                                       "it on held-out mapping frames (confidence.MapConsistency)", ge=0)
+    covariance_floor_deg: float = option(0.5, "likewise for the orientation, degrees", ge=0)
+    confidence: ConfidenceConfig = option(description="limits on the 1-sigma position / rotation and what to do beyond "
+                                          "them", default_factory=ConfidenceConfig)
+    calibration: CovarianceCalibration = option(description="how the frame, alternatives and map terms of the covariance "
+                                                "add up (by default they are simply added)",
+                                                default_factory=CovarianceCalibration)
+    seed: int = option(0, "seeds query sampling and RANSAC; the same frame gives the same result", ge=0)
+    retries: int = option(0, "a frame that fails after routing is tried again this many times with fresh draws (draw k "
+                          "seeds with seed + k, without the prior); off by default: a second draw is accepted wrongly "
+                          "more often than a first one, and a failing frame costs up to 1 + retries times a "
+                          "successful one", ge=0)
+    torch_threads: int = option(1, "torch CPU threads while a frame is routed, then restored: the routing networks are "
+                                "small, so one thread is as fast as several on an idle machine and much faster on a "
+                                "busy one (0 = leave the process's setting alone)", ge=0)
 
 
 class RouterLike(Protocol):

@@ -16,12 +16,11 @@ Poses are ``T_world_cam`` (camera-to-world, metres). Pose increments are left-mu
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 
 from nr_reloc import ransac_kernels as kernels
-from nr_reloc.configtools import config_from_dict
+from nr_reloc.config import Config, option
 
 
 def kabsch(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
@@ -87,66 +86,34 @@ def twist_covariance_to_ros(cov_xi: np.ndarray, T_world_cam: np.ndarray) -> np.n
 
 
 @dataclass
-class PreemptiveRansacConfig:
-    """Preemptive RANSAC settings (defaults from Grove v2 / the paper's authors' code).
+class PreemptiveRansacConfig(Config):
+    """Preemptive RANSAC settings (defaults from Grove v2 / the paper's authors' code); lengths in metres."""
 
-    Attributes:
-        n_hypotheses: hypotheses generated (paper: 1024).
-        oversampling: candidate pairs drawn per generation batch, times n_hypotheses.
-        max_generation_batches: generation batches tried before giving up on filling n_hypotheses.
-        min_world_distance: the three modes must be pairwise at least this far apart, metres.
-        min_camera_distance: the three camera points likewise, metres.
-        rigidity_tolerance: pairwise camera and world distances must agree within this, metres.
-        select_mode_by_weight: pick a query's mode with probability proportional to its weight
-            (leaf probability x mode weight); uniform over the query's modes otherwise.
-        n_keep: hypotheses kept after the first scoring (paper: 64).
-        samples_per_round: queries drawn per round for scoring and refinement (paper: 500).
-        inlier_threshold: a query is an inlier of a pose when its transformed point lies within
-            this distance of one of its modes, metres (Grove v2: 0.2).
-        energy_cap: per-sample energy is the squared Mahalanobis distance to the nearest mode,
-            truncated here (an outlier costs the same however far off it is).
-        lm_iterations: Levenberg-Marquardt iterations per round and survivor.
-        final_lm_iterations: LM iterations of the winner's final refinement.
-        lm_lambda: initial LM damping (relative to the Hessian diagonal).
-        min_refine_inliers: a hypothesis with fewer inliers is not refined in that round.
-        final_refinement: refine the winner once more on every query (its Hessian gives the
-            covariance).
-        n_candidates: best poses returned (the winner first) for refinement downstream.
-        third_point_tries: hypotheses grow from rigid pairs; this many third points are drawn
-            for each pair and the first that keeps the triple rigid completes it.
-        seed: default seed when solve() is given no rng.
-    """
+    config_name = "ransac"
 
-    n_hypotheses: int = 1024
-    oversampling: int = 4
-    max_generation_batches: int = 16
-    min_world_distance: float = 0.3
-    min_camera_distance: float = 0.3
-    rigidity_tolerance: float = 0.025
-    select_mode_by_weight: bool = True
-    n_keep: int = 64
-    samples_per_round: int = 500
-    inlier_threshold: float = 0.2
-    energy_cap: float = 16.0
-    lm_iterations: int = 3
-    final_lm_iterations: int = 10
-    lm_lambda: float = 1e-3
-    min_refine_inliers: int = 6
-    final_refinement: bool = True
-    n_candidates: int = 16
-    third_point_tries: int = 16
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        for name in ("n_hypotheses", "oversampling", "max_generation_batches", "n_keep", "samples_per_round", "n_candidates", "third_point_tries"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if not self.inlier_threshold > 0:
-            raise ValueError(f"inlier_threshold must be positive, got {self.inlier_threshold}")
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any] | None) -> "PreemptiveRansacConfig":
-        return config_from_dict(cls, data, "ransac")
+    n_hypotheses: int = option(1024, "hypotheses generated (paper: 1024)", ge=1)
+    oversampling: int = option(4, "candidate pairs drawn per generation batch, times n_hypotheses", ge=1)
+    max_generation_batches: int = option(16, "generation batches tried before giving up on filling n_hypotheses", ge=1)
+    min_world_distance: float = option(0.3, "the three modes of a hypothesis must be pairwise at least this far apart, metres")
+    min_camera_distance: float = option(0.3, "the three camera points likewise, metres")
+    rigidity_tolerance: float = option(0.025, "pairwise camera and world distances must agree within this, metres")
+    select_mode_by_weight: bool = option(True, "pick a query's mode with probability proportional to its weight (leaf "
+                                         "probability x mode weight); uniform over the query's modes otherwise")
+    n_keep: int = option(64, "hypotheses kept after the first scoring (paper: 64)", ge=1)
+    samples_per_round: int = option(500, "queries drawn per round for scoring and refinement (paper: 500)", ge=1)
+    inlier_threshold: float = option(0.2, "a query is an inlier of a pose when its transformed point lies within this "
+                                     "distance of one of its modes, metres (Grove v2: 0.2)", gt=0)
+    energy_cap: float = option(16.0, "per-sample energy (squared Mahalanobis distance to the nearest mode) is truncated "
+                               "here: an outlier costs the same however far off it is")
+    lm_iterations: int = option(3, "Levenberg-Marquardt iterations per round and survivor")
+    final_lm_iterations: int = option(10, "LM iterations of the winner's final refinement")
+    lm_lambda: float = option(1e-3, "initial LM damping, relative to the Hessian diagonal")
+    min_refine_inliers: int = option(6, "a hypothesis with fewer inliers is not refined in that round")
+    final_refinement: bool = option(True, "refine the winner once more on every query (its Hessian gives the covariance)")
+    n_candidates: int = option(16, "best poses returned (the winner first) for refinement downstream", ge=1)
+    third_point_tries: int = option(16, "third points drawn for each rigid pair; the first that keeps the triple rigid "
+                                    "completes the hypothesis", ge=1)
+    seed: int = option(0, "default seed when solve() is given no rng", ge=0)
 
 
 @dataclass

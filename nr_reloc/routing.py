@@ -16,56 +16,38 @@ once per query and :meth:`RoutingNetwork.classify` once per (query, candidate no
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any
 
 import torch
 from torch import nn
 
 from nr_reloc.features import COLOR_FEATURES, CONTEXT_FEATURES
-from nr_reloc.configtools import ConfigError, config_from_dict
+from nr_reloc.config import Config, ConfigError, option
 
 MASKED_LOGIT = -1e9
 
 
+def _nonempty(v: tuple) -> bool:
+    return len(v) > 0
+
+
 @dataclass
-class RoutingNetworkConfig:
-    """Sizes of a routing network and of its context (defaults: the paper's, preset ``paper``).
+class RoutingNetworkConfig(Config):
+    """Sizes of a routing network and of its context (defaults: the paper's, preset ``paper``)."""
 
-    Attributes:
-        n_context: context points per query (paper: 600).
-        query_widths: query-branch MLP widths (the last one is the query embedding size).
-        context_widths: context-branch MLP widths (the last one is the pooled context size).
-        classifier_widths: hidden widths of the classifier (each followed by GroupNorm + ReLU).
-        hyper_widths: hidden widths of the HyperNetwork.
-        context_extent: metres at 1 m depth spanned by the context pattern's radius (the authors' code:
-            200 px at fx = 585, i.e. 0.342); capped per level by the level radius.
-        min_context_points: a query with fewer usable context points is not routed (too little evidence).
-    """
-
-    n_context: int = 600
-    query_widths: tuple = (64, 128, 32)
-    context_widths: tuple = (64, 128, 512)
-    classifier_widths: tuple = (2048, 1024)
-    hyper_widths: tuple = (128,)
-    context_extent: float = 0.342
-    min_context_points: int = 8
-
-    def __post_init__(self) -> None:
-        for name in ("query_widths", "context_widths", "classifier_widths", "hyper_widths"):
-            v = tuple(int(x) for x in getattr(self, name))
-            if not v or min(v) < 1:
-                raise ConfigError(f"RoutingNetworkConfig.{name} must be non-empty positive widths, got {v}")
-            setattr(self, name, v)
-        if self.n_context < 1 or self.context_extent <= 0 or self.min_context_points < 0:
-            raise ConfigError("RoutingNetworkConfig: n_context >= 1, context_extent > 0, min_context_points >= 0")
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any] | None) -> "RoutingNetworkConfig":
-        return config_from_dict(cls, d)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+    n_context: int = option(600, "context points per query (paper: 600)", ge=1)
+    query_widths: tuple[int, ...] = option((64, 128, 32), "query-branch MLP widths (the last one is the query embedding "
+                                           "size)", ge=1, check=(_nonempty, "non-empty"))
+    context_widths: tuple[int, ...] = option((64, 128, 512), "context-branch MLP widths (the last one is the pooled "
+                                             "context size)", ge=1, check=(_nonempty, "non-empty"))
+    classifier_widths: tuple[int, ...] = option((2048, 1024), "hidden widths of the classifier, each followed by "
+                                                "GroupNorm + ReLU", ge=1, check=(_nonempty, "non-empty"))
+    hyper_widths: tuple[int, ...] = option((128,), "hidden widths of the HyperNetwork", ge=1, check=(_nonempty, "non-empty"))
+    context_extent: float = option(0.342, "metres at 1 m depth spanned by the context pattern's radius (the authors' code: "
+                                   "200 px at fx = 585); capped per level by the level radius", gt=0)
+    min_context_points: int = option(8, "a query with fewer usable context points is not routed (too little evidence)",
+                                     ge=0)
 
 
 PRESETS: dict[str, RoutingNetworkConfig] = {

@@ -33,7 +33,7 @@ import open3d.core as o3c
 from nr_reloc.progress import progress as progress_bar
 
 from nr_reloc.camera import Intrinsics
-from nr_reloc.configtools import config_from_dict, config_to_dict
+from nr_reloc.config import Config, ConfigError, option
 from nr_reloc.datasets.frame import Frame
 from nr_reloc.errors import NrRelocError
 from nr_reloc.geometry import invert
@@ -52,65 +52,33 @@ class SceneModelError(NrRelocError, ValueError):
 
 
 @dataclass(frozen=True)
-class SceneModelConfig:
-    """Settings of TSDF fusion (defaults suit indoor RGB-D sensors such as the Kinect of 7-Scenes).
+class SceneModelConfig(Config):
+    """Settings of TSDF fusion (defaults suit indoor RGB-D sensors such as the Kinect of 7-Scenes)."""
 
-    Attributes:
-        voxel_size_m: TSDF voxel edge in metres. 1 cm resolves furniture edges while a room of
-            ~30 m^2 of surface stays at a few million points.
-        sdf_trunc_m: truncation distance of the signed distance in metres (4 voxels); must exceed
-            the sensor's depth noise (~1-2 cm at 3 m for a Kinect) but stay small so that thin
-            structures do not merge.
-        depth_min_m: depth below this is ignored (sensor near limit).
-        depth_max_m: depth beyond this is ignored: Kinect-class noise grows with the square of
-            the distance, and 7-Scenes' valid depth ends at about 3.5 m.
-        frame_stride: fuse every ``frame_stride``-th frame of the sequence given. Consecutive
-            frames at 30 Hz overlap almost fully: on 7-Scenes, 2 fuses in about half the time of 1
-            with the same depth error (8.7 vs 8.8 mm) and coverage 0.950 vs 0.956, while 4 loses
-            more coverage (0.939); see bench/results/scene_model.md.
-        block_resolution: voxels per edge of one sparse block. 8 (8 cm blocks at 1 cm voxels) wraps
-            the truncation band more tightly than Open3D's default 16: on 7-Scenes it halved the
-            fusion time and cut peak memory by a third at equal quality.
-        initial_block_count: initial capacity of the block hash map; it grows on demand, and
-            every reserved block costs ~80 KB, so this stays modest.
-        min_weight: extraction keeps surface voxels whose fusion weight (number of frames that
-            observed them) is greater than this; removes one-off sensor noise.
-        device: Open3D device for fusion, e.g. ``"CPU:0"`` or ``"CUDA:0"``.
-    """
+    config_name = "scene"
 
-    voxel_size_m: float = 0.01
-    sdf_trunc_m: float = 0.04
-    depth_min_m: float = 0.1
-    depth_max_m: float = 4.0
-    frame_stride: int = 2
-    block_resolution: int = 8
-    initial_block_count: int = 1000
-    min_weight: float = 2.0
-    device: str = "CPU:0"
+    voxel_size_m: float = option(0.01, "TSDF voxel edge, metres: 1 cm resolves furniture edges while a room's surface "
+                                 "stays at a few million points", gt=0)
+    sdf_trunc_m: float = option(0.04, "truncation distance of the signed distance, metres (4 voxels): above the sensor's "
+                                "depth noise, small enough that thin structures do not merge; at least one voxel", gt=0)
+    depth_min_m: float = option(0.1, "depth below this is ignored (sensor near limit), metres", ge=0)
+    depth_max_m: float = option(4.0, "depth beyond this is ignored, metres: Kinect-class noise grows with the square of "
+                                "the distance", gt=0)
+    frame_stride: int = option(2, "fuse every frame_stride-th frame: consecutive frames at 30 Hz overlap almost fully",
+                               ge=1)
+    block_resolution: int = option(8, "voxels per edge of one sparse block; 8 wraps the truncation band more tightly "
+                                   "than Open3D's default 16 (less time and memory at equal quality)", ge=1)
+    initial_block_count: int = option(1000, "initial capacity of the block hash map; it grows on demand, and every "
+                                      "reserved block costs memory, so this stays modest", ge=1)
+    min_weight: float = option(2.0, "extraction keeps surface voxels observed by more than this many frames (removes "
+                               "one-off sensor noise)", ge=0)
+    device: str = option("CPU:0", "Open3D device for fusion, e.g. CPU:0 or CUDA:0")
 
-    def __post_init__(self) -> None:
-        for name in ("voxel_size_m", "sdf_trunc_m", "depth_max_m"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be a positive number, got {v!r}")
-        if not 0 <= self.depth_min_m < self.depth_max_m:
-            raise ValueError(f"need 0 <= depth_min_m < depth_max_m, got {self.depth_min_m} and {self.depth_max_m}")
+    def validate(self) -> None:
+        if not self.depth_min_m < self.depth_max_m:
+            raise ConfigError(f"need 0 <= depth_min_m < depth_max_m, got {self.depth_min_m} and {self.depth_max_m}")
         if self.sdf_trunc_m < self.voxel_size_m:
-            raise ValueError(f"sdf_trunc_m ({self.sdf_trunc_m}) must be at least one voxel ({self.voxel_size_m})")
-        for name in ("frame_stride", "block_resolution", "initial_block_count"):
-            v = getattr(self, name)
-            if not (isinstance(v, int) and v >= 1):
-                raise ValueError(f"{name} must be a positive integer, got {v!r}")
-        if self.min_weight < 0:
-            raise ValueError(f"min_weight must be >= 0, got {self.min_weight}")
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any] | None, where: str = "scene") -> "SceneModelConfig":
-        """Build from a (YAML) dict; unknown keys raise ``ConfigError``."""
-        return config_from_dict(cls, data, where)
-
-    def to_dict(self) -> dict[str, Any]:
-        return config_to_dict(self)
+            raise ConfigError(f"sdf_trunc_m ({self.sdf_trunc_m}) must be at least one voxel ({self.voxel_size_m})")
 
 
 def pinhole_rays(T_world_cam: np.ndarray, intrinsics: Intrinsics, pixels: np.ndarray | None = None) -> np.ndarray:

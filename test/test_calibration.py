@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from nr_reloc.calibration import CalibrationSample, CovarianceCalibration, fit_calibration
-from nr_reloc.configtools import ConfigError
+from nr_reloc.config import ConfigError
 from nr_reloc.pipeline import RelocalizerConfig
 
 

@@ -10,7 +10,7 @@ from _analytic_room import AnalyticRoom, look_at, small_intrinsics
 from nr_reloc.confidence import (
     CHI2_3DOF_95, ConfidenceConfig, MapConsistency, nees, point_to_plane_covariance, pose_error_vectors, sigmas,
 )
-from nr_reloc.configtools import ConfigError
+from nr_reloc.config import ConfigError
 from nr_reloc.consistency import ConsistencyConfig, fused_positions, held_out_positions
 from nr_reloc.geometry import se3_exp
 from nr_reloc.mapdir import MapDirectory

@@ -279,7 +279,7 @@ def test_fault_8_cli_names_the_damaged_file(tiny_map, tmp_path, capsys):
 @pytest.mark.parametrize("section", [{"network": 5}, {"training": {"epochs": "x"}}, {"training": {"lr": "fast"}},
                                      {"network": {"n_context": "many"}}, {"training": 3}])
 def test_fault_9_map_config_is_validated_before_any_work(tmp_path, capsys, section):
-    from nr_reloc.configtools import ConfigError
+    from nr_reloc.config import ConfigError
 
     with pytest.raises(ConfigError):
         MapBuildConfig.from_dict({**TINY, **section})

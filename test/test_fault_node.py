@@ -257,7 +257,7 @@ BAD_RELOCALIZER_CONFIGS = [
 
 @pytest.mark.parametrize("content,expected", BAD_RELOCALIZER_CONFIGS)
 def test_fault_4_library_refuses_bad_relocalizer_config_values(tmp_path, content, expected):
-    from nr_reloc.configtools import ConfigError
+    from nr_reloc.config import ConfigError
     from nr_reloc.pipeline import RelocalizerConfig
 
     f = tmp_path / "reloc.yaml"

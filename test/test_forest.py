@@ -15,7 +15,7 @@ from nr_reloc.mapping import MapBuildConfig, build_map
 from nr_reloc.partition import SpacePartitionTree, TreeConfig
 from nr_reloc.pipeline import Relocalizer
 from nr_reloc.router import NeuralRouter
-from nr_reloc.configtools import ConfigError
+from nr_reloc.config import ConfigError
 from nr_reloc.geometry import translation_error_m
 
 MAP_SPEC = "synthetic:seed=0,path=map,n=12,size=160x120"

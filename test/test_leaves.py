@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from nr_reloc.configtools import ConfigError
+from nr_reloc.config import ConfigError
 from nr_reloc.leaves import LeafModes, LeafModesConfig
 from nr_reloc.mapdir import MapDirectory, MapError
 

@@ -5,7 +5,7 @@ import json
 import pytest
 
 from nr_reloc.cli import main as cli_main
-from nr_reloc.configtools import ConfigError
+from nr_reloc.config import ConfigError
 from nr_reloc.datasets import open_sequence
 from nr_reloc.mapdir import MapDirectory
 from nr_reloc.mapping import MapBuildConfig, build_map

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from nr_reloc.configtools import ConfigError
+from nr_reloc.config import ConfigError
 from nr_reloc.datasets.occluders import paste_occluders
 from nr_reloc.datasets.synthetic import make_synthetic_scene
 from nr_reloc.features import prepare_image

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from _analytic_room import look_at, perturb, room, small_intrinsics, view  # noqa: F401 (fixtures)
-from nr_reloc.configtools import ConfigError
+from nr_reloc.config import ConfigError
 from nr_reloc.geometry import rotation_error_deg, translation_error_m
 from nr_reloc.refine import PoseRefiner, PoseRefinerConfig
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from nr_reloc.camera import project
-from nr_reloc.configtools import ConfigError
+from nr_reloc.config import ConfigError
 from nr_reloc.datasets.frame import SubSequence
 from nr_reloc.datasets.synthetic import look_at, make_synthetic_scene
 from nr_reloc.geometry import invert, transform_points

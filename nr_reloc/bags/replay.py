@@ -13,68 +13,45 @@ Library use::
 from __future__ import annotations
 
 import importlib
-import math
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 from nr_reloc.bags.topics import BagError
-from nr_reloc.configtools import config_from_dict
+from nr_reloc.config import Config, ConfigError, option
 
 _INFINITE_SEC = 9223372036
 _WAKE_S = 0.05  # longest sleep between two checks for shutdown while waiting for the next message
 
 
 @dataclass
-class ReplayConfig:
-    """Options of :class:`BagPlayer`.
+class ReplayConfig(Config):
+    """Options of :class:`BagPlayer` (as those of ``ros2 bag play``)."""
 
-    Attributes:
-        rate: playback speed factor (1 = recorded rate, 2 = twice as fast), as ``ros2 bag play --rate``.
-        loop: start over at the end, until interrupted (or ``max_loops`` passes).
-        max_loops: with ``loop``, stop after this many passes (0 = forever).
-        start_offset_s: skip the first seconds of the bag.
-        remap: topic remapping ``{"/recorded": "/published"}``.
-        topics: publish only these recorded topics (empty = all).
-        wait_for_subscribers_s: before publishing, wait up to this long until some topic has a
-            subscriber, then 0.5 s more so that the subscriber's other topics match too (0 = start at
-            once); without it, messages published before discovery completes are lost.
-        node_name: name of the replay node.
-        clock_hz: publish the bag time on ``/clock`` (``rosgraph_msgs/Clock``) this often while playing,
-            and at every message with its log time, as ``ros2 bag play --clock`` does; nodes with
-            ``use_sim_time`` then follow the bag's clock (0 = off).
-    """
+    config_name = "replay"
 
-    rate: float = 1.0
-    loop: bool = False
-    max_loops: int = 0
-    start_offset_s: float = 0.0
-    remap: dict[str, str] = field(default_factory=dict)
-    topics: tuple[str, ...] = ()
-    wait_for_subscribers_s: float = 0.0
-    node_name: str = "nr_reloc_replay"
-    clock_hz: float = 0.0
+    rate: float = option(1.0, "playback speed factor (1 = recorded rate, 2 = twice as fast), as ros2 bag play --rate", gt=0)
+    loop: bool = option(False, "start over at the end, until interrupted (or max_loops passes)")
+    max_loops: int = option(0, "with loop, stop after this many passes (0 = forever)")
+    start_offset_s: float = option(0.0, "skip the first seconds of the bag", ge=0)
+    remap: dict[str, str] = option(description="topic remapping {recorded: published}", default_factory=dict)
+    topics: tuple[str, ...] = option((), "publish only these recorded topics (empty = all)")
+    wait_for_subscribers_s: float = option(0.0, "before publishing, wait up to this long until some topic has a "
+                                           "subscriber, then 0.5 s more so that its other topics match too; without "
+                                           "it, messages published before discovery completes are lost (0 = start at "
+                                           "once)", ge=0)
+    node_name: str = option("nr_reloc_replay", "name of the replay node")
+    clock_hz: float = option(0.0, "publish the bag time on /clock this often while playing, and at every message with "
+                             "its log time, as ros2 bag play --clock; nodes with use_sim_time then follow the bag's "
+                             "clock (0 = off)", ge=0)
 
-    def __post_init__(self) -> None:
-        if not (math.isfinite(self.clock_hz) and self.clock_hz >= 0):
-            raise ValueError(f"clock_hz must be >= 0 and finite, got {self.clock_hz}")
-        if not (math.isfinite(self.rate) and self.rate > 0):
-            raise ValueError(f"rate must be > 0 and finite, got {self.rate}")
-        if not (math.isfinite(self.start_offset_s) and self.start_offset_s >= 0):
-            raise ValueError(f"start_offset_s must be >= 0 and finite, got {self.start_offset_s}")
-        if not (math.isfinite(self.wait_for_subscribers_s) and self.wait_for_subscribers_s >= 0):
-            raise ValueError(f"wait_for_subscribers_s must be >= 0 and finite, got {self.wait_for_subscribers_s}")
+    def validate(self) -> None:
         for src, dst in self.remap.items():
             for name in (src, dst):
                 why = topic_name_problem(name)
                 if why:
-                    raise ValueError(f"remap {src} -> {dst}: {name!r} is not a valid topic name ({why})")
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any] | None) -> "ReplayConfig":
-        return config_from_dict(cls, data, "replay")
+                    raise ConfigError(f"remap {src} -> {dst}: {name!r} is not a valid topic name ({why})")
 
 
 @dataclass

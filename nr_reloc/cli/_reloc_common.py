@@ -6,7 +6,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from nr_reloc.configtools import ConfigError
+from nr_reloc.config import ConfigError
 from nr_reloc.errors import NrRelocError, UsageError
 
 METHODS = ("nr", "baseline")
@@ -84,7 +84,7 @@ def load_config(path: str | os.PathLike | None) -> tuple[Any, dict | None]:
     try:
         data = yaml.safe_load(p.read_text()) or {}
     except yaml.YAMLError as e:
-        from nr_reloc.configtools import yaml_error_line
+        from nr_reloc.config import yaml_error_line
 
         raise ConfigError(f"{p} is not valid YAML: {yaml_error_line(e)}") from None
     if not isinstance(data, dict):

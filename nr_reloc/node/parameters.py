@@ -219,13 +219,12 @@ def build_relocalizer_config(config_file: str, overrides: dict):
     Raises:
         ConfigError: unknown keys or invalid values (in the file or the overrides).
     """
-    from nr_reloc.configtools import config_from_dict, config_to_dict
     from nr_reloc.pipeline import RelocalizerConfig
 
     config = RelocalizerConfig.from_yaml(config_file) if config_file else RelocalizerConfig()
     if not overrides:
         return config
-    merged = config_to_dict(config)
+    merged = config.to_dict()
 
     def merge(dst: dict, src: dict) -> None:
         for k, v in src.items():
@@ -235,7 +234,7 @@ def build_relocalizer_config(config_file: str, overrides: dict):
                 dst[k] = v
 
     merge(merged, overrides)
-    return config_from_dict(RelocalizerConfig, merged, "reloc_node relocalizer.* parameters")
+    return RelocalizerConfig.from_dict(merged, "reloc_node relocalizer.* parameters")
 
 
 def load_relocalizer(map_dir: str, config_file: str, overrides: dict, device: str, torch_threads: int | None = None) -> FrameRelocalizer:
@@ -280,13 +279,11 @@ def declare_parameters(node) -> NodeSettings:
         type or out of range (given by a params file or ``-p``); ConfigError for a
         relocalizer_config file that cannot be read or holds invalid values.
     """
-    from nr_reloc.configtools import config_to_dict
-
     values = {}
     for name, (default, text, irange, frange) in NODE_PARAMETERS.items():
         desc = _desc(_described(name, text), int_range=irange, float_range=frange, read_only=name in READ_ONLY_BECAUSE)
         values[name] = node.declare_parameter(name, default, desc).value
-    base = config_to_dict(build_relocalizer_config(values["relocalizer_config"], {}))
+    base = build_relocalizer_config(values["relocalizer_config"], {}).to_dict()
     cast = {Parameter.Type.INTEGER: int, Parameter.Type.DOUBLE: float, Parameter.Type.BOOL: bool, Parameter.Type.STRING: str}
     overrides: dict = {}
     for name, (ptype, text, rng) in RELOCALIZER_PARAMETERS.items():

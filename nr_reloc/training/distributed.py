@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from nr_reloc.configtools import ConfigError
+from nr_reloc.config import ConfigError
 
 
 @dataclass
