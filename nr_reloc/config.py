@@ -37,13 +37,13 @@ class ConfigError(NrRelocError, ValueError):
 class _FieldError(ConfigError):
     """A field value breaks its type or rule; ``path`` is the dotted key from the config checked."""
 
-    def __init__(self, owner: str, path: str, field: str, rule: str, value: Any):
-        self.owner, self.path, self.field, self.rule, self.value = owner, path, field, rule, value
+    def __init__(self, owner: str, path: str, rule: str, value: Any):
+        self.owner, self.path, self.rule, self.value = owner, path, rule, value
         super().__init__(f"{owner}.{path} must be {rule}, got {value!r}")
 
     def within(self, owner: str, name: str) -> "_FieldError":
         """The same error seen from the config ``owner`` whose field ``name`` holds the config checked."""
-        return _FieldError(owner, f"{name}.{self.path}", self.field, self.rule, self.value)
+        return _FieldError(owner, f"{name}.{self.path}", self.rule, self.value)
 
 
 def yaml_error_line(e: Exception) -> str:
@@ -73,11 +73,6 @@ def option(default: Any = _MISSING, description: str = "", *, ge: float | None =
     if default_factory is not _MISSING:
         return dataclasses.field(default_factory=default_factory, metadata=meta)
     return dataclasses.field(default=default, metadata=meta)
-
-
-def description(cls: type, name: str) -> str:
-    """The one-line description of field ``name`` of config class ``cls``."""
-    return next(f for f in dataclasses.fields(cls) if f.name == name).metadata.get("description", "")
 
 
 def _bounds_rule(meta: typing.Mapping[str, Any]) -> str | None:
@@ -140,16 +135,14 @@ def _type_problem(value: Any, kind: Any) -> str | None:
     return None
 
 
-def _tuple_items(kind: Any) -> Callable[[int], Any] | None:
-    """For a tuple hint, the hint of item i (``tuple[X, ...]`` or ``tuple[X, Y]``); None otherwise."""
-    if typing.get_origin(kind) is not tuple:
+def _tuple_items(kind: Any) -> tuple[Any, ...] | None:
+    """For a tuple hint (or an Optional one), the hint of every item: ``(X, Ellipsis)`` for
+    ``tuple[X, ...]``, ``(X, Y)`` for ``tuple[X, Y]``, ``(Any, Ellipsis)`` for a bare tuple; None otherwise."""
+    members = _optional_args(kind)
+    kind = members[0] if members and len(members) == 1 else kind
+    if typing.get_origin(kind) is not tuple and kind is not tuple:
         return None
-    args = typing.get_args(kind)
-    if not args:
-        return lambda i: Any
-    if len(args) == 2 and args[1] is Ellipsis:
-        return lambda i: args[0]
-    return lambda i: args[i] if i < len(args) else None
+    return typing.get_args(kind) or (Any, Ellipsis)
 
 
 class Config:
@@ -177,13 +170,13 @@ class Config:
         for f in dataclasses.fields(self):
             kind = hints.get(f.name, Any)
             value = getattr(self, f.name)
-            item_kind = _tuple_items(_optional_args(kind)[0] if _optional_args(kind) else kind)
-            if item_kind is not None and isinstance(value, list):
+            items = _tuple_items(kind)
+            if items is not None and isinstance(value, list):
                 value = tuple(value)
                 object.__setattr__(self, f.name, value)  # frozen configs too
             problem = _type_problem(value, kind)
             if problem:
-                raise _FieldError(owner, f.name, f.name, problem, value)
+                raise _FieldError(owner, f.name, problem, value)
             if isinstance(value, Config):
                 try:
                     value._check_fields()
@@ -193,18 +186,18 @@ class Config:
                 continue
             if value is None:
                 continue
-            if item_kind is not None:
+            if items is not None:
+                variadic = len(items) == 2 and items[1] is Ellipsis
+                if not variadic and len(value) != len(items):
+                    raise _FieldError(owner, f.name, f"a list of {len(items)} values", value)
                 for i, item in enumerate(value):
-                    ik = item_kind(i)
-                    if ik is None:
-                        raise _FieldError(owner, f.name, f.name, f"{len(typing.get_args(kind))} values", value)
-                    problem = _type_problem(item, ik)
+                    problem = _type_problem(item, items[0] if variadic else items[i])
                     if problem:
-                        raise _FieldError(owner, f"{f.name}[{i}]", f.name, problem, item)
-                    _check_rule(owner, f"{f.name}[{i}]", f.name, item, f.metadata, with_check=False)
-                _check_rule(owner, f.name, f.name, value, f.metadata, with_bounds=False)
+                        raise _FieldError(owner, f"{f.name}[{i}]", problem, item)
+                    _check_rule(owner, f"{f.name}[{i}]", item, f.metadata, with_check=False)
+                _check_rule(owner, f.name, value, f.metadata, with_bounds=False)
             else:
-                _check_rule(owner, f.name, f.name, value, f.metadata)
+                _check_rule(owner, f.name, value, f.metadata)
 
     @classmethod
     def from_dict(cls: type[C], data: dict[str, Any] | None, where: str | None = None) -> C:
@@ -259,19 +252,19 @@ def _hints(cls: type) -> dict[str, Any]:
 _HINTS: dict[type, dict[str, Any]] = {}
 
 
-def _check_rule(owner: str, path: str, field: str, value: Any, meta: typing.Mapping[str, Any], *,
+def _check_rule(owner: str, path: str, value: Any, meta: typing.Mapping[str, Any], *,
                 with_bounds: bool = True, with_check: bool = True) -> None:
     """Bounds, choices and check of one value (a field's, or an item of a tuple field)."""
     if with_bounds:
         rule = _bounds_rule(meta)
         if rule is not None and not _in_bounds(value, meta):
-            raise _FieldError(owner, path, field, rule, value)
+            raise _FieldError(owner, path, rule, value)
         if meta.get("choices") is not None and value not in meta["choices"]:
-            raise _FieldError(owner, path, field, f"one of {', '.join(map(repr, meta['choices']))}", value)
+            raise _FieldError(owner, path, f"one of {', '.join(map(repr, meta['choices']))}", value)
     if with_check and meta.get("check") is not None:
         predicate, what = meta["check"]
         if not predicate(value):
-            raise _FieldError(owner, path, field, what, value)
+            raise _FieldError(owner, path, what, value)
 
 
 def _from_dict(cls: type[C], data: Any, where: str, keys: str) -> C:
