@@ -193,14 +193,13 @@ def build_variant_maps(work: Path, map_frames, config: Callable[[], object], sou
     its ``build.json`` (stage seconds, tree nodes, modes) with ``build_key`` and ``reused_from_earlier_run``,
     and ``scene_seconds`` when the scene model was built.
     """
-    from nr_reloc.configtools import config_to_dict
     from nr_reloc.mapcache import MAP_STAGE_CODE_WITHOUT_CONSISTENCY as CODE
     from nr_reloc.mapcache import cached_map, map_build_key, map_settings
     from nr_reloc.mapping import build_map
 
     kw = {} if source is None else {"source": source}
     base_cfg = config()
-    scene_key = map_build_key({"source": source_key, "scene": config_to_dict(base_cfg.scene)}, code=CODE)
+    scene_key = map_build_key({"source": source_key, "scene": base_cfg.scene.to_dict()}, code=CODE)
     scene_dir = work / "scene_only"
     info = {}
     t = time.perf_counter()
