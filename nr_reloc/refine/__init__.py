@@ -222,61 +222,85 @@ class PoseRefiner:
         """
         t0 = time.perf_counter()
         cfg = self.config
-        cands = np.asarray(candidates, np.float64).reshape(-1, 4, 4)
-        cands = cands[np.all(np.isfinite(cands), axis=(1, 2))]
         n_first = n_candidates or cfg.n_candidates
-        cands = self._distinct(cands)[: n_first + cfg.fallback_candidates]
+        cands = self._candidates_to_refine(candidates, n_first)
         if len(cands) == 0:
             return RefineResult(False, "no candidate pose to refine", timings_ms={"total": 0.0})
         pts = self.prepare_frame_points(depth, intr)
         if len(pts) < cfg.min_frame_points:
-            return RefineResult(False, f"too few valid depth points for refinement ({len(pts)} < {cfg.min_frame_points})", timings_ms={"total": (time.perf_counter() - t0) * 1e3})
-        # Refinement jobs in order: (candidate index, finest stage only?); basin probes are added as (-1, False).
-        jobs = [(i, fine) for i in range(len(cands)) for fine in ((False, True) if i < cfg.fine_only_candidates else (False,))]
-        ev = _Evaluations(len(jobs) + cfg.basin_probes)
-        samples = self.colour_samples(depth, color, intr)
-        clock = {"icp": 0.0, "render": 0.0}
+            return RefineResult(False, f"too few valid depth points for refinement ({len(pts)} < {cfg.min_frame_points})", timings_ms={"total": _ms_since(t0)})
+        jobs = self._jobs(len(cands))
+        run = _FrameRefinement(self, depth, intr, pts, backend, len(jobs) + cfg.basin_probes)
+        run.samples = self.colour_samples(depth, color, intr)
+        self._refine_candidates(run, cands, jobs, n_first)
+        best = self._choose(run.ev)
+        if cfg.basin_probes > 0 and self._passing(run.ev)[best]:
+            self._search_basins(run, run.ev.T[best].copy())
+            best = self._choose(run.ev)
+        return self._result(run, best, t0)
 
-        def run(T0: np.ndarray, job: tuple[int, bool], first_stage: int = 0) -> None:
-            a = time.perf_counter()
-            T = self.align(pts, T0, backend, intr, fine_only=job[1], first_stage=first_stage)
-            fit = self.fitness(pts, T)
-            b = time.perf_counter()
-            derr, overlap, see = self.depth_agreement(depth, intr, T)
-            ncc = self.colour_agreement(samples, T)
-            clock["render"] += time.perf_counter() - b
-            clock["icp"] += b - a
-            ev.add(T, fit, derr, overlap, see, ncc, job)
+    def _candidates_to_refine(self, candidates: np.ndarray, n_first: int) -> np.ndarray:
+        """(C',4,4) the finite, distinct candidates, best first: the first ``n_first`` and the fallbacks."""
+        cands = np.asarray(candidates, np.float64).reshape(-1, 4, 4)
+        cands = cands[np.all(np.isfinite(cands), axis=(1, 2))]
+        return self._distinct(cands)[: n_first + self.config.fallback_candidates]
 
+    def _jobs(self, n_cands: int) -> list[tuple[int, bool]]:
+        """Refinement jobs in order: (candidate index, finest stage only?); basin probes are added
+        later as (-1, False)."""
+        n_fine = self.config.fine_only_candidates
+        return [(i, fine) for i in range(n_cands) for fine in ((False, True) if i < n_fine else (False,))]
+
+    def _refine_candidates(self, run: "_FrameRefinement", cands: np.ndarray, jobs: list[tuple[int, bool]], n_first: int) -> None:
+        """ICP from each candidate job in turn; the fallback candidates (index >= ``n_first``) only
+        while none of the refined poses passes the acceptance test."""
         for i, fine in jobs:  # a handful of candidates; each ICP is internally vectorized
-            if i >= n_first and self._passing(ev).any():
-                break  # fallback candidates only while none of the refined ones is acceptable
-            run(cands[i], (i, fine))
-        best = self._choose(ev)
-        if cfg.basin_probes > 0 and self._passing(ev)[best]:
-            chosen = ev.T[best].copy()
-            for T0 in self.basin_probes(chosen):
-                # Which basin the probe falls into, from the first stage(s) alone; only one other
-                # than the chosen pose's is refined to the end and judged.
-                a = time.perf_counter()
-                Tc = self.align(pts, T0, backend, intr, stop_stage=cfg.basin_probe_stages)
-                clock["icp"] += time.perf_counter() - a
-                if np.linalg.norm(Tc[:3, 3] - chosen[:3, 3]) > cfg.dedupe_distance:
-                    run(Tc, (-1, False), first_stage=cfg.basin_probe_stages)
-            best = self._choose(ev)
-        n_done = ev.n
-        refined, fit, derr, overlap, see, ncc = ev.T[:n_done], ev.fit[:n_done], ev.derr[:n_done], ev.overlap[:n_done], ev.see[:n_done], ev.ncc[:n_done]
-        passes = self._passing(ev)
-        T = refined[best]
-        timings = {"icp": clock["icp"] * 1e3, "render": clock["render"] * 1e3}
-        common = dict(
-            T_world_cam=T,
+            if i >= n_first and self._passing(run.ev).any():
+                break
+            run.evaluate(cands[i], (i, fine))
+
+    def _search_basins(self, run: "_FrameRefinement", chosen: np.ndarray) -> None:
+        """ICP from the :meth:`basin_probes` around the chosen (4,4) pose; a probe is refined to
+        the end and judged only when it falls into a basin other than the chosen pose's."""
+        cfg = self.config
+        for T0 in self.basin_probes(chosen):
+            # Which basin the probe falls into, from the first stage(s) alone.
+            Tc = run.align(T0, stop_stage=cfg.basin_probe_stages)
+            if np.linalg.norm(Tc[:3, 3] - chosen[:3, 3]) > cfg.dedupe_distance:
+                run.evaluate(Tc, (-1, False), first_stage=cfg.basin_probe_stages)
+
+    def _result(self, run: "_FrameRefinement", best: int, t0: float) -> RefineResult:
+        """The RefineResult of the chosen pose ``ev.T[best]``: the failure when it does not pass the
+        acceptance test, otherwise the success with its covariance (``t0``: perf_counter at the start)."""
+        ev = run.ev
+        common = self._chosen_fields(ev, best)
+        timings = {"icp": run.clock["icp"] * 1e3, "render": run.clock["render"] * 1e3}
+        why = acceptance.verdict(self.config, rendered=self.render_depth_fn is not None, fitness=common["fitness"],
+                                 depth_error=common["depth_error"], overlap=common["overlap"], see_through=common["see_through"],
+                                 colour_agreement=common["colour_agreement"])
+        if why is not None:
+            timings["total"] = _ms_since(t0)
+            return RefineResult(False, why, timings_ms=timings, **common)
+        cov, residual_sigma = self.covariance(run.pts, common["T_world_cam"])
+        alt_cov = self._alternatives_covariance(ev, best)
+        timings["total"] = _ms_since(t0)
+        return RefineResult(True, "ok", covariance=cov + alt_cov, covariance_frame=cov, covariance_alternatives=alt_cov,
+                            residual_sigma=residual_sigma, timings_ms=timings, **common)
+
+    @staticmethod
+    def _chosen_fields(ev: "_Evaluations", best: int) -> dict[str, Any]:
+        """The RefineResult fields of the chosen pose ``ev.T[best]`` and of every refined pose,
+        success or not."""
+        n = ev.n
+        fit, derr, ncc = ev.fit[:n], ev.derr[:n], ev.ncc[:n]
+        return dict(
+            T_world_cam=ev.T[:n][best],
             fitness=float(fit[best]),
             depth_error=float(derr[best]),
-            overlap=float(overlap[best]),
-            see_through=float(see[best]),
+            overlap=float(ev.overlap[best]),
+            see_through=float(ev.see[best]),
             candidate_index=best,
-            refined=refined,
+            refined=ev.T[:n],
             refined_from=np.array([i for i, _ in ev.jobs], np.int64),
             refined_fine_only=np.array([f for _, f in ev.jobs], bool),
             candidate_fitness=fit,
@@ -284,22 +308,23 @@ class PoseRefiner:
             colour_agreement=float(ncc[best]),
             candidate_colour_agreement=ncc,
         )
-        why = acceptance.verdict(cfg, rendered=self.render_depth_fn is not None, fitness=float(fit[best]), depth_error=float(derr[best]),
-                                 overlap=float(overlap[best]), see_through=float(see[best]), colour_agreement=float(ncc[best]))
-        if why is not None:
-            timings["total"] = (time.perf_counter() - t0) * 1e3
-            return RefineResult(False, why, timings_ms=timings, **common)
-        cov, residual_sigma = self.covariance(pts, T)
-        alts = np.zeros(n_done, bool)
+
+    def _alternatives_covariance(self, ev: "_Evaluations", best: int) -> np.ndarray:
+        """(6,6) ROS-order spread of the other refined poses the chosen one ``ev.T[best]`` cannot be
+        told from: those passing within ``covariance_alternatives_within`` metres, and (with
+        ``covariance_geometry_conflicts``) those the geometry prefers or ties but the colour check
+        rejected; zeros when there is none."""
+        cfg, n = self.config, ev.n
+        refined, derr = ev.T[:n], ev.derr[:n]
+        T = refined[best]
+        passes = self._passing(ev)
+        alts = np.zeros(n, bool)
         if cfg.covariance_alternatives_within > 0:
             alts |= passes & (np.linalg.norm(refined[:, :3, 3] - T[:3, 3], axis=1) <= cfg.covariance_alternatives_within)
         if cfg.covariance_geometry_conflicts and np.isfinite(derr[best]):
             alts |= self._geometric(ev) & ~passes & (derr <= derr[best] + cfg.colour_tie_depth_tolerance)
         alts[best] = False
-        alt_cov = alternatives_covariance(refined[alts], T) if alts.any() else np.zeros((6, 6))
-        timings["total"] = (time.perf_counter() - t0) * 1e3
-        return RefineResult(True, "ok", covariance=cov + alt_cov, covariance_frame=cov, covariance_alternatives=alt_cov,
-                            residual_sigma=residual_sigma, timings_ms=timings, **common)
+        return alternatives_covariance(refined[alts], T) if alts.any() else np.zeros((6, 6))
 
     def basin_probes(self, T_world_cam: np.ndarray) -> np.ndarray:
         """(P,4,4) starts ``basin_probe_distance`` metres from a pose along +-x, +-y, +-z of its camera
@@ -369,3 +394,42 @@ class _Evaluations:
         self.T[j], self.fit[j], self.derr[j], self.overlap[j], self.see[j], self.ncc[j] = T, fit, derr, overlap, see, ncc
         self.jobs.append(job)
         self.n += 1
+
+
+class _FrameRefinement:
+    """One frame's refinement in progress: its ICP cloud, the poses evaluated so far and the time
+    spent in ICP (``clock["icp"]``) and in the depth and colour checks (``clock["render"]``), seconds."""
+
+    def __init__(self, refiner: PoseRefiner, depth: np.ndarray, intr: Intrinsics, pts: np.ndarray, backend: str | None, capacity: int):
+        """``depth``: (H,W) observed metres; ``pts``: (N,3) its camera-frame ICP cloud; ``capacity``:
+        the most poses that will be evaluated."""
+        self.refiner, self.depth, self.intr, self.pts, self.backend = refiner, depth, intr, pts, backend
+        self.ev = _Evaluations(capacity)
+        self.samples: tuple[np.ndarray, np.ndarray] | None = None  # colour-check samples of the frame
+        self.clock = {"icp": 0.0, "render": 0.0}
+
+    def align(self, T0: np.ndarray, **kw: Any) -> np.ndarray:
+        """(4,4) ICP of the frame cloud from ``T0`` (keywords of :meth:`PoseRefiner.align`), timed."""
+        a = time.perf_counter()
+        T = self.refiner.align(self.pts, T0, self.backend, self.intr, **kw)
+        self.clock["icp"] += time.perf_counter() - a
+        return T
+
+    def evaluate(self, T0: np.ndarray, job: tuple[int, bool], first_stage: int = 0) -> None:
+        """ICP from ``T0`` (finest stage only when ``job[1]``), then every acceptance measure of
+        the refined pose, added to ``ev`` with its job."""
+        r = self.refiner
+        a = time.perf_counter()
+        T = r.align(self.pts, T0, self.backend, self.intr, fine_only=job[1], first_stage=first_stage)
+        fit = r.fitness(self.pts, T)
+        b = time.perf_counter()
+        derr, overlap, see = r.depth_agreement(self.depth, self.intr, T)
+        ncc = r.colour_agreement(self.samples, T)
+        self.clock["render"] += time.perf_counter() - b
+        self.clock["icp"] += b - a
+        self.ev.add(T, fit, derr, overlap, see, ncc, job)
+
+
+def _ms_since(t0: float) -> float:
+    """Milliseconds since ``t0`` (a ``time.perf_counter()`` reading)."""
+    return (time.perf_counter() - t0) * 1e3
