@@ -298,27 +298,47 @@ class PreemptiveRansac:
         """
         cfg = self.config
         rng = np.random.default_rng(cfg.seed) if rng is None else rng
-        p = np.ascontiguousarray(np.asarray(points_cam, np.float64).reshape(-1, 3))
-        nq = len(p)
-        valid = np.asarray(mode_valid, bool).reshape(nq, -1)
-        k = valid.shape[1]
-        means = np.asarray(mode_means, np.float64).reshape(nq, k, 3)
-        covs = np.asarray(mode_covs, np.float64).reshape(nq, k, 3, 3)
-        weights = np.ones((nq, k)) if mode_weights is None else np.asarray(mode_weights, np.float64).reshape(nq, k)
-        finite = np.all(np.isfinite(p), axis=1)
-        valid = valid & finite[:, None]
+        p, means, covs, valid, weights = _correspondence_arrays(points_cam, mode_means, mode_covs, mode_valid, mode_weights)
         eligible = np.nonzero(valid.any(axis=1))[0]
-        empty_mask = np.zeros(nq, bool)
+        empty_mask = np.zeros(len(p), bool)
         if len(eligible) < 3:
             return RansacResult(False, f"too few queries with candidate modes ({len(eligible)} < 3)", inlier_mask=empty_mask)
         modes = _Modes(means, covs, valid)
         weights = np.take_along_axis(weights, modes.order, axis=1)
 
         hyps = self._generate(p, modes, weights, eligible, rng)
-        n_hyp = len(hyps)
-        if n_hyp == 0:
+        if len(hyps) == 0:
             return RansacResult(False, "no rigid 3-point hypothesis among the routed correspondences", inlier_mask=empty_mask)
+        T, energy, dropped_T, dropped_e = self._preempt(hyps, p, modes, eligible, rng)
+        if cfg.final_refinement:
+            T, hess, cost, n_inl = self._refine(T, p, modes, eligible, cfg.final_lm_iterations)
+        else:
+            _, hess, cost, n_inl = self._refine(T, p, modes, eligible, 0)
+        T_best = T[0]
+        # Candidates: the survivor(s), then the dropped ones, the latest dropped first.
+        candidates = np.concatenate([T] + dropped_T[::-1])[: cfg.n_candidates]
+        candidate_scores = np.concatenate([energy] + dropped_e[::-1])[: cfg.n_candidates]
+        return RansacResult(
+            True,
+            "ok",
+            T_world_cam=T_best,
+            inlier_mask=self._inlier_mask(T_best, p, modes, eligible),
+            score=float(energy[0]),
+            covariance=_pose_covariance(hess[0], float(cost[0]), float(n_inl[0]), T_best),
+            candidates=candidates,
+            candidate_scores=candidate_scores,
+            n_hypotheses=len(hyps),
+        )
 
+    def _preempt(self, hyps: np.ndarray, p: np.ndarray, modes: _Modes, eligible: np.ndarray, rng: np.random.Generator):
+        """Preemption rounds over the (H,4,4) hypotheses: the best ``n_keep`` by energy, then each
+        round fresh samples, LM of every survivor, re-scoring on all samples so far and the better
+        half kept, until one is left.
+
+        Returns the survivors (S,4,4) and their energies (S,), and the poses and energies dropped
+        in each round (lists, in round order).
+        """
+        cfg = self.config
         # Each round adds fresh queries, drawn without replacement; once every query has been
         # drawn the rounds go on with all of them (no duplicates, which would only reweight).
         pool = rng.permutation(eligible)
@@ -345,37 +365,41 @@ class PreemptiveRansac:
             dropped_T.append(T[order[keep:]])
             dropped_e.append(energy[order[keep:]])
             T, energy = T[order[:keep]], energy[order[:keep]]
+        return T, energy, dropped_T, dropped_e
 
-        if cfg.final_refinement:
-            T, hess, cost, n_inl = self._refine(T, p, modes, eligible, cfg.final_lm_iterations)
-        else:
-            _, hess, cost, n_inl = self._refine(T, p, modes, eligible, 0)
-        T_best = T[0]
-        dof = max(3.0 * float(n_inl[0]) - 6.0, 1.0)
-        sigma2 = max(2.0 * float(cost[0]) / dof, 1e-12)
-        try:
-            cov_xi = np.linalg.inv(hess[0]) * sigma2
-            covariance = twist_covariance_to_ros(cov_xi, T_best) if np.all(np.isfinite(cov_xi)) else np.eye(6) * 1e3
-        except np.linalg.LinAlgError:
-            covariance = np.eye(6) * 1e3
-
-        q_all = _transform(T_best[None], p[eligible])
+    def _inlier_mask(self, T_world_cam: np.ndarray, p: np.ndarray, modes: _Modes, eligible: np.ndarray) -> np.ndarray:
+        """(Q,) bool: the eligible queries of the (Q,3) camera points within ``inlier_threshold``
+        metres of one of their modes under the (4,4) pose."""
+        q_all = _transform(T_world_cam[None], p[eligible])
         d2 = modes.euclidean2(q_all, eligible)[0].min(axis=1)
-        inlier_mask = np.zeros(nq, bool)
-        inlier_mask[eligible] = d2 <= cfg.inlier_threshold**2
+        inlier_mask = np.zeros(len(p), bool)
+        inlier_mask[eligible] = d2 <= self.config.inlier_threshold**2
+        return inlier_mask
 
-        cand = [T] + dropped_T[::-1]
-        cand_e = [energy] + dropped_e[::-1]
-        candidates = np.concatenate(cand)[: cfg.n_candidates]
-        candidate_scores = np.concatenate(cand_e)[: cfg.n_candidates]
-        return RansacResult(
-            True,
-            "ok",
-            T_world_cam=T_best,
-            inlier_mask=inlier_mask,
-            score=float(energy[0]),
-            covariance=covariance,
-            candidates=candidates,
-            candidate_scores=candidate_scores,
-            n_hypotheses=n_hyp,
-        )
+
+def _correspondence_arrays(points_cam, mode_means, mode_covs, mode_valid, mode_weights):
+    """The inputs of :meth:`PreemptiveRansac.solve` as float64 arrays: points (Q,3) contiguous, means
+    (Q,K,3), covariances (Q,K,3,3), validity (Q,K) (false for non-finite points) and weights (Q,K)
+    (ones when None)."""
+    p = np.ascontiguousarray(np.asarray(points_cam, np.float64).reshape(-1, 3))
+    nq = len(p)
+    valid = np.asarray(mode_valid, bool).reshape(nq, -1)
+    k = valid.shape[1]
+    means = np.asarray(mode_means, np.float64).reshape(nq, k, 3)
+    covs = np.asarray(mode_covs, np.float64).reshape(nq, k, 3, 3)
+    weights = np.ones((nq, k)) if mode_weights is None else np.asarray(mode_weights, np.float64).reshape(nq, k)
+    finite = np.all(np.isfinite(p), axis=1)
+    return p, means, covs, valid & finite[:, None], weights
+
+
+def _pose_covariance(hess: np.ndarray, cost: float, n_inliers: float, T_world_cam: np.ndarray) -> np.ndarray:
+    """(6,6) ROS-order covariance of a pose from its LM Hessian (6,6) in twist coordinates, scaled
+    by the residual variance of its ``n_inliers`` (final cost ``cost``, half the sum of squared
+    Mahalanobis residuals); ``1e3 * I`` when the Hessian cannot be inverted."""
+    dof = max(3.0 * n_inliers - 6.0, 1.0)
+    sigma2 = max(2.0 * cost / dof, 1e-12)
+    try:
+        cov_xi = np.linalg.inv(hess) * sigma2
+        return twist_covariance_to_ros(cov_xi, T_world_cam) if np.all(np.isfinite(cov_xi)) else np.eye(6) * 1e3
+    except np.linalg.LinAlgError:
+        return np.eye(6) * 1e3
