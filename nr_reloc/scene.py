@@ -166,6 +166,84 @@ def _source_of(frames: Any) -> str | None:
     return None
 
 
+def _new_volume(cfg: SceneModelConfig, device: o3c.Device) -> o3d.t.geometry.VoxelBlockGrid:
+    """An empty TSDF voxel block grid (tsdf, weight, colour in [0, 1]; float32) of ``cfg``'s voxel size."""
+    return o3d.t.geometry.VoxelBlockGrid(
+        attr_names=("tsdf", "weight", "color"),
+        attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
+        attr_channels=((1), (1), (3)),
+        voxel_size=cfg.voxel_size_m,
+        block_resolution=cfg.block_resolution,
+        block_count=cfg.initial_block_count,
+        device=device,
+    )
+
+
+def _depth_in_range(frame: Frame, cfg: SceneModelConfig) -> np.ndarray:
+    """(H, W) float32 depth of a frame, metres, 0 outside [depth_min_m, depth_max_m].
+
+    Raises:
+        SceneModelError: colour and depth are not (H, W, 3) and (H, W).
+    """
+    depth = np.asarray(frame.depth, dtype=np.float32)
+    if depth.ndim != 2 or frame.color.shape != depth.shape + (3,):
+        raise SceneModelError(
+            f"frame {frame.frame_id}: colour {frame.color.shape} and depth {depth.shape} do not match "
+            "(expected (H, W, 3) and (H, W))"
+        )
+    return np.where((depth >= cfg.depth_min_m) & (depth <= cfg.depth_max_m), depth, 0.0).astype(np.float32)
+
+
+def _o3d_intrinsics(intr: Intrinsics, cache: dict[Intrinsics, o3c.Tensor]) -> o3c.Tensor:
+    """(3,3) float64 camera matrix of ``intr`` as Open3D's integration wants it, made once per camera
+    (``cache`` keeps them, in the order first seen)."""
+    if intr not in cache:
+        # Open3D looks up the pixel of a projected voxel by truncating its coordinates; our
+        # pixel centres sit at integer coordinates, so shifting the principal point by half a
+        # pixel turns that into nearest-pixel lookup (measured: 5x smaller depth error).
+        K_o3d = intr.K.copy()
+        K_o3d[0, 2] += 0.5
+        K_o3d[1, 2] += 0.5
+        cache[intr] = o3c.Tensor(K_o3d, o3c.float64)
+    return cache[intr]
+
+
+def _integrate(vbg: o3d.t.geometry.VoxelBlockGrid, frame: Frame, depth: np.ndarray, K: o3c.Tensor, cfg: SceneModelConfig,
+               device: o3c.Device) -> None:
+    """Integrate one posed frame (depth (H, W) float32 metres, its colour (H, W, 3) uint8) into the volume."""
+    # Open3D wants world-to-camera; depth and colour both float32 (colour in [0, 1]).
+    trunc_mult = cfg.sdf_trunc_m / cfg.voxel_size_m
+    extrinsic = o3c.Tensor(invert(np.asarray(frame.T_world_cam, dtype=np.float64)), o3c.float64)
+    d_img = o3d.t.geometry.Image(o3c.Tensor(depth, device=device))
+    c_img = o3d.t.geometry.Image(
+        o3c.Tensor(np.ascontiguousarray(frame.color, dtype=np.float32) / np.float32(255.0), device=device)
+    )
+    blocks = vbg.compute_unique_block_coordinates(d_img, K, extrinsic, 1.0, cfg.depth_max_m, trunc_mult)
+    vbg.integrate(blocks, d_img, c_img, K, K, extrinsic, 1.0, cfg.depth_max_m, trunc_mult)
+
+
+def _surface(pcd: o3d.t.geometry.PointCloud, tmesh: o3d.t.geometry.TriangleMesh, min_weight: float,
+             n_fused: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, o3d.geometry.TriangleMesh]:
+    """The extracted surface as (P,3) float32 points and normals, (P,3) uint8 RGB colours and a
+    legacy mesh with vertex normals.
+
+    Raises:
+        SceneModelError: the volume of ``n_fused`` frames holds no surface.
+    """
+    if pcd.point.positions.shape[0] == 0 or tmesh.vertex.positions.shape[0] == 0:
+        raise SceneModelError(
+            f"the fused volume of {n_fused} frames holds no surface with weight > {min_weight}: "
+            "too few overlapping frames (lower min_weight) or depth outside the range"
+        )
+    points = pcd.point.positions.cpu().numpy().astype(np.float32)
+    normals = pcd.point.normals.cpu().numpy().astype(np.float32)
+    colors = np.clip(pcd.point.colors.cpu().numpy() * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    mesh = tmesh.cpu().to_legacy()
+    if not mesh.has_vertex_normals():
+        mesh.compute_vertex_normals()
+    return points, normals, colors, mesh
+
+
 class SceneModel:
     """A fused scene: surface point cloud, mesh, bounds, and depth rendering.
 
@@ -242,16 +320,7 @@ class SceneModel:
         if source is None:
             source = _source_of(frames)
         device = o3c.Device(cfg.device)
-        trunc_mult = cfg.sdf_trunc_m / cfg.voxel_size_m
-        vbg = o3d.t.geometry.VoxelBlockGrid(
-            attr_names=("tsdf", "weight", "color"),
-            attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
-            attr_channels=((1), (1), (3)),
-            voxel_size=cfg.voxel_size_m,
-            block_resolution=cfg.block_resolution,
-            block_count=cfg.initial_block_count,
-            device=device,
-        )
+        vbg = _new_volume(cfg, device)
         total = None
         if hasattr(frames, "__len__"):
             total = (len(frames) + cfg.frame_stride - 1) // cfg.frame_stride  # type: ignore[arg-type]
@@ -267,35 +336,12 @@ class SceneModel:
             if frame.T_world_cam is None:
                 n_no_pose += 1
                 continue
-            depth = np.asarray(frame.depth, dtype=np.float32)
-            if depth.ndim != 2 or frame.color.shape != depth.shape + (3,):
-                raise SceneModelError(
-                    f"frame {frame.frame_id}: colour {frame.color.shape} and depth {depth.shape} do not match "
-                    "(expected (H, W, 3) and (H, W))"
-                )
-            depth = np.where((depth >= cfg.depth_min_m) & (depth <= cfg.depth_max_m), depth, 0.0).astype(np.float32)
+            depth = _depth_in_range(frame, cfg)
             if not np.any(depth > 0):
                 n_no_depth += 1
                 continue
-            intr = frame.intrinsics
             lenses.setdefault(getattr(frame, "undistorted_from", None), None)
-            if intr not in K_cache:
-                # Open3D looks up the pixel of a projected voxel by truncating its coordinates; our
-                # pixel centres sit at integer coordinates, so shifting the principal point by half a
-                # pixel turns that into nearest-pixel lookup (measured: 5x smaller depth error).
-                K_o3d = intr.K.copy()
-                K_o3d[0, 2] += 0.5
-                K_o3d[1, 2] += 0.5
-                K_cache[intr] = o3c.Tensor(K_o3d, o3c.float64)
-            K = K_cache[intr]
-            # Open3D wants world-to-camera; depth and colour both float32 (colour in [0, 1]).
-            extrinsic = o3c.Tensor(invert(np.asarray(frame.T_world_cam, dtype=np.float64)), o3c.float64)
-            d_img = o3d.t.geometry.Image(o3c.Tensor(depth, device=device))
-            c_img = o3d.t.geometry.Image(
-                o3c.Tensor(np.ascontiguousarray(frame.color, dtype=np.float32) / np.float32(255.0), device=device)
-            )
-            blocks = vbg.compute_unique_block_coordinates(d_img, K, extrinsic, 1.0, cfg.depth_max_m, trunc_mult)
-            vbg.integrate(blocks, d_img, c_img, K, K, extrinsic, 1.0, cfg.depth_max_m, trunc_mult)
+            _integrate(vbg, frame, depth, _o3d_intrinsics(frame.intrinsics, K_cache), cfg, device)
             idx = frame_indices[pos] if frame_indices is not None else pos
             fused_indices.append(int(idx))
             fused_ids.append(str(frame.frame_id))
@@ -308,17 +354,7 @@ class SceneModel:
         pcd = vbg.extract_point_cloud(cfg.min_weight)
         tmesh = vbg.extract_triangle_mesh(cfg.min_weight)
         fuse_seconds = time.perf_counter() - t0
-        if pcd.point.positions.shape[0] == 0 or tmesh.vertex.positions.shape[0] == 0:
-            raise SceneModelError(
-                f"the fused volume of {len(fused_indices)} frames holds no surface with weight > {cfg.min_weight}: "
-                "too few overlapping frames (lower min_weight) or depth outside the range"
-            )
-        points = pcd.point.positions.cpu().numpy().astype(np.float32)
-        normals = pcd.point.normals.cpu().numpy().astype(np.float32)
-        colors = np.clip(pcd.point.colors.cpu().numpy() * 255.0 + 0.5, 0, 255).astype(np.uint8)
-        mesh = tmesh.cpu().to_legacy()
-        if not mesh.has_vertex_normals():
-            mesh.compute_vertex_normals()
+        points, normals, colors, mesh = _surface(pcd, tmesh, cfg.min_weight, len(fused_indices))
         info = {
             "source": None if source is None else os.fspath(source),
             "source_options": dict(getattr(frames, "open_options", None) or {}),
