@@ -116,15 +116,7 @@ def _train(frames, tree, map_dir, net_config, config, preset_name, resume, progr
            scene_points=None):
     show = progress and ctx.is_main
     if data is None:
-        frames = list(frames)[:: config.frame_step]
-        data = TrainingData.from_frames(frames, tree, config.stride, config.normal_window, progress=show,
-                                        occluder_copies=config.occluder_copies,
-                                        occluder_coverage=config.occluder_coverage, occluder_seed=config.occluder_seed,
-                                        moved_copies=config.moved_copies, moved_seed=config.moved_seed,
-                                        moved_min_shift_m=config.moved_min_shift_m,
-                                        revealed_copies=config.revealed_copies,
-                                        revealed_coverage=config.revealed_coverage, revealed_seed=config.revealed_seed,
-                                        scene_points=scene_points)
+        data = _training_data(frames, tree, config, show, scene_points)
     routes_all = tree.routes(np.arange(tree.n_nodes))
     child_mask_all = tree.child_mask()
     out_dir = map_dir.section_dir(SECTION, create=ctx.is_main)
@@ -136,32 +128,21 @@ def _train(frames, tree, map_dir, net_config, config, preset_name, resume, progr
         spec = LevelSpec.for_level(tree, d, net_config, config.seed)
         path = out_dir / checkpoint_name(d)
         n_epochs = config.epochs_for(d)
-        torch.manual_seed(_seed(config, d, 1_000_000, 0)[1] % (2 ** 31))  # same initial weights on every rank
-        net = RoutingNetwork(net_config, d, tree.branching)
-        opt = torch.optim.Adam(net.parameters(), lr=config.lr, betas=(0.9, 0.999))
-        sched = torch.optim.lr_scheduler.StepLR(opt, step_size=config.lr_step_epochs, gamma=config.lr_gamma)
+        net, opt, sched = _new_level(net_config, config, tree, d)
         start_epoch, prev_seconds = 0, 0.0
         partial = partial_checkpoint_path(path)
         source = partial if resume and partial.exists() else path
         if resume and source.exists():
             ck = load_checkpoint(source)
             _check_resumable(source, ck, tree, net_config, config, d, change_schedule)
-            net.load_state_dict(ck["model"])
-            opt.load_state_dict(ck["optimizer"])
-            sched.load_state_dict(ck["scheduler"])
-            start_epoch, prev_seconds = int(ck["epoch"]) + 1, float(ck.get("seconds", 0.0))
+            start_epoch, prev_seconds = _restore(ck, net, opt, sched)
             if ck.get("complete") and start_epoch >= n_epochs:
                 if source == partial and ctx.is_main:
                     os.replace(partial, path)  # finished, but stopped before taking the level's name
                 results.append(LevelResult(d, n_epochs, prev_seconds, float(ck.get("loss", np.nan)),
                                            float(ck.get("accuracy", np.nan)), skipped=True))
                 continue
-        net.to(ctx.device)
-        model = net
-        if ctx.world_size > 1:
-            from torch.nn.parallel import DistributedDataParallel as DDP
-
-            model = DDP(net, device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None)
+        model = _on_device(net, ctx)
         eligible = data.eligible(d)
         if len(eligible) == 0:
             raise MapError(f"no mapping pixel falls into the tree at depth {d + 1}: wrong poses or tree?")
@@ -176,18 +157,7 @@ def _train(frames, tree, map_dir, net_config, config, preset_name, resume, progr
             for _ in range(config.steps_per_epoch):
                 b = sample_batch(data, tree, spec, eligible, routes_all, child_mask_all, net_config, config,
                                  per_rank, rng, occluder_flat=occluder_flat)
-                dev = ctx.device
-                logits = model(b.query.to(dev), b.context.to(dev), b.mask.to(dev), b.routes.to(dev),
-                               b.child_mask.to(dev))
-                w = b.weight.to(dev)
-                ce = torch.nn.functional.cross_entropy(logits, b.target.to(dev), reduction="none")
-                loss = (ce * w).sum() / w.sum().clamp(min=1.0)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                with torch.no_grad():
-                    acc = ((logits.argmax(1) == b.target.to(dev)).float() * w).sum() / w.sum().clamp(min=1.0)
-                lv, av = float(loss.detach()), float(acc)
+                lv, av = _step(model, opt, b, ctx.device)
                 loss_ema = lv if loss_ema is None else 0.98 * loss_ema + 0.02 * lv
                 acc_ema = av if acc_ema is None else 0.98 * acc_ema + 0.02 * av
                 bar.update(1)
@@ -209,33 +179,104 @@ def _train(frames, tree, map_dir, net_config, config, preset_name, resume, progr
                     os.replace(partial, path)  # only a complete level replaces the level's checkpoint
             ctx.barrier()
         bar.close()
-        if ctx.world_size > 1:
-            spread = ctx.weight_spread(net)
-            if spread > 1e-6:
-                raise MapError(f"level {d + 1}: the {ctx.world_size} ranks ended with different weights (max difference "
-                               f"{spread:.3g}); the checkpoint of rank 0 is not what they trained together")
-            if ctx.is_main:
-                log.info("level %d: weights identical on %d ranks", d + 1, ctx.world_size)
+        _check_ranks_agree(net, ctx, d)
         results.append(LevelResult(d, n_epochs, prev_seconds + time.perf_counter() - t0, loss_m, acc_m))
         if ctx.is_main:  # kept without progress bars: the one summary a training run gives per level
             log.info("level %d: loss %.3f, training accuracy %.3f, %.0f s", d + 1, loss_m, acc_m, results[-1].seconds)
     if ctx.is_main:
-        map_dir.set_section(SECTION, {
-            "format_version": 1,
-            "preset": preset_name,
-            "levels": [checkpoint_name(d) for d in range(tree.levels - 1)],
-            "stride": config.stride,
-            "normal_window": config.normal_window,
-            "outlier_labels": config.outlier_labels,
-            "occluder_copies": config.occluder_copies,
-            "moved_copies": config.moved_copies,
-            "revealed_copies": config.revealed_copies,
-            "network_config": net_config.to_dict(),
-            "train_seconds": float(sum(r.seconds for r in results)),
-            "training_accuracy": [float(r.final_accuracy) for r in results],
-        })
+        map_dir.set_section(SECTION, _routing_section(tree, net_config, config, preset_name, results))
     ctx.barrier()
     return results
+
+
+def _training_data(frames, tree: SpacePartitionTree, config: TrainingConfig, show: bool,
+                   scene_points: np.ndarray | None) -> TrainingData:
+    """The training pixels of every ``config.frame_step``-th mapping frame, with the outlier copies the
+    config asks for (``scene_points``: (P,3) world metres, for the revealed-surface copies)."""
+    frames = list(frames)[:: config.frame_step]
+    return TrainingData.from_frames(frames, tree, config.stride, config.normal_window, progress=show,
+                                    occluder_copies=config.occluder_copies,
+                                    occluder_coverage=config.occluder_coverage, occluder_seed=config.occluder_seed,
+                                    moved_copies=config.moved_copies, moved_seed=config.moved_seed,
+                                    moved_min_shift_m=config.moved_min_shift_m,
+                                    revealed_copies=config.revealed_copies,
+                                    revealed_coverage=config.revealed_coverage, revealed_seed=config.revealed_seed,
+                                    scene_points=scene_points)
+
+
+def _new_level(net_config: RoutingNetworkConfig, config: TrainingConfig, tree: SpacePartitionTree, depth: int):
+    """A fresh network of level ``depth`` (the same initial weights on every rank), its Adam optimiser
+    and step learning-rate schedule."""
+    torch.manual_seed(_seed(config, depth, 1_000_000, 0)[1] % (2 ** 31))  # same initial weights on every rank
+    net = RoutingNetwork(net_config, depth, tree.branching)
+    opt = torch.optim.Adam(net.parameters(), lr=config.lr, betas=(0.9, 0.999))
+    sched = torch.optim.lr_scheduler.StepLR(opt, step_size=config.lr_step_epochs, gamma=config.lr_gamma)
+    return net, opt, sched
+
+
+def _restore(ck: dict, net: RoutingNetwork, opt, sched) -> tuple[int, float]:
+    """Load a level checkpoint into the network, optimiser and schedule; (the epoch to start at,
+    seconds trained so far)."""
+    net.load_state_dict(ck["model"])
+    opt.load_state_dict(ck["optimizer"])
+    sched.load_state_dict(ck["scheduler"])
+    return int(ck["epoch"]) + 1, float(ck.get("seconds", 0.0))
+
+
+def _on_device(net: RoutingNetwork, ctx: DistributedContext) -> torch.nn.Module:
+    """The network moved to the rank's device; wrapped for data-parallel training on several ranks."""
+    net.to(ctx.device)
+    if ctx.world_size > 1:
+        from torch.nn.parallel import DistributedDataParallel as DDP
+
+        return DDP(net, device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None)
+    return net
+
+
+def _step(model: torch.nn.Module, opt, b, dev: torch.device) -> tuple[float, float]:
+    """One optimiser step on a batch: (weighted mean cross-entropy, weighted routing accuracy)."""
+    logits = model(b.query.to(dev), b.context.to(dev), b.mask.to(dev), b.routes.to(dev),
+                   b.child_mask.to(dev))
+    w = b.weight.to(dev)
+    ce = torch.nn.functional.cross_entropy(logits, b.target.to(dev), reduction="none")
+    loss = (ce * w).sum() / w.sum().clamp(min=1.0)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+    with torch.no_grad():
+        acc = ((logits.argmax(1) == b.target.to(dev)).float() * w).sum() / w.sum().clamp(min=1.0)
+    return float(loss.detach()), float(acc)
+
+
+def _check_ranks_agree(net: RoutingNetwork, ctx: DistributedContext, depth: int) -> None:
+    """With several ranks, raise MapError unless they all ended the level with the same weights."""
+    if ctx.world_size > 1:
+        spread = ctx.weight_spread(net)
+        if spread > 1e-6:
+            raise MapError(f"level {depth + 1}: the {ctx.world_size} ranks ended with different weights (max difference "
+                           f"{spread:.3g}); the checkpoint of rank 0 is not what they trained together")
+        if ctx.is_main:
+            log.info("level %d: weights identical on %d ranks", depth + 1, ctx.world_size)
+
+
+def _routing_section(tree: SpacePartitionTree, net_config: RoutingNetworkConfig, config: TrainingConfig, preset_name: str,
+                     results: list[LevelResult]) -> dict[str, Any]:
+    """The map's "routing" section: the level checkpoints, the settings their inputs depend on, and
+    the training time (seconds) and final accuracy of every level."""
+    return {
+        "format_version": 1,
+        "preset": preset_name,
+        "levels": [checkpoint_name(d) for d in range(tree.levels - 1)],
+        "stride": config.stride,
+        "normal_window": config.normal_window,
+        "outlier_labels": config.outlier_labels,
+        "occluder_copies": config.occluder_copies,
+        "moved_copies": config.moved_copies,
+        "revealed_copies": config.revealed_copies,
+        "network_config": net_config.to_dict(),
+        "train_seconds": float(sum(r.seconds for r in results)),
+        "training_accuracy": [float(r.final_accuracy) for r in results],
+    }
 
 
 def _jsonable(d: dict[str, Any]) -> dict[str, Any]:
