@@ -333,78 +333,24 @@ def remove_foreground(frame: Frame, rng: np.random.Generator | int, coverage: tu
     Raises:
         DatasetError: ``frame`` has no pose or no valid depth, or no rectangle reached the coverage.
     """
-    import cv2
-
     if min_behind_m <= 0:
         raise ValueError(f"min_behind_m must be > 0, got {min_behind_m}")
     lo, hi, rng, depth, valid, n_valid = _checked(frame, rng, coverage, "removed",
                                                   "whether uncovered surfaces are mapped")
     H, W = depth.shape
-    intr = frame.intrinsics
-    ray = _pixel_rays(intr, H, W)
+    ray = _pixel_rays(frame.intrinsics, H, W)
     band = max(3, min(H, W) // 40)
-    color = np.asarray(frame.color, dtype=np.uint8)
     T = np.asarray(frame.T_world_cam, np.float64)
-
-    def behind(box: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-        """Pixels (rows, cols) of the box ``[r0, r1, c0, c1]`` whose ray meets a plane of the band
-        around it well behind the observed surface, and that depth; None without planes."""
-        r0, r1, c0, c1 = box
-        ring = np.zeros((H, W), bool)
-        ring[max(0, r0 - band):r1 + band, max(0, c0 - band):c1 + band] = True
-        ring[r0:r1, c0:c1] = False
-        rp = np.flatnonzero((ring & valid).reshape(-1))
-        if len(rp) < 30:
-            return None
-        rp = rp[rng.permutation(len(rp))[:2000]]
-        ring_far = float(depth.reshape(-1)[rp].max())
-        planes, tol = _fit_planes(ray.reshape(-1, 3)[rp] * depth.reshape(-1)[rp, None], rng)
-        if len(planes) == 0:
-            return None
-        inside = np.zeros((H, W), bool)
-        inside[r0:r1, c0:c1] = True
-        r, c = np.nonzero(inside & valid)
-        p_obs = ray[r, c] * depth[r, c, None]
-        # A pixel on one of the surrounding planes is surroundings itself (a floor seen past a wall's
-        # extension), not something standing in front.
-        on_plane = (np.abs(p_obs @ planes[:, :3].T + planes[:, 3]) < tol).any(axis=1)
-        nr = ray[r, c] @ planes[:, :3].T  # (M, K)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            z = np.where(nr < -1e-6, -planes[:, 3] / nr, np.inf)
-        z = np.where(z > depth[r, c, None] + min_behind_m, z, np.inf).min(axis=1)
-        # Nothing uncovered lies beyond the farthest of what surrounds it.
-        hit = np.isfinite(z) & ~on_plane & (z <= 1.05 * ring_far)
-        return r[hit], c[hit], z[hit]
-
     target = rng.uniform(lo, hi)
     scale = 1.0
     for _ in range(max_tries):
-        aspect = float(np.exp(rng.uniform(np.log(0.5), np.log(2.0))))
         # Only what stands in front of a continued surface is replaced: start at twice the target area.
-        area = min(0.6 * H * W, 2.0 * scale * target * n_valid)
-        ph = int(np.clip(round(np.sqrt(area / aspect)), 4, H - 2))
-        pw = int(np.clip(round(np.sqrt(area * aspect)), 4, W - 2))
-        r0, c0 = int(rng.integers(0, H - ph + 1)), int(rng.integers(0, W - pw + 1))
-        box = [r0, r0 + ph, c0, c0 + pw]
-        grow = band + max(ph, pw) // 4
-        for _ in range(6):
-            got = behind(box)
-            if got is None:
-                break
-            r, c, z = got
-            # A side the replaced pixels reach cuts an object (a straight edge through it, which no
-            # real removal leaves): the rectangle grows there until the whole object is inside.
-            cut = [box[0] > 0 and (r == box[0]).sum() >= 3, box[1] < H and (r == box[1] - 1).sum() >= 3,
-                   box[2] > 0 and (c == box[2]).sum() >= 3, box[3] < W and (c == box[3] - 1).sum() >= 3]
-            if not any(cut):
-                break
-            box = [max(0, box[0] - grow * cut[0]), min(H, box[1] + grow * cut[1]),
-                   max(0, box[2] - grow * cut[2]), min(W, box[3] + grow * cut[3])]
-        else:
-            got = None
+        box = _random_box(rng, H, W, 2.0 * scale * target * n_valid)
+        got = _uncovered_whole(box, depth, valid, ray, band, rng, min_behind_m)
         if got is None:
             scale *= 0.7
             continue
+        r, c, z = got
         if free_space is not None and len(z):
             off = np.asarray(free_space(transform_points(T, ray[r, c] * z[:, None])), bool)
             r, c, z = r[off], c[off], z[off]
@@ -412,22 +358,101 @@ def remove_foreground(frame: Frame, rng: np.random.Generator | int, coverage: tu
         if not lo <= frac <= hi:
             scale *= float(np.clip(target / max(frac, 1e-3), 0.5, 2.0))
             continue
-        mask = np.zeros((H, W), bool)
-        mask[r, c] = True
-        new_depth = depth.copy()
-        new_depth[r, c] = z.astype(np.float32)
-        # Nearest kept pixel b of each replaced pixel p; the colour comes from 2b - p where that is kept.
-        _, lab = cv2.distanceTransformWithLabels(mask.astype(np.uint8), cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
-        kept = np.flatnonzero(~mask.reshape(-1))
-        br, bc = np.divmod(kept[lab[r, c] - 1], W)
-        mr, mc = np.clip(2 * br - r, 0, H - 1), np.clip(2 * bc - c, 0, W - 1)
-        use_mirror = ~mask[mr, mc]
-        new_color = color.copy()
-        new_color[r, c] = color[np.where(use_mirror, mr, br), np.where(use_mirror, mc, bc)]
-        changed = mask | (frame.changed_mask if isinstance(frame, MaskedFrame) else False)
-        return MaskedFrame(new_color, new_depth, intr, T.copy(), frame.frame_id, frame.timestamp, changed_mask=changed)
+        return _with_uncovered(frame, depth, T, r, c, z)
     raise DatasetError(f"frame {frame.frame_id}: could not uncover background covering {lo:.0%}-{hi:.0%} of its "
                        f"valid pixels in {max_tries} tries")
+
+
+def _random_box(rng: np.random.Generator, H: int, W: int, area: float) -> list[int]:
+    """A random rectangle ``[r0, r1, c0, c1]`` (pixels) of an H x W image, aspect ratio in [0.5, 2],
+    of about ``area`` pixels (at most 0.6 of the image)."""
+    aspect = float(np.exp(rng.uniform(np.log(0.5), np.log(2.0))))
+    area = min(0.6 * H * W, area)
+    ph = int(np.clip(round(np.sqrt(area / aspect)), 4, H - 2))
+    pw = int(np.clip(round(np.sqrt(area * aspect)), 4, W - 2))
+    r0, c0 = int(rng.integers(0, H - ph + 1)), int(rng.integers(0, W - pw + 1))
+    return [r0, r0 + ph, c0, c0 + pw]
+
+
+def _uncovered_whole(box: list[int], depth: np.ndarray, valid: np.ndarray, ray: np.ndarray, band: int,
+                     rng: np.random.Generator, min_behind_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """:func:`_uncovered` of the rectangle ``box``, grown (up to six steps) on every side the replaced
+    pixels reach until no object is cut; None when it has no planes or still cuts one."""
+    H, W = depth.shape
+    grow = band + max(box[1] - box[0], box[3] - box[2]) // 4
+    for _ in range(6):
+        got = _uncovered(box, depth, valid, ray, band, rng, min_behind_m)
+        if got is None:
+            return None
+        r, c, z = got
+        # A side the replaced pixels reach cuts an object (a straight edge through it, which no
+        # real removal leaves): the rectangle grows there until the whole object is inside.
+        cut = [box[0] > 0 and (r == box[0]).sum() >= 3, box[1] < H and (r == box[1] - 1).sum() >= 3,
+               box[2] > 0 and (c == box[2]).sum() >= 3, box[3] < W and (c == box[3] - 1).sum() >= 3]
+        if not any(cut):
+            return got
+        box = [max(0, box[0] - grow * cut[0]), min(H, box[1] + grow * cut[1]),
+               max(0, box[2] - grow * cut[2]), min(W, box[3] + grow * cut[3])]
+    return None
+
+
+def _uncovered(box: list[int], depth: np.ndarray, valid: np.ndarray, ray: np.ndarray, band: int,
+               rng: np.random.Generator, min_behind_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Pixels (rows, cols) of the box ``[r0, r1, c0, c1]`` whose ray meets a plane of the ``band``
+    pixels around it more than ``min_behind_m`` behind the observed surface, and that depth (metres);
+    None without planes. ``depth`` (H, W) metres, ``valid`` its (H, W) mask, ``ray`` (H, W, 3) the
+    pixels' z = 1 camera rays."""
+    H, W = depth.shape
+    r0, r1, c0, c1 = box
+    ring = np.zeros((H, W), bool)
+    ring[max(0, r0 - band):r1 + band, max(0, c0 - band):c1 + band] = True
+    ring[r0:r1, c0:c1] = False
+    rp = np.flatnonzero((ring & valid).reshape(-1))
+    if len(rp) < 30:
+        return None
+    rp = rp[rng.permutation(len(rp))[:2000]]
+    ring_far = float(depth.reshape(-1)[rp].max())
+    planes, tol = _fit_planes(ray.reshape(-1, 3)[rp] * depth.reshape(-1)[rp, None], rng)
+    if len(planes) == 0:
+        return None
+    inside = np.zeros((H, W), bool)
+    inside[r0:r1, c0:c1] = True
+    r, c = np.nonzero(inside & valid)
+    p_obs = ray[r, c] * depth[r, c, None]
+    # A pixel on one of the surrounding planes is surroundings itself (a floor seen past a wall's
+    # extension), not something standing in front.
+    on_plane = (np.abs(p_obs @ planes[:, :3].T + planes[:, 3]) < tol).any(axis=1)
+    nr = ray[r, c] @ planes[:, :3].T  # (M, K)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = np.where(nr < -1e-6, -planes[:, 3] / nr, np.inf)
+    z = np.where(z > depth[r, c, None] + min_behind_m, z, np.inf).min(axis=1)
+    # Nothing uncovered lies beyond the farthest of what surrounds it.
+    hit = np.isfinite(z) & ~on_plane & (z <= 1.05 * ring_far)
+    return r[hit], c[hit], z[hit]
+
+
+def _with_uncovered(frame: Frame, depth: np.ndarray, T: np.ndarray, r: np.ndarray, c: np.ndarray, z: np.ndarray) -> MaskedFrame:
+    """``frame`` with the pixels (rows ``r``, cols ``c``) at the uncovered depths ``z`` (metres), each
+    coloured from the pixel mirrored across its nearest kept pixel (or that kept pixel where the
+    mirror is replaced too); ``depth``: the frame's (H, W) float32 depth, ``T``: its (4,4) pose."""
+    import cv2
+
+    H, W = depth.shape
+    color = np.asarray(frame.color, dtype=np.uint8)
+    mask = np.zeros((H, W), bool)
+    mask[r, c] = True
+    new_depth = depth.copy()
+    new_depth[r, c] = z.astype(np.float32)
+    # Nearest kept pixel b of each replaced pixel p; the colour comes from 2b - p where that is kept.
+    _, lab = cv2.distanceTransformWithLabels(mask.astype(np.uint8), cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
+    kept = np.flatnonzero(~mask.reshape(-1))
+    br, bc = np.divmod(kept[lab[r, c] - 1], W)
+    mr, mc = np.clip(2 * br - r, 0, H - 1), np.clip(2 * bc - c, 0, W - 1)
+    use_mirror = ~mask[mr, mc]
+    new_color = color.copy()
+    new_color[r, c] = color[np.where(use_mirror, mr, br), np.where(use_mirror, mc, bc)]
+    changed = mask | (frame.changed_mask if isinstance(frame, MaskedFrame) else False)
+    return MaskedFrame(new_color, new_depth, frame.intrinsics, T.copy(), frame.frame_id, frame.timestamp, changed_mask=changed)
 
 
 __all__ = ["paste_moved_structure", "paste_occluders", "remove_foreground"]
