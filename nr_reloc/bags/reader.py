@@ -132,6 +132,29 @@ class BagSequence(IndexedFileSequence):
         self.root = Path(bag_dir)
         self.name = self.root.name
         self.layout = layout
+        self._set_options(given, max_dt, pose_max_gap, camera_extrinsics, depth_units_per_metre)
+        if not self.root.is_dir():
+            raise BagError(f"bag {self.root} is not a directory (a rosbag2 bag is a directory with metadata.yaml)")
+        if not (self.root / "metadata.yaml").is_file():
+            raise BagError(f"{self.root} is not a rosbag2 bag directory: metadata.yaml is missing")
+        custom = bag_custom_data(self.root)
+        self.ts = get_typestore(Stores.ROS2_JAZZY)
+        stamps, infos, lenses, poses = self._scan(pose_topic)
+        if not stamps["color"]:
+            raise BagError(f"bag {self.root} holds no messages on {layout.color}")
+        if not infos:
+            raise BagError(f"bag {self.root} holds no messages on {layout.camera_info}")
+        self._intrinsics_list = [k for _, k in infos]
+        self._lenses = lenses
+        self._records = self._pair(stamps, infos, poses, float(max_dt), json.loads(custom.get(CUSTOM_PREFIX + "frame_ids", "[]")))
+        self.source = json.loads(custom.get(CUSTOM_PREFIX + "source", "{}"))
+        self._select(indices)
+
+    def _set_options(self, topics: dict[str, str | None], max_dt: float, pose_max_gap: float | None, camera_extrinsics,
+                     depth_units_per_metre: float | None) -> None:
+        """Check and keep the pairing and pose options (``pose_max_gap``, ``T_body_cam``, ``depth_units``)
+        and the ``open_options`` that reopen the bag the same way (``topics``: the topic names given,
+        by role, None where not)."""
         self.pose_max_gap = 2.0 * float(max_dt) if pose_max_gap is None else float(pose_max_gap)
         if not (np.isfinite(self.pose_max_gap) and self.pose_max_gap >= 0):
             raise BagError(f"pose_max_gap must be a non-negative number of seconds, got {pose_max_gap!r}")
@@ -139,35 +162,25 @@ class BagSequence(IndexedFileSequence):
         self.depth_units = None if depth_units_per_metre is None else float(depth_units_per_metre)
         if self.depth_units is not None and not (np.isfinite(self.depth_units) and self.depth_units > 0):
             raise BagError(f"depth scale must be a positive number of units per metre, got {depth_units_per_metre!r}")
-        self._options = {k: v for k, v in (("color_topic", color_topic), ("depth_topic", depth_topic),
-                                           ("camera_info_topic", camera_info_topic), ("pose_topic", pose_topic),
+        self._options = {k: v for k, v in (("color_topic", topics["color"]), ("depth_topic", topics["depth"]),
+                                           ("camera_info_topic", topics["camera_info"]), ("pose_topic", topics["pose"]),
                                            ("pose_max_gap", pose_max_gap)) if v is not None}
         if camera_extrinsics is not None:
             self._options["camera_extrinsics"] = [float(v) for v in camera_extrinsics]
         if self.depth_units is not None:
             self._options["depth_units_per_metre"] = self.depth_units
-        if not self.root.is_dir():
-            raise BagError(f"bag {self.root} is not a directory (a rosbag2 bag is a directory with metadata.yaml)")
-        if not (self.root / "metadata.yaml").is_file():
-            raise BagError(f"{self.root} is not a rosbag2 bag directory: metadata.yaml is missing")
-        custom = bag_custom_data(self.root)
-        self.ts = get_typestore(Stores.ROS2_JAZZY)
+
+    def _scan(self, pose_topic: str | None):
+        """One pass over the bag's colour, depth, camera_info and pose messages (images left undecoded).
+
+        Returns (stamps, infos, lenses, poses): ``stamps["color"]`` / ``stamps["depth"]`` lists of
+        (header stamp ns, log time ns); infos a list of (stamp ns, Intrinsics); the set of lens
+        distortions camera_info declares; poses a list of (stamp ns, (4,4) T_world_<pose frame>).
+        Sets ``_conns``, the colour and depth connections.
+        """
+        layout = self.layout
         with self._open() as reader:
-            by_topic = {c.topic: c for c in reader.connections}
-            want = {layout.color: IMAGE_TYPE, layout.depth: IMAGE_TYPE, layout.camera_info: CAMERA_INFO_TYPE}
-            missing = [t for t in want if t not in by_topic]
-            if pose_topic and pose_topic not in by_topic:
-                missing.append(pose_topic)  # asked for by name: its absence is an error, not "no ground truth"
-            if missing:
-                have = ", ".join(f"{c.topic} ({c.msgtype})" for c in reader.connections) or "none"
-                raise BagError(f"bag {self.root} lacks the topic(s) {', '.join(missing)}; it holds: {have}")
-            for topic, typ in want.items():
-                if by_topic[topic].msgtype != typ:
-                    raise BagError(f"bag {self.root}: topic {topic} has type {by_topic[topic].msgtype}, expected {typ}")
-            if layout.pose in by_topic and by_topic[layout.pose].msgtype not in POSE_TYPES:
-                raise BagError(f"bag {self.root}: topic {layout.pose} has type {by_topic[layout.pose].msgtype}, "
-                               f"expected one of {', '.join(POSE_TYPES)}")
-            pose_type = by_topic[layout.pose].msgtype if layout.pose in by_topic else None
+            by_topic, pose_type = self._checked_topics(reader, pose_topic)
             self._conns = {k: by_topic.get(t) for k, t in (("color", layout.color), ("depth", layout.depth))}
             wanted = [c for c in (by_topic[layout.color], by_topic[layout.depth], by_topic[layout.camera_info], by_topic.get(layout.pose)) if c]
             stamps: dict[str, list[tuple[int, int]]] = {"color": [], "depth": []}
@@ -186,16 +199,35 @@ class BagSequence(IndexedFileSequence):
                 else:
                     msg = self._deserialize(raw, pose_type)
                     poses.append((header_stamp_ns(raw), self._pose(msg, pose_type)))
-        if not stamps["color"]:
-            raise BagError(f"bag {self.root} holds no messages on {layout.color}")
-        if not infos:
-            raise BagError(f"bag {self.root} holds no messages on {layout.camera_info}")
-        self._intrinsics_list = [k for _, k in infos]
-        self._lenses = lenses
+        return stamps, infos, lenses, poses
 
+    def _checked_topics(self, reader, pose_topic: str | None):
+        """(the bag's connections by topic, the pose topic's message type or None when the bag has no
+        pose topic); raises BagError for a missing topic or one of the wrong type."""
+        layout = self.layout
+        by_topic = {c.topic: c for c in reader.connections}
+        want = {layout.color: IMAGE_TYPE, layout.depth: IMAGE_TYPE, layout.camera_info: CAMERA_INFO_TYPE}
+        missing = [t for t in want if t not in by_topic]
+        if pose_topic and pose_topic not in by_topic:
+            missing.append(pose_topic)  # asked for by name: its absence is an error, not "no ground truth"
+        if missing:
+            have = ", ".join(f"{c.topic} ({c.msgtype})" for c in reader.connections) or "none"
+            raise BagError(f"bag {self.root} lacks the topic(s) {', '.join(missing)}; it holds: {have}")
+        for topic, typ in want.items():
+            if by_topic[topic].msgtype != typ:
+                raise BagError(f"bag {self.root}: topic {topic} has type {by_topic[topic].msgtype}, expected {typ}")
+        if layout.pose in by_topic and by_topic[layout.pose].msgtype not in POSE_TYPES:
+            raise BagError(f"bag {self.root}: topic {layout.pose} has type {by_topic[layout.pose].msgtype}, "
+                           f"expected one of {', '.join(POSE_TYPES)}")
+        return by_topic, by_topic[layout.pose].msgtype if layout.pose in by_topic else None
+
+    def _pair(self, stamps: dict[str, list[tuple[int, int]]], infos: list[tuple[int, Intrinsics]],
+              poses: list[tuple[int, np.ndarray]], tol: float, ids: list[str]) -> list[_Record]:
+        """One record per colour image (in stamp order) with a depth image within ``tol`` seconds: the
+        nearest camera_info and the pose interpolated at its stamp (``pose_max_gap``; times
+        ``T_body_cam``), or None; ``ids``: the recorded frame ids (ignored unless one per colour image)."""
         color = np.array(sorted(stamps["color"]), dtype=np.int64).reshape(-1, 2)
         depth = np.array(sorted(stamps["depth"]), dtype=np.int64).reshape(-1, 2)
-        tol = float(max_dt)
         c_s = color[:, 0] * 1e-9
         d_idx = associate(c_s, depth[:, 0] * 1e-9, tol, unique=True)
         info_t = np.array([t for t, _ in infos], dtype=np.float64) * 1e-9
@@ -206,10 +238,9 @@ class BagSequence(IndexedFileSequence):
         at_frames, has_pose = interpolate_poses(pose_t, pose_T[:, :3, 3], quats, c_s, self.pose_max_gap)
         if self.T_body_cam is not None:
             at_frames = at_frames @ self.T_body_cam
-        ids = json.loads(custom.get(CUSTOM_PREFIX + "frame_ids", "[]"))
         if len(ids) != len(color):
             ids = [f"frame-{i:06d}" for i in range(len(color))]
-        self._records = [
+        records = [
             _Record(
                 int(color[i, 1]),
                 int(depth[d_idx[i], 1]),
@@ -221,10 +252,9 @@ class BagSequence(IndexedFileSequence):
             for i in range(len(color))
             if d_idx[i] >= 0
         ]
-        if not self._records:
-            raise BagError(f"bag {self.root}: no colour image on {layout.color} has a depth image on {layout.depth} within {tol} s")
-        self.source = json.loads(custom.get(CUSTOM_PREFIX + "source", "{}"))
-        self._select(indices)
+        if not records:
+            raise BagError(f"bag {self.root}: no colour image on {self.layout.color} has a depth image on {self.layout.depth} within {tol} s")
+        return records
 
     @property
     def n_without_pose(self) -> int:
