@@ -1,5 +1,5 @@
 # nr_reloc: `make test` and `make demo` bootstrap everything they need on first use.
-.PHONY: setup test test-fast demo bench clean
+.PHONY: setup test demo bench clean
 
 setup:
 	@scripts/bootstrap.sh

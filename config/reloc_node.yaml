@@ -77,8 +77,6 @@
     #   none: no TF.
     # A pose flagged uncertain (sigma over confidence.max_position_sigma_m) is not broadcast: TF has no covariance.
     tf_mode: map_to_odom
-    # false: no TF whatever tf_mode says (the switch of configurations written before tf_mode).
-    broadcast_tf: true
     odom_frame: odom
     base_frame: base_link
     tf_child_frame: ""

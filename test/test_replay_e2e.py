@@ -138,7 +138,7 @@ def test_replayed_bag_through_the_node_matches_eval_bag(tiny_map, good_frame_ind
     node = Spawned(node_command(PARAMS, ["-p", f"map_dir:={tiny_map}", "-p", f"relocalizer_config:={cfg}",
                                          "-p", "mode:=continuous", "-p", "qos:=reliable", "-p", "sync_camera_info:=true",
                                          "-p", "publish_clouds:=false",
-                                         "-p", "broadcast_tf:=false"] + sum((["-r", r] for r in remaps), [])),
+                                         "-p", "tf_mode:=none"] + sum((["-r", r] for r in remaps), [])),
                    env, tmp_path / "node.log")
     processes.append(node)
     probe = RosProbe(domain)

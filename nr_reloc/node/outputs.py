@@ -39,7 +39,7 @@ class Outputs:
         self.initialpose = None  # created when publish_initialpose is first on (it changes live)
         self.map_cloud = None
         s = settings
-        self.tf = TfOutput(node, s.tf_mode if s.broadcast_tf else "none", s.map_frame, s.odom_frame, s.base_frame,
+        self.tf = TfOutput(node, s.tf_mode, s.map_frame, s.odom_frame, s.base_frame,
                            s.tf_child_frame, s.tf_lookup_timeout_s, s.warn_throttle_s)
 
     def publish_map_cloud(self, scene, voxel_m: float, frame_id: str) -> int:

@@ -85,8 +85,6 @@ NODE_PARAMETERS: dict[str, tuple[Any, str, tuple | None, tuple | None]] = {
                                "fails), map_to_camera (map_frame -> tf_child_frame), or none. Without tf2_ros (pip ROS "
                                "wheels) it falls back to none with one log line. A pose flagged uncertain is not broadcast "
                                "(TF has no covariance).", None, None),
-    "broadcast_tf": (True, "false: no TF whatever tf_mode says (the switch of configurations written before tf_mode).",
-                     None, None),
     "odom_frame": ("odom", "Odometry frame: the child of map_frame in tf_mode map_to_odom.", None, None),
     "base_frame": ("base_link", "Robot base frame: /initialpose carries its pose where camera -> base_frame is known in TF, "
                                 "else the camera's.", None, None),
@@ -114,7 +112,7 @@ READ_ONLY_BECAUSE: dict[str, str] = {
     "autostart": "it is read once, at start-up", "torch_threads": _LOADED, "map_cloud_voxel_m": _LOADED, "relocalizer_config": _LOADED,
     "qos": _INPUTS, "input_queue_depth": _INPUTS, "sync_slop_s": _INPUTS, "sync_queue_size": _INPUTS,
     "sync_camera_info": _INPUTS, "max_pixels": _INPUTS, "min_image_side": _INPUTS,
-    "map_frame": _FRAMES, "camera_frame": _FRAMES, "tf_mode": _FRAMES, "broadcast_tf": _FRAMES, "odom_frame": _FRAMES,
+    "map_frame": _FRAMES, "camera_frame": _FRAMES, "tf_mode": _FRAMES, "odom_frame": _FRAMES,
     "base_frame": _FRAMES, "tf_child_frame": _FRAMES,
     "max_request_timeout_s": _LIMITS, "max_pending_requests": _LIMITS,
     "status_rate_hz": "the status timer is created at start-up",
@@ -174,7 +172,6 @@ class NodeSettings:
     publish_clouds: bool
     publish_initialpose: bool
     tf_mode: str
-    broadcast_tf: bool
     odom_frame: str
     base_frame: str
     tf_child_frame: str
