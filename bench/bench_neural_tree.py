@@ -45,13 +45,14 @@ from bench.common import BenchRun  # noqa: E402
 from bench.neural_tree_measures import (change_kinds, changed_room_poses, correspondences_by_kind, evaluate_routing,  # noqa: E402
                                         rejection_by_kind, rejection_fractions, threshold_operating_point)
 from bench.neural_tree_report import markdown  # noqa: E402
-from nr_reloc.datasets import SubSequence  # noqa: E402
+from nr_reloc.frame import SubSequence  # noqa: E402
 from nr_reloc.mapcache import cached_map, map_build_key  # noqa: E402
 from nr_reloc.mapdir import MapDirectory  # noqa: E402
 from nr_reloc.partition import SpacePartitionTree, TreeConfig  # noqa: E402
 from nr_reloc.router import NeuralRouter  # noqa: E402
 from nr_reloc.routing import RoutingNetwork, preset  # noqa: E402
-from nr_reloc.training import DEFAULT_TRAINING, TrainingConfig, TrainingData, LevelSpec, sample_batch, train_tree  # noqa: E402
+from nr_reloc.routing import LevelSpec  # noqa: E402
+from nr_reloc.training import DEFAULT_TRAINING, TrainingConfig, TrainingData, sample_batch, train_tree  # noqa: E402
 
 RESULTS = ROOT / "bench" / "results"
 WORK = ROOT / "bench" / "work"
@@ -393,7 +394,7 @@ class SyntheticStatic:
     """A changed-room query frame for accuracy: its changed pixels get invalid depth (no true node)."""
 
     def __new__(cls, f):
-        from nr_reloc.datasets.frame import Frame
+        from nr_reloc.frame import Frame
 
         depth = np.where(f.changed_mask, 0.0, f.depth).astype(np.float32)
         return Frame(f.color, depth, f.intrinsics, f.T_world_cam, f.frame_id, f.timestamp)

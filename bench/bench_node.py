@@ -162,7 +162,7 @@ def continuous_run(args, map_dir: Path, node_params: list[str]) -> dict:
         lat = np.array([(t_recv - s) / 1e6 for s, t_recv in pairs])
         errs = []
         from nr_reloc.geometry import rotation_error_deg, translation_error_m
-        from nr_reloc.node import conversions as conv
+        from nr_reloc import rosmsg as conv
 
         with probe.lock:
             poses = list(probe.poses)

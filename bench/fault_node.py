@@ -51,7 +51,7 @@ def request(probe, timeout_s: float, attempts: int = 1):
 
 def publish_frame(probe, color: np.ndarray, depth: np.ndarray, fx: float = 100.0, color_encoding: str = "rgb8"):
     from nr_reloc.camera import Intrinsics
-    from nr_reloc.node import conversions as conv
+    from nr_reloc import rosmsg as conv
 
     h, w = depth.shape
     stamp = probe.node.get_clock().now().to_msg()

@@ -1,4 +1,4 @@
-"""Pinhole camera model: intrinsics, back-projection and projection.
+"""Pinhole camera model: intrinsics, back-projection, projection and the rays through pixels.
 
 Conventions used throughout nr_reloc:
 - Camera frame: x right, y down, z forward (optical frame, as ROS ``*_optical_frame``).
@@ -103,3 +103,36 @@ def project(points_cam: np.ndarray, intr: Intrinsics) -> tuple[np.ndarray, np.nd
         u = intr.fx * p[:, 0] / z + intr.cx
         v = intr.fy * p[:, 1] / z + intr.cy
     return np.stack([u, v], axis=-1), z
+
+
+def pinhole_rays(T_world_cam: np.ndarray, intrinsics: Intrinsics, pixels: np.ndarray | None = None) -> np.ndarray:
+    """Rays through every pixel centre of a pinhole camera (or through the given ones), in the world frame.
+
+    Args:
+        T_world_cam: (4, 4) camera-to-world pose, metres.
+        intrinsics: the camera; the result has ``intrinsics.height * intrinsics.width`` rays.
+        pixels: (N, 2) integer pixel coordinates (u, v) to cast through instead of the whole image.
+    Returns:
+        (H, W, 6) float32 (or (N, 6) with ``pixels``): origin (3) and direction (3) per pixel,
+        row-major (v, u). Directions are *not* normalized: each has camera-frame z component 1, so
+        the ray parameter ``t`` of a hit equals the z-depth of the hit in the camera frame. A pixel's
+        ray is the same, bit for bit, whether cast alone or with the whole image.
+    """
+    T = np.asarray(T_world_cam, dtype=np.float64)
+    R = T[:3, :3].astype(np.float32)
+    if pixels is not None:
+        pix = np.asarray(pixels).reshape(-1, 2)
+        u = ((pix[:, 0] - intrinsics.cx) / intrinsics.fx).astype(np.float32)
+        v = ((pix[:, 1] - intrinsics.cy) / intrinsics.fy).astype(np.float32)
+        rays = np.empty((len(pix), 6), dtype=np.float32)
+        rays[:, :3] = T[:3, 3]
+        rays[:, 3:] = (u[:, None] * R[:, 0]) + (v[:, None] * R[:, 1]) + R[:, 2]
+        return rays
+    h, w = intrinsics.height, intrinsics.width
+    u = ((np.arange(w) - intrinsics.cx) / intrinsics.fx).astype(np.float32)
+    v = ((np.arange(h) - intrinsics.cy) / intrinsics.fy).astype(np.float32)
+    rays = np.empty((h, w, 6), dtype=np.float32)
+    rays[..., :3] = T[:3, 3]
+    # R @ (u, v, 1) = u * R[:, 0] + v * R[:, 1] + R[:, 2], as two broadcasts.
+    rays[..., 3:] = (u[:, None] * R[:, 0])[None, :, :] + (v[:, None] * R[:, 1])[:, None, :] + R[:, 2]
+    return rays

@@ -37,7 +37,7 @@ import numpy as np
 
 from nr_reloc.confidence import MapConsistency, pose_error_vectors, view_distance
 from nr_reloc.configtools import config_from_dict
-from nr_reloc.datasets.frame import FrameSequence
+from nr_reloc.frame import FrameSequence
 
 log = logging.getLogger("nr_reloc.consistency")
 
@@ -249,7 +249,7 @@ def fold_groups(frames: FrameSequence, positions: list[int], scene, scene_config
     Args:
         poses, ids: :func:`recorded_poses` of ``frames``.
     """
-    from nr_reloc.datasets.frame import SubSequence
+    from nr_reloc.frame import SubSequence
     from nr_reloc.scene import SceneModel, SceneModelError
 
     if config.folds <= 1:

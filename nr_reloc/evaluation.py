@@ -40,7 +40,7 @@ from typing import Any, Callable, Iterable, Mapping, Protocol
 
 import numpy as np
 
-from nr_reloc.datasets.frame import Frame, FrameSequence
+from nr_reloc.frame import Frame, FrameSequence
 from nr_reloc.evaluation_plots import plot_error_curves, plot_trajectory
 from nr_reloc.geometry import matrix_to_quat_wxyz, rigidity_error, rotation_error_deg, translation_error_m
 from nr_reloc.metrics import (

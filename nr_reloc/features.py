@@ -20,7 +20,7 @@ from numba import njit
 import numpy as np
 
 from nr_reloc.camera import Intrinsics, backproject
-from nr_reloc.datasets.frame import Frame
+from nr_reloc.frame import Frame
 
 COLOR_FEATURES = 3
 PPF_FEATURES = 4

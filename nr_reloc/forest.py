@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nr_reloc.datasets.frame import Frame
+from nr_reloc.frame import Frame
 from nr_reloc.leaves import LeafModes
 from nr_reloc.mapdir import MapDirectory, MapError
 from nr_reloc.router import NeuralRouter, RoutingOutput, sample_queries

@@ -25,7 +25,7 @@ from scipy.sparse.csgraph import connected_components
 
 from nr_reloc.camera import backproject
 from nr_reloc.configtools import config_from_dict, config_to_dict
-from nr_reloc.datasets.frame import Frame
+from nr_reloc.frame import Frame
 from nr_reloc.geometry import transform_points
 from nr_reloc.mapdir import MapDirectory, MapError
 

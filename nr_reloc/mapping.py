@@ -30,7 +30,7 @@ from nr_reloc import consistency as consistency_stage
 from nr_reloc.confidence import MapConsistency
 from nr_reloc.configtools import ConfigError, config_from_dict, config_from_yaml
 from nr_reloc.consistency import ConsistencyConfig
-from nr_reloc.datasets.frame import FrameSequence, SubSequence
+from nr_reloc.frame import FrameSequence, SubSequence
 from nr_reloc.leaves import LeafModes, LeafModesConfig, collect_leaf_points
 from nr_reloc.mapdir import MapDirectory, MapError
 from nr_reloc.partition import SpacePartitionTree, TreeConfig

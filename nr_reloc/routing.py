@@ -19,11 +19,13 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 
-from nr_reloc.features import COLOR_FEATURES, CONTEXT_FEATURES
 from nr_reloc.configtools import ConfigError, config_from_dict
+from nr_reloc.features import COLOR_FEATURES, CONTEXT_FEATURES, context_pattern
+from nr_reloc.partition import SpacePartitionTree
 
 MASKED_LOGIT = -1e9
 
@@ -88,6 +90,22 @@ def preset(name: str) -> RoutingNetworkConfig:
     if name not in PRESETS:
         raise ConfigError(f"unknown routing preset {name!r}; choose one of {sorted(PRESETS)}")
     return RoutingNetworkConfig.from_dict(PRESETS[name].to_dict())
+
+
+@dataclass
+class LevelSpec:
+    """What a routing level needs besides its weights: its context pattern and radii."""
+
+    depth: int
+    pattern: np.ndarray  # (N, 2) float32 unit-disc offsets
+    radius: float  # metres, 3-D context radius (the longest edge of the level's node boxes)
+    extent: float  # metres at 1 m depth covered by the pattern radius
+
+    @classmethod
+    def for_level(cls, tree: SpacePartitionTree, depth: int, config: RoutingNetworkConfig, seed: int = 0):
+        radius = tree.node_radius(depth)
+        return cls(depth, context_pattern(config.n_context, seed * 1000 + 17 + depth), radius,
+                   min(config.context_extent, radius))
 
 
 def mlp(widths: list[int], last_relu: bool = True) -> nn.Sequential:

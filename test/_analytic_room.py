@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from nr_reloc.camera import Intrinsics
-from nr_reloc.datasets.frame import Frame
+from nr_reloc.frame import Frame
 from nr_reloc.geometry import look_at
 
 ROOM_MIN = np.array([0.0, 0.0, 0.0])

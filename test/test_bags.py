@@ -12,7 +12,8 @@ from nr_reloc.bags.convert import STAMP_BASE_S, convert_7scenes, convert_rio10, 
 from nr_reloc.bags.reader import BagSequence
 from nr_reloc.bags.topics import CAMERA_FRAME, CAMERA_INFO_TOPIC, COLOR_TOPIC, DEPTH_TOPIC, MAP_FRAME, POSE_TOPIC, BagError
 from nr_reloc.cli import main as cli_main
-from nr_reloc.datasets import DatasetError, open_sequence
+from nr_reloc.datasets import open_sequence
+from nr_reloc.frame import DatasetError
 from nr_reloc.datasets.rio10 import Rio10Dataset
 from nr_reloc.datasets.rio10_fixture import write_rio10_scene
 from nr_reloc.geometry import quat_wxyz_to_matrix

@@ -10,7 +10,7 @@ from sensor_msgs.msg import PointCloud2, PointField  # noqa: E402
 
 from nr_reloc.camera import Intrinsics  # noqa: E402
 from nr_reloc.geometry import pose_from_quat_trans, rotation_error_deg, se3_exp  # noqa: E402
-from nr_reloc.node import conversions as cv  # noqa: E402
+from nr_reloc import rosmsg as cv  # noqa: E402
 from nr_reloc.result import RelocalizationResult  # noqa: E402
 
 H, W = 6, 8

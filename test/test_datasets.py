@@ -10,7 +10,8 @@ import pytest
 from scipy.spatial import cKDTree
 
 from nr_reloc.camera import Intrinsics, backproject
-from nr_reloc.datasets import DatasetError, detect_layout, open_sequence
+from nr_reloc.datasets import detect_layout, open_sequence
+from nr_reloc.frame import DatasetError
 from nr_reloc.datasets.imageio import metres_to_depth_raw, write_color, write_depth_raw, write_pose_matrix
 from nr_reloc.datasets.rio10 import Rio10Dataset, Rio10Sequence, parse_intrinsics_file, parse_metadata
 from nr_reloc.datasets.rio10_fixture import box_room_frames, write_rio10_scene

@@ -13,7 +13,8 @@ import pytest
 
 from nr_reloc.camera import Intrinsics
 from nr_reloc.cli import main as cli_main
-from nr_reloc.datasets import DatasetError, open_sequence
+from nr_reloc.datasets import open_sequence
+from nr_reloc.frame import DatasetError
 from nr_reloc.datasets.imageio import metres_to_depth_raw, write_color, write_depth_raw, write_pose_matrix
 from nr_reloc.distortion import (LensDistortion, Undistorter, UnsupportedDistortion, distort_images, distortion_maps,
                                  lens_from_camera_info)
@@ -192,7 +193,7 @@ def test_distorted_frames_relocalize_through_the_node_as_their_pinhole_originals
 
     from node_helpers.in_process import InProcessNode, serialized_frames
     from node_helpers.ros_procs import new_domain_id
-    from nr_reloc.node import conversions as conv
+    from nr_reloc import rosmsg as conv
 
     idx = good_frame_indices[:3]
     frames = _map_frames(idx)
@@ -224,7 +225,7 @@ def test_distorted_frames_relocalize_through_the_node_as_their_pinhole_originals
 
 
 def test_an_unsupported_camera_info_lens_is_a_frame_rejection():
-    from nr_reloc.node import conversions as conv
+    from nr_reloc import rosmsg as conv
 
     k = Intrinsics(100, 100, 40, 30, 80, 60)
     c = conv.color_to_image(np.zeros((60, 80, 3), np.uint8), "rgb8")

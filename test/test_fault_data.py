@@ -6,7 +6,8 @@ import pytest
 
 from fault_helpers import SPEC, build_tiny_map, one_line_error, run_cli, write_seven_scenes
 from nr_reloc.cli import main
-from nr_reloc.datasets import DatasetError, open_sequence
+from nr_reloc.datasets import open_sequence
+from nr_reloc.frame import DatasetError
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +51,7 @@ def test_fault_10_truncated_jpeg_in_a_sequence(tmp_path, capsys):
 # ---------------------------------------------------------------------- case 11
 @pytest.mark.parametrize("suffix", [":5000:6000", ":1:2:0", ":7:"])
 def test_fault_11_sequence_ranges_past_the_end_or_zero_steps(seq, suffix):
-    from nr_reloc.datasets import FrameSelectionError
+    from nr_reloc.frame import FrameSelectionError
 
     with pytest.raises(FrameSelectionError):
         open_sequence(f"{seq}{suffix}")

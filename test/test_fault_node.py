@@ -25,7 +25,7 @@ from node_helpers.running import (  # noqa: E402, F401 (fixtures)
 from nr_reloc.camera import Intrinsics  # noqa: E402
 from nr_reloc.geometry import translation_error_m  # noqa: E402
 from nr_reloc.mapdir import MapDirectory  # noqa: E402
-from nr_reloc.node import conversions as conv  # noqa: E402
+from nr_reloc import rosmsg as conv  # noqa: E402
 
 
 def _stream(r, tmp_path, rate: float, duration: float, name: str = "stream"):

@@ -95,7 +95,7 @@ def test_config_rejects_unknown_keys_and_bad_values():
 
 def test_collect_leaf_points_strides_frames_and_pixels():
     from nr_reloc.camera import Intrinsics
-    from nr_reloc.datasets.frame import Frame
+    from nr_reloc.frame import Frame
     from nr_reloc.leaves import collect_leaf_points
 
     intr = Intrinsics(50.0, 50.0, 9.5, 7.5, 20, 16)

@@ -29,7 +29,7 @@ from node_helpers.running import (  # noqa: E402, F401 (fixtures)
 
 from nr_reloc.geometry import rotation_error_deg, translation_error_m  # noqa: E402
 from nr_reloc.mapdir import MapDirectory  # noqa: E402
-from nr_reloc.node import conversions as conv  # noqa: E402
+from nr_reloc import rosmsg as conv  # noqa: E402
 from nr_reloc_msgs.msg import RelocalizationStatus  # noqa: E402
 
 # ------------------------------------------------------------------------------------ mailbox

@@ -17,8 +17,8 @@ from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import Image, PointCloud2
 
 from nr_reloc.camera import Intrinsics
-from nr_reloc.node import conversions as cv
-from nr_reloc.node.conversions import clouds, images
+from nr_reloc import rosmsg as cv
+from nr_reloc.rosmsg import clouds, images
 from nr_reloc.node.timing import FrameTiming, TimingWindow
 
 H, W = 37, 53  # odd sizes, so that rows of 16-bit images can be padded by an odd number of bytes

@@ -16,7 +16,7 @@ from node_helpers import coord_room  # noqa: E402
 from node_helpers.ros_procs import HELPERS  # noqa: E402
 from node_helpers.running import map_stub, running  # noqa: E402, F401 (fixtures)
 
-from nr_reloc.node import conversions as conv  # noqa: E402
+from nr_reloc import rosmsg as conv  # noqa: E402
 
 
 def test_diagnostics_levels_follow_the_node_state():

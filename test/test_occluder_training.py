@@ -11,8 +11,8 @@ from nr_reloc.features import prepare_image
 from nr_reloc.geometry import transform_points
 from nr_reloc.mapdir import MapDirectory
 from nr_reloc.partition import SpacePartitionTree, TreeConfig
-from nr_reloc.routing import RoutingNetworkConfig
-from nr_reloc.training import LevelSpec, TrainingConfig, TrainingData, sample_batch, train_tree
+from nr_reloc.routing import LevelSpec, RoutingNetworkConfig
+from nr_reloc.training import TrainingConfig, TrainingData, sample_batch, train_tree
 
 TINY_NET = RoutingNetworkConfig(n_context=16, query_widths=(8, 8), context_widths=(8, 16),
                                 classifier_widths=(32, 32), hyper_widths=(16,), min_context_points=4)

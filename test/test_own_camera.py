@@ -15,7 +15,8 @@ from nr_reloc.bags.robot_bag import ODOM_TOPIC as ODOM
 from nr_reloc.bags.robot_bag import write_robot_bag
 from nr_reloc.bags.topics import BagError
 from nr_reloc.cli import main as cli_main
-from nr_reloc.datasets import DatasetError, open_sequence
+from nr_reloc.datasets import open_sequence
+from nr_reloc.frame import DatasetError
 from nr_reloc.geometry import rotation_error_deg, translation_error_m
 from node_helpers.tiny_map import tiny_map_settings
 

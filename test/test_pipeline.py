@@ -15,7 +15,7 @@ import pytest
 from _analytic_room import look_at, room, small_intrinsics  # noqa: F401 (fixtures)
 from nr_reloc.camera import backproject_pixels
 from nr_reloc.configtools import ConfigError
-from nr_reloc.datasets.frame import Frame
+from nr_reloc.frame import Frame
 from nr_reloc.geometry import rotation_error_deg, transform_points, translation_error_m
 from nr_reloc.leaves import LeafModes
 from nr_reloc.mapdir import MapDirectory, MapError

@@ -17,9 +17,9 @@ from nr_reloc.bags.record import (  # noqa: E402
 from nr_reloc.bags.topics import CAMERA_FRAME, MAP_FRAME, BagError  # noqa: E402
 from nr_reloc.camera import Intrinsics  # noqa: E402
 from nr_reloc.cli import main  # noqa: E402
-from nr_reloc.datasets.frame import Frame  # noqa: E402
+from nr_reloc.frame import Frame  # noqa: E402
 from nr_reloc.geometry import quat_wxyz_to_matrix, se3_exp, transform_points  # noqa: E402
-from nr_reloc.node.conversions import cloud_to_points  # noqa: E402
+from nr_reloc.rosmsg import cloud_to_points  # noqa: E402
 from nr_reloc.result import RelocalizationResult  # noqa: E402
 from test_bags import read_with_mcap  # noqa: E402
 from test_eval_cli import seq_and_map  # noqa: E402,F401  (module fixture: tiny 7-Scenes-layout sequence + map)

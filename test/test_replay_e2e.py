@@ -86,7 +86,7 @@ def test_node_decodes_16uc1_depth_bit_for_bit_like_the_bag_reader():
     """The seeded solver answers the same frame with the same pose only if both paths hand it the
     same float32 depth: the node's 16UC1 decoding must equal the file / bag loaders' arithmetic."""
     from nr_reloc.datasets.imageio import depth_to_metres
-    from nr_reloc.node import conversions as conv
+    from nr_reloc import rosmsg as conv
 
     raw = np.arange(65536, dtype=np.uint16).reshape(256, 256)
     msg = conv.depth_to_image(np.zeros((256, 256), np.float32), "16UC1")
@@ -167,7 +167,7 @@ def test_replayed_bag_through_the_node_matches_eval_bag(tiny_map, good_frame_ind
         probe.close()
     assert node.stop(timeout=15) == 0, node.output()
 
-    from nr_reloc.node import conversions as conv
+    from nr_reloc import rosmsg as conv
 
     report = []
     for row in rows:

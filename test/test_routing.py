@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from nr_reloc.camera import Intrinsics
-from nr_reloc.datasets.frame import Frame
+from nr_reloc.frame import Frame
 from nr_reloc.features import (context_pattern, normals_from_points, point_pair_features, prepare_image,
                                sample_context)
 from nr_reloc.geometry import transform_points

@@ -8,13 +8,13 @@ import json
 import numpy as np
 import pytest
 
-from nr_reloc.camera import project
+from nr_reloc.camera import pinhole_rays, project
 from nr_reloc.configtools import ConfigError
-from nr_reloc.datasets.frame import SubSequence
 from nr_reloc.datasets.synthetic import look_at, make_synthetic_scene
+from nr_reloc.frame import SubSequence
 from nr_reloc.geometry import invert, transform_points
 from nr_reloc.mapdir import MapDirectory, MapError
-from nr_reloc.scene import SceneModel, SceneModelConfig, SceneModelError, pinhole_rays
+from nr_reloc.scene import SceneModel, SceneModelConfig, SceneModelError
 
 VOXEL = 0.02
 CFG = SceneModelConfig(voxel_size_m=VOXEL, sdf_trunc_m=4 * VOXEL, depth_max_m=5.0, frame_stride=1,

@@ -39,7 +39,7 @@ from nr_reloc.bags.topics import (
     CAMERA_FRAME, CAMERA_INFO_TYPE, CUSTOM_PREFIX, IMAGE_TYPE, MAP_FRAME, POSE_TYPE, BagError, BagLayout,
 )
 from nr_reloc.camera import Intrinsics
-from nr_reloc.datasets.frame import Frame, FrameSequence
+from nr_reloc.frame import Frame, FrameSequence
 from nr_reloc.datasets.imageio import metres_to_depth_raw
 from nr_reloc.distortion import PLUMB_BOB, LensDistortion
 from nr_reloc.fsutil import staged_directory

@@ -28,7 +28,7 @@ from nr_reloc.bags.topics import (CAMERA_INFO_TYPE, CUSTOM_PREFIX, IMAGE_TYPE, O
                                   BagError, BagLayout)
 from nr_reloc.camera import Intrinsics
 from nr_reloc.datasets._indexed import IndexedFileSequence
-from nr_reloc.datasets.frame import Frame
+from nr_reloc.frame import Frame
 from nr_reloc.datasets.tum import associate
 from nr_reloc.distortion import LensDistortion, UnsupportedDistortion, lens_from_camera_info
 from nr_reloc.geometry import interpolate_poses, matrix_to_quat_wxyz, pose_from_quat_trans, rigidity_error
@@ -324,7 +324,7 @@ class BagSequence(IndexedFileSequence):
         return T
 
     def _decode_color(self, msg) -> np.ndarray:
-        from nr_reloc.node.conversions import FrameRejected, color_from_image
+        from nr_reloc.rosmsg import FrameRejected, color_from_image
 
         try:
             return color_from_image(msg)
@@ -332,7 +332,7 @@ class BagSequence(IndexedFileSequence):
             raise BagError(f"bag {self.root}: colour image on {self.layout.color}: {e.detail}") from None
 
     def _decode_depth(self, msg) -> np.ndarray:
-        from nr_reloc.node.conversions import FrameRejected, image_to_array
+        from nr_reloc.rosmsg import FrameRejected, image_to_array
 
         if msg.encoding not in ("16UC1", "32FC1"):
             raise BagError(f"bag {self.root}: depth on {self.layout.depth} has encoding {msg.encoding!r}, expected 16UC1 (mm) or 32FC1 (m)")

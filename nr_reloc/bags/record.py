@@ -25,7 +25,7 @@ The clouds are in ``map`` (not the camera frame) so that Foxglove shows poses an
 without a transform tree. Rejected frames get only the image (and ground truth): their candidate
 pose, if any, is not recorded.
 
-Messages are built with :mod:`nr_reloc.node.conversions` (the node's own message code) and
+Messages are built with :mod:`nr_reloc.rosmsg` (the node's own message code) and
 serialized with rclpy; the bag layout, QoS and typestore are those of :mod:`nr_reloc.bags.convert`
 (rosbag2 format 9, MCAP storage, ROS 2 Jazzy). ``metadata.yaml`` custom data records
 ``nr_reloc.frame_ids`` (JSON list, in recording order) and ``nr_reloc.recorded`` (JSON of what the
@@ -52,7 +52,7 @@ import numpy as np
 
 from nr_reloc.bags.convert import _prepare_output, recorded_qos, typestore
 from nr_reloc.bags.topics import CAMERA_FRAME, COLOR_TOPIC, CUSTOM_PREFIX, IMAGE_TYPE, MAP_FRAME, POSE_TYPE, BagError
-from nr_reloc.datasets.frame import Frame
+from nr_reloc.frame import Frame
 from nr_reloc.geometry import transform_points
 from nr_reloc.result import RelocalizationResult
 
@@ -142,7 +142,7 @@ class ResultRecorder:
         """
         from rclpy.serialization import serialize_message
 
-        from nr_reloc.node.conversions import color_to_image, matrix_to_pose, points_to_cloud, result_to_pose_msg
+        from nr_reloc.rosmsg import color_to_image, matrix_to_pose, points_to_cloud, result_to_pose_msg
 
         if not self._open:
             raise BagError(f"recording {self.path} is closed already")

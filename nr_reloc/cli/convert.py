@@ -91,7 +91,7 @@ def run(args) -> int:
         rate = args.rate
         source = {"layout": "tum", "root": args.root}
     else:
-        from nr_reloc.datasets import SubSequence
+        from nr_reloc.frame import SubSequence
         from nr_reloc.datasets.synthetic import SPEC_PREFIX, open_synthetic
 
         spec = args.spec if args.spec.startswith(SPEC_PREFIX) else SPEC_PREFIX + args.spec

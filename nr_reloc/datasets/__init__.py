@@ -17,9 +17,9 @@ import re
 from pathlib import Path
 from typing import Sequence
 
-from nr_reloc.datasets.frame import DatasetError, Frame, FrameSelectionError, FrameSequence, SubSequence
+from nr_reloc.frame import DatasetError, Frame, FrameSelectionError, FrameSequence, SubSequence
 
-__all__ = ["DatasetError", "Frame", "FrameSelectionError", "FrameSequence", "SubSequence", "detect_layout", "open_sequence",
+__all__ = ["detect_layout", "open_sequence",
            "parse_sliced_path", "select_positions"]
 
 #: open_sequence keywords that only rosbag2 bags take (nr_reloc.bags.reader.BagSequence).

@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Any, Iterator, Sequence
 
 from nr_reloc.camera import Intrinsics
-from nr_reloc.datasets.frame import Frame
+from nr_reloc.frame import Frame
 
 
 class IndexedFileSequence:

@@ -2,7 +2,7 @@
 
 Loaders know their dataset's calibration (7-Scenes' 585 px, TUM's 525 px default, a bag's
 camera_info); data recorded with another camera needs the user's own values. :class:`CameraOverride`
-wraps any :class:`~nr_reloc.datasets.frame.FrameSequence` and replaces them frame by frame, so every
+wraps any :class:`~nr_reloc.frame.FrameSequence` and replaces them frame by frame, so every
 layout takes ``--intrinsics`` / ``--depth-scale`` / ``--distortion`` the same way. A lens
 distortion is removed from colour and depth (:mod:`nr_reloc.distortion`) after the intrinsics are
 replaced, so it is undone with the camera matrix it was calibrated with.
@@ -16,7 +16,7 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 
 from nr_reloc.camera import Intrinsics
-from nr_reloc.datasets.frame import DatasetError, Frame, FrameSequence
+from nr_reloc.frame import DatasetError, Frame, FrameSequence
 from nr_reloc.distortion import LensDistortion, UndistorterCache, UnsupportedDistortion
 
 

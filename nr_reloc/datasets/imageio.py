@@ -13,7 +13,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from nr_reloc.datasets.frame import DatasetError
+from nr_reloc.frame import DatasetError
 from nr_reloc.geometry import rigidity_error
 
 

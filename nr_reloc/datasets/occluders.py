@@ -8,7 +8,7 @@ mapped structure cut from another frame at a place where it is not, as moved fur
 :func:`remove_foreground` takes what stands in front out of a rectangle and continues the surrounding
 planes behind it, as the surfaces a removed object uncovers.
 
-All three return a :class:`~nr_reloc.datasets.frame.MaskedFrame` whose ``changed_mask`` marks the
+All three return a :class:`~nr_reloc.frame.MaskedFrame` whose ``changed_mask`` marks the
 changed pixels. Occluders are built in the camera frame (x right, y down, z forward, metres).
 """
 
@@ -18,11 +18,10 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from nr_reloc.camera import Intrinsics
-from nr_reloc.datasets.frame import DatasetError, Frame, MaskedFrame
+from nr_reloc.camera import Intrinsics, pinhole_rays
+from nr_reloc.frame import DatasetError, Frame, MaskedFrame
 from nr_reloc.datasets.shapes import Part, RayScene, RoomObject, person_parts, random_texture
 from nr_reloc.geometry import transform_points
-from nr_reloc.scene import pinhole_rays
 
 _CAM_LIGHT = np.array([0.3, -0.6, -0.74]) / np.linalg.norm([0.3, -0.6, -0.74])
 

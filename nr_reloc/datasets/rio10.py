@@ -35,7 +35,7 @@ import numpy as np
 
 from nr_reloc.camera import Intrinsics
 from nr_reloc.datasets._indexed import FixedPinholeSequence
-from nr_reloc.datasets.frame import DatasetError, Frame
+from nr_reloc.frame import DatasetError, Frame
 from nr_reloc.datasets.imageio import check_same_size, depth_to_metres, read_color, read_depth_raw, read_pose_matrix
 from nr_reloc.datasets.seven_scenes import list_frames
 

@@ -22,7 +22,7 @@ from typing import Sequence
 import numpy as np
 
 from nr_reloc.datasets._indexed import FixedPinholeSequence
-from nr_reloc.datasets.frame import DatasetError, Frame
+from nr_reloc.frame import DatasetError, Frame
 from nr_reloc.datasets.imageio import check_same_size, depth_to_metres, read_color, read_depth_raw, read_matrix_text, read_pose_matrix
 
 SEVEN_SCENES_DEFAULT_K = np.array([[585.0, 0.0, 320.0], [0.0, 585.0, 240.0], [0.0, 0.0, 1.0]])

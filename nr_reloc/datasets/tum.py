@@ -29,7 +29,7 @@ import numpy as np
 
 from nr_reloc.camera import Intrinsics
 from nr_reloc.datasets._indexed import IndexedFileSequence
-from nr_reloc.datasets.frame import DatasetError, Frame
+from nr_reloc.frame import DatasetError, Frame
 from nr_reloc.datasets.imageio import check_same_size, depth_to_metres, read_color, read_depth_raw
 from nr_reloc.geometry import interpolate_poses
 

@@ -9,7 +9,7 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any, Callable
 
-from nr_reloc.datasets.frame import Frame
+from nr_reloc.frame import Frame
 
 
 class LatestFrameMailbox:

@@ -10,7 +10,7 @@ from geometry_msgs.msg import PoseWithCovarianceStamped
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2
 
-from nr_reloc.node import conversions as conv
+from nr_reloc import rosmsg as conv
 from nr_reloc.node.mailbox import Job
 from nr_reloc.node.parameters import NodeSettings
 from nr_reloc.node.tf import TfOutput

@@ -60,7 +60,7 @@ from nr_reloc.confidence import sigmas
 from nr_reloc.distortion import UndistorterCache
 from nr_reloc.errors import NrRelocError
 from nr_reloc.mapdir import MapDirectory
-from nr_reloc.node import conversions as conv
+from nr_reloc import rosmsg as conv
 from nr_reloc.node.diagnostics import DiagnosticsReporter, DiagnosticsSnapshot, diagnostic_array
 from nr_reloc.node.mailbox import Job, LatestFrameMailbox
 from nr_reloc.node.outputs import Outputs

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from geometry_msgs.msg import PoseWithCovarianceStamped
 
-from nr_reloc.node import conversions as conv
+from nr_reloc import rosmsg as conv
 from nr_reloc.result import RelocalizationResult
 
 MAX_ATTEMPTS = 10_000

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 from geometry_msgs.msg import Pose, PoseWithCovarianceStamped, TransformStamped
 
-from nr_reloc.node import conversions as conv
+from nr_reloc import rosmsg as conv
 
 TF_MODES = ("none", "map_to_odom", "map_to_camera")
 

@@ -16,9 +16,9 @@ import traceback
 
 import numpy as np
 
-from nr_reloc.datasets.frame import Frame
+from nr_reloc.frame import Frame
 from nr_reloc.errors import NrRelocError
-from nr_reloc.node import conversions as conv
+from nr_reloc import rosmsg as conv
 from nr_reloc.node.mailbox import Job
 from nr_reloc.node.requests import PendingRequest
 from nr_reloc.node.timing import FrameTiming

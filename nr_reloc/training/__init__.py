@@ -25,9 +25,9 @@ Modules: :mod:`~nr_reloc.training.config` (:class:`TrainingConfig`, the preset s
 """
 
 from nr_reloc.training.config import DEFAULT_TRAINING, TrainingConfig
-from nr_reloc.training.data import Batch, LevelSpec, TrainingData, sample_batch
+from nr_reloc.training.data import Batch, TrainingData, sample_batch
 from nr_reloc.training.distributed import DistributedContext
 from nr_reloc.training.loop import LevelResult, partial_checkpoint_path, recorded_training, train_tree
 
-__all__ = ["DEFAULT_TRAINING", "Batch", "DistributedContext", "LevelResult", "LevelSpec", "TrainingConfig", "TrainingData",
+__all__ = ["DEFAULT_TRAINING", "Batch", "DistributedContext", "LevelResult", "TrainingConfig", "TrainingData",
            "partial_checkpoint_path", "recorded_training", "sample_batch", "train_tree"]

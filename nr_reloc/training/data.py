@@ -15,13 +15,13 @@ from typing import Iterable, Sequence
 import numpy as np
 import torch
 
-from nr_reloc.datasets.frame import Frame
-from nr_reloc.features import context_pattern, prepare_image, sample_context
+from nr_reloc.frame import Frame
+from nr_reloc.features import prepare_image, sample_context
 from nr_reloc.geometry import transform_points
 from nr_reloc.mapdir import MapError
 from nr_reloc.partition import SpacePartitionTree
 from nr_reloc.progress import progress as progress_bar
-from nr_reloc.routing import RoutingNetworkConfig
+from nr_reloc.routing import LevelSpec, RoutingNetworkConfig
 from nr_reloc.training.config import TrainingConfig
 
 log = logging.getLogger(__name__)
@@ -63,7 +63,7 @@ class TrainingData:
         those lie off ``scene_points`` ((P,3) world points of the scene model, required then; the k-th copy
         seeded ``revealed_seed + k``; see :func:`nr_reloc.datasets.occluders.remove_foreground`). A frame on
         which a generator cannot reach the coverage gets no such copy."""
-        from nr_reloc.datasets.frame import DatasetError
+        from nr_reloc.frame import DatasetError
         from nr_reloc.datasets.occluders import paste_moved_structure, paste_occluders, remove_foreground
 
         free_space = None
@@ -153,22 +153,6 @@ class TrainingData:
         f, rem = np.divmod(flat, h * w)
         r, c = np.divmod(rem, w)
         return f, np.stack([r, c], axis=1)
-
-
-@dataclass
-class LevelSpec:
-    """What a routing level needs besides its weights: its context pattern and radii."""
-
-    depth: int
-    pattern: np.ndarray  # (N, 2) float32 unit-disc offsets
-    radius: float  # metres, 3-D context radius (the longest edge of the level's node boxes)
-    extent: float  # metres at 1 m depth covered by the pattern radius
-
-    @classmethod
-    def for_level(cls, tree: SpacePartitionTree, depth: int, config: RoutingNetworkConfig, seed: int = 0):
-        radius = tree.node_radius(depth)
-        return cls(depth, context_pattern(config.n_context, seed * 1000 + 17 + depth), radius,
-                   min(config.context_extent, radius))
 
 
 @dataclass

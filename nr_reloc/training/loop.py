@@ -12,14 +12,14 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 import torch
 
-from nr_reloc.datasets.frame import Frame
+from nr_reloc.frame import Frame
 from nr_reloc.mapdir import MapDirectory, MapError
 from nr_reloc.partition import SpacePartitionTree
 from nr_reloc.progress import progress as progress_bar
-from nr_reloc.routing import (SECTION, RoutingNetwork, RoutingNetworkConfig, checkpoint_name, load_checkpoint,
+from nr_reloc.routing import (SECTION, LevelSpec, RoutingNetwork, RoutingNetworkConfig, checkpoint_name, load_checkpoint,
                               save_checkpoint)
 from nr_reloc.training.config import TrainingConfig
-from nr_reloc.training.data import LevelSpec, TrainingData, sample_batch
+from nr_reloc.training.data import TrainingData, sample_batch
 from nr_reloc.training.distributed import DistributedContext
 
 log = logging.getLogger(__name__)

@@ -14,7 +14,7 @@ import time
 import numpy as np
 
 from nr_reloc.camera import Intrinsics, backproject
-from nr_reloc.datasets.frame import Frame
+from nr_reloc.frame import Frame
 from nr_reloc.geometry import look_at
 from nr_reloc.ransac import kabsch
 from nr_reloc.result import RelocalizationResult

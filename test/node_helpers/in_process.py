@@ -111,7 +111,7 @@ def serialized_frames(frames, frame_id: str = "camera_color_optical_frame", colo
     """(colour, depth, camera_info) CDR bytes of nr_reloc Frames, encoded as a camera driver would."""
     from rclpy.serialization import serialize_message
 
-    from nr_reloc.node import conversions as conv
+    from nr_reloc import rosmsg as conv
 
     out = []
     for f in frames:

@@ -14,7 +14,7 @@ from node_helpers import coord_room
 from node_helpers.ros_procs import HELPERS, INSTALLED_NODE, ROOT, RosProbe, Spawned, new_domain_id, node_command, ros_env
 
 from nr_reloc.mapdir import MapDirectory
-from nr_reloc.node import conversions as conv
+from nr_reloc import rosmsg as conv
 
 PARAMS = ROOT / "config" / "reloc_node.yaml"  # the source-tree copy (share/ updates only on rebuild)
 NODE_START_S = 30.0

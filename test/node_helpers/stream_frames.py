@@ -63,7 +63,7 @@ def main() -> int:
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import CameraInfo, Image
 
-    from nr_reloc.node import conversions as conv
+    from nr_reloc import rosmsg as conv
 
     frames = load_frames(args)
     # Encode once; only the stamps change per publication.
