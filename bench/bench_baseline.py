@@ -58,7 +58,8 @@ def measure_baseline(scene, queries, config_path=None, out_dir=None, method="bas
     """
     from nr_reloc.baseline import BaselineConfig, GlobalRegistrationBaseline
     from nr_reloc.cli._reloc_common import load_config
-    from nr_reloc.evaluation import evaluate
+    from nr_reloc.evaluation.report import evaluate
+    from nr_reloc.evaluation.writer import write_report
 
     cfg, baseline_section = load_config(config_path)
     bcfg = BaselineConfig.from_dict(baseline_section)
@@ -66,7 +67,9 @@ def measure_baseline(scene, queries, config_path=None, out_dir=None, method="bas
     baseline = GlobalRegistrationBaseline.from_scene(scene, bcfg, cfg.refine, use_refinement=cfg.use_refinement)
     setup_s = time.perf_counter() - t0
     print(f"baseline set up in {setup_s:.1f} s ({len(baseline.scene_xyz)} scene voxels of {bcfg.voxel_size} m)")
-    report = evaluate(baseline, queries, render_depth=scene.render_depth, out_dir=out_dir, progress=True, method=method)
+    report = evaluate(baseline, queries, render_depth=scene.render_depth, progress=True, method=method)
+    if out_dir is not None:
+        write_report(report, out_dir)
     return report, setup_s, bcfg, cfg
 
 
@@ -92,7 +95,7 @@ def main() -> int:
 
     from nr_reloc.configtools import config_to_dict
     from nr_reloc.datasets import open_sequence
-    from nr_reloc.evaluation import summary_markdown
+    from nr_reloc.evaluation.report import summary_markdown
 
     scene, scene_section = load_or_fuse_scene(args.map_dir, args.data, args.n_map)
     query_idx = list(range(args.query_start, args.query_stop, args.query_step))

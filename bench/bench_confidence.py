@@ -63,7 +63,8 @@ def collect(scene, reloc, seq, set_name: str, out_dir: Path) -> list[dict]:
     """Relocalize ``seq``; one row per frame with the errors, the covariance terms of an accepted pose
     and the result of refinement started at the recorded pose."""
     from nr_reloc.confidence import pose_error_vectors
-    from nr_reloc.evaluation import evaluate
+    from nr_reloc.evaluation.report import evaluate
+    from nr_reloc.evaluation.writer import write_report
     from nr_reloc.metrics import POSE_THRESHOLD_DEG, POSE_THRESHOLD_M
     from nr_reloc.refine import PoseRefiner
     from nr_reloc.scene import SceneModel
@@ -90,8 +91,9 @@ def collect(scene, reloc, seq, set_name: str, out_dir: Path) -> list[dict]:
         extra[frame.frame_id] = row
 
     scene_model = reloc.scene if isinstance(reloc.scene, SceneModel) else None
-    rep = evaluate(reloc, seq, render_depth=None if scene_model is None else scene_model.render_depth, out_dir=out_dir / set_name,
+    rep = evaluate(reloc, seq, render_depth=None if scene_model is None else scene_model.render_depth,
                    progress=False, method=set_name, on_result=on_result)
+    write_report(rep, out_dir / set_name)
     rows = []
     for r in rep.records:
         row = {"scene": scene.name, "dataset": set_name, "frame_id": r.frame_id, "success": bool(r.success), "reason": r.reason,

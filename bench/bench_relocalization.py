@@ -119,10 +119,12 @@ def build_maps(work: Path, data: Path, map_frames, variants: dict[str, dict], pr
 
 
 def run_eval(method, queries, scene, out_dir: Path, name: str, progress: bool) -> dict:
-    from nr_reloc.evaluation import evaluate
+    from nr_reloc.evaluation.report import evaluate
+    from nr_reloc.evaluation.writer import write_report
 
     t = time.perf_counter()
-    rep = evaluate(method, queries, render_depth=scene.render_depth, out_dir=out_dir, progress=progress, method=name)
+    rep = evaluate(method, queries, render_depth=scene.render_depth, progress=progress, method=name)
+    write_report(rep, out_dir)
     s = rep.summary_dict()
     row = {"name": name, **{k: s.get(k) for k in KEYS}, "median_ms": s["median_ms"], "n_frames": s["n_frames"],
            "wall_seconds": round(time.perf_counter() - t, 1)}

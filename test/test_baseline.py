@@ -8,7 +8,8 @@ from nr_reloc.baseline import BaselineConfig, GlobalRegistrationBaseline
 from nr_reloc.camera import Intrinsics, backproject
 from nr_reloc.configtools import ConfigError
 from nr_reloc.frame import Frame
-from nr_reloc.evaluation import evaluate
+from nr_reloc.evaluation.report import evaluate
+from nr_reloc.evaluation.writer import write_report
 from nr_reloc.geometry import look_at, rotation_error_deg, se3_exp, so3_exp, translation_error_m
 from nr_reloc.refine import PoseRefiner
 
@@ -100,7 +101,8 @@ def test_baseline_recovers_poses_with_the_pipeline_refinement(room, tmp_path):
     base = GlobalRegistrationBaseline(P, N, BaselineConfig(), refiner=PoseRefiner(P, N, None))
     frames = Frames(query_frames(scene, views))
     render_depth = lambda T, intr: render(scene, T, intr)[0]  # noqa: E731
-    report = evaluate(base, frames, render_depth=render_depth, out_dir=tmp_path, progress=False, method="baseline")
+    report = evaluate(base, frames, render_depth=render_depth, progress=False, method="baseline")
+    write_report(report, tmp_path)
     good = [
         r for r in report.records
         if r.success and r.errors.translation_m < 0.05 and r.errors.rotation_deg < 5

@@ -6,7 +6,8 @@ import pytest
 
 from nr_reloc.camera import Intrinsics
 from nr_reloc.frame import Frame
-from nr_reloc.evaluation import evaluate, submission_line, summary_markdown
+from nr_reloc.evaluation.report import evaluate, submission_line, summary_markdown
+from nr_reloc.evaluation.writer import write_report
 from nr_reloc.geometry import pose_from_quat_trans, se3_exp
 from nr_reloc.result import RelocalizationResult
 
@@ -84,9 +85,10 @@ def test_evaluate_writes_consistent_outputs(tmp_path):
     frames = make_frames()
     truth = {f.frame_id: se3_exp(np.array([0.1 * i, 0.02 * i, 0.0, 0.0, 0.05 * i, 0.0])) for i, f in enumerate(frames)}
     report = evaluate(
-        ScriptedRelocalizer(truth), ListSequence(frames), render_depth=constant_plane_render, out_dir=tmp_path,
+        ScriptedRelocalizer(truth), ListSequence(frames), render_depth=constant_plane_render,
         progress=False, method="scripted",
     )
+    write_report(report, tmp_path)
     s = report.summary_dict()
     # 5 frames with ground truth: 0 exact, 1 10 cm off, 2 failed, 3 rotated 10 deg, 4 exact
     assert s["n_frames"] == 6 and s["n_with_ground_truth"] == 5 and s["n_success"] == 5

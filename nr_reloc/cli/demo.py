@@ -36,7 +36,8 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from nr_reloc.datasets import open_sequence
-    from nr_reloc.evaluation import evaluate, print_summary
+    from nr_reloc.evaluation.report import evaluate, print_summary
+    from nr_reloc.evaluation.writer import write_report
     from nr_reloc.mapping import MapBuildConfig, build_map
     from nr_reloc.pipeline import Relocalizer
     from nr_reloc.scene import SceneModel
@@ -61,8 +62,9 @@ def run(args: argparse.Namespace) -> int:
     print(f"[2/2] relocalizing {args.query_frames} frames of the changed room")
     reloc = Relocalizer.from_map_dir(map_dir)
     scene = SceneModel.load(map_dir)
-    result = evaluate(reloc, open_sequence(query_spec), render_depth=scene.render_depth, out_dir=out / "report",
+    result = evaluate(reloc, open_sequence(query_spec), render_depth=scene.render_depth,
                       progress=not args.no_progress, method="nr_reloc")
+    write_report(result, out / "report")
     print()
     print_summary(result)
     print(f"\nreport in {out / 'report'} ({time.perf_counter() - t0:.0f} s in all)")

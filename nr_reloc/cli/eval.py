@@ -65,7 +65,8 @@ def check_report_dir(out: Path, overwrite: bool) -> None:
 
 def run(args) -> int:
     from nr_reloc.cli._reloc_common import build_method, open_query, resolve_device
-    from nr_reloc.evaluation import evaluate, print_summary
+    from nr_reloc.evaluation.report import evaluate, print_summary
+    from nr_reloc.evaluation.writer import write_report
 
     out = args.out or f"reports/eval_{args.method}"
     check_report_dir(Path(out), args.overwrite)
@@ -83,10 +84,11 @@ def run(args) -> int:
         report = evaluate(
             reloc, frames,
             render_depth=scene.render_depth if args.dcre_depth == "scene" else None,
-            out_dir=out, progress=not args.no_progress,
+            progress=not args.no_progress,
             sensor_depth_fallback=args.dcre_depth == "sensor", method=args.method,
             on_result=recorder.add if recorder is not None else None,
         )
+        write_report(report, out)
         rec_stats = recorder.close() if recorder is not None else None
     except BaseException:
         if recorder is not None:

@@ -1,7 +1,8 @@
-"""Plots of an :class:`~nr_reloc.evaluation.EvaluationReport`, as :func:`~nr_reloc.evaluation.write_report`
-writes them: ``trajectory.png`` (:func:`plot_trajectory`, a top view of ground-truth and predicted camera
-centres) and ``error_curves.png`` (:func:`plot_error_curves`, cumulative translation / rotation / DCRE
-error curves with the RIO-10 thresholds). matplotlib is imported only when a plot is drawn (Agg backend).
+"""Plots of an :class:`~nr_reloc.evaluation.report.EvaluationReport`, as
+:func:`~nr_reloc.evaluation.writer.write_report` writes them: ``trajectory.png`` (:func:`plot_trajectory`,
+a top view of ground-truth and predicted camera centres) and ``error_curves.png``
+(:func:`plot_error_curves`, cumulative translation / rotation / DCRE error curves with the RIO-10
+thresholds). matplotlib is imported only when a plot is drawn (Agg backend).
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import numpy as np
 from nr_reloc.metrics import DCRE_THRESHOLDS, OUTLIER_THRESHOLD, POSE_THRESHOLD_DEG, POSE_THRESHOLD_M, pose_correct
 
 if TYPE_CHECKING:
-    from nr_reloc.evaluation import EvaluationReport
+    from nr_reloc.evaluation.report import EvaluationReport
 
 
 def _up_axis(Ts: list[np.ndarray]) -> np.ndarray:

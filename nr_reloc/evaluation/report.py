@@ -1,37 +1,27 @@
-"""Run a relocalizer over a frame sequence and report it the way RIO-10 does.
+"""Run a relocalizer over a frame sequence and score it the way RIO-10 does (no files, no plots).
 
 :func:`evaluate` accepts any object with ``relocalize(frame) -> RelocalizationResult`` (the
-neural-routing :class:`~nr_reloc.pipeline.Relocalizer`, the FPFH baseline, ...) and writes, when
-given an output directory:
+neural-routing :class:`~nr_reloc.pipeline.Relocalizer`, the FPFH baseline, ...) and returns an
+:class:`EvaluationReport`: one :class:`FrameRecord` per frame and the RIO-10 summary
+(:mod:`nr_reloc.metrics`), with the outcome counts (correct, accepted but wrong, grossly wrong,
+failed), the accepted poses flagged uncertain (``n_uncertain``, ``n_uncertain_wrong`` of them
+outside 5 cm / 5 deg), labelled medians (over accepted frames, and over all frames with failures as
+infinite) and median per-stage timings. :func:`summary_markdown` renders summaries as a Markdown
+table, :func:`submission_line` one RIO-10 submission line.
 
-- ``frames.csv``: one row per frame: id, ground truth present, success, reason, errors, DCRE,
-  1-sigma position / rotation and whether the accepted pose was flagged ``uncertain``, per-stage
-  timings (ms);
-- ``summary.json``: the RIO-10 summary (:mod:`nr_reloc.metrics`), the outcome counts (correct,
-  accepted but wrong, grossly wrong, failed), the accepted poses flagged uncertain (``n_uncertain``,
-  ``n_uncertain_wrong`` of them outside 5 cm / 5 deg),
-  labelled medians (over accepted frames, and over all frames with failures as infinite), plus
-  median per-stage timings;
-- ``submission.txt``: RIO-10 submission lines ``<frame_id> qw qx qy qz tx ty tz`` (camera-to-world)
-  for every frame with an accepted pose, ground truth or not; failed frames are left out, which
-  the benchmark counts as N/A;
-- ``trajectory.png`` (top view of ground truth vs predicted camera centres) and
-  ``error_curves.png`` (cumulative translation / rotation / DCRE error curves), drawn by
-  :mod:`nr_reloc.evaluation_plots`;
-- ``summary.md``: the summary as a Markdown table.
+Plots are drawn by :mod:`nr_reloc.evaluation.plots`; :func:`nr_reloc.evaluation.writer.write_report`
+writes a report's files (``frames.csv``, ``summary.json``, ``submission.txt``, the plots and
+``summary.md``).
 
 A frame counts as predicted only if the result says ``success``; the pose of a rejected candidate
-is kept in the CSV (``candidate_*`` columns) for diagnosis but never scored.
+is kept in the record (and the CSV's ``candidate_*`` columns) for diagnosis but never scored.
 """
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import json
 import logging
 import math
-import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -41,7 +31,6 @@ from typing import Any, Callable, Iterable, Mapping, Protocol
 import numpy as np
 
 from nr_reloc.frame import Frame, FrameSequence
-from nr_reloc.evaluation_plots import plot_error_curves, plot_trajectory
 from nr_reloc.geometry import matrix_to_quat_wxyz, rigidity_error, rotation_error_deg, translation_error_m
 from nr_reloc.metrics import (
     DCRE_THRESHOLDS, GROSS_THRESHOLD_DEG, GROSS_THRESHOLD_M, OUTLIER_THRESHOLD, POSE_THRESHOLD_DEG, POSE_THRESHOLD_M, FrameErrors, MetricsSummary,
@@ -113,7 +102,8 @@ class EvaluationReport:
         query_intrinsics / map_intrinsics: the distinct cameras of the query frames and of the map's
             mapping frames (fx, fy, cx, cy, width, height; the map's empty when it does not record them).
         files: written output files by kind (``csv``, ``summary``, ``submission``, ``trajectory_plot``,
-            ``error_plot``, ``markdown``); empty when no ``out_dir`` was given.
+            ``error_plot``, ``markdown``), filled by :func:`nr_reloc.evaluation.writer.write_report`;
+            empty until the report is written.
     """
 
     method: str
@@ -192,13 +182,14 @@ def submission_line(frame_id: str, T_world_cam: np.ndarray) -> str:
     return f"{frame_id} " + " ".join(f"{x:.9g}" for x in (*q, *t))
 
 
-def _stage_keys(keys: Iterable[str]) -> list[str]:
+def stage_keys(keys: Iterable[str]) -> list[str]:
+    """The stage names of ``keys`` in report order: :data:`STAGE_ORDER` first, the others alphabetically."""
     keys = set(keys)
     return [k for k in STAGE_ORDER if k in keys] + sorted(keys - set(STAGE_ORDER))
 
 
 def _median_timings(records: list[FrameRecord]) -> dict[str, float]:
-    keys = _stage_keys(k for r in records for k in r.timings_ms)
+    keys = stage_keys(k for r in records for k in r.timings_ms)
     out = {}
     for k in keys:
         vals = [r.timings_ms[k] for r in records if k in r.timings_ms and math.isfinite(r.timings_ms[k])]
@@ -211,7 +202,6 @@ def evaluate(
     relocalizer: SupportsRelocalize,
     frames: FrameSequence,
     render_depth: RenderDepth | None = None,
-    out_dir: str | os.PathLike | None = None,
     progress: bool = True,
     *,
     sensor_depth_fallback: bool = False,
@@ -225,8 +215,6 @@ def evaluate(
         frames: the query sequence; frames with ``T_world_cam`` None get submission lines but no errors.
         render_depth: ``render_depth(T_world_cam, intrinsics) -> (H, W) float32 metres`` of the scene
             model (e.g. ``SceneModel.render_depth``); the DCRE depth is rendered at the ground-truth pose.
-        out_dir: where to write the CSV, JSON, submission file, plots and Markdown (created); None
-            writes nothing.
         progress: report progress (:func:`nr_reloc.progress.progress`: a bar on a terminal, a few lines otherwise).
         sensor_depth_fallback: without ``render_depth``, compute DCRE from the frame's sensor depth
             instead (recorded as ``dcre_depth: "sensor"``). Without either, DCRE figures are None.
@@ -271,8 +259,6 @@ def evaluate(
         query_intrinsics=[dataclasses.asdict(k) for k in cameras],
         map_intrinsics=[dataclasses.asdict(k) for k in getattr(getattr(relocalizer, "scene", None), "mapping_intrinsics", None) or []],
     )
-    if out_dir is not None:
-        write_report(report, out_dir)
     return report
 
 
@@ -314,50 +300,7 @@ def _record(
     return rec
 
 
-# ----------------------------------------------------------------------------------------- output
-
-
-def _fmt(x: float | None) -> str:
-    if x is None or (isinstance(x, float) and not math.isfinite(x)):
-        return ""
-    return f"{x:.6g}"
-
-
-def write_csv(report: EvaluationReport, path: str | os.PathLike) -> Path:
-    """Per-frame CSV; empty cells where a value does not exist (no ground truth, no prediction)."""
-    path = Path(path)
-    stages = _stage_keys(k for r in report.records for k in r.timings_ms)
-    header = [
-        "frame_id", "has_ground_truth", "success", "reason", "translation_m", "rotation_deg", "dcre",
-        "candidate_translation_m", "candidate_rotation_deg", "n_inliers", "fitness",
-        "position_sigma_m", "rotation_sigma_deg", "uncertain", "qw", "qx", "qy", "qz", "tx", "ty", "tz",
-    ] + [f"ms_{k}" for k in stages]
-    with open(path, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(header)
-        for r in report.records:
-            e = r.errors
-            pose = [""] * 7
-            if r.T_world_cam is not None:
-                pose = [_fmt(v) for v in (*matrix_to_quat_wxyz(r.T_world_cam[:3, :3]), *r.T_world_cam[:3, 3])]
-            w.writerow(
-                [
-                    r.frame_id, int(r.T_gt is not None), int(r.success), r.reason,
-                    _fmt(e.translation_m if e else None), _fmt(e.rotation_deg if e else None),
-                    _fmt(e.dcre if e else None),
-                    _fmt(r.candidate_translation_m), _fmt(r.candidate_rotation_deg), r.n_inliers, _fmt(r.fitness),
-                    _fmt(r.position_sigma_m), _fmt(r.rotation_sigma_deg), int(r.uncertain) if r.success else "", *pose,
-                ]
-                + [_fmt(r.timings_ms.get(k)) for k in stages]
-            )
-    return path
-
-
-def write_submission(report: EvaluationReport, path: str | os.PathLike) -> Path:
-    path = Path(path)
-    lines = report.submission_lines()
-    path.write_text("".join(line + "\n" for line in lines))
-    return path
+# ------------------------------------------------------------------------------------ summary text
 
 
 _TABLE_COLUMNS = (
@@ -404,23 +347,3 @@ def summary_markdown(summaries: Mapping[str, Mapping[str, Any]] | EvaluationRepo
 def print_summary(report: EvaluationReport | Mapping[str, Mapping[str, Any]], file=None) -> None:
     """Print :func:`summary_markdown` (to stdout by default)."""
     print(summary_markdown(report), end="", file=file or sys.stdout)
-
-
-def write_report(report: EvaluationReport, out_dir: str | os.PathLike) -> dict[str, Path]:
-    """Write every output of the report into ``out_dir`` (created) and record the paths in ``report.files``."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    files = {
-        "csv": write_csv(report, out / "frames.csv"),
-        "submission": write_submission(report, out / "submission.txt"),
-        "trajectory_plot": plot_trajectory(report, out / "trajectory.png"),
-        "error_plot": plot_error_curves(report, out / "error_curves.png"),
-    }
-    summary = out / "summary.json"
-    summary.write_text(json.dumps(report.summary_dict(), indent=2) + "\n")
-    files["summary"] = summary
-    md = out / "summary.md"
-    md.write_text(summary_markdown(report))
-    files["markdown"] = md
-    report.files = files
-    return files
