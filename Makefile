@@ -4,7 +4,9 @@
 setup:
 	@scripts/bootstrap.sh
 
+# The import contracts (.importlinter) first: a layer violation fails the build before any test runs.
 test: setup
+	@scripts/env.sh lint-imports --no-cache
 	@scripts/env.sh python -m pytest -q -ra test
 
 demo: setup

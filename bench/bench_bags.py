@@ -80,7 +80,7 @@ def main() -> int:
         print(f"7-Scenes data not found at {args.data}", file=sys.stderr)
         return 1
 
-    from nr_reloc.bags.convert import convert_7scenes
+    from nr_reloc.bags.convert import convert_sequence
     from nr_reloc.bags.reader import BagSequence
     from nr_reloc.bags.topics import COLOR_TOPIC
 
@@ -93,7 +93,7 @@ def main() -> int:
         bag = tmp / "redkitchen_seq01"
         times = []
         for r in range(args.repeats):
-            stats = convert_7scenes(args.data, bag, overwrite=True)
+            stats = convert_sequence(args.data, bag, overwrite=True)
             times.append(stats.seconds)
             print(f"convert run {r + 1}: {stats.seconds:.1f} s, {stats.bytes / 1e6:.0f} MB, {stats.frames} frames")
         n_frames, bag_mb = stats.frames, stats.bytes / 1e6

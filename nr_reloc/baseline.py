@@ -20,8 +20,8 @@ import numpy as np
 
 from nr_reloc.camera import backproject
 from nr_reloc.configtools import config_from_dict
-from nr_reloc.frame import Frame
 from nr_reloc.errors import NrRelocError
+from nr_reloc.frame import Frame
 from nr_reloc.geometry import rigidity_error
 from nr_reloc.result import RelocalizationResult
 

@@ -26,9 +26,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from nr_reloc import consistency as consistency_stage
 from nr_reloc.confidence import MapConsistency
 from nr_reloc.configtools import ConfigError, config_from_dict, config_from_yaml
+from nr_reloc import consistency as consistency_stage
 from nr_reloc.consistency import ConsistencyConfig
 from nr_reloc.frame import FrameSequence, SubSequence
 from nr_reloc.leaves import LeafModes, LeafModesConfig, collect_leaf_points

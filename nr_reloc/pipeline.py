@@ -26,8 +26,8 @@ from nr_reloc.calibration import CovarianceCalibration
 from nr_reloc.camera import Intrinsics, intrinsics_difference
 from nr_reloc.confidence import ConfidenceConfig, MapConsistency, sigmas
 from nr_reloc.configtools import ConfigError, config_from_dict, config_from_yaml, config_to_dict
-from nr_reloc.frame import Frame
 from nr_reloc.errors import NrRelocError
+from nr_reloc.frame import Frame
 from nr_reloc.geometry import rigidity_error
 from nr_reloc.leaves import LeafModes, LeafModesConfig
 from nr_reloc.ransac import PreemptiveRansac, PreemptiveRansacConfig

@@ -16,8 +16,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from nr_reloc.frame import Frame
 from nr_reloc.features import PreparedImage, prepare_image, sample_context
+from nr_reloc.frame import Frame
 from nr_reloc.mapdir import MapDirectory, MapError
 from nr_reloc.partition import SpacePartitionTree
 from nr_reloc.routing import SECTION, LevelSpec, RoutingNetwork, load_checkpoint, network_from_checkpoint

@@ -34,8 +34,8 @@ from nr_reloc.progress import progress as progress_bar
 
 from nr_reloc.camera import Intrinsics, pinhole_rays
 from nr_reloc.configtools import config_from_dict, config_to_dict
-from nr_reloc.frame import Frame
 from nr_reloc.errors import NrRelocError
+from nr_reloc.frame import Frame
 from nr_reloc.geometry import invert
 from nr_reloc.mapdir import MapDirectory, MapError
 

@@ -8,14 +8,14 @@ import cv2
 import numpy as np
 import pytest
 
-from nr_reloc.bags.convert import STAMP_BASE_S, convert_7scenes, convert_rio10, convert_tum, typestore
+from nr_reloc.bags.convert import STAMP_BASE_S, convert_sequence, typestore
 from nr_reloc.bags.reader import BagSequence
 from nr_reloc.bags.topics import CAMERA_FRAME, CAMERA_INFO_TOPIC, COLOR_TOPIC, DEPTH_TOPIC, MAP_FRAME, POSE_TOPIC, BagError
 from nr_reloc.cli import main as cli_main
 from nr_reloc.datasets import open_sequence
-from nr_reloc.frame import DatasetError
 from nr_reloc.datasets.rio10 import Rio10Dataset
 from nr_reloc.datasets.rio10_fixture import write_rio10_scene
+from nr_reloc.frame import DatasetError
 from nr_reloc.geometry import quat_wxyz_to_matrix
 
 N_FRAMES = 6
@@ -32,7 +32,7 @@ def rio10_root(tmp_path_factory):
 @pytest.fixture(scope="module")
 def rio10_bag(rio10_root, tmp_path_factory):
     out = tmp_path_factory.mktemp("bags") / "seq01_02"
-    stats = convert_rio10(rio10_root, "seq01_02", out, progress=False)
+    stats = convert_sequence(rio10_root / "seq01" / "seq01_02", out, progress=False)
     assert stats.frames == N_FRAMES and stats.poses == N_FRAMES - len(INF_FRAMES)
     return out
 
@@ -122,7 +122,7 @@ def test_bag_sequence_matches_source(rio10_root, rio10_bag):
 
 
 def test_test_sequence_has_no_ground_truth(rio10_root, tmp_path):
-    stats = convert_rio10(rio10_root, "seq01_03", tmp_path / "bag", progress=False)
+    stats = convert_sequence(rio10_root / "seq01" / "seq01_03", tmp_path / "bag", progress=False)
     assert stats.poses == 0
     assert POSE_TOPIC not in read_with_mcap(tmp_path / "bag")
     assert not any(f.has_pose for f in BagSequence(tmp_path / "bag"))
@@ -149,7 +149,7 @@ def test_overwrite_refusal_and_atomic_output(rio10_root, tmp_path, capsys):
     shutil.copytree(rio10_root, broken)
     (broken / "seq01" / "seq01_01" / "frame-000004.depth.png").unlink()
     with pytest.raises(DatasetError, match="frame-000004.depth.png"):
-        convert_rio10(broken, "seq01_01", tmp_path / "out2", progress=False)
+        convert_sequence(broken / "seq01" / "seq01_01", tmp_path / "out2", progress=False)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bag", "broken", "precious"]
 
 
@@ -214,7 +214,7 @@ def test_convert_seven_scenes_and_tum_layouts(tmp_path):
     from test_datasets import write_seven_scenes, write_tum
 
     frames = write_seven_scenes(tmp_path / "7s", n=3)
-    stats = convert_7scenes(tmp_path / "7s", tmp_path / "7s_bag", rate=15.0, progress=False)
+    stats = convert_sequence(tmp_path / "7s", tmp_path / "7s_bag", rate=15.0, progress=False)
     assert stats.poses == 3
     bag = BagSequence(tmp_path / "7s_bag")
     assert [f.frame_id for f in bag] == ["frame-000000", "frame-000001", "frame-000002"]
@@ -223,7 +223,7 @@ def test_convert_seven_scenes_and_tum_layouts(tmp_path):
     np.testing.assert_allclose(bag[1].T_world_cam, frames[1].T_world_cam, atol=1e-12)
 
     tum_frames, t0 = write_tum(tmp_path / "tum", n=4)
-    stats = convert_tum(tmp_path / "tum", tmp_path / "tum_bag", progress=False)
+    stats = convert_sequence(tmp_path / "tum", tmp_path / "tum_bag", progress=False)
     assert stats.frames == 4 and stats.poses == 3
     bag = BagSequence(tmp_path / "tum_bag")
     src = open_sequence(tmp_path / "tum")

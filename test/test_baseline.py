@@ -7,9 +7,9 @@ import pytest
 from nr_reloc.baseline import BaselineConfig, GlobalRegistrationBaseline
 from nr_reloc.camera import Intrinsics, backproject
 from nr_reloc.configtools import ConfigError
-from nr_reloc.frame import Frame
 from nr_reloc.evaluation.report import evaluate
 from nr_reloc.evaluation.writer import write_report
+from nr_reloc.frame import Frame
 from nr_reloc.geometry import look_at, rotation_error_deg, se3_exp, so3_exp, translation_error_m
 from nr_reloc.refine import PoseRefiner
 

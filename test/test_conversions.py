@@ -10,8 +10,8 @@ from sensor_msgs.msg import PointCloud2, PointField  # noqa: E402
 
 from nr_reloc.camera import Intrinsics  # noqa: E402
 from nr_reloc.geometry import pose_from_quat_trans, rotation_error_deg, se3_exp  # noqa: E402
-from nr_reloc import rosmsg as cv  # noqa: E402
 from nr_reloc.result import RelocalizationResult  # noqa: E402
+from nr_reloc import rosmsg as cv  # noqa: E402
 
 H, W = 6, 8
 INTR = Intrinsics(5.0, 6.0, 3.5, 2.5, W, H)

@@ -11,12 +11,12 @@ from scipy.spatial import cKDTree
 
 from nr_reloc.camera import Intrinsics, backproject
 from nr_reloc.datasets import detect_layout, open_sequence
-from nr_reloc.frame import DatasetError
 from nr_reloc.datasets.imageio import metres_to_depth_raw, write_color, write_depth_raw, write_pose_matrix
 from nr_reloc.datasets.rio10 import Rio10Dataset, Rio10Sequence, parse_intrinsics_file, parse_metadata
 from nr_reloc.datasets.rio10_fixture import box_room_frames, write_rio10_scene
 from nr_reloc.datasets.seven_scenes import SevenScenesSequence
 from nr_reloc.datasets.tum import TumSequence, associate
+from nr_reloc.frame import DatasetError
 from nr_reloc.geometry import interpolate_poses, invert, matrix_to_quat_wxyz, rotation_error_deg, se3_exp, transform_points
 
 SMALL = Intrinsics(60.0, 60.0, 19.5, 14.5, 40, 30)

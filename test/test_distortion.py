@@ -14,8 +14,8 @@ import pytest
 from nr_reloc.camera import Intrinsics
 from nr_reloc.cli import main as cli_main
 from nr_reloc.datasets import open_sequence
-from nr_reloc.frame import DatasetError
 from nr_reloc.datasets.imageio import metres_to_depth_raw, write_color, write_depth_raw, write_pose_matrix
+from nr_reloc.frame import DatasetError
 from nr_reloc.distortion import (LensDistortion, Undistorter, UnsupportedDistortion, distort_images, distortion_maps,
                                  lens_from_camera_info)
 from nr_reloc.geometry import quat_wxyz_to_matrix, rotation_error_deg, translation_error_m

@@ -107,11 +107,11 @@ def test_eval_cli_user_errors_are_one_line(seq_and_map, tmp_path, capsys):
 
 
 def test_eval_cli_reads_a_converted_bag(seq_and_map, tmp_path):
-    from nr_reloc.bags.convert import convert_7scenes
+    from nr_reloc.bags.convert import convert_sequence
 
     seq, map_dir = seq_and_map
     bag = tmp_path / "query_bag"
-    convert_7scenes(seq, bag, indices=[8, 9])
+    convert_sequence(seq, bag, indices=[8, 9])
     out = tmp_path / "out"
     rc = main(["eval", str(map_dir), "--bag", str(bag), "--frames", "1", "--method", "baseline", "--out", str(out), "--no-progress"])
     assert rc == 0

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 
 from nr_reloc.camera import Intrinsics
-from nr_reloc.frame import Frame
 from nr_reloc.evaluation.report import evaluate, submission_line, summary_markdown
 from nr_reloc.evaluation.writer import write_report
+from nr_reloc.frame import Frame
 from nr_reloc.geometry import pose_from_quat_trans, se3_exp
 from nr_reloc.result import RelocalizationResult
 

@@ -7,8 +7,8 @@ import torch
 
 from test_occluder_training import small_room_and_tree
 from nr_reloc.configtools import ConfigError
-from nr_reloc.frame import DatasetError
 from nr_reloc.datasets.occluders import paste_moved_structure
+from nr_reloc.frame import DatasetError
 from nr_reloc.mapdir import MapDirectory
 from nr_reloc.mapping import MapBuildConfig
 from nr_reloc.pipeline import RelocalizerConfig

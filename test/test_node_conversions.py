@@ -17,9 +17,9 @@ from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import Image, PointCloud2
 
 from nr_reloc.camera import Intrinsics
+from nr_reloc.node.timing import FrameTiming, TimingWindow
 from nr_reloc import rosmsg as cv
 from nr_reloc.rosmsg import clouds, images
-from nr_reloc.node.timing import FrameTiming, TimingWindow
 
 H, W = 37, 53  # odd sizes, so that rows of 16-bit images can be padded by an odd number of bytes
 INTR = Intrinsics(40.0, 41.0, 26.0, 18.0, W, H)

@@ -22,8 +22,8 @@ from node_helpers.running import frame_messages, map_stub, running, stamp_ns  # 
 from node_helpers.tf_tree import BASE, CAMERA, ODOM, T_BASE_CAM, TfTree  # noqa: E402
 
 from nr_reloc.geometry import invert, look_at, rotation_error_deg, translation_error_m  # noqa: E402
-from nr_reloc import rosmsg as conv  # noqa: E402
 from nr_reloc.node import tf as node_tf  # noqa: E402
+from nr_reloc import rosmsg as conv  # noqa: E402
 
 UNCERTAIN_EVERY = 3  # the test solver flags every third accepted pose uncertain
 

@@ -19,8 +19,8 @@ from nr_reloc.camera import Intrinsics  # noqa: E402
 from nr_reloc.cli import main  # noqa: E402
 from nr_reloc.frame import Frame  # noqa: E402
 from nr_reloc.geometry import quat_wxyz_to_matrix, se3_exp, transform_points  # noqa: E402
-from nr_reloc.rosmsg import cloud_to_points  # noqa: E402
 from nr_reloc.result import RelocalizationResult  # noqa: E402
+from nr_reloc.rosmsg import cloud_to_points  # noqa: E402
 from test_bags import read_with_mcap  # noqa: E402
 from test_eval_cli import seq_and_map  # noqa: E402,F401  (module fixture: tiny 7-Scenes-layout sequence + map)
 
@@ -158,11 +158,11 @@ def test_recorder_refuses_existing_output_and_discards_on_error(tmp_path):
 
 
 def test_eval_cli_record_from_a_bag(seq_and_map, tmp_path, capsys):
-    from nr_reloc.bags.convert import convert_7scenes
+    from nr_reloc.bags.convert import convert_sequence
 
     seq, map_dir = seq_and_map
     query = tmp_path / "query_bag"
-    convert_7scenes(seq, query, indices=[8, 9, 10], progress=False)
+    convert_sequence(seq, query, indices=[8, 9, 10], progress=False)
     rec = tmp_path / "results_bag"
     args = ["eval", str(map_dir), "--bag", str(query), "--frames", "0:2", "--method", "baseline",
             "--out", str(tmp_path / "out"), "--no-progress", "--record", str(rec)]

@@ -10,9 +10,9 @@ from test_moved_structure_training import TINY_NET
 from test_occluder_training import small_room_and_tree
 from nr_reloc.camera import Intrinsics
 from nr_reloc.configtools import ConfigError
-from nr_reloc.frame import DatasetError, Frame
 from nr_reloc.datasets.occluders import remove_foreground
 from nr_reloc.features import prepare_image
+from nr_reloc.frame import DatasetError, Frame
 from nr_reloc.geometry import transform_points
 from nr_reloc.mapdir import MapDirectory, MapError
 from nr_reloc.mapping import MapBuildConfig

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from nr_reloc.datasets import open_sequence
-from nr_reloc.frame import DatasetError
 from nr_reloc.datasets.sensor import SENSORS, SensorModel, pose_along
 from nr_reloc.datasets.synthetic import open_synthetic
+from nr_reloc.frame import DatasetError
 from nr_reloc.geometry import rotation_error_deg, translation_error_m
 
 SPEC = "synthetic:seed=1,path=query,n=30,size=320x240"

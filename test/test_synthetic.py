@@ -9,9 +9,9 @@ import open3d.core as o3c
 import pytest
 
 from nr_reloc.camera import backproject, project
-from nr_reloc.frame import DatasetError, Frame, MaskedFrame
 from nr_reloc.datasets.occluders import paste_occluders
 from nr_reloc.datasets.synthetic import SyntheticRoom, make_synthetic_scene, open_synthetic, synthetic_intrinsics
+from nr_reloc.frame import DatasetError, Frame, MaskedFrame
 from nr_reloc.geometry import invert, rigidity_error, transform_points
 
 W, H = 160, 120

@@ -1,4 +1,4 @@
-"""Convert RGB-D sequences (RIO-10, 7-Scenes, TUM RGB-D) into rosbag2 MCAP bags.
+"""Convert RGB-D sequences (RIO-10, 7-Scenes, TUM RGB-D, any registered layout) into rosbag2 MCAP bags.
 
 The bag is a directory with ``metadata.yaml`` and one ``.mcap`` file (rosbag2 format version 9,
 the layout ``ros2 bag play`` reads), written with rosbags and the ROS 2 Jazzy typestore. Topics,
@@ -39,9 +39,9 @@ from nr_reloc.bags.topics import (
     CAMERA_FRAME, CAMERA_INFO_TYPE, CUSTOM_PREFIX, IMAGE_TYPE, MAP_FRAME, POSE_TYPE, BagError, BagLayout,
 )
 from nr_reloc.camera import Intrinsics
-from nr_reloc.frame import Frame, FrameSequence
 from nr_reloc.datasets.imageio import metres_to_depth_raw
 from nr_reloc.distortion import PLUMB_BOB, LensDistortion
+from nr_reloc.frame import Frame, FrameSequence
 from nr_reloc.fsutil import staged_directory
 from nr_reloc.geometry import matrix_to_quat_wxyz
 
@@ -230,26 +230,28 @@ def write_bag(
     return ConvertStats(out, n, n_poses, time.perf_counter() - t0, size)
 
 
-def convert_rio10(root, sequence: str, out, *, rate: float = DEFAULT_RATE_HZ, depth: str = "auto", indices=None, **kw) -> ConvertStats:
-    """RIO-10 ``<root>/seqNN/seqNN_MM`` -> bag (stamps synthesized at ``rate``)."""
-    from nr_reloc.datasets.rio10 import Rio10Dataset
+def convert_sequence(path, out, *, rate: float | None = None, indices=None, options: dict | None = None, **kw) -> ConvertStats:
+    """A sequence directory of any registered layout (:func:`nr_reloc.datasets.detect_layout`) -> bag.
 
-    seq = Rio10Dataset(root).sequence(sequence, indices=indices, depth=depth)
-    src = {"layout": "rio10", "root": str(Path(root).resolve()), "sequence": sequence, "depth": seq.depth_kind}
+    Args:
+        path: the sequence directory (a RIO-10 ``<root>/seqNN/seqNN_MM``, a 7-Scenes or TUM RGB-D directory).
+        out: the bag directory to write.
+        rate: stamp frame ``i`` at ``STAMP_BASE_S + i / rate`` seconds; None keeps the recorded
+            timestamps of a layout that has them (TUM RGB-D) and uses ``DEFAULT_RATE_HZ`` otherwise.
+        indices: positions of the frames to convert (all when None).
+        options: loader keywords for :func:`nr_reloc.datasets.open_sequence` (e.g. ``{"depth": "rendered"}``).
+        **kw: passed to :func:`write_bag` (``overwrite``, ``progress``, ``distortion``, ...).
+    The bag's source records the layout, the resolved directory, the sequence name and, for RIO-10,
+    the depth kind chosen.
+    """
+    from nr_reloc.datasets import detect_layout, open_sequence
+    from nr_reloc.datasets.registry import loader_for
+
+    layout = detect_layout(path)
+    if rate is None and not loader_for(layout).recorded_timestamps:
+        rate = DEFAULT_RATE_HZ
+    seq = open_sequence(path, indices, **(options or {}))
+    src = {"layout": layout, "root": str(Path(path).resolve()), "sequence": seq.name}
+    if getattr(seq, "depth_kind", None) is not None:
+        src["depth"] = seq.depth_kind
     return write_bag(seq, out, rate=rate, source=src, **kw)
-
-
-def convert_7scenes(root, out, *, rate: float = DEFAULT_RATE_HZ, indices=None, **kw) -> ConvertStats:
-    """7-Scenes sequence directory -> bag (stamps synthesized at ``rate``)."""
-    from nr_reloc.datasets.seven_scenes import SevenScenesSequence
-
-    seq = SevenScenesSequence(root, indices=indices)
-    return write_bag(seq, out, rate=rate, source={"layout": "7scenes", "root": str(Path(root).resolve())}, **kw)
-
-
-def convert_tum(root, out, *, intrinsics=None, max_dt: float = 0.02, rate: float | None = None, indices=None, **kw) -> ConvertStats:
-    """TUM RGB-D directory -> bag (recorded timestamps unless ``rate`` is given)."""
-    from nr_reloc.datasets.tum import TumSequence
-
-    seq = TumSequence(root, intrinsics=intrinsics, max_dt=max_dt, indices=indices)
-    return write_bag(seq, out, rate=rate, source={"layout": "tum", "root": str(Path(root).resolve())}, **kw)

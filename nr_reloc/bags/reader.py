@@ -28,9 +28,9 @@ from nr_reloc.bags.topics import (CAMERA_INFO_TYPE, CUSTOM_PREFIX, IMAGE_TYPE, O
                                   BagError, BagLayout)
 from nr_reloc.camera import Intrinsics
 from nr_reloc.datasets._indexed import IndexedFileSequence
-from nr_reloc.frame import Frame
 from nr_reloc.datasets.tum import associate
 from nr_reloc.distortion import LensDistortion, UnsupportedDistortion, lens_from_camera_info
+from nr_reloc.frame import Frame
 from nr_reloc.geometry import interpolate_poses, matrix_to_quat_wxyz, pose_from_quat_trans, rigidity_error
 
 

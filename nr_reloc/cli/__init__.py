@@ -16,6 +16,7 @@ import signal
 import sys
 import threading
 
+import nr_reloc.bags  # noqa: F401  (registers the bag loader: every command that opens sequences opens bags too)
 from nr_reloc.errors import NrRelocError, UsageError
 
 

@@ -70,37 +70,35 @@ def _rate(text: str) -> float:
 
 def run(args) -> int:
     from nr_reloc.bags import convert as conv
+    from nr_reloc.datasets.registry import loader_for
     from nr_reloc.errors import UsageError
-    from nr_reloc.datasets.rio10 import Rio10Dataset
-    from nr_reloc.datasets.seven_scenes import SevenScenesSequence
-    from nr_reloc.datasets.tum import TumSequence
+    from nr_reloc.frame import SubSequence
 
-    if args.layout == "rio10":
-        seq = Rio10Dataset(args.root).sequence(args.sequence, depth=args.depth)
-        seq._select(_indices(args.frames, len(seq), args.root))
-        rate = args.rate if args.rate is not None else conv.DEFAULT_RATE_HZ
-        source = {"layout": "rio10", "root": args.root, "sequence": args.sequence, "depth": seq.depth_kind}
-    elif args.layout == "7scenes":
-        seq = SevenScenesSequence(args.root)
-        seq._select(_indices(args.frames, len(seq), args.root))
-        rate = args.rate if args.rate is not None else conv.DEFAULT_RATE_HZ
-        source = {"layout": "7scenes", "root": args.root}
-    elif args.layout == "tum":
-        seq = TumSequence(args.root, max_dt=args.max_dt)
-        seq._select(_indices(args.frames, len(seq), args.root))
-        rate = args.rate
-        source = {"layout": "tum", "root": args.root}
-    else:
-        from nr_reloc.frame import SubSequence
+    if args.layout == "synthetic":
         from nr_reloc.datasets.synthetic import SPEC_PREFIX, open_synthetic
 
         spec = args.spec if args.spec.startswith(SPEC_PREFIX) else SPEC_PREFIX + args.spec
-        seq = open_synthetic(spec)
-        idx = _indices(args.frames, len(seq), spec)
-        if idx is not None:
-            seq = SubSequence(seq, idx, name=seq.name)
-        rate = args.rate if args.rate is not None else conv.DEFAULT_RATE_HZ
+        seq, where, rate = open_synthetic(spec), spec, conv.DEFAULT_RATE_HZ
         source = {"layout": "synthetic", "spec": spec}
+    else:
+        # The subcommand names the layout: its registered loader opens the directory (with the
+        # loader options given on the command line) and says what is wrong with one of another layout.
+        loader = loader_for(args.layout)
+        path = args.root
+        if args.layout == "rio10":
+            from nr_reloc.datasets.rio10 import Rio10Dataset
+
+            path = Rio10Dataset(args.root).sequence_dir(args.sequence)  # <root>/seqNN/seqNN_MM, checked
+        seq = loader.open(path, **{k: getattr(args, k) for k in sorted(loader.options) if hasattr(args, k)})
+        source = {"layout": args.layout, "root": args.root}
+        if args.layout == "rio10":
+            source.update(sequence=args.sequence, depth=seq.depth_kind)
+        where = args.root
+        rate = None if loader.recorded_timestamps else conv.DEFAULT_RATE_HZ
+    rate = args.rate if args.rate is not None else rate
+    idx = _indices(args.frames, len(seq), where)
+    if idx is not None:
+        seq = SubSequence(seq, idx, name=seq.name)
     if args.frames:
         source["frames"] = args.frames
     camera = sequence_options(args)

@@ -1,13 +1,17 @@
-"""Dataset loaders. Every loader yields :class:`Frame` lazily.
+"""Dataset loaders. Every loader yields :class:`~nr_reloc.frame.Frame` lazily.
 
-Use :func:`open_sequence` to open any supported layout by path:
+Use :func:`open_sequence` to open a sequence of any registered layout by path; :func:`detect_layout`
+tells the layout. Loaders register themselves in :mod:`nr_reloc.datasets.registry`:
 
 - 7-Scenes sequence directory (``frame-XXXXXX.{color.jpg,depth.png,pose.txt}``):
   :class:`~nr_reloc.datasets.seven_scenes.SevenScenesSequence`
 - RIO-10 sequence directory ``<root>/seqNN/seqNN_MM``: :class:`~nr_reloc.datasets.rio10.Rio10Sequence`
 - TUM RGB-D directory (``rgb.txt``, ``depth.txt``): :class:`~nr_reloc.datasets.tum.TumSequence`
 - rosbag2 directory converted by ``nr-reloc convert`` (``metadata.yaml``):
-  :class:`~nr_reloc.bags.reader.BagSequence`
+  :class:`~nr_reloc.bags.reader.BagSequence`, registered by ``import nr_reloc.bags`` (this package
+  never imports the bag tools; without that import a bag directory is refused with that advice).
+
+``"synthetic:..."`` specs open the procedural room (:mod:`nr_reloc.datasets.synthetic`).
 """
 
 from __future__ import annotations
@@ -17,14 +21,13 @@ import re
 from pathlib import Path
 from typing import Sequence
 
-from nr_reloc.frame import DatasetError, Frame, FrameSelectionError, FrameSequence, SubSequence
+from nr_reloc.datasets.registry import REGISTERED_ELSEWHERE, Loader, loader_for, registered
+from nr_reloc.frame import DatasetError, FrameSelectionError, FrameSequence, SubSequence
 
-__all__ = ["detect_layout", "open_sequence",
-           "parse_sliced_path", "select_positions"]
+__all__ = ["detect_layout", "open_sequence", "parse_sliced_path", "select_positions"]
 
-#: open_sequence keywords that only rosbag2 bags take (nr_reloc.bags.reader.BagSequence).
-BAG_OPTIONS = frozenset({"color_topic", "depth_topic", "camera_info_topic", "pose_topic", "pose_max_gap", "camera_extrinsics",
-                         "depth_units_per_metre"})
+#: the prefix of a synthetic sequence spec (:func:`nr_reloc.datasets.synthetic.open_synthetic`), opened without a loader
+SYNTHETIC_PREFIX = "synthetic:"
 
 _SLICE_RE = re.compile(r"^(?P<path>.*?):(?P<start>-?\d*)(?::(?P<stop>-?\d*))?(?::(?P<step>-?\d*))?$")
 
@@ -74,23 +77,19 @@ def select_positions(n: int, selection: slice | Sequence[int] | None, where: str
 
 
 def detect_layout(path: str | os.PathLike) -> str:
-    """``"7scenes"``, ``"rio10"``, ``"tum"`` or ``"bag"`` for a sequence directory; DatasetError otherwise."""
+    """The layout of a sequence directory (``"7scenes"``, ``"rio10"``, ``"tum"``, ``"bag"``: the first
+    registered loader, in detection order, that recognises it); DatasetError otherwise."""
     p = Path(path)
     if not p.exists():
         raise DatasetError(f"{p} does not exist")
     if not p.is_dir():
         raise DatasetError(f"{p} is not a directory: expected a 7-Scenes, RIO-10 or TUM sequence directory or a rosbag2 bag directory")
-    if (p / "metadata.yaml").is_file():
-        return "bag"
-    if (p / "rgb.txt").is_file() and (p / "depth.txt").is_file():
-        return "tum"
-    has_frames = any(p.glob("frame-*.color.*"))
-    from nr_reloc.datasets.rio10 import SEQUENCE_RE
-
-    if has_frames and SEQUENCE_RE.match(p.name):
-        return "rio10"
-    if has_frames:
-        return "7scenes"
+    for loader in registered():
+        if loader.detect(p):
+            return loader.layout
+    for marker, layout, module in REGISTERED_ELSEWHERE:
+        if (p / marker).is_file():
+            raise DatasetError(f"{p} is a {layout} directory ({marker}) but no {layout} loader is registered: import {module} first")
     if any(p.glob("*.mcap")):
         raise DatasetError(f"{p} holds .mcap files but no metadata.yaml: not a complete rosbag2 bag directory")
     raise DatasetError(
@@ -116,11 +115,15 @@ def open_sequence(path: str | os.PathLike, indices: Sequence[int] | None = None,
             All zeros: the images are pinhole as they are.
         **kw: passed to the loader (e.g. ``max_dt=`` for TUM, ``depth="rendered"`` for RIO-10).
     """
-    if depth_units_per_metre is not None and not str(path).startswith("synthetic:") \
-            and detect_layout(parse_sliced_path(path)[0]) == "bag":
-        kw["depth_units_per_metre"] = depth_units_per_metre  # the bag decodes 16UC1 with it
-        depth_units_per_metre = None
-    seq = _open(path, indices, **kw)
+    if str(path).startswith(SYNTHETIC_PREFIX):
+        seq = _open_synthetic(str(path), indices, kw)
+    else:
+        p, sl = parse_sliced_path(path)
+        loader = loader_for(detect_layout(p))
+        if depth_units_per_metre is not None and "depth_units_per_metre" in loader.options:
+            kw["depth_units_per_metre"] = depth_units_per_metre  # the loader decodes raw depth with it (a bag's 16UC1)
+            depth_units_per_metre = None
+        seq = _open(loader, p, sl, os.fspath(path), indices, kw)
     if distortion is None:
         distortion = getattr(seq, "lens_distortion", None)  # what the recording declares
     if intrinsics is None and depth_units_per_metre is None and distortion is None:
@@ -130,34 +133,35 @@ def open_sequence(path: str | os.PathLike, indices: Sequence[int] | None = None,
     return CameraOverride(seq, intrinsics, depth_units_per_metre, distortion)
 
 
-def _open(path: str | os.PathLike, indices: Sequence[int] | None = None, **kw) -> FrameSequence:
-    if str(path).startswith("synthetic:"):
-        from nr_reloc.datasets.synthetic import open_synthetic
+def _open_synthetic(spec: str, indices: Sequence[int] | None, kw: dict) -> FrameSequence:
+    from nr_reloc.datasets.synthetic import open_synthetic
 
-        if kw:
-            raise DatasetError(f"{path} is a synthetic sequence: {', '.join(sorted(kw))} do not apply to it")
-        seq = open_synthetic(str(path))
-        return seq if indices is None else SubSequence(seq, indices, name=f"{seq.name}[{len(indices)}]")
-    p, sl = parse_sliced_path(path)
-    layout = detect_layout(p)
-    if layout == "7scenes":
-        from nr_reloc.datasets.seven_scenes import SevenScenesSequence as cls
-    elif layout == "rio10":
-        from nr_reloc.datasets.rio10 import Rio10Sequence as cls
-    elif layout == "tum":
-        from nr_reloc.datasets.tum import TumSequence as cls
-    else:
-        from nr_reloc.bags.reader import BagSequence as cls
-    bag_only = sorted(set(kw) & BAG_OPTIONS)
-    if bag_only and layout != "bag":
-        raise DatasetError(f"{p} is a {layout} sequence: {', '.join(bag_only)} only apply to bags")
+    if kw:
+        raise DatasetError(f"{spec} is a synthetic sequence: {', '.join(sorted(kw))} do not apply to it")
+    seq = open_synthetic(spec)
+    return seq if indices is None else SubSequence(seq, indices, name=f"{seq.name}[{len(indices)}]")
+
+
+def _open(loader: Loader, p: Path, sl: slice | None, where: str, indices: Sequence[int] | None, kw: dict) -> FrameSequence:
+    """Open ``p`` with ``loader`` and keep the frames of the slice ``sl``, then of ``indices``."""
+    foreign = [k for k in sorted(kw) if k not in loader.options]
+    takers = {k: [ld.noun for ld in registered() if k in ld.options] for k in foreign}
+    misplaced = [k for k in foreign if takers[k]]
+    if misplaced:
+        nouns = list(dict.fromkeys(n for k in misplaced for n in takers[k]))
+        raise DatasetError(f"{p} is a {loader.layout} sequence: {', '.join(misplaced)} only apply to {' and '.join(nouns)}")
     if sl is None and indices is None:
-        return cls(p, **kw)
-    full = cls(p, **kw)
-    picked = select_positions(len(full), sl, os.fspath(path)) if sl is not None else list(range(len(full)))
+        return loader.open(p, **kw)
+    full = loader.open(p, **kw)
+    picked = select_positions(len(full), sl, where) if sl is not None else list(range(len(full)))
     if indices is not None:
-        picked = [picked[i] for i in select_positions(len(picked), list(indices), f"{os.fspath(path)} (positions)")]
+        picked = [picked[i] for i in select_positions(len(picked), list(indices), f"{where} (positions)")]
     if hasattr(full, "_select"):
         full._select(picked)
         return full
     return SubSequence(full, picked, name=f"{full.name}[{len(picked)}]")
+
+
+# The file-based loaders of this package register themselves when imported (after the names above
+# exist, which they use).
+from nr_reloc.datasets import rio10, seven_scenes, tum  # noqa: E402,F401

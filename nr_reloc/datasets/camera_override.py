@@ -16,8 +16,8 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 
 from nr_reloc.camera import Intrinsics
-from nr_reloc.frame import DatasetError, Frame, FrameSequence
 from nr_reloc.distortion import LensDistortion, UndistorterCache, UnsupportedDistortion
+from nr_reloc.frame import DatasetError, Frame, FrameSequence
 
 
 def parse_pinhole(values: Sequence[float]) -> tuple[float, float, float, float]:

@@ -19,8 +19,8 @@ from typing import Callable, Sequence
 import numpy as np
 
 from nr_reloc.camera import Intrinsics, pinhole_rays
-from nr_reloc.frame import DatasetError, Frame, MaskedFrame
 from nr_reloc.datasets.shapes import Part, RayScene, RoomObject, person_parts, random_texture
+from nr_reloc.frame import DatasetError, Frame, MaskedFrame
 from nr_reloc.geometry import transform_points
 
 _CAM_LIGHT = np.array([0.3, -0.6, -0.74]) / np.linalg.norm([0.3, -0.6, -0.74])

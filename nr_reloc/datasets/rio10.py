@@ -35,9 +35,10 @@ import numpy as np
 
 from nr_reloc.camera import Intrinsics
 from nr_reloc.datasets._indexed import FixedPinholeSequence
-from nr_reloc.frame import DatasetError, Frame
 from nr_reloc.datasets.imageio import check_same_size, depth_to_metres, read_color, read_depth_raw, read_pose_matrix
+from nr_reloc.datasets.registry import Loader, register
 from nr_reloc.datasets.seven_scenes import list_frames
+from nr_reloc.frame import DatasetError, Frame
 
 RIO10_FPS = 30.0
 DEPTH_UNITS_PER_METRE = 1000.0
@@ -304,3 +305,11 @@ class Rio10Dataset:
         own = (d / "camera.yaml").is_file() or (d / "intrinsics.txt").is_file()
         intr = None if own else self.intrinsics.get(sequence)
         return Rio10Sequence(d, intrinsics=intr, indices=indices, depth=depth, fps=fps)
+
+
+def _is_rio10(path: Path) -> bool:
+    # Frames as 7-Scenes stores them, in a directory named seqNN_MM: detected before 7-Scenes.
+    return bool(SEQUENCE_RE.match(path.name)) and any(path.glob("frame-*.color.*"))
+
+
+register(Loader("rio10", _is_rio10, Rio10Sequence, options=frozenset({"depth", "fps"}), noun="RIO-10 sequences", order=20))

@@ -24,8 +24,8 @@ from typing import Iterable, Mapping, Sequence
 import numpy as np
 
 from nr_reloc.camera import Intrinsics
-from nr_reloc.frame import Frame
 from nr_reloc.datasets.imageio import metres_to_depth_raw, write_color, write_depth_raw, write_pose_matrix
+from nr_reloc.frame import Frame
 from nr_reloc.geometry import se3_exp
 
 #: RIO-10 seq01_01 intrinsics for the full 540x960 portrait image.

@@ -22,8 +22,9 @@ from typing import Sequence
 import numpy as np
 
 from nr_reloc.datasets._indexed import FixedPinholeSequence
-from nr_reloc.frame import DatasetError, Frame
 from nr_reloc.datasets.imageio import check_same_size, depth_to_metres, read_color, read_depth_raw, read_matrix_text, read_pose_matrix
+from nr_reloc.datasets.registry import Loader, register
+from nr_reloc.frame import DatasetError, Frame
 
 SEVEN_SCENES_DEFAULT_K = np.array([[585.0, 0.0, 320.0], [0.0, 585.0, 240.0], [0.0, 0.0, 1.0]])
 SEVEN_SCENES_FPS = 30.0
@@ -105,3 +106,10 @@ class SevenScenesSequence(FixedPinholeSequence):
             frame_id=r.stem,
             timestamp=r.timestamp,
         )
+
+
+def _is_seven_scenes(path: Path) -> bool:
+    return any(path.glob("frame-*.color.*"))
+
+
+register(Loader("7scenes", _is_seven_scenes, SevenScenesSequence, noun="7-Scenes sequences", order=30))

@@ -31,9 +31,9 @@ from typing import Iterator
 import numpy as np
 
 from nr_reloc.camera import Intrinsics, pinhole_rays
-from nr_reloc.frame import DatasetError, Frame, MaskedFrame
 from nr_reloc.datasets.sensor import SENSORS, SensorModel, frames_per_second_along, pose_along
 from nr_reloc.datasets.shapes import Part, RayScene, RoomObject, person_parts, random_texture
+from nr_reloc.frame import DatasetError, Frame, MaskedFrame
 from nr_reloc.geometry import look_at
 
 SYNTHETIC_FPS = 30.0

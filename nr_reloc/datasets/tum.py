@@ -29,8 +29,9 @@ import numpy as np
 
 from nr_reloc.camera import Intrinsics
 from nr_reloc.datasets._indexed import IndexedFileSequence
-from nr_reloc.frame import DatasetError, Frame
 from nr_reloc.datasets.imageio import check_same_size, depth_to_metres, read_color, read_depth_raw
+from nr_reloc.datasets.registry import Loader, register
+from nr_reloc.frame import DatasetError, Frame
 from nr_reloc.geometry import interpolate_poses
 
 TUM_DEFAULT_INTRINSICS = (525.0, 525.0, 319.5, 239.5)
@@ -195,3 +196,11 @@ class TumSequence(IndexedFileSequence):
             frame_id=Path(r.stem).stem,
             timestamp=r.timestamp,
         )
+
+
+def _is_tum(path: Path) -> bool:
+    return (path / "rgb.txt").is_file() and (path / "depth.txt").is_file()
+
+
+register(Loader("tum", _is_tum, TumSequence, options=frozenset({"max_dt"}), noun="TUM RGB-D sequences",
+                recorded_timestamps=True, order=10))

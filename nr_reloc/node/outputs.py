@@ -10,11 +10,11 @@ from geometry_msgs.msg import PoseWithCovarianceStamped
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2
 
-from nr_reloc import rosmsg as conv
 from nr_reloc.node.mailbox import Job
 from nr_reloc.node.parameters import NodeSettings
 from nr_reloc.node.tf import TfOutput
 from nr_reloc.result import RelocalizationResult
+from nr_reloc import rosmsg as conv
 from nr_reloc_msgs.msg import RelocalizationStatus
 
 _RELIABLE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)

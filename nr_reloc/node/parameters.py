@@ -16,8 +16,8 @@ import numpy as np
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.parameter import Parameter
 
-from nr_reloc.frame import Frame
 from nr_reloc.errors import NrRelocError
+from nr_reloc.frame import Frame
 from nr_reloc.result import RelocalizationResult
 
 MODES = ("on_demand", "continuous")

@@ -60,7 +60,6 @@ from nr_reloc.confidence import sigmas
 from nr_reloc.distortion import UndistorterCache
 from nr_reloc.errors import NrRelocError
 from nr_reloc.mapdir import MapDirectory
-from nr_reloc import rosmsg as conv
 from nr_reloc.node.diagnostics import DiagnosticsReporter, DiagnosticsSnapshot, diagnostic_array
 from nr_reloc.node.mailbox import Job, LatestFrameMailbox
 from nr_reloc.node.outputs import Outputs
@@ -73,6 +72,7 @@ from nr_reloc.node.sync import ApproximateTimeSynchronizer
 from nr_reloc.node.timing import TimingWindow
 from nr_reloc.node.worker import SolverWorker
 from nr_reloc.result import RelocalizationResult
+from nr_reloc import rosmsg as conv
 from nr_reloc_msgs.msg import RelocalizationStatus
 from nr_reloc_msgs.srv import Relocalize
 

@@ -16,8 +16,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from geometry_msgs.msg import PoseWithCovarianceStamped
 
-from nr_reloc import rosmsg as conv
 from nr_reloc.result import RelocalizationResult
+from nr_reloc import rosmsg as conv
 
 MAX_ATTEMPTS = 10_000
 """Frames one request may try at most (also the upper end of the default_attempts parameter)."""

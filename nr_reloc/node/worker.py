@@ -16,13 +16,13 @@ import traceback
 
 import numpy as np
 
-from nr_reloc.frame import Frame
 from nr_reloc.errors import NrRelocError
-from nr_reloc import rosmsg as conv
+from nr_reloc.frame import Frame
 from nr_reloc.node.mailbox import Job
 from nr_reloc.node.requests import PendingRequest
 from nr_reloc.node.timing import FrameTiming
 from nr_reloc.result import RelocalizationResult
+from nr_reloc import rosmsg as conv
 from nr_reloc_msgs.msg import RelocalizationStatus
 
 STAMP_AGE_LIMIT_S = 60.0

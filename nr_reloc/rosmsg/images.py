@@ -19,9 +19,9 @@ from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import Header
 
 from nr_reloc.camera import Intrinsics
-from nr_reloc.frame import Frame
 from nr_reloc.distortion import LensDistortion, Undistorter, UndistorterCache, UnsupportedDistortion, lens_from_camera_info
 from nr_reloc.errors import NrRelocError
+from nr_reloc.frame import Frame
 from nr_reloc.rosmsg.stamps import stamp_to_seconds
 
 UNSUPPORTED_ENCODING = "unsupported_encoding"

@@ -15,8 +15,8 @@ from typing import Iterable, Sequence
 import numpy as np
 import torch
 
-from nr_reloc.frame import Frame
 from nr_reloc.features import prepare_image, sample_context
+from nr_reloc.frame import Frame
 from nr_reloc.geometry import transform_points
 from nr_reloc.mapdir import MapError
 from nr_reloc.partition import SpacePartitionTree
@@ -63,8 +63,8 @@ class TrainingData:
         those lie off ``scene_points`` ((P,3) world points of the scene model, required then; the k-th copy
         seeded ``revealed_seed + k``; see :func:`nr_reloc.datasets.occluders.remove_foreground`). A frame on
         which a generator cannot reach the coverage gets no such copy."""
-        from nr_reloc.frame import DatasetError
         from nr_reloc.datasets.occluders import paste_moved_structure, paste_occluders, remove_foreground
+        from nr_reloc.frame import DatasetError
 
         free_space = None
         if revealed_copies > 0:

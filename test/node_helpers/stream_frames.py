@@ -25,6 +25,7 @@ def load_frames(args):
 
         return [coord_room.make_frame(T, f"coord_room/{i}") for i, T in enumerate(coord_room.trajectory(args.n_frames))]
     if args.scene == "sequence":
+        import nr_reloc.bags  # noqa: F401  (registers the bag loader: the sequence may be a bag)
         from nr_reloc.datasets import open_sequence
 
         seq = open_sequence(args.sequence)
