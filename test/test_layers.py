@@ -77,3 +77,22 @@ def test_no_cycle_between_top_level_modules(top_level_imports):
 def test_datasets_never_import_the_bag_tools(top_level_imports):
     # The bag loader registers itself from nr_reloc.bags; datasets only consults the registry.
     assert "nr_reloc.bags" not in top_level_imports.get("nr_reloc.datasets", set())
+
+
+def test_a_bag_without_the_bag_loader_says_what_to_import(tmp_path):
+    # A fresh interpreter: nothing has imported nr_reloc.bags, so no bag loader is registered.
+    (tmp_path / "metadata.yaml").write_text("rosbag2_bagfile_information: {}\n")
+    code = (
+        "import sys\n"
+        "from nr_reloc.datasets import open_sequence\n"
+        "from nr_reloc.frame import DatasetError\n"
+        "assert 'nr_reloc.bags' not in sys.modules\n"
+        "try:\n"
+        f"    open_sequence({str(tmp_path)!r})\n"
+        "except DatasetError as e:\n"
+        "    print(e)\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    message = r.stdout.strip()
+    assert "\n" not in message and "import nr_reloc.bags" in message

@@ -96,9 +96,6 @@ def run(args) -> int:
         where = args.root
         rate = None if loader.recorded_timestamps else conv.DEFAULT_RATE_HZ
     rate = args.rate if args.rate is not None else rate
-    idx = _indices(args.frames, len(seq), where)
-    if idx is not None:
-        seq = SubSequence(seq, idx, name=seq.name)
     if args.frames:
         source["frames"] = args.frames
     camera = sequence_options(args)
@@ -113,6 +110,10 @@ def run(args) -> int:
 
         seq = CameraOverride(seq, camera.get("intrinsics"), camera.get("depth_units_per_metre"))
     source.update(camera)
+    # Selected last: the camera override reads the loader's own depth units and calibration.
+    idx = _indices(args.frames, len(seq), where)
+    if idx is not None:
+        seq = SubSequence(seq, idx, name=seq.name)
     why = conv.rate_problem(rate, len(seq))
     if why:
         raise UsageError(f"--rate: {why}")

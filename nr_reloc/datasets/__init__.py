@@ -21,6 +21,8 @@ import re
 from pathlib import Path
 from typing import Sequence
 
+# Importing the file-based loaders registers them (each module registers its own layout).
+from nr_reloc.datasets import rio10, seven_scenes, tum  # noqa: F401
 from nr_reloc.datasets.registry import REGISTERED_ELSEWHERE, Loader, loader_for, registered
 from nr_reloc.frame import DatasetError, FrameSelectionError, FrameSequence, SubSequence
 
@@ -160,8 +162,3 @@ def _open(loader: Loader, p: Path, sl: slice | None, where: str, indices: Sequen
         full._select(picked)
         return full
     return SubSequence(full, picked, name=f"{full.name}[{len(picked)}]")
-
-
-# The file-based loaders of this package register themselves when imported (after the names above
-# exist, which they use).
-from nr_reloc.datasets import rio10, seven_scenes, tum  # noqa: E402,F401
