@@ -32,11 +32,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from nr_reloc import consistency as consistency_stage
 from nr_reloc.confidence import MapConsistency
 from nr_reloc.config import Config, ConfigError, option
+from nr_reloc import consistency as consistency_stage
 from nr_reloc.consistency import ConsistencyConfig
-from nr_reloc.datasets.frame import FrameSequence, SubSequence
+from nr_reloc.frame import FrameSequence, SubSequence
 from nr_reloc.leaves import LeafModes, LeafModesConfig, collect_leaf_points
 from nr_reloc.mapdir import MapDirectory, MapError
 from nr_reloc.partition import SpacePartitionTree, TreeConfig

@@ -25,6 +25,7 @@ def load_frames(args):
 
         return [coord_room.make_frame(T, f"coord_room/{i}") for i, T in enumerate(coord_room.trajectory(args.n_frames))]
     if args.scene == "sequence":
+        import nr_reloc.bags  # noqa: F401  (registers the bag loader: the sequence may be a bag)
         from nr_reloc.datasets import open_sequence
 
         seq = open_sequence(args.sequence)
@@ -63,7 +64,7 @@ def main() -> int:
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import CameraInfo, Image
 
-    from nr_reloc.node import conversions as conv
+    from nr_reloc import rosmsg as conv
 
     frames = load_frames(args)
     # Encode once; only the stamps change per publication.
