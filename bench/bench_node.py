@@ -16,7 +16,7 @@ localhost (shared-memory profile), and measures from a third process:
 Writes bench/results/node_latency.json and .md and prints the command that reproduces them.
 
 ``--frames N`` is the long-run check instead: the node runs inside this process
-(test/node_helpers/in_process.py: the real RelocNode and its solver thread, fed the CDR bytes of
+(bench/node_rig/in_process.py: the real RelocNode and its solver thread, fed the CDR bytes of
 the frames one at a time without DDS), processes N consecutive frames (the frames looped), and
 writes bench/results/node_long_run.json (or ``--name``): per-frame node time, the slope of a
 line fitted to the per-frame totals (``drift_ms_per_1000_frames``; also for the node's overhead
@@ -34,10 +34,9 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "test"))
 sys.path.insert(0, str(ROOT))
 
-from node_helpers.ros_procs import (  # noqa: E402
+from bench.node_rig.ros_procs import (  # noqa: E402
     HELPERS, INSTALLED_NODE, RosProbe, Spawned, new_domain_id, node_command, read_ground_truth, ros_env)
 from bench.tiny_map import HEIGHT, N_MAP, SCENE_SEED, WIDTH, build_tiny_map, library_ready  # noqa: E402
 
@@ -269,7 +268,7 @@ def long_run(args, run: BenchRun, map_dir: Path, node_params: list[str]) -> int:
     """``--frames N``: N consecutive frames through the in-process node; drift and RSS."""
     import psutil
 
-    from node_helpers.in_process import InProcessNode, serialized_frames
+    from bench.node_rig.in_process import InProcessNode, serialized_frames
 
     params = {}
     for i in range(0, len(node_params), 2):  # ["-p", "name:=value", ...]

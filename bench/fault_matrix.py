@@ -11,8 +11,8 @@ import subprocess
 import time
 from pathlib import Path
 
+from bench.node_rig.ros_procs import new_domain_id, ros_env
 from fault_inputs import tree_snapshot
-from node_helpers.ros_procs import new_domain_id, ros_env
 
 ROOT = Path(__file__).resolve().parents[1]
 NR_RELOC = ROOT / "install" / "nr_reloc" / "lib" / "nr_reloc" / "nr-reloc"

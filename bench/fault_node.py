@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from node_helpers.ros_procs import HELPERS, RosProbe, Spawned, new_domain_id, node_command, ros_env
+from bench.node_rig.ros_procs import HELPERS, RosProbe, Spawned, new_domain_id, node_command, ros_env
 
 ROOT = Path(__file__).resolve().parents[1]
 PARAMS = ROOT / "config" / "reloc_node.yaml"

@@ -28,7 +28,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "bench" / "results"
-#: where imports are looked up, in order (bench and test helpers are imported by their own names)
+#: where imports are looked up, in order (bench modules are imported by their own names too; test/
+#: so that a bench reaching into the tests' code would still have it followed)
 SEARCH = (ROOT, ROOT / "bench", ROOT / "test")
 #: modules started as processes: the executables' names (a string of the code that is exactly one),
 #: and the command line's module started by ``python -c`` or ``-m``

@@ -24,7 +24,8 @@ def test_code_is_compared_without_docstrings_and_comments():
 def test_a_bench_depends_on_what_it_imports_lazily_and_starts_as_a_process():
     deps = {p.relative_to(ROOT).as_posix() for p in stale.dependencies(ROOT / "bench" / "bench_faults.py")}
     assert "bench/bench_faults.py" in deps and "bench/fault_node.py" in deps  # imported by its own name
-    assert "test/node_helpers/ros_procs.py" in deps  # a test helper
+    assert "bench/node_rig/ros_procs.py" in deps and "bench/node_rig/ros2_tools.py" in deps  # the node rig
+    assert not any(d.startswith("test/") for d in deps)  # benches use no test code
     assert "nr_reloc/cli/__init__.py" in deps  # the installed nr-reloc it runs
     assert "nr_reloc/node/reloc_node.py" in deps and "nr_reloc/node/worker.py" in deps  # the node it starts
     bags = {p.relative_to(ROOT).as_posix() for p in stale.dependencies(ROOT / "bench" / "bench_bags.py")}

@@ -190,8 +190,8 @@ def test_distorted_frames_relocalize_through_the_cli_as_their_pinhole_originals(
 def test_distorted_frames_relocalize_through_the_node_as_their_pinhole_originals(tiny_map, good_frame_indices):
     from rclpy.serialization import serialize_message
 
-    from node_helpers.in_process import InProcessNode, serialized_frames
-    from node_helpers.ros_procs import new_domain_id
+    from bench.node_rig.in_process import InProcessNode, serialized_frames
+    from bench.node_rig.ros_procs import new_domain_id
     from nr_reloc.node import conversions as conv
 
     idx = good_frame_indices[:3]

@@ -1,7 +1,7 @@
 """Faults a caller or a config file could inflict on reloc_node (fault matrix cases 1-4): each is
 answered with a reason or stops the node at start-up with one line; none kills or hangs it.
 
-The node runs as a real process (test-double solver from test/node_helpers/coord_room.py unless
+The node runs as a real process (test-double solver from bench/node_rig/coord_room.py unless
 a case needs the installed executable) on its own ROS_DOMAIN_ID, talking DDS on localhost.
 """
 
@@ -17,8 +17,8 @@ import pytest
 pytest.importorskip("rclpy", reason="ROS 2 Python packages are not importable")
 import nr_reloc_msgs.srv  # noqa: E402,F401  (our own package: not built is an error, never a skip)
 
-from node_helpers import coord_room  # noqa: E402
-from node_helpers.ros_procs import HELPERS, ROOT, read_ground_truth  # noqa: E402
+from bench.node_rig import coord_room  # noqa: E402
+from bench.node_rig.ros_procs import HELPERS, ROOT, read_ground_truth  # noqa: E402
 from node_helpers.running import (  # noqa: E402, F401 (fixtures)
     PARAMS, call_while_publishing, frame_messages, map_stub, run_installed, running, stamp_ns)
 

@@ -1,7 +1,7 @@
 """reloc_node as real processes talking DDS on localhost (own ROS_DOMAIN_ID per test, the
 shared-memory profile): start-up checks, on-demand and continuous operation, malformed input.
 
-Most behaviour tests run the node with a test-double solver (test/node_helpers/coord_room.py,
+Most behaviour tests run the node with a test-double solver (bench/node_rig/coord_room.py,
 a real Kabsch pose from coordinate-coloured frames), so the node logic is covered without a
 trained map; the tests at the end run the installed executable on a tiny real map built with
 the library's stages (cached between runs, rebuilt when their code changes).
@@ -20,8 +20,8 @@ import pytest
 pytest.importorskip("rclpy", reason="ROS 2 Python packages are not importable")
 import nr_reloc_msgs.srv  # noqa: E402,F401  (our own package: not built is an error, never a skip)
 
-from node_helpers import coord_room  # noqa: E402
-from node_helpers.ros_procs import (  # noqa: E402
+from bench.node_rig import coord_room  # noqa: E402
+from bench.node_rig.ros_procs import (  # noqa: E402
     HELPERS, INSTALLED_NODE, ROOT, Spawned, new_domain_id, read_ground_truth, ros_env)
 from node_helpers.running import (  # noqa: E402, F401 (fixtures)
     PARAMS, Running, call_while_publishing, frame_messages, good_frame_indices, map_stub, run_installed, running,

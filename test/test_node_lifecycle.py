@@ -14,7 +14,7 @@ import pytest
 pytest.importorskip("rclpy", reason="ROS 2 Python packages are not importable")
 import nr_reloc_msgs.srv  # noqa: E402,F401  (our own package: not built is an error, never a skip)
 
-from node_helpers.ros_procs import HELPERS, RosProbe, Spawned, new_domain_id, node_command, ros_env  # noqa: E402
+from bench.node_rig.ros_procs import HELPERS, RosProbe, Spawned, new_domain_id, node_command, ros_env  # noqa: E402
 from node_helpers.running import PARAMS  # noqa: E402
 
 from nr_reloc.mapdir import MapDirectory  # noqa: E402

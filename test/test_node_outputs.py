@@ -12,8 +12,8 @@ import pytest
 pytest.importorskip("rclpy", reason="ROS 2 Python packages are not importable")
 import nr_reloc_msgs.srv  # noqa: E402,F401  (our own package: not built is an error, never a skip)
 
-from node_helpers import coord_room  # noqa: E402
-from node_helpers.ros_procs import HELPERS  # noqa: E402
+from bench.node_rig import coord_room  # noqa: E402
+from bench.node_rig.ros_procs import HELPERS  # noqa: E402
 from node_helpers.running import map_stub, running  # noqa: E402, F401 (fixtures)
 
 from nr_reloc.node import conversions as conv  # noqa: E402
@@ -91,7 +91,7 @@ RVIZ_TYPES = {
 
 def test_rviz_config_shows_topics_the_node_publishes(running):
     import yaml
-    from node_helpers.ros_procs import ROOT
+    from bench.node_rig.ros_procs import ROOT
 
     view = yaml.safe_load((ROOT / "config" / "reloc.rviz").read_text())["Visualization Manager"]
     assert view["Global Options"]["Fixed Frame"] == "map"

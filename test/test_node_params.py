@@ -14,7 +14,7 @@ import yaml
 pytest.importorskip("rclpy", reason="ROS 2 Python packages are not importable")
 import nr_reloc_msgs.srv  # noqa: E402,F401  (our own package: not built is an error, never a skip)
 
-from node_helpers.ros_procs import HELPERS, new_domain_id  # noqa: E402
+from bench.node_rig.ros_procs import HELPERS, new_domain_id  # noqa: E402
 from node_helpers.running import map_stub, running  # noqa: E402, F401 (fixtures)
 
 from nr_reloc_msgs.msg import RelocalizationStatus  # noqa: E402

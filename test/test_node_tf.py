@@ -17,9 +17,9 @@ import pytest
 
 pytest.importorskip("rclpy", reason="ROS 2 Python packages are not importable")
 
-from node_helpers import coord_room, ros2_tools  # noqa: E402
+from bench.node_rig import coord_room  # noqa: E402
 from node_helpers.running import frame_messages, map_stub, running, stamp_ns  # noqa: E402,F401 (fixtures)
-from node_helpers.tf_tree import BASE, CAMERA, ODOM, T_BASE_CAM, TfTree  # noqa: E402
+from node_helpers.tf_tree import BASE, CAMERA, ODOM, T_BASE_CAM, TfTree, import_tf2_ros  # noqa: E402
 
 from nr_reloc.geometry import invert, look_at, rotation_error_deg, translation_error_m  # noqa: E402
 from nr_reloc.node import conversions as conv  # noqa: E402
@@ -30,7 +30,7 @@ UNCERTAIN_EVERY = 3  # the test solver flags every third accepted pose uncertain
 
 @pytest.fixture(scope="module")
 def tf2_ros():
-    return ros2_tools.import_tf2_ros()
+    return import_tf2_ros()
 
 
 class _Node:

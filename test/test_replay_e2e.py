@@ -25,7 +25,7 @@ pytest.importorskip("rclpy", reason="ROS 2 Python packages are not importable")
 import nr_reloc_msgs.srv  # noqa: E402,F401  (our own package: not built is an error, never a skip)
 pytest.importorskip("rosbags", reason="rosbags is not installed")
 
-from node_helpers.ros_procs import INSTALLED_NODE, ROOT, RosProbe, Spawned, new_domain_id, node_command, ros_env  # noqa: E402
+from bench.node_rig.ros_procs import INSTALLED_NODE, ROOT, RosProbe, Spawned, new_domain_id, node_command, ros_env  # noqa: E402
 from test_node import good_frame_indices, tiny_map  # noqa: E402,F401  (module fixtures: cached tiny map, its good frames)
 
 from nr_reloc.bags.reader import header_stamp_ns  # noqa: E402

@@ -19,11 +19,11 @@ import yaml
 pytest.importorskip("rclpy", reason="ROS 2 Python packages are not importable")
 import nr_reloc_msgs.srv  # noqa: E402,F401  (our own package: not built is an error, never a skip)
 
-from node_helpers import ros2_tools  # noqa: E402
-from node_helpers.ros_procs import (HELPERS, INSTALLED_NODE, ROOT, RosProbe, Spawned, new_domain_id,  # noqa: E402
+from bench.node_rig import ros2_tools  # noqa: E402
+from bench.node_rig.ros_procs import (HELPERS, INSTALLED_NODE, ROOT, RosProbe, Spawned, new_domain_id,  # noqa: E402
                                    read_ground_truth, ros_env)
 from node_helpers.running import good_frame_indices, tiny_map  # noqa: E402, F401 (fixtures)
-from node_helpers.tf_tree import TfTree  # noqa: E402
+from node_helpers.tf_tree import TfTree, import_tf2_ros  # noqa: E402
 
 from nr_reloc.geometry import translation_error_m  # noqa: E402
 
@@ -106,7 +106,7 @@ def test_launch_lifecycle_params_service_and_topics_with_the_ros2_cli(cli, tiny_
 
         # The robot's TF tree (odometry + camera mount), so that map -> odom can be sent.
         probe = RosProbe(int(env["ROS_DOMAIN_ID"]))
-        tree = TfTree(probe.node, ros2_tools.import_tf2_ros())
+        tree = TfTree(probe.node, import_tf2_ros())
         assert tree.wait_for_listeners(1), launch.output()
         # A streamed scene: the service answers with the right pose.
         gt_file = tmp_path / "gt.jsonl"

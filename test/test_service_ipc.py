@@ -9,7 +9,8 @@ import pytest
 pytest.importorskip("rclpy", reason="ROS 2 Python packages are not importable")
 import nr_reloc_msgs.srv  # noqa: E402,F401  (our own package: not built is an error, never a skip)
 
-from node_helpers.ros_procs import HELPERS, Spawned, new_domain_id, ros_env  # noqa: E402
+from bench.node_rig.ros_procs import Spawned, new_domain_id, ros_env  # noqa: E402
+from node_helpers import HELPERS  # noqa: E402
 
 
 def test_relocalize_service_and_status_message_between_processes(tmp_path):

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from node_helpers import coord_room
-from node_helpers.ros_procs import HELPERS, INSTALLED_NODE, ROOT, RosProbe, Spawned, new_domain_id, node_command, ros_env
+from bench.node_rig import coord_room
+from bench.node_rig.ros_procs import HELPERS, INSTALLED_NODE, ROOT, RosProbe, Spawned, new_domain_id, node_command, ros_env
 
 from nr_reloc.mapdir import MapDirectory
 from nr_reloc.node import conversions as conv

@@ -5,6 +5,7 @@ Published: ``odom -> base_link`` from a moving odometry (:func:`odometry`) at ``
 stamped with the current time minus ``odom_lag_s`` (an odometry that lags the images), and a
 static ``base_link -> camera_color_optical_frame`` (:data:`T_BASE_CAM`). Kept: every transform
 seen on ``/tf`` (the node's own), and a ``tf2_ros.Buffer`` fed by a ``TransformListener``.
+:func:`import_tf2_ros` gives the test the real ``tf2_ros`` module (or skips it).
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ import threading
 import time
 
 import numpy as np
+
+from bench.node_rig import ros2_tools
 
 from nr_reloc.geometry import so3_exp
 from nr_reloc.node import tf as node_tf
@@ -26,6 +29,27 @@ T_BASE_CAM[:3, :3] = so3_exp(np.array([0.0, np.radians(10.0), 0.0])) @ np.array(
 T_BASE_CAM[:3, 3] = [0.25, 0.0, 0.6]
 
 
+def import_tf2_ros():
+    """``tf2_ros`` in this process: the installation's own where it has one (a ROS install), else
+    the one built here from ../shared (installed first if needed, see
+    :func:`bench.node_rig.ros2_tools.load_tf2_ros`), else a skip of the test because
+    ../shared/ros2-tools is absent; a failed installation fails the test."""
+    import importlib
+
+    try:
+        return importlib.import_module("tf2_ros")
+    except ImportError:
+        pass
+    import pytest
+    from conftest import require_shared
+
+    require_shared("ros2-tools/src/tf2_ros_py")
+    why = ros2_tools.ensure_installed()
+    if why:
+        pytest.fail(why)
+    return ros2_tools.load_tf2_ros()
+
+
 def odometry(t: float) -> np.ndarray:
     """``T_odom_base`` at ``t`` seconds of the test: driving forward at 0.3 m/s while turning."""
     T = np.eye(4)
@@ -36,10 +60,10 @@ def odometry(t: float) -> np.ndarray:
 
 class TfTree:
     """The tree above, published and listened to through ``node``, an rclpy node that is spun
-    elsewhere (e.g. a :class:`node_helpers.ros_procs.RosProbe`'s).
+    elsewhere (e.g. a :class:`bench.node_rig.ros_procs.RosProbe`'s).
 
     Args:
-        tf2_ros: the module (``node_helpers.ros2_tools.import_tf2_ros()``).
+        tf2_ros: the module (:func:`import_tf2_ros`).
         odom_rate_hz: rate of ``odom -> base_link``; 0 = none until :meth:`start_odometry`.
     """
 

@@ -15,13 +15,12 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 
 def load_frames(args):
     if args.scene == "coord_room":
-        import coord_room
+        from bench.node_rig import coord_room
 
         return [coord_room.make_frame(T, f"coord_room/{i}") for i, T in enumerate(coord_room.trajectory(args.n_frames))]
     if args.scene == "sequence":

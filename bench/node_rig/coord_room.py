@@ -1,10 +1,11 @@
-"""A test-only scene and solver for exercising the ROS node before (and besides) a trained map.
+"""A scene and a stand-in solver for exercising the ROS node before (and besides) a trained map.
 
 The scene is a box room whose every surface point is coloured by its own world coordinates
 (8 bits per axis over the room's extent). The test solver decodes each valid pixel's colour back
 to a world point, back-projects its depth to a camera point and solves the rigid transform with
 Kabsch: a real pose estimate from real correspondences, which lets the node tests compare poses
-with ground truth. It is a test double of nr_reloc.pipeline.Relocalizer and lives only in test/.
+with ground truth. It is a test double of nr_reloc.pipeline.Relocalizer: the node tests run on it,
+and stream_frames.py publishes its frames (``--scene coord_room``).
 """
 
 from __future__ import annotations

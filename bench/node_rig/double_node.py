@@ -1,4 +1,4 @@
-"""reloc_node with the coordinate-colour test solver instead of a trained map (tests only).
+"""reloc_node with the coordinate-colour test solver (coord_room.py) instead of a trained map.
 
 Usage: double_node.py [--delay SECONDS] [--uncertain-every N] --ros-args ...  (same ROS parameters as reloc_node;
 map_dir must still name an existing map directory, its contents are not read).
@@ -7,10 +7,9 @@ map_dir must still name an existing map directory, its contents are not read).
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from coord_room import CoordinateColourRelocalizer  # noqa: E402
+from bench.node_rig.coord_room import CoordinateColourRelocalizer  # noqa: E402
 
 from nr_reloc.node.main import run  # noqa: E402
 

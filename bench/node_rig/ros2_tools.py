@@ -1,6 +1,6 @@
 """The real ROS 2 Jazzy command line (``ros2 launch / lifecycle / param / service / topic``) and
-the real tf2 stack (``tf2_ros``) for tests, installed from ``../shared/ros2-tools`` (wheels +
-package sources) into the build tree, never into the project's virtual environment.
+the real tf2 stack (``tf2_ros``) for benches and tests, installed from ``../shared/ros2-tools``
+(wheels + package sources) into the build tree, never into the project's virtual environment.
 
 ``build/ros2-tools/venv`` is a virtual environment of its own that sees the project's packages
 (a ``.pth`` adds the project venv's site-packages) and holds only the CLI wheels;
@@ -8,7 +8,7 @@ package sources) into the build tree, never into the project's virtual environme
 (composition_interfaces, which launch_ros imports, and tf2, tf2_msgs, tf2_py, tf2_ros_py). The
 same steps as the shared folder's install.sh, with the project venv on AMENT_PREFIX_PATH while
 building. :func:`tf2_env` gives a process environment in which ``import tf2_ros`` works;
-:func:`import_tf2_ros` makes it work in the calling process.
+:func:`load_tf2_ros` makes it work in the calling process.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import sysconfig
 import tempfile
 from pathlib import Path
 
-from node_helpers.ros_procs import ROOT
+from bench.node_rig.ros_procs import ROOT
 
 SHARED_TOOLS = ROOT.parent / "shared" / "ros2-tools"
 BASE = ROOT / "build" / "ros2-tools"
@@ -97,11 +97,9 @@ def tf2_env(env: dict[str, str]) -> dict[str, str]:
     return env
 
 
-def import_tf2_ros():
-    """``tf2_ros`` in this process: the installation's own where it has one (a ROS install), else
-    the one built here from ../shared (installed first if needed), else a skip of the test because
-    ../shared/ros2-tools is absent. Processes started afterwards inherit the environment (see
-    :func:`tf2_env`).
+def load_tf2_ros():
+    """``tf2_ros`` in this process from the install space built by :func:`ensure_installed` (which
+    must have succeeded). Processes started afterwards inherit the environment (see :func:`tf2_env`).
 
     A shared library's dependencies are found on the LD_LIBRARY_PATH the process started with, so
     the install space's libraries are loaded by full path first (their sonames then resolve);
@@ -110,17 +108,6 @@ def import_tf2_ros():
     import ctypes
     import importlib
 
-    try:
-        return importlib.import_module("tf2_ros")
-    except ImportError:
-        pass
-    import pytest
-    from conftest import require_shared
-
-    require_shared("ros2-tools/src/tf2_ros_py")
-    why = ensure_installed()
-    if why:
-        pytest.fail(why)
     os.environ.update(tf2_env(dict(os.environ)))
     py = next((WS / "lib").glob("python3*/site-packages"))
     if str(py) not in sys.path:

@@ -1,5 +1,6 @@
-"""Process and DDS plumbing for the node tests: isolated domains, spawned processes with
-timeouts, and an in-test rclpy probe (client, subscribers, publishers) on its own context."""
+"""Process and DDS plumbing for driving the node from a bench or a test: isolated domains, spawned
+processes with timeouts, and an in-process rclpy probe (client, subscribers, publishers) on its own
+context."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
+#: the folder of the rig's scripts started as processes (stream_frames.py, double_node.py)
 HELPERS = Path(__file__).resolve().parent
 INSTALLED_NODE = ROOT / "install" / "nr_reloc" / "lib" / "nr_reloc" / "reloc_node"
 SHM_PROFILE = ROOT / "config" / "fastdds_localhost_shm.xml"
@@ -27,10 +29,10 @@ def new_domain_id() -> int:
 
 
 def ros_env(domain_id: int, **extra: str) -> dict[str, str]:
-    """The environment of a process a test starts: its own domain, loopback DDS, the project and
-    these helpers importable, and ``tf2_ros`` importable (built from ../shared where the
+    """The environment of a process a bench or test starts: its own domain, loopback DDS, the project
+    and the rig's modules importable, and ``tf2_ros`` importable (built from ../shared where the
     installation has none, as on a ROS install where the node always finds it)."""
-    from node_helpers import ros2_tools
+    from bench.node_rig import ros2_tools
 
     env = dict(os.environ)
     if ros2_tools.ensure_installed() is None:
