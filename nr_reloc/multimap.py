@@ -8,7 +8,8 @@ Per frame:
 2. **Verification.** The full single-map pipeline (nr_reloc.pipeline.Relocalizer) runs on the
    best-ranked map. The next-ranked map is tried only where that answer leaves doubt: the map
    rejected the frame, or the next map scores within ``retrieval_margin`` of it, or the accepted
-   pose's evidence is below ``confident_evidence``; at most ``top_k`` maps are tried.
+   pose's evidence is below ``confident_evidence``; at most ``top_k`` maps are tried, and none that
+   scores more than ``max_score_gap`` below the best (its colours rule the room out).
 3. **Decision.** A pose's evidence is its refinement fitness times the colour agreement (grey-level
    correlation with the scene model's point colours, clipped at 0) at that pose. Where several maps
    accept the frame, the one whose evidence is higher by ``evidence_margin`` wins; otherwise the
@@ -64,6 +65,9 @@ class MultiMapConfig(Config):
                                    ge=1)
     retrieval_margin: float = option(0.5, "the next-ranked map is tried too when its retrieval score is within this "
                                      "of the accepted map's (nats per pixel)", ge=0.0)
+    max_score_gap: float | None = option(1.0, "a map scoring more than this below the best-ranked one (nats per pixel) "
+                                         "is not tried, even within top_k (null: no limit): its colours say the "
+                                         "frame is not of that room", ge=0.0)
     confident_evidence: float = option(0.5, "an accepted pose with less evidence (fitness x colour agreement) than "
                                        "this has the next-ranked map tried too", ge=0.0, le=1.0)
     evidence_margin: float = option(0.1, "where several maps accept a frame, the winner's evidence must exceed the "
@@ -166,7 +170,7 @@ def rss_mb() -> float:
         return 0.0
 
 
-def _release_memory() -> None:
+def release_memory() -> None:
     """Collect and hand freed heap pages back to the system, so an eviction shows in the RSS."""
     gc.collect()
     try:
@@ -235,7 +239,7 @@ class MultiMapRelocalizer:
             del m
             evicted = True
         if evicted:
-            _release_memory()
+            release_memory()
         if cfg.max_loaded_mb is not None and need > cfg.max_loaded_mb:
             log.warning("map '%s' (about %.0f MB) is larger than max_loaded_mb = %.0f: loaded alone", map_id, need,
                         cfg.max_loaded_mb)
@@ -365,6 +369,8 @@ class MultiMapRelocalizer:
     def _doubt(self, cands: list[Candidate], k: int, results: dict[str, RelocalizationResult]) -> bool:
         """Whether map ``k`` in retrieval order is to be tried, given the maps tried before it."""
         cfg = self.config
+        if cfg.max_score_gap is not None and cands[0].score - cands[k].score > cfg.max_score_gap:
+            return False
         accepted = [c for c in cands[:k] if c.success]
         if not accepted:
             return True
@@ -381,5 +387,5 @@ class MultiMapRelocalizer:
                                    position_sigma_m=ps, rotation_sigma_deg=rs, uncertain=True)
 
 
-__all__ = ["Candidate", "LoadedMap", "MultiMapConfig", "MultiMapRelocalizer", "MultiMapResult", "NO_MAP", "UNKNOWN_MAP",
+__all__ = ["Candidate", "LoadedMap", "MultiMapConfig", "MultiMapRelocalizer", "MultiMapResult", "NO_MAP", "UNKNOWN_MAP", "release_memory",
            "disk_mb", "rss_mb"]

@@ -1,0 +1,206 @@
+"""The multi-map relocalizer on three small synthetic rooms (seeds 0, 1, 2) and one outside the set (seed 3).
+
+Room 0 is the tiny map the node tests use (bench/tiny_map.py, cached under .pytest_cache and shared
+with them); rooms 1 and 2 are cheaper maps of the same settings with a shorter training, enough to
+rank, load and reject frames. Frames relocalized end to end are the tiny map's mapping frames that
+its own single-map Relocalizer solves (cached beside it, as the node tests do).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+ROOM_SEEDS = (0, 1, 2)
+UNMAPPED_SEED = 3
+
+
+def _cache(request, tmp_path_factory, name: str) -> Path:
+    provider = getattr(request.config, "cache", None)  # None under -p no:cacheprovider
+    return Path(provider.mkdir(name)) if provider else tmp_path_factory.mktemp(name)
+
+
+def _depth_as_16uc1(f):
+    """The frame with its depth rounded to millimetres, as the node tests stream it."""
+    mm = np.clip(np.round(np.nan_to_num(np.asarray(f.depth, np.float32), nan=0.0, posinf=0.0) * 1000.0), 0, 65535)
+    return dataclasses.replace(f, depth=np.divide(mm.astype(np.uint16), np.float32(1000.0), dtype=np.float32))
+
+
+@pytest.fixture(scope="module")
+def room_maps(request, tmp_path_factory) -> dict[int, Path]:
+    """Seed -> map directory of rooms 0, 1, 2."""
+    from bench.tiny_map import HEIGHT, N_MAP, WIDTH, build_tiny_map, tiny_map_settings
+
+    from nr_reloc.datasets.synthetic import make_synthetic_scene
+    from nr_reloc.mapcache import MAP_STAGE_CODE_WITHOUT_CONSISTENCY, cached_map, map_build_key
+    from nr_reloc.mapping import MapBuildConfig, build_map
+
+    maps = {}
+    # Room 0: the node tests' tiny map (same cache folder and key, so one build serves both).
+    target = _cache(request, tmp_path_factory, "nr_reloc_node_tiny_map") / "map"
+    cached_map(target, map_build_key(extra_files=[ROOT / "bench" / "tiny_map.py"]), build_tiny_map)
+    maps[0] = target
+    cache = _cache(request, tmp_path_factory, "nr_reloc_multimap_rooms")
+    for seed in ROOM_SEEDS[1:]:
+        settings = tiny_map_settings(seed, epochs=1, steps_per_epoch=60)
+
+        def build(path: Path, seed=seed, settings=settings) -> None:
+            import torch
+
+            torch.set_num_threads(2)
+            torch.manual_seed(seed)
+            frames, _, _ = make_synthetic_scene(seed=seed, n_map=N_MAP, n_query=4, width=WIDTH, height=HEIGHT)
+            build_map(frames, path, MapBuildConfig.from_dict(settings), stages=("scene", "tree", "routing", "leaves"),
+                      source=frames.spec, progress=False)
+
+        d = cache / f"room{seed}"
+        cached_map(d, map_build_key({"seed": seed, "n_map": N_MAP, "settings": settings},
+                                    code=MAP_STAGE_CODE_WITHOUT_CONSISTENCY), build)
+        maps[seed] = d
+    return maps
+
+
+@pytest.fixture(scope="module")
+def good_frames(room_maps) -> list:
+    """Mapping frames of room 0 its single-map Relocalizer solves (indices cached as the node tests cache them)."""
+    from bench.tiny_map import HEIGHT, N_MAP, WIDTH, relocalizable_frames
+
+    from nr_reloc.datasets.synthetic import make_synthetic_scene
+
+    f = room_maps[0] / "node_test_good_frames.json"
+    if not f.exists():
+        f.write_text(json.dumps(relocalizable_frames(room_maps[0])))
+    good = json.loads(f.read_text())
+    if len(good) < 2:
+        pytest.fail(f"the tiny map relocalizes only frames {good} of its own mapping trajectory correctly")
+    seq, _, _ = make_synthetic_scene(seed=0, n_map=N_MAP, n_query=4, width=WIDTH, height=HEIGHT)
+    return [_depth_as_16uc1(seq[i]) for i in good[:2]]
+
+
+@pytest.fixture(scope="module")
+def map_set(room_maps, tmp_path_factory):
+    from nr_reloc.mapset import MapSet
+
+    return MapSet.create(tmp_path_factory.mktemp("set") / "rooms", [room_maps[s] for s in ROOM_SEEDS],
+                         ids=[f"room{s}" for s in ROOM_SEEDS])
+
+
+def _relocalizer(map_set, **kw):
+    from nr_reloc.multimap import MultiMapConfig, MultiMapRelocalizer
+    from nr_reloc.pipeline import RelocalizerConfig
+
+    return MultiMapRelocalizer(map_set, MultiMapConfig(**kw), RelocalizerConfig.from_dict({"routing": {"n_queries": 512}}))
+
+
+def test_retrieval_ranks_each_room_first(map_set):
+    from bench.tiny_map import HEIGHT, WIDTH
+
+    from nr_reloc.datasets.synthetic import make_synthetic_scene
+
+    mm = _relocalizer(map_set)
+    for seed in ROOM_SEEDS:
+        maps, queries, _ = make_synthetic_scene(seed=seed, n_map=8, n_query=4, width=WIDTH, height=HEIGHT)
+        for f in [maps[0], maps[5], queries[1], queries[3]]:  # queries: the changed room
+            ranked = mm.rank(f)
+            assert ranked[0][0] == f"room{seed}", (f.frame_id, ranked)
+    assert mm.loaded_maps() == []  # ranking loads nothing
+
+
+def test_frames_relocalize_in_their_own_map(map_set, good_frames):
+    from nr_reloc.geometry import rotation_error_deg, translation_error_m
+
+    mm = _relocalizer(map_set)
+    for f in good_frames:
+        r = mm.relocalize(f)
+        assert r.success and r.reason == "ok" and not r.uncertain, r.candidates
+        assert (r.map_id, r.map_frame) == ("room0", "map_room0")
+        assert translation_error_m(r.result.T_world_cam, f.T_world_cam) < 0.03
+        assert rotation_error_deg(r.result.T_world_cam, f.T_world_cam) < 2.0
+        # A clear retrieval winner with a confident pose: no second map is tried.
+        assert r.tried == ["room0"], r.candidates
+        assert [c.map_id for c in r.candidates][0] == "room0" and len(r.candidates) == 3
+        assert set(r.timings_ms) >= {"retrieval", "load", "relocalize", "evidence", "total"}
+        assert r.timings_ms["retrieval"] < r.timings_ms["relocalize"]
+    assert [m["map_id"] for m in mm.loaded_maps()] == ["room0"] and mm.load_seconds > 0
+
+
+def test_a_restricted_request_searches_only_its_map(map_set, good_frames):
+    mm = _relocalizer(map_set)
+    r = mm.relocalize(good_frames[0], map_id="room1")
+    assert [c.map_id for c in r.candidates] == ["room1"] and r.tried == ["room1"]
+    assert [m["map_id"] for m in mm.loaded_maps()] == ["room1"]
+    if not r.success:  # a restricted failure keeps the map's own reason
+        assert r.reason == r.candidates[0].reason != "no_map"
+    else:
+        assert r.map_id == "room1"
+    ok = mm.relocalize(good_frames[0], map_id="room0")
+    assert ok.success and ok.map_id == "room0" and ok.tried == ["room0"]
+    bad = mm.relocalize(good_frames[0], map_id="attic")
+    assert not bad.success and bad.reason.startswith("unknown_map") and "'attic'" in bad.reason
+    assert bad.candidates == [] and "room0, room1, room2" in bad.reason
+
+
+def test_maps_load_lazily_and_the_least_recently_used_is_evicted(map_set):
+    mm = _relocalizer(map_set, max_loaded_maps=2)
+    assert mm.loaded_maps() == [] and mm.load_seconds == 0
+    for i in ("room0", "room1", "room0", "room2"):
+        mm.get(i)
+    assert [m["map_id"] for m in mm.loaded_maps()] == ["room0", "room2"]  # room1 was the least recently used
+    assert [i for i, _ in mm.load_log] == ["room0", "room1", "room2"]  # room0's second use was no load
+    assert all(m["load_seconds"] > 0 and m["mb"] > 0 and m["map_frame"] == f"map_{m['map_id']}" for m in mm.loaded_maps())
+    mm.get("room1")
+    assert [m["map_id"] for m in mm.loaded_maps()] == ["room2", "room1"]
+
+    tight = _relocalizer(map_set, max_loaded_maps=3, max_loaded_mb=0.001)  # every map is over budget: one at a time
+    for i in ("room0", "room1"):
+        tight.get(i)
+    assert [m["map_id"] for m in tight.loaded_maps()] == ["room1"]
+
+
+def test_a_room_outside_the_set_fails_with_no_map(map_set):
+    from bench.tiny_map import HEIGHT, WIDTH
+
+    from nr_reloc.datasets.synthetic import make_synthetic_scene
+
+    mm = _relocalizer(map_set)
+    seq, _, _ = make_synthetic_scene(seed=UNMAPPED_SEED, n_map=8, width=WIDTH, height=HEIGHT)
+    for f in (seq[0], seq[4]):
+        r = mm.relocalize(f)
+        assert not r.success and r.reason == "no_map" and r.map_id is None and r.map_frame is None
+        tried = [c for c in r.candidates if c.tried]
+        assert 1 <= len(tried) <= 2  # top_k, less the maps whose colours rule the room out
+        assert all(not c.success and c.reason not in ("ok", "not tried") for c in tried)
+
+
+def test_two_maps_accepting_a_frame_are_decided_by_evidence_or_answered_uncertain(room_maps, good_frames, tmp_path, monkeypatch):
+    from nr_reloc.mapset import MapSet
+    from nr_reloc.multimap import MultiMapRelocalizer
+
+    # The same map under two ids: both accept every frame either accepts, with equal evidence.
+    s = MapSet.create(tmp_path / "twins", [room_maps[0], room_maps[0], room_maps[1]], ids=["room0", "twin", "room1"])
+    single = _relocalizer(s).relocalize(good_frames[0], map_id="room0")
+    mm = _relocalizer(s)
+    r = mm.relocalize(good_frames[0])
+    assert r.success and r.uncertain and r.tried == ["room0", "twin"] and r.disputed_by == ["twin"]
+    assert r.map_id == "room0"
+    np.testing.assert_allclose(r.result.T_world_cam, single.result.T_world_cam)
+    term = r.result.covariance_terms["maps"]
+    np.testing.assert_allclose(r.result.covariance - single.result.covariance, term)
+    assert term[0, 0] == pytest.approx(1.0) and r.result.position_sigma_m >= 1.0 > single.result.position_sigma_m
+
+    # Where one map's evidence is clearly higher, it wins and the answer is certain.
+    real = MultiMapRelocalizer._evidence
+
+    def biased(self, m, frame, res):
+        e, ncc = real(self, m, frame, res)
+        return (e if m.map_id == "twin" else e * 0.5), ncc
+
+    monkeypatch.setattr(MultiMapRelocalizer, "_evidence", biased)
+    r = mm.relocalize(good_frames[0])
+    assert r.success and not r.uncertain and r.map_id == "twin" and r.disputed_by == []
+    np.testing.assert_allclose(r.result.covariance, single.result.covariance)
