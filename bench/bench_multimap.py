@@ -19,7 +19,8 @@ Figures:
   runs on one thread and the machine may be shared, and wall time; frames that loaded a map are left
   out (load times are reported apart);
 - resident memory over the all-maps run with a budget of ``max_loaded_maps = 3``, against that
-  budget: the process before any map was loaded plus its three largest maps, plus 10 %.
+  budget: the warmed-up process (one frame relocalized) without its map, plus the three largest maps
+  (each the larger of its size on disk and the memory its load took), plus 10 %.
 
 ``--quick`` (for trying it out): synthetic seeds 0-2 only, tiny maps at 160x120
 (bench/tiny_map.py settings, a shorter training), 6 queries per room; writes under bench/work/multimap/quick/.
@@ -154,13 +155,13 @@ def main() -> int:
 
     rcfg = RelocalizerConfig()
     # Warm-up: the first map loaded and frame relocalized import and compile what every later one uses
-    # (torch, the ray caster, the pose solver's kernels); the process as it is after that, without the
-    # map, is the base of the memory budget.
+    # (torch, the ray caster, the pose solver's kernels) and leave the working memory of a frame; the
+    # process as it is then, less that map, is the base of the memory budget.
     warm = MultiMapRelocalizer(map_set(ids[:1]), MultiMapConfig(max_loaded_maps=1), rcfg)
     warm.relocalize(queries[ids[0]][0])
+    rss_start = rss_mb() - warm.loaded_maps()[0]["mb"]
     del warm
     release_memory()
-    rss_start = rss_mb()
     results: dict = {"setup": {
         "maps": {m: str(p.relative_to(ROOT)) if p.is_relative_to(ROOT) else str(p) for m, p in maps.items()},
         "seven_scenes": None if quick else {"map_frames": SEVEN_SCENES_SPLIT.map_text,
@@ -301,7 +302,7 @@ def markdown(r: dict) -> str:
         + ", ".join(f"N={n}: {v:.0f}" for n, v in r["time_ms_mean"].items()) + ")",
         f"- maps tried per frame: {r['maps_tried_mean']:.2f} (in-set queries), {r['maps_tried_mean_unmapped']:.2f} (unmapped)",
         f"- RSS {r['rss_mb']:.0f} MB with a budget of {s['budget_maps']} maps (budget: {r['rss_budget_mb']:.0f} MB = "
-        f"1.1 x ({r['rss_start_mb']:.0f} MB before any map + the {s['budget_maps']} largest maps)); {r['loads']} map loads",
+        f"1.1 x ({r['rss_start_mb']:.0f} MB warmed-up process without a map + the {s['budget_maps']} largest maps)); {r['loads']} map loads",
         "",
         "| map | queries | top-1 | Pose single | Pose multi | drop (points) | uncertain | wrong map |",
         "|---|---|---|---|---|---|---|---|",
