@@ -15,8 +15,10 @@ Per frame:
    accept the frame, the one whose evidence is higher by ``evidence_margin`` wins; otherwise the
    best one is answered with ``uncertain`` set and its covariance widened by an isotropic term of
    ``uncertain_sigma_m`` / ``uncertain_sigma_deg`` (the ``maps`` covariance term): the frame may be
-   in another room, so its pose in this one is only a hint. A frame no tried map accepts fails with
-   the reason ``no_map``, each map's own reason kept in the candidates.
+   in another room, so its pose in this one is only a hint. A pose with less evidence than
+   ``min_evidence`` counts as rejected by its map (``low_evidence``): it fits the depth of a room of
+   the same shape, not its colours. A frame no tried map accepts fails with the reason ``no_map``,
+   each map's own reason kept in the candidates.
 
 Maps load lazily (``Relocalizer.from_map_dir``) under a budget of maps and optionally of megabytes,
 the least recently used evicted first; load time is measured per map.
@@ -50,6 +52,8 @@ log = logging.getLogger("nr_reloc.multimap")
 
 #: the reason of a frame that no tried map accepts
 NO_MAP = "no_map"
+#: the start of a candidate's reason when its map accepted the frame with too little evidence
+LOW_EVIDENCE = "low_evidence"
 #: the start of the reason of a request restricted to a map id the set does not hold
 UNKNOWN_MAP = "unknown_map"
 
@@ -70,6 +74,10 @@ class MultiMapConfig(Config):
                                          "frame is not of that room", ge=0.0)
     confident_evidence: float = option(0.5, "an accepted pose with less evidence (fitness x colour agreement) than "
                                        "this has the next-ranked map tried too", ge=0.0, le=1.0)
+    min_evidence: float = option(0.0, "an accepted pose with less evidence than this is taken for a frame of another "
+                                 "room of the same shape (it fits the depth, not the colours) and counts as rejected "
+                                 "by its map (reason low_evidence); bench/calibrate_multimap.py measures it on frames "
+                                 "no bench reports", ge=0.0, le=1.0)
     evidence_margin: float = option(0.1, "where several maps accept a frame, the winner's evidence must exceed the "
                                     "runner-up's by this much, else the answer is uncertain", ge=0.0, le=1.0)
     uncertain_sigma_m: float = option(1.0, "1-sigma position (m) of the isotropic term added to the covariance of an "
@@ -349,12 +357,18 @@ class MultiMapRelocalizer:
                 t = time.perf_counter()
                 c.evidence, c.colour_agreement = self._evidence(m, frame, res)
                 timings["evidence"] += (time.perf_counter() - t) * 1e3
+                if c.evidence < cfg.min_evidence:
+                    c.success = False
+                    c.reason = f"{LOW_EVIDENCE}: evidence {c.evidence:.3f} < min_evidence {cfg.min_evidence:.3f}"
             results[c.map_id] = res
 
         accepted = sorted((c for c in cands if c.success), key=lambda c: -c.evidence)
         if not accepted:
             if map_id is not None:
-                return done(None, results[map_id], cands)
+                res = results[map_id]
+                if res.success:  # its map accepted the frame, with too little evidence for this room
+                    res = dataclasses.replace(res, success=False, reason=cands[0].reason)
+                return done(None, res, cands)
             failed = RelocalizationResult(False, NO_MAP, timings_ms={"total": timings["relocalize"]})
             return done(None, failed, cands)
         best = accepted[0]

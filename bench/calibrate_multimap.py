@@ -1,0 +1,138 @@
+"""The evidence an answer of the multi-map relocalizer needs, calibrated on frames the bench never uses.
+
+``MultiMapConfig.min_evidence`` rejects an accepted pose whose evidence (refinement fitness x colour
+agreement with the map at that pose) is below it: such a pose fits the depth of some room of the same
+shape but not its colours, and is taken for a frame of a room outside the set. The value must not be
+chosen on the frames ``bench_multimap.py`` reports (its unmapped room is synthetic seed 9), so this
+script measures evidence on other frames:
+
+- frames of rooms in the set, none of them a bench query: 7-Scenes 604-999 every 16th (the bench takes
+  every 8th from 600), and 8 frames of each synthetic room's changed version for the seeds the bench
+  queries unchanged (3-8), of its unchanged version for the seeds it queries changed (1, 2), and of the
+  unchanged loop at other poses for seed 0 (9 frames: the bench's 20 share only the first pose);
+- frames of rooms outside the set: synthetic seeds 10-14, 8 frames each.
+
+The maps are the bench's ten (built by ``bench_multimap.py``, reused here). Every frame is relocalized
+with the set's defaults except ``min_evidence = 0``; the evidence of each accepted candidate is kept.
+The chosen threshold is the largest that keeps at least 99 % of the right in-set poses, rounded down to
+0.05, and the results say how many outside-room frames it rejects. Writes
+``bench/results/multimap_calibration.{json,md}``.
+
+Reproduce: scripts/env.sh python bench/calibrate_multimap.py   (after bench_multimap.py built the maps)
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from bench.bench_multimap import SEEDS, pose_ok, synthetic_map, synthetic_queries  # noqa: E402
+from bench.harness import RESULTS, SEVEN, SYNTHETIC_SIZE, WORK, BenchRun, seed_torch, seven_scenes_map  # noqa: E402
+
+OUTSIDE_SEEDS = (10, 11, 12, 13, 14)
+FRAMES_PER_ROOM = 8
+KEEP = 0.99
+
+
+def calibration_queries(data: Path):
+    """(room, FrameSequence) pairs: in-set rooms with frames the bench does not query, then outside rooms."""
+    from nr_reloc.datasets import open_sequence
+    from nr_reloc.datasets.synthetic import SyntheticRoom, SyntheticSequence, synthetic_intrinsics
+
+    w, h = (int(x) for x in SYNTHETIC_SIZE.split("x"))
+    out = [("redkitchen", open_sequence(str(data), indices=range(604, 1000, 16)))]
+    for s in SEEDS:
+        if s == 0:
+            room = SyntheticRoom(s)
+            seq = SyntheticSequence(room, room.trajectory(9, query=True), synthetic_intrinsics(w, h), changed=False,
+                                    name="synthetic0_query_unchanged_9")
+            out.append((f"synthetic{s}", seq))
+        else:
+            out.append((f"synthetic{s}", synthetic_queries(s, FRAMES_PER_ROOM, s not in (1, 2), SYNTHETIC_SIZE)))
+    for s in OUTSIDE_SEEDS:
+        out.append((f"outside{s}", synthetic_queries(s, FRAMES_PER_ROOM, False, SYNTHETIC_SIZE)))
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", type=Path, default=SEVEN)
+    ap.add_argument("--work", type=Path, default=WORK / "multimap")
+    args = ap.parse_args()
+    run = BenchRun(__file__)
+
+    from nr_reloc.mapset import MapSet, is_map_set
+    from nr_reloc.multimap import MultiMapConfig, MultiMapRelocalizer
+    from nr_reloc.pipeline import RelocalizerConfig
+
+    seed_torch(1)
+    maps = {"redkitchen": seven_scenes_map(args.data), **{f"synthetic{s}": synthetic_map(args.work, s, False) for s in SEEDS}}
+    d = args.work / "sets" / "all"
+    ids = list(maps)
+    mset = MapSet.load(d) if is_map_set(d) else MapSet.create(d, [maps[m] for m in ids], ids=ids)
+    if mset.ids() != ids:
+        raise SystemExit(f"{d} holds other maps than the bench's ten: run bench_multimap.py first")
+    mm = MultiMapRelocalizer(mset, MultiMapConfig(min_evidence=0.0), RelocalizerConfig())
+    rows = []
+    for room, seq in calibration_queries(args.data):
+        for i in range(len(seq)):
+            f = seq[i]
+            r = mm.relocalize(f)
+            rows.append({"room": room, "frame_id": f.frame_id, "inside": not room.startswith("outside"),
+                         "map_id": r.map_id, "success": r.success,
+                         "right": bool(r.success and r.map_id == room and pose_ok(r.result.T_world_cam, f.T_world_cam)),
+                         "evidence": max((c.evidence for c in r.candidates if c.success), default=None)})
+        print(f"{room}: {sum(x['success'] for x in rows if x['room'] == room)}/{len(seq)} accepted", flush=True)
+
+    right = np.array([x["evidence"] for x in rows if x["right"]])
+    outside = np.array([x["evidence"] for x in rows if not x["inside"] and x["success"]])
+    # the largest multiple of 0.05 below which at most 1 - KEEP of the right poses fall
+    q = float(np.quantile(right, 1.0 - KEEP, method="lower")) if len(right) else 0.0
+    chosen = math.floor(q / 0.05 + 1e-9) * 0.05
+    res = {
+        "frames": rows,
+        "inside_frames": sum(x["inside"] for x in rows), "outside_frames": sum(not x["inside"] for x in rows),
+        "right_poses": int(len(right)), "outside_accepted_without_threshold": int(len(outside)),
+        "right_evidence_min": float(right.min()) if len(right) else None,
+        "right_evidence_quantile": {"q": round(1.0 - KEEP, 3), "value": round(q, 4)},
+        "outside_evidence_max": float(outside.max()) if len(outside) else None,
+        "chosen_min_evidence": round(chosen, 2),
+        "right_poses_rejected_by_chosen": int(np.count_nonzero(right < chosen)),
+        "outside_accepted_with_chosen": int(np.count_nonzero(outside >= chosen)),
+    }
+    run.write("multimap_calibration", res, markdown(res), json_default=float)
+    print(markdown(res))
+    return 0
+
+
+def markdown(r: dict) -> str:
+    rows = r["frames"]
+    rooms = sorted({x["room"] for x in rows}, key=lambda s: (s.startswith("outside"), s))
+    lines = ["# Multi-map relocalizer: the evidence an answer needs", "",
+             "Frames no bench reports: rooms of the set at frames `bench_multimap.py` does not query, and synthetic "
+             "seeds 10-14 (rooms outside the set). `min_evidence = 0` while measuring.", "",
+             "| room | frames | accepted | right pose | evidence of accepted, min / median |", "|---|---|---|---|---|"]
+    for room in rooms:
+        mine = [x for x in rows if x["room"] == room]
+        ev = [x["evidence"] for x in mine if x["success"]]
+        evs = f"{min(ev):.3f} / {float(np.median(ev)):.3f}" if ev else "-"
+        lines.append(f"| {room} | {len(mine)} | {sum(x['success'] for x in mine)} | {sum(x['right'] for x in mine)} | {evs} |")
+    lines += ["", f"- right in-set poses: {r['right_poses']}, lowest evidence {r['right_evidence_min']:.3f}; "
+              f"1st percentile {r['right_evidence_quantile']['value']:.3f}",
+              f"- outside-room frames accepted without a threshold: {r['outside_accepted_without_threshold']} of "
+              f"{r['outside_frames']} (highest evidence "
+              + (f"{r['outside_evidence_max']:.3f})" if r["outside_evidence_max"] is not None else "none)"),
+              f"- chosen `min_evidence` = **{r['chosen_min_evidence']:.2f}**: rejects {r['right_poses_rejected_by_chosen']} "
+              f"right poses and leaves {r['outside_accepted_with_chosen']} outside-room frames accepted", ""]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
