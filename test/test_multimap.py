@@ -204,3 +204,23 @@ def test_two_maps_accepting_a_frame_are_decided_by_evidence_or_answered_uncertai
     r = mm.relocalize(good_frames[0])
     assert r.success and not r.uncertain and r.map_id == "twin" and r.disputed_by == []
     np.testing.assert_allclose(r.result.covariance, single.result.covariance)
+
+
+def test_a_pose_with_too_little_evidence_is_not_taken_for_its_room(map_set, good_frames):
+    # The frame's own map accepts it with some evidence e; with min_evidence above e the same answer
+    # counts as a rejection, and with no other map accepting it the frame is no_map.
+    plain = _relocalizer(map_set).relocalize(good_frames[0])
+    assert plain.success and plain.map_id == "room0"
+    e = max(c.evidence for c in plain.candidates if c.success)
+    assert 0.0 < e < 1.0
+    strict = _relocalizer(map_set, min_evidence=min(1.0, e + 1e-3))
+    r = strict.relocalize(good_frames[0])
+    assert not r.success and r.reason == "no_map" and r.map_id is None
+    own = next(c for c in r.candidates if c.map_id == "room0")
+    assert own.tried and not own.success and own.reason.startswith("low_evidence")
+    # A request restricted to the map fails with that reason instead of no_map.
+    only = strict.relocalize(good_frames[0], map_id="room0")
+    assert not only.success and only.reason.startswith("low_evidence") and only.map_id is None
+    # Just below the evidence the answer stands.
+    ok = _relocalizer(map_set, min_evidence=max(0.0, e - 1e-3)).relocalize(good_frames[0])
+    assert ok.success and ok.map_id == "room0"
