@@ -74,7 +74,7 @@ class MultiMapConfig(Config):
                                          "frame is not of that room", ge=0.0)
     confident_evidence: float = option(0.5, "an accepted pose with less evidence (fitness x colour agreement) than "
                                        "this has the next-ranked map tried too", ge=0.0, le=1.0)
-    min_evidence: float = option(0.0, "an accepted pose with less evidence than this is taken for a frame of another "
+    min_evidence: float = option(0.55, "an accepted pose with less evidence than this is taken for a frame of another "
                                  "room of the same shape (it fits the depth, not the colours) and counts as rejected "
                                  "by its map (reason low_evidence); bench/calibrate_multimap.py measures it on frames "
                                  "no bench reports", ge=0.0, le=1.0)
