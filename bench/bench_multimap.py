@@ -12,7 +12,7 @@ Figures:
 
 - retrieval: how often the query's own map is ranked first (top-1) and among the ``top_k`` maps;
 - Pose(5cm,5deg) of each map's queries in the right map, multi-map (all maps) against the map's own
-  single-map figure (the set of that map alone) in the same run, and the largest drop;
+  single-map figure (its map's Relocalizer alone, without the set's rules) in the same run, and the largest drop;
 - accepted poses in a wrong map, seed-9 frames accepted, answers flagged uncertain;
 - per-frame time with N = 1, 2, 5 and 10 maps in the set (the query's own map plus the next N-1 of
   the list; ten: every map, under the budget of 3): CPU time, the ratio's measure, as the pipeline
@@ -225,7 +225,9 @@ def main() -> int:
                     times[n].append(r.timings_ms["total"])
                     cpu_times[n].append((time.process_time() - c0) * 1e3)
                 if n == 1:
-                    single.setdefault(room, []).append(bool(r.success and pose_ok(r.result.T_world_cam, f.T_world_cam)))
+                    # the map's own single-map figure: its Relocalizer alone, without the set's rules
+                    own = one.get(room).relocalizer.relocalize(f)
+                    single.setdefault(room, []).append(bool(own.success and pose_ok(own.T_world_cam, f.T_world_cam)))
             del one
         print(f"N={n}: mean {np.mean(times[n]):.0f} ms per frame", flush=True)
 
