@@ -76,7 +76,7 @@ class MultiMapConfig(Config):
                                        "this has the next-ranked map tried too", ge=0.0, le=1.0)
     min_evidence: float = option(0.55, "an accepted pose with less evidence than this is taken for a frame of another "
                                  "room of the same shape (it fits the depth, not the colours) and counts as rejected "
-                                 "by its map (reason low_evidence); bench/calibrate_multimap.py measures it on frames "
+                                 "by its map (reason low_evidence); bench/bench_multimap_calibration.py measures it on frames "
                                  "no bench reports", ge=0.0, le=1.0)
     evidence_margin: float = option(0.1, "where several maps accept a frame, the winner's evidence must exceed the "
                                     "runner-up's by this much, else the answer is uncertain", ge=0.0, le=1.0)

@@ -18,7 +18,7 @@ The chosen threshold is the largest that keeps at least 99 % of the right in-set
 0.05, and the results say how many outside-room frames it rejects. Writes
 ``bench/results/multimap_calibration.{json,md}``.
 
-Reproduce: scripts/env.sh python bench/calibrate_multimap.py   (after bench_multimap.py built the maps)
+Reproduce: scripts/env.sh python bench/bench_multimap_calibration.py   (after bench_multimap.py built the maps)
 """
 
 from __future__ import annotations
