@@ -10,15 +10,7 @@ from nr_reloc.datasets import open_sequence
 from nr_reloc.mapdir import MapDirectory
 from nr_reloc.mapping import MapBuildConfig, build_map
 
-SPEC = "synthetic:seed=1,path=map,n=8,size=96x72"
-TINY = {
-    "scene": {"voxel_size_m": 0.04, "sdf_trunc_m": 0.16, "frame_stride": 1, "depth_max_m": 8.0},
-    "tree": {"levels": 3, "branching": 4},
-    "network": {"n_context": 8, "query_widths": [8], "context_widths": [8, 8], "classifier_widths": [16],
-                "hyper_widths": [8], "min_context_points": 2},
-    "training": {"frame_step": 1, "stride": 4, "batch_size": 32, "epochs": 1, "steps_per_epoch": 3, "device": "cpu"},
-    "leaves": {"frame_stride": 2, "pixel_stride": 4},
-}
+from bench.fault_inputs import SPEC, TINY  # the tiny map the fault matrix builds too
 
 
 def test_build_map_writes_every_section(tmp_path):
