@@ -11,10 +11,19 @@
     # Configure and activate at start-up (lifecycle node). false: stay unconfigured until a
     # lifecycle manager (nav2 lifecycle_manager) or `ros2 lifecycle set` drives the transitions.
     autostart: true
-    # Map directory built by nr-reloc (sections scene, tree, routing, leaves). Required: the node
-    # exits at start-up with one error line when it is missing or of another format version.
+    # Map directory built by nr-reloc (sections scene, tree, routing, leaves), or a map set of
+    # several rooms (nr-reloc mapset create): each pose is then in the frame of the map that
+    # accepted the frame. Required: the node exits at start-up with one error line when it is
+    # missing, of another format version, or a set naming a missing map or one id twice.
     # Changes while unconfigured: deactivate, cleanup, set map_dir, configure, activate switches maps.
     map_dir: ""
+    # With a map set (all three change while unconfigured): maps kept in memory at once (1-1000),
+    # loaded when first needed and evicted least recently used first;
+    max_loaded_maps: 3
+    # their memory budget in MB (0 = only max_loaded_maps counts; one map over it still loads);
+    max_loaded_mb: 0.0
+    # maps the full pipeline may run on per frame, best colour-retrieval score first (1-1000).
+    map_set_top_k: 2
     # Torch device for the routing networks: cpu, cuda or cuda:N.
     device: cpu
     # CPU threads of torch in the solver (1-256). The routing networks are small: one thread is as
@@ -26,7 +35,8 @@
     # continuous: relocalize the newest frame whenever the previous one is done (stale frames are
     # dropped and counted, so latency stays bounded when frames arrive faster than they are solved).
     mode: on_demand  # [live]
-    # frame_id of the published poses and parent frame of the TF.
+    # frame_id of the published poses and parent frame of the TF (a map set names one frame per
+    # map instead: map_<id> unless its mapset.json says otherwise).
     map_frame: map
     # Camera (optical) frame of the point clouds and TF child; "" = the colour image's frame_id.
     camera_frame: ""

@@ -229,6 +229,10 @@ class MultiMapRelocalizer:
         return [{"map_id": m.map_id, "map_frame": self._entries[m.map_id].map_frame,
                  "load_seconds": round(m.load_seconds, 3), "mb": round(m.mb, 1)} for m in self._loaded.values()]
 
+    def loaded(self, map_id: str) -> LoadedMap | None:
+        """Map ``map_id`` if it is in memory (loads nothing, leaves the eviction order as it is)."""
+        return self._loaded.get(map_id)
+
     def _estimate_mb(self, map_id: str) -> float:
         if map_id not in self._disk_mb:
             self._disk_mb[map_id] = disk_mb(self._entries[map_id].path)

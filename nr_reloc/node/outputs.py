@@ -44,11 +44,13 @@ class Outputs:
 
     def publish_map_cloud(self, scene, voxel_m: float, frame_id: str) -> int:
         """The scene model (``points`` (P, 3) world metres, optional ``colors`` (P, 3) uint8), one
-        point per ``voxel_m`` cube, on the latched ``~/map_cloud``; returns the points sent."""
+        point per ``voxel_m`` cube, on the latched ``~/map_cloud`` in ``frame_id``; returns the
+        points sent. With a map set it is sent again whenever poses move to another map."""
         points = getattr(scene, "points", None)
         if voxel_m <= 0 or points is None:
             return 0
-        self.map_cloud = self._node.create_publisher(PointCloud2, "~/map_cloud", _LATCHED)
+        if self.map_cloud is None:
+            self.map_cloud = self._node.create_publisher(PointCloud2, "~/map_cloud", _LATCHED)
         points = np.asarray(points, np.float32)
         colors = getattr(scene, "colors", None)
         colors = np.full(points.shape, 200, np.uint8) if colors is None else np.asarray(colors, np.uint8)
@@ -57,10 +59,11 @@ class Outputs:
                                                     frame_id))
         return len(keep)
 
-    def publish_result(self, job: Job, result: RelocalizationResult, settings: NodeSettings
+    def publish_result(self, job: Job, result: RelocalizationResult, settings: NodeSettings, map_frame: str
                        ) -> tuple[RelocalizationResult, PoseWithCovarianceStamped | None]:
         """Pose (+ /initialpose, TF unless flagged uncertain) of an accepted result and the clouds of any result.
 
+        ``map_frame`` is the frame of the map the pose is in: the pose's frame_id and the TF parent.
         Returns the result (turned into a failure when its pose cannot be expressed) and the
         published pose message, or None.
         """
@@ -68,7 +71,7 @@ class Outputs:
         pose_msg = None
         if result.success and result.T_world_cam is not None:
             try:
-                pose_msg = conv.result_to_pose_msg(result, job.stamp, s.map_frame)
+                pose_msg = conv.result_to_pose_msg(result, job.stamp, map_frame)
             except ValueError as e:
                 result = RelocalizationResult(success=False, reason=f"solver returned an unusable pose: {e}")
         if pose_msg is not None:
@@ -78,7 +81,8 @@ class Outputs:
                 if self.initialpose is None:
                     self.initialpose = self._node.create_publisher(PoseWithCovarianceStamped, "/initialpose", _RELIABLE)
                 self.initialpose.publish(self.tf.initial_pose(pose_msg, job.camera_frame))
-            self.tf.publish(result.T_world_cam, job.stamp, job.camera_frame, uncertain=bool(result.uncertain))
+            self.tf.publish(result.T_world_cam, job.stamp, job.camera_frame, uncertain=bool(result.uncertain),
+                            map_frame=map_frame)
         if s.publish_clouds:
             # Built only for a topic somebody subscribes to (as image_transport's lazy publishers do).
             if self.inliers.get_subscription_count() > 0:

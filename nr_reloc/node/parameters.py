@@ -48,7 +48,15 @@ def _desc(text: str, *, int_range: tuple[int, int] | None = None, float_range: t
 NODE_PARAMETERS: dict[str, tuple[Any, str, tuple | None, tuple | None]] = {
     "autostart": (True, "Configure and activate at start-up; false: stay unconfigured until a lifecycle manager or "
                         "`ros2 lifecycle set` drives the transitions.", None, None),
-    "map_dir": ("", "Map directory built by nr-reloc (scene, tree, routing, leaves). Required.", None, None),
+    "map_dir": ("", "Map directory built by nr-reloc map (scene, tree, routing, leaves), or a map set of several rooms "
+                    "(nr-reloc mapset create): each answer is then in the frame of the map that accepted the frame. "
+                    "Required.", None, None),
+    "max_loaded_maps": (3, "With a map set: maps kept in memory at once, loaded when first needed and evicted least "
+                           "recently used first.", (1, 1000), None),
+    "max_loaded_mb": (0.0, "With a map set: memory budget of the loaded maps, MB (0 = only max_loaded_maps counts); a "
+                           "single map over the budget still loads.", None, (0.0, 1e6)),
+    "map_set_top_k": (2, "With a map set: maps the full pipeline may run on per frame, best colour-retrieval score "
+                         "first (the next is tried only where the first answer leaves doubt).", (1, 1000), None),
     "device": ("cpu", "Torch device for routing: 'cpu', 'cuda' or 'cuda:N'.", None, None),
     "torch_threads": (1, "CPU threads of torch in the solver. The routing networks are small: one thread is as fast "
                          "as two on an idle 2-core machine and many times faster when other work shares the cores.", (1, 256), None),
@@ -56,7 +64,8 @@ NODE_PARAMETERS: dict[str, tuple[Any, str, tuple | None, tuple | None]] = {
                                "The relocalizer.* parameters override single keys of it.", None, None),
     "mode": ("on_demand", "on_demand: relocalize only when ~/relocalize or ~/trigger is called; "
                           "continuous: relocalize the newest frame whenever the previous one is done.", None, None),
-    "map_frame": ("map", "frame_id of published poses and parent frame of the TF.", None, None),
+    "map_frame": ("map", "frame_id of published poses and parent frame of the TF (a map set names a frame per map "
+                         "instead: map_<id> unless its mapset.json says otherwise).", None, None),
     "camera_frame": ("", "Camera (optical) frame of the clouds and TF child; empty = the colour image's frame_id.", None, None),
     "qos": ("best_effort", "Input QoS: best_effort (sensor data profile) or reliable.", None, None),
     "input_queue_depth": (5, "History depth of the input subscriptions.", (1, 100), None),
@@ -107,9 +116,10 @@ _LIMITS = "it sizes the service thread pool and the request limits at start-up"
 _SOLVER = "the solver's stages are built with it at start-up"
 # Parameters that change only while the node is unconfigured (lifecycle cleanup, set, configure
 # switches maps without restarting the process).
-WHILE_UNCONFIGURED = {"map_dir", "device"}
+WHILE_UNCONFIGURED = {"map_dir", "device", "max_loaded_maps", "max_loaded_mb", "map_set_top_k"}
 READ_ONLY_BECAUSE: dict[str, str] = {
-    "autostart": "it is read once, at start-up", "torch_threads": _LOADED, "map_cloud_voxel_m": _LOADED, "relocalizer_config": _LOADED,
+    "autostart": "it is read once, at start-up", "torch_threads": _LOADED,
+    "max_loaded_maps": _LOADED, "max_loaded_mb": _LOADED, "map_set_top_k": _LOADED, "map_cloud_voxel_m": _LOADED, "relocalizer_config": _LOADED,
     "qos": _INPUTS, "input_queue_depth": _INPUTS, "sync_slop_s": _INPUTS, "sync_queue_size": _INPUTS,
     "sync_camera_info": _INPUTS, "max_pixels": _INPUTS, "min_image_side": _INPUTS,
     "map_frame": _FRAMES, "camera_frame": _FRAMES, "tf_mode": _FRAMES, "odom_frame": _FRAMES,
@@ -150,6 +160,9 @@ class NodeSettings:
 
     autostart: bool
     map_dir: str
+    max_loaded_maps: int
+    max_loaded_mb: float
+    map_set_top_k: int
     device: str
     torch_threads: int
     relocalizer_config: str
@@ -183,7 +196,7 @@ class NodeSettings:
 
     def validate(self) -> None:
         if not self.map_dir:
-            raise NodeConfigError("parameter map_dir is not set (give the map directory built by nr-reloc)")
+            raise NodeConfigError("parameter map_dir is not set (give the map directory built by nr-reloc, or a map set)")
         if self.mode not in MODES:
             raise NodeConfigError(f"parameter mode is {self.mode!r}; expected one of {', '.join(MODES)}")
         if self.qos not in QOS_CHOICES:
@@ -245,10 +258,33 @@ def load_relocalizer(map_dir: str, config_file: str, overrides: dict, device: st
     return Relocalizer.from_map_dir(map_dir, config=config, device=device)
 
 
+def load_map_set(settings: NodeSettings):
+    """The multi-map solver of a map set ``map_dir``: MultiMapRelocalizer with the node's map budget,
+    one RelocalizerConfig (file + relocalizer.* parameters) shared by every map.
+
+    Raises:
+        MapSetError: the set cannot be read (a missing map, another format version, two maps with one id).
+        ConfigError: the relocalizer settings are invalid.
+    """
+    from nr_reloc.multimap import MultiMapConfig, MultiMapRelocalizer
+
+    s = settings
+    config = build_relocalizer_config(s.relocalizer_config, s.relocalizer_overrides)
+    config.torch_threads = int(s.torch_threads)
+    multi = MultiMapConfig(top_k=s.map_set_top_k, max_loaded_maps=s.max_loaded_maps,
+                           max_loaded_mb=s.max_loaded_mb or None, device=s.device)
+    return MultiMapRelocalizer(s.map_dir, multi, config)
+
+
 def default_factory(settings: NodeSettings) -> FrameRelocalizer:
+    """The solver of ``settings.map_dir``: a Relocalizer for a map, a MultiMapRelocalizer for a map set."""
     import torch
 
+    from nr_reloc.node.maps import is_map_set_dir
+
     torch.set_num_threads(settings.torch_threads)
+    if is_map_set_dir(settings.map_dir):
+        return load_map_set(settings)
     return load_relocalizer(settings.map_dir, settings.relocalizer_config, settings.relocalizer_overrides, settings.device,
                             settings.torch_threads)
 

@@ -11,7 +11,8 @@ Inputs (relative names, remap them with ``-r color/image:=/camera/color/image_ra
     the approximate-time policy of :mod:`nr_reloc.node.sync`; otherwise the newest camera_info
     is used.
 Outputs (private names; :mod:`nr_reloc.node.outputs`):
-    ``~/pose`` (geometry_msgs/PoseWithCovarianceStamped, ``map_frame``, stamp of the image),
+    ``~/pose`` (geometry_msgs/PoseWithCovarianceStamped, ``map_frame`` or, with a map set, the frame of
+    the map that accepted the frame (:mod:`nr_reloc.node.maps`), stamp of the image),
     ``~/inliers``, ``~/outliers`` (sensor_msgs/PointCloud2, camera frame, xyz + rgb),
     ``~/status`` (nr_reloc_msgs/RelocalizationStatus, transient local), ``~/map_cloud`` (the
     scene model, transient local, once per map), ``/diagnostics`` at 1 Hz, optionally
@@ -62,6 +63,7 @@ from nr_reloc.errors import NrRelocError
 from nr_reloc.mapdir import MapDirectory
 from nr_reloc.node.diagnostics import DiagnosticsReporter, DiagnosticsSnapshot, diagnostic_array
 from nr_reloc.node.mailbox import Job, LatestFrameMailbox
+from nr_reloc.node.maps import NodeMaps, is_map_set_dir
 from nr_reloc.node.outputs import Outputs
 from nr_reloc.node.parameters import (NODE_PARAMETERS, READ_ONLY_BECAUSE, WHILE_UNCONFIGURED, FrameRelocalizer, NodeSettings,
                                       apply_relocalizer_changes, build_relocalizer_config, check_unknown_parameters,
@@ -97,6 +99,7 @@ class RelocNode(SolverWorker, LifecycleNode):
         check_unknown_parameters(self)
         self._factory = relocalizer_factory or default_factory
         self.relocalizer: FrameRelocalizer | None = None
+        self.maps: NodeMaps | None = None  # the relocalizer with the ids and frames of its maps
         self.configure_error = ""  # why the last configure failed (run() prints it at autostart)
         self.quiet_configure = False  # run() reports an autostart failure itself, as one fatal line
         self.finalized = Future()  # done after the shutdown transition: run() then exits
@@ -119,6 +122,8 @@ class RelocNode(SolverWorker, LifecycleNode):
         self._state_message = "unconfigured"
         self._last_result: RelocalizationResult | None = None
         self._last_pose_msg: PoseWithCovarianceStamped | None = None
+        self._last_pose_map = ""  # the map id of _last_pose_msg
+        self._cloud_map = ""  # the map whose scene ~/map_cloud holds (map sets: it follows the poses)
         self._last_latency_ms = 0.0
         self._last_stamp_age_ms: float | None = None
         self.timings = TimingWindow(TIMING_WINDOW)  # per-frame stage times of the last frames
@@ -157,6 +162,7 @@ class RelocNode(SolverWorker, LifecycleNode):
                 self._outputs.destroy()
                 self._outputs = None
             self.relocalizer = None
+            self.maps = None
             if not self.quiet_configure:
                 self.get_logger().error(f"configure failed: {self.configure_error}")
             return TransitionCallbackReturn.FAILURE
@@ -167,12 +173,21 @@ class RelocNode(SolverWorker, LifecycleNode):
         s = self.settings
         # A relocalizer config with a bad value would fail every frame: refuse it here.
         build_relocalizer_config(s.relocalizer_config, s.relocalizer_overrides)
-        # Fail fast on a missing / incompatible map before the (slow) solver load.
-        MapDirectory(s.map_dir)
+        # Fail fast on a missing / incompatible map before the (slow) solver load; a map set is
+        # checked by reading it (every map named, one format version, unique ids), its maps load
+        # when frames first need them.
+        if not is_map_set_dir(s.map_dir):
+            MapDirectory(s.map_dir)
         self.relocalizer = self._factory(s)
+        self.maps = NodeMaps(self.relocalizer, s.map_dir, s.map_frame)
+        self._cloud_map = ""
 
         self._outputs = Outputs(self, s)
-        self._outputs.publish_map_cloud(getattr(self.relocalizer, "scene", None), s.map_cloud_voxel_m, s.map_frame)
+        if not self.maps.is_set:
+            self._outputs.publish_map_cloud(getattr(self.relocalizer, "scene", None), s.map_cloud_voxel_m, s.map_frame)
+        else:
+            self.get_logger().info(f"map set {s.map_dir}: maps {', '.join(f'{i} ({f})' for i, f in self.maps.frames.items())}; "
+                                   f"up to {s.max_loaded_maps} loaded at once, each when first needed")
         self._configured = []
         self._configured += [
             self.create_service(Relocalize, "~/relocalize", self._on_relocalize, callback_group=self.service_group),
@@ -212,7 +227,7 @@ class RelocNode(SolverWorker, LifecycleNode):
             self._state_message = "waiting for a request" if s.mode == "on_demand" else "waiting for frames"
         self.publish_status()
         self.get_logger().info(
-            f"active: map {s.map_dir}, mode {s.mode}, device {s.device}, inputs "
+            f"active: {'map set' if self.maps is not None and self.maps.is_set else 'map'} {s.map_dir}, mode {s.mode}, device {s.device}, inputs "
             f"{self.resolve_topic_name('color/image')} + {self.resolve_topic_name('depth/image')} + "
             f"{self.resolve_topic_name('color/camera_info')} ({s.qos}), services "
             f"{self.resolve_service_name('~/relocalize')} and {self.resolve_service_name('~/trigger')}"
@@ -245,6 +260,7 @@ class RelocNode(SolverWorker, LifecycleNode):
             self._outputs.destroy()
             self._outputs = None
         self.relocalizer = None
+        self.maps = None
         with self._lock:
             self._state, self._state_message = RelocalizationStatus.IDLE, "unconfigured"
 
@@ -271,8 +287,9 @@ class RelocNode(SolverWorker, LifecycleNode):
     @property
     def _limits(self) -> RequestLimits:
         s = self.settings
+        maps = self.maps
         return RequestLimits(s.default_timeout_s, s.default_attempts, s.max_request_timeout_s, s.max_pending_requests,
-                             s.map_frame)
+                             s.map_frame, dict(maps.frames) if maps is not None else {})
 
     # -- live parameters -----------------------------------------------------------------
 
@@ -383,7 +400,8 @@ class RelocNode(SolverWorker, LifecycleNode):
             response.success, response.message = False, self._inactive_message()
             return response
         try:
-            plan = plan_request(request.timeout_s, request.max_attempts, request.use_prior, request.prior, self._limits)
+            plan = plan_request(request.timeout_s, request.max_attempts, request.use_prior, request.prior, self._limits,
+                                request.map_id)
         except RequestRefused as e:
             response.success, response.message = False, str(e)
             return response
@@ -402,7 +420,7 @@ class RelocNode(SolverWorker, LifecycleNode):
         if req is None:
             response.success, response.message = False, busy_message(self._limits)
             return response
-        return fill_trigger_response(response, req, self.settings.map_frame)
+        return fill_trigger_response(response, req)
 
     # -- status --------------------------------------------------------------------------
 
@@ -416,6 +434,7 @@ class RelocNode(SolverWorker, LifecycleNode):
             if self._last_pose_msg is not None:
                 msg.has_pose = True
                 msg.last_pose = self._last_pose_msg
+                msg.map_id = self._last_pose_map
                 msg.last_pose_position_sigma_m, msg.last_pose_rotation_sigma_deg = sigmas(np.reshape(self._last_pose_msg.pose.covariance, (6, 6)))
             r = self._last_result
             if r is not None:
@@ -429,6 +448,9 @@ class RelocNode(SolverWorker, LifecycleNode):
             msg.frames_rejected = self.counters["rejected"]
             msg.reject_reasons = list(self.reject_counts)
             msg.reject_counts = [int(v) for v in self.reject_counts.values()]
+        maps = self.maps
+        if maps is not None:
+            msg.loaded_maps = maps.loaded_maps()
         outputs = self._outputs
         if outputs is not None:
             for name, value in outputs.tf.summary().items():
@@ -438,6 +460,8 @@ class RelocNode(SolverWorker, LifecycleNode):
     def publish_diagnostics(self) -> None:
         outputs = self._outputs
         tf_values = {} if outputs is None else outputs.tf.summary()
+        maps = self.maps
+        map_values = {} if maps is None else maps.load_summary()
         with self._lock:
             r = self._last_result
             snap = DiagnosticsSnapshot(
@@ -449,7 +473,8 @@ class RelocNode(SolverWorker, LifecycleNode):
                 latency_ms=self._last_latency_ms, last_reason="" if r is None else r.reason,
                 extra={"image_stamp_age_ms": "n/a (stamps not in the node's clock)" if self._last_stamp_age_ms is None
                        else f"{self._last_stamp_age_ms:.1f}",
-                       "timed_frames": str(len(self.timings)), **tf_values,
+                       "timed_frames": str(len(self.timings)), **tf_values, **map_values,
+                       "last_pose_map": self._last_pose_map or "none",
                        **{f"median_{k}": f"{v:.2f}" for k, v in self.timings.medians().items()}})
         self._diag_pub.publish(diagnostic_array(self._diag.status(snap, time.monotonic()), self.get_clock().now().to_msg()))
 

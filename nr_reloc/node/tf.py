@@ -157,12 +157,18 @@ class TfOutput:
                           f"the image {conv.stamp_to_seconds(stamp):.6f}")
         return transform_to_matrix(t), ""
 
-    def _send(self, T: np.ndarray, stamp: Any, child: str) -> None:
-        self._broadcaster.sendTransform(transform_msg(T, stamp, self.map_frame, child))
+    def _send(self, T: np.ndarray, stamp: Any, child: str, parent: str) -> None:
+        self._broadcaster.sendTransform(transform_msg(T, stamp, parent, child))
         self.counts["sent"] += 1
 
-    def publish(self, T_map_cam: np.ndarray, stamp: Any, camera_frame: str, uncertain: bool = False) -> None:
+    def publish(self, T_map_cam: np.ndarray, stamp: Any, camera_frame: str, uncertain: bool = False,
+                map_frame: str | None = None) -> None:
         """The TF of the mode for one accepted camera pose (nothing for ``none``).
+
+        ``map_frame`` is the parent: the frame of the map the pose is in (default the configured
+        ``map_frame``). With a map set, ``odom``'s parent is the frame of the room the camera was
+        last relocalized in, so it changes when the robot changes rooms (TF keeps a frame's parent
+        per time, so lookups at earlier stamps still go through the earlier room).
 
         A pose flagged ``uncertain`` (accepted with a sigma over the relocalizer's limit,
         ``confidence.on_uncertain: flag``) is not broadcast: a transform carries no covariance,
@@ -179,19 +185,20 @@ class TfOutput:
                 self._logger.warning("a pose flagged uncertain is not broadcast on TF (it is published on ~/pose with its "
                                      "covariance); said once")
             return
+        parent = map_frame or self.map_frame
         if self.mode == "map_to_camera":
-            self._send(T_map_cam, stamp, self.child_frame or f"{camera_frame}_reloc")
+            self._send(T_map_cam, stamp, self.child_frame or f"{camera_frame}_reloc", parent)
             return
         T_odom_cam, why = self._lookup(self.odom_frame, camera_frame, stamp)
         if T_odom_cam is None:
             self.counts["skipped"] += 1
             self.last_skipped = f"{self.odom_frame} -> {camera_frame} at {conv.stamp_to_seconds(stamp):.6f}: {why}"
             self._warn(f"{self.odom_frame}->{camera_frame}: {why.split(':')[0]}",
-                       f"no {self.map_frame} -> {self.odom_frame} sent for the pose at "
+                       f"no {parent} -> {self.odom_frame} sent for the pose at "
                        f"{conv.stamp_to_seconds(stamp):.6f} ({self.counts['skipped']} skipped so far): transform "
                        f"{self.odom_frame} -> {camera_frame} unknown at the image stamp ({why}); the pose is on ~/pose")
             return
-        self._send(map_to_odom(T_map_cam, T_odom_cam), stamp, self.odom_frame)
+        self._send(map_to_odom(T_map_cam, T_odom_cam), stamp, self.odom_frame, parent)
 
     def initial_pose(self, pose_msg: PoseWithCovarianceStamped, camera_frame: str) -> PoseWithCovarianceStamped:
         """The pose for /initialpose: ``base_frame``'s where ``camera -> base`` is known at the

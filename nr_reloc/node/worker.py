@@ -19,6 +19,7 @@ import numpy as np
 from nr_reloc.errors import NrRelocError
 from nr_reloc.frame import Frame
 from nr_reloc.node.mailbox import Job
+from nr_reloc.node.maps import Answer
 from nr_reloc.node.requests import PendingRequest
 from nr_reloc.node.timing import FrameTiming
 from nr_reloc.result import RelocalizationResult
@@ -32,7 +33,7 @@ STAMP_AGE_LIMIT_S = 60.0
 class SolverWorker:
     """The solver thread of :class:`~nr_reloc.node.reloc_node.RelocNode`, mixed into the node.
 
-    It works on the node's state, read and written under ``_lock``: ``settings``, ``relocalizer``,
+    It works on the node's state, read and written under ``_lock``: ``settings``, ``maps``,
     ``_mailbox``, ``_requests``, ``_config_changes``, ``counters``, ``_state`` / ``_state_message``,
     the ``_last_*`` values the status and diagnostics report, ``timings`` and ``_outputs``; and
     calls the node's ``_reject``, ``publish_status``, ``get_clock`` and ``get_logger``. The thread
@@ -58,7 +59,7 @@ class SolverWorker:
         """Relocalizer settings changed live, set on the solver's config between two frames."""
         with self._lock:
             changes, self._config_changes = self._config_changes, {}
-        config = getattr(self.relocalizer, "config", None)
+        config = self.maps.config
         if config is None:  # a solver without a config (test doubles): nothing to set
             return
         for path, value in changes.items():
@@ -85,18 +86,22 @@ class SolverWorker:
                     self._state = RelocalizationStatus.RELOCALIZING
             if self._config_changes:
                 self._apply_config_changes()
-            prior = next((r.prior for r in active if r.prior is not None), None)
+            with_prior = next((r for r in active if r.prior is not None), None)
+            # Requests waiting together share frames: restrict the search only where they all
+            # restrict it to the same map; a request for another map then counts the frame as failed.
+            restricted = {r.map_id for r in active}
+            map_id = restricted.pop() if len(restricted) == 1 else ""
             try:
                 frame = job.build()
             except conv.FrameRejected as e:  # the checks on arrival passed, so this is not expected
                 self._reject(e)
                 continue
             solve_start = time.monotonic()
-            result = self._solve(frame, prior)
+            answer = self._solve(frame, with_prior, map_id)
             solve_end = time.monotonic()
             del frame  # the job holds it until the next frame replaces the job
             try:
-                published_at = self._handle_result(job, result, active)
+                published_at = self._handle_result(job, answer, active)
             except Exception:
                 if stop.is_set():  # shutting down: publishers may already be gone
                     return
@@ -107,22 +112,27 @@ class SolverWorker:
                 solver_ms=(solve_end - solve_start) * 1e3, output_ms=(published_at - solve_end) * 1e3))
             job = None
 
-    def _solve(self, frame: Frame, prior: np.ndarray | None) -> RelocalizationResult:
+    def _solve(self, frame: Frame, with_prior: PendingRequest | None, map_id: str) -> Answer:
+        prior = None if with_prior is None else with_prior.prior
+        prior_map = "" if with_prior is None else with_prior.prior_map_id
         try:
-            return self.relocalizer.relocalize(frame, prior_T_world_cam=prior)
+            return self.maps.solve(frame, prior, prior_map, map_id)
         except NrRelocError as e:
-            return RelocalizationResult(success=False, reason=f"solver rejected the frame: {e}")
+            return Answer(RelocalizationResult(success=False, reason=f"solver rejected the frame: {e}"))
         except Exception as e:  # the node must survive a solver bug; log it in full once per kind
             key = f"solver:{type(e).__name__}"
             if key not in self._last_warn:
                 self._last_warn[key] = time.monotonic()
                 self.get_logger().error(f"solver raised {type(e).__name__}: {e}\n{traceback.format_exc()}")
-            return RelocalizationResult(success=False, reason=f"solver error {type(e).__name__}: {e}")
+            return Answer(RelocalizationResult(success=False, reason=f"solver error {type(e).__name__}: {e}"))
 
-    def _handle_result(self, job: Job, result: RelocalizationResult, active: list[PendingRequest]) -> float:
-        """Publish the result and record it; returns time.monotonic() after the status went out."""
+    def _handle_result(self, job: Job, answer: Answer, active: list[PendingRequest]) -> float:
+        """Publish the answer and record it; returns time.monotonic() after the status went out."""
         s = self.settings
-        result, pose_msg = self._outputs.publish_result(job, result, s)
+        if answer.map_id and self.maps.is_set and answer.map_id != self._cloud_map:
+            self._cloud_map = answer.map_id
+            self._outputs.publish_map_cloud(self.maps.scene(answer.map_id), s.map_cloud_voxel_m, answer.map_frame)
+        result, pose_msg = self._outputs.publish_result(job, answer.result, s, answer.map_frame or s.map_frame)
         # Processing latency on the steady clock (frame receipt to publication): image stamps may
         # come from a bag or another machine's clock, so their age says nothing about the node.
         latency_ms = (time.monotonic() - job.received_at) * 1e3
@@ -136,11 +146,12 @@ class SolverWorker:
             self._last_latency_ms = latency_ms
             if pose_msg is not None:
                 self._last_pose_msg = pose_msg
+                self._last_pose_map = answer.map_id
                 self._last_pose_at = time.monotonic()
                 self._state, self._state_message = RelocalizationStatus.LOCALIZED, "ok"
             else:
                 self._state, self._state_message = RelocalizationStatus.FAILED, result.reason
-            self._requests.record(active, result, pose_msg, time.monotonic())
+            self._requests.record(active, result, pose_msg, time.monotonic(), answer.map_id if pose_msg is not None else "")
             if s.mode == "on_demand":
                 if self._requests:
                     self._state = RelocalizationStatus.RELOCALIZING

@@ -11,6 +11,8 @@ string message
 # Last accepted pose (map frame); valid when has_pose is true.
 bool has_pose
 geometry_msgs/PoseWithCovarianceStamped last_pose
+# The map last_pose is in (its header.frame_id is that map's frame); empty without a pose.
+string map_id
 # 1-sigma position (m) and rotation (deg) of last_pose's covariance along its worst direction.
 float32 last_pose_position_sigma_m
 float32 last_pose_rotation_sigma_deg
@@ -36,3 +38,5 @@ string tf_mode
 uint64 tf_sent
 uint64 tf_skipped
 string tf_last_skipped
+# Maps in memory (a map set loads them lazily, least recently used first; a single map: its id).
+string[] loaded_maps
