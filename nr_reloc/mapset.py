@@ -381,5 +381,43 @@ class MapSet:
         atomic_write_bytes(self.file, (json.dumps(data, indent=2) + "\n").encode())
 
 
+def create_map_set(path: str | os.PathLike, map_dirs: Iterable[str | os.PathLike], ids: Iterable[str] | None = None,
+                   frames: Iterable[str] | None = None, overwrite: bool = False) -> MapSet:
+    """A new set at ``path`` holding ``map_dirs`` with ``ids`` (default: the directory names) and map
+    ``frames`` (default ``map_<id>``); with ``overwrite`` it replaces a set already there.
+
+    Every map is checked before anything is written, so a refused map leaves ``path`` as it was;
+    the new ``mapset.json`` replaces the old one atomically, then the descriptors of maps no longer
+    named are removed.
+
+    Raises:
+        MapSetError: ``path`` holds a set and ``overwrite`` is False, the counts of ids or frames and
+            maps differ, or a map, id or frame is refused.
+    """
+    path = Path(path)
+    f = path / MAPSET_FILE
+    if is_map_set(path) and not overwrite:
+        raise MapSetError(f"{f} already exists: edit that set with add / remove, or replace it (overwrite)")
+    map_dirs = list(map_dirs)
+    id_list = list(ids) if ids is not None else [None] * len(map_dirs)
+    frame_list = list(frames) if frames is not None else [None] * len(map_dirs)
+    for what, values in (("ids", id_list), ("map frames", frame_list)):
+        if len(values) != len(map_dirs):
+            raise MapSetError(f"{f}: {len(values)} {what} for {len(map_dirs)} maps")
+    s = MapSet(path, [])
+    new = [s._new_entry(d, i, fr, taken=[]) for d, i, fr in zip(map_dirs, id_list, frame_list)]
+    s._check_unique(new)
+    old = {p.stem for p in (path / DESCRIPTOR_DIR).glob("*.npz")} if is_map_set(path) else set()
+    path.mkdir(parents=True, exist_ok=True)
+    s._entries = new
+    s._write(write_descriptors=new)
+    for stale in sorted(old - {e.id for e in new}):
+        try:
+            (path / DESCRIPTOR_DIR / f"{stale}.npz").unlink()
+        except FileNotFoundError:
+            pass
+    return s
+
+
 __all__ = ["MAPSET_FILE", "MapSet", "MapSetEntry", "MapSetError", "atomic_write_bytes", "compute_descriptor",
-           "default_map_id", "is_map_set"]
+           "create_map_set", "default_map_id", "is_map_set"]
