@@ -1,13 +1,12 @@
-"""The command line on map sets: ``nr-reloc mapset``, ``info SET``, ``relocalize SET`` and ``eval SET``.
+"""The command line on map sets: ``nr-reloc mapset``, ``info SET``, ``relocalize SET`` (``eval`` takes one map).
 
-Editing and listing run on stand-in maps (test_mapset.fake_map); relocalization and evaluation on
+Editing and listing run on stand-in maps (test_mapset.fake_map); relocalization on
 the three small synthetic rooms of multimap_helpers.py, with query frames of room 0 read from its
 synthetic spec (the frames its own map solves).
 """
 
 from __future__ import annotations
 
-import csv
 import json
 
 import pytest
@@ -176,39 +175,7 @@ def test_relocalize_refusals(rooms, room_maps, tmp_path, capsys):
     assert "top_kk" in _err_line(capsys)
 
 
-def test_eval_on_a_set_scores_frames_answered_in_another_map_as_wrong(rooms, good_index, fast_config, tmp_path, capsys):
-    frames = ",".join(map(str, good_index))
-    base = ["eval", str(rooms), ROOM0, "--frames", frames, "--config", str(fast_config), "--no-progress"]
-    assert main(base + ["--out", str(tmp_path / "none")]) == 2  # ground truth and 3 maps: which one?
-    assert "--truth-map" in _err_line(capsys)
-
-    assert main(base + ["--out", str(tmp_path / "right"), "--truth-map", "room0"]) == 0
-    capsys.readouterr()
-    rows = list(csv.DictReader(open(tmp_path / "right" / "frames.csv")))
-    assert [r["map_id"] for r in rows] == ["room0", "room0"] and all(r["success"] == "1" for r in rows)
-    s = json.loads((tmp_path / "right" / "summary.json").read_text())
-    assert s["truth_map"] == "room0" and s["wrong_map_accepted"] == 0 and s["counts"]["correct"] == 2
-    assert s["dcre_depth"] == "rendered" and s["outlier_05"] == 0.0
-
-    # The same answers scored against room1's frame: accepted poses in the wrong map, not failures.
-    assert main(base + ["--out", str(tmp_path / "wrong"), "--truth-map", "room1", "--top-k", "1"]) == 0
-    printed = capsys.readouterr().out
-    assert "2 frame(s) accepted in another map" in printed
-    rows = list(csv.DictReader(open(tmp_path / "wrong" / "frames.csv")))
-    assert [(r["map_id"], r["translation_m"], r["dcre"]) for r in rows] == [("room0", "inf", "1")] * 2
-    s = json.loads((tmp_path / "wrong" / "summary.json").read_text())
-    assert s["wrong_map_accepted"] == 2 and s["n_success"] == 2
-    assert s["counts"] == {"correct": 0, "accepted_wrong": 2, "gross_wrong": 2, "failed": 0}
-    assert s["pose_5cm5deg"] == 0.0 and s["na"] == 0.0 and s["outlier_05"] == 1.0
-    assert s["median_translation_m_all"] == "inf"
-    assert len((tmp_path / "wrong" / "submission.txt").read_text().splitlines()) == 2
-
-
-def test_eval_on_a_single_map_keeps_its_summary_and_an_empty_map_id(room_maps, good_index, fast_config, tmp_path):
-    out = tmp_path / "single"
-    assert main(["eval", str(room_maps[0]), ROOM0, "--frames", str(good_index[0]), "--config", str(fast_config),
-                 "--out", str(out), "--no-progress"]) == 0
-    rows = list(csv.DictReader(open(out / "frames.csv")))
-    assert len(rows) == 1 and rows[0]["map_id"] == "" and rows[0]["success"] == "1"
-    s = json.loads((out / "summary.json").read_text())
-    assert "wrong_map_accepted" not in s and "truth_map" not in s
+def test_eval_refuses_a_set_with_one_line(rooms, tmp_path, capsys):
+    assert main(["eval", str(rooms), ROOM0, "--frames", "0", "--out", str(tmp_path / "r"), "--no-progress"]) == 2
+    err = _err_line(capsys)
+    assert "map set" in err and "mapset list" in err

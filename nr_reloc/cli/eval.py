@@ -16,7 +16,7 @@ import logging
 from pathlib import Path
 
 from nr_reloc.cli._sequence_args import add_sequence_arguments, sequence_options
-from nr_reloc.errors import NrRelocError
+from nr_reloc.errors import NrRelocError, UsageError
 
 log = logging.getLogger("nr_reloc.eval")
 
@@ -68,6 +68,11 @@ def run(args) -> int:
     from nr_reloc.evaluation.report import evaluate, print_summary
     from nr_reloc.evaluation.writer import write_report
 
+    from nr_reloc.mapset import is_map_set
+
+    if is_map_set(args.map_dir):
+        raise UsageError(f"{args.map_dir} is a map set: eval scores one map; give one of its maps "
+                         f"(nr-reloc mapset list {args.map_dir})")
     out = args.out or f"reports/eval_{args.method}"
     check_report_dir(Path(out), args.overwrite)
     frames = open_query(args.query_sequence, args.bag, args.frames, sequence_options(args))
