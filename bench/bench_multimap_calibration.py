@@ -13,10 +13,18 @@ script measures evidence on other frames:
 - frames of rooms outside the set: synthetic seeds 10-14, 8 frames each.
 
 The maps are the bench's ten (built by ``bench_multimap.py``, reused here). Every frame is relocalized
-with the set's defaults except ``min_evidence = 0``; the evidence of each accepted candidate is kept.
-The chosen threshold is the largest that keeps at least 99 % of the right in-set poses, rounded down to
-0.05, and the results say how many outside-room frames it rejects. Writes
-``bench/results/multimap_calibration.{json,md}``.
+with the set's defaults except ``min_evidence = 0``; the evidence and the retrieval lead (its map's
+score minus the best other map's) of each accepted candidate are kept, and the lead of every frame's
+best-ranked map. Two constants come out:
+
+- ``min_evidence``: the largest threshold that keeps at least 99 % of the right in-set poses, rounded
+  down to 0.05;
+- ``clear_lead``: the smallest multiple of 0.25 above the lead of every outside-room frame's best-ranked
+  map (accepted or not): a lead that no frame of another room reached. A pose at or above it is not
+  held to ``min_evidence``.
+
+The results say how many right poses and outside-room frames each rule, and the two together, keep.
+Writes ``bench/results/multimap_calibration.{json,md}``.
 
 Reproduce: scripts/env.sh python bench/bench_multimap_calibration.py   (after bench_multimap.py built the maps)
 """
@@ -85,10 +93,13 @@ def main() -> int:
         for i in range(len(seq)):
             f = seq[i]
             r = mm.relocalize(f)
+            best = max((c for c in r.candidates if c.success), key=lambda c: c.evidence, default=None)
             rows.append({"room": room, "frame_id": f.frame_id, "inside": not room.startswith("outside"),
                          "map_id": r.map_id, "success": r.success,
                          "right": bool(r.success and r.map_id == room and pose_ok(r.result.T_world_cam, f.T_world_cam)),
-                         "evidence": max((c.evidence for c in r.candidates if c.success), default=None)})
+                         "evidence": None if best is None else best.evidence,
+                         "lead": None if best is None else best.lead,
+                         "top_lead": r.candidates[0].lead if r.candidates else None})
         print(f"{room}: {sum(x['success'] for x in rows if x['room'] == room)}/{len(seq)} accepted", flush=True)
 
     right = np.array([x["evidence"] for x in rows if x["right"]])
@@ -96,6 +107,11 @@ def main() -> int:
     # the largest multiple of 0.05 below which at most 1 - KEEP of the right poses fall
     q = float(np.quantile(right, 1.0 - KEEP, method="lower")) if len(right) else 0.0
     chosen = math.floor(q / 0.05 + 1e-9) * 0.05
+    outside_top_lead = max(x["top_lead"] for x in rows if not x["inside"])
+    clear = (math.floor(outside_top_lead / 0.25 + 1e-9) + 1) * 0.25
+
+    def kept(x) -> bool:  # the two rules together, as MultiMapRelocalizer applies them
+        return x["evidence"] >= chosen or x["lead"] >= clear
     res = {
         "frames": rows,
         "inside_frames": sum(x["inside"] for x in rows), "outside_frames": sum(not x["inside"] for x in rows),
@@ -106,6 +122,11 @@ def main() -> int:
         "chosen_min_evidence": round(chosen, 2),
         "right_poses_rejected_by_chosen": int(np.count_nonzero(right < chosen)),
         "outside_accepted_with_chosen": int(np.count_nonzero(outside >= chosen)),
+        "right_lead_min": min((x["lead"] for x in rows if x["right"]), default=None),
+        "outside_top_lead_max": outside_top_lead,
+        "chosen_clear_lead": round(clear, 2),
+        "right_poses_kept_by_both": sum(kept(x) for x in rows if x["right"]),
+        "outside_accepted_with_both": sum(kept(x) for x in rows if not x["inside"] and x["success"]),
     }
     run.write("multimap_calibration", res, markdown(res), json_default=float)
     print(markdown(res))
@@ -118,19 +139,26 @@ def markdown(r: dict) -> str:
     lines = ["# Multi-map relocalizer: the evidence an answer needs", "",
              "Frames no bench reports: rooms of the set at frames `bench_multimap.py` does not query, and synthetic "
              "seeds 10-14 (rooms outside the set). `min_evidence = 0` while measuring.", "",
-             "| room | frames | accepted | right pose | evidence of accepted, min / median |", "|---|---|---|---|---|"]
+             "| room | frames | accepted | right pose | evidence of accepted, min / median | lead of accepted, min / median |",
+             "|---|---|---|---|---|---|"]
     for room in rooms:
         mine = [x for x in rows if x["room"] == room]
         ev = [x["evidence"] for x in mine if x["success"]]
         evs = f"{min(ev):.3f} / {float(np.median(ev)):.3f}" if ev else "-"
-        lines.append(f"| {room} | {len(mine)} | {sum(x['success'] for x in mine)} | {sum(x['right'] for x in mine)} | {evs} |")
+        ld = [x["lead"] for x in mine if x["success"]]
+        lds = f"{min(ld):.3f} / {float(np.median(ld)):.3f}" if ld else "-"
+        lines.append(f"| {room} | {len(mine)} | {sum(x['success'] for x in mine)} | {sum(x['right'] for x in mine)} | {evs} | {lds} |")
     lines += ["", f"- right in-set poses: {r['right_poses']}, lowest evidence {r['right_evidence_min']:.3f}; "
               f"1st percentile {r['right_evidence_quantile']['value']:.3f}",
               f"- outside-room frames accepted without a threshold: {r['outside_accepted_without_threshold']} of "
               f"{r['outside_frames']} (highest evidence "
               + (f"{r['outside_evidence_max']:.3f})" if r["outside_evidence_max"] is not None else "none)"),
               f"- chosen `min_evidence` = **{r['chosen_min_evidence']:.2f}**: rejects {r['right_poses_rejected_by_chosen']} "
-              f"right poses and leaves {r['outside_accepted_with_chosen']} outside-room frames accepted", ""]
+              f"right poses and leaves {r['outside_accepted_with_chosen']} outside-room frames accepted",
+              f"- retrieval lead: right in-set poses at least {r['right_lead_min']:.3f}; outside-room frames' best-ranked "
+              f"map at most {r['outside_top_lead_max']:.3f}; chosen `clear_lead` = **{r['chosen_clear_lead']:.2f}**",
+              f"- both rules (evidence >= min_evidence or lead >= clear_lead): keep {r['right_poses_kept_by_both']} of "
+              f"{r['right_poses']} right poses, {r['outside_accepted_with_both']} outside-room frames accepted", ""]
     return "\n".join(lines)
 
 

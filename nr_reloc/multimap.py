@@ -17,8 +17,13 @@ Per frame:
    ``uncertain_sigma_m`` / ``uncertain_sigma_deg`` (the ``maps`` covariance term): the frame may be
    in another room, so its pose in this one is only a hint. A pose with less evidence than
    ``min_evidence`` counts as rejected by its map (``low_evidence``): it fits the depth of a room of
-   the same shape, not its colours. A frame no tried map accepts fails with the reason ``no_map``,
-   each map's own reason kept in the candidates.
+   the same shape, not its colours -- unless its map's retrieval score leads every other map's by
+   ``clear_lead`` or more. A frame of a room outside the set is explained about equally badly by
+   every map's colours, while a frame of a mapped room, changed or not, is explained far better by
+   its own map than by any other; so a clear lead says the room is right, and the pose is judged by
+   its map's own checks as a single map would judge it (a changed room's colours lower its
+   evidence, not its lead). A frame no tried map accepts fails with the reason ``no_map``, each
+   map's own reason kept in the candidates.
 
 Maps load lazily (``Relocalizer.from_map_dir``) under a budget of maps and optionally of megabytes,
 the least recently used evicted first; load time is measured per map.
@@ -78,6 +83,11 @@ class MultiMapConfig(Config):
                                  "room of the same shape (it fits the depth, not the colours) and counts as rejected "
                                  "by its map (reason low_evidence); bench/bench_multimap_calibration.py measures it on frames "
                                  "no bench reports", ge=0.0, le=1.0)
+    clear_lead: float | None = option(1.25, "a pose whose map's retrieval score leads every other map's by at least "
+                                      "this (nats per pixel) is not held to min_evidence: the colours leave no doubt "
+                                      "about the room (null: min_evidence always applies); "
+                                      "bench/bench_multimap_calibration.py measures it on frames no bench reports",
+                                      ge=0.0)
     evidence_margin: float = option(0.1, "where several maps accept a frame, the winner's evidence must exceed the "
                                     "runner-up's by this much, else the answer is uncertain", ge=0.0, le=1.0)
     uncertain_sigma_m: float = option(1.0, "1-sigma position (m) of the isotropic term added to the covariance of an "
@@ -98,6 +108,7 @@ class Candidate:
         map_id: the map.
         rank: its retrieval rank (0: best), among the maps searched.
         score: its retrieval score, mean log-likelihood of the frame's colours (nats per pixel).
+        lead: its score minus the best score of every other map of the set (inf in a one-map set).
         tried: whether the full pipeline ran on it.
         success / reason: the pipeline's verdict on it (``"not tried"`` when it did not run).
         evidence: fitness x clipped colour agreement of its accepted pose (0 when not accepted).
@@ -108,6 +119,7 @@ class Candidate:
     map_id: str
     rank: int
     score: float
+    lead: float = float("inf")
     tried: bool = False
     success: bool = False
     reason: str = "not tried"
@@ -339,9 +351,10 @@ class MultiMapRelocalizer:
             raise NrRelocError(f"prior_map_id '{prior_map_id}' is not a map of the set")
 
         t = time.perf_counter()
-        ranked = self.rank(frame, None if map_id is None else [map_id])
+        everywhere = self.rank(frame)  # every map, also for a restricted request: the leads need them all
+        ranked = everywhere if map_id is None else [(i, s) for i, s in everywhere if i == map_id]
         timings["retrieval"] = (time.perf_counter() - t) * 1e3
-        cands = [Candidate(i, r, s) for r, (i, s) in enumerate(ranked)]
+        cands = [Candidate(i, r, s, self._lead(i, everywhere)) for r, (i, s) in enumerate(ranked)]
         limit = 1 if map_id is not None else min(cfg.top_k, len(cands))
         results: dict[str, RelocalizationResult] = {}
         for k in range(limit):
@@ -361,7 +374,8 @@ class MultiMapRelocalizer:
                 t = time.perf_counter()
                 c.evidence, c.colour_agreement = self._evidence(m, frame, res)
                 timings["evidence"] += (time.perf_counter() - t) * 1e3
-                if c.evidence < cfg.min_evidence:
+                clear = cfg.clear_lead is not None and c.lead >= cfg.clear_lead
+                if c.evidence < cfg.min_evidence and not clear:
                     c.success = False
                     c.reason = f"{LOW_EVIDENCE}: evidence {c.evidence:.3f} < min_evidence {cfg.min_evidence:.3f}"
             results[c.map_id] = res
@@ -383,6 +397,13 @@ class MultiMapRelocalizer:
             log.info("maps %s accept the frame with evidence %s: answered in '%s', uncertain", [best.map_id, *disputed],
                      [round(c.evidence, 3) for c in accepted], best.map_id)
         return done(best.map_id, res, cands, disputed)
+
+    @staticmethod
+    def _lead(map_id: str, ranked: list[tuple[str, float]]) -> float:
+        """Retrieval score of ``map_id`` minus the best of the other maps in ``ranked`` (inf if none)."""
+        own = next(s for i, s in ranked if i == map_id)
+        others = [s for i, s in ranked if i != map_id]
+        return own - max(others) if others else float("inf")
 
     def _doubt(self, cands: list[Candidate], k: int, results: dict[str, RelocalizationResult]) -> bool:
         """Whether map ``k`` in retrieval order is to be tried, given the maps tried before it."""

@@ -143,7 +143,8 @@ def test_a_pose_with_too_little_evidence_is_not_taken_for_its_room(map_set, good
     assert plain.success and plain.map_id == "room0"
     e = max(c.evidence for c in plain.candidates if c.success)
     assert 0.0 < e < 1.0
-    strict = _relocalizer(map_set, min_evidence=min(1.0, e + 1e-3))
+    # (clear_lead off: its lead would exempt it)
+    strict = _relocalizer(map_set, min_evidence=min(1.0, e + 1e-3), clear_lead=None)
     r = strict.relocalize(good_frames[0])
     assert not r.success and r.reason == "no_map" and r.map_id is None
     own = next(c for c in r.candidates if c.map_id == "room0")
@@ -152,5 +153,19 @@ def test_a_pose_with_too_little_evidence_is_not_taken_for_its_room(map_set, good
     only = strict.relocalize(good_frames[0], map_id="room0")
     assert not only.success and only.reason.startswith("low_evidence") and only.map_id is None
     # Just below the evidence the answer stands.
-    ok = _relocalizer(map_set, min_evidence=max(0.0, e - 1e-3)).relocalize(good_frames[0])
+    ok = _relocalizer(map_set, min_evidence=max(0.0, e - 1e-3), clear_lead=None).relocalize(good_frames[0])
     assert ok.success and ok.map_id == "room0"
+    # A clear retrieval lead exempts the pose from min_evidence: at the frame's own lead the answer
+    # stands, just above it the evidence decides again. The lead is over every map of the set, also
+    # for a restricted request.
+    lead = next(c.lead for c in plain.candidates if c.map_id == "room0")
+    others = max(c.score for c in plain.candidates if c.map_id != "room0")
+    assert lead == pytest.approx(plain.candidates[0].score - others) and lead > 0
+    for restrict in (None, "room0"):
+        led = _relocalizer(map_set, min_evidence=min(1.0, e + 1e-3), clear_lead=lead - 1e-6).relocalize(
+            good_frames[0], map_id=restrict)
+        assert led.success and led.map_id == "room0", led.candidates
+        assert led.candidates[0].lead == pytest.approx(lead)
+        not_led = _relocalizer(map_set, min_evidence=min(1.0, e + 1e-3), clear_lead=lead + 1e-3).relocalize(
+            good_frames[0], map_id=restrict)
+        assert not not_led.success and not_led.candidates[0].reason.startswith("low_evidence")
