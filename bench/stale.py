@@ -110,6 +110,20 @@ def _started(tree: ast.AST) -> set[str]:
     return out
 
 
+def _discovers_submodules(tree: ast.AST) -> bool:
+    """Whether a package's ``__init__`` imports its submodules found at run time (``pkgutil.iter_modules``,
+    as the command line finds its subcommands): no import statement names them."""
+    return any(isinstance(n, ast.Attribute) and n.attr == "iter_modules" for n in ast.walk(tree))
+
+
+def _submodules(init: Path) -> set[str]:
+    """Dotted names of the modules beside the package file ``init`` (its ``__init__.py``)."""
+    if init.name != "__init__.py":
+        return set()
+    pkg = _package_of(init)
+    return {f"{pkg}.{f.stem}" for f in init.parent.glob("*.py") if f.name != "__init__.py"} if pkg else set()
+
+
 def dependencies(entry: Path) -> list[Path]:
     """``entry`` and every repository module it reaches by imports or starts as a process, sorted."""
     seen: set[Path] = set()
@@ -126,6 +140,8 @@ def dependencies(entry: Path) -> list[Path]:
             continue
         names = _imported(path, tree)
         names.update(_started(tree))
+        if _discovers_submodules(tree):
+            names.update(_submodules(path))
         for name in names:
             f = module_file(name)
             if f is not None and f.resolve() not in seen:

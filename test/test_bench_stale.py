@@ -27,6 +27,8 @@ def test_a_bench_depends_on_what_it_imports_lazily_and_starts_as_a_process():
     assert "bench/node_rig/ros_procs.py" in deps and "bench/node_rig/ros2_tools.py" in deps  # the node rig
     assert not any(d.startswith("test/") for d in deps)  # benches use no test code
     assert "nr_reloc/cli/__init__.py" in deps  # the installed nr-reloc it runs
+    # with every subcommand, which the command line finds at run time (no import statement names them)
+    assert {"nr_reloc/cli/relocalize.py", "nr_reloc/cli/mapset.py", "nr_reloc/cli/eval.py"} <= deps
     assert "nr_reloc/node/reloc_node.py" in deps and "nr_reloc/node/worker.py" in deps  # the node it starts
     bags = {p.relative_to(ROOT).as_posix() for p in stale.dependencies(ROOT / "bench" / "bench_bags.py")}
     assert "nr_reloc/bags/convert.py" in bags
