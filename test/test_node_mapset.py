@@ -180,3 +180,28 @@ def test_a_map_set_naming_a_missing_map_stops_the_node_with_one_line(room_maps, 
     assert rc == 1, out
     fatal = [line for line in out.splitlines() if "mapset.json" in line]
     assert len(fatal) == 1 and "room1" in fatal[0], out
+
+
+def test_node_maps_share_one_relocalizer_config_so_live_changes_reach_every_loaded_map(room_maps, good_frames, tmp_path):
+    from nr_reloc.mapset import MapSet
+    from nr_reloc.multimap import MultiMapConfig, MultiMapRelocalizer
+    from nr_reloc.node.maps import NodeMaps
+    from nr_reloc.pipeline import RelocalizerConfig
+
+    rooms = MapSet.create(tmp_path / "rooms", [room_maps[0], room_maps[1]], ids=["room0", "room1"])
+    config = RelocalizerConfig.from_dict({"routing": {"n_queries": 512}})
+    maps = NodeMaps(MultiMapRelocalizer(rooms, MultiMapConfig(), config), str(rooms.path), "map")
+    assert maps.is_set and maps.frames == {"room0": "map_room0", "room1": "map_room1"} and maps.config is config
+    a = maps.solve(good_frames[0])
+    assert (a.result.success, a.map_id, a.map_frame) == (True, "room0", "map_room0")
+    assert [c["map_id"] for c in a.candidates] == ["room0", "room1"] and a.candidates[0]["tried"]
+    assert maps.solver.loaded("room0").relocalizer.config is config  # what the worker's setattr changes
+    assert maps.loaded_maps() == ["room0"] and maps.scene("room0") is not None and maps.scene("room1") is None
+    assert maps.load_summary()["loaded_maps"] == "room0"
+    failed = maps.solve(good_frames[0], map_id="attic")
+    assert not failed.result.success and failed.result.reason.startswith("unknown_map") and failed.map_id == ""
+
+    single = NodeMaps(maps.solver.loaded("room0").relocalizer, str(room_maps[0]), "map")
+    assert not single.is_set and single.frames == {"map": "map"} and single.loaded_maps() == ["map"]
+    one = single.solve(good_frames[0])
+    assert one.result.success and (one.map_id, one.map_frame) == ("map", "map")
