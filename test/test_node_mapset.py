@@ -205,3 +205,20 @@ def test_node_maps_share_one_relocalizer_config_so_live_changes_reach_every_load
     assert not single.is_set and single.frames == {"map": "map"} and single.loaded_maps() == ["map"]
     one = single.solve(good_frames[0])
     assert one.result.success and (one.map_id, one.map_frame) == ("map", "map")
+
+
+def test_the_in_process_node_of_the_benches_relocalizes_on_a_map_and_on_a_set(room_maps, good_frames, tmp_path):
+    import time as _time
+
+    from bench.node_rig.in_process import InProcessNode, serialized_frames
+    from bench.node_rig.ros_procs import new_domain_id
+
+    from nr_reloc.mapset import MapSet
+
+    rooms = MapSet.create(tmp_path / "rooms", [room_maps[0], room_maps[1]], ids=["room0", "room1"])
+    raw = serialized_frames(good_frames[:1])
+    for map_dir, frame in ((room_maps[0], "map"), (rooms.path, "map_room0")):
+        with InProcessNode(map_dir, new_domain_id(), {"relocalizer.routing.n_queries": 512}) as ip:
+            fed = ip.feed(raw[0], _time.time_ns())
+            assert fed.success and fed.result.success and fed.timing.solver_ms > 0
+            assert ip.node._last_pose_msg.header.frame_id == frame

@@ -51,10 +51,10 @@ class InProcessNode:
         self._last_result = None
         handle = self.node._handle_result
 
-        def handled(job, result, active):
-            out = handle(job, result, active)
-            self._last_success = bool(result.success)
-            self._last_result = result
+        def handled(job, answer, active):
+            out = handle(job, answer, active)
+            self._last_success = bool(answer.result.success)
+            self._last_result = answer.result
             self._done.set()
             return out
 
