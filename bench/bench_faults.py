@@ -204,6 +204,7 @@ def run_matrix(mx: Matrix, p: dict[str, Path], work: Path) -> None:
     mx.error_case("bag_convert_onto_existing", "bag", "exit 1 naming --overwrite, the bag untouched",
                   ["convert", "7scenes", seq, exist], 1, ("--overwrite",), untouched=exist)
 
+    map_set_cases(mx, p, work)
     signal_cases(mx, p, work)
 
     # node
@@ -226,6 +227,66 @@ def run_matrix(mx: Matrix, p: dict[str, Path], work: Path) -> None:
                 f.write_text(body)
                 obs, v = fault_node.node_start_case(work, good, ["-p", f"relocalizer_config:={f}"], needle, name)
                 mx.add(name, "node", f"exit 1 at start-up naming {needle}", obs, v)
+
+
+def map_set_cases(mx: Matrix, p: dict[str, Path], work: Path) -> None:
+    """Bad map sets, against ``nr-reloc mapset`` / ``relocalize`` and the node's start-up: each refused
+    with one line naming the file, no set written or changed."""
+    import json
+    import shutil
+
+    from nr_reloc.mapdir import MANIFEST
+    from nr_reloc.mapset import MAPSET_FILE, MapSet
+
+    good = p["map"]
+    if mx.wanted("mapset_create_with_a_missing_map"):
+        target = work / "set_with_a_missing_map"
+        shutil.rmtree(target, ignore_errors=True)
+        r = Run(["mapset", "create", target, good, work / "no_map_here"])
+        v = error_verdict(r, 1, ("no_map_here",))
+        if target.exists():
+            v = "silent_wrong"
+        mx.add("mapset_create_with_a_missing_map", "mapset", "exit 1 naming the missing map, no set written",
+               r.describe() + f"; set written: {target.exists()}", v)
+    # One good set, and three broken ones made from it the way they arise: a map deleted after the set
+    # was made, mapset.json edited by hand to hold one id twice, a map of another format version.
+    ok_set = work / "set_ok"
+    shutil.rmtree(ok_set, ignore_errors=True)
+    MapSet.create(ok_set, [good], ids=["room"])
+    gone = work / "set_map_gone"
+    shutil.rmtree(gone, ignore_errors=True)
+    doomed = copy(good, work / "map_to_delete")
+    MapSet.create(gone, [doomed], ids=["room"])
+    shutil.rmtree(doomed)
+    twice = copy(ok_set, work / "set_one_id_twice")
+    doc = json.loads((twice / MAPSET_FILE).read_text())
+    doc["maps"].append(dict(doc["maps"][0]))
+    (twice / MAPSET_FILE).write_text(json.dumps(doc))
+    future = copy(good, work / "map_format_999")
+    manifest = json.loads((future / MANIFEST).read_text())
+    manifest["format_version"] = 999
+    (future / MANIFEST).write_text(json.dumps(manifest))
+    mx.error_case("mapset_map_deleted_after", "mapset", "exit 1 at load, one line naming mapset.json and the map",
+                  ["relocalize", gone, SPEC, "--frames", "0"], 1, (str(gone / MAPSET_FILE), "map 'room'"))
+    mx.error_case("mapset_one_id_twice", "mapset", "exit 1 at load, one line naming mapset.json and the id",
+                  ["relocalize", twice, SPEC, "--frames", "0"], 1, (str(twice / MAPSET_FILE), "'room'"))
+    mx.error_case("mapset_add_map_of_another_format_version", "mapset",
+                  "exit 1 naming the map's manifest, the set untouched",
+                  ["mapset", "add", ok_set, future, "--id", "future"], 1, (MANIFEST, "format"), untouched=ok_set)
+    if mx.wanted("mapset_relocalize_unknown_map_id"):
+        r = Run(["relocalize", ok_set, SPEC, "--frames", "0", "--map-id", "attic", "--json"])
+        answer = next((ln for ln in r.stdout.splitlines() if ln.startswith("{")), "")
+        failed = answer and not json.loads(answer)["success"] and "unknown_map" in answer and "'attic'" in answer
+        v = ("hang" if r.timed_out else "crash" if "Traceback" in r.stderr or r.rc not in (0, 1)
+             else "ok" if r.rc == 0 and failed else "silent_wrong")
+        mx.add("mapset_relocalize_unknown_map_id", "mapset", "the frame fails with the reason unknown_map naming the id",
+               f"exit {r.rc}: {json.loads(answer)['reason'][:200] if answer else r.last_line[:200]}", v)
+    if mx.only is None or "node" in mx.only or "mapset" in mx.only:
+        for name, set_dir, needle in [("node_start_map_set_with_a_deleted_map", gone, MAPSET_FILE),
+                                      ("node_start_map_set_with_one_id_twice", twice, "two maps have the id")]:
+            if mx.wanted(name):
+                obs, v = fault_node.node_start_case(work, set_dir, [], needle, name)
+                mx.add(name, "mapset", f"exit 1 at start-up, one line naming {needle}", obs, v)
 
 
 def signal_cases(mx: Matrix, p: dict[str, Path], work: Path) -> None:
