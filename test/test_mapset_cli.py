@@ -1,4 +1,4 @@
-"""The command line on map sets: ``nr-reloc mapset``, ``info SET``, ``relocalize SET`` (``eval`` takes one map).
+"""The command line on map sets: ``nr-reloc mapset``, ``info SET``, ``relocalize SET``, ``eval SET``.
 
 Editing and listing run on stand-in maps (test_mapset.fake_map); relocalization on
 the three small synthetic rooms of multimap_helpers.py, with query frames of room 0 read from its
@@ -175,7 +175,47 @@ def test_relocalize_refusals(rooms, room_maps, tmp_path, capsys):
     assert "top_kk" in _err_line(capsys)
 
 
-def test_eval_refuses_a_set_with_one_line(rooms, tmp_path, capsys):
-    assert main(["eval", str(rooms), ROOM0, "--frames", "0", "--out", str(tmp_path / "r"), "--no-progress"]) == 2
+def test_eval_on_a_set_scores_the_map_of_each_answer(rooms, room_maps, good_index, fast_config, tmp_path, capsys):
+    frames = ",".join(str(i) for i in good_index)
+    common = [ROOM0, "--frames", frames, "--config", str(fast_config), "--no-progress"]
+    assert main(["eval", str(room_maps[0]), *common, "--out", str(tmp_path / "single")]) == 0
+    single = json.loads((tmp_path / "single" / "summary.json").read_text())
+    assert main(["eval", str(rooms), *common, "--truth-map", "room0", "--out", str(tmp_path / "set")]) == 0
+    out = capsys.readouterr().out
+    assert "in the truth map (room0): 2, in another map: 0" in out
+    summary = json.loads((tmp_path / "set" / "summary.json").read_text())
+    maps = json.loads((tmp_path / "set" / "maps.json").read_text())
+    assert maps["frames"] == 2 and maps["right_map"] == maps["accepted"] == 2 and maps["wrong_map_accepted"] == 0
+    assert maps["right_map_fraction"] == 1.0 and maps["retrieval_top1"] == 1.0
+    # Answered in the right room, a frame scores as its own map scores it.
+    assert summary["pose_5cm5deg"] == single["pose_5cm5deg"] == 1.0
+    rows = (tmp_path / "set" / "maps.csv").read_text().splitlines()
+    assert rows[0].startswith("frame_id,truth_map,map_id,map_frame,right_map") and ",room0,room0,map_room0,1," in rows[1]
+
+    # Told the ground truth is in another room, the same answers are poses in the wrong map:
+    # accepted, wrong beyond every threshold.
+    assert main(["eval", str(rooms), *common, "--truth-map", "room1", "--out", str(tmp_path / "wrong")]) == 0
+    summary = json.loads((tmp_path / "wrong" / "summary.json").read_text())
+    maps = json.loads((tmp_path / "wrong" / "maps.json").read_text())
+    assert maps["wrong_map_accepted"] == 2 and maps["right_map_fraction"] == 0.0 and maps["retrieval_top1"] == 0.0
+    assert summary["pose_5cm5deg"] == 0.0 and summary["accepted_wrong"] == 1.0 and summary["outlier_05"] == 1.0
+
+    # Restricted to one map, only it is searched.
+    assert main(["eval", str(rooms), *common, "--truth-map", "room0", "--map-id", "room1", "--out",
+                 str(tmp_path / "restricted")]) == 0
+    rows = (tmp_path / "restricted" / "maps.csv").read_text().splitlines()[1:]
+    assert all(r.split(",")[7] == "room1" for r in rows)  # tried: room1 alone
+
+
+def test_eval_on_a_set_refusals(rooms, room_maps, tmp_path, capsys):
+    out = ["--out", str(tmp_path / "r"), "--no-progress"]
+    assert main(["eval", str(rooms), ROOM0, "--frames", "0", *out]) == 2
     err = _err_line(capsys)
-    assert "map set" in err and "mapset list" in err
+    assert "--truth-map" in err and "3 maps" in err
+    assert main(["eval", str(rooms), ROOM0, "--frames", "0", "--truth-map", "room0", "--record", str(tmp_path / "b"), *out]) == 2
+    assert "--record" in _err_line(capsys)
+    assert main(["eval", str(rooms), ROOM0, "--frames", "0", "--truth-map", "attic", *out]) == 1
+    assert "no map has the id 'attic'" in _err_line(capsys)
+    assert main(["eval", str(room_maps[0]), ROOM0, "--frames", "0", "--truth-map", "room0", *out]) == 2
+    assert "--truth-map only applies to a map set" in _err_line(capsys)
+    assert not (tmp_path / "r").exists()
