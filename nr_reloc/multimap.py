@@ -172,11 +172,16 @@ class MultiMapResult:
 
 @dataclass
 class LoadedMap:
-    """A map held in memory: its relocalizer, its colour check, and what loading it cost."""
+    """A map held in memory: its relocalizer, and what loading it cost.
+
+    ``colour`` is the colour check the evidence is measured with: None where the relocalizer refines
+    (its refiner's own check is used, so the scene's colour grid is held once), a check of the
+    scene's colours where it does not.
+    """
 
     map_id: str
     relocalizer: Relocalizer
-    colour: ColourCheck
+    colour: ColourCheck | None
     load_seconds: float
     mb: float
 
@@ -284,14 +289,14 @@ class MultiMapRelocalizer:
         t = time.perf_counter()
         reloc = Relocalizer.from_map_dir(e.path, self.relocalizer_config, device=self.config.device)
         scene = reloc.scene
-        colour = ColourCheck(np.asarray(scene.points, np.float64), scene.colors)
+        colour = None if reloc.refiner is not None else ColourCheck(np.asarray(scene.points, np.float64), scene.colors)
+        m = LoadedMap(map_id, reloc, colour, 0.0, 0.0)
         # The grid of the colour check and the ray caster are built on first use: build them now, so
         # the cost counts as loading and not as the first frame's.
-        colour.agreement((np.zeros((0, 3)), np.zeros(0)), np.eye(4), self.relocalizer_config.refine)
+        self._colour_agreement(m, (np.zeros((0, 3)), np.zeros(0)), np.eye(4))
         _ = scene.raycasting_scene
-        secs = time.perf_counter() - t
-        mb = max(self._estimate_mb(map_id), rss_mb() - before)
-        m = LoadedMap(map_id, reloc, colour, secs, mb)
+        m.load_seconds = secs = time.perf_counter() - t
+        m.mb = mb = max(self._estimate_mb(map_id), rss_mb() - before)
         self._loaded[map_id] = m
         self.load_log.append((map_id, secs))
         log.info("loaded map '%s' in %.2f s (%.0f MB)", map_id, secs, mb)
@@ -306,10 +311,19 @@ class MultiMapRelocalizer:
         order = np.argsort(-s, kind="stable")
         return [(ids[i], float(s[i])) for i in order]
 
+    def _colour_agreement(self, m: LoadedMap, samples: tuple[np.ndarray, np.ndarray] | None, T_world_cam: np.ndarray) -> float:
+        """Grey-level correlation of colour samples with map ``m``'s scene at a pose (nan if unmeasurable)."""
+        if m.colour is None:
+            return m.relocalizer.refiner.colour_agreement(samples, T_world_cam)
+        return m.colour.agreement(samples, T_world_cam, self.relocalizer_config.refine)
+
     def _evidence(self, m: LoadedMap, frame: Frame, res: RelocalizationResult) -> tuple[float, float]:
         """(evidence, colour agreement) of an accepted pose in map ``m``."""
-        rcfg = self.relocalizer_config.refine
-        ncc = m.colour.agreement(m.colour.samples(frame.depth, frame.color, frame.intrinsics, rcfg), res.T_world_cam, rcfg)
+        if m.colour is None:
+            samples = m.relocalizer.refiner.colour_samples(frame.depth, frame.color, frame.intrinsics)
+        else:
+            samples = m.colour.samples(frame.depth, frame.color, frame.intrinsics, self.relocalizer_config.refine)
+        ncc = self._colour_agreement(m, samples, res.T_world_cam)
         c = float(np.clip(ncc, 0.0, 1.0)) if np.isfinite(ncc) else 0.0
         return float(res.fitness) * c, float(ncc)
 
