@@ -33,7 +33,7 @@ RESULTS = ROOT / "bench" / "results"
 SEARCH = (ROOT, ROOT / "bench", ROOT / "test")
 #: modules started as processes: the executables' names (a string of the code that is exactly one),
 #: and the command line's module started by ``python -c`` or ``-m``
-PROCESSES = {"nr-reloc": "nr_reloc.cli", "reloc_node": "nr_reloc.node.reloc_node"}
+PROCESSES = {"nr-reloc": "nr_reloc.cli", "reloc_node": "nr_reloc.node.main"}
 PROCESS_CODE = {"from nr_reloc.cli import": "nr_reloc.cli", "nr_reloc.cli": "nr_reloc.cli"}
 #: the provenance writer (and this listing): they change no figure
 NOT_MEASURING = ("bench/common.py", "bench/stale.py")

@@ -4,7 +4,7 @@ with thread pools of their own for chosen callback groups."""
 from __future__ import annotations
 
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait
 
 from rclpy.callback_groups import CallbackGroup
 
@@ -37,6 +37,17 @@ class QueueAwareExecutor(MultiThreadedExecutor):
     def dedicate(self, group: CallbackGroup, num_threads: int, name: str = "dedicated") -> None:
         """Run the callbacks of ``group`` on a pool of ``num_threads`` threads of their own."""
         self._dedicated[group] = ThreadPoolExecutor(num_threads, thread_name_prefix=name)
+
+    def wait_for_running(self, timeout_sec: float) -> bool:
+        """Wait up to ``timeout_sec`` for the callbacks handed to the pools to return; True if all did.
+
+        The lifecycle's shutdown transition completes the node's ``finalized`` future inside the
+        change_state service callback, before that callback returns and sends its response: spinning
+        stops then, and destroying the node at once would drop the response, so that ``ros2
+        lifecycle set ... shutdown`` would wait for it forever.
+        """
+        pending = [f for f in self._queued.values() if not f.done()]
+        return not wait(pending, timeout=timeout_sec).not_done
 
     def shutdown(self, timeout_sec: float | None = None) -> bool:
         done = super().shutdown(timeout_sec)

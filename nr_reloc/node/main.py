@@ -68,6 +68,7 @@ def run(args: list[str] | None = None, relocalizer_factory: Callable[[NodeSettin
             node.get_logger().info(f"unconfigured, waiting for lifecycle transitions "
                                    f"(ros2 lifecycle set {node.get_fully_qualified_name()} configure)")
         executor.spin_until_future_complete(node.finalized)
+        executor.wait_for_running(2.0)  # the shutdown transition's own response still has to go out
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
