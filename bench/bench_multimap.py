@@ -197,7 +197,8 @@ def main() -> int:
                          "pose_ok": bool(r.success and r.map_id == room and pose_ok(r.result.T_world_cam, f.T_world_cam)),
                          "ms": r.timings_ms["total"] - r.timings_ms["load"], "cpu_ms": cpu,
                          "loaded": r.timings_ms["load"] > 1.0, "retrieval_ms": r.timings_ms["retrieval"],
-                         "evidence": [round(c.evidence, 3) for c in r.candidates if c.tried]})
+                         "evidence": [round(c.evidence, 3) for c in r.candidates if c.tried],
+                         "lead": [round(c.lead, 3) for c in r.candidates if c.tried]})
         print(f"{room}: {sum(x['pose_ok'] for x in rows if x['room'] == room)}/{len(seq)} right pose, "
               f"rss {rss_mb():.0f} MB", flush=True)
     loads = list(mm.load_log)

@@ -98,6 +98,8 @@ def main() -> int:
                          "map_id": r.map_id, "success": r.success,
                          "right": bool(r.success and r.map_id == room and pose_ok(r.result.T_world_cam, f.T_world_cam)),
                          "evidence": None if best is None else best.evidence,
+                         "fitness": None if best is None else best.fitness,
+                         "colour_agreement": None if best is None else best.colour_agreement,
                          "lead": None if best is None else best.lead,
                          "top_lead": r.candidates[0].lead if r.candidates else None})
         print(f"{room}: {sum(x['success'] for x in rows if x['room'] == room)}/{len(seq)} accepted", flush=True)
