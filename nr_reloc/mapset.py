@@ -85,8 +85,8 @@ class MapSetEntry:
 
 
 def is_map_set(path: str | os.PathLike) -> bool:
-    """True when ``path`` is a directory holding a ``mapset.json`` (valid or not)."""
-    return (Path(path) / MAPSET_FILE).is_file()
+    """True when ``path`` is a directory holding a ``mapset.json`` (valid or not); False for ``""``."""
+    return bool(os.fspath(path)) and (Path(path) / MAPSET_FILE).is_file()
 
 
 def default_map_id(map_dir: str | os.PathLike) -> str:
@@ -280,27 +280,42 @@ class MapSet:
 
     # ----------------------------------------------------------------- writing
     @classmethod
-    def create(cls, path: str | os.PathLike, map_dirs: Iterable[str | os.PathLike],
-               ids: Iterable[str] | None = None) -> "MapSet":
-        """A new set at ``path`` (created if needed) holding ``map_dirs``, with ``ids`` (default: the
-        directory names, see :func:`default_map_id`).
+    def create(cls, path: str | os.PathLike, map_dirs: Iterable[str | os.PathLike], ids: Iterable[str] | None = None,
+               frames: Iterable[str] | None = None, overwrite: bool = False) -> "MapSet":
+        """A new set at ``path`` (created if needed) holding ``map_dirs`` with ``ids`` (default: the
+        directory names, see :func:`default_map_id`) and map ``frames`` (default ``map_<id>``); with
+        ``overwrite`` it replaces a set already there.
+
+        Every map is checked before anything is written, so a refused map leaves ``path`` as it was;
+        the new ``mapset.json`` replaces the old one atomically, then the descriptors of maps no
+        longer named are removed.
 
         Raises:
-            MapSetError: ``path`` already holds a set, or a map or id is refused.
+            MapSetError: ``path`` holds a set and ``overwrite`` is False, the counts of ids or frames
+                and maps differ, or a map, id or frame is refused.
         """
         path = Path(path)
-        if is_map_set(path):
-            raise MapSetError(f"{path / MAPSET_FILE} already exists: edit that set with add / remove")
+        f = path / MAPSET_FILE
+        if is_map_set(path) and not overwrite:
+            raise MapSetError(f"{f} already exists: edit that set with add / remove, or replace it (overwrite)")
         map_dirs = list(map_dirs)
         id_list = list(ids) if ids is not None else [None] * len(map_dirs)
-        if len(id_list) != len(map_dirs):
-            raise MapSetError(f"{path / MAPSET_FILE}: {len(id_list)} ids for {len(map_dirs)} maps")
-        path.mkdir(parents=True, exist_ok=True)
+        frame_list = list(frames) if frames is not None else [None] * len(map_dirs)
+        for what, values in (("ids", id_list), ("map frames", frame_list)):
+            if len(values) != len(map_dirs):
+                raise MapSetError(f"{f}: {len(values)} {what} for {len(map_dirs)} maps")
         s = cls(path, [])
-        new = [s._new_entry(d, i, None, taken=[]) for d, i in zip(map_dirs, id_list)]
+        new = [s._new_entry(d, i, fr, taken=[]) for d, i, fr in zip(map_dirs, id_list, frame_list)]
         s._check_unique(new)
+        old = {p.stem for p in (path / DESCRIPTOR_DIR).glob("*.npz")} if is_map_set(path) else set()
+        path.mkdir(parents=True, exist_ok=True)
         s._entries = new
         s._write(write_descriptors=new)
+        for gone in sorted(old - {e.id for e in new}):
+            try:
+                (path / DESCRIPTOR_DIR / f"{gone}.npz").unlink()
+            except FileNotFoundError:
+                pass
         return s
 
     def add(self, map_dir: str | os.PathLike, map_id: str | None = None, map_frame: str | None = None) -> MapSetEntry:
@@ -381,43 +396,5 @@ class MapSet:
         atomic_write_bytes(self.file, (json.dumps(data, indent=2) + "\n").encode())
 
 
-def create_map_set(path: str | os.PathLike, map_dirs: Iterable[str | os.PathLike], ids: Iterable[str] | None = None,
-                   frames: Iterable[str] | None = None, overwrite: bool = False) -> MapSet:
-    """A new set at ``path`` holding ``map_dirs`` with ``ids`` (default: the directory names) and map
-    ``frames`` (default ``map_<id>``); with ``overwrite`` it replaces a set already there.
-
-    Every map is checked before anything is written, so a refused map leaves ``path`` as it was;
-    the new ``mapset.json`` replaces the old one atomically, then the descriptors of maps no longer
-    named are removed.
-
-    Raises:
-        MapSetError: ``path`` holds a set and ``overwrite`` is False, the counts of ids or frames and
-            maps differ, or a map, id or frame is refused.
-    """
-    path = Path(path)
-    f = path / MAPSET_FILE
-    if is_map_set(path) and not overwrite:
-        raise MapSetError(f"{f} already exists: edit that set with add / remove, or replace it (overwrite)")
-    map_dirs = list(map_dirs)
-    id_list = list(ids) if ids is not None else [None] * len(map_dirs)
-    frame_list = list(frames) if frames is not None else [None] * len(map_dirs)
-    for what, values in (("ids", id_list), ("map frames", frame_list)):
-        if len(values) != len(map_dirs):
-            raise MapSetError(f"{f}: {len(values)} {what} for {len(map_dirs)} maps")
-    s = MapSet(path, [])
-    new = [s._new_entry(d, i, fr, taken=[]) for d, i, fr in zip(map_dirs, id_list, frame_list)]
-    s._check_unique(new)
-    old = {p.stem for p in (path / DESCRIPTOR_DIR).glob("*.npz")} if is_map_set(path) else set()
-    path.mkdir(parents=True, exist_ok=True)
-    s._entries = new
-    s._write(write_descriptors=new)
-    for stale in sorted(old - {e.id for e in new}):
-        try:
-            (path / DESCRIPTOR_DIR / f"{stale}.npz").unlink()
-        except FileNotFoundError:
-            pass
-    return s
-
-
 __all__ = ["MAPSET_FILE", "MapSet", "MapSetEntry", "MapSetError", "atomic_write_bytes", "compute_descriptor",
-           "create_map_set", "default_map_id", "is_map_set"]
+           "default_map_id", "is_map_set"]

@@ -83,12 +83,12 @@ def format_listing(listing: dict) -> str:
 
 
 def run_create(args: argparse.Namespace) -> int:
-    from nr_reloc.mapset import create_map_set
+    from nr_reloc.mapset import MapSet
 
     for opt, values in (("--id", args.ids), ("--frame", args.frames)):
         if values is not None and len(values) != len(args.map_dirs):
             raise UsageError(f"{opt} given {len(values)} times for {len(args.map_dirs)} maps: give it once per map")
-    s = create_map_set(args.set, args.map_dirs, ids=args.ids, frames=args.frames, overwrite=args.overwrite)
+    s = MapSet.create(args.set, args.map_dirs, ids=args.ids, frames=args.frames, overwrite=args.overwrite)
     print(f"created map set {s.path} with {len(s)} map{'' if len(s) == 1 else 's'}: "
           + ", ".join(f"{e.id} ({e.map_frame})" for e in s.entries()))
     return 0

@@ -15,7 +15,6 @@ the search to one map id; a prior pose is given in a map's frame, which names it
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -121,10 +120,3 @@ class NodeMaps:
         if not r.success:
             return Answer(r.result, "", "", cands)
         return Answer(r.result, r.map_id, r.map_frame, cands)
-
-
-def is_map_set_dir(path: str) -> bool:
-    """Whether ``map_dir`` names a map set rather than a map."""
-    from nr_reloc.mapset import is_map_set
-
-    return bool(path) and Path(path).is_dir() and is_map_set(path)

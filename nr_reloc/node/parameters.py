@@ -280,10 +280,10 @@ def default_factory(settings: NodeSettings) -> FrameRelocalizer:
     """The solver of ``settings.map_dir``: a Relocalizer for a map, a MultiMapRelocalizer for a map set."""
     import torch
 
-    from nr_reloc.node.maps import is_map_set_dir
+    from nr_reloc.mapset import is_map_set
 
     torch.set_num_threads(settings.torch_threads)
-    if is_map_set_dir(settings.map_dir):
+    if is_map_set(settings.map_dir):
         return load_map_set(settings)
     return load_relocalizer(settings.map_dir, settings.relocalizer_config, settings.relocalizer_overrides, settings.device,
                             settings.torch_threads)

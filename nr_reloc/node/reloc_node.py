@@ -61,9 +61,10 @@ from nr_reloc.confidence import sigmas
 from nr_reloc.distortion import UndistorterCache
 from nr_reloc.errors import NrRelocError
 from nr_reloc.mapdir import MapDirectory
+from nr_reloc.mapset import is_map_set
 from nr_reloc.node.diagnostics import DiagnosticsReporter, DiagnosticsSnapshot, diagnostic_array
 from nr_reloc.node.mailbox import Job, LatestFrameMailbox
-from nr_reloc.node.maps import NodeMaps, is_map_set_dir
+from nr_reloc.node.maps import NodeMaps
 from nr_reloc.node.outputs import Outputs
 from nr_reloc.node.parameters import (NODE_PARAMETERS, READ_ONLY_BECAUSE, WHILE_UNCONFIGURED, FrameRelocalizer, NodeSettings,
                                       apply_relocalizer_changes, build_relocalizer_config, check_unknown_parameters,
@@ -176,7 +177,7 @@ class RelocNode(SolverWorker, LifecycleNode):
         # Fail fast on a missing / incompatible map before the (slow) solver load; a map set is
         # checked by reading it (every map named, one format version, unique ids), its maps load
         # when frames first need them.
-        if not is_map_set_dir(s.map_dir):
+        if not is_map_set(s.map_dir):
             MapDirectory(s.map_dir)
         self.relocalizer = self._factory(s)
         self.maps = NodeMaps(self.relocalizer, s.map_dir, s.map_frame)
