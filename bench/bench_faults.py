@@ -287,6 +287,10 @@ def map_set_cases(mx: Matrix, p: dict[str, Path], work: Path) -> None:
             if mx.wanted(name):
                 obs, v = fault_node.node_start_case(work, set_dir, [], needle, name)
                 mx.add(name, "mapset", f"exit 1 at start-up, one line naming {needle}", obs, v)
+        if mx.wanted("node_request_unknown_map_id"):
+            obs, v = fault_node.node_unknown_map_case(work, ok_set)
+            mx.add("node_request_unknown_map_id", "mapset",
+                   "refused at once with the reason unknown_map naming the id; the node keeps answering", obs, v)
 
 
 def signal_cases(mx: Matrix, p: dict[str, Path], work: Path) -> None:

@@ -268,6 +268,30 @@ def node_start_case(work: Path, map_dir: Path, extra: list[str], needle: str, ta
     return obs, "silent_wrong" if rc == 0 else "crash"
 
 
+def node_unknown_map_case(work: Path, set_dir: Path, map_id: str = "attic") -> tuple[str, str]:
+    """(observed, verdict) of a request restricted to a map id the node's set does not hold: refused
+    at once with the reason ``unknown_map`` naming the id, the node still answering after."""
+    try:
+        node, probe, _ = start_node(work, set_dir, tag="node_unknown_map")
+    except RuntimeError as e:
+        return str(e).splitlines()[0], "crash"
+    try:
+        req = request(probe, 5.0)
+        req.map_id = map_id
+        t = time.monotonic()
+        resp = probe.call(probe.relocalize, req, 30)
+        if resp is None:
+            return "no answer within 30 s", "hang"
+        dt = time.monotonic() - t
+        answered = alive_and_answering(node, probe)
+        ok = not resp.success and "unknown_map" in resp.message and f"'{map_id}'" in resp.message and dt < 5 and answered
+        return (f"success={resp.success} message={resp.message[:160]!r} after {dt:.1f} s; node answers after: {answered}",
+                "ok" if ok else "silent_wrong" if node.running() else "crash")
+    finally:
+        probe.close()
+        node.stop(timeout=20)
+
+
 # ---------------------------------------------------------------------- soak
 def offline_outcomes(map_dir: Path, spec: str) -> list[dict]:
     """Each frame of ``spec`` relocalized in this process by the node's own solver loader with the
