@@ -30,6 +30,7 @@ Reproduce: scripts/env.sh python bench/bench_multimap.py
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -106,6 +107,8 @@ def main() -> int:
     ap.add_argument("--data", type=Path, default=SEVEN)
     ap.add_argument("--work", type=Path, default=WORK / "multimap")
     ap.add_argument("--top-k", type=int, default=2)
+    ap.add_argument("--no-restart", action="store_true",
+                    help="measure in this process even when it had to build maps (its memory figures then include the builds)")
     args = ap.parse_args()
     run = BenchRun(__file__)
 
@@ -137,6 +140,11 @@ def main() -> int:
         queries[f"synthetic{s}"] = synthetic_queries(s, n_q, s in changed, size)
     unmapped = synthetic_queries(UNMAPPED_SEED, n_q, False, size)
     map_seconds = time.perf_counter() - t_maps
+    if map_seconds > 60 and not args.no_restart:
+        # Building maps leaves this process far larger than relocalizing ever makes it: measure the
+        # memory (and the times) in a fresh process that finds every map built.
+        print(f"maps built in {map_seconds:.0f} s; measuring in a fresh process", flush=True)
+        os.execv(sys.executable, [sys.executable, __file__, *sys.argv[1:], "--no-restart"])
     ids = list(maps)
 
     sets_dir = work / "sets"
