@@ -97,6 +97,12 @@ class MultiMapConfig(Config):
     max_loaded_mb: float | None = option(None, "null, or a budget of loaded maps in MB (a map counts as the larger of "
                                          "its size on disk and the memory its load took); a single map over the "
                                          "budget still loads", gt=0.0)
+    mmap_threshold_kb: int | None = option(1024, "where maps can be evicted (the set holds more than max_loaded_maps), "
+                                           "blocks of at least this many KiB get a memory mapping of their own (glibc's "
+                                           "M_MMAP_THRESHOLD, for the whole process): glibc otherwise raises that threshold "
+                                           "whenever a large block is freed, so after an eviction the next map's arrays come "
+                                           "from the heap and the evicted map's pages stay behind as fragments (null: leave "
+                                           "malloc as it is)", ge=64, le=32768)
     device: str = option("cpu", "torch device the routing networks run on")
 
 
@@ -206,6 +212,17 @@ def release_memory() -> None:
         pass
 
 
+def pin_mmap_threshold(kb: int) -> bool:
+    """Fix glibc's mmap threshold at ``kb`` KiB (M_MMAP_THRESHOLD; it then no longer grows): every block at
+    least that large is mapped on its own and unmapped when freed. False where it cannot be set (not glibc)."""
+    try:
+        import ctypes
+
+        return bool(ctypes.CDLL("libc.so.6").mallopt(-3, int(kb) * 1024))  # -3: M_MMAP_THRESHOLD
+    except (OSError, AttributeError):
+        return False
+
+
 def disk_mb(path: Path) -> float:
     """Size of the files under ``path``, MB."""
     return sum(f.stat().st_size for f in Path(path).rglob("*") if f.is_file()) / 2**20
@@ -231,6 +248,8 @@ class MultiMapRelocalizer:
         self._ids = list(self._entries)
         self._log_p = np.stack([self._entries[i].descriptor.log_p for i in self._ids]) if self._ids else np.zeros((0, 1))
         self._loaded: OrderedDict[str, LoadedMap] = OrderedDict()
+        if self.config.mmap_threshold_kb is not None and len(self._ids) > self.config.max_loaded_maps:
+            pin_mmap_threshold(self.config.mmap_threshold_kb)
         self._disk_mb: dict[str, float] = {}
         #: seconds each load of each map took (a map evicted and loaded again appears twice)
         self.load_log: list[tuple[str, float]] = []
@@ -440,5 +459,5 @@ class MultiMapRelocalizer:
                                    position_sigma_m=ps, rotation_sigma_deg=rs, uncertain=True)
 
 
-__all__ = ["Candidate", "LoadedMap", "MultiMapConfig", "MultiMapRelocalizer", "MultiMapResult", "NO_MAP", "UNKNOWN_MAP", "release_memory",
+__all__ = ["Candidate", "LoadedMap", "MultiMapConfig", "MultiMapRelocalizer", "MultiMapResult", "NO_MAP", "UNKNOWN_MAP", "pin_mmap_threshold", "release_memory",
            "disk_mb", "rss_mb"]

@@ -92,6 +92,18 @@ def test_maps_load_lazily_and_the_least_recently_used_is_evicted(map_set):
     assert [m["map_id"] for m in tight.loaded_maps()] == ["room1"]
 
 
+def test_the_mmap_threshold_is_pinned_only_where_maps_can_be_evicted(map_set, monkeypatch):
+    import nr_reloc.multimap as multimap
+
+    pinned = []
+    monkeypatch.setattr(multimap, "pin_mmap_threshold", lambda kb: pinned.append(kb) or True)
+    _relocalizer(map_set, max_loaded_maps=3)  # the whole set fits: malloc is left alone
+    _relocalizer(map_set, max_loaded_maps=2, mmap_threshold_kb=None)
+    assert pinned == []
+    _relocalizer(map_set, max_loaded_maps=2)
+    assert pinned == [1024]
+
+
 def test_a_room_outside_the_set_fails_with_no_map(map_set):
     from bench.tiny_map import HEIGHT, WIDTH
 
