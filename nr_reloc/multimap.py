@@ -310,10 +310,12 @@ class MultiMapRelocalizer:
         scene = reloc.scene
         colour = None if reloc.refiner is not None else ColourCheck(np.asarray(scene.points, np.float64), scene.colors)
         m = LoadedMap(map_id, reloc, colour, 0.0, 0.0)
-        # The grid of the colour check and the ray caster are built on first use: build them now, so
-        # the cost counts as loading and not as the first frame's.
+        # The grid of the colour check, the ray caster and the ICP targets are built on first use: build
+        # them now, so that their time and memory count as the map's load and not as the first frame's.
         self._colour_agreement(m, (np.zeros((0, 3)), np.zeros(0)), np.eye(4))
         _ = scene.raycasting_scene
+        if reloc.refiner is not None:  # likewise the ICP targets (the map per stage, with normals)
+            reloc.refiner.align(np.asarray(scene.points[:64], np.float64), np.eye(4))
         m.load_seconds = secs = time.perf_counter() - t
         m.mb = mb = max(self._estimate_mb(map_id), rss_mb() - before)
         self._loaded[map_id] = m
