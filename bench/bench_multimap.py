@@ -19,8 +19,9 @@ Figures:
   runs on one thread and the machine may be shared, and wall time; frames that loaded a map are left
   out (load times are reported apart);
 - resident memory over the all-maps run with a budget of ``max_loaded_maps = 3``, against that
-  budget: the warmed-up process (one frame relocalized) without its map, plus the three largest maps
-  (each the larger of its size on disk and the memory its load took), plus 10 %.
+  budget: the warmed-up process (the first room's queries relocalized against its map alone) without
+  that map, plus the three largest maps (each the larger of its size on disk and the memory its load
+  took), plus 10 %. The process after one frame is kept beside it (``rss_start_after_one_frame_mb``).
 
 ``--quick`` (for trying it out): synthetic seeds 0-2 only, tiny maps at 160x120
 (bench/tiny_map.py settings, a shorter training), 6 queries per room; writes under bench/work/multimap/quick/.
@@ -162,11 +163,16 @@ def main() -> int:
         return MapSet.create(d, [maps[m] for m in members], ids=members)
 
     rcfg = RelocalizerConfig()
-    # Warm-up: the first map loaded and frame relocalized import and compile what every later one uses
-    # (torch, the ray caster, the pose solver's kernels) and leave the working memory of a frame; the
-    # process as it is then, less that map, is the base of the memory budget.
+    # Warm-up: the first map loaded and its room's queries relocalized import and compile what every
+    # later one uses (torch, the ray caster, the pose solver's kernels) and leave the working memory of
+    # frames; the process as it is then, less that map, is the base of the memory budget. One frame
+    # is not enough: on 7-Scenes the process grows by about 140 MB over the room's first queries with
+    # no map loaded or evicted (larger frames' temporaries), and that is no map's memory.
     warm = MultiMapRelocalizer(map_set(ids[:1]), MultiMapConfig(max_loaded_maps=1), rcfg)
     warm.relocalize(queries[ids[0]][0])
+    rss_one_frame = rss_mb() - warm.loaded_maps()[0]["mb"]
+    for i in range(1, len(queries[ids[0]])):
+        warm.relocalize(queries[ids[0]][i])
     rss_start = rss_mb() - warm.loaded_maps()[0]["mb"]
     del warm
     release_memory()
@@ -279,6 +285,7 @@ def main() -> int:
         "maps_tried_mean": round(float(np.mean([len(x["tried"]) for x in inset])), 3),
         "maps_tried_mean_unmapped": round(float(np.mean([len(x["tried"]) for x in rows if x["room"] == "unmapped"])), 3),
         "rss_mb": round(peak_rss, 1), "rss_budget_mb": round(rss_budget, 1), "rss_start_mb": round(rss_start, 1),
+        "rss_start_after_one_frame_mb": round(rss_one_frame, 1),
         "map_mb": {m: round(v, 1) for m, v in footprint.items()},
         "load_seconds": {m: round(max(s for i, s in loads if i == m), 2) for m in {i for i, _ in loads}},
         "loads": len(loads),
@@ -313,7 +320,8 @@ def markdown(r: dict) -> str:
         + ", ".join(f"N={n}: {v:.0f}" for n, v in r["time_ms_mean"].items()) + ")",
         f"- maps tried per frame: {r['maps_tried_mean']:.2f} (in-set queries), {r['maps_tried_mean_unmapped']:.2f} (unmapped)",
         f"- RSS {r['rss_mb']:.0f} MB with a budget of {s['budget_maps']} maps (budget: {r['rss_budget_mb']:.0f} MB = "
-        f"1.1 x ({r['rss_start_mb']:.0f} MB warmed-up process without a map + the {s['budget_maps']} largest maps)); {r['loads']} map loads",
+        f"1.1 x ({r['rss_start_mb']:.0f} MB warmed-up process without a map + the {s['budget_maps']} largest maps); "
+        f"without a map after one frame: {r['rss_start_after_one_frame_mb']:.0f} MB; {r['loads']} map loads",
         "",
         "| map | queries | top-1 | Pose single | Pose multi | drop (points) | uncertain | wrong map |",
         "|---|---|---|---|---|---|---|---|",
