@@ -166,13 +166,14 @@ def main() -> int:
     # Warm-up: the first map loaded and its room's queries relocalized import and compile what every
     # later one uses (torch, the ray caster, the pose solver's kernels) and leave the working memory of
     # frames; the process as it is then, less that map, is the base of the memory budget. One frame
-    # is not enough: on 7-Scenes the process grows by about 140 MB over the room's first queries with
-    # no map loaded or evicted (larger frames' temporaries), and that is no map's memory.
-    warm = MultiMapRelocalizer(map_set(ids[:1]), MultiMapConfig(max_loaded_maps=1), rcfg)
-    warm.relocalize(queries[ids[0]][0])
+    # is not enough: later frames' temporaries add to it, and they are no map's memory. It runs on the
+    # whole set restricted to the first map, so that malloc is set up as for the run below
+    # (MultiMapConfig.mmap_threshold_kb): a warm-up map taken from the heap would leave its pages there.
+    warm = MultiMapRelocalizer(map_set(ids), MultiMapConfig(max_loaded_maps=1), rcfg)
+    warm.relocalize(queries[ids[0]][0], map_id=ids[0])
     rss_one_frame = rss_mb() - warm.loaded_maps()[0]["mb"]
     for i in range(1, len(queries[ids[0]])):
-        warm.relocalize(queries[ids[0]][i])
+        warm.relocalize(queries[ids[0]][i], map_id=ids[0])
     rss_start = rss_mb() - warm.loaded_maps()[0]["mb"]
     del warm
     release_memory()
