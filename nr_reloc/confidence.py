@@ -258,7 +258,8 @@ class MapConsistency:
         """(position, rotation) variance factors at a (4,4) T_world_cam (or a (3,) camera centre):
         the fitted mean square shift at its distance from the map's cameras over the one at the
         held-out frames' mean (1 at that mean, more farther out, down to the model's intercept
-        close to a mapping camera); (1, 1) without a distance model or pose."""
+        close to a mapping camera; the rotation factor is never below the position factor);
+        (1, 1) without a distance model or pose."""
         d = self.nearest_map_camera_m(pose)
         return (1.0, 1.0) if d is None or not self.distance_model else self._variance_ratios(d)
 
@@ -274,8 +275,14 @@ class MapConsistency:
         m = self.distance_model
         m2 = float(m["mean_d2"])
         # A spread of exactly zero (no shift at all) stays zero at every distance.
-        return tuple(float((a + b * distance_m**2) / (a + b * m2)) if a + b * m2 > 0 else 1.0  # type: ignore[return-value]
-                     for a, b in (m["position"], m["rotation"]))
+        pos, rot = (float((a + b * distance_m**2) / (a + b * m2)) if a + b * m2 > 0 else 1.0
+                    for a, b in (m["position"], m["rotation"]))
+        # The rotation spread grows at least as the position spread does: a map that misplaces
+        # surfaces far from its cameras misorients a view of them as much. The held-out frames sit
+        # close to the mapping cameras, and from a handful of them the rotation slope can come out
+        # flat where the position slope already shows the growth (then queries farther out get a
+        # rotation sigma that stays at the held-out frames' while their errors triple).
+        return pos, max(rot, pos)
 
     def covariance(self, pose: np.ndarray | None = None) -> np.ndarray:
         """(6,6) diagonal ROS-order covariance of the map term, metres and radians: the measured

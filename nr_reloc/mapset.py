@@ -31,7 +31,6 @@ import json
 import logging
 import os
 import re
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
@@ -39,6 +38,7 @@ from typing import Any, Iterable
 import numpy as np
 
 from nr_reloc.errors import NrRelocError
+from nr_reloc.fsutil import atomic_write_bytes
 from nr_reloc.mapdir import MANIFEST, MapDirectory, MapError
 from nr_reloc.retrieval import DESCRIPTOR_KIND, DESCRIPTOR_VERSION, MapDescriptor
 
@@ -93,39 +93,6 @@ def default_map_id(map_dir: str | os.PathLike) -> str:
     """The id a map gets when none is given: its directory name, every other character made ``_``."""
     name = re.sub(r"[^A-Za-z0-9_]", "_", Path(map_dir).resolve().name)[:64]
     return name or "map"
-
-
-def _fsync_dir(d: Path) -> None:
-    try:
-        fd = os.open(d, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same directory, fsync'ed and renamed
-    over ``path``: a reader sees the old content or the new one, never a part."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    _fsync_dir(path.parent)
 
 
 def _scene_fingerprint(md: MapDirectory) -> str:
@@ -396,5 +363,5 @@ class MapSet:
         atomic_write_bytes(self.file, (json.dumps(data, indent=2) + "\n").encode())
 
 
-__all__ = ["MAPSET_FILE", "MapSet", "MapSetEntry", "MapSetError", "atomic_write_bytes", "compute_descriptor",
+__all__ = ["MAPSET_FILE", "MapSet", "MapSetEntry", "MapSetError", "compute_descriptor",
            "default_map_id", "is_map_set"]

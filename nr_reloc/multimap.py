@@ -43,6 +43,7 @@ from typing import Any
 
 import numpy as np
 
+from nr_reloc.camera import Intrinsics
 from nr_reloc.confidence import sigmas
 from nr_reloc.config import Config, option
 from nr_reloc.errors import NrRelocError
@@ -54,6 +55,8 @@ from nr_reloc.result import RelocalizationResult
 from nr_reloc.retrieval import frame_histogram, scores
 
 log = logging.getLogger("nr_reloc.multimap")
+#: a camera for the one ray that makes a loaded map's ray caster build its BVH
+_ONE_RAY_CAMERA = Intrinsics(1.0, 1.0, 0.5, 0.5, 1, 1)
 
 #: the reason of a frame that no tried map accepts
 NO_MAP = "no_map"
@@ -313,7 +316,8 @@ class MultiMapRelocalizer:
         # The grid of the colour check, the ray caster and the ICP targets are built on first use: build
         # them now, so that their time and memory count as the map's load and not as the first frame's.
         self._colour_agreement(m, (np.zeros((0, 3)), np.zeros(0)), np.eye(4))
-        _ = scene.raycasting_scene
+        # Open3D builds the ray caster's BVH on its first cast, not when the mesh is added: one ray.
+        scene.render_depth(np.eye(4), _ONE_RAY_CAMERA, pixels=np.zeros((1, 2), np.int64))
         if reloc.refiner is not None:  # likewise the ICP targets (the map per stage, with normals)
             reloc.refiner.align(np.asarray(scene.points[:64], np.float64), np.eye(4))
         m.load_seconds = secs = time.perf_counter() - t

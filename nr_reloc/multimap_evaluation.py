@@ -20,7 +20,7 @@ from __future__ import annotations
 import csv
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -146,7 +146,7 @@ def evaluate_map_set(
     for rec, a in zip(report.records, adapter.answers):
         right = None if truth_map is None or not rec.success else a.map_id == truth_map
         if right is False and rec.errors is not None:
-            rec.errors = WRONG_MAP_ERRORS
+            rec.errors = replace(WRONG_MAP_ERRORS)  # a record of its own, not the shared constant
         ranked = [c.map_id for c in a.candidates]
         answers.append(MapAnswer(rec.frame_id, a.map_id, a.map_frame, truth_map, right,
                                  None if truth_map is None or not ranked else ranked[0] == truth_map,

@@ -266,6 +266,33 @@ def test_the_map_term_grows_with_the_distance_from_the_mapping_cameras(tmp_path)
     np.testing.assert_allclose(MapConsistency.from_dict(old).covariance(np.array([0.0, 0.6, 1.0])), c.covariance())
 
 
+def test_the_rotation_map_term_grows_at_least_as_the_position_term():
+    """Held-out frames whose rotation shifts show no growth with distance (flat slope) while their
+    position shifts do: farther out than their mean distance the rotation variance grows by the
+    position's factor; closer in it keeps its own (flat) value, not the position's smaller one."""
+    rng = np.random.default_rng(7)
+    n = 200
+    d = rng.uniform(0.0, 0.4, n)
+    t = rng.normal(0.0, 1.0, (n, 3)) * np.sqrt(0.005**2 + 0.03**2 * d**2)[:, None]
+    w = np.radians(rng.normal(0.0, 0.4, (n, 3)))
+    cams = np.tile(np.eye(4), (1, 1, 1))
+    c = MapConsistency.from_shifts([f"f{i}" for i in range(n)], t, w, n, [], 0.5, 20.0, distances_m=d, map_cameras=cams)
+    m = c.distance_model
+
+    def own(block, dist):
+        a, b = m[block]
+        return (a + b * dist**2) / (a + b * m["mean_d2"])
+
+    mean = c.covariance()
+    for dist in (0.0, 0.2, 0.8):
+        cov = c.covariance(np.array([dist, 0.0, 0.0]))
+        fp = np.diag(cov)[0] / np.diag(mean)[0]
+        assert fp == pytest.approx(own("position", dist), rel=1e-9)
+        np.testing.assert_allclose(np.diag(cov)[3:] / np.diag(mean)[3:], max(fp, own("rotation", dist)), rtol=1e-9)
+    assert own("rotation", 0.8) < 0.5 * own("position", 0.8)  # far out the position's growth decides
+    assert own("rotation", 0.0) > own("position", 0.0)  # close in the rotation keeps its own
+
+
 def test_a_map_term_close_to_a_mapping_camera_keeps_a_tenth_of_the_mean_square():
     from nr_reloc.confidence import fit_distance_model
 
