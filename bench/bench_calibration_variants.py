@@ -1,10 +1,10 @@
-"""Which way of fitting the covariance calibration holds on a scene it was not fitted on.
+"""Which way of fitting the covariance calibration holds on a room it was not fitted on.
 
-bench_confidence.py fits :class:`nr_reloc.calibration.CovarianceCalibration` leave-one-scene-out
+bench_confidence.py fits :class:`nr_reloc.calibration.CovarianceCalibration` leave-one-room-out
 with the weights of the frame and the map terms free in [1e-3, 1e3]. This script refits the
 same recorded poses (``frames`` of bench/results/confidence.json: errors and covariance terms of every
-accepted pose; nothing is relocalized again) by other rules, each leave-one-scene-out, and reports
-every scene with the fit made without it:
+accepted pose; nothing is relocalized again) by other rules, each leave-one-room-out, and reports
+every scene with the fit made without its room:
 
 - ``free``: bench_confidence's fit (frame and map weights free);
 - ``free_prior``: the same with a log-normal prior on each weight around 1 (sd ln 2), worth one
@@ -99,15 +99,18 @@ def main() -> int:
         raise SystemExit(f"{src} is missing: run bench/bench_confidence.py first")
     conf = json.loads(src.read_text())
     rows = [r for r in conf["frames"] if "terms" in r and "position_error_m" in r]
-    scenes = list(dict.fromkeys(r["scene"] for r in rows))
+    def room(r: dict) -> str:  # scenes of one room are left out together, as bench_confidence does
+        return r.get("room", r["scene"])
+
+    rooms = list(dict.fromkeys(room(r) for r in rows))
     res: dict = {"source": {"file": "bench/results/confidence.json", "measured_on": conf["provenance"]["git_commit"]},
                  "prior_sd": PRIOR_SD, "variants": {}}
     for name, (fitted, prior) in VARIANTS.items():
         per = {}
-        for sc in scenes:
-            cal = fit([r for r in rows if r["scene"] != sc], fitted, prior)
-            for ds in dict.fromkeys(r["dataset"] for r in rows if r["scene"] == sc):
-                per[ds] = dict(figures([r for r in rows if r["dataset"] == ds], cal), scene=sc,
+        for rm in rooms:
+            cal = fit([r for r in rows if room(r) != rm], fitted, prior)
+            for ds in dict.fromkeys(r["dataset"] for r in rows if room(r) == rm):
+                per[ds] = dict(figures([r for r in rows if r["dataset"] == ds], cal), room=rm,
                                weights={k: round(v, 4) for k, v in vars(cal).items()})
         res["variants"][name] = per
     md = markdown(res)
@@ -119,9 +122,9 @@ def main() -> int:
 def markdown(res: dict) -> str:
     names = list(res["variants"])
     sets = list(res["variants"][names[0]])
-    lines = ["# Covariance calibration: fitting rules, each leave-one-scene-out", "",
+    lines = ["# Covariance calibration: fitting rules, each leave-one-room-out", "",
              f"Recorded poses of `bench/results/confidence.json` (measured on {res['source']['measured_on'][:12]}), refitted; "
-             "each cell: coverage95 position / rotation (target 0.85-0.99), with the fit made without that scene. "
+             "each cell: coverage95 position / rotation (target 0.85-0.99), with the fit made without that scene's room. "
              f"Prior: log-normal around weight 1, sd ln 2, worth one scene's mean number of poses.", "",
              "| query set | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
     for ds in sets:

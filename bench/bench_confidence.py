@@ -1,16 +1,17 @@
-"""Calibration of the reported pose covariance, leave one scene out: does a pose say how far off it
+"""Calibration of the reported pose covariance, leave one room out: does a pose say how far off it
 may be, in a room whose figures no constant was fitted on?
 
 Scenes (bench/scenes.py; every accepted pose is compared with the recorded pose): 7-Scenes
 redkitchen (map 0-599, queries 600-999 every ``--query-step``-th, clean and with three sets of
 pasted occluders), the study room's two fragments (another room and sensor; map 0-34, queries
-35-49), the synthetic room under seeds 1 and 2 seen by the Kinect-like sensor (changed-room
+35-49), the same 7-Scenes sequence split the other way (map 400-999, queries 0-399: left out
+with 7-Scenes, it checks the calibration on a split nothing was fitted on), the synthetic room under seeds 1 and 2 seen by the Kinect-like sensor (changed-room
 queries), and the demo's changed room (exact frames).
 
 Every accepted pose keeps its covariance terms (frame, alternatives, map). The calibration that
 weighs them (:class:`nr_reloc.calibration.CovarianceCalibration`) is fitted by maximum likelihood
-on the accepted poses of every scene but one (each scene weighing the same), and that scene is
-reported with it, beside the terms simply added (the shipped default, config/relocalizer.yaml). Figures per query set: Pose(5cm,5deg);
+on the accepted poses of every room but one (each scene weighing the same), and that room's scenes
+are reported with it, beside the terms simply added (the shipped default, config/relocalizer.yaml). Figures per query set: Pose(5cm,5deg);
 the same for refinement started at the recorded pose (the data's floor: what a relocalizer that
 always found the right basin would reach); coverage of the 95 % ellipsoid (chi-square, 3 dof)
 for position and rotation, mean NEES; median predicted 1-sigma position; the sigma ratio (median
@@ -94,7 +95,7 @@ def collect(scene, reloc, seq, set_name: str, out_dir: Path) -> list[dict]:
     write_report(rep, out_dir / set_name)
     rows = []
     for r in rep.records:
-        row = {"scene": scene.name, "dataset": set_name, "frame_id": r.frame_id, "success": bool(r.success), "reason": r.reason,
+        row = {"scene": scene.name, "room": scene.room, "dataset": set_name, "frame_id": r.frame_id, "success": bool(r.success), "reason": r.reason,
                "uncertain": bool(r.uncertain), **extra.get(r.frame_id, {})}
         if r.success and r.T_gt is not None:
             dt, dw = pose_error_vectors(r.T_world_cam, r.T_gt)
@@ -174,15 +175,18 @@ def stats(rows: list[dict]) -> dict:
 
 
 def analyse(rows: list[dict]) -> dict:
-    """Leave-one-scene-out calibration and the figures of every query set (and of the 7-Scenes subsets)."""
+    """Leave-one-room-out calibration (every scene of a room left out together: another map of the same
+    room is no unseen room) and the figures of every query set (and of the 7-Scenes subsets)."""
     from nr_reloc.calibration import CovarianceCalibration, calibration_to_dict
 
-    names = list(dict.fromkeys(r["scene"] for r in rows))
+    def room(r: dict) -> str:
+        return r.get("room", r["scene"])
+
     fits, judged_rows = {}, []
-    for name in names:
-        left_out = fit([r for r in rows if r["scene"] != name])
+    for name in dict.fromkeys(room(r) for r in rows):
+        left_out = fit([r for r in rows if room(r) != name])
         fits[name] = calibration_to_dict(left_out)
-        judged_rows += judged([r for r in rows if r["scene"] == name], left_out)
+        judged_rows += judged([r for r in rows if room(r) == name], left_out)
     all_fit = fit(rows)
     plain = judged(rows, CovarianceCalibration())
     datasets: dict = {}
@@ -227,9 +231,9 @@ def plot(rows: list[dict], path: Path) -> None:
     ax.loglog(x, np.sqrt(CHI2_3DOF_95) * x, "--", color="0.3", lw=0.8, label="error = 95 % radius (isotropic)")
     ax.set_xlim(lo, 30)
     ax.set_ylim(1e-3, hi)
-    ax.set_xlabel("predicted 1-sigma position, worst direction (cm), calibrated without the pose's scene")
+    ax.set_xlabel("predicted 1-sigma position, worst direction (cm), calibrated without the pose's room")
     ax.set_ylabel("actual position error vs recorded pose (cm)")
-    ax.set_title("nr_reloc pose covariance, leave one scene out: predicted vs actual", fontsize=9)
+    ax.set_title("nr_reloc pose covariance, leave one room out: predicted vs actual", fontsize=9)
     ax.grid(True, which="both", alpha=0.25)
     ax.legend(fontsize=7, loc="upper left")
     fig.tight_layout()
@@ -279,7 +283,7 @@ def main() -> int:
     plot(res["frames"], RESULTS / "confidence_calibration.png")
     results = {
         "setup": {"scenes": sorted(cons), "skipped": skipped, "queries_7scenes": f"{SEVEN_SCENES_SPLIT.query_text} every {args.query_step}",
-                  "calibration": "fitted on every other scene (maximum likelihood), reported on the scene left out",
+                  "calibration": "fitted on every other room (maximum likelihood), reported on the room left out",
                   "config": "config/relocalizer.yaml defaults"},
         "map_consistency": cons,
         **res,
@@ -294,8 +298,8 @@ def _f(v, fmt="{:.3f}"):
 
 
 def markdown(res: dict) -> str:
-    lines = ["# Pose covariance calibration, leave one scene out", "",
-             "Coverage, NEES and sigma: with the calibration fitted on the other scenes; the last two columns: with the terms "
+    lines = ["# Pose covariance calibration, leave one room out", "",
+             "Coverage, NEES and sigma: with the calibration fitted on the other rooms; the last two columns: with the terms "
              "simply added (unit weights, the shipped default).", "",
              "| query set | scene | frames | accepted | Pose(5cm,5deg) | from the truth (floor) | coverage95 position | coverage95 rotation | "
              "NEES position | sigma median cm | sigma ratio (>5 cm / <=2 cm) | shipped: coverage95 pos / rot | shipped: sigma ratio |",
@@ -320,7 +324,7 @@ def markdown(res: dict) -> str:
                      f"{_f(a.get('coverage95_rotation'))} | {_f(a.get('nees_position_mean'), '{:.2f}')} | "
                      f"{_f(a.get('position_sigma_median_m') and 100 * a['position_sigma_median_m'], '{:.2f}')} | "
                      f"{_f(a.get('sigma_ratio_off5_vs_within2'), '{:.2f}')} |")
-    lines += ["", "Calibration fitted on every scene but the one named (weights of the frame / alternatives / map terms, floor):", "",
+    lines += ["", "Calibration fitted on every room but the one named (weights of the frame / alternatives / map terms, floor):", "",
               "| left out | position weights | position floor cm | rotation weights | rotation floor deg |", "|---|---|---|---|---|"]
     for name, c in [*res["calibration_left_out"].items(), ("(none: fitted on every scene)", res["calibration_all_scenes"])]:
         lines.append(f"| {name} | {c['position_frame_scale']:.3g} / {c['position_alternatives_scale']:.3g} / {c['position_map_scale']:.3g} | "

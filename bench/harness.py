@@ -78,6 +78,10 @@ class Split:
 
 SEVEN_SCENES_SPLIT = Split("7scenes", range(0, 600), range(600, 1000))
 STUDY_ROOM_SPLIT = Split("study_room", range(0, 35), range(35, 50))
+#: the same 7-Scenes sequence split the other way (map on its last 600 frames, queries from its first
+#: 400): only to check that the covariance calibration holds on a split it was not fitted on; every
+#: accuracy figure of 7-Scenes uses SEVEN_SCENES_SPLIT
+SEVEN_SCENES_REVERSED_SPLIT = Split("7scenes_reversed", range(400, 1000), range(0, 400))
 
 
 def seven_scenes_available(data: Path = SEVEN) -> str | None:

@@ -1,10 +1,13 @@
 """The scenes the confidence benches relocalize in, each with its map (built once, cached under
 bench/work/) and its query sets.
 
-A scene is one room seen by one sensor; the covariance calibration is fitted leave-one-scene-out
-over them (bench_confidence.py), so a scene's figures never rest on constants fitted on it.
+A scene is one map of one room seen by one sensor; the covariance calibration is fitted
+leave-one-room-out over them (bench_confidence.py: a scene's figures rest on no constant fitted on its
+room, not even through another map of it), so a scene's figures never rest on constants fitted on it.
 
 - ``7scenes``: 7-Scenes redkitchen, map 0-599, queries 600-999, clean and with pasted occluders;
+- ``7scenes_reversed``: the same room split the other way (map 400-999, every 4th of 0-399 as queries,
+  clean): a split nothing was fitted on, to see whether the calibration holds on it;
 - ``study_room_1`` / ``study_room_2``: the two fragments of ../shared/data/study_room (another room,
   another sensor), map frames 0-34, queries 35-49 of each (the split its README names);
 - ``synthetic{1,2}_kinect``: the synthetic room, seeds 1 and 2, seen by the Kinect-like sensor
@@ -26,7 +29,8 @@ from typing import Callable
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.harness import (CONFIG, SEVEN, STUDY, WORK, OccludedSequence, seed_torch, seven_scenes_available,  # noqa: E402
+from bench.harness import (CONFIG, SEVEN, SEVEN_SCENES_REVERSED_SPLIT, STUDY, WORK, OccludedSequence,  # noqa: E402
+                           seed_torch, seven_scenes_available,
                            seven_scenes_map, seven_scenes_map_frames, seven_scenes_queries, study_room_sequence,
                            synthetic_sequence)
 
@@ -37,7 +41,8 @@ STAGES_BEFORE_CONSISTENCY = ("scene", "tree", "routing", "leaves")
 class Scene:
     """One room and sensor: ``map_dir()`` builds (or reuses) its map; ``queries()`` -> {set name: FrameSequence}.
 
-    ``mapping`` reopens the mapping frames (the consistency stage needs them), ``config`` the map preset.
+    ``mapping`` reopens the mapping frames (the consistency stage needs them), ``config`` the map preset;
+    ``room`` names the room (default: the scene's name): scenes of one room are left out together.
     """
 
     name: str
@@ -46,6 +51,10 @@ class Scene:
     config: Path
     available: Callable[[], str | None] = lambda: None
     build_dir: Path = field(default=None)  # type: ignore[assignment]
+    room: str = ""
+
+    def __post_init__(self) -> None:
+        self.room = self.room or self.name
 
     def map_dir(self) -> Path:
         from nr_reloc.mapcache import MAP_STAGE_CODE_WITHOUT_CONSISTENCY as CODE
@@ -78,10 +87,19 @@ def _seven_queries(query_step: int = 4, occluder_sets: int = 3) -> dict:
     return sets
 
 
+def _seven_frames(indices):
+    from nr_reloc.datasets import open_sequence
+
+    return open_sequence(str(SEVEN), indices=list(indices))
+
+
 def scenes(query_step: int = 4, occluder_sets: int = 3, demo_queries: int = 80) -> list[Scene]:
     """Every bench scene, in report order."""
     out = [Scene("7scenes", lambda: seven_scenes_map_frames(SEVEN), lambda: _seven_queries(query_step, occluder_sets),
                  CONFIG / "map_cpu.yaml", lambda: seven_scenes_available(SEVEN))]
+    out.append(Scene("7scenes_reversed", lambda: _seven_frames(SEVEN_SCENES_REVERSED_SPLIT.map_frames),
+                     lambda: {"7scenes_reversed_clean": _seven_frames(SEVEN_SCENES_REVERSED_SPLIT.queries(query_step))},
+                     CONFIG / "map_cpu.yaml", lambda: seven_scenes_available(SEVEN), room="7scenes"))
     for frag in (1, 2):
         out.append(Scene(f"study_room_{frag}", lambda f=frag: study_room_sequence(f, "map"),
                          lambda f=frag: {f"study_room_{f}": study_room_sequence(f, "query")}, CONFIG / "map_cpu.yaml",

@@ -343,12 +343,15 @@ class MultiMapRelocalizer:
         return m.colour.agreement(samples, T_world_cam, self.relocalizer_config.refine)
 
     def _evidence(self, m: LoadedMap, frame: Frame, res: RelocalizationResult) -> tuple[float, float]:
-        """(evidence, colour agreement) of an accepted pose in map ``m``."""
-        if m.colour is None:
-            samples = m.relocalizer.refiner.colour_samples(frame.depth, frame.color, frame.intrinsics)
-        else:
-            samples = m.colour.samples(frame.depth, frame.color, frame.intrinsics, self.relocalizer_config.refine)
-        ncc = self._colour_agreement(m, samples, res.T_world_cam)
+        """(evidence, colour agreement) of an accepted pose in map ``m``: the refiner's own colour
+        check where it measured one, else measured here at the pose."""
+        ncc = float(res.colour_agreement)
+        if not np.isfinite(ncc):
+            if m.colour is None:
+                samples = m.relocalizer.refiner.colour_samples(frame.depth, frame.color, frame.intrinsics)
+            else:
+                samples = m.colour.samples(frame.depth, frame.color, frame.intrinsics, self.relocalizer_config.refine)
+            ncc = self._colour_agreement(m, samples, res.T_world_cam)
         c = float(np.clip(ncc, 0.0, 1.0)) if np.isfinite(ncc) else 0.0
         return float(res.fitness) * c, float(ncc)
 

@@ -342,8 +342,10 @@ class Relocalizer:
             inliers[idx] = d2.min(axis=1) <= cfg.ransac.inlier_threshold**2
         extra = split(inliers)
         if not fres.success:
-            return fail(f"refinement: {fres.reason}", T_world_cam=fres.T_world_cam, fitness=fres.fitness, **extra)
+            return fail(f"refinement: {fres.reason}", T_world_cam=fres.T_world_cam, fitness=fres.fitness,
+                        colour_agreement=fres.colour_agreement, **extra)
         if extra["n_inliers"] < cfg.min_ransac_inliers:
             # ICP slid into a pose the routed correspondences do not support (e.g. a symmetric room).
             return fail(f"refined pose explains only {extra['n_inliers']} routed queries (< {cfg.min_ransac_inliers})", T_world_cam=fres.T_world_cam, fitness=fres.fitness, **extra)
-        return accepted(fres.T_world_cam, fres.covariance_frame, fres.covariance_alternatives, fitness=fres.fitness, **extra)
+        return accepted(fres.T_world_cam, fres.covariance_frame, fres.covariance_alternatives, fitness=fres.fitness,
+                        colour_agreement=fres.colour_agreement, **extra)

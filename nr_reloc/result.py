@@ -38,6 +38,9 @@ class RelocalizationResult:
             kept / rejected by routing and pose verification; colours (N, 3) uint8 RGB beside them.
         n_inliers, n_outliers: counts of the above; inlier_ratio = n_inliers / (n_inliers + n_outliers).
         fitness: fraction of the frame's valid points within the refinement's inlier distance of the map.
+        colour_agreement: grey-level correlation of the frame's colours with the scene model's at the
+            refined pose, as the refiner's colour check measured it (nan where it was not checked:
+            no refinement, no colours, or the check disabled).
         timings_ms: per-stage wall time, keys ``routing``, ``ransac``, ``refine``, ``total`` (summed
             over the draws).
         draws: routing + RANSAC + refinement runs made on this frame (1 + the retries used,
@@ -57,6 +60,7 @@ class RelocalizationResult:
     n_outliers: int = 0
     inlier_ratio: float = 0.0
     fitness: float = 0.0
+    colour_agreement: float = float("nan")
     position_sigma_m: float = float("nan")
     rotation_sigma_deg: float = float("nan")
     uncertain: bool = False

@@ -56,6 +56,14 @@ def test_frames_relocalize_in_their_own_map(map_set, good_frames):
         assert [c.map_id for c in r.candidates][0] == "room0" and len(r.candidates) == 3
         assert set(r.timings_ms) >= {"retrieval", "load", "relocalize", "evidence", "total"}
         assert r.timings_ms["retrieval"] < r.timings_ms["relocalize"]
+        # The evidence takes the refiner's own colour agreement at the pose, which is what a fresh
+        # measurement at that pose gives.
+        refiner = mm._loaded["room0"].relocalizer.refiner
+        fresh = refiner.colour_agreement(refiner.colour_samples(f.depth, f.color, f.intrinsics), r.result.T_world_cam)
+        assert np.isfinite(r.result.colour_agreement) and r.result.colour_agreement == pytest.approx(fresh, abs=1e-9)
+        c = r.candidates[0]
+        assert c.colour_agreement == r.result.colour_agreement
+        assert c.evidence == pytest.approx(r.result.fitness * min(max(fresh, 0.0), 1.0))
     assert [m["map_id"] for m in mm.loaded_maps()] == ["room0"] and mm.load_seconds > 0
 
 
