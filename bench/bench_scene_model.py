@@ -144,7 +144,10 @@ def main() -> int:
     for b in block_res[1:]:
         r = sub(chosen["settings"]["frame_stride"], b)
         runs.append(r)
-        if r["fuse_seconds"] < chosen["fuse_seconds"] and r["median_abs_depth_error_m"] <= chosen["median_abs_depth_error_m"] + args.tolerance_m:
+        # Another block resolution replaces the first only when clearly better: a tenth of a second on a
+        # shared machine is noise, and a peak of more memory is a cost of its own.
+        if (r["fuse_seconds"] < 0.9 * chosen["fuse_seconds"] and r["peak_rss_mb"] <= chosen["peak_rss_mb"]
+                and r["median_abs_depth_error_m"] <= chosen["median_abs_depth_error_m"] + args.tolerance_m):
             chosen = r
 
     # Timing on a shared machine is noisy: repeat the chosen configuration, report medians.
@@ -169,8 +172,8 @@ def main() -> int:
         "chosen": chosen,
         "runs": runs,
         "selection_rule": f"largest frame stride with median error within {args.tolerance_m * 1000:.1f} mm and coverage "
-                          f"within {args.coverage_tolerance * 100:.0f} points of stride {min(strides)}, then the faster "
-                          "block resolution if as accurate",
+                          f"within {args.coverage_tolerance * 100:.0f} points of stride {min(strides)}, then another "
+                          "block resolution only if as accurate, 10 % faster and no larger in peak memory",
         "notes": "fuse_seconds includes reading the frames from disk; peak_rss_mb is the process peak (ru_maxrss) "
                  "over fusion, save/load and evaluation, each in a process of its own",
     }

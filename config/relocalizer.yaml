@@ -103,7 +103,7 @@ confidence:                # nr_reloc.confidence.ConfidenceConfig
   max_rotation_sigma_deg: 0.0  # same for rotation, degrees (0 = no limit)
   on_uncertain: flag           # flag: success with `uncertain` set | fail: report a failure with the reason
 calibration:               # nr_reloc.calibration.CovarianceCalibration: C = weights x (frame, alternatives, map terms) + floor^2;
-                           # unit weights: fitted leave one scene out (bench_confidence.py) they covered the scenes left out
+                           # unit weights: fitted leave one room out (bench_confidence.py) they covered the rooms left out
                            # no better than the terms simply added
   position_frame_scale: 1.0
   position_alternatives_scale: 1.0

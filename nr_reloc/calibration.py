@@ -14,8 +14,10 @@ map term is measured where the map was fused from, and neither sees the referenc
 (``S`` scales position and rotation blocks by the square roots of their weights, so that the
 cross terms stay consistent and C positive semi-definite). The weights are not chosen by hand:
 :func:`fit_calibration` fits them by maximum likelihood on accepted poses of scenes with reference
-poses, and the benches fit them leave-one-scene-out, so that no scene's figures rest on constants
-fitted on it (bench/bench_confidence.py). The shipped defaults are the fit on every bench scene.
+poses, and the benches fit them leave-one-room-out, so that no room's figures rest on constants
+fitted on it (bench/bench_confidence.py). The shipped defaults are unit weights and no floor: fitted
+leave one room out, no fitting rule covered the rooms left out better than the terms simply added
+(bench/README.md, *Pose confidence*).
 """
 
 from __future__ import annotations
