@@ -23,7 +23,6 @@ Reproduce: scripts/env.sh python bench/bench_calibration_variants.py   (after be
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
@@ -32,7 +31,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.harness import RESULTS, BenchRun  # noqa: E402
+from bench.harness import BenchRun, read_result  # noqa: E402
 
 PRIOR_SD = float(np.log(2.0))
 VARIANTS = {"free": (("frame", "map"), None), "free_prior": (("frame", "map"), PRIOR_SD),
@@ -94,10 +93,7 @@ def figures(rows: list[dict], cal) -> dict:
 
 def main() -> int:
     run = BenchRun(__file__)
-    src = RESULTS / "confidence.json"
-    if not src.exists():
-        raise SystemExit(f"{src} is missing: run bench/bench_confidence.py first")
-    conf = json.loads(src.read_text())
+    conf = read_result("confidence")
     rows = [r for r in conf["frames"] if "terms" in r and "position_error_m" in r]
     def room(r: dict) -> str:  # scenes of one room are left out together, as bench_confidence does
         return r.get("room", r["scene"])

@@ -270,7 +270,8 @@ def main() -> int:
                 continue
             map_dir = scene.map_dir()
             c = ensure_consistency(map_dir, scene.mapping(), scene.config, args.reuse_consistency)
-            cons[scene.name] = {x: c[x] for x in ("n_frames", "n_tried", "position_sigma_m", "rotation_sigma_deg", "disagreeing")}
+            cons[scene.name] = {x: c.get(x) for x in ("n_frames", "n_tried", "position_sigma_m", "rotation_sigma_deg", "disagreeing",
+                                                      "stretch_position_sigma_m", "stretch_rotation_sigma_deg", "stretch_frames")}
             reloc = Relocalizer.from_map_dir(map_dir)
             for set_name, seq in scene.queries().items():
                 r = collect(scene, reloc, seq, set_name, WORK / "confidence")
@@ -331,10 +332,14 @@ def markdown(res: dict) -> str:
                      f"{100 * c['position_floor_m']:.2f} | {c['rotation_frame_scale']:.3g} / {c['rotation_alternatives_scale']:.3g} / "
                      f"{c['rotation_map_scale']:.3g} | {c['rotation_floor_deg']:.2f} |")
     lines += ["", "Map consistency (held-out mapping frames refined from their recorded pose; RMS per world axis x / y / z):", "",
-              "| map | frames | position cm | rotation deg | disagreeing frames |", "|---|---|---|---|---|"]
+              "| map | frames | position cm | rotation deg | disagreeing frames | other stretches: frames, cm, deg |",
+              "|---|---|---|---|---|---|"]
     for k, c in res["map_consistency"].items():
+        sp, sr = c.get("stretch_position_sigma_m"), c.get("stretch_rotation_sigma_deg")
+        stretch = (f"{c.get('stretch_frames')}, {' / '.join(f'{100 * x:.2f}' for x in sp)}, {' / '.join(f'{x:.2f}' for x in sr)}"
+                   if sp and sr else "none")
         lines.append(f"| {k} | {c['n_frames']} of {c['n_tried']} | {' / '.join(f'{100 * x:.2f}' for x in c['position_sigma_m']) or 'none (fixed floor)'} | "
-                     f"{' / '.join(f'{x:.2f}' for x in c['rotation_sigma_deg'])} | {len(c['disagreeing'])} |")
+                     f"{' / '.join(f'{x:.2f}' for x in c['rotation_sigma_deg'])} | {len(c['disagreeing'])} | {stretch} |")
     if res["setup"]["skipped"]:
         lines += ["", "Skipped: " + "; ".join(f"{k} ({v})" for k, v in res["setup"]["skipped"].items())]
     lines += ["", "Plot: `bench/results/confidence_calibration.png`.", ""]

@@ -105,18 +105,30 @@ def seed_torch(threads: int = 1) -> None:
     torch.set_num_threads(threads)
 
 
-def seven_scenes_map_sequence(data: Path = SEVEN):
-    """The mapping frames of :data:`SEVEN_SCENES_SPLIT` (a FrameSequence)."""
+def seven_scenes_frames(indices, data: Path = SEVEN):
+    """The frames ``indices`` of the 7-Scenes sequence at ``data`` (a FrameSequence)."""
     from nr_reloc.datasets import open_sequence
 
-    return open_sequence(str(data), indices=range(SEVEN_SCENES_SPLIT.map_frames.stop))
+    return open_sequence(str(data), indices=list(indices))
+
+
+def seven_scenes_map_sequence(data: Path = SEVEN):
+    """The mapping frames of :data:`SEVEN_SCENES_SPLIT` (a FrameSequence)."""
+    return seven_scenes_frames(SEVEN_SCENES_SPLIT.map_frames, data)
 
 
 def seven_scenes_queries(data: Path = SEVEN, step: int = 1):
     """Every ``step``-th query frame of :data:`SEVEN_SCENES_SPLIT` (a FrameSequence)."""
-    from nr_reloc.datasets import open_sequence
+    return seven_scenes_frames(SEVEN_SCENES_SPLIT.queries(step), data)
 
-    return open_sequence(str(data), indices=SEVEN_SCENES_SPLIT.queries(step))
+
+def read_result(name: str) -> dict:
+    """``bench/results/<name>.json`` as written by ``bench/bench_<name>.py``; exits with a message
+    naming that bench when it has not been run."""
+    src = RESULTS / f"{name}.json"
+    if not src.exists():
+        raise SystemExit(f"{src} is missing: run bench/bench_{name}.py first")
+    return json.loads(src.read_text())
 
 
 def seven_scenes_map_frames(data: Path = SEVEN):

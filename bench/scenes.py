@@ -30,9 +30,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.harness import (CONFIG, SEVEN, SEVEN_SCENES_REVERSED_SPLIT, STUDY, WORK, OccludedSequence,  # noqa: E402
-                           seed_torch, seven_scenes_available,
-                           seven_scenes_map, seven_scenes_map_frames, seven_scenes_queries, study_room_sequence,
-                           synthetic_sequence)
+                           seed_torch, seven_scenes_available, seven_scenes_frames, seven_scenes_map,
+                           seven_scenes_map_frames, seven_scenes_queries, study_room_sequence, synthetic_sequence)
 
 STAGES_BEFORE_CONSISTENCY = ("scene", "tree", "routing", "leaves")
 
@@ -87,18 +86,12 @@ def _seven_queries(query_step: int = 4, occluder_sets: int = 3) -> dict:
     return sets
 
 
-def _seven_frames(indices):
-    from nr_reloc.datasets import open_sequence
-
-    return open_sequence(str(SEVEN), indices=list(indices))
-
-
 def scenes(query_step: int = 4, occluder_sets: int = 3, demo_queries: int = 80) -> list[Scene]:
     """Every bench scene, in report order."""
     out = [Scene("7scenes", lambda: seven_scenes_map_frames(SEVEN), lambda: _seven_queries(query_step, occluder_sets),
                  CONFIG / "map_cpu.yaml", lambda: seven_scenes_available(SEVEN))]
-    out.append(Scene("7scenes_reversed", lambda: _seven_frames(SEVEN_SCENES_REVERSED_SPLIT.map_frames),
-                     lambda: {"7scenes_reversed_clean": _seven_frames(SEVEN_SCENES_REVERSED_SPLIT.queries(query_step))},
+    out.append(Scene("7scenes_reversed", lambda: seven_scenes_frames(SEVEN_SCENES_REVERSED_SPLIT.map_frames),
+                     lambda: {"7scenes_reversed_clean": seven_scenes_frames(SEVEN_SCENES_REVERSED_SPLIT.queries(query_step))},
                      CONFIG / "map_cpu.yaml", lambda: seven_scenes_available(SEVEN), room="7scenes"))
     for frag in (1, 2):
         out.append(Scene(f"study_room_{frag}", lambda f=frag: study_room_sequence(f, "map"),

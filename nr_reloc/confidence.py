@@ -19,7 +19,7 @@ position error = estimated minus true camera centre; rotation error = rotation v
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -166,6 +166,14 @@ class MapConsistency:
             distances are then between centres alone).
         view_depth_m: metres a turn of one radian counts for in the view distance: the median
             depth the held-out frames observe (0 = centre distance alone).
+        stretch_position_sigma_m / stretch_rotation_sigma_deg: (3,) the same RMS per world axis
+            when the held-out frames are checked against a model fused from the other contiguous
+            stretches of the path (``consistency.contiguous_design``), or None. A query recorded
+            on another stretch (later, or from the other end of the path) is off the map by the
+            drift of the recorded poses between stretches; neither the blocks' spread nor its
+            growth with view distance sees it, since revisited places are close in view distance.
+            The map term takes the larger of the two per axis.
+        stretch_frames: held-out frames that spread is over (0 without it).
     """
 
     n_frames: int
@@ -180,6 +188,9 @@ class MapConsistency:
     map_camera_centres_m: list[list[float]] = field(default_factory=list)
     map_camera_axes: list[list[float]] = field(default_factory=list)
     view_depth_m: float = 0.0
+    stretch_position_sigma_m: tuple[float, float, float] | None = None
+    stretch_rotation_sigma_deg: tuple[float, float, float] | None = None
+    stretch_frames: int = 0
 
     def __post_init__(self) -> None:
         self._centres = np.asarray(self.map_camera_centres_m, np.float64).reshape(-1, 3)
@@ -243,6 +254,12 @@ class MapConsistency:
                    map_camera_centres_m=centres.round(4).tolist(), map_camera_axes=axes.round(4).tolist(),
                    view_depth_m=float(view_depth_m) if axes.size else 0.0)
 
+    def with_stretch(self, stretch: "MapConsistency") -> "MapConsistency":
+        """This estimate with ``stretch`` (the same frames held out as contiguous stretches of the
+        path) as its stretch spread."""
+        return replace(self, stretch_position_sigma_m=tuple(stretch.position_sigma_m),
+                       stretch_rotation_sigma_deg=tuple(stretch.rotation_sigma_deg), stretch_frames=int(stretch.n_frames))
+
     def nearest_map_camera_m(self, pose: np.ndarray | None) -> float | None:
         """View distance (m, :func:`view_distance`) of a (4,4) T_world_cam from the nearest camera
         the map was fused from (a (3,) camera centre: centre distance alone), or None when the map
@@ -287,15 +304,25 @@ class MapConsistency:
     def covariance(self, pose: np.ndarray | None = None) -> np.ndarray:
         """(6,6) diagonal ROS-order covariance of the map term, metres and radians: the measured
         mean square shifts, at ``pose`` ((4,4) T_world_cam, or its (3,) camera centre) times
-        :meth:`distance_factors`.
+        :meth:`distance_factors`, per axis at least the stretch spread's mean square shift.
 
         The estimate itself, not an upper bound of it: a ROS covariance is the expected second
         moment of the error. (Taking the 95 % upper bound for the number of frames made up for
         the growth with distance before it was modelled; with it, every 7-Scenes set but one
         was covered at 0.98-1.00 and NEES fell to 1.1-2.8.)
         """
-        fp, fr = self.distance_factors(pose)
-        return np.diag([fp * s**2 for s in self.position_sigma_m] + [fr * np.radians(s) ** 2 for s in self.rotation_sigma_deg])
+        return self.covariance_at(self.nearest_map_camera_m(pose) if pose is not None else None)
+
+    def covariance_at(self, distance_m: float | None) -> np.ndarray:
+        """:meth:`covariance` of a pose at view distance ``distance_m`` (m) from the nearest mapping
+        camera (None: at the held-out frames' mean)."""
+        fp, fr = (1.0, 1.0) if distance_m is None or not self.distance_model else self._variance_ratios(distance_m)
+        var = np.array([fp * s**2 for s in self.position_sigma_m] + [fr * np.radians(s) ** 2 for s in self.rotation_sigma_deg])
+        if self.stretch_position_sigma_m is not None and self.stretch_rotation_sigma_deg is not None:
+            # Which way a query differs from the map's frames (between fused neighbours, or from
+            # another stretch) is not known at query time: the larger.
+            var = np.maximum(var, np.r_[np.square(self.stretch_position_sigma_m), np.radians(self.stretch_rotation_sigma_deg) ** 2])
+        return np.diag(var)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -307,7 +334,9 @@ class MapConsistency:
                    tuple(float(x) for x in d["rotation_sigma_deg"]), list(d.get("shifts", [])), list(d.get("disagreeing", [])),
                    list(d.get("rejected", [])), str(d.get("source", "held_out_frames")), d.get("distance_model"),
                    [list(map(float, c)) for c in d.get("map_camera_centres_m", [])],
-                   [list(map(float, c)) for c in d.get("map_camera_axes", [])], float(d.get("view_depth_m", 0.0)))
+                   [list(map(float, c)) for c in d.get("map_camera_axes", [])], float(d.get("view_depth_m", 0.0)),
+                   _triple(d.get("stretch_position_sigma_m")), _triple(d.get("stretch_rotation_sigma_deg")),
+                   int(d.get("stretch_frames", 0)))
 
     def summary_line(self) -> str:
         """One line for logs and the CLI."""
@@ -318,7 +347,15 @@ class MapConsistency:
         if g is not None:
             line += (f"; at 0.5 m (view distance, 1 rad = {self.view_depth_m:.2f} m) from the nearest mapping camera "
                      f"x{g[0]:.2f} / x{g[1]:.2f} (held-out frames up to {float(self.distance_model['max_distance_m']):.2f} m)")
+        if self.stretch_position_sigma_m is not None and self.stretch_rotation_sigma_deg is not None:
+            p = " / ".join(f"{100 * s:.1f}" for s in self.stretch_position_sigma_m)
+            r = " / ".join(f"{s:.2f}" for s in self.stretch_rotation_sigma_deg)
+            line += f"; against the other stretches of the path ({self.stretch_frames} frames) {p} cm, {r} deg"
         return line
+
+
+def _triple(v) -> tuple[float, float, float] | None:
+    return None if v is None else tuple(float(x) for x in v)  # type: ignore[return-value]
 
 
 def view_distance(centre: np.ndarray, axis: np.ndarray | None, centres: np.ndarray, axes: np.ndarray | None,

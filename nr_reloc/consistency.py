@@ -60,6 +60,11 @@ class ConsistencyConfig(Config):
                                  "(0 = one contiguous block per fold)", ge=0)
     far_block_path_m: float = option(2.0, "a second design with blocks this long, so that shifts are measured up to the "
                                      "distances queries come from; its shifts are pooled with the first's (0 = none)", ge=0)
+    contiguous_design: bool = option(True, "also hold the same frames out as one contiguous stretch of the path per fold; the "
+                                     "map term is the larger of the two per axis: queries recorded on another stretch of the "
+                                     "trajectory (later, or from the other end) are off the map by the drift of the recorded "
+                                     "poses between stretches, which blocks whose neighbours are fused see only in part "
+                                     "(no effect with block_path_m 0 or one fold)")
     min_frames: int = option(5, "with fewer accepted held-out frames nothing is stored and the relocalizer uses the fixed "
                              "floor; a sequence too short for twice this many at frame_step is held out more densely", ge=1)
     warn_distance_m: float = option(0.05, "a held-out frame that refinement moves farther than this from its recorded "
@@ -209,10 +214,12 @@ def _cameras(poses: np.ndarray, positions) -> np.ndarray:
 
 
 def fold_groups(frames: FrameSequence, positions: list[int], scene, scene_config, config: ConsistencyConfig,
-                poses: np.ndarray, ids: list[str], progress: bool = False) -> list[tuple[list[int], object, np.ndarray]]:
+                poses: np.ndarray, ids: list[str], progress: bool = False,
+                designs: list[float] | None = None) -> list[tuple[list[int], object, np.ndarray]]:
     """(held-out positions of a fold, model fused from the other folds' blocks, poses (K,4,4) of
     the frames fusion used) for each of ``config.folds`` folds, for the blocks of
-    ``block_path_m`` and, when set, of ``far_block_path_m``; one fold: the map's own ``scene``.
+    ``block_path_m`` and, when set, of ``far_block_path_m`` (or of the block lengths ``designs``,
+    metres; 0 = one contiguous stretch per fold); one fold: the map's own ``scene``.
     Folds whose complement cannot be fused (no frame with pose and depth) are skipped.
 
     Args:
@@ -227,7 +234,8 @@ def fold_groups(frames: FrameSequence, positions: list[int], scene, scene_config
     n = len(frames)
     held = set(positions)
     stride = max(1, int(getattr(scene_config, "frame_stride", 1)))
-    designs = [config.block_path_m] + ([config.far_block_path_m] if config.far_block_path_m > 0 else [])
+    if designs is None:
+        designs = [config.block_path_m] + ([config.far_block_path_m] if config.far_block_path_m > 0 else [])
     groups = []
     for block in designs:
         if block > 0:
@@ -266,6 +274,22 @@ def run(frames: FrameSequence, positions: list[int], scene, map_dir, config: Con
         c = estimate(frames, groups, config, progress=progress, skip_ids=skip, map_cameras=map_cameras)
     except ValueError:
         c = None
+    if c is not None and config.contiguous_design and config.folds > 1 and config.block_path_m > 0:
+        log.info("consistency: the same frames held out as %d contiguous stretches of the path", config.folds)
+        stretch = fold_groups(frames, positions, scene, scene_config if scene_config is not None else scene.config, config,
+                              poses, ids, progress, designs=[0.0])
+        try:
+            s = estimate(frames, stretch, config, progress=progress, map_cameras=map_cameras)
+        except ValueError:
+            s = None
+        if s is not None and s.n_frames >= config.min_frames:
+            c = c.with_stretch(s)
+        else:
+            # The other stretches do not see what one sees (a path that never comes back): the
+            # few frames that do refine say nothing of a query from another stretch.
+            log.warning("consistency: only %d held-out frames refined against the other contiguous stretches of the path "
+                        "(< consistency.min_frames = %d); the map term is the blocks' alone", 0 if s is None else s.n_frames,
+                        config.min_frames)
     if c is None or c.n_frames < config.min_frames:
         log.warning("only %d held-out mapping frames could be refined against the scene model (< consistency.min_frames = %d): "
                     "no consistency estimate stored, the relocalizer will use the fixed covariance floor",

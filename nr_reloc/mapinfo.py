@@ -112,6 +112,11 @@ def format_map_info(info: dict[str, Any]) -> str:
         lines.append(f"  consistency   {c.get('n_frames')} held-out frames: {pos} cm, {rot} deg RMS per axis"
                      + (f"; x{g[0]:.2f} / x{g[1]:.2f} at 0.5 m from the mapping cameras" if g else "")
                      + (f"; {len(bad)} disagree" if bad else ""))
+        if c.get("stretch_position_sigma_m"):
+            sp = " / ".join(f"{100 * float(v):.1f}" for v in c["stretch_position_sigma_m"])
+            sr = " / ".join(f"{float(v):.2f}" for v in c["stretch_rotation_sigma_deg"])
+            lines.append(f"                against the other stretches of the path ({c.get('stretch_frames')} frames): "
+                         f"{sp} cm, {sr} deg")
     else:
         lines.append("  consistency   not recorded")
     return "\n".join(lines)

@@ -186,6 +186,68 @@ def test_injected_pose_noise_is_recovered_by_the_consistency_estimate(tmp_path, 
     assert MapConsistency.from_dict(MapDirectory(tmp_path / "m").section("consistency")) == c
 
 
+class DriftingLaps(NoisyPoses):
+    """Two laps of one mapping path whose recorded poses drift slowly: frame i of the 2N is off by
+    ``drift_m`` x i / (2N - 1) along x (odometry drift between stretches of one recording)."""
+
+    def __init__(self, base, drift_m):
+        self.base, self.name, self.n = base, base.name + "+drift", len(base)
+        ramp = np.arange(2 * self.n) / (2 * self.n - 1)
+        self.dt = np.outer(ramp, [drift_m, 0.0, 0.0])
+        self.dw = np.zeros((2 * self.n, 3))
+
+    def __len__(self):
+        return 2 * self.n
+
+    def __getitem__(self, i):
+        from nr_reloc.geometry import so3_exp
+
+        f = self.base[i % self.n]
+        T = np.array(f.T_world_cam, np.float64)
+        T[:3, :3] = so3_exp(self.dw[i]) @ T[:3, :3]
+        T[:3, 3] += self.dt[i]
+        return dataclasses.replace(f, T_world_cam=T, frame_id=f"lap{i // self.n}/{f.frame_id}")
+
+
+def test_a_drift_between_stretches_of_the_path_enters_the_map_term(tmp_path):
+    """Neighbours of a held-out block drift with it, so the blocks' spread misses a drift that a
+    query recorded on another stretch of the path is off by; held out as contiguous stretches,
+    the same frames measure it, and the map term takes the larger spread."""
+    from nr_reloc.datasets import open_sequence
+    from nr_reloc.mapping import MapBuildConfig, build_map
+
+    frames = DriftingLaps(open_sequence("synthetic:seed=0,path=map,n=32,size=160x120"), 0.08)
+    base = {"scene": {"voxel_size_m": 0.02, "sdf_trunc_m": 0.08, "frame_stride": 2, "depth_max_m": 6.0},
+            "consistency": {"frame_step": 4, "folds": 4}}
+    c = build_map(frames, tmp_path / "m", MapBuildConfig.from_dict(base), stages=("scene", "consistency"), progress=False).consistency
+    assert c is not None and c.stretch_position_sigma_m is not None and c.stretch_frames >= 8, c
+    blocks, stretch = c.position_sigma_m[0], c.stretch_position_sigma_m[0]
+    # The laps are 4 cm apart at every place; the blocks' far design sees part of it.
+    assert stretch > 0.03 and stretch > 1.2 * blocks, (c.position_sigma_m, c.stretch_position_sigma_m)
+    # Close to a mapping camera the blocks' term shrinks; the stretch spread holds.
+    near = np.asarray(frames[10].T_world_cam, np.float64)
+    assert np.diag(c.covariance(near))[0] == pytest.approx(stretch**2)
+    assert "other stretches of the path" in c.summary_line()
+    assert MapConsistency.from_dict(MapDirectory(tmp_path / "m").section("consistency")) == c
+    off = MapBuildConfig.from_dict({**base, "consistency": {**base["consistency"], "contiguous_design": False}})
+    c_off = build_map(frames, tmp_path / "n", off, stages=("scene", "consistency"), progress=False).consistency
+    assert c_off.stretch_position_sigma_m is None and c_off.position_sigma_m == c.position_sigma_m
+
+
+def test_the_map_term_is_the_larger_of_the_two_spreads_per_axis():
+    c = MapConsistency(8, 8, (0.01, 0.02, 0.005), (0.5, 0.4, 0.3), stretch_position_sigma_m=(0.03, 0.01, 0.005),
+                       stretch_rotation_sigma_deg=(0.2, 0.8, 0.3), stretch_frames=8)
+    np.testing.assert_allclose(np.sqrt(np.diag(c.covariance()))[:3], [0.03, 0.02, 0.005])
+    np.testing.assert_allclose(np.degrees(np.sqrt(np.diag(c.covariance())))[3:], [0.5, 0.8, 0.3])
+    # A manifest written before the stretch spread existed loads without it.
+    d = c.to_dict()
+    for k in ("stretch_position_sigma_m", "stretch_rotation_sigma_deg", "stretch_frames"):
+        d.pop(k)
+    old = MapConsistency.from_dict(d)
+    assert old.stretch_position_sigma_m is None
+    np.testing.assert_allclose(np.sqrt(np.diag(old.covariance()))[:3], [0.01, 0.02, 0.005])
+
+
 def test_a_map_without_consistency_loads_with_the_floor_and_a_warning(tmp_path, caplog):
     from test_mapping import SPEC, TINY
 
