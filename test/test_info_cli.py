@@ -75,3 +75,17 @@ def test_convert_a_synthetic_sequence_with_other_intrinsics(tmp_path, capsys):
     assert (seq[1].intrinsics.fx, seq[1].intrinsics.fy, seq[1].intrinsics.cx) == (80.0, 81.0, 47.0)
     assert cli_main(["convert", "synthetic", "seed=1,path=map,n=3,size=96x72", str(tmp_path / "b2"), "--depth-scale", "1000"]) == 1
     assert "stores depth in metres" in capsys.readouterr().err
+
+
+def test_info_shows_both_consistency_spreads(tiny_map):
+    from nr_reloc.confidence import MapConsistency
+    from nr_reloc.mapinfo import format_map_info, map_info
+
+    c = MapConsistency(12, 12, (0.01, 0.02, 0.005), (0.5, 0.4, 0.3), stretch_position_sigma_m=(0.03, 0.01, 0.005),
+                       stretch_rotation_sigma_deg=(0.2, 0.8, 0.3), stretch_frames=9)
+    info = map_info(tiny_map)
+    text = format_map_info({**info, "consistency": c.to_dict()})
+    assert "12 held-out frames: 1.0 / 2.0 / 0.5 cm" in text
+    assert "against the other stretches of the path (9 frames): 3.0 / 1.0 / 0.5 cm, 0.20 / 0.80 / 0.30 deg" in text
+    older = {k: v for k, v in c.to_dict().items() if not k.startswith("stretch_")}
+    assert "other stretches" not in format_map_info({**info, "consistency": older})
