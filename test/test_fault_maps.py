@@ -129,6 +129,44 @@ def test_fault_6_an_interrupted_level_never_replaces_a_complete_one(tiny_map, tm
     assert not list((m / "routing").glob("*.partial.pt"))
 
 
+def test_fault_6_a_shorter_schedule_than_an_unfinished_level_reached_keeps_what_was_trained(tiny_map, tmp_path,
+                                                                                           monkeypatch):
+    from nr_reloc.training import loop
+    from nr_reloc.datasets import open_sequence
+    from nr_reloc.partition import SpacePartitionTree
+    from nr_reloc.pipeline import Relocalizer
+
+    m = copy_map(tiny_map, tmp_path / "m")
+    md = MapDirectory(m)
+    long = MapBuildConfig.from_dict({**TINY, "training": {**TINY["training"], "epochs": 6}})
+    real_save = loop.save_checkpoint
+    saved = []
+
+    def stop_after_three_epochs(path, payload):
+        real_save(path, payload)
+        saved.append(payload["epoch"])
+        if payload["epoch"] == 2:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(loop, "save_checkpoint", stop_after_three_epochs)
+    with pytest.raises(KeyboardInterrupt):
+        loop.train_tree(open_sequence(SPEC), SpacePartitionTree.load(md), md, long.network_config(),
+                        long.training_config(), resume=True, change_schedule=True, progress=False)
+    monkeypatch.setattr(loop, "save_checkpoint", real_save)
+    assert (m / "routing" / "level_0.partial.pt").exists()
+    # Resumed with 2 epochs per level: level 1 has trained 3 (unfinished), level 2 its 2.
+    short = MapBuildConfig.from_dict({**TINY, "training": {**TINY["training"], "epochs": 2}})
+    res = loop.train_tree(open_sequence(SPEC), SpacePartitionTree.load(md), md, short.network_config(),
+                          short.training_config(), resume=True, change_schedule=True, progress=False)
+    assert res[0].skipped and res[0].epochs == 3 and np.isfinite(res[0].final_loss)
+    ck = loop.load_checkpoint(m / "routing" / "level_0.pt")
+    assert ck["complete"] and ck["epochs"] == 3 and ck["epoch"] == 2
+    assert not list((m / "routing").glob("*.partial.pt"))
+    Relocalizer.from_map_dir(m)
+    # The CLI takes the same path without a traceback.
+    assert main(["train", str(m), "--resume", "--epochs", "2", "--change-schedule", "--device", "cpu"]) == 0
+
+
 # ---------------------------------------------------------------------- case 7
 def test_fault_7_train_refuses_a_folder_that_is_not_a_map(tmp_path, capsys):
     other = tmp_path / "photos"

@@ -136,10 +136,16 @@ def _train(frames, tree, map_dir, net_config, config, preset_name, resume, progr
             ck = load_checkpoint(source)
             _check_resumable(source, ck, tree, net_config, config, d, change_schedule)
             start_epoch, prev_seconds = _restore(ck, net, opt, sched)
-            if ck.get("complete") and start_epoch >= n_epochs:
-                if source == partial and ctx.is_main:
-                    os.replace(partial, path)  # finished, but stopped before taking the level's name
-                results.append(LevelResult(d, n_epochs, prev_seconds, float(ck.get("loss", np.nan)),
+            if start_epoch >= n_epochs:
+                # Finished: either complete but stopped before taking the level's name, or an
+                # unfinished longer schedule that already went past the shorter one now asked for
+                # (--change-schedule); the level keeps the epochs it trained.
+                if ctx.is_main and (source == partial or not ck.get("complete")):
+                    if not ck.get("complete"):
+                        log.info("level %d: %d epochs trained, %d asked for: kept as trained", d + 1, start_epoch, n_epochs)
+                        save_checkpoint(partial, {**ck, "epochs": start_epoch, "complete": True})
+                    os.replace(partial, path)
+                results.append(LevelResult(d, start_epoch, prev_seconds, float(ck.get("loss", np.nan)),
                                            float(ck.get("accuracy", np.nan)), skipped=True))
                 continue
         model = _on_device(net, ctx)
