@@ -9,8 +9,10 @@ the sum of two independent terms:
   floor, or of a corridor, leaves a direction free and gets a large sigma along it.
 - the **map term** (:class:`MapConsistency`): how well the map agrees with its own recorded poses,
   measured when the map is built on mapping frames held out of fusion (refined from their recorded
-  pose against the scene model; the spread of the shifts, per world axis). Where a map lacks it
-  (maps built before it existed) a fixed floor stands in.
+  pose against the scene model; the spread of the shifts, per world axis). A query's error falls
+  on the axes its own view leaves loose, not on those of the held-out frames, so each block of the
+  term is isotropic: its largest axis on every axis. Where a map lacks it (maps built before it
+  existed) a fixed floor stands in.
 
 Errors are compared with the covariance in the same world-frame linearization the Hessian uses:
 position error = estimated minus true camera centre; rotation error = rotation vector of
@@ -172,7 +174,7 @@ class MapConsistency:
             on another stretch (later, or from the other end of the path) is off the map by the
             drift of the recorded poses between stretches; neither the blocks' spread nor its
             growth with view distance sees it, since revisited places are close in view distance.
-            The map term takes the larger of the two per axis.
+            The map term takes the larger of the two per axis, then each block's largest axis.
         stretch_frames: held-out frames that spread is over (0 without it).
     """
 
@@ -301,19 +303,27 @@ class MapConsistency:
         # rotation sigma that stays at the held-out frames' while their errors triple).
         return pos, max(rot, pos)
 
-    def covariance(self, pose: np.ndarray | None = None) -> np.ndarray:
+    def covariance(self, pose: np.ndarray | None = None, per_axis: bool = False) -> np.ndarray:
         """(6,6) diagonal ROS-order covariance of the map term, metres and radians: the measured
         mean square shifts, at ``pose`` ((4,4) T_world_cam, or its (3,) camera centre) times
-        :meth:`distance_factors`, per axis at least the stretch spread's mean square shift.
+        :meth:`distance_factors`, per axis at least the stretch spread's mean square shift; then,
+        unless ``per_axis``, every axis of a block (position, rotation) at the block's largest.
 
-        The estimate itself, not an upper bound of it: a ROS covariance is the expected second
+        Isotropic, because which world axes the held-out frames' shifts fall on says little about
+        a query's: that depends on which way each view looks. Split the other way, 7-Scenes
+        redkitchen's held-out rotation spread is largest about x (0.66 deg) where the queries'
+        errors are largest about y and z (0.69 / 0.60 deg RMS), and its 95 % ellipsoid held 0.71
+        of the rotation errors per axis against 0.98 isotropic (bench/README.md, *Map consistency
+        designs*).
+
+        The estimate itself (at its largest axis), not a confidence bound on it: a ROS covariance is the expected second
         moment of the error. (Taking the 95 % upper bound for the number of frames made up for
         the growth with distance before it was modelled; with it, every 7-Scenes set but one
         was covered at 0.98-1.00 and NEES fell to 1.1-2.8.)
         """
-        return self.covariance_at(self.nearest_map_camera_m(pose) if pose is not None else None)
+        return self.covariance_at(self.nearest_map_camera_m(pose) if pose is not None else None, per_axis)
 
-    def covariance_at(self, distance_m: float | None) -> np.ndarray:
+    def covariance_at(self, distance_m: float | None, per_axis: bool = False) -> np.ndarray:
         """:meth:`covariance` of a pose at view distance ``distance_m`` (m) from the nearest mapping
         camera (None: at the held-out frames' mean)."""
         fp, fr = (1.0, 1.0) if distance_m is None or not self.distance_model else self._variance_ratios(distance_m)
@@ -322,6 +332,8 @@ class MapConsistency:
             # Which way a query differs from the map's frames (between fused neighbours, or from
             # another stretch) is not known at query time: the larger.
             var = np.maximum(var, np.r_[np.square(self.stretch_position_sigma_m), np.radians(self.stretch_rotation_sigma_deg) ** 2])
+        if not per_axis:
+            var = np.repeat([var[:3].max(), var[3:].max()], 3)
         return np.diag(var)
 
     def to_dict(self) -> dict[str, Any]:

@@ -83,7 +83,7 @@ def test_consistency_round_trips_through_the_manifest(tmp_path):
     md.set_section("consistency", c.to_dict())
     back = MapConsistency.from_dict(MapDirectory(tmp_path / "m").section("consistency"))
     assert back == c
-    np.testing.assert_allclose(np.diag(back.covariance())[:3], np.square(c.position_sigma_m))
+    np.testing.assert_allclose(np.diag(back.covariance(per_axis=True))[:3], np.square(c.position_sigma_m))
 
 
 def test_disagreeing_frames_are_named_in_a_warning(caplog):
@@ -226,7 +226,7 @@ def test_a_drift_between_stretches_of_the_path_enters_the_map_term(tmp_path):
     assert stretch > 0.03 and stretch > 1.2 * blocks, (c.position_sigma_m, c.stretch_position_sigma_m)
     # Close to a mapping camera the blocks' term shrinks; the stretch spread holds.
     near = np.asarray(frames[10].T_world_cam, np.float64)
-    assert np.diag(c.covariance(near))[0] == pytest.approx(stretch**2)
+    assert np.diag(c.covariance(near, per_axis=True))[0] == pytest.approx(stretch**2)
     assert "other stretches of the path" in c.summary_line()
     assert MapConsistency.from_dict(MapDirectory(tmp_path / "m").section("consistency")) == c
     off = MapBuildConfig.from_dict({**base, "consistency": {**base["consistency"], "contiguous_design": False}})
@@ -234,18 +234,23 @@ def test_a_drift_between_stretches_of_the_path_enters_the_map_term(tmp_path):
     assert c_off.stretch_position_sigma_m is None and c_off.position_sigma_m == c.position_sigma_m
 
 
-def test_the_map_term_is_the_larger_of_the_two_spreads_per_axis():
+def test_the_map_term_is_the_larger_of_the_two_spreads_per_axis_then_isotropic():
     c = MapConsistency(8, 8, (0.01, 0.02, 0.005), (0.5, 0.4, 0.3), stretch_position_sigma_m=(0.03, 0.01, 0.005),
                        stretch_rotation_sigma_deg=(0.2, 0.8, 0.3), stretch_frames=8)
-    np.testing.assert_allclose(np.sqrt(np.diag(c.covariance()))[:3], [0.03, 0.02, 0.005])
-    np.testing.assert_allclose(np.degrees(np.sqrt(np.diag(c.covariance())))[3:], [0.5, 0.8, 0.3])
+    np.testing.assert_allclose(np.sqrt(np.diag(c.covariance(per_axis=True)))[:3], [0.03, 0.02, 0.005])
+    np.testing.assert_allclose(np.degrees(np.sqrt(np.diag(c.covariance(per_axis=True))))[3:], [0.5, 0.8, 0.3])
+    # As the relocalizer takes it: every axis of a block at the block's largest.
+    np.testing.assert_allclose(np.sqrt(np.diag(c.covariance()))[:3], [0.03] * 3)
+    np.testing.assert_allclose(np.degrees(np.sqrt(np.diag(c.covariance())))[3:], [0.8] * 3)
+    pose = np.eye(4)
+    assert np.count_nonzero(c.covariance(pose) - np.diag(np.diag(c.covariance(pose)))) == 0  # still diagonal
     # A manifest written before the stretch spread existed loads without it.
     d = c.to_dict()
     for k in ("stretch_position_sigma_m", "stretch_rotation_sigma_deg", "stretch_frames"):
         d.pop(k)
     old = MapConsistency.from_dict(d)
     assert old.stretch_position_sigma_m is None
-    np.testing.assert_allclose(np.sqrt(np.diag(old.covariance()))[:3], [0.01, 0.02, 0.005])
+    np.testing.assert_allclose(np.sqrt(np.diag(old.covariance(per_axis=True)))[:3], [0.01, 0.02, 0.005])
 
 
 def test_a_map_without_consistency_loads_with_the_floor_and_a_warning(tmp_path, caplog):
@@ -274,12 +279,15 @@ def test_a_map_without_consistency_loads_with_the_floor_and_a_warning(tmp_path, 
 
 def test_the_map_term_is_the_measured_spread():
     """Without a position (or a distance model) the map term is the measured mean square shift per
-    axis, whatever the number of frames; a fixed floor is used as given."""
+    axis (each block at its largest axis, as the relocalizer takes it), whatever the number of
+    frames; a fixed floor is used as given."""
     rms = np.array([0.01, 0.02, 0.005])
     for n in (8, 60):
         c = MapConsistency(n, n, tuple(rms), (0.5, 0.4, 0.3))
-        np.testing.assert_allclose(np.diag(c.covariance())[:3], rms**2)
-        np.testing.assert_allclose(np.diag(c.covariance())[3:], np.radians([0.5, 0.4, 0.3]) ** 2)
+        np.testing.assert_allclose(np.diag(c.covariance(per_axis=True))[:3], rms**2)
+        np.testing.assert_allclose(np.diag(c.covariance(per_axis=True))[3:], np.radians([0.5, 0.4, 0.3]) ** 2)
+        np.testing.assert_allclose(np.diag(c.covariance())[:3], 0.02**2)
+        np.testing.assert_allclose(np.diag(c.covariance())[3:], np.radians(0.5) ** 2)
         np.testing.assert_allclose(c.covariance(np.array([1.0, 2.0, 3.0])), c.covariance())  # no cameras recorded
     np.testing.assert_allclose(np.diag(MapConsistency.fixed_floor(0.01, 0.5).covariance())[:3], 1e-4)
 
