@@ -312,7 +312,7 @@ class MapConsistency:
         Isotropic, because which world axes the held-out frames' shifts fall on says little about
         a query's: that depends on which way each view looks. Split the other way, 7-Scenes
         redkitchen's held-out rotation spread is largest about x (0.66 deg) where the queries'
-        errors are largest about y and z (0.69 / 0.60 deg RMS), and its 95 % ellipsoid held 0.71
+        errors are largest about y and z (0.68 / 0.60 deg RMS), and its 95 % ellipsoid held 0.71
         of the rotation errors per axis against 0.98 isotropic (bench/README.md, *Map consistency
         designs*).
 
