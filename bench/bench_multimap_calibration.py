@@ -19,9 +19,10 @@ best-ranked map. Two constants come out:
 
 - ``min_evidence``: the largest threshold that keeps at least 99 % of the right in-set poses, rounded
   down to 0.05;
-- ``clear_lead``: the smallest multiple of 0.25 above the lead of every outside-room frame's best-ranked
-  map (accepted or not): a lead that no frame of another room reached. A pose at or above it is not
-  held to ``min_evidence``.
+- ``clear_lead``: only where ``min_evidence`` rejects right in-set poses (a lead rule that keeps none
+  only adds risk), the smallest multiple of 0.25 above the lead of every outside-room frame's
+  best-ranked map (accepted or not): a lead that no frame of another room reached. A pose at or above
+  it is not held to ``min_evidence``. Otherwise none (``MultiMapConfig.clear_lead: null``).
 
 The results say how many right poses and outside-room frames each rule, and the two together, keep.
 Writes ``bench/results/multimap_calibration.{json,md}``.
@@ -110,10 +111,11 @@ def main() -> int:
     q = float(np.quantile(right, 1.0 - KEEP, method="lower")) if len(right) else 0.0
     chosen = math.floor(q / 0.05 + 1e-9) * 0.05
     outside_top_lead = max(x["top_lead"] for x in rows if not x["inside"])
-    clear = (math.floor(outside_top_lead / 0.25 + 1e-9) + 1) * 0.25
+    rescued = int(np.count_nonzero(right < chosen))
+    clear = (math.floor(outside_top_lead / 0.25 + 1e-9) + 1) * 0.25 if rescued else None
 
     def kept(x) -> bool:  # the two rules together, as MultiMapRelocalizer applies them
-        return x["evidence"] >= chosen or x["lead"] >= clear
+        return x["evidence"] >= chosen or (clear is not None and x["lead"] >= clear)
     res = {
         "frames": rows,
         "inside_frames": sum(x["inside"] for x in rows), "outside_frames": sum(not x["inside"] for x in rows),
@@ -126,7 +128,7 @@ def main() -> int:
         "outside_accepted_with_chosen": int(np.count_nonzero(outside >= chosen)),
         "right_lead_min": min((x["lead"] for x in rows if x["right"]), default=None),
         "outside_top_lead_max": outside_top_lead,
-        "chosen_clear_lead": round(clear, 2),
+        "chosen_clear_lead": None if clear is None else round(clear, 2),
         "right_poses_kept_by_both": sum(kept(x) for x in rows if x["right"]),
         "outside_accepted_with_both": sum(kept(x) for x in rows if not x["inside"] and x["success"]),
     }
@@ -158,7 +160,9 @@ def markdown(r: dict) -> str:
               f"- chosen `min_evidence` = **{r['chosen_min_evidence']:.2f}**: rejects {r['right_poses_rejected_by_chosen']} "
               f"right poses and leaves {r['outside_accepted_with_chosen']} outside-room frames accepted",
               f"- retrieval lead: right in-set poses at least {r['right_lead_min']:.3f}; outside-room frames' best-ranked "
-              f"map at most {r['outside_top_lead_max']:.3f}; chosen `clear_lead` = **{r['chosen_clear_lead']:.2f}**",
+              f"map at most {r['outside_top_lead_max']:.3f}; chosen `clear_lead` = "
+              + (f"**{r['chosen_clear_lead']:.2f}**" if r["chosen_clear_lead"] is not None else
+                 "**none** (`min_evidence` rejects no right pose, so no lead rule is needed)"),
               f"- both rules (evidence >= min_evidence or lead >= clear_lead): keep {r['right_poses_kept_by_both']} of "
               f"{r['right_poses']} right poses, {r['outside_accepted_with_both']} outside-room frames accepted", ""]
     return "\n".join(lines)

@@ -17,13 +17,11 @@ Per frame:
    ``uncertain_sigma_m`` / ``uncertain_sigma_deg`` (the ``maps`` covariance term): the frame may be
    in another room, so its pose in this one is only a hint. A pose with less evidence than
    ``min_evidence`` counts as rejected by its map (``low_evidence``): it fits the depth of a room of
-   the same shape, not its colours -- unless its map's retrieval score leads every other map's by
-   ``clear_lead`` or more. A frame of a room outside the set is explained about equally badly by
-   every map's colours, while a frame of a mapped room, changed or not, is explained far better by
-   its own map than by any other; so a clear lead says the room is right, and the pose is judged by
-   its map's own checks as a single map would judge it (a changed room's colours lower its
-   evidence, not its lead). A frame no tried map accepts fails with the reason ``no_map``, each
-   map's own reason kept in the candidates.
+   the same shape, not its colours. Optionally (``clear_lead``, off by default) a pose whose map's
+   retrieval score leads every other map's by that much is not held to ``min_evidence``; off,
+   because a frame of a room outside the set can lead by as much as a changed room's own frame:
+   the colours of a room not mapped can resemble one map's far more than the others'. A frame no
+   tried map accepts fails with the reason ``no_map``, each map's own reason kept in the candidates.
 
 Maps load lazily (``Relocalizer.from_map_dir``) under a budget of maps and optionally of megabytes,
 the least recently used evicted first; load time is measured per map.
@@ -86,10 +84,11 @@ class MultiMapConfig(Config):
                                  "room of the same shape (it fits the depth, not the colours) and counts as rejected "
                                  "by its map (reason low_evidence); bench/bench_multimap_calibration.py measures it on frames "
                                  "no bench reports", ge=0.0, le=1.0)
-    clear_lead: float | None = option(1.25, "a pose whose map's retrieval score leads every other map's by at least "
-                                      "this (nats per pixel) is not held to min_evidence: the colours leave no doubt "
-                                      "about the room (null: min_evidence always applies); "
-                                      "bench/bench_multimap_calibration.py measures it on frames no bench reports",
+    clear_lead: float | None = option(None, "null: min_evidence always applies; a value: a pose whose map's retrieval "
+                                      "score leads every other map's by at least this (nats per pixel) is not held to "
+                                      "min_evidence. Off: on the frames bench/bench_multimap_calibration.py measures "
+                                      "it on, min_evidence alone keeps every right pose, so a lead rule only adds the "
+                                      "risk of a frame of an unmapped room whose colours resemble one map's",
                                       ge=0.0)
     evidence_margin: float = option(0.1, "where several maps accept a frame, the winner's evidence must exceed the "
                                     "runner-up's by this much, else the answer is uncertain", ge=0.0, le=1.0)
