@@ -10,17 +10,19 @@ Per frame:
    rejected the frame, or the next map scores within ``retrieval_margin`` of it, or the accepted
    pose's evidence is below ``confident_evidence``; at most ``top_k`` maps are tried, and none that
    scores more than ``max_score_gap`` below the best (its colours rule the room out).
-3. **Decision.** A pose's evidence is its refinement fitness times the colour agreement (grey-level
-   correlation with the scene model's point colours, clipped at 0) at that pose. Where several maps
-   accept the frame, the one whose evidence is higher by ``evidence_margin`` wins; otherwise the
-   best one is answered with ``uncertain`` set and its covariance widened by an isotropic term of
-   ``uncertain_sigma_m`` / ``uncertain_sigma_deg`` (the ``maps`` covariance term): the frame may be
-   in another room, so its pose in this one is only a hint. A pose with less evidence than
-   ``min_evidence`` counts as rejected by its map (``low_evidence``): it fits the depth of a room of
-   the same shape, not its colours. Optionally (``clear_lead``, off by default) a pose whose map's
-   retrieval score leads every other map's by that much is not held to ``min_evidence``; off,
-   because a frame of a room outside the set can lead by as much as a changed room's own frame:
-   the colours of a room not mapped can resemble one map's far more than the others'. A frame no
+3. **Decision.** A map's accepted pose must show the map's colours: its chroma agreement (the
+   fraction of the frame's points near the model whose chromaticity, white balance compensated,
+   matches the model point's; ``ColourCheck.chroma_agreement``) must reach ``min_chroma_agreement``,
+   else the pose counts as rejected by its map (``low_evidence``): it fits the depth of a room of
+   the same shape, and often its grey-level patterns too (rooms furnished alike), not its colours.
+   A pose's evidence is its refinement fitness times the colour agreement (grey-level correlation
+   with the scene model's point colours, clipped at 0) at that pose; optionally (``min_evidence``,
+   off by default) a pose with less also counts as rejected. Where several maps accept the frame,
+   the one whose evidence is higher by ``evidence_margin`` wins; otherwise the best one is answered
+   with ``uncertain`` set and its covariance widened by an isotropic term of ``uncertain_sigma_m`` /
+   ``uncertain_sigma_deg`` (the ``maps`` covariance term): the frame may be in another room, so its
+   pose in this one is only a hint. Optionally (``clear_lead``, off by default) a pose whose map's
+   retrieval score leads every other map's by that much is not held to ``min_evidence``. A frame no
    tried map accepts fails with the reason ``no_map``, each map's own reason kept in the candidates.
 
 Maps load lazily (``Relocalizer.from_map_dir``) under a budget of maps and optionally of megabytes,
@@ -80,15 +82,23 @@ class MultiMapConfig(Config):
                                          "frame is not of that room", ge=0.0)
     confident_evidence: float = option(0.5, "an accepted pose with less evidence (fitness x colour agreement) than "
                                        "this has the next-ranked map tried too", ge=0.0, le=1.0)
-    min_evidence: float = option(0.55, "an accepted pose with less evidence than this is taken for a frame of another "
-                                 "room of the same shape (it fits the depth, not the colours) and counts as rejected "
-                                 "by its map (reason low_evidence); bench/bench_multimap_calibration.py measures it on frames "
-                                 "no bench reports", ge=0.0, le=1.0)
+    min_chroma_agreement: float = option(0.2, "an accepted pose whose chroma agreement (fraction of the frame's points "
+                                         "near the model whose white-balanced chromaticity matches the model's within "
+                                         "chroma_tolerance) is below this, or could not be measured, is taken for a frame "
+                                         "of another room of the same shape and counts as rejected by its map (reason "
+                                         "low_evidence); bench/bench_multimap_calibration.py chooses it on frames no bench "
+                                         "reports, between the rooms of the set and rooms outside it", ge=0.0, le=1.0)
+    chroma_tolerance: float = option(0.06, "L1 distance of two chromaticities (r, g, b) / (r + g + b) below which a frame "
+                                     "point's colour counts as its model point's", gt=0.0, le=2.0)
+    min_evidence: float = option(0.0, "an accepted pose with less evidence (fitness x colour agreement) than this counts "
+                                 "as rejected by its map too (reason low_evidence; 0 = off): on the frames "
+                                 "bench/bench_multimap_calibration.py measures, the chroma rule leaves no frame of a room "
+                                 "outside the set for it to reject, and an evidence floor rejects the least covered right "
+                                 "poses of changed rooms", ge=0.0, le=1.0)
     clear_lead: float | None = option(None, "null: min_evidence always applies; a value: a pose whose map's retrieval "
                                       "score leads every other map's by at least this (nats per pixel) is not held to "
-                                      "min_evidence. Off: on the frames bench/bench_multimap_calibration.py measures "
-                                      "it on, min_evidence alone keeps every right pose, so a lead rule only adds the "
-                                      "risk of a frame of an unmapped room whose colours resemble one map's",
+                                      "min_evidence (it is held to min_chroma_agreement). Off: a frame of an unmapped "
+                                      "room whose colours resemble one map's can lead by as much as a room's own frame",
                                       ge=0.0)
     evidence_margin: float = option(0.1, "where several maps accept a frame, the winner's evidence must exceed the "
                                     "runner-up's by this much, else the answer is uncertain", ge=0.0, le=1.0)
@@ -121,6 +131,8 @@ class Candidate:
         success / reason: the pipeline's verdict on it (``"not tried"`` when it did not run).
         evidence: fitness x clipped colour agreement of its accepted pose (0 when not accepted).
         fitness / colour_agreement: the two factors (colour agreement nan where it could not be measured).
+        chroma_agreement: fraction of the pose's colour pairs whose chromaticity matches (nan where
+            not measured).
         ms: its pipeline's wall time (0 when not tried), load excluded.
     """
 
@@ -134,6 +146,7 @@ class Candidate:
     evidence: float = 0.0
     fitness: float = 0.0
     colour_agreement: float = float("nan")
+    chroma_agreement: float = float("nan")
     ms: float = 0.0
 
 
@@ -314,7 +327,9 @@ class MultiMapRelocalizer:
         m = LoadedMap(map_id, reloc, colour, 0.0, 0.0)
         # The grid of the colour check, the ray caster and the ICP targets are built on first use: build
         # them now, so that their time and memory count as the map's load and not as the first frame's.
-        self._colour_agreement(m, (np.zeros((0, 3)), np.zeros(0)), np.eye(4))
+        check = self._colour_check(m)
+        if check is not None:
+            check.agreement((np.zeros((0, 3)), np.zeros(0)), np.eye(4), self.relocalizer_config.refine)
         # Open3D builds the ray caster's BVH on its first cast, not when the mesh is added: one ray.
         scene.render_depth(np.eye(4), _ONE_RAY_CAMERA, pixels=np.zeros((1, 2), np.int64))
         if reloc.refiner is not None:  # likewise the ICP targets (the map per stage, with normals)
@@ -335,24 +350,36 @@ class MultiMapRelocalizer:
         order = np.argsort(-s, kind="stable")
         return [(ids[i], float(s[i])) for i in order]
 
-    def _colour_agreement(self, m: LoadedMap, samples: tuple[np.ndarray, np.ndarray] | None, T_world_cam: np.ndarray) -> float:
-        """Grey-level correlation of colour samples with map ``m``'s scene at a pose (nan if unmeasurable)."""
-        if m.colour is None:
-            return m.relocalizer.refiner.colour_agreement(samples, T_world_cam)
-        return m.colour.agreement(samples, T_world_cam, self.relocalizer_config.refine)
+    @staticmethod
+    def _colour_check(m: LoadedMap) -> ColourCheck | None:
+        """The colour check of map ``m``'s scene: its refiner's where it refines, else its own."""
+        return m.relocalizer.refiner.colour_check if m.colour is None else m.colour
 
-    def _evidence(self, m: LoadedMap, frame: Frame, res: RelocalizationResult) -> tuple[float, float]:
-        """(evidence, colour agreement) of an accepted pose in map ``m``: the refiner's own colour
-        check where it measured one, else measured here at the pose."""
+    def _evidence(self, m: LoadedMap, frame: Frame, res: RelocalizationResult) -> tuple[float, float, float]:
+        """(evidence, colour agreement, chroma agreement) of an accepted pose in map ``m``; the
+        colour agreement is the refiner's own where it measured one, else measured here at the pose."""
+        check = self._colour_check(m)
+        if check is None:
+            return 0.0, float("nan"), float("nan")
+        rcfg = self.relocalizer_config.refine
+        samples = check.samples(frame.depth, frame.color, frame.intrinsics, rcfg, rgb=True)
         ncc = float(res.colour_agreement)
-        if not np.isfinite(ncc):
-            if m.colour is None:
-                samples = m.relocalizer.refiner.colour_samples(frame.depth, frame.color, frame.intrinsics)
-            else:
-                samples = m.colour.samples(frame.depth, frame.color, frame.intrinsics, self.relocalizer_config.refine)
-            ncc = self._colour_agreement(m, samples, res.T_world_cam)
+        if not np.isfinite(ncc) and samples is not None:
+            ncc = check.agreement((samples[0], samples[1].mean(axis=1)), res.T_world_cam, rcfg)
+        chroma = check.chroma_agreement(samples, res.T_world_cam, rcfg, self.config.chroma_tolerance)
         c = float(np.clip(ncc, 0.0, 1.0)) if np.isfinite(ncc) else 0.0
-        return float(res.fitness) * c, float(ncc)
+        return float(res.fitness) * c, float(ncc), float(chroma)
+
+    def _low_evidence(self, c: Candidate) -> str | None:
+        """Why candidate ``c``'s accepted pose is taken for a frame of another room, or None."""
+        cfg = self.config
+        if not c.chroma_agreement >= cfg.min_chroma_agreement:  # nan: the colours could not be compared
+            return (f"{LOW_EVIDENCE}: chroma agreement {c.chroma_agreement:.3f} < min_chroma_agreement "
+                    f"{cfg.min_chroma_agreement:.3f}")
+        clear = cfg.clear_lead is not None and c.lead >= cfg.clear_lead
+        if c.evidence < cfg.min_evidence and not clear:
+            return f"{LOW_EVIDENCE}: evidence {c.evidence:.3f} < min_evidence {cfg.min_evidence:.3f}"
+        return None
 
     def relocalize(self, frame: Frame, map_id: str | None = None, prior_T_world_cam: np.ndarray | None = None,
                    prior_map_id: str | None = None) -> MultiMapResult:
@@ -413,12 +440,11 @@ class MultiMapRelocalizer:
             c.tried, c.success, c.reason, c.fitness = True, bool(res.success), res.reason, float(res.fitness)
             if res.success:
                 t = time.perf_counter()
-                c.evidence, c.colour_agreement = self._evidence(m, frame, res)
+                c.evidence, c.colour_agreement, c.chroma_agreement = self._evidence(m, frame, res)
                 timings["evidence"] += (time.perf_counter() - t) * 1e3
-                clear = cfg.clear_lead is not None and c.lead >= cfg.clear_lead
-                if c.evidence < cfg.min_evidence and not clear:
-                    c.success = False
-                    c.reason = f"{LOW_EVIDENCE}: evidence {c.evidence:.3f} < min_evidence {cfg.min_evidence:.3f}"
+                why = self._low_evidence(c)
+                if why is not None:
+                    c.success, c.reason = False, why
             results[c.map_id] = res
 
         accepted = sorted((c for c in cands if c.success), key=lambda c: -c.evidence)

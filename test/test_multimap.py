@@ -147,8 +147,8 @@ def test_two_maps_accepting_a_frame_are_decided_by_evidence_or_answered_uncertai
     real = MultiMapRelocalizer._evidence
 
     def biased(self, m, frame, res):
-        e, ncc = real(self, m, frame, res)
-        return (e if m.map_id == "twin" else e * 0.5), ncc
+        e, ncc, chroma = real(self, m, frame, res)
+        return (e if m.map_id == "twin" else e * 0.5), ncc, chroma
 
     monkeypatch.setattr(MultiMapRelocalizer, "_evidence", biased)
     r = mm.relocalize(good_frames[0])
@@ -189,3 +189,30 @@ def test_a_pose_with_too_little_evidence_is_not_taken_for_its_room(map_set, good
         not_led = _relocalizer(map_set, min_evidence=min(1.0, e + 1e-3), clear_lead=lead + 1e-3).relocalize(
             good_frames[0], map_id=restrict)
         assert not not_led.success and not_led.candidates[0].reason.startswith("low_evidence")
+
+
+def test_a_pose_that_fits_the_room_in_other_hues_is_not_taken_for_its_room(map_set, good_frames):
+    # Rotating the colour channels leaves every grey level, so the frame's depth, its grey-level
+    # patterns and the evidence (fitness x grey-level correlation) of its pose in its own map as they
+    # were: a room of the same shape and patterns in other colours. Only the chroma agreement tells.
+    import dataclasses
+
+    f = good_frames[0]
+    plain = _relocalizer(map_set).relocalize(f, map_id="room0")
+    assert plain.success and plain.candidates[0].chroma_agreement > 0.5
+    hues = dataclasses.replace(f, color=np.ascontiguousarray(np.asarray(f.color)[..., [2, 0, 1]]))
+    # (the routing networks see colours too: the prior gives refinement the pose to start from)
+    prior = plain.result.T_world_cam
+    r = _relocalizer(map_set).relocalize(hues, map_id="room0", prior_T_world_cam=prior)
+    c = r.candidates[0]
+    assert not r.success and c.tried and c.reason.startswith("low_evidence: chroma agreement")
+    assert c.chroma_agreement < 0.2 and c.evidence == pytest.approx(plain.candidates[0].evidence, abs=0.02)
+    assert _relocalizer(map_set).relocalize(hues, prior_T_world_cam=prior, prior_map_id="room0").reason == "no_map"
+    # Without the chroma rule the pose is answered in that room.
+    loose = _relocalizer(map_set, min_chroma_agreement=0.0).relocalize(hues, map_id="room0", prior_T_world_cam=prior)
+    assert loose.success and loose.map_id == "room0"
+    # A white balance that drifted since mapping (a gain per channel) is compensated.
+    gains = np.array([1.15, 1.0, 0.85])
+    warm = dataclasses.replace(f, color=np.clip(np.asarray(f.color) * gains, 0, 255).astype(np.uint8))
+    w = _relocalizer(map_set).relocalize(warm, map_id="room0")
+    assert w.success and w.candidates[0].chroma_agreement > 0.5

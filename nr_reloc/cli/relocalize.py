@@ -44,7 +44,8 @@ def set_summary(answer, frame_id: str, T_true, truth_map: str | None) -> dict:
     d = result_summary(answer.result, frame_id, T_true if in_truth else None)
     d["map_id"], d["map_frame"] = answer.map_id, answer.map_frame
     d["candidates"] = [{"id": c.map_id, "score": round(c.score, 4), "tried": c.tried, "success": c.success,
-                        "reason": c.reason, "evidence": round(c.evidence, 4)} for c in answer.candidates]
+                        "reason": c.reason, "evidence": round(c.evidence, 4),
+                  "chroma_agreement": round(c.chroma_agreement, 4) if c.chroma_agreement == c.chroma_agreement else None} for c in answer.candidates]
     d["disputed_by"] = list(answer.disputed_by)
     return d
 

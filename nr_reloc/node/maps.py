@@ -116,7 +116,8 @@ class NodeMaps:
         r = self.solver.relocalize(frame, map_id=map_id or None, prior_T_world_cam=prior,
                                    prior_map_id=prior_map_id or map_id or None)
         cands = [{"map_id": c.map_id, "score": round(c.score, 3), "tried": c.tried, "success": c.success,
-                  "reason": c.reason, "evidence": round(c.evidence, 3)} for c in r.candidates]
+                  "reason": c.reason, "evidence": round(c.evidence, 3),
+                  "chroma_agreement": round(c.chroma_agreement, 3) if c.chroma_agreement == c.chroma_agreement else None} for c in r.candidates]
         if not r.success:
             return Answer(r.result, "", "", cands)
         return Answer(r.result, r.map_id, r.map_frame, cands)

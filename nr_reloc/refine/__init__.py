@@ -151,6 +151,11 @@ class PoseRefiner:
         model rendered at ``T_world_cam`` (points where the model renders nothing are kept)."""
         return acceptance.points_not_in_front(self.render_depth_fn, pts_cam, intr, T_world_cam, margin, self.config.render_scale)
 
+    @property
+    def colour_check(self) -> ColourCheck | None:
+        """The colour check of the scene model's colours, or None (model without colours)."""
+        return self._colour
+
     def colour_samples(self, depth: np.ndarray, color: np.ndarray, intr: Intrinsics) -> tuple[np.ndarray, np.ndarray] | None:
         """Colour-check samples of a frame, or None when the check cannot run (:meth:`ColourCheck.samples`)."""
         return None if self._colour is None else self._colour.samples(depth, color, intr, self.config)

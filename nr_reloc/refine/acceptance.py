@@ -102,22 +102,59 @@ class ColourCheck:
     """Grey-level agreement of a frame with the scene model's point colours (point grid built on first use)."""
 
     def __init__(self, points: np.ndarray, colors: np.ndarray):
-        """points (P,3) world metres, colors (P,3) uint8 RGB beside them."""
+        """points (P,3) world metres, colors (P,3) uint8 RGB beside them (kept by reference, for
+        :meth:`chroma_agreement`)."""
         self.points = points
-        self.grey = np.asarray(colors).astype(np.float32).mean(axis=1)
+        self.colors = np.asarray(colors)
+        self.grey = self.colors.astype(np.float32).mean(axis=1)
         self._grid: PointGrid | None = None
 
     def samples(self, depth: np.ndarray, color: np.ndarray | None, intr: Intrinsics,
-                cfg: PoseRefinerConfig) -> tuple[np.ndarray, np.ndarray] | None:
-        """(N,3) camera points and (N,) grey levels of every ``colour_stride``-th valid pixel, or
-        None when the check cannot run (switched off, no or mis-sized colour image)."""
+                cfg: PoseRefinerConfig, rgb: bool = False) -> tuple[np.ndarray, np.ndarray] | None:
+        """(N,3) camera points and (N,) grey levels (``rgb``: (N,3) float32 RGB) of every
+        ``colour_stride``-th valid pixel, or None when the check cannot run (switched off, no or
+        mis-sized colour image)."""
         if color is None or cfg.min_colour_agreement <= -1.0:
             return None
         color = np.asarray(color)
         if color.ndim != 3 or color.shape[:2] != np.asarray(depth).shape:
             return None
         pts, uv = frame_points(depth, intr, max(1, int(cfg.colour_stride)), cfg.max_depth, return_pixels=True)
-        return pts, color[uv[:, 1], uv[:, 0], :3].astype(np.float32).mean(axis=1)
+        values = color[uv[:, 1], uv[:, 0], :3].astype(np.float32)
+        return pts, values if rgb else values.mean(axis=1)
+
+    def _pairs(self, pts_cam: np.ndarray, T_world_cam: np.ndarray, cfg: PoseRefinerConfig) -> tuple[np.ndarray, np.ndarray]:
+        """(mask over the N points that have a model point within ``colour_distance``, those model points' indices)."""
+        if self._grid is None or self._grid.cell < cfg.colour_distance:
+            self._grid = PointGrid(self.points, cfg.colour_distance)
+        d, idx = self._grid.nearest(transform_points(T_world_cam, pts_cam), cfg.colour_distance)
+        ok = np.isfinite(d)
+        return ok, idx[ok]
+
+    def chroma_agreement(self, samples: tuple[np.ndarray, np.ndarray] | None, T_world_cam: np.ndarray,
+                         cfg: PoseRefinerConfig, tolerance: float) -> float:
+        """Fraction (0..1) of the frame's points near the model under the pose whose chromaticity
+        matches the model point's.
+
+        ``samples`` are :meth:`samples` with ``rgb=True``. A chromaticity is (r, g, b) / (r + g + b),
+        so brightness and exposure drop out; a gain per channel (the paired model colours' mean over
+        the frame colours', grey world) is applied to the frame first, so that a white balance that
+        drifted since mapping drops out too. A pair matches when the L1 distance of the two chromaticities is below
+        ``tolerance``. The grey-level correlation (:meth:`agreement`) cannot tell textures of one
+        pattern in other hues apart; this can. nan with fewer than 50 pairs or no samples.
+        """
+        if samples is None:
+            return float("nan")
+        pts, rgb = samples
+        ok, idx = self._pairs(pts, T_world_cam, cfg)
+        if ok.sum() < 50:
+            return float("nan")
+        frame = np.asarray(rgb, np.float64)[ok]
+        model = self.colors[idx, :3].astype(np.float64)
+        frame = frame * (model.mean(axis=0) / np.maximum(frame.mean(axis=0), 1.0))
+        cf = frame / np.maximum(frame.sum(axis=1, keepdims=True), 1.0)
+        cm = model / np.maximum(model.sum(axis=1, keepdims=True), 1.0)
+        return float(np.mean(np.abs(cf - cm).sum(axis=1) < tolerance))
 
     def agreement(self, samples: tuple[np.ndarray, np.ndarray] | None, T_world_cam: np.ndarray, cfg: PoseRefinerConfig) -> float:
         """Normalized cross-correlation (-1..1) of the frame's grey levels and those of the model
@@ -125,15 +162,12 @@ class ColourCheck:
         no samples."""
         if samples is None:
             return float("nan")
-        if self._grid is None or self._grid.cell < cfg.colour_distance:
-            self._grid = PointGrid(self.points, cfg.colour_distance)
         pts, grey = samples
-        d, idx = self._grid.nearest(transform_points(T_world_cam, pts), cfg.colour_distance)
-        ok = np.isfinite(d)
+        ok, idx = self._pairs(pts, T_world_cam, cfg)
         if ok.sum() < 50:
             return float("nan")
         a = grey[ok] - grey[ok].mean()
-        b = self.grey[idx[ok]] - self.grey[idx[ok]].mean()
+        b = self.grey[idx] - self.grey[idx].mean()
         den = float(np.sqrt((a @ a) * (b @ b)))
         return float(a @ b) / den if den > 0 else float("nan")
 
