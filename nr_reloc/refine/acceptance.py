@@ -99,7 +99,8 @@ def points_not_in_front(render_fn: RenderDepthFn, pts_cam: np.ndarray, intr: Int
 
 
 class ColourCheck:
-    """Grey-level agreement of a frame with the scene model's point colours (point grid built on first use)."""
+    """Grey-level and chroma agreement of a frame with the scene model's point colours (point grid
+    built on first use)."""
 
     def __init__(self, points: np.ndarray, colors: np.ndarray):
         """points (P,3) world metres, colors (P,3) uint8 RGB beside them (kept by reference, for
@@ -123,13 +124,19 @@ class ColourCheck:
         values = color[uv[:, 1], uv[:, 0], :3].astype(np.float32)
         return pts, values if rgb else values.mean(axis=1)
 
-    def _pairs(self, pts_cam: np.ndarray, T_world_cam: np.ndarray, cfg: PoseRefinerConfig) -> tuple[np.ndarray, np.ndarray]:
-        """(mask over the N points that have a model point within ``colour_distance``, those model points' indices)."""
+    def _pairs(self, samples: tuple[np.ndarray, np.ndarray] | None, T_world_cam: np.ndarray,
+               cfg: PoseRefinerConfig) -> tuple[np.ndarray, np.ndarray] | None:
+        """(the sample values (M,...) of the frame points that have a model point within
+        ``colour_distance`` under the pose, those model points' indices (M,)), or None with no
+        samples or fewer than 50 such pairs."""
+        if samples is None:
+            return None
         if self._grid is None or self._grid.cell < cfg.colour_distance:
             self._grid = PointGrid(self.points, cfg.colour_distance)
-        d, idx = self._grid.nearest(transform_points(T_world_cam, pts_cam), cfg.colour_distance)
+        pts, values = samples
+        d, idx = self._grid.nearest(transform_points(T_world_cam, pts), cfg.colour_distance)
         ok = np.isfinite(d)
-        return ok, idx[ok]
+        return None if ok.sum() < 50 else (np.asarray(values)[ok], idx[ok])
 
     def chroma_agreement(self, samples: tuple[np.ndarray, np.ndarray] | None, T_world_cam: np.ndarray,
                          cfg: PoseRefinerConfig, tolerance: float) -> float:
@@ -139,18 +146,16 @@ class ColourCheck:
         ``samples`` are :meth:`samples` with ``rgb=True``. A chromaticity is (r, g, b) / (r + g + b),
         so brightness and exposure drop out; a gain per channel (the paired model colours' mean over
         the frame colours', grey world) is applied to the frame first, so that a white balance that
-        drifted since mapping drops out too. A pair matches when the L1 distance of the two chromaticities is below
-        ``tolerance``. The grey-level correlation (:meth:`agreement`) cannot tell textures of one
-        pattern in other hues apart; this can. nan with fewer than 50 pairs or no samples.
+        drifted since mapping drops out too. A pair matches when the L1 distance of the two
+        chromaticities is below ``tolerance``. The grey-level correlation (:meth:`agreement`) cannot
+        tell textures of one pattern in other hues apart; this can. nan with fewer than 50 pairs or
+        no samples.
         """
-        if samples is None:
+        pairs = self._pairs(samples, T_world_cam, cfg)
+        if pairs is None:
             return float("nan")
-        pts, rgb = samples
-        ok, idx = self._pairs(pts, T_world_cam, cfg)
-        if ok.sum() < 50:
-            return float("nan")
-        frame = np.asarray(rgb, np.float64)[ok]
-        model = self.colors[idx, :3].astype(np.float64)
+        frame = pairs[0].astype(np.float64)
+        model = self.colors[pairs[1], :3].astype(np.float64)
         frame = frame * (model.mean(axis=0) / np.maximum(frame.mean(axis=0), 1.0))
         cf = frame / np.maximum(frame.sum(axis=1, keepdims=True), 1.0)
         cm = model / np.maximum(model.sum(axis=1, keepdims=True), 1.0)
@@ -160,13 +165,11 @@ class ColourCheck:
         """Normalized cross-correlation (-1..1) of the frame's grey levels and those of the model
         points within ``colour_distance`` of them under the pose; nan if fewer than 50 pairs or
         no samples."""
-        if samples is None:
+        pairs = self._pairs(samples, T_world_cam, cfg)
+        if pairs is None:
             return float("nan")
-        pts, grey = samples
-        ok, idx = self._pairs(pts, T_world_cam, cfg)
-        if ok.sum() < 50:
-            return float("nan")
-        a = grey[ok] - grey[ok].mean()
+        grey, idx = pairs
+        a = grey - grey.mean()
         b = self.grey[idx] - self.grey[idx].mean()
         den = float(np.sqrt((a @ a) * (b @ b)))
         return float(a @ b) / den if den > 0 else float("nan")
