@@ -72,7 +72,7 @@ def collect(scene, reloc, seq, set_name: str, out_dir: Path) -> list[dict]:
 
     # Refinement alone, from the recorded pose: the probes would search for another basin, the
     # floor is what the right basin gives.
-    truth_refiner = PoseRefiner.from_scene(reloc.scene, dataclasses.replace(reloc.config.refine, basin_probes=0))
+    truth_refiner = PoseRefiner.from_scene(reloc.scene, dataclasses.replace(reloc.config.refine, basin_probes=0, second_look=False))
     extra: dict[str, dict] = {}
 
     def on_result(frame, result) -> None:

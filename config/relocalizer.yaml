@@ -56,6 +56,8 @@ refine:                    # nr_reloc.refine.PoseRefinerConfig
   fine_only_candidates: 1  # first candidates also refined with the finest ICP stage alone (moved objects pull the coarse stages)
   basin_probes: 4          # ICP restarted this many times around the chosen pose (+-x, +-y, +-z of its camera; 0 = off),
                            # then chosen again among all: the candidates may all sit in a wrong basin beside the right one
+  second_look: true        # where none passes: every candidate also refined by the finest stage alone, and the probes
+                           # start around the pose that fails only the colour check (failing frames only)
   basin_probe_distance: 0.1  # metres from the chosen pose (beyond the fine stages' reach, within the coarse stage's)
   basin_probe_stages: 1    # ICP stages a probe runs before its basin is compared with the chosen one (the rest only if another)
   dedupe_distance: 0.05    # skip a candidate within 5 cm ...

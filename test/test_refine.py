@@ -422,3 +422,46 @@ def test_the_basin_search_finds_the_right_pose_beside_a_wrong_basin(room, view, 
         assert np.allclose(res.covariance, res.covariance_frame + res.covariance_alternatives)
     else:  # without the search the wrong basin is all there is
         assert translation_error_m(res.T_world_cam, wrong) < 1e-6
+
+
+class _ColourSaysTruth(_TwoBasins):
+    """Two basins whose geometry both passes; only at the true pose do the colours agree. With
+    ``slide``, the coarse ICP stages carry any start within reach onto the wrong basin and only the
+    finest stage alone keeps a start near the truth, as walls that leave a direction free do."""
+
+    def __init__(self, room, truth, wrong, slide=False, **cfg):
+        super().__init__(room, [truth, wrong], **cfg)
+        self.truth, self.wrong, self.slide = truth, wrong, slide
+
+    def align(self, pts_cam, T0, backend=None, intr=None, fine_only=False, first_stage=0, stop_stage=None):
+        if self.slide and not fine_only:
+            return self.wrong.copy() if np.linalg.norm(np.asarray(T0)[:3, 3] - self.truth[:3, 3]) < 0.15 else np.asarray(T0, np.float64)
+        return super().align(pts_cam, T0, backend, intr, fine_only, first_stage, stop_stage)
+
+    def colour_agreement(self, samples, T_world_cam):
+        return 0.9 if np.linalg.norm(np.asarray(T_world_cam)[:3, 3] - self.truth[:3, 3]) < 0.01 else 0.1
+
+
+@pytest.mark.parametrize("slide", [False, True], ids=["probes", "finest_stage"])
+@pytest.mark.parametrize("second_look", [True, False])
+def test_a_second_look_finds_the_right_pose_where_every_refined_one_fails_the_colour_check(room, view, slide, second_look):
+    """Every refined candidate lies in a wrong basin whose geometry passes and whose colours do not
+    (the first choice fails, so the basin search around it does not run). The second look reaches
+    the right basin by the probes around that geometric best, or, where the coarse stages slide
+    every start onto the wrong basin, by the finest stage alone; without it the frame is lost."""
+    T, frame = view
+    wrong = T.copy()
+    wrong[:3, 3] += T[:3, :3] @ np.array([0.07, -0.045, 0.0])  # 8.3 cm beside the truth
+    rng = np.random.default_rng(22)
+    near = T if slide else wrong
+    cands = np.stack([perturb(near, 0.01, 0.5, rng) for _ in range(3)])
+    refiner = _ColourSaysTruth(room, T, wrong, slide=slide, n_candidates=3, fine_only_candidates=0, second_look=second_look)
+    res = refiner.refine(frame.depth, frame.intrinsics, cands, color=frame.color)
+    if not second_look:
+        assert not res.success and "colours do not match" in res.reason, res.reason
+        assert not res.refined_fine_only.any() and (res.refined_from >= 0).all()
+        return
+    assert res.success, res.reason
+    assert translation_error_m(res.T_world_cam, T) < 1e-6, (res.refined_from, res.candidate_colour_agreement)
+    assert res.refined_fine_only[res.candidate_index] == slide
+    assert (res.refined_from[res.candidate_index] == -1) != slide  # a probe, or a candidate by the finest stage

@@ -235,12 +235,16 @@ class PoseRefiner:
         if len(pts) < cfg.min_frame_points:
             return RefineResult(False, f"too few valid depth points for refinement ({len(pts)} < {cfg.min_frame_points})", timings_ms={"total": _ms_since(t0)})
         jobs = self._jobs(len(cands))
-        run = _FrameRefinement(self, depth, intr, pts, backend, len(jobs) + cfg.basin_probes)
+        rescue = len(cands) + cfg.basin_probes if cfg.second_look else 0
+        run = _FrameRefinement(self, depth, intr, pts, backend, len(jobs) + cfg.basin_probes + rescue)
         run.samples = self.colour_samples(depth, color, intr)
         self._refine_candidates(run, cands, jobs, n_first)
         best = self._choose(run.ev)
         if cfg.basin_probes > 0 and self._passing(run.ev)[best]:
             self._search_basins(run, run.ev.T[best].copy())
+            best = self._choose(run.ev)
+        elif cfg.second_look and not self._passing(run.ev).any():
+            self._second_look(run, cands)
             best = self._choose(run.ev)
         return self._result(run, best, t0)
 
@@ -273,6 +277,26 @@ class PoseRefiner:
             Tc = run.align(T0, stop_stage=cfg.basin_probe_stages)
             if np.linalg.norm(Tc[:3, 3] - chosen[:3, 3]) > cfg.dedupe_distance:
                 run.evaluate(Tc, (-1, False), first_stage=cfg.basin_probe_stages)
+
+    def _second_look(self, run: "_FrameRefinement", cands: np.ndarray) -> None:
+        """Where no refined pose passes: each (C,4,4) candidate not yet refined with the finest ICP
+        stage alone is, and ICP starts from the :meth:`basin_probes` around the geometrically best
+        pose (every check passed but colour, least depth error), while none passes.
+
+        The coarse stages can slide a candidate a few centimetres off the right pose along a
+        direction the walls leave free, into a basin that explains more points and whose colours
+        do not match; the finest stage alone keeps it, and the neighbouring basin is one probe away.
+        """
+        ev, cfg = run.ev, self.config
+        done = {i for i, fine in ev.jobs if fine}
+        for i in range(len(cands)):  # a handful of candidates, on failing frames only
+            if i not in done:
+                run.evaluate(cands[i], (i, True))
+        geometric = self._geometric(ev)
+        if cfg.basin_probes == 0 or self._passing(ev).any() or not geometric.any():
+            return
+        derr = np.where(geometric, ev.derr[: ev.n], np.inf) if self.render_depth_fn is not None else -np.where(geometric, ev.fit[: ev.n], -np.inf)
+        self._search_basins(run, ev.T[int(np.argmin(derr))].copy())
 
     def _result(self, run: "_FrameRefinement", best: int, t0: float) -> RefineResult:
         """The RefineResult of the chosen pose ``ev.T[best]``: the failure when it does not pass the

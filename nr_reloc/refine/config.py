@@ -38,6 +38,10 @@ class PoseRefinerConfig(Config):
                                "(basin_probe_distance along +-x, +-y, +-z of its camera, in that order; 0 = off) and the "
                                "choice is made again among every refined pose (PoseRefiner.basin_probes); four: "
                                "sideways and up / down, where walls and floors leave the pose free to slide", ge=0, le=6)
+    second_look: bool = option(True, "where no refined pose passes the acceptance test, every candidate is also refined "
+                               "with the finest ICP stage alone, and the basin probes start around the pose that passes "
+                               "every check but colour with the least depth error (PoseRefiner._second_look; frames that "
+                               "pass are not slowed)")
     basin_probe_distance: float = option(0.1, "how far from the chosen pose the probes start, metres: beyond the reach of "
                                          "the fine ICP stages, within the coarse stage's", ge=0)
     basin_probe_stages: int = option(1, "ICP stages (coarse first) a probe runs to find its basin; only a probe that ends "
