@@ -54,6 +54,7 @@ refine:                    # nr_reloc.refine.PoseRefinerConfig
   n_candidates: 4          # RANSAC candidates refined
   fallback_candidates: 8   # further candidates refined, one at a time, while none passes the acceptance test
   fine_only_candidates: 1  # first candidates also refined with the finest ICP stage alone (moved objects pull the coarse stages)
+  slide_distance: 0.15     # a candidate ICP carries farther than this (metres) is refined again by the finest stage alone
   basin_probes: 4          # ICP restarted this many times around the chosen pose (+-x, +-y, +-z of its camera; 0 = off),
                            # then chosen again among all: the candidates may all sit in a wrong basin beside the right one
   second_look: true        # where none passes: every candidate also refined by the finest stage alone, and the probes

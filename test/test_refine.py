@@ -63,7 +63,7 @@ def test_refinement_keeps_the_candidate_whose_depth_agrees(room, view):
 
 def test_refinement_refines_every_candidate_and_drops_those_that_fail_the_gate(room, view):
     T, frame = view
-    refiner = PoseRefiner(room.points, room.normals, room.render_depth, PoseRefinerConfig(n_candidates=3, basin_probes=0))
+    refiner = PoseRefiner(room.points, room.normals, room.render_depth, PoseRefinerConfig(n_candidates=3, basin_probes=0, slide_distance=0))
     rng = np.random.default_rng(1)
     wrong = perturb(T, 1.2, 40.0, rng)
     cands = np.stack([wrong, perturb(T, 0.05, 3.0, rng), perturb(wrong, 0.1, 5.0, rng)])
@@ -429,9 +429,9 @@ class _ColourSaysTruth(_TwoBasins):
     ``slide``, the coarse ICP stages carry any start within reach onto the wrong basin and only the
     finest stage alone keeps a start near the truth, as walls that leave a direction free do."""
 
-    def __init__(self, room, truth, wrong, slide=False, **cfg):
+    def __init__(self, room, truth, wrong, slide=False, wrong_colour=0.1, **cfg):
         super().__init__(room, [truth, wrong], **cfg)
-        self.truth, self.wrong, self.slide = truth, wrong, slide
+        self.truth, self.wrong, self.slide, self.wrong_colour = truth, wrong, slide, wrong_colour
 
     def align(self, pts_cam, T0, backend=None, intr=None, fine_only=False, first_stage=0, stop_stage=None):
         if self.slide and not fine_only:
@@ -439,7 +439,7 @@ class _ColourSaysTruth(_TwoBasins):
         return super().align(pts_cam, T0, backend, intr, fine_only, first_stage, stop_stage)
 
     def colour_agreement(self, samples, T_world_cam):
-        return 0.9 if np.linalg.norm(np.asarray(T_world_cam)[:3, 3] - self.truth[:3, 3]) < 0.01 else 0.1
+        return 0.9 if np.linalg.norm(np.asarray(T_world_cam)[:3, 3] - self.truth[:3, 3]) < 0.01 else self.wrong_colour
 
 
 @pytest.mark.parametrize("slide", [False, True], ids=["probes", "finest_stage"])
@@ -455,7 +455,8 @@ def test_a_second_look_finds_the_right_pose_where_every_refined_one_fails_the_co
     rng = np.random.default_rng(22)
     near = T if slide else wrong
     cands = np.stack([perturb(near, 0.01, 0.5, rng) for _ in range(3)])
-    refiner = _ColourSaysTruth(room, T, wrong, slide=slide, n_candidates=3, fine_only_candidates=0, second_look=second_look)
+    refiner = _ColourSaysTruth(room, T, wrong, slide=slide, n_candidates=3, fine_only_candidates=0, second_look=second_look,
+                               slide_distance=0)
     res = refiner.refine(frame.depth, frame.intrinsics, cands, color=frame.color)
     if not second_look:
         assert not res.success and "colours do not match" in res.reason, res.reason
@@ -465,3 +466,27 @@ def test_a_second_look_finds_the_right_pose_where_every_refined_one_fails_the_co
     assert translation_error_m(res.T_world_cam, T) < 1e-6, (res.refined_from, res.candidate_colour_agreement)
     assert res.refined_fine_only[res.candidate_index] == slide
     assert (res.refined_from[res.candidate_index] == -1) != slide  # a probe, or a candidate by the finest stage
+
+
+@pytest.mark.parametrize("slide_distance", [0.15, 0.0])
+def test_a_candidate_the_coarse_stages_carry_away_is_refined_again_by_the_finest_stage(room, view, slide_distance):
+    """Candidates a centimetre off the truth, which the coarse stages carry 25 cm away into a wrong
+    basin that passes every check (colour agreement 0.6): refined again with the finest stage alone
+    (it moved more than slide_distance), the start stays at the truth, whose depth and colours agree
+    better, and it is reported; without the rule the wrong basin is."""
+    T, frame = view
+    wrong = T.copy()
+    wrong[:3, 3] += T[:3, :3] @ np.array([0.2, -0.15, 0.0])  # 25 cm beside the truth
+    rng = np.random.default_rng(23)
+    cands = np.stack([perturb(T, 0.01, 0.5, rng) for _ in range(3)])
+    refiner = _ColourSaysTruth(room, T, wrong, slide=True, wrong_colour=0.6, n_candidates=3, fine_only_candidates=0,
+                               basin_probes=0, min_fitness=0.0, max_see_through=1.0, slide_distance=slide_distance)
+    res = refiner.refine(frame.depth, frame.intrinsics, cands, color=frame.color)
+    assert res.success, res.reason
+    if slide_distance:
+        assert translation_error_m(res.T_world_cam, T) < 1e-6, (res.refined_from, res.candidate_depth_error)
+        assert res.refined_fine_only[res.candidate_index]
+        assert res.refined_fine_only.tolist() == [False, True]  # one distinct candidate, refined twice
+    else:
+        assert translation_error_m(res.T_world_cam, wrong) < 1e-6
+        assert not res.refined_fine_only.any()

@@ -235,8 +235,8 @@ class PoseRefiner:
         if len(pts) < cfg.min_frame_points:
             return RefineResult(False, f"too few valid depth points for refinement ({len(pts)} < {cfg.min_frame_points})", timings_ms={"total": _ms_since(t0)})
         jobs = self._jobs(len(cands))
-        rescue = len(cands) + cfg.basin_probes if cfg.second_look else 0
-        run = _FrameRefinement(self, depth, intr, pts, backend, len(jobs) + cfg.basin_probes + rescue)
+        # Each candidate at most twice (all stages, finest stage alone), and the probes twice.
+        run = _FrameRefinement(self, depth, intr, pts, backend, 2 * len(cands) + 2 * cfg.basin_probes)
         run.samples = self.colour_samples(depth, color, intr)
         self._refine_candidates(run, cands, jobs, n_first)
         best = self._choose(run.ev)
@@ -262,11 +262,18 @@ class PoseRefiner:
 
     def _refine_candidates(self, run: "_FrameRefinement", cands: np.ndarray, jobs: list[tuple[int, bool]], n_first: int) -> None:
         """ICP from each candidate job in turn; the fallback candidates (index >= ``n_first``) only
-        while none of the refined poses passes the acceptance test."""
+        while none of the refined poses passes the acceptance test. A candidate that the stages
+        carried farther than ``slide_distance`` is refined again with the finest stage alone."""
+        cfg = self.config
+        fine_done = {i for i, fine in jobs if fine}
         for i, fine in jobs:  # a handful of candidates; each ICP is internally vectorized
             if i >= n_first and self._passing(run.ev).any():
                 break
             run.evaluate(cands[i], (i, fine))
+            moved = np.linalg.norm(run.ev.T[run.ev.n - 1][:3, 3] - cands[i][:3, 3])
+            if not fine and i not in fine_done and cfg.slide_distance > 0 and moved > cfg.slide_distance:
+                run.evaluate(cands[i], (i, True))
+                fine_done.add(i)
 
     def _search_basins(self, run: "_FrameRefinement", chosen: np.ndarray) -> None:
         """ICP from the :meth:`basin_probes` around the chosen (4,4) pose; a probe is refined to

@@ -34,6 +34,11 @@ class PoseRefinerConfig(Config):
                                        "alone: where the static geometry leaves a direction free, the coarse stages pull "
                                        "the pose along it towards objects moved since mapping; such a result is chosen "
                                        "only through the colour tie-break or when no other refined pose passes", ge=0)
+    slide_distance: float = option(0.15, "a candidate that ICP carries farther than this from where it started (metres; "
+                                   "0 = off) is refined again with the finest stage alone, chosen by the same rule as "
+                                   "fine_only_candidates: a start a few centimetres off the truth can slide along a "
+                                   "direction the walls leave free into another basin; the coarse stage's reach, "
+                                   "o3d_max_distances[0]", ge=0)
     basin_probes: int = option(4, "after the candidates, ICP starts again from this many poses around the chosen one "
                                "(basin_probe_distance along +-x, +-y, +-z of its camera, in that order; 0 = off) and the "
                                "choice is made again among every refined pose (PoseRefiner.basin_probes); four: "
