@@ -96,6 +96,7 @@ refine:                    # nr_reloc.refine.PoseRefinerConfig
   covariance_cell: 0.2     # frame term of the covariance: residuals in a cell this size (m) count as correlated (0 = independent)
   covariance_alternatives_within: 0.15  # add the spread of the other acceptable refined poses this close (m) to the frame term (0 = off)
   covariance_geometry_conflicts: true   # ... and of poses the geometry prefers or ties (depth error at most colour_tie_depth_tolerance worse) that only the colour check rejected, at any distance
+  covariance_unsupported: true   # ... and of the nearest candidate, where every candidate lies over slide_distance from the pose (ICP found it, RANSAC never proposed it)
 
 use_refinement: true       # false: accept the RANSAC pose as is (ablation)
 min_ransac_inliers: 10     # routed queries a pose must explain (RANSAC and after refinement)

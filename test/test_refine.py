@@ -490,3 +490,34 @@ def test_a_candidate_the_coarse_stages_carry_away_is_refined_again_by_the_finest
     else:
         assert translation_error_m(res.T_world_cam, wrong) < 1e-6
         assert not res.refined_fine_only.any()
+
+
+class _ConvergesFromAnywhere(PoseRefiner):
+    """ICP stand-in that lands on the true pose from any start (the acceptance measures are real)."""
+
+    def __init__(self, room, truth, **cfg):
+        super().__init__(room.points, room.normals, room.render_depth, PoseRefinerConfig(**cfg), scene_colors=room.colors)
+        self.truth = np.asarray(truth, np.float64)
+
+    def align(self, pts_cam, T0, backend=None, intr=None, fine_only=False, first_stage=0, stop_stage=None):
+        return self.truth.copy()
+
+
+@pytest.mark.parametrize("start_m, unsupported, widened", [(0.30, True, True), (0.05, True, False), (0.30, False, False)])
+def test_a_pose_no_candidate_proposed_carries_the_nearest_candidate_in_its_covariance(room, view, start_m, unsupported, widened):
+    """ICP reaches the pose from candidates ``start_m`` away. From beyond slide_distance (15 cm) the
+    routing never proposed it, and the alternatives term holds the nearest candidate's offset; from
+    5 cm it does not, nor with covariance_unsupported off."""
+    T, frame = view
+    offset = T.copy()
+    offset[:3, 3] += T[:3, :3] @ np.array([start_m, 0.0, 0.0])
+    cands = np.stack([offset, offset])
+    refiner = _ConvergesFromAnywhere(room, T, n_candidates=2, basin_probes=0, covariance_unsupported=unsupported)
+    res = refiner.refine(frame.depth, frame.intrinsics, cands, color=frame.color)
+    assert res.success and translation_error_m(res.T_world_cam, T) < 1e-9, res.reason
+    sigma = np.sqrt(np.linalg.eigvalsh(res.covariance_alternatives[:3, :3]).max())
+    if widened:
+        assert sigma == pytest.approx(start_m, rel=1e-6)
+        assert np.allclose(res.covariance, res.covariance_frame + res.covariance_alternatives)
+    else:
+        assert sigma < 1e-9

@@ -52,7 +52,9 @@ class RefineResult:
         covariance_alternatives: (6,6) the spread of the other refined poses (basin probes
             included) that pass the acceptance test nearby, and of those the geometry prefers or
             cannot tell from the chosen one but the colour check rejected
-            (:func:`nr_reloc.confidence.alternatives_covariance`); zeros when there is none.
+            (:func:`nr_reloc.confidence.alternatives_covariance`), plus that of the nearest input
+            candidate where all lie farther than ``slide_distance`` (``covariance_unsupported``);
+            zeros when there is none.
         residual_sigma: standard deviation of the inliers' point-to-plane residuals, metres.
         colour_agreement: grey-level correlation of frame and model at that pose (nan if not checked).
         candidate_index: index into ``refined`` of the chosen pose (-1 if none).
@@ -237,6 +239,7 @@ class PoseRefiner:
         jobs = self._jobs(len(cands))
         # Each candidate at most twice (all stages, finest stage alone), and the probes twice.
         run = _FrameRefinement(self, depth, intr, pts, backend, 2 * len(cands) + 2 * cfg.basin_probes)
+        run.cands = cands
         run.samples = self.colour_samples(depth, color, intr)
         self._refine_candidates(run, cands, jobs, n_first)
         best = self._choose(run.ev)
@@ -318,7 +321,7 @@ class PoseRefiner:
             timings["total"] = _ms_since(t0)
             return RefineResult(False, why, timings_ms=timings, **common)
         cov, residual_sigma = self.covariance(run.pts, common["T_world_cam"])
-        alt_cov = self._alternatives_covariance(ev, best)
+        alt_cov = self._alternatives_covariance(ev, best) + self._unsupported_covariance(run.cands, common["T_world_cam"])
         timings["total"] = _ms_since(t0)
         return RefineResult(True, "ok", covariance=cov + alt_cov, covariance_frame=cov, covariance_alternatives=alt_cov,
                             residual_sigma=residual_sigma, timings_ms=timings, **common)
@@ -361,6 +364,23 @@ class PoseRefiner:
             alts |= self._geometric(ev) & ~passes & (derr <= derr[best] + cfg.colour_tie_depth_tolerance)
         alts[best] = False
         return alternatives_covariance(refined[alts], T) if alts.any() else np.zeros((6, 6))
+
+    def _unsupported_covariance(self, cands: np.ndarray, T: np.ndarray) -> np.ndarray:
+        """(6,6) ROS-order second moment of the (C,4,4) candidate nearest to the chosen (4,4) pose
+        about it, where every candidate lies farther than ``slide_distance`` from the pose
+        (``covariance_unsupported``); zeros otherwise.
+
+        RANSAC never proposed such a pose: ICP carried a candidate there from beyond the coarse
+        stage's reach, so the routed correspondences say no more than that the pose lies as far as
+        the nearest proposal. In the changed rooms the two gross errors that claimed millimetres
+        were of this kind; right poses rarely are (their candidates lie a few centimetres off).
+        """
+        cfg = self.config
+        if not cfg.covariance_unsupported or cfg.slide_distance <= 0 or len(cands) == 0:
+            return np.zeros((6, 6))
+        d = np.linalg.norm(cands[:, :3, 3] - T[:3, 3], axis=1)
+        k = int(np.argmin(d))
+        return alternatives_covariance(cands[k:k + 1], T) if d[k] > cfg.slide_distance else np.zeros((6, 6))
 
     def basin_probes(self, T_world_cam: np.ndarray) -> np.ndarray:
         """(P,4,4) starts ``basin_probe_distance`` metres from a pose along +-x, +-y, +-z of its camera
@@ -442,6 +462,7 @@ class _FrameRefinement:
         self.refiner, self.depth, self.intr, self.pts, self.backend = refiner, depth, intr, pts, backend
         self.ev = _Evaluations(capacity)
         self.samples: tuple[np.ndarray, np.ndarray] | None = None  # colour-check samples of the frame
+        self.cands = np.zeros((0, 4, 4))  # the distinct (C,4,4) candidates the refinement starts from
         self.clock = {"icp": 0.0, "render": 0.0}
 
     def align(self, T0: np.ndarray, **kw: Any) -> np.ndarray:

@@ -127,6 +127,10 @@ class PoseRefinerConfig(Config):
                                                  "colour_tie_depth_tolerance worse but fail the colour check: colour "
                                                  "settles which pose is reported, but it is not proof, so the covariance "
                                                  "says how far the other place is")
+    covariance_unsupported: bool = option(True, "where every input candidate lies farther than slide_distance from the "
+                                          "chosen pose (ICP found it, RANSAC never proposed it), also add the nearest "
+                                          "candidate's offset to the alternatives term: the routing supports the pose "
+                                          "no better than that")
 
     def validate(self) -> None:
         if not (len(self.o3d_max_distances) == len(self.o3d_iterations) == len(self.o3d_target_voxels)):
