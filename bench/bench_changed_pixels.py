@@ -44,10 +44,10 @@ class ChangedPixelRouter:
     """Wraps a router: drops routed queries on the frame's changed pixels (``oracle``), as many at
     random (``control``), or none (``shipped``); records what the outlier class made of them."""
 
-    def __init__(self, router, way: str, seed: int = 0):
+    def __init__(self, router, way: str, seed: int = 0, kinds: np.ndarray | None = None):
         if way not in WAYS:
             raise ValueError(f"way must be one of {WAYS}, got {way!r}")
-        self.router, self.way, self.seed = router, way, seed
+        self.router, self.way, self.seed, self.kinds = router, way, seed, kinds
         self.last: dict | None = None
 
     def route(self, frame, n_queries, top_k, rng):
@@ -60,6 +60,9 @@ class ChangedPixelRouter:
                          "changed_rejected": float((~kept[changed]).mean()) if changed.any() else float("nan"),
                          "static_rejected": float((~kept[~changed]).mean()) if (~changed).any() else float("nan"),
                          "n_changed": int(changed.sum()), "n_queries": int(len(changed))}
+            if self.kinds is not None:
+                k = self.kinds[uv[:, 1], uv[:, 0]]
+                self.last["by_kind"] = {str(n): [int(np.sum(~kept[k == n])), int(np.sum(k == n))] for n in np.unique(k)}
         if self.way == "oracle":
             kept = kept & ~changed
         elif self.way == "control":
@@ -77,6 +80,22 @@ def error_of(T, G) -> tuple[float, float]:
     return float(translation_error_m(T, G)), float(rotation_error_deg(T, G))
 
 
+def pixel_kinds(frames, frame) -> np.ndarray | None:
+    """(H, W) kind of each pixel of a synthetic changed-room ``frame`` (of the sequence ``frames``):
+    "static" off the changed mask, else moved / added / person / revealed
+    (bench.neural_tree_measures.change_kinds); None for other sequences."""
+    if not hasattr(frames, "room"):
+        return None
+    from bench.neural_tree_measures import change_kinds
+
+    kinds = change_kinds(frames, [frame])[0]
+    changed = np.asarray(frame.changed_mask, bool)
+    kinds[~changed] = "static"
+    # The noisy reference pose of a sensor model can put a changed pixel's render on the mapped surface.
+    kinds[changed & (kinds == "static")] = "revealed"
+    return kinds
+
+
 def run_set(reloc, frames, name: str, progress: bool) -> list[dict]:
     """Per frame of ``frames`` (each with ``changed_mask``): the three ways' outcomes."""
     from tqdm import tqdm
@@ -87,8 +106,9 @@ def run_set(reloc, frames, name: str, progress: bool) -> list[dict]:
         for i in tqdm(range(len(frames)), desc=name, disable=not progress):
             f = frames[i]
             row = {"set": name, "frame_id": f.frame_id}
+            kinds = pixel_kinds(frames, f)
             for way in WAYS:
-                wrapper = ChangedPixelRouter(base, way, seed=i)
+                wrapper = ChangedPixelRouter(base, way, seed=i, kinds=kinds if way == "shipped" else None)
                 reloc.router = wrapper
                 r = reloc.relocalize(f)
                 t, a = error_of(r.T_world_cam, f.T_world_cam)
@@ -111,6 +131,14 @@ def summarize(rows: list[dict]) -> dict:
     for way in WAYS:
         out[f"pose_{way}"] = sum(r[way]["correct"] for r in rows) / max(n, 1)
         out[f"wrong_{way}"] = sum(r[way]["success"] and not r[way]["correct"] for r in rows)
+    tot: dict[str, list[int]] = {}
+    for r in rows:
+        for k, (rej, cnt) in r.get("by_kind", {}).items():
+            t = tot.setdefault(k, [0, 0])
+            t[0] += rej
+            t[1] += cnt
+    if tot:
+        out["rejected_by_kind"] = {k: [round(a / max(b, 1), 4), b] for k, (a, b) in sorted(tot.items())}
     out["oracle_gains"] = [r["frame_id"] for r in rows if r["oracle"]["correct"] and not r["shipped"]["correct"]]
     out["oracle_losses"] = [r["frame_id"] for r in rows if r["shipped"]["correct"] and not r["oracle"]["correct"]]
     out["control_gains"] = sum(r["control"]["correct"] and not r["shipped"]["correct"] for r in rows)
@@ -132,6 +160,13 @@ def markdown(result: dict) -> list[str]:
                      f"{s['static_rejected']:.3f} | {s['pose_shipped']:.3f} | {s['pose_oracle']:.3f} | {s['pose_control']:.3f} | "
                      f"{s['wrong_shipped']} / {s['wrong_oracle']} | {len(s['oracle_gains'])} / {len(s['oracle_losses'])} | "
                      f"{s['control_gains']} / {s['control_losses']} |")
+    kinds = {n: s["rejected_by_kind"] for n, s in result["sets"].items() if "rejected_by_kind" in s}
+    if kinds:
+        names = ["static", "moved", "added", "person", "revealed"]
+        lines += ["", "Rejected by the outlier class, by kind of pixel (synthetic rooms; routed queries in brackets):", "",
+                  "| query set | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+        for n, k in kinds.items():
+            lines.append(f"| {n} | " + " | ".join(f"{k[c][0]:.3f} ({k[c][1]})" if c in k else "n/a" for c in names) + " |")
     lines += ["", "Frames the oracle gains: " + "; ".join(f"{k}: {', '.join(v['oracle_gains']) or 'none'}"
                                                       for k, v in result["sets"].items()), "",
               "Plot: `bench/results/changed_pixels.png` (per frame: changed share of the routed queries, and which way "
