@@ -7,7 +7,8 @@ answers for r = 0, 1, 2 are assembled from those draws (the same as running the 
 ``retries = r``, checked on the first failing frame of each set).
 
 Sets: the demo's changed room (80 queries of ``nr-reloc demo``'s map, the set bench_confidence
-uses), the 7-Scenes split (map 0-599, queries 600-999 every 4th) clean, with the occluders of
+uses), the changed rooms of synthetic1/2_kinect (bench/scenes.py's maps and 40 queries each, the
+Kinect-like sensor), the 7-Scenes split (map 0-599, queries 600-999 every 4th) clean, with the occluders of
 bench_relocalization (20-40 % of each frame, sets 0-2) and with heavier ones (40-60 %, occluder seeds
 of sets 5 and 6, used nowhere else), where first draws fail often enough to show what a retry accepts.
 
@@ -111,7 +112,8 @@ def main() -> int:
     ap.add_argument("--query-step", type=int, default=4,
                     help=f"7-Scenes queries: every this-many of {SEVEN_SCENES_SPLIT.query_text} (default 4)")
     ap.add_argument("--demo-queries", type=int, default=80, help="changed-room queries (default 80, as bench_confidence)")
-    ap.add_argument("--skip-seven", action="store_true", help="only the demo room")
+    ap.add_argument("--skip-seven", action="store_true", help="leave out the 7-Scenes sets")
+    ap.add_argument("--skip-synthetic", action="store_true", help="leave out the synthetic Kinect-sensor rooms")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args()
     run = BenchRun(__file__)
@@ -131,6 +133,13 @@ def main() -> int:
     sets: dict[str, tuple[Path, list]] = {}
     dmap = demo_map(WORK / "confidence_demo")
     sets["demo_changed_room"] = (dmap, list(synthetic_sequence(0, "query", args.demo_queries)))
+    if not args.skip_synthetic:
+        from bench.scenes import scenes
+
+        for sc in scenes():
+            if sc.name.startswith("synthetic"):
+                for name, frames in sc.queries().items():
+                    sets[name] = (sc.map_dir(), list(frames))
     if not args.skip_seven:
         seven_scenes_map_frames(args.data)  # exits with a message when the data is absent; seeds torch, one thread
         smap = WORK / "reloc_7scenes" / "map_full"
