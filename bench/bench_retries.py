@@ -12,8 +12,8 @@ Kinect-like sensor), the 7-Scenes split (map 0-599, queries 600-999 every 4th) c
 bench_relocalization (20-40 % of each frame, sets 0-2) and with heavier ones (40-60 %, occluder seeds
 of sets 5 and 6, used nowhere else), where first draws fail often enough to show what a retry accepts.
 
-Per set and r: Pose(5cm,5deg), accepted wrong (outside 5 cm / 5 deg), gross wrong (outside 25 cm or
-10 deg), failed, and the median / p95 time per frame (the draws' times summed).
+Per set and r: Pose(5cm,5deg), accepted wrong (outside 5 cm / 5 deg) and how many of those the answer
+flags ``uncertain``, gross wrong (outside 25 cm or 10 deg), failed, and the median / p95 time per frame (the draws' times summed).
 
     scripts/env.sh python bench/bench_retries.py       # -> bench/results/retries.json / .md
 """
@@ -49,8 +49,8 @@ def outcome(result, frame) -> str:
     return "gross" if (t > GROSS_THRESHOLD_M or r > GROSS_THRESHOLD_DEG) else "wrong"
 
 
-def run_set(relocs, frames, progress: bool) -> list[list[tuple[str, float]]]:
-    """Per frame, the (outcome, total ms) of each draw until the first accepted one."""
+def run_set(relocs, frames, progress: bool) -> list[list[tuple[str, float, bool]]]:
+    """Per frame, the (outcome, total ms, flagged ``uncertain``) of each draw until the first accepted one."""
     from tqdm import tqdm
 
     rows = []
@@ -58,24 +58,27 @@ def run_set(relocs, frames, progress: bool) -> list[list[tuple[str, float]]]:
         draws = []
         for reloc in relocs:
             res = reloc.relocalize(f)
-            draws.append((outcome(res, f), float(res.timings_ms["total"])))
+            draws.append((outcome(res, f), float(res.timings_ms["total"]), bool(res.success and res.uncertain)))
             if res.success:
                 break
         rows.append(draws)
     return rows
 
 
-def summarize(rows: list[list[tuple[str, float]]], r: int) -> dict:
+def summarize(rows: list[list[tuple[str, float, bool]]], r: int) -> dict:
     """The figures of ``retries = r`` from the per-frame draws."""
-    outcomes, ms = [], []
+    outcomes, ms, flagged = [], [], []
     for draws in rows:
         used = draws[: r + 1]
         outcomes.append(used[-1][0])
-        ms.append(sum(t for _, t in used))
+        flagged.append(used[-1][2])
+        ms.append(sum(t for _, t, _ in used))
     n = len(rows)
     count = {k: sum(o == k for o in outcomes) for k in ("ok", "wrong", "gross", "failed")}
     return {"retries": r, "n": n, "pose_5cm5deg": count["ok"] / n, "accepted_wrong": count["wrong"] + count["gross"],
-            "gross_wrong": count["gross"], "failed": count["failed"], "median_ms": float(np.median(ms)),
+            "gross_wrong": count["gross"], "failed": count["failed"],
+            "wrong_flagged": sum(f and o in ("wrong", "gross") for o, f in zip(outcomes, flagged)),
+            "median_ms": float(np.median(ms)),
             "p95_ms": float(np.percentile(ms, 95))}
 
 
@@ -97,11 +100,11 @@ def check_equivalence(frames, rows, map_dir, base_cfg) -> dict | None:
 
 
 def markdown(result: dict) -> str:
-    lines = ["| set | n | retries | Pose(5cm,5deg) | accepted wrong | gross wrong | failed | median ms | p95 ms |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| set | n | retries | Pose(5cm,5deg) | accepted wrong | of them flagged uncertain | gross wrong | failed | median ms | p95 ms |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for name, d in result["sets"].items():
         for s in d["by_retries"]:
-            lines.append(f"| {name} | {s['n']} | {s['retries']} | {100 * s['pose_5cm5deg']:.0f} % | {s['accepted_wrong']} | "
+            lines.append(f"| {name} | {s['n']} | {s['retries']} | {100 * s['pose_5cm5deg']:.0f} % | {s['accepted_wrong']} | {s['wrong_flagged']} | "
                          f"{s['gross_wrong']} | {s['failed']} | {s['median_ms']:.0f} | {s['p95_ms']:.0f} |")
     return "\n".join(["# Retrying failed frames with fresh draws", "", *lines, ""])
 
@@ -161,7 +164,7 @@ def main() -> int:
         rows = run_set(relocs, frames, not args.no_progress)
         result["sets"][name] = {
             "by_retries": [summarize(rows, r) for r in range(MAX_RETRIES + 1)],
-            "retried": [{"frame_id": str(f.frame_id), "draws": [o for o, _ in d]} for f, d in zip(frames, rows) if len(d) > 1],
+            "retried": [{"frame_id": str(f.frame_id), "draws": [o for o, _, _ in d]} for f, d in zip(frames, rows) if len(d) > 1],
             "equivalence_check": check_equivalence(frames, rows, map_dir, base),
         }
         run.write("retries", result, markdown(result))
