@@ -118,6 +118,6 @@ calibration:               # nr_reloc.calibration.CovarianceCalibration: C = wei
   rotation_map_scale: 1.0
   rotation_floor_deg: 0.0
 seed: 0                    # query sampling and RANSAC seed: same frame, same result
-retries: 0                 # a failed frame tried again this many times with fresh draws (seed + k); off: retried frames
-                           # are accepted wrongly more often than first draws (bench/results/retries.md)
+retries: 1                 # a failed frame tried again this many times with fresh draws (seed + k); one: the wrong poses
+                           # a first retry accepts come flagged uncertain, a second's not always (bench/results/retries.md)
 torch_threads: 1           # torch CPU threads while routing a frame (restored after); 0 = leave the process setting

@@ -88,10 +88,10 @@ class RelocalizerConfig(Config):
                                                 "add up (by default they are simply added)",
                                                 default_factory=CovarianceCalibration)
     seed: int = option(0, "seeds query sampling and RANSAC; the same frame gives the same result", ge=0)
-    retries: int = option(0, "a frame that fails after routing is tried again this many times with fresh draws (draw k "
-                          "seeds with seed + k, without the prior); off by default: a second draw is accepted wrongly "
-                          "more often than a first one, and a failing frame costs up to 1 + retries times a "
-                          "successful one", ge=0)
+    retries: int = option(1, "a frame that fails after routing is tried again this many times with fresh draws (draw k "
+                          "seeds with seed + k, without the prior); one by default: the wrong poses a first retry "
+                          "accepts are flagged uncertain on every bench set, a second retry's are not always, and a "
+                          "failing frame costs up to 1 + retries times a successful one", ge=0)
     torch_threads: int = option(1, "torch CPU threads while a frame is routed, then restored: the routing networks are "
                                 "small, so one thread is as fast as several on an idle machine and much faster on a "
                                 "busy one (0 = leave the process's setting alone)", ge=0)

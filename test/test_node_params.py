@@ -195,7 +195,7 @@ def test_live_relocalizer_changes_reach_the_solver_config_between_frames(map_stu
                                            Parameter("relocalizer.retries", value=2)])
             assert all(r.successful for r in results), results
             # Not in the middle of a frame: the solver thread sets them (each differs from its default).
-            assert (solver.config.routing.top_k, solver.config.ransac.inlier_threshold, solver.config.retries) == (4, 0.2, 0)
+            assert (solver.config.routing.top_k, solver.config.ransac.inlier_threshold, solver.config.retries) == (4, 0.2, 1)
             node._apply_config_changes()
             assert solver.config.routing.top_k == 2 and solver.config.ransac.inlier_threshold == 0.1
             assert solver.config.retries == 2

@@ -148,9 +148,9 @@ def test_a_failed_draw_is_retried_with_the_next_seed(room, leaves):
     assert res.success and res.draws == 2, res.reason
     assert translation_error_m(res.T_world_cam, frame.T_world_cam) < 0.02
     assert router.first_draws == [seed_state(7), seed_state(8)]
-    # Without retries (the default) the first draw's failure is the answer.
+    # Without retries the first draw's failure is the answer.
     router = FirstDrawsFailRouter(leaves, n_failing=1)
-    res = Relocalizer(room, router, leaves, RelocalizerConfig.from_dict(cfg)).relocalize(frame)
+    res = Relocalizer(room, router, leaves, RelocalizerConfig.from_dict({**cfg, "retries": 0})).relocalize(frame)
     assert not res.success and "too few routed inlier queries" in res.reason and res.draws == 1
     assert len(router.first_draws) == 1
     # Every draw failing: the first draw's reason, the time of all of them.
@@ -159,6 +159,17 @@ def test_a_failed_draw_is_retried_with_the_next_seed(room, leaves):
     assert not res.success and "too few routed inlier queries" in res.reason and res.draws == 4
     assert router.first_draws == [seed_state(s) for s in (7, 8, 9, 10)]
     assert res.timings_ms["total"] >= res.timings_ms["routing"] > 0
+
+
+def test_one_retry_by_default(room, leaves):
+    frame = room.frame(look_at(*VIEWS[0]), small_intrinsics(), noise_std=0.003)
+    assert RelocalizerConfig().retries == 1
+    router = FirstDrawsFailRouter(leaves, n_failing=1)
+    res = Relocalizer(room, router, leaves, RelocalizerConfig.from_dict({"routing": {"n_queries": 512}})).relocalize(frame)
+    assert res.success and res.draws == 2, res.reason
+    router = FirstDrawsFailRouter(leaves, n_failing=2)
+    res = Relocalizer(room, router, leaves, RelocalizerConfig.from_dict({"routing": {"n_queries": 512}})).relocalize(frame)
+    assert not res.success and res.draws == 2
 
 
 def test_frames_found_on_the_first_draw_are_not_retried(room, leaves):

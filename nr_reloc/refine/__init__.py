@@ -238,16 +238,15 @@ class PoseRefiner:
             return RefineResult(False, f"too few valid depth points for refinement ({len(pts)} < {cfg.min_frame_points})", timings_ms={"total": _ms_since(t0)})
         jobs = self._jobs(len(cands))
         # Each candidate at most twice (all stages, finest stage alone), and the probes twice.
-        run = _FrameRefinement(self, depth, intr, pts, backend, 2 * len(cands) + 2 * cfg.basin_probes)
-        run.cands = cands
+        run = _FrameRefinement(self, depth, intr, pts, backend, cands, 2 * len(cands) + 2 * cfg.basin_probes)
         run.samples = self.colour_samples(depth, color, intr)
-        self._refine_candidates(run, cands, jobs, n_first)
+        self._refine_candidates(run, jobs, n_first)
         best = self._choose(run.ev)
         if cfg.basin_probes > 0 and self._passing(run.ev)[best]:
             self._search_basins(run, run.ev.T[best].copy())
             best = self._choose(run.ev)
         elif cfg.second_look and not self._passing(run.ev).any():
-            self._second_look(run, cands)
+            self._second_look(run)
             best = self._choose(run.ev)
         return self._result(run, best, t0)
 
@@ -263,11 +262,11 @@ class PoseRefiner:
         n_fine = self.config.fine_only_candidates
         return [(i, fine) for i in range(n_cands) for fine in ((False, True) if i < n_fine else (False,))]
 
-    def _refine_candidates(self, run: "_FrameRefinement", cands: np.ndarray, jobs: list[tuple[int, bool]], n_first: int) -> None:
-        """ICP from each candidate job in turn; the fallback candidates (index >= ``n_first``) only
+    def _refine_candidates(self, run: "_FrameRefinement", jobs: list[tuple[int, bool]], n_first: int) -> None:
+        """ICP from each of ``run.cands``' jobs in turn; the fallback candidates (index >= ``n_first``) only
         while none of the refined poses passes the acceptance test. A candidate that the stages
         carried farther than ``slide_distance`` is refined again with the finest stage alone."""
-        cfg = self.config
+        cfg, cands = self.config, run.cands
         fine_done = {i for i, fine in jobs if fine}
         for i, fine in jobs:  # a handful of candidates; each ICP is internally vectorized
             if i >= n_first and self._passing(run.ev).any():
@@ -288,8 +287,8 @@ class PoseRefiner:
             if np.linalg.norm(Tc[:3, 3] - chosen[:3, 3]) > cfg.dedupe_distance:
                 run.evaluate(Tc, (-1, False), first_stage=cfg.basin_probe_stages)
 
-    def _second_look(self, run: "_FrameRefinement", cands: np.ndarray) -> None:
-        """Where no refined pose passes: each (C,4,4) candidate not yet refined with the finest ICP
+    def _second_look(self, run: "_FrameRefinement") -> None:
+        """Where no refined pose passes: each of ``run.cands`` not yet refined with the finest ICP
         stage alone is, and ICP starts from the :meth:`basin_probes` around the geometrically best
         pose (every check passed but colour, least depth error), while none passes.
 
@@ -297,7 +296,7 @@ class PoseRefiner:
         direction the walls leave free, into a basin that explains more points and whose colours
         do not match; the finest stage alone keeps it, and the neighbouring basin is one probe away.
         """
-        ev, cfg = run.ev, self.config
+        ev, cfg, cands = run.ev, self.config, run.cands
         done = {i for i, fine in ev.jobs if fine}
         for i in range(len(cands)):  # a handful of candidates, on failing frames only
             if i not in done:
@@ -305,8 +304,9 @@ class PoseRefiner:
         geometric = self._geometric(ev)
         if cfg.basin_probes == 0 or self._passing(ev).any() or not geometric.any():
             return
-        derr = np.where(geometric, ev.derr[: ev.n], np.inf) if self.render_depth_fn is not None else -np.where(geometric, ev.fit[: ev.n], -np.inf)
-        self._search_basins(run, ev.T[int(np.argmin(derr))].copy())
+        # The least depth error, or without a renderer the highest fitness.
+        worse = ev.derr[: ev.n] if self.render_depth_fn is not None else -ev.fit[: ev.n]
+        self._search_basins(run, ev.T[int(np.argmin(np.where(geometric, worse, np.inf)))].copy())
 
     def _result(self, run: "_FrameRefinement", best: int, t0: float) -> RefineResult:
         """The RefineResult of the chosen pose ``ev.T[best]``: the failure when it does not pass the
@@ -456,13 +456,14 @@ class _FrameRefinement:
     """One frame's refinement in progress: its ICP cloud, the poses evaluated so far and the time
     spent in ICP (``clock["icp"]``) and in the depth and colour checks (``clock["render"]``), seconds."""
 
-    def __init__(self, refiner: PoseRefiner, depth: np.ndarray, intr: Intrinsics, pts: np.ndarray, backend: str | None, capacity: int):
-        """``depth``: (H,W) observed metres; ``pts``: (N,3) its camera-frame ICP cloud; ``capacity``:
-        the most poses that will be evaluated."""
-        self.refiner, self.depth, self.intr, self.pts, self.backend = refiner, depth, intr, pts, backend
+    def __init__(self, refiner: PoseRefiner, depth: np.ndarray, intr: Intrinsics, pts: np.ndarray, backend: str | None,
+                 cands: np.ndarray, capacity: int):
+        """``depth``: (H,W) observed metres; ``pts``: (N,3) its camera-frame ICP cloud; ``cands``: the
+        distinct (C,4,4) candidates the refinement starts from, best first; ``capacity``: the most
+        poses that will be evaluated."""
+        self.refiner, self.depth, self.intr, self.pts, self.backend, self.cands = refiner, depth, intr, pts, backend, cands
         self.ev = _Evaluations(capacity)
         self.samples: tuple[np.ndarray, np.ndarray] | None = None  # colour-check samples of the frame
-        self.cands = np.zeros((0, 4, 4))  # the distinct (C,4,4) candidates the refinement starts from
         self.clock = {"icp": 0.0, "render": 0.0}
 
     def align(self, T0: np.ndarray, **kw: Any) -> np.ndarray:
