@@ -82,7 +82,7 @@ class MultiMapConfig(Config):
                                          "frame is not of that room", ge=0.0)
     confident_evidence: float = option(0.5, "an accepted pose with less evidence (fitness x colour agreement) than "
                                        "this has the next-ranked map tried too", ge=0.0, le=1.0)
-    min_chroma_agreement: float = option(0.2, "an accepted pose whose chroma agreement (fraction of the frame's points "
+    min_chroma_agreement: float = option(0.25, "an accepted pose whose chroma agreement (fraction of the frame's points "
                                          "near the model whose white-balanced chromaticity matches the model's within "
                                          "chroma_tolerance) is below this, or could not be measured, is taken for a frame "
                                          "of another room of the same shape and counts as rejected by its map (reason "
