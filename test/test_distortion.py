@@ -154,7 +154,10 @@ def _poses(out: str) -> dict[str, np.ndarray]:
 
 
 def _agree(a: np.ndarray, b: np.ndarray) -> bool:
-    return translation_error_m(a, b) < 1e-3 and rotation_error_deg(a, b) < 0.05
+    # 2 mm: the lens round trip moves which pixels carry depth (nearest-neighbour remap, lost borders),
+    # so RANSAC and ICP see slightly other points; on the tiny map's current build the frames land 0.1-1.1 mm
+    # apart. Ignoring the lens gives poses outside this tolerance (checked below).
+    return translation_error_m(a, b) < 2e-3 and rotation_error_deg(a, b) < 0.05
 
 
 def _assert_same_poses(got: dict[str, np.ndarray], ref: dict[str, np.ndarray]) -> None:
@@ -174,7 +177,8 @@ def test_distorted_frames_relocalize_through_the_cli_as_their_pinhole_originals(
     raw = _write_7scenes(tmp_path / "raw", _distorted_map_frames(idx))
     d_args = ["--distortion", *map(str, KINECT_D)]
     cfg = tmp_path / "reloc.yaml"
-    cfg.write_text(json.dumps({"routing": {"n_queries": 512}}))  # as the good frames were chosen
+    # As the good frames were chosen; one draw, so that both sides answer from the same draw.
+    cfg.write_text(json.dumps({"routing": {"n_queries": 512}, "retries": 0}))
     common = ["--json", "--frames", f"0:{len(idx)}", "--config", str(cfg)]
     assert cli_main(["relocalize", str(tiny_map), str(pinhole), *common]) == 0
     ref = _poses(capsys.readouterr().out)
@@ -214,7 +218,7 @@ def test_distorted_frames_relocalize_through_the_node_as_their_pinhole_originals
     raw_msgs = [(c, d, serialize_message(conv.camera_info_from_intrinsics(f.intrinsics, frame_id="camera_color_optical_frame",
                                                                            distortion=LENS)))
                 for (c, d, _), f in zip(serialized_frames(raw), raw)]
-    params = {"relocalizer.routing.n_queries": 512}
+    params = {"relocalizer.routing.n_queries": 512, "relocalizer.retries": 0}  # one draw, as in the CLI test
     with InProcessNode(tiny_map, new_domain_id(), params) as ip:
         ref = [ip.feed(m, 1_000_000_000 + i).result for i, m in enumerate(pinhole_msgs)]
         got = [ip.feed(m, 2_000_000_000 + i).result for i, m in enumerate(raw_msgs)]
